@@ -1,0 +1,36 @@
+//! The crate's top-level error, and the exit code each kind of failure maps to:
+//! 1 for a failure of the data (degenerate motions, too few matches), 2 for bad usage or
+//! unreadable input.
+
+use crate::imageio::ImageIoError;
+use crate::options::OptionsError;
+use crate::poses::PoseError;
+use crate::runner::RunnerError;
+
+/// Exit code of a failure of the data.
+pub const EXIT_DATA: i32 = 1;
+/// Exit code of bad usage or unreadable input.
+pub const EXIT_INPUT: i32 = 2;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error(transparent)]
+    Poses(#[from] PoseError),
+    #[error(transparent)]
+    Images(#[from] ImageIoError),
+    #[error(transparent)]
+    Options(#[from] OptionsError),
+    #[error(transparent)]
+    Runner(#[from] RunnerError),
+    #[error("the robot motions cannot determine the calibration: {summary}")]
+    DegenerateMotion { summary: String },
+}
+
+impl Error {
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            Error::DegenerateMotion { .. } => EXIT_DATA,
+            _ => EXIT_INPUT,
+        }
+    }
+}

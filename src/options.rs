@@ -1,0 +1,95 @@
+//! The options of every stage in one typed, validated struct, read from a TOML file
+//! (`--config`, and the `config.toml` each work directory keeps) and from command-line flags.
+//! Each stage stores the part it uses in its manifest, so a changed option is seen and reruns
+//! exactly the stages it affects.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::motion::MotionOptions;
+use crate::poses::PoseOptions;
+
+/// Where the data are. Paths are stored absolute in a work directory's config.toml.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Inputs {
+    /// The folder of images.
+    pub images: PathBuf,
+    /// The pose file (or, for ViSP, the folder of pose files).
+    pub poses: PathBuf,
+}
+
+/// Every option of the pipeline, with defaults.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    pub inputs: Inputs,
+    pub poses: PoseOptions,
+    pub motion: MotionOptions,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum OptionsError {
+    #[error("cannot read the config file {path}: {source}")]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("invalid option: {0}")]
+    Invalid(String),
+}
+
+impl Config {
+    /// Reads a TOML config; absent keys take their defaults, unknown keys are an error.
+    pub fn from_toml_file(path: &Path) -> Result<Config, OptionsError> {
+        let text = std::fs::read_to_string(path).map_err(|source| OptionsError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        toml::from_str(&text).map_err(|e| OptionsError::Parse {
+            path: path.to_path_buf(),
+            message: e.message().to_string()
+                + &e.span()
+                    .map(|s| format!(" (at line {})", line_of(&text, s.start)))
+                    .unwrap_or_default(),
+        })
+    }
+
+    pub fn to_toml(&self) -> String {
+        // Serialising plain structs of numbers, strings and enums cannot fail.
+        toml::to_string_pretty(self).unwrap_or_default()
+    }
+
+    pub fn validate(&self) -> Result<(), OptionsError> {
+        self.poses.validate().map_err(OptionsError::Invalid)?;
+        self.motion.validate().map_err(OptionsError::Invalid)?;
+        Ok(())
+    }
+}
+
+fn line_of(text: &str, offset: usize) -> usize {
+    text[..offset.min(text.len())].matches('\n').count() + 1
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn toml_round_trip_and_unknown_keys() {
+        let mut c = Config::default();
+        c.motion.weak_axis_angle_deg = 12.5;
+        let back: Config = toml::from_str(&c.to_toml()).unwrap();
+        assert_eq!(back, c);
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("c.toml");
+        std::fs::write(&p, "[motion]\nweak_axis_angle = 3\n").unwrap();
+        let e = Config::from_toml_file(&p).unwrap_err().to_string();
+        assert!(e.contains("unknown field `weak_axis_angle`"), "{e}");
+        assert!(e.contains("line 2"), "{e}");
+    }
+}

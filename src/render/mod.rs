@@ -1,0 +1,1 @@
+//! Synthetic eye-in-hand sequences with ground truth (tools/render).

@@ -1,0 +1,452 @@
+//! The stage runner: the one place that does disk I/O, hashing and resume logic.
+//!
+//! Each stage owns a folder `WORK/<stage>/` holding its artifacts and `manifest.json`:
+//! armcal's version, the stage's options, the content hashes of its inputs (external files
+//! and the fingerprints of the upstream stages) and of its outputs, wall time and counts.
+//! A stage is *done* when its manifest matches the options and inputs now in force and every
+//! output still has its recorded hash; otherwise it is *stale* (with the reason) or *missing*.
+//!
+//! The fingerprint of a stage hashes its version, options, inputs and outputs; downstream
+//! stages record it as an input, so a changed option or input reruns that stage and what
+//! depends on it, and nothing upstream. Every artifact is written atomically
+//! (`util::write_atomic`) and the manifest last, after the old one is removed: a process killed
+//! at any moment leaves a stage either complete or without a manifest, and so rerun.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use serde::{de::DeserializeOwned, Deserialize, Serialize};
+
+use crate::options::Config;
+use crate::util::{hash_bytes, hash_file, write_atomic, FsError};
+
+/// armcal's version, recorded in every manifest.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");
+/// The manifest's file name inside a stage folder.
+pub const MANIFEST: &str = "manifest.json";
+/// Debugging hook for the resume tests: pause this many ms after each artifact write, so a
+/// test can kill the process in the middle of a stage.
+pub const PAUSE_ENV: &str = "ARMCAL_DEBUG_PAUSE_AFTER_WRITE_MS";
+
+#[derive(Debug, thiserror::Error)]
+pub enum RunnerError {
+    #[error(transparent)]
+    Fs(#[from] FsError),
+    #[error("artifact {path} does not match its manifest (truncated or edited); rerun the stage `{stage}` (armcal {stage} --work ...)")]
+    Corrupt { stage: String, path: PathBuf },
+    #[error("artifact {path} cannot be parsed: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("stage `{stage}` needs stage `{upstream}`, which is not done")]
+    UpstreamNotDone { stage: String, upstream: String },
+    #[error("cannot hash input {path}: {source}")]
+    Hash {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("unknown stage `{0}`")]
+    UnknownStage(String),
+}
+
+/// What a stage recorded about its last successful run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub armcal_version: String,
+    pub stage: String,
+    pub options: serde_json::Value,
+    /// Input name (an external file, or `stage:<name>` for an upstream stage) -> hash.
+    pub inputs: BTreeMap<String, String>,
+    /// Artifact file name -> hash.
+    pub outputs: BTreeMap<String, String>,
+    pub fingerprint: String,
+    pub wall_time_s: f64,
+    pub counts: serde_json::Value,
+}
+
+fn fingerprint(
+    stage: &str,
+    options: &serde_json::Value,
+    inputs: &BTreeMap<String, String>,
+    outputs: &BTreeMap<String, String>,
+) -> String {
+    let v = serde_json::json!({
+        "version": VERSION, "stage": stage, "options": options,
+        "inputs": inputs, "outputs": outputs,
+    });
+    hash_bytes(v.to_string().as_bytes())
+}
+
+/// A stage of the pipeline: a pure function from its inputs and options to its artifacts,
+/// plus what the runner needs to know to decide whether it must run.
+pub trait Stage {
+    fn name(&self) -> &'static str;
+    /// Stages whose artifacts this one reads.
+    fn upstream(&self) -> &'static [&'static str];
+    /// The options this stage depends on, as stored in its manifest.
+    fn options(&self, config: &Config) -> serde_json::Value;
+    /// Hashes of the external files this stage reads (not produced by a stage).
+    fn external_inputs(&self, _config: &Config) -> Result<BTreeMap<String, String>, crate::Error> {
+        Ok(BTreeMap::new())
+    }
+    /// Computes and writes the artifacts through `ctx`; returns the counts for the manifest.
+    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, crate::Error>;
+    /// Checks a done stage's verdict (e.g. the motion check's), whether it ran or was skipped;
+    /// returns warnings to print, or the error that stops the pipeline.
+    fn verify(&self, _ws: &Workspace) -> Result<Vec<String>, crate::Error> {
+        Ok(Vec::new())
+    }
+}
+
+/// The state of a stage against the options and inputs now in force.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Status {
+    Done,
+    Stale(String),
+    Missing(String),
+}
+
+impl Status {
+    pub fn label(&self) -> String {
+        match self {
+            Status::Done => "done".into(),
+            Status::Stale(r) => format!("stale: {r}"),
+            Status::Missing(r) => format!("missing: {r}"),
+        }
+    }
+}
+
+/// The work directory.
+#[derive(Debug, Clone)]
+pub struct Workspace {
+    pub root: PathBuf,
+}
+
+impl Workspace {
+    pub fn new(root: impl Into<PathBuf>) -> Self {
+        Workspace { root: root.into() }
+    }
+
+    pub fn stage_dir(&self, stage: &str) -> PathBuf {
+        self.root.join(stage)
+    }
+
+    pub fn artifact_path(&self, stage: &str, file: &str) -> PathBuf {
+        self.stage_dir(stage).join(file)
+    }
+
+    pub fn manifest(&self, stage: &str) -> Option<Manifest> {
+        let bytes = std::fs::read(self.artifact_path(stage, MANIFEST)).ok()?;
+        serde_json::from_slice(&bytes).ok()
+    }
+
+    /// Reads an artifact of a done stage, checking it against its manifest hash.
+    pub fn read_artifact(&self, stage: &str, file: &str) -> Result<Vec<u8>, RunnerError> {
+        let path = self.artifact_path(stage, file);
+        let manifest = self
+            .manifest(stage)
+            .ok_or_else(|| RunnerError::UpstreamNotDone {
+                stage: "(reader)".into(),
+                upstream: stage.into(),
+            })?;
+        let bytes = crate::util::fsio::read(&path)?;
+        if manifest.outputs.get(file) != Some(&hash_bytes(&bytes)) {
+            return Err(RunnerError::Corrupt {
+                stage: stage.into(),
+                path,
+            });
+        }
+        Ok(bytes)
+    }
+
+    /// Reads and parses a JSON artifact of a done stage.
+    pub fn read_json<T: DeserializeOwned>(
+        &self,
+        stage: &str,
+        file: &str,
+    ) -> Result<T, RunnerError> {
+        let bytes = self.read_artifact(stage, file)?;
+        serde_json::from_slice(&bytes).map_err(|e| RunnerError::Parse {
+            path: self.artifact_path(stage, file),
+            message: e.to_string(),
+        })
+    }
+
+    /// The inputs a stage would record now; `Err(reason)` when an upstream stage is not done.
+    fn expected_inputs(
+        &self,
+        stage: &dyn Stage,
+        config: &Config,
+    ) -> Result<Result<BTreeMap<String, String>, String>, crate::Error> {
+        let mut inputs = stage.external_inputs(config)?;
+        for up in stage.upstream() {
+            match self.manifest(up) {
+                Some(m) => {
+                    inputs.insert(format!("stage:{up}"), m.fingerprint);
+                }
+                None => return Ok(Err(format!("needs stage `{up}`, which is not done"))),
+            }
+        }
+        Ok(Ok(inputs))
+    }
+
+    /// The state of one stage; upstream stages must have been evaluated first by the caller
+    /// for the answer to mean "runnable as is" (see [`Self::statuses`]).
+    pub fn status(&self, stage: &dyn Stage, config: &Config) -> Result<Status, crate::Error> {
+        let dir = self.stage_dir(stage.name());
+        let Some(m) = self.manifest(stage.name()) else {
+            let partial = std::fs::read_dir(&dir)
+                .map(|mut d| d.next().is_some())
+                .unwrap_or(false);
+            return Ok(Status::Missing(if partial {
+                "an earlier run stopped before it finished".into()
+            } else {
+                "never run".into()
+            }));
+        };
+        if m.armcal_version != VERSION {
+            return Ok(Status::Stale(format!(
+                "armcal version changed ({} -> {VERSION})",
+                m.armcal_version
+            )));
+        }
+        let options = stage.options(config);
+        if m.options != options {
+            return Ok(Status::Stale(describe_option_change(
+                stage.name(),
+                &m.options,
+                &options,
+            )));
+        }
+        let inputs = match self.expected_inputs(stage, config)? {
+            Ok(i) => i,
+            Err(reason) => return Ok(Status::Stale(reason)),
+        };
+        if m.inputs != inputs {
+            return Ok(Status::Stale(describe_input_change(&m.inputs, &inputs)));
+        }
+        for (file, hash) in &m.outputs {
+            let path = dir.join(file);
+            match hash_file(&path) {
+                Err(_) => {
+                    return Ok(Status::Stale(format!(
+                        "artifact {} is missing",
+                        path.display()
+                    )))
+                }
+                Ok(h) if &h != hash => {
+                    return Ok(Status::Stale(format!(
+                        "artifact {} does not match its recorded hash (truncated or edited)",
+                        path.display()
+                    )))
+                }
+                Ok(_) => {}
+            }
+        }
+        Ok(Status::Done)
+    }
+
+    /// The state of every stage, in order; a stage after a not-done upstream is stale.
+    pub fn statuses(
+        &self,
+        stages: &[Box<dyn Stage>],
+        config: &Config,
+    ) -> Result<Vec<(String, Status)>, crate::Error> {
+        let mut out: Vec<(String, Status)> = Vec::new();
+        for s in stages {
+            let blocked = s
+                .upstream()
+                .iter()
+                .find(|up| out.iter().any(|(n, st)| n == *up && *st != Status::Done));
+            let st = match blocked {
+                Some(up) => match self.status(s.as_ref(), config)? {
+                    Status::Done => Status::Stale(format!("upstream stage `{up}` is not done")),
+                    other => other,
+                },
+                None => self.status(s.as_ref(), config)?,
+            };
+            out.push((s.name().to_string(), st));
+        }
+        Ok(out)
+    }
+
+    /// Runs one stage unconditionally: removes its manifest, runs it, writes the manifest.
+    pub fn execute(&self, stage: &dyn Stage, config: &Config) -> Result<Manifest, crate::Error> {
+        let name = stage.name();
+        let inputs = match self.expected_inputs(stage, config)? {
+            Ok(i) => i,
+            Err(_) => {
+                let upstream = stage
+                    .upstream()
+                    .iter()
+                    .find(|u| self.manifest(u).is_none())
+                    .map(|u| u.to_string())
+                    .unwrap_or_default();
+                return Err(RunnerError::UpstreamNotDone {
+                    stage: name.into(),
+                    upstream,
+                }
+                .into());
+            }
+        };
+        let dir = self.stage_dir(name);
+        let manifest_path = dir.join(MANIFEST);
+        if manifest_path.exists() {
+            std::fs::remove_file(&manifest_path).map_err(|source| {
+                RunnerError::Fs(FsError::Write {
+                    path: manifest_path.clone(),
+                    source,
+                })
+            })?;
+        }
+        let pause = std::env::var(PAUSE_ENV)
+            .ok()
+            .and_then(|v| v.parse::<u64>().ok())
+            .map(Duration::from_millis);
+        let start = Instant::now();
+        let mut ctx = StageContext {
+            ws: self,
+            config,
+            dir: dir.clone(),
+            outputs: BTreeMap::new(),
+            pause,
+        };
+        let counts = stage.run(&mut ctx)?;
+        let outputs = ctx.outputs;
+        remove_leftovers(&dir, &outputs);
+        let options = stage.options(config);
+        let manifest = Manifest {
+            armcal_version: VERSION.into(),
+            stage: name.into(),
+            fingerprint: fingerprint(name, &options, &inputs, &outputs),
+            options,
+            inputs,
+            outputs,
+            wall_time_s: start.elapsed().as_secs_f64(),
+            counts,
+        };
+        let bytes = serde_json::to_vec_pretty(&manifest).unwrap_or_default();
+        write_atomic(&manifest_path, &bytes).map_err(RunnerError::from)?;
+        Ok(manifest)
+    }
+}
+
+/// Deletes files of a stage folder that the last run did not write (artifacts of an older
+/// run with other options), keeping the manifest and sub-folders (drawings).
+fn remove_leftovers(dir: &Path, outputs: &BTreeMap<String, String>) {
+    if let Ok(entries) = std::fs::read_dir(dir) {
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if e.path().is_file() && name != MANIFEST && !outputs.contains_key(&name) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
+/// What a running stage sees: the config, the upstream artifacts, and a writer for its own.
+pub struct StageContext<'a> {
+    pub ws: &'a Workspace,
+    pub config: &'a Config,
+    dir: PathBuf,
+    outputs: BTreeMap<String, String>,
+    pause: Option<Duration>,
+}
+
+impl StageContext<'_> {
+    /// Writes an artifact atomically and records its hash.
+    pub fn write(&mut self, file: &str, bytes: &[u8]) -> Result<(), RunnerError> {
+        write_atomic(&self.dir.join(file), bytes)?;
+        self.outputs.insert(file.to_string(), hash_bytes(bytes));
+        if let Some(p) = self.pause {
+            std::thread::sleep(p);
+        }
+        Ok(())
+    }
+
+    /// Writes a JSON artifact (pretty-printed, so a person can read and diff it).
+    pub fn write_json<T: Serialize>(&mut self, file: &str, value: &T) -> Result<(), RunnerError> {
+        let bytes = serde_json::to_vec_pretty(value).map_err(|e| RunnerError::Parse {
+            path: self.dir.join(file),
+            message: e.to_string(),
+        })?;
+        self.write(file, &bytes)
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+}
+
+fn describe_option_change(stage: &str, old: &serde_json::Value, new: &serde_json::Value) -> String {
+    let (mut a, mut b) = (BTreeMap::new(), BTreeMap::new());
+    flatten("", old, &mut a);
+    flatten("", new, &mut b);
+    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+    let changes: Vec<String> = keys
+        .into_iter()
+        .filter(|k| a.get(*k) != b.get(*k))
+        .map(|k| {
+            let show = |m: &BTreeMap<String, String>| {
+                m.get(k).cloned().unwrap_or_else(|| "(unset)".into())
+            };
+            format!("option {stage}.{k} changed ({} -> {})", show(&a), show(&b))
+        })
+        .collect();
+    changes.join("; ")
+}
+
+fn flatten(prefix: &str, v: &serde_json::Value, out: &mut BTreeMap<String, String>) {
+    match v {
+        serde_json::Value::Object(m) => {
+            for (k, v) in m {
+                let key = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                flatten(&key, v, out);
+            }
+        }
+        other => {
+            out.insert(prefix.to_string(), other.to_string());
+        }
+    }
+}
+
+fn describe_input_change(old: &BTreeMap<String, String>, new: &BTreeMap<String, String>) -> String {
+    let mut changes = Vec::new();
+    for (k, v) in new {
+        match old.get(k) {
+            None => changes.push(format!("input {k} is new")),
+            Some(o) if o != v => changes.push(match k.strip_prefix("stage:") {
+                Some(s) => format!("upstream stage `{s}` changed"),
+                None => format!("input {k} changed"),
+            }),
+            _ => {}
+        }
+    }
+    for k in old.keys().filter(|k| !new.contains_key(*k)) {
+        changes.push(format!("input {k} is gone"));
+    }
+    let n = changes.len();
+    let mut shown: Vec<String> = changes.into_iter().take(3).collect();
+    if n > 3 {
+        shown.push(format!("and {} more", n - 3));
+    }
+    shown.join("; ")
+}
+
+/// Hashes external input files under display names.
+pub fn hash_inputs(
+    files: impl IntoIterator<Item = (String, PathBuf)>,
+) -> Result<BTreeMap<String, String>, RunnerError> {
+    files
+        .into_iter()
+        .map(|(name, path)| {
+            hash_file(&path)
+                .map(|h| (name, h))
+                .map_err(|source| RunnerError::Hash { path, source })
+        })
+        .collect()
+}

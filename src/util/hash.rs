@@ -1,0 +1,40 @@
+//! Content hashes (BLAKE3, hex). Artifacts are identified by what they contain, not by their
+//! modification time, so a copied work directory stays valid and a hand-edited file is caught.
+
+use std::io::Read;
+use std::path::Path;
+
+/// Hex BLAKE3 hash of a byte slice.
+pub fn hash_bytes(bytes: &[u8]) -> String {
+    blake3::hash(bytes).to_hex().to_string()
+}
+
+/// Hex BLAKE3 hash of a file's contents, streamed so large images do not have to fit in memory.
+pub fn hash_file(path: &Path) -> std::io::Result<String> {
+    let mut file = std::fs::File::open(path)?;
+    let mut hasher = blake3::Hasher::new();
+    let mut buf = vec![0u8; 1 << 16];
+    loop {
+        let n = file.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buf[..n]);
+    }
+    Ok(hasher.finalize().to_hex().to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn file_and_bytes_agree() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.bin");
+        let data: Vec<u8> = (0..200_000u32).map(|i| (i % 251) as u8).collect();
+        std::fs::write(&p, &data).unwrap();
+        assert_eq!(hash_file(&p).unwrap(), hash_bytes(&data));
+        assert_ne!(hash_bytes(b"a"), hash_bytes(b"b"));
+    }
+}

@@ -1,0 +1,9 @@
+//! Small shared helpers: content hashes, atomic writes, natural ordering of file names.
+
+pub mod fsio;
+pub mod hash;
+pub mod natural;
+
+pub use fsio::{write_atomic, FsError};
+pub use hash::{hash_bytes, hash_file};
+pub use natural::natural_cmp;
