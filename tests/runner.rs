@@ -1,0 +1,186 @@
+//! The stage runner: skip when unchanged, rerun on an option change and downstream only,
+//! recover from a truncated artifact, and resume after a SIGKILL in the middle of a stage with
+//! the same artifacts as an uninterrupted run.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use armcal::options::Config;
+use armcal::pipeline::{self, RunRequest};
+use armcal::runner::{Status, Workspace};
+
+/// A small dataset: the first `n` sample images and their poses.
+fn dataset(dir: &Path, n: usize) -> (PathBuf, PathBuf) {
+    let truth = common::sample_truth();
+    let images = dir.join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    for name in &truth.images[..n] {
+        std::fs::copy(common::root().join("images").join(name), images.join(name)).unwrap();
+    }
+    let poses = dir.join("poses.txt");
+    std::fs::write(&poses, armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..n])).unwrap();
+    (images, poses)
+}
+
+fn config(images: &Path, poses: &Path) -> Config {
+    let mut c = Config::default();
+    c.inputs.images = images.to_path_buf();
+    c.inputs.poses = poses.to_path_buf();
+    c
+}
+
+fn run(ws: &Workspace, c: &Config, req: &RunRequest) -> Vec<String> {
+    let mut log = Vec::new();
+    pipeline::run(ws, c, req, &mut |l| log.push(l.to_string())).unwrap();
+    log
+}
+
+fn ran(log: &[String], stage: &str) -> bool {
+    log.iter().any(|l| l.starts_with(&format!("[{stage}] running")))
+}
+
+fn skipped(log: &[String], stage: &str) -> bool {
+    log.iter().any(|l| l == &format!("[{stage}] up to date, skipped"))
+}
+
+#[test]
+fn skips_when_unchanged_and_reruns_only_downstream_of_a_change() {
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = dataset(d.path(), 4);
+    let ws = Workspace::new(d.path().join("work"));
+    let mut c = config(&images, &poses);
+    let all = RunRequest::default();
+    let first = run(&ws, &c, &all);
+    assert!(ran(&first, "poses") && ran(&first, "motion"), "{first:?}");
+    let second = run(&ws, &c, &all);
+    assert!(skipped(&second, "poses") && skipped(&second, "motion"), "{second:?}");
+
+    // A motion option: only motion reruns, and status names the option.
+    c.motion.weak_axis_angle_deg = 20.0;
+    let st = ws.statuses(&pipeline::stages(), &c).unwrap();
+    assert_eq!(st[0].1, Status::Done);
+    assert_eq!(st[1].1, Status::Stale("option motion.weak_axis_angle_deg changed (10.0 -> 20.0)".into()));
+    let third = run(&ws, &c, &all);
+    assert!(skipped(&third, "poses") && ran(&third, "motion"), "{third:?}");
+
+    // A pose option upstream: both rerun; the downstream status says why before the run.
+    c.poses.rotation_tolerance = 2e-3;
+    let st = ws.statuses(&pipeline::stages(), &c).unwrap();
+    assert!(matches!(&st[0].1, Status::Stale(r) if r == "option poses.poses.rotation_tolerance changed (0.001 -> 0.002)"), "{:?}", st[0]);
+    assert_eq!(st[1].1, Status::Stale("upstream stage `poses` is not done".into()));
+    let fourth = run(&ws, &c, &all);
+    assert!(ran(&fourth, "poses") && ran(&fourth, "motion"), "{fourth:?}");
+
+    // An input image changes: poses is stale because of it.
+    std::fs::write(images.join(&common::sample_truth().images[2]), b"changed").unwrap();
+    let st = ws.statuses(&pipeline::stages(), &c).unwrap();
+    assert_eq!(st[0].1, Status::Stale("input image:image02.png changed".into()));
+
+    // --until and --force.
+    let fifth = run(&ws, &c, &RunRequest { until: Some("poses".into()), ..Default::default() });
+    assert!(ran(&fifth, "poses") && !fifth.iter().any(|l| l.starts_with("[motion]")), "{fifth:?}");
+    let sixth = run(&ws, &c, &RunRequest::default());
+    assert!(sixth.iter().any(|l| l == "[motion] running (stale: upstream stage `poses` changed)"), "{sixth:?}");
+    let seventh = run(&ws, &c, &RunRequest { force: vec!["motion".into()], ..Default::default() });
+    assert!(skipped(&seventh, "poses") && seventh.iter().any(|l| l == "[motion] running (forced)"), "{seventh:?}");
+    let eighth = run(&ws, &c, &RunRequest { from: Some("poses".into()), ..Default::default() });
+    assert!(eighth.iter().any(|l| l == "[poses] running (forced)") && ran(&eighth, "motion"), "{eighth:?}");
+}
+
+#[test]
+fn recomputes_a_truncated_or_edited_artifact() {
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = dataset(d.path(), 4);
+    let ws = Workspace::new(d.path().join("work"));
+    let c = config(&images, &poses);
+    run(&ws, &c, &RunRequest::default());
+    let report = ws.artifact_path("motion", "motion.json");
+    let original = std::fs::read(&report).unwrap();
+    std::fs::write(&report, &original[..original.len() / 2]).unwrap();
+    let st = ws.statuses(&pipeline::stages(), &c).unwrap();
+    assert_eq!(
+        st[1].1,
+        Status::Stale(format!("artifact {} does not match its recorded hash (truncated or edited)", report.display()))
+    );
+    let log = run(&ws, &c, &RunRequest::default());
+    assert!(skipped(&log, "poses") && ran(&log, "motion"), "{log:?}");
+    assert!(log.iter().any(|l| l.contains("does not match its recorded hash")), "{log:?}");
+    assert_eq!(std::fs::read(&report).unwrap(), original);
+    // A downstream read of an edited upstream artifact is refused, not trusted.
+    let poses_json = ws.artifact_path("poses", "poses.json");
+    let mut bytes = std::fs::read(&poses_json).unwrap();
+    bytes[10] ^= 1;
+    std::fs::write(&poses_json, &bytes).unwrap();
+    let e = ws.read_json::<serde_json::Value>("poses", "poses.json").unwrap_err().to_string();
+    assert_eq!(
+        e,
+        format!("artifact {} does not match its manifest (truncated or edited); rerun the stage `poses` (armcal poses --work ...)", poses_json.display())
+    );
+}
+
+fn artifacts(work: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    for stage in pipeline::stage_names() {
+        let mut files: Vec<_> = std::fs::read_dir(work.join(stage)).unwrap().flatten().map(|e| e.path()).collect();
+        files.sort();
+        for f in files {
+            let name = f.file_name().unwrap().to_string_lossy().into_owned();
+            if name == "manifest.json" {
+                // Everything but the wall time must agree.
+                let mut m: serde_json::Value = serde_json::from_slice(&std::fs::read(&f).unwrap()).unwrap();
+                m["wall_time_s"] = serde_json::Value::Null;
+                out.push((format!("{stage}/{name}"), m.to_string().into_bytes()));
+            } else {
+                out.push((format!("{stage}/{name}"), std::fs::read(&f).unwrap()));
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn resumes_after_sigkill_in_the_middle_of_a_stage() {
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = dataset(d.path(), 6);
+    let bin = env!("CARGO_BIN_EXE_armcal");
+    let reference = d.path().join("reference");
+    let status = Command::new(bin).args(["run"]).arg(&images).arg(&poses).arg("--work").arg(&reference).status().unwrap();
+    assert!(status.success());
+
+    let work = d.path().join("work");
+    let mut child = Command::new(bin)
+        .args(["run"])
+        .arg(&images)
+        .arg(&poses)
+        .arg("--work")
+        .arg(&work)
+        .env(armcal::runner::PAUSE_ENV, "1500")
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // The motion stage writes motion.csv, pauses, then motion.json: kill it in between.
+    let first_artifact = work.join("motion/motion.csv");
+    let start = Instant::now();
+    while !first_artifact.exists() {
+        assert!(start.elapsed() < Duration::from_secs(30), "the stage never started");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    assert!(!work.join("motion/manifest.json").exists());
+    assert!(!work.join("motion/motion.json").exists());
+
+    let out = Command::new(bin).args(["status", "--work"]).arg(&work).output().unwrap();
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(text, "poses      done\nmotion     missing: an earlier run stopped before it finished\n");
+
+    let out = Command::new(bin).args(["run"]).arg(&images).arg(&poses).arg("--work").arg(&work).output().unwrap();
+    assert!(out.status.success());
+    let log = String::from_utf8(out.stderr).unwrap();
+    assert!(log.contains("[poses] up to date, skipped"), "{log}");
+    assert!(log.contains("[motion] running (missing: an earlier run stopped before it finished)"), "{log}");
+    assert_eq!(artifacts(&work), artifacts(&reference));
+}

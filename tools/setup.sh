@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Installs what armcal needs and a fresh Debian machine lacks: the Debian packages of OpenCV
+# and clang (the opencv crate's bindings are generated with libclang), then the Rust crates.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+missing=()
+for pkg in libopencv-dev clang libclang-dev pkg-config; do
+  dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "armcal setup: installing Debian packages: ${missing[*]}" >&2
+  sudo=""
+  [ "$(id -u)" -eq 0 ] || sudo="sudo"
+  $sudo apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${missing[@]}" >/dev/null
+fi
+if ! command -v cargo >/dev/null 2>&1; then
+  echo "armcal setup: no Rust toolchain found; install one with rustup (https://rustup.rs), then rerun" >&2
+  exit 2
+fi
+cargo fetch --locked -q
