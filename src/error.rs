@@ -2,6 +2,7 @@
 //! 1 for a failure of the data (degenerate motions, too few matches), 2 for bad usage or
 //! unreadable input.
 
+use crate::features::FeatureError;
 use crate::imageio::ImageIoError;
 use crate::options::OptionsError;
 use crate::poses::PoseError;
@@ -22,6 +23,8 @@ pub enum Error {
     Options(#[from] OptionsError),
     #[error(transparent)]
     Runner(#[from] RunnerError),
+    #[error(transparent)]
+    Features(#[from] FeatureError),
     #[error("the robot motions cannot determine the calibration: {summary}")]
     DegenerateMotion { summary: String },
 }

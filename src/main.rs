@@ -35,6 +35,8 @@ enum Command {
     Poses(StageArgs),
     /// Stage `motion`: check that the hand motions determine the calibration (section 4.1).
     Motion(StageArgs),
+    /// Stage `features`: SIFT keypoints and RootSIFT descriptors per image.
+    Features(StageArgs),
 }
 
 #[derive(Args)]
@@ -219,6 +221,7 @@ fn real_main() -> anyhow::Result<()> {
         }
         Command::Poses(a) => run_stage("poses", a)?,
         Command::Motion(a) => run_stage("motion", a)?,
+        Command::Features(a) => run_stage("features", a)?,
     }
     Ok(())
 }

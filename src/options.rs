@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::features::FeatureOptions;
 use crate::motion::MotionOptions;
 use crate::poses::PoseOptions;
 
@@ -27,6 +28,7 @@ pub struct Config {
     pub inputs: Inputs,
     pub poses: PoseOptions,
     pub motion: MotionOptions,
+    pub features: FeatureOptions,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -67,6 +69,7 @@ impl Config {
     pub fn validate(&self) -> Result<(), OptionsError> {
         self.poses.validate().map_err(OptionsError::Invalid)?;
         self.motion.validate().map_err(OptionsError::Invalid)?;
+        self.features.validate().map_err(OptionsError::Invalid)?;
         Ok(())
     }
 }

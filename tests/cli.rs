@@ -120,5 +120,6 @@ fn default_work_dir_is_beside_the_images_and_one_stage_reruns_alone() {
     assert!(stderr(&o).contains("[motion] running (stale: option motion.weak_axis_angle_deg changed (10.0 -> 20.0))"), "{}", stderr(&o));
     // The option is kept in the work directory: the status is done with it.
     let o = armcal(&["status", "--work", s(&work)]);
-    assert_eq!(String::from_utf8_lossy(&o.stdout), "poses      done\nmotion     done\n");
+    let all_done: String = armcal::pipeline::stage_names().iter().map(|n| format!("{n:<10} done\n")).collect();
+    assert_eq!(String::from_utf8_lossy(&o.stdout), all_done);
 }

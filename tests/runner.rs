@@ -75,7 +75,7 @@ fn skips_when_unchanged_and_reruns_only_downstream_of_a_change() {
     assert!(ran(&fourth, "poses") && ran(&fourth, "motion"), "{fourth:?}");
 
     // An input image changes: poses is stale because of it.
-    std::fs::write(images.join(&common::sample_truth().images[2]), b"changed").unwrap();
+    std::fs::copy(images.join("image03.png"), images.join("image02.png")).unwrap();
     let st = ws.statuses(&pipeline::stages(), &c).unwrap();
     assert_eq!(st[0].1, Status::Stale("input image:image02.png changed".into()));
 
@@ -175,7 +175,11 @@ fn resumes_after_sigkill_in_the_middle_of_a_stage() {
 
     let out = Command::new(bin).args(["status", "--work"]).arg(&work).output().unwrap();
     let text = String::from_utf8(out.stdout).unwrap();
-    assert_eq!(text, "poses      done\nmotion     missing: an earlier run stopped before it finished\n");
+    let mut want = String::from("poses      done\nmotion     missing: an earlier run stopped before it finished\n");
+    for name in &pipeline::stage_names()[2..] {
+        want += &format!("{name:<10} missing: never run\n");
+    }
+    assert_eq!(text, want);
 
     let out = Command::new(bin).args(["run"]).arg(&images).arg(&poses).arg("--work").arg(&work).output().unwrap();
     assert!(out.status.success());

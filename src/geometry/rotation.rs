@@ -83,7 +83,7 @@ mod tests {
     #[test]
     fn nearest_rotation_fixes_rounding() {
         let r = Rotation3::from_scaled_axis(Vector3::new(0.4, -0.7, 0.2));
-        let noisy = r.matrix().map(|v| (v * 1e4).round() / 1e4);
+        let noisy = r.matrix().map(|v: f64| (v * 1e4).round() / 1e4);
         assert!(orthonormality_error(&noisy) > 1e-6);
         let fixed = nearest_rotation(&noisy);
         assert!(orthonormality_error(fixed.matrix()) < 1e-12);

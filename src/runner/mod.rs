@@ -14,6 +14,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
@@ -308,11 +309,11 @@ impl Workspace {
             ws: self,
             config,
             dir: dir.clone(),
-            outputs: BTreeMap::new(),
+            outputs: Mutex::new(BTreeMap::new()),
             pause,
         };
         let counts = stage.run(&mut ctx)?;
-        let outputs = ctx.outputs;
+        let outputs = ctx.outputs.into_inner().unwrap_or_else(|e| e.into_inner());
         remove_leftovers(&dir, &outputs);
         let options = stage.options(config);
         let manifest = Manifest {
@@ -345,27 +346,43 @@ fn remove_leftovers(dir: &Path, outputs: &BTreeMap<String, String>) {
 }
 
 /// What a running stage sees: the config, the upstream artifacts, and a writer for its own.
+/// Writing takes `&self`, so workers of a parallel stage write their artifacts as they finish
+/// them (an interrupted run keeps what was done).
 pub struct StageContext<'a> {
     pub ws: &'a Workspace,
     pub config: &'a Config,
     dir: PathBuf,
-    outputs: BTreeMap<String, String>,
+    outputs: Mutex<BTreeMap<String, String>>,
     pause: Option<Duration>,
 }
 
 impl StageContext<'_> {
+    fn record(&self, file: &str, hash: String) {
+        let mut outputs = self.outputs.lock().unwrap_or_else(|e| e.into_inner());
+        outputs.insert(file.to_string(), hash);
+    }
+
     /// Writes an artifact atomically and records its hash.
-    pub fn write(&mut self, file: &str, bytes: &[u8]) -> Result<(), RunnerError> {
+    pub fn write(&self, file: &str, bytes: &[u8]) -> Result<(), RunnerError> {
         write_atomic(&self.dir.join(file), bytes)?;
-        self.outputs.insert(file.to_string(), hash_bytes(bytes));
+        self.record(file, hash_bytes(bytes));
         if let Some(p) = self.pause {
             std::thread::sleep(p);
         }
         Ok(())
     }
 
+    /// An artifact that an earlier, interrupted run of this stage left complete (writes are
+    /// atomic): its bytes, recorded as an output of this run. The caller checks that it is
+    /// what it would compute (its name carries the hash of the inputs it was made from).
+    pub fn reuse(&self, file: &str) -> Option<Vec<u8>> {
+        let bytes = std::fs::read(self.dir.join(file)).ok()?;
+        self.record(file, hash_bytes(&bytes));
+        Some(bytes)
+    }
+
     /// Writes a JSON artifact (pretty-printed, so a person can read and diff it).
-    pub fn write_json<T: Serialize>(&mut self, file: &str, value: &T) -> Result<(), RunnerError> {
+    pub fn write_json<T: Serialize>(&self, file: &str, value: &T) -> Result<(), RunnerError> {
         let bytes = serde_json::to_vec_pretty(value).map_err(|e| RunnerError::Parse {
             path: self.dir.join(file),
             message: e.to_string(),

@@ -3,6 +3,7 @@
 pub mod fsio;
 pub mod hash;
 pub mod natural;
+pub mod npy;
 
 pub use fsio::{write_atomic, FsError};
 pub use hash::{hash_bytes, hash_file};

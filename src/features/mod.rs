@@ -1,0 +1,219 @@
+//! Stage 1, feature detection: SIFT (Lowe 2004) through OpenCV, with RootSIFT descriptors
+//! (Arandjelovic & Zisserman 2012): d' = sqrt(d / |d|_1), so that the Euclidean distance of d'
+//! is the Hellinger kernel of d, which matches better than SIFT's L2.
+//!
+//! Descriptors are stored as bytes: `min(255, round(512 d'))` (|d'|_2 = 1, and no component of
+//! a SIFT descriptor exceeds 0.2 of its norm, so the scale loses nothing to saturation in
+//! practice); keypoints as float32 rows (x, y, size, angle, response), OpenCV's pixel
+//! convention (centre of the top-left pixel at 0, 0). Both are .npy files, one pair per image.
+
+use opencv::core::{Mat, Vector};
+use opencv::features2d::SIFT;
+use opencv::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::util::npy::{from_npy, to_npy, NpyError};
+
+/// Length of a SIFT descriptor.
+pub const DESCRIPTOR_LEN: usize = 128;
+/// Scale of the stored RootSIFT bytes.
+pub const ROOTSIFT_SCALE: f32 = 512.0;
+/// Floats stored per keypoint: x, y, size, angle, response.
+pub const KEYPOINT_COLUMNS: usize = 5;
+/// Pixels per feature of the automatic feature budget (7680 features at 640x480).
+const PIXELS_PER_FEATURE: usize = 40;
+/// Bounds of the automatic feature budget.
+const AUTO_FEATURES: (usize, usize) = (2000, 20000);
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FeatureOptions {
+    /// Most features kept per image (the strongest); 0: automatic, one per 40 pixels within
+    /// 2000..20000 (7680 at 640x480, 20000 at 12 MP).
+    pub max_features: usize,
+    /// SIFT's contrast threshold (OpenCV's default is 0.04; lower finds more, weaker features).
+    pub contrast_threshold: f64,
+    pub edge_threshold: f64,
+    pub octave_layers: i32,
+    pub sigma: f64,
+    /// A mask image of the images' size: features only where it is non-zero.
+    pub mask: Option<std::path::PathBuf>,
+    /// Fewer features than this in an image gives a named warning.
+    pub warn_below: usize,
+}
+
+impl Default for FeatureOptions {
+    fn default() -> Self {
+        FeatureOptions {
+            max_features: 0,
+            contrast_threshold: 0.02,
+            edge_threshold: 10.0,
+            octave_layers: 3,
+            sigma: 1.6,
+            mask: None,
+            warn_below: 200,
+        }
+    }
+}
+
+impl FeatureOptions {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.contrast_threshold > 0.0 && self.contrast_threshold < 1.0) {
+            return Err("features.contrast_threshold must lie in (0, 1)".into());
+        }
+        if !(1..=10).contains(&self.octave_layers) || self.sigma <= 0.0 || self.edge_threshold <= 0.0 {
+            return Err("features: octave_layers in 1..=10, sigma and edge_threshold positive".into());
+        }
+        Ok(())
+    }
+
+    /// The feature budget for an image of `pixels` pixels.
+    pub fn budget(&self, pixels: usize) -> usize {
+        if self.max_features > 0 {
+            self.max_features
+        } else {
+            (pixels / PIXELS_PER_FEATURE).clamp(AUTO_FEATURES.0, AUTO_FEATURES.1)
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum FeatureError {
+    #[error("OpenCV failed on {image}: {message}")]
+    OpenCv { image: String, message: String },
+    #[error("{image} cannot be decoded as an image ({bytes} bytes); replace or remove it")]
+    Undecodable { image: String, bytes: usize },
+    #[error("{image} is {width}x{height} but {first} is {first_width}x{first_height}; all images must come from one camera at one resolution")]
+    SizeMismatch {
+        image: String,
+        width: u32,
+        height: u32,
+        first: String,
+        first_width: u32,
+        first_height: u32,
+    },
+    #[error("cannot read {path}: {message}")]
+    Read { path: std::path::PathBuf, message: String },
+    #[error("the feature file {file} is damaged: {source}")]
+    Npy {
+        file: String,
+        #[source]
+        source: NpyError,
+    },
+    #[error("the mask {path} is {width}x{height}, the images {image_width}x{image_height}")]
+    MaskSize {
+        path: std::path::PathBuf,
+        width: i32,
+        height: i32,
+        image_width: i32,
+        image_height: i32,
+    },
+}
+
+/// A detected keypoint.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Keypoint {
+    pub x: f32,
+    pub y: f32,
+    pub size: f32,
+    pub angle: f32,
+    pub response: f32,
+}
+
+/// The features of one image.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ImageFeatures {
+    pub keypoints: Vec<Keypoint>,
+    /// `keypoints.len() * 128` RootSIFT bytes, row-major.
+    pub descriptors: Vec<u8>,
+}
+
+impl ImageFeatures {
+    pub fn len(&self) -> usize {
+        self.keypoints.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.keypoints.is_empty()
+    }
+
+    pub fn descriptor(&self, i: usize) -> &[u8] {
+        &self.descriptors[i * DESCRIPTOR_LEN..(i + 1) * DESCRIPTOR_LEN]
+    }
+
+    pub fn keypoints_npy(&self) -> Vec<u8> {
+        let flat: Vec<f32> = self.keypoints.iter().flat_map(|k| [k.x, k.y, k.size, k.angle, k.response]).collect();
+        to_npy(&flat, self.keypoints.len(), KEYPOINT_COLUMNS)
+    }
+
+    pub fn descriptors_npy(&self) -> Vec<u8> {
+        to_npy(&self.descriptors, self.keypoints.len(), DESCRIPTOR_LEN)
+    }
+
+    /// Parses the two .npy files written by [`Self::keypoints_npy`] and [`Self::descriptors_npy`].
+    pub fn from_npy(keypoints: &[u8], descriptors: &[u8]) -> Result<ImageFeatures, NpyError> {
+        let (k, rows, cols) = from_npy::<f32>(keypoints)?;
+        let (d, drows, dcols) = from_npy::<u8>(descriptors)?;
+        if cols != KEYPOINT_COLUMNS || dcols != DESCRIPTOR_LEN || rows != drows {
+            return Err(NpyError::Header(format!("keypoints {rows}x{cols} and descriptors {drows}x{dcols} do not pair")));
+        }
+        let keypoints = k
+            .chunks_exact(KEYPOINT_COLUMNS)
+            .map(|c| Keypoint { x: c[0], y: c[1], size: c[2], angle: c[3], response: c[4] })
+            .collect();
+        Ok(ImageFeatures { keypoints, descriptors: d })
+    }
+}
+
+fn cv_err(image: &str) -> impl Fn(opencv::Error) -> FeatureError + '_ {
+    move |e| FeatureError::OpenCv { image: image.to_string(), message: e.message }
+}
+
+/// Decodes image bytes to 8-bit grey.
+pub fn decode_gray(name: &str, bytes: &[u8]) -> Result<Mat, FeatureError> {
+    let buf = Vector::<u8>::from_slice(bytes);
+    let img = opencv::imgcodecs::imdecode(&buf, opencv::imgcodecs::IMREAD_GRAYSCALE).map_err(cv_err(name))?;
+    if img.empty() {
+        return Err(FeatureError::Undecodable { image: name.to_string(), bytes: bytes.len() });
+    }
+    Ok(img)
+}
+
+/// Detects SIFT features in an 8-bit grey image and computes RootSIFT bytes: a pure function
+/// of the image and the options (OpenCV's SIFT is deterministic).
+pub fn detect(name: &str, gray: &Mat, mask: Option<&Mat>, options: &FeatureOptions) -> Result<ImageFeatures, FeatureError> {
+    let err = cv_err(name);
+    let budget = options.budget((gray.cols() * gray.rows()) as usize);
+    let mut sift = SIFT::create(budget as i32, options.octave_layers, options.contrast_threshold, options.edge_threshold, options.sigma)
+        .map_err(&err)?;
+    let mut kps = Vector::new();
+    let mut desc = Mat::default();
+    let no_mask = Mat::default();
+    sift.detect_and_compute(gray, mask.unwrap_or(&no_mask), &mut kps, &mut desc, false).map_err(&err)?;
+    let n = kps.len();
+    let mut keypoints = Vec::with_capacity(n);
+    for k in kps.iter() {
+        let p = k.pt();
+        keypoints.push(Keypoint { x: p.x, y: p.y, size: k.size(), angle: k.angle(), response: k.response() });
+    }
+    let mut descriptors = Vec::with_capacity(n * DESCRIPTOR_LEN);
+    if n > 0 {
+        let raw: &[f32] = desc.data_typed::<f32>().map_err(&err)?;
+        for row in raw.chunks_exact(DESCRIPTOR_LEN) {
+            let l1: f32 = row.iter().map(|v| v.abs()).sum::<f32>().max(f32::MIN_POSITIVE);
+            descriptors.extend(row.iter().map(|v| ((v.abs() / l1).sqrt() * ROOTSIFT_SCALE).round().min(255.0) as u8));
+        }
+    }
+    Ok(ImageFeatures { keypoints, descriptors })
+}
+
+/// Reads a mask image (non-zero: keep) for images of the given size.
+pub fn read_mask(path: &std::path::Path, width: i32, height: i32) -> Result<Mat, FeatureError> {
+    let name = path.display().to_string();
+    let bytes = std::fs::read(path).map_err(|e| FeatureError::Read { path: path.to_path_buf(), message: e.to_string() })?;
+    let m = decode_gray(&name, &bytes)?;
+    if m.cols() != width || m.rows() != height {
+        return Err(FeatureError::MaskSize { path: path.to_path_buf(), width: m.cols(), height: m.rows(), image_width: width, image_height: height });
+    }
+    Ok(m)
+}

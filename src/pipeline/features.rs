@@ -1,0 +1,151 @@
+//! Stage `features`: SIFT/RootSIFT per image, in parallel over images (rayon) with OpenCV's
+//! own thread pool set to one thread, so the two pools do not fight over the cores. Images are
+//! streamed: each worker holds one decoded image at a time. Each image's files are named after
+//! the hash of its bytes and of the options, and written as soon as they are computed, so an
+//! interrupted run keeps the images already done and the rerun reuses them.
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::features::{decode_gray, detect, read_mask, FeatureError, ImageFeatures};
+use crate::options::Config;
+use crate::runner::{Stage, StageContext, Workspace};
+use crate::util::hash_bytes;
+use crate::Error;
+use opencv::prelude::*;
+
+use super::poses::{PosesArtifact, POSES_FILE};
+
+pub const FEATURES_FILE: &str = "features.json";
+
+/// One image's entry in the features index.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FeatureEntry {
+    pub image: String,
+    pub count: usize,
+    /// float32 (n, 5): x, y, size, angle, response.
+    pub keypoints_file: String,
+    /// uint8 (n, 128): RootSIFT * 512.
+    pub descriptors_file: String,
+}
+
+/// The `features` stage's index artifact.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FeaturesArtifact {
+    pub width: u32,
+    pub height: u32,
+    pub images: Vec<FeatureEntry>,
+    /// Named warnings (images with too few features).
+    pub warnings: Vec<String>,
+}
+
+impl FeaturesArtifact {
+    /// Reads one image's features, checking the files against the manifest.
+    pub fn load(&self, ws: &Workspace, index: usize) -> Result<ImageFeatures, Error> {
+        let e = &self.images[index];
+        let k = ws.read_artifact("features", &e.keypoints_file)?;
+        let d = ws.read_artifact("features", &e.descriptors_file)?;
+        ImageFeatures::from_npy(&k, &d).map_err(|source| FeatureError::Npy { file: e.keypoints_file.clone(), source }.into())
+    }
+}
+
+pub struct FeaturesStage;
+
+struct Done {
+    entry: FeatureEntry,
+    size: (u32, u32),
+    reused: bool,
+}
+
+impl Stage for FeaturesStage {
+    fn name(&self) -> &'static str {
+        "features"
+    }
+    fn upstream(&self) -> &'static [&'static str] {
+        &["poses"]
+    }
+    fn options(&self, config: &Config) -> serde_json::Value {
+        serde_json::to_value(&config.features).unwrap_or_default()
+    }
+    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+        let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
+        let options = &ctx.config.features;
+        let options_key = hash_bytes(serde_json::to_string(options).unwrap_or_default().as_bytes());
+        let previous_threads = opencv::core::get_num_threads().unwrap_or(-1);
+        let _ = opencv::core::set_num_threads(1);
+        let mask = std::sync::OnceLock::new();
+        let ctx_ref = &*ctx;
+        let results: Vec<Result<Done, Error>> = poses
+            .frames
+            .par_iter()
+            .map(|frame| -> Result<Done, Error> {
+                let path = poses.images_dir.join(&frame.image);
+                let bytes = std::fs::read(&path).map_err(|e| FeatureError::Read { path: path.clone(), message: e.to_string() })?;
+                let key = &hash_bytes(format!("{options_key}{}", hash_bytes(&bytes)).as_bytes())[..12];
+                let kp_file = format!("{}.{key}.kp.npy", frame.image);
+                let desc_file = format!("{}.{key}.desc.npy", frame.image);
+                let gray = decode_gray(&frame.image, &bytes)?;
+                let size = (gray.cols() as u32, gray.rows() as u32);
+                drop(bytes);
+                if let (Some(k), Some(d)) = (ctx_ref.reuse(&kp_file), ctx_ref.reuse(&desc_file)) {
+                    if let Ok(f) = ImageFeatures::from_npy(&k, &d) {
+                        let entry = FeatureEntry { image: frame.image.clone(), count: f.len(), keypoints_file: kp_file, descriptors_file: desc_file };
+                        return Ok(Done { entry, size, reused: true });
+                    }
+                }
+                let mask = match &options.mask {
+                    Some(p) => Some(mask.get_or_init(|| read_mask(p, size.0 as i32, size.1 as i32)).as_ref().map_err(|e| FeatureError::Read { path: p.clone(), message: e.to_string() })?),
+                    None => None,
+                };
+                let f = detect(&frame.image, &gray, mask, options)?;
+                drop(gray);
+                ctx_ref.write(&kp_file, &f.keypoints_npy())?;
+                ctx_ref.write(&desc_file, &f.descriptors_npy())?;
+                let entry = FeatureEntry { image: frame.image.clone(), count: f.len(), keypoints_file: kp_file, descriptors_file: desc_file };
+                Ok(Done { entry, size, reused: false })
+            })
+            .collect();
+        if previous_threads > 0 {
+            let _ = opencv::core::set_num_threads(previous_threads);
+        }
+        let mut done = Vec::with_capacity(results.len());
+        for r in results {
+            done.push(r?);
+        }
+        let (width, height) = done[0].size;
+        for d in &done[1..] {
+            if d.size != (width, height) {
+                return Err(FeatureError::SizeMismatch {
+                    image: d.entry.image.clone(),
+                    width: d.size.0,
+                    height: d.size.1,
+                    first: done[0].entry.image.clone(),
+                    first_width: width,
+                    first_height: height,
+                }
+                .into());
+            }
+        }
+        let warnings: Vec<String> = done
+            .iter()
+            .filter(|d| d.entry.count < options.warn_below)
+            .map(|d| format!("{}: only {} features (blank, featureless, blurred or badly exposed?)", d.entry.image, d.entry.count))
+            .collect();
+        let reused = done.iter().filter(|d| d.reused).count();
+        let counts: Vec<usize> = done.iter().map(|d| d.entry.count).collect();
+        let artifact = FeaturesArtifact { width, height, images: done.into_iter().map(|d| d.entry).collect(), warnings };
+        ctx.write_json(FEATURES_FILE, &artifact)?;
+        Ok(serde_json::json!({
+            "images": counts.len(),
+            "features_total": counts.iter().sum::<usize>(),
+            "features_min": counts.iter().min(),
+            "features_max": counts.iter().max(),
+            "reused_from_interrupted_run": reused,
+            "warnings": artifact.warnings.len(),
+        }))
+    }
+    fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
+        let a: FeaturesArtifact = ws.read_json("features", FEATURES_FILE)?;
+        Ok(a.warnings.iter().map(|w| format!("warning: {w}")).collect())
+    }
+}

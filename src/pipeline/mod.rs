@@ -1,0 +1,120 @@
+//! The pipeline: its stages in order, each a pure function of typed inputs and options wrapped
+//! for the [`runner`](crate::runner), and the driver behind `armcal run` and `armcal STAGE`.
+//!
+//! Stages built so far:
+//! - `poses`: lists the images, reads the pose file, pairs them, writes `poses.json`
+//!   (`base_from_hand` per image, mm).
+//! - `motion`: the motion check of section 4.1 on the relative motions B_1i: `motion.json`,
+//!   `motion.csv`.
+
+pub mod features;
+pub mod motion;
+pub mod poses;
+
+use crate::options::Config;
+use crate::runner::{RunnerError, Stage, Status, Workspace};
+use crate::Error;
+
+pub use features::FeaturesStage;
+pub use motion::MotionStage;
+pub use poses::{Frame, PosesArtifact, PosesStage};
+
+/// Every stage built so far, in pipeline order.
+pub fn stages() -> Vec<Box<dyn Stage>> {
+    vec![Box::new(PosesStage), Box::new(MotionStage), Box::new(FeaturesStage)]
+}
+
+/// The names of the stages, in order.
+pub fn stage_names() -> Vec<&'static str> {
+    stages().iter().map(|s| s.name()).collect()
+}
+
+/// What to run.
+#[derive(Debug, Clone, Default)]
+pub struct RunRequest {
+    /// Run only this stage and what it needs (`armcal STAGE`); `None`: the whole pipeline.
+    pub target: Option<String>,
+    /// Rerun from this stage on, even where up to date.
+    pub from: Option<String>,
+    /// Stop after this stage.
+    pub until: Option<String>,
+    /// Rerun these stages even where up to date.
+    pub force: Vec<String>,
+}
+
+fn index_of(names: &[&str], stage: &str) -> Result<usize, Error> {
+    names
+        .iter()
+        .position(|n| *n == stage)
+        .ok_or_else(|| RunnerError::UnknownStage(stage.to_string()).into())
+}
+
+/// Runs the requested stages in order, skipping those that are done, and verifying each.
+pub fn run(
+    ws: &Workspace,
+    config: &Config,
+    request: &RunRequest,
+    log: &mut dyn FnMut(&str),
+) -> Result<(), Error> {
+    config.validate()?;
+    let stages = stages();
+    let names = stage_names();
+    let from = request
+        .from
+        .as_deref()
+        .map(|s| index_of(&names, s))
+        .transpose()?;
+    let until = request
+        .until
+        .as_deref()
+        .map(|s| index_of(&names, s))
+        .transpose()?;
+    for f in &request.force {
+        index_of(&names, f)?;
+    }
+    let selected: Vec<bool> = match &request.target {
+        Some(t) => {
+            let ti = index_of(&names, t)?;
+            let mut needed = vec![false; stages.len()];
+            needed[ti] = true;
+            for i in (0..=ti).rev() {
+                if needed[i] {
+                    for up in stages[i].upstream() {
+                        needed[index_of(&names, up)?] = true;
+                    }
+                }
+            }
+            needed
+        }
+        None => (0..stages.len())
+            .map(|i| until.is_none_or(|u| i <= u))
+            .collect(),
+    };
+    for (i, stage) in stages.iter().enumerate() {
+        if !selected[i] {
+            continue;
+        }
+        let name = stage.name();
+        let forced = request.force.iter().any(|f| f == name) || from.is_some_and(|f| i >= f);
+        let status = ws.status(stage.as_ref(), config)?;
+        match (&status, forced) {
+            (Status::Done, false) => log(&format!("[{name}] up to date, skipped")),
+            _ => {
+                let why = match &status {
+                    Status::Done => "forced".to_string(),
+                    other => other.label(),
+                };
+                log(&format!("[{name}] running ({why})"));
+                let m = ws.execute(stage.as_ref(), config)?;
+                log(&format!(
+                    "[{name}] done in {:.2} s: {}",
+                    m.wall_time_s, m.counts
+                ));
+            }
+        }
+        for line in stage.verify(ws)? {
+            log(&format!("[{name}] {line}"));
+        }
+    }
+    Ok(())
+}
