@@ -16,6 +16,7 @@
 //! - [`pipeline`]: the stages themselves, wiring pure stage functions to the runner.
 
 pub mod error;
+pub mod estimators;
 pub mod features;
 pub mod geometry;
 pub mod imageio;

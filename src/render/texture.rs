@@ -10,6 +10,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+pub use crate::util::hash::mix;
+
 /// Edge of the lookup grid's cells, mm.
 const GRID_CELL_MM: f64 = 24.0;
 /// Wavelengths of the value-noise octaves, mm, and their amplitudes.
@@ -183,16 +185,6 @@ impl Texture {
             }
         }
     }
-}
-
-/// A 64-bit mix (splitmix64) for seeds and lattice hashes.
-pub fn mix(a: u64, b: u64) -> u64 {
-    let mut z = a ^ b
-        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
-        .wrapping_add(0x6A09_E667_F3BC_C909);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
 }
 
 fn lattice(seed: u64, x: i64, y: i64) -> f64 {

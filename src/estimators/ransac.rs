@@ -1,0 +1,164 @@
+//! LO-RANSAC (Chum, Matas & Kittler 2003) with the MSAC score (Torr & Zisserman 2000), generic
+//! over an [`Estimator`].
+//!
+//! Each trial fits the models of a random minimal sample and scores them by
+//! sum_i min(r_i^2, t^2); a new best model is refined by least squares on its inliers, a few
+//! times (local optimisation), which is what makes RANSAC's answer stable. The number of trials
+//! adapts to the inlier ratio w found so far: N = log(1 - p) / log(1 - w^s) (H&Z eq. 4.18).
+//! The sampler is a seeded ChaCha generator: the same data and seed give the same answer.
+
+use rand::seq::index::sample;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::Estimator;
+
+/// Least-squares refits of a new best model.
+const LOCAL_OPTIMIZATION_STEPS: usize = 4;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RansacOptions {
+    /// Inlier threshold on the residual (its square root), e.g. pixels.
+    pub threshold: f64,
+    /// Probability of having drawn at least one all-inlier sample when stopping.
+    pub confidence: f64,
+    pub min_trials: usize,
+    pub max_trials: usize,
+    pub local_optimization: bool,
+    pub seed: u64,
+}
+
+impl Default for RansacOptions {
+    fn default() -> Self {
+        RansacOptions { threshold: 1.0, confidence: 0.9999, min_trials: 30, max_trials: 5000, local_optimization: true, seed: 0 }
+    }
+}
+
+/// What RANSAC found.
+#[derive(Debug, Clone)]
+pub struct RansacReport<M> {
+    pub model: Option<M>,
+    pub inliers: Vec<bool>,
+    pub num_inliers: usize,
+    pub trials: usize,
+    /// MSAC score of the model (lower is better).
+    pub score: f64,
+}
+
+fn score(residuals: &[f64], t2: f64) -> (f64, usize) {
+    let mut s = 0.0;
+    let mut n = 0;
+    for &r in residuals {
+        if r < t2 {
+            s += r;
+            n += 1;
+        } else {
+            s += t2;
+        }
+    }
+    (s, n)
+}
+
+/// Trials needed for `confidence` with inlier ratio `w` and samples of `s`.
+pub fn required_trials(w: f64, s: usize, confidence: f64) -> usize {
+    let ws = w.powi(s as i32);
+    if ws <= f64::EPSILON {
+        return usize::MAX;
+    }
+    if ws >= 1.0 - f64::EPSILON {
+        return 1;
+    }
+    ((1.0 - confidence).ln() / (1.0 - ws).ln()).ceil() as usize
+}
+
+/// Runs LO-RANSAC.
+pub fn ransac<E: Estimator>(estimator: &E, data: &[E::Datum], options: &RansacOptions) -> RansacReport<E::Model> {
+    let n = data.len();
+    let t2 = options.threshold * options.threshold;
+    let mut best: RansacReport<E::Model> = RansacReport { model: None, inliers: vec![false; n], num_inliers: 0, trials: 0, score: f64::INFINITY };
+    if n < E::MIN_SAMPLES {
+        return best;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
+    let mut residuals = Vec::with_capacity(n);
+    let mut needed = options.max_trials;
+    let mut trials = 0;
+    while trials < needed.max(options.min_trials).min(options.max_trials) {
+        trials += 1;
+        let idx = sample(&mut rng, n, E::MIN_SAMPLES);
+        let subset: Vec<&E::Datum> = idx.iter().map(|i| &data[i]).collect();
+        for model in estimator.estimate(&subset) {
+            estimator.residuals(&model, data, &mut residuals);
+            let (s, _) = score(&residuals, t2);
+            if s < best.score {
+                let (mut m, mut s) = (model, s);
+                if options.local_optimization {
+                    for _ in 0..LOCAL_OPTIMIZATION_STEPS {
+                        let inl: Vec<&E::Datum> = data.iter().zip(&residuals).filter(|(_, r)| **r < t2).map(|(d, _)| d).collect();
+                        if inl.len() <= E::MIN_SAMPLES {
+                            break;
+                        }
+                        let Some(refit) = estimator.estimate(&inl).into_iter().next() else { break };
+                        let mut r2 = Vec::with_capacity(n);
+                        estimator.residuals(&refit, data, &mut r2);
+                        let (s2, _) = score(&r2, t2);
+                        if s2 < s {
+                            m = refit;
+                            s = s2;
+                            residuals = r2;
+                        } else {
+                            break;
+                        }
+                    }
+                }
+                estimator.residuals(&m, data, &mut residuals);
+                let (s, count) = score(&residuals, t2);
+                best.inliers = residuals.iter().map(|r| *r < t2).collect();
+                best.num_inliers = count;
+                best.model = Some(m);
+                best.score = s;
+                needed = required_trials(count as f64 / n as f64, E::MIN_SAMPLES, options.confidence);
+            }
+        }
+    }
+    best.trials = trials;
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::estimators::fundamental::{tests::two_views, FundamentalEstimator};
+    use crate::estimators::Correspondence;
+
+    #[test]
+    fn finds_the_inliers_among_outliers_and_is_reproducible() {
+        let (mut data, _) = two_views(200);
+        // 40% outliers: the second point replaced by a random one.
+        for (i, c) in data.iter_mut().enumerate() {
+            if i % 5 < 2 {
+                let u = |k: u64| (crate::util::hash::mix(i as u64, k) >> 11) as f64 / (1u64 << 53) as f64;
+                *c = Correspondence { x1: c.x1, x2: [u(7) * 640.0, u(8) * 480.0] };
+            }
+        }
+        let est = FundamentalEstimator::new(&data);
+        let opts = RansacOptions { threshold: 1.0, seed: 3, ..Default::default() };
+        let a = ransac(&est, &data, &opts);
+        let b = ransac(&est, &data, &opts);
+        assert_eq!(a.inliers, b.inliers);
+        assert_eq!(a.trials, b.trials);
+        let truth: Vec<bool> = (0..200).map(|i| i % 5 >= 2).collect();
+        let wrong = a.inliers.iter().zip(&truth).filter(|(x, y)| x != y).count();
+        assert!(wrong <= 2, "{wrong} misclassified");
+        assert!(a.trials < 5000, "adaptive stop: {} trials", a.trials);
+    }
+
+    #[test]
+    fn trial_count_formula() {
+        // H&Z table 4.3: s = 7, 50% outliers, p = 0.99 -> 588 trials.
+        assert_eq!(required_trials(0.5, 7, 0.99), 588);
+        assert_eq!(required_trials(1.0, 7, 0.99), 1);
+    }
+}
