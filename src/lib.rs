@@ -20,12 +20,14 @@ pub mod estimators;
 pub mod features;
 pub mod geometry;
 pub mod imageio;
+pub mod matching;
 pub mod motion;
 pub mod options;
 pub mod pipeline;
 pub mod poses;
 pub mod render;
 pub mod runner;
+pub mod tracks;
 pub mod util;
 
 pub use error::Error;

@@ -37,6 +37,10 @@ enum Command {
     Motion(StageArgs),
     /// Stage `features`: SIFT keypoints and RootSIFT descriptors per image.
     Features(StageArgs),
+    /// Stage `match`: pairs, descriptor matches, geometric verification (F, H), guided matching.
+    Match(StageArgs),
+    /// Stage `tracks`: verified matches joined into tracks across the sequence.
+    Tracks(StageArgs),
 }
 
 #[derive(Args)]
@@ -222,6 +226,8 @@ fn real_main() -> anyhow::Result<()> {
         Command::Poses(a) => run_stage("poses", a)?,
         Command::Motion(a) => run_stage("motion", a)?,
         Command::Features(a) => run_stage("features", a)?,
+        Command::Match(a) => run_stage("match", a)?,
+        Command::Tracks(a) => run_stage("tracks", a)?,
     }
     Ok(())
 }

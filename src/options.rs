@@ -8,8 +8,10 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::features::FeatureOptions;
+use crate::matching::MatchOptions;
 use crate::motion::MotionOptions;
 use crate::poses::PoseOptions;
+use crate::tracks::TrackOptions;
 
 /// Where the data are. Paths are stored absolute in a work directory's config.toml.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -29,6 +31,9 @@ pub struct Config {
     pub poses: PoseOptions,
     pub motion: MotionOptions,
     pub features: FeatureOptions,
+    #[serde(rename = "match")]
+    pub matching: MatchOptions,
+    pub tracks: TrackOptions,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -70,6 +75,7 @@ impl Config {
         self.poses.validate().map_err(OptionsError::Invalid)?;
         self.motion.validate().map_err(OptionsError::Invalid)?;
         self.features.validate().map_err(OptionsError::Invalid)?;
+        self.matching.validate().map_err(OptionsError::Invalid)?;
         Ok(())
     }
 }

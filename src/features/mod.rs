@@ -20,18 +20,19 @@ pub const DESCRIPTOR_LEN: usize = 128;
 pub const ROOTSIFT_SCALE: f32 = 512.0;
 /// Floats stored per keypoint: x, y, size, angle, response.
 pub const KEYPOINT_COLUMNS: usize = 5;
-/// Pixels per feature of the automatic feature budget (7680 features at 640x480).
-const PIXELS_PER_FEATURE: usize = 40;
+/// Pixels per feature of the automatic feature budget (3072 features at 640x480).
+const PIXELS_PER_FEATURE: usize = 100;
 /// Bounds of the automatic feature budget.
-const AUTO_FEATURES: (usize, usize) = (2000, 20000);
+const AUTO_FEATURES: (usize, usize) = (2000, 16000);
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct FeatureOptions {
-    /// Most features kept per image (the strongest); 0: automatic, one per 40 pixels within
-    /// 2000..20000 (7680 at 640x480, 20000 at 12 MP).
+    /// Most features kept per image (the strongest); 0: automatic, one per 100 pixels within
+    /// 2000..16000 (3072 at 640x480, 16000 at 12 MP). Matching costs grow with its square.
     pub max_features: usize,
-    /// SIFT's contrast threshold (OpenCV's default is 0.04; lower finds more, weaker features).
+    /// SIFT's contrast threshold (OpenCV's default is 0.04; lower finds more, weaker features:
+    /// on tabb1, 0.01 gives 1460 a view and 6456 tracks of length >= 3, 0.02 only 885 and 5128).
     pub contrast_threshold: f64,
     pub edge_threshold: f64,
     pub octave_layers: i32,
@@ -46,7 +47,7 @@ impl Default for FeatureOptions {
     fn default() -> Self {
         FeatureOptions {
             max_features: 0,
-            contrast_threshold: 0.02,
+            contrast_threshold: 0.01,
             edge_threshold: 10.0,
             octave_layers: 3,
             sigma: 1.6,
@@ -171,6 +172,9 @@ fn cv_err(image: &str) -> impl Fn(opencv::Error) -> FeatureError + '_ {
 
 /// Decodes image bytes to 8-bit grey.
 pub fn decode_gray(name: &str, bytes: &[u8]) -> Result<Mat, FeatureError> {
+    if bytes.is_empty() {
+        return Err(FeatureError::Undecodable { image: name.to_string(), bytes: 0 });
+    }
     let buf = Vector::<u8>::from_slice(bytes);
     let img = opencv::imgcodecs::imdecode(&buf, opencv::imgcodecs::IMREAD_GRAYSCALE).map_err(cv_err(name))?;
     if img.empty() {

@@ -8,20 +8,24 @@
 //!   `motion.csv`.
 
 pub mod features;
+pub mod matching;
 pub mod motion;
 pub mod poses;
+pub mod tracks;
 
 use crate::options::Config;
 use crate::runner::{RunnerError, Stage, Status, Workspace};
 use crate::Error;
 
 pub use features::FeaturesStage;
+pub use matching::MatchStage;
 pub use motion::MotionStage;
 pub use poses::{Frame, PosesArtifact, PosesStage};
+pub use tracks::TracksStage;
 
 /// Every stage built so far, in pipeline order.
 pub fn stages() -> Vec<Box<dyn Stage>> {
-    vec![Box::new(PosesStage), Box::new(MotionStage), Box::new(FeaturesStage)]
+    vec![Box::new(PosesStage), Box::new(MotionStage), Box::new(FeaturesStage), Box::new(MatchStage), Box::new(TracksStage)]
 }
 
 /// The names of the stages, in order.

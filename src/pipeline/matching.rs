@@ -1,0 +1,87 @@
+//! Stage `match`: pairs chosen by the hand poses, descriptor matches, geometric verification.
+//! Artifacts: `pairs.json` (one report per pair: counts, F, verdict and reason) and
+//! `matches.npy` (uint32 rows: pair index in pairs.json, feature in A, feature in B).
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::matching::descriptors::{match_brute_force, Descriptors, RatioTest};
+use crate::matching::pairs::select_pairs;
+use crate::matching::verify::{verify_pair, KeypointIndex, PairReport, View};
+use crate::options::Config;
+use crate::runner::{Stage, StageContext};
+use crate::util::hash::mix;
+use crate::util::npy::to_npy;
+use crate::Error;
+
+use super::features::{FeaturesArtifact, FEATURES_FILE};
+use super::poses::{PosesArtifact, POSES_FILE};
+
+pub const PAIRS_FILE: &str = "pairs.json";
+pub const MATCHES_FILE: &str = "matches.npy";
+
+/// The `match` stage's index artifact.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairsArtifact {
+    pub images: Vec<String>,
+    pub pairs: Vec<PairReport>,
+}
+
+pub struct MatchStage;
+
+impl Stage for MatchStage {
+    fn name(&self) -> &'static str {
+        "match"
+    }
+    fn upstream(&self) -> &'static [&'static str] {
+        &["poses", "features"]
+    }
+    fn options(&self, config: &Config) -> serde_json::Value {
+        serde_json::to_value(&config.matching).unwrap_or_default()
+    }
+    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+        let o = &ctx.config.matching;
+        let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
+        let feats: FeaturesArtifact = ctx.ws.read_json("features", FEATURES_FILE)?;
+        let loaded: Vec<_> = (0..feats.images.len()).into_par_iter().map(|i| feats.load(ctx.ws, i)).collect::<Result<_, _>>()?;
+        let descriptors: Vec<Descriptors> = loaded.par_iter().map(Descriptors::from_features).collect();
+        let indexes: Vec<KeypointIndex> = loaded.iter().map(|f| KeypointIndex::new(&f.keypoints)).collect();
+        let size = (feats.width, feats.height);
+        let views: Vec<View> = (0..loaded.len())
+            .map(|i| View { keypoints: &loaded[i].keypoints, descriptors: &descriptors[i], index: &indexes[i], size })
+            .collect();
+        let hand: Vec<_> = poses.frames.iter().map(|f| f.base_from_hand).collect();
+        let pairs = select_pairs(o.pairs, &hand, o.window, o.neighbors, o.pose_distance_mm, o.pose_angle_deg);
+        let test = RatioTest { ratio: o.ratio, mutual: o.mutual };
+        let results: Vec<(PairReport, Vec<(u32, u32)>)> = pairs
+            .par_iter()
+            .enumerate()
+            .map(|(k, &(a, b))| {
+                let putative = match_brute_force(&descriptors[a], &descriptors[b], test);
+                verify_pair(a, b, &views[a], &views[b], &putative, o, mix(o.ransac.seed, k as u64))
+            })
+            .collect();
+        let mut rows = Vec::new();
+        for (k, (_, m)) in results.iter().enumerate() {
+            for &(i, j) in m {
+                rows.extend_from_slice(&[k as u32, i, j]);
+            }
+        }
+        let n_matches = rows.len() / 3;
+        ctx.write(MATCHES_FILE, &to_npy(&rows, n_matches, 3))?;
+        let reports: Vec<PairReport> = results.into_iter().map(|(r, _)| r).collect();
+        let verified = reports.iter().filter(|r| r.verified).count();
+        let planar = reports.iter().filter(|r| r.reason.as_deref().is_some_and(|s| s.contains("homography"))).count();
+        let guided: usize = reports.iter().map(|r| r.guided_added).sum();
+        let artifact = PairsArtifact { images: poses.frames.iter().map(|f| f.image.clone()).collect(), pairs: reports };
+        ctx.write_json(PAIRS_FILE, &artifact)?;
+        Ok(serde_json::json!({
+            "pairs": artifact.pairs.len(),
+            "verified": verified,
+            "rejected_planar_or_rotation": planar,
+            "rejected_too_few": artifact.pairs.len() - verified - planar,
+            "matches": n_matches,
+            "guided_added": guided,
+        }))
+    }
+}

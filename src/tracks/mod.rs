@@ -1,0 +1,203 @@
+//! Stage 3, tracks: the verified pairwise matches joined into tracks, each a set of features
+//! (at most one per image) that see one scene point.
+//!
+//! SIFT reports a keypoint once per dominant orientation, so one image point can be several
+//! features at the same position; they are one node here (the lowest index represents them),
+//! or every track through them would look like a conflict.
+//!
+//! Union-find over (image, feature) nodes joins every verified match. A wrong match can merge
+//! two tracks so that one image holds two of its features; such a conflict is resolved by
+//! keeping, in each image where it occurs, the feature with the most matches inside the track
+//! and cutting the others loose, then joining again; a track still in conflict after
+//! [`MAX_SPLIT_ROUNDS`] rounds is dropped.
+
+use serde::{Deserialize, Serialize};
+
+/// Rounds of conflict splitting before conflicting tracks are dropped.
+pub const MAX_SPLIT_ROUNDS: usize = 4;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrackOptions {
+    /// Shortest track kept (observations).
+    pub min_length: usize,
+    /// Images in fewer tracks than this are named in the statistics and warned about.
+    pub warn_below: usize,
+}
+
+impl Default for TrackOptions {
+    fn default() -> Self {
+        TrackOptions { min_length: 2, warn_below: 50 }
+    }
+}
+
+/// A verified match between feature `fa` of image `a` and feature `fb` of image `b`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Match {
+    pub a: u32,
+    pub fa: u32,
+    pub b: u32,
+    pub fb: u32,
+}
+
+/// Tracks as (image, feature) observations, each track's sorted by image.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct TrackSet {
+    pub tracks: Vec<Vec<(u32, u32)>>,
+    /// Tracks split because two of their features fell in one image.
+    pub split: usize,
+    /// Features cut loose by the splitting.
+    pub features_cut: usize,
+    /// Tracks dropped because splitting did not resolve them.
+    pub dropped: usize,
+}
+
+struct UnionFind {
+    parent: Vec<u32>,
+}
+
+impl UnionFind {
+    fn new(n: usize) -> Self {
+        UnionFind { parent: (0..n as u32).collect() }
+    }
+    fn find(&mut self, mut x: u32) -> u32 {
+        while self.parent[x as usize] != x {
+            let p = self.parent[x as usize];
+            self.parent[x as usize] = self.parent[p as usize];
+            x = p;
+        }
+        x
+    }
+    fn union(&mut self, a: u32, b: u32) {
+        let (ra, rb) = (self.find(a), self.find(b));
+        // The smaller root wins: the result does not depend on the order of the matches.
+        if ra < rb {
+            self.parent[rb as usize] = ra;
+        } else if rb < ra {
+            self.parent[ra as usize] = rb;
+        }
+    }
+}
+
+/// For each feature of an image, the lowest-index feature at the same position.
+fn representatives(positions: &[[f32; 2]]) -> Vec<u32> {
+    let mut first: std::collections::HashMap<(u32, u32), u32> = std::collections::HashMap::new();
+    positions
+        .iter()
+        .enumerate()
+        .map(|(i, p)| *first.entry((p[0].to_bits(), p[1].to_bits())).or_insert(i as u32))
+        .collect()
+}
+
+/// Builds the tracks; `positions[i]` holds the keypoint positions of image i.
+pub fn build_tracks(positions: &[Vec<[f32; 2]>], matches: &[Match], options: &TrackOptions) -> TrackSet {
+    let mut offset = Vec::with_capacity(positions.len() + 1);
+    offset.push(0u32);
+    for p in positions {
+        offset.push(offset[offset.len() - 1] + p.len() as u32);
+    }
+    let total = offset[positions.len()] as usize;
+    let reps: Vec<Vec<u32>> = positions.iter().map(|p| representatives(p)).collect();
+    let image_of = |node: u32| -> u32 { (offset.partition_point(|&o| o <= node) - 1) as u32 };
+    let mut edges: Vec<(u32, u32)> = matches
+        .iter()
+        .map(|m| (offset[m.a as usize] + reps[m.a as usize][m.fa as usize], offset[m.b as usize] + reps[m.b as usize][m.fb as usize]))
+        .collect();
+    edges.sort_unstable();
+    edges.dedup();
+    let mut alive = vec![true; total];
+    let mut result = TrackSet::default();
+    let mut split_tracks = std::collections::HashSet::new();
+    for round in 0..=MAX_SPLIT_ROUNDS {
+        let mut uf = UnionFind::new(total);
+        let mut degree = vec![0u32; total];
+        for &(x, y) in &edges {
+            if alive[x as usize] && alive[y as usize] {
+                uf.union(x, y);
+                degree[x as usize] += 1;
+                degree[y as usize] += 1;
+            }
+        }
+        // Group the matched nodes by root.
+        let mut members: std::collections::BTreeMap<u32, Vec<u32>> = std::collections::BTreeMap::new();
+        for node in 0..total as u32 {
+            if alive[node as usize] && degree[node as usize] > 0 {
+                members.entry(uf.find(node)).or_default().push(node);
+            }
+        }
+        let mut conflicts = 0;
+        let mut tracks = Vec::new();
+        for (root, nodes) in members {
+            let mut obs: Vec<(u32, u32, u32)> = nodes.iter().map(|&n| (image_of(n), n, degree[n as usize])).collect();
+            obs.sort_unstable();
+            let conflicted = obs.windows(2).any(|w| w[0].0 == w[1].0);
+            if !conflicted {
+                tracks.push(obs.iter().map(|&(img, n, _)| (img, n - offset[img as usize])).collect::<Vec<_>>());
+                continue;
+            }
+            conflicts += 1;
+            if round == MAX_SPLIT_ROUNDS {
+                result.dropped += 1;
+                continue;
+            }
+            split_tracks.insert(root);
+            // In each image of the conflict keep the best-connected feature (lowest id on ties).
+            let mut k = 0;
+            while k < obs.len() {
+                let mut e = k;
+                while e < obs.len() && obs[e].0 == obs[k].0 {
+                    e += 1;
+                }
+                if e - k > 1 {
+                    let keep = obs[k..e].iter().max_by(|a, b| a.2.cmp(&b.2).then(b.1.cmp(&a.1))).map(|o| o.1);
+                    for o in &obs[k..e] {
+                        if Some(o.1) != keep {
+                            alive[o.1 as usize] = false;
+                            result.features_cut += 1;
+                        }
+                    }
+                }
+                k = e;
+            }
+        }
+        if conflicts == 0 || round == MAX_SPLIT_ROUNDS {
+            result.tracks = tracks.into_iter().filter(|t| t.len() >= options.min_length).collect();
+            break;
+        }
+    }
+    result.split = split_tracks.len();
+    result
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn m(a: u32, fa: u32, b: u32, fb: u32) -> Match {
+        Match { a, fa, b, fb }
+    }
+
+    #[test]
+    fn joins_chains_and_splits_conflicts() {
+        // Track A: (0,0)-(1,0)-(2,0); track B: (0,1)-(1,1); a wrong match (2,0)-(0,1) merges them,
+        // putting features 0 and 1 of image 0 into one track.
+        let matches = [m(0, 0, 1, 0), m(1, 0, 2, 0), m(0, 0, 2, 0), m(0, 1, 1, 1), m(2, 0, 0, 1)];
+        let pos = |n: usize| (0..n).map(|k| [k as f32 * 10.0, 0.0]).collect::<Vec<_>>();
+        let positions = vec![pos(2), pos(2), pos(1)];
+        let t = build_tracks(&positions, &matches, &TrackOptions::default());
+        assert_eq!(t.split, 1);
+        assert_eq!(t.tracks, vec![vec![(0, 0), (1, 0), (2, 0)]]);
+        assert!(t.features_cut >= 1);
+        // Without the wrong match both tracks survive, in a deterministic order.
+        let t = build_tracks(&positions, &matches[..4], &TrackOptions::default());
+        assert_eq!(t.tracks, vec![vec![(0, 0), (1, 0), (2, 0)], vec![(0, 1), (1, 1)]]);
+        assert_eq!(t.split, 0);
+        // Features at one position (two SIFT orientations) are one point, not a conflict.
+        let mut same = positions.clone();
+        same[0][1] = same[0][0];
+        same[1][1] = same[1][0];
+        let t = build_tracks(&same, &matches, &TrackOptions::default());
+        assert_eq!(t.split, 0);
+        assert_eq!(t.tracks, vec![vec![(0, 0), (1, 0), (2, 0)]]);
+    }
+}
