@@ -7,7 +7,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn armcal(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_armcal")).args(args).output().unwrap()
+    Command::new(env!("CARGO_BIN_EXE_armcal"))
+        .args(args)
+        .output()
+        .unwrap()
 }
 
 fn s(p: &Path) -> &str {
@@ -34,7 +37,11 @@ fn dataset(dir: &Path, n: usize, poses: &str) -> (PathBuf, PathBuf) {
 #[test]
 fn bad_pose_file_exits_2_with_file_and_line_and_writes_nothing() {
     let d = tempfile::tempdir().unwrap();
-    let (images, poses) = dataset(d.path(), 2, "2\n1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n\n1 0 0 0\n0 1 0.2 0\n0 0 1 0\n0 0 0 1\n");
+    let (images, poses) = dataset(
+        d.path(),
+        2,
+        "2\n1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n\n1 0 0 0\n0 1 0.2 0\n0 0 1 0\n0 0 0 1\n",
+    );
     let work = d.path().join("w");
     let o = armcal(&["run", s(&images), s(&poses), "--work", s(&work)]);
     assert_eq!(o.status.code(), Some(2));
@@ -51,8 +58,18 @@ fn bad_pose_file_exits_2_with_file_and_line_and_writes_nothing() {
 #[test]
 fn count_mismatch_exits_2() {
     let d = tempfile::tempdir().unwrap();
-    let (images, poses) = dataset(d.path(), 3, "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n1 0 0 5 0 1 0 0 0 0 1 0 0 0 0 1\n");
-    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&d.path().join("w"))]);
+    let (images, poses) = dataset(
+        d.path(),
+        3,
+        "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n1 0 0 5 0 1 0 0 0 0 1 0 0 0 0 1\n",
+    );
+    let o = armcal(&[
+        "run",
+        s(&images),
+        s(&poses),
+        "--work",
+        s(&d.path().join("w")),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("holds 2 poses but"), "{}", stderr(&o));
     assert!(stderr(&o).contains("holds 3 images"), "{}", stderr(&o));
@@ -74,12 +91,20 @@ fn degenerate_motions_exit_1_and_keep_the_report() {
         "{}",
         stderr(&o)
     );
-    assert!(stderr(&o).contains("0 motion(s) rotate by 1 deg or more"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("0 motion(s) rotate by 1 deg or more"),
+        "{}",
+        stderr(&o)
+    );
     assert!(work.join("motion/motion.json").exists());
     // Asking again gives the same verdict without rerunning.
     let o = armcal(&["motion", "--work", s(&work)]);
     assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains("[motion] up to date, skipped"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("[motion] up to date, skipped"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]
@@ -97,29 +122,76 @@ fn usage_errors_exit_2() {
         )
     );
     let root = common::root();
-    let o = armcal(&["run", s(&root.join("images")), s(&root.join("poses/poses.txt")), "--work", s(&d.path().join("w")), "--from", "features2"]);
+    let o = armcal(&[
+        "run",
+        s(&root.join("images")),
+        s(&root.join("poses/poses.txt")),
+        "--work",
+        s(&d.path().join("w")),
+        "--from",
+        "features2",
+    ]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).ends_with("error: unknown stage `features2`\n"), "{}", stderr(&o));
-    let o = armcal(&["run", s(&d.path().join("nope")), s(&root.join("poses/poses.txt")), "--work", s(&d.path().join("w2"))]);
+    assert!(
+        stderr(&o).ends_with("error: unknown stage `features2`\n"),
+        "{}",
+        stderr(&o)
+    );
+    let o = armcal(&[
+        "run",
+        s(&d.path().join("nope")),
+        s(&root.join("poses/poses.txt")),
+        "--work",
+        s(&d.path().join("w2")),
+    ]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("cannot read the images folder"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("cannot read the images folder"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]
 fn default_work_dir_is_beside_the_images_and_one_stage_reruns_alone() {
     let d = tempfile::tempdir().unwrap();
     let truth = common::sample_truth();
-    let (images, poses) = dataset(d.path(), 4, &armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..4]));
+    let (images, poses) = dataset(
+        d.path(),
+        4,
+        &armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..4]),
+    );
     let o = armcal(&["run", s(&images), s(&poses)]);
     assert!(o.status.success(), "{}", stderr(&o));
     let work = std::fs::canonicalize(d.path()).unwrap().join("imgs-armcal");
-    assert!(stderr(&o).starts_with(&format!("armcal {}: work directory {}\n", env!("CARGO_PKG_VERSION"), work.display())), "{}", stderr(&o));
+    assert!(
+        stderr(&o).starts_with(&format!(
+            "armcal {}: work directory {}\n",
+            env!("CARGO_PKG_VERSION"),
+            work.display()
+        )),
+        "{}",
+        stderr(&o)
+    );
     let o = armcal(&["motion", "--work", s(&work), "--weak-axis-angle-deg", "20"]);
     assert!(o.status.success());
-    assert!(stderr(&o).contains("[poses] up to date, skipped"), "{}", stderr(&o));
-    assert!(stderr(&o).contains("[motion] running (stale: option motion.weak_axis_angle_deg changed (10.0 -> 20.0))"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("[poses] up to date, skipped"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(
+        stderr(&o).contains(
+            "[motion] running (stale: option motion.weak_axis_angle_deg changed (10.0 -> 20.0))"
+        ),
+        "{}",
+        stderr(&o)
+    );
     // The option is kept in the work directory: the status is done with it.
     let o = armcal(&["status", "--work", s(&work)]);
-    let all_done: String = armcal::pipeline::stage_names().iter().map(|n| format!("{n:<10} done\n")).collect();
+    let all_done: String = armcal::pipeline::stage_names()
+        .iter()
+        .map(|n| format!("{n:<10} done\n"))
+        .collect();
     assert_eq!(String::from_utf8_lossy(&o.stdout), all_done);
 }

@@ -12,19 +12,37 @@ use armcal::pipeline::{self, RunRequest};
 use armcal::runner::Workspace;
 use nalgebra::{Matrix4, Point2, Point3, Vector4};
 
-fn run_front_end(images: &Path, poses: &Path, work: &Path, config: Config) -> (Workspace, Vec<String>) {
+fn run_front_end(
+    images: &Path,
+    poses: &Path,
+    work: &Path,
+    config: Config,
+) -> (Workspace, Vec<String>) {
     let mut c = config;
     c.inputs.images = images.to_path_buf();
     c.inputs.poses = poses.to_path_buf();
     let ws = Workspace::new(work);
     let mut log = Vec::new();
-    pipeline::run(&ws, &c, &RunRequest { until: Some("tracks".into()), ..Default::default() }, &mut |l| log.push(l.to_string())).unwrap();
+    pipeline::run(
+        &ws,
+        &c,
+        &RunRequest {
+            until: Some("tracks".into()),
+            ..Default::default()
+        },
+        &mut |l| log.push(l.to_string()),
+    )
+    .unwrap();
     (ws, log)
 }
 
 /// Linear triangulation (H&Z 12.2) on undistorted normalised coordinates, then Gauss-Newton on
 /// the pixel reprojection error; returns the point and its largest reprojection error.
-fn triangulate(obs: &[(usize, Point2<f64>)], cams: &[Rigid], camera: &Camera) -> (Point3<f64>, f64) {
+fn triangulate(
+    obs: &[(usize, Point2<f64>)],
+    cams: &[Rigid],
+    camera: &Camera,
+) -> (Point3<f64>, f64) {
     let mut a = nalgebra::DMatrix::zeros(2 * obs.len(), 4);
     for (k, (i, p)) in obs.iter().enumerate() {
         let n = camera.unproject(*p).unwrap();
@@ -48,7 +66,9 @@ fn triangulate(obs: &[(usize, Point2<f64>)], cams: &[Rigid], camera: &Camera) ->
     let reproj = |x: &Point3<f64>| -> Vec<f64> {
         obs.iter()
             .flat_map(|(i, p)| {
-                let q = camera.project(&(cams[*i] * x)).unwrap_or(Point2::new(1e6, 1e6));
+                let q = camera
+                    .project(&(cams[*i] * x))
+                    .unwrap_or(Point2::new(1e6, 1e6));
                 [q.x - p.x, q.y - p.y]
             })
             .collect()
@@ -65,11 +85,19 @@ fn triangulate(obs: &[(usize, Point2<f64>)], cams: &[Rigid], camera: &Camera) ->
             }
         }
         let r = nalgebra::DVector::from_vec(r0);
-        let Some(step) = (j.transpose() * &j).try_inverse().map(|inv| inv * j.transpose() * r) else { break };
+        let Some(step) = (j.transpose() * &j)
+            .try_inverse()
+            .map(|inv| inv * j.transpose() * r)
+        else {
+            break;
+        };
         x -= step;
     }
     let r = reproj(&x);
-    let worst = r.chunks(2).map(|e| (e[0] * e[0] + e[1] * e[1]).sqrt()).fold(0.0, f64::max);
+    let worst = r
+        .chunks(2)
+        .map(|e| (e[0] * e[0] + e[1] * e[1]).sqrt())
+        .fold(0.0, f64::max);
     (x, worst)
 }
 
@@ -77,28 +105,45 @@ fn triangulate(obs: &[(usize, Point2<f64>)], cams: &[Rigid], camera: &Camera) ->
 fn sample_tracks_agree_with_the_ground_truth_cameras() {
     let d = tempfile::tempdir().unwrap();
     let root = common::root();
-    let (ws, _) = run_front_end(&root.join("images"), &root.join("poses/poses.txt"), &d.path().join("w"), Config::default());
+    let (ws, _) = run_front_end(
+        &root.join("images"),
+        &root.join("poses/poses.txt"),
+        &d.path().join("w"),
+        Config::default(),
+    );
     let truth = common::sample_truth();
-    let cams: Vec<Rigid> = truth.base_from_hand_true.iter().map(|p| (p * truth.hand_from_cam).inverse()).collect();
+    let cams: Vec<Rigid> = truth
+        .base_from_hand_true
+        .iter()
+        .map(|p| (p * truth.hand_from_cam).inverse())
+        .collect();
     let tracks = load_tracks(&ws).unwrap();
     let mut good = 0;
     let mut long = 0;
     for t in &tracks {
-        let sh: f64 = std::env::var("SHIFT").ok().and_then(|v| v.parse().ok()).unwrap_or(0.0);
-        let obs: Vec<(usize, Point2<f64>)> = t.iter().map(|o| (o.0 as usize, Point2::new(o.2 - sh, o.3 - sh))).collect();
+        let obs: Vec<(usize, Point2<f64>)> = t
+            .iter()
+            .map(|o| (o.0 as usize, Point2::new(o.2, o.3)))
+            .collect();
         let (_, worst) = triangulate(&obs, &cams, &truth.camera);
         if worst < 1.0 {
             good += 1;
-        } else if std::env::var("ARMCAL_DEBUG_TRACKS").is_ok() {
-            eprintln!("bad track len {} worst {worst:.2}", t.len());
         }
         if t.len() >= 3 {
             long += 1;
         }
     }
     let share = good as f64 / tracks.len() as f64;
-    eprintln!("sample: {} tracks, {long} of length >= 3, {:.2}% reproject within 1 px in every view", tracks.len(), 100.0 * share);
-    assert!(share >= 0.99, "only {:.2}% of tracks reproject within 1 px", 100.0 * share);
+    eprintln!(
+        "sample: {} tracks, {long} of length >= 3, {:.2}% reproject within 1 px in every view",
+        tracks.len(),
+        100.0 * share
+    );
+    assert!(
+        share >= 0.99,
+        "only {:.2}% of tracks reproject within 1 px",
+        100.0 * share
+    );
     assert!(long >= 1000, "{long} tracks of length >= 3");
     let stats: TrackStats = ws.read_json("tracks", TRACK_STATS_FILE).unwrap();
     assert_eq!(stats.tracks, tracks.len());
@@ -107,15 +152,24 @@ fn sample_tracks_agree_with_the_ground_truth_cameras() {
 
 #[test]
 fn tabb1_front_end_meets_its_acceptance_figures() {
-    let Some(dir) = common::tabb1("tabb1_front_end_meets_its_acceptance_figures") else { return };
+    let Some(dir) = common::tabb1("tabb1_front_end_meets_its_acceptance_figures") else {
+        return;
+    };
     let d = tempfile::tempdir().unwrap();
     let mut c = Config::default();
     c.poses.direction = armcal::poses::Direction::HandFromBase;
     let (ws, _) = run_front_end(&dir, &dir.join("robot_cali.txt"), &d.path().join("w"), c);
     let stats: TrackStats = ws.read_json("tracks", TRACK_STATS_FILE).unwrap();
     let min = *stats.tracks_per_image.iter().min().unwrap();
-    eprintln!("tabb1: {} tracks, {} of length >= 3, every image in >= {min} tracks", stats.tracks, stats.tracks_3_or_longer);
-    assert!(stats.tracks_3_or_longer >= 5000, "{} tracks of length >= 3", stats.tracks_3_or_longer);
+    eprintln!(
+        "tabb1: {} tracks, {} of length >= 3, every image in >= {min} tracks",
+        stats.tracks, stats.tracks_3_or_longer
+    );
+    assert!(
+        stats.tracks_3_or_longer >= 5000,
+        "{} tracks of length >= 3",
+        stats.tracks_3_or_longer
+    );
     assert!(min >= 200, "an image is in only {min} tracks");
 }
 
@@ -127,7 +181,11 @@ fn copy_sample(dir: &Path, n: usize) -> (std::path::PathBuf, std::path::PathBuf)
         std::fs::copy(common::root().join("images").join(name), images.join(name)).unwrap();
     }
     let poses = dir.join("poses.txt");
-    std::fs::write(&poses, armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..n])).unwrap();
+    std::fs::write(
+        &poses,
+        armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..n]),
+    )
+    .unwrap();
     (images, poses)
 }
 
@@ -135,8 +193,14 @@ fn features_error(images: &Path, poses: &Path, work: &Path) -> String {
     let mut c = Config::default();
     c.inputs.images = images.to_path_buf();
     c.inputs.poses = poses.to_path_buf();
-    let req = RunRequest { until: Some("features".into()), ..Default::default() };
-    pipeline::run(&Workspace::new(work), &c, &req, &mut |_| {}).map(|_| ()).unwrap_err().to_string()
+    let req = RunRequest {
+        until: Some("features".into()),
+        ..Default::default()
+    };
+    pipeline::run(&Workspace::new(work), &c, &req, &mut |_| {})
+        .map(|_| ())
+        .unwrap_err()
+        .to_string()
 }
 
 #[test]
@@ -145,17 +209,46 @@ fn bad_images_give_clear_errors_and_keep_the_other_images_features() {
     let (images, poses) = copy_sample(d.path(), 4);
     let work = d.path().join("w");
     std::fs::write(images.join("image02.png"), b"").unwrap();
-    assert_eq!(features_error(&images, &poses, &work), "image02.png cannot be decoded as an image (0 bytes); replace or remove it");
+    assert_eq!(
+        features_error(&images, &poses, &work),
+        "image02.png cannot be decoded as an image (0 bytes); replace or remove it"
+    );
     // The other images' features are on disk, and reused once the image is fixed.
-    let kept = std::fs::read_dir(work.join("features")).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().ends_with(".kp.npy")).count();
+    let kept = std::fs::read_dir(work.join("features"))
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .file_name()
+                .to_string_lossy()
+                .ends_with(".kp.npy")
+        })
+        .count();
     assert_eq!(kept, 3);
-    std::fs::copy(common::root().join("images/image02.png"), images.join("image02.png")).unwrap();
+    std::fs::copy(
+        common::root().join("images/image02.png"),
+        images.join("image02.png"),
+    )
+    .unwrap();
     let mut c = Config::default();
     c.inputs.images = images.clone();
     c.inputs.poses = poses.clone();
     let mut log = Vec::new();
-    pipeline::run(&Workspace::new(&work), &c, &RunRequest { until: Some("features".into()), ..Default::default() }, &mut |l| log.push(l.to_string())).unwrap();
-    assert!(log.iter().any(|l| l.contains("\"reused_from_interrupted_run\":3")), "{log:?}");
+    pipeline::run(
+        &Workspace::new(&work),
+        &c,
+        &RunRequest {
+            until: Some("features".into()),
+            ..Default::default()
+        },
+        &mut |l| log.push(l.to_string()),
+    )
+    .unwrap();
+    assert!(
+        log.iter()
+            .any(|l| l.contains("\"reused_from_interrupted_run\":3")),
+        "{log:?}"
+    );
 
     // An image of another size.
     let small = image::GrayImage::from_pixel(320, 240, image::Luma([128u8]));
@@ -166,9 +259,20 @@ fn bad_images_give_clear_errors_and_keep_the_other_images_features() {
     );
 
     // A blank image: a named warning, not a failure.
-    image::GrayImage::from_pixel(640, 480, image::Luma([90u8])).save(images.join("image03.png")).unwrap();
+    image::GrayImage::from_pixel(640, 480, image::Luma([90u8]))
+        .save(images.join("image03.png"))
+        .unwrap();
     let mut log = Vec::new();
-    pipeline::run(&Workspace::new(&work), &c, &RunRequest { until: Some("features".into()), ..Default::default() }, &mut |l| log.push(l.to_string())).unwrap();
+    pipeline::run(
+        &Workspace::new(&work),
+        &c,
+        &RunRequest {
+            until: Some("features".into()),
+            ..Default::default()
+        },
+        &mut |l| log.push(l.to_string()),
+    )
+    .unwrap();
     assert!(
         log.iter().any(|l| l == "[features] warning: image03.png: only 0 features (blank, featureless, blurred or badly exposed?)"),
         "{log:?}"

@@ -21,7 +21,11 @@ fn dataset(dir: &Path, n: usize) -> (PathBuf, PathBuf) {
         std::fs::copy(common::root().join("images").join(name), images.join(name)).unwrap();
     }
     let poses = dir.join("poses.txt");
-    std::fs::write(&poses, armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..n])).unwrap();
+    std::fs::write(
+        &poses,
+        armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..n]),
+    )
+    .unwrap();
     (images, poses)
 }
 
@@ -39,11 +43,13 @@ fn run(ws: &Workspace, c: &Config, req: &RunRequest) -> Vec<String> {
 }
 
 fn ran(log: &[String], stage: &str) -> bool {
-    log.iter().any(|l| l.starts_with(&format!("[{stage}] running")))
+    log.iter()
+        .any(|l| l.starts_with(&format!("[{stage}] running")))
 }
 
 fn skipped(log: &[String], stage: &str) -> bool {
-    log.iter().any(|l| l == &format!("[{stage}] up to date, skipped"))
+    log.iter()
+        .any(|l| l == &format!("[{stage}] up to date, skipped"))
 }
 
 #[test]
@@ -56,38 +62,95 @@ fn skips_when_unchanged_and_reruns_only_downstream_of_a_change() {
     let first = run(&ws, &c, &all);
     assert!(ran(&first, "poses") && ran(&first, "motion"), "{first:?}");
     let second = run(&ws, &c, &all);
-    assert!(skipped(&second, "poses") && skipped(&second, "motion"), "{second:?}");
+    assert!(
+        skipped(&second, "poses") && skipped(&second, "motion"),
+        "{second:?}"
+    );
 
     // A motion option: only motion reruns, and status names the option.
     c.motion.weak_axis_angle_deg = 20.0;
     let st = ws.statuses(&pipeline::stages(), &c).unwrap();
     assert_eq!(st[0].1, Status::Done);
-    assert_eq!(st[1].1, Status::Stale("option motion.weak_axis_angle_deg changed (10.0 -> 20.0)".into()));
+    assert_eq!(
+        st[1].1,
+        Status::Stale("option motion.weak_axis_angle_deg changed (10.0 -> 20.0)".into())
+    );
     let third = run(&ws, &c, &all);
-    assert!(skipped(&third, "poses") && ran(&third, "motion"), "{third:?}");
+    assert!(
+        skipped(&third, "poses") && ran(&third, "motion"),
+        "{third:?}"
+    );
 
     // A pose option upstream: both rerun; the downstream status says why before the run.
     c.poses.rotation_tolerance = 2e-3;
     let st = ws.statuses(&pipeline::stages(), &c).unwrap();
-    assert!(matches!(&st[0].1, Status::Stale(r) if r == "option poses.poses.rotation_tolerance changed (0.001 -> 0.002)"), "{:?}", st[0]);
-    assert_eq!(st[1].1, Status::Stale("upstream stage `poses` is not done".into()));
+    assert!(
+        matches!(&st[0].1, Status::Stale(r) if r == "option poses.poses.rotation_tolerance changed (0.001 -> 0.002)"),
+        "{:?}",
+        st[0]
+    );
+    assert_eq!(
+        st[1].1,
+        Status::Stale("upstream stage `poses` is not done".into())
+    );
     let fourth = run(&ws, &c, &all);
-    assert!(ran(&fourth, "poses") && ran(&fourth, "motion"), "{fourth:?}");
+    assert!(
+        ran(&fourth, "poses") && ran(&fourth, "motion"),
+        "{fourth:?}"
+    );
 
     // An input image changes: poses is stale because of it.
     std::fs::copy(images.join("image03.png"), images.join("image02.png")).unwrap();
     let st = ws.statuses(&pipeline::stages(), &c).unwrap();
-    assert_eq!(st[0].1, Status::Stale("input image:image02.png changed".into()));
+    assert_eq!(
+        st[0].1,
+        Status::Stale("input image:image02.png changed".into())
+    );
 
     // --until and --force.
-    let fifth = run(&ws, &c, &RunRequest { until: Some("poses".into()), ..Default::default() });
-    assert!(ran(&fifth, "poses") && !fifth.iter().any(|l| l.starts_with("[motion]")), "{fifth:?}");
+    let fifth = run(
+        &ws,
+        &c,
+        &RunRequest {
+            until: Some("poses".into()),
+            ..Default::default()
+        },
+    );
+    assert!(
+        ran(&fifth, "poses") && !fifth.iter().any(|l| l.starts_with("[motion]")),
+        "{fifth:?}"
+    );
     let sixth = run(&ws, &c, &RunRequest::default());
-    assert!(sixth.iter().any(|l| l == "[motion] running (stale: upstream stage `poses` changed)"), "{sixth:?}");
-    let seventh = run(&ws, &c, &RunRequest { force: vec!["motion".into()], ..Default::default() });
-    assert!(skipped(&seventh, "poses") && seventh.iter().any(|l| l == "[motion] running (forced)"), "{seventh:?}");
-    let eighth = run(&ws, &c, &RunRequest { from: Some("poses".into()), ..Default::default() });
-    assert!(eighth.iter().any(|l| l == "[poses] running (forced)") && ran(&eighth, "motion"), "{eighth:?}");
+    assert!(
+        sixth
+            .iter()
+            .any(|l| l == "[motion] running (stale: upstream stage `poses` changed)"),
+        "{sixth:?}"
+    );
+    let seventh = run(
+        &ws,
+        &c,
+        &RunRequest {
+            force: vec!["motion".into()],
+            ..Default::default()
+        },
+    );
+    assert!(
+        skipped(&seventh, "poses") && seventh.iter().any(|l| l == "[motion] running (forced)"),
+        "{seventh:?}"
+    );
+    let eighth = run(
+        &ws,
+        &c,
+        &RunRequest {
+            from: Some("poses".into()),
+            ..Default::default()
+        },
+    );
+    assert!(
+        eighth.iter().any(|l| l == "[poses] running (forced)") && ran(&eighth, "motion"),
+        "{eighth:?}"
+    );
 }
 
 #[test]
@@ -103,18 +166,28 @@ fn recomputes_a_truncated_or_edited_artifact() {
     let st = ws.statuses(&pipeline::stages(), &c).unwrap();
     assert_eq!(
         st[1].1,
-        Status::Stale(format!("artifact {} does not match its recorded hash (truncated or edited)", report.display()))
+        Status::Stale(format!(
+            "artifact {} does not match its recorded hash (truncated or edited)",
+            report.display()
+        ))
     );
     let log = run(&ws, &c, &RunRequest::default());
     assert!(skipped(&log, "poses") && ran(&log, "motion"), "{log:?}");
-    assert!(log.iter().any(|l| l.contains("does not match its recorded hash")), "{log:?}");
+    assert!(
+        log.iter()
+            .any(|l| l.contains("does not match its recorded hash")),
+        "{log:?}"
+    );
     assert_eq!(std::fs::read(&report).unwrap(), original);
     // A downstream read of an edited upstream artifact is refused, not trusted.
     let poses_json = ws.artifact_path("poses", "poses.json");
     let mut bytes = std::fs::read(&poses_json).unwrap();
     bytes[10] ^= 1;
     std::fs::write(&poses_json, &bytes).unwrap();
-    let e = ws.read_json::<serde_json::Value>("poses", "poses.json").unwrap_err().to_string();
+    let e = ws
+        .read_json::<serde_json::Value>("poses", "poses.json")
+        .unwrap_err()
+        .to_string();
     assert_eq!(
         e,
         format!("artifact {} does not match its manifest (truncated or edited); rerun the stage `poses` (armcal poses --work ...)", poses_json.display())
@@ -124,13 +197,18 @@ fn recomputes_a_truncated_or_edited_artifact() {
 fn artifacts(work: &Path) -> Vec<(String, Vec<u8>)> {
     let mut out = Vec::new();
     for stage in pipeline::stage_names() {
-        let mut files: Vec<_> = std::fs::read_dir(work.join(stage)).unwrap().flatten().map(|e| e.path()).collect();
+        let mut files: Vec<_> = std::fs::read_dir(work.join(stage))
+            .unwrap()
+            .flatten()
+            .map(|e| e.path())
+            .collect();
         files.sort();
         for f in files {
             let name = f.file_name().unwrap().to_string_lossy().into_owned();
             if name == "manifest.json" {
                 // Everything but the wall time must agree.
-                let mut m: serde_json::Value = serde_json::from_slice(&std::fs::read(&f).unwrap()).unwrap();
+                let mut m: serde_json::Value =
+                    serde_json::from_slice(&std::fs::read(&f).unwrap()).unwrap();
                 m["wall_time_s"] = serde_json::Value::Null;
                 out.push((format!("{stage}/{name}"), m.to_string().into_bytes()));
             } else {
@@ -147,7 +225,14 @@ fn resumes_after_sigkill_in_the_middle_of_a_stage() {
     let (images, poses) = dataset(d.path(), 6);
     let bin = env!("CARGO_BIN_EXE_armcal");
     let reference = d.path().join("reference");
-    let status = Command::new(bin).args(["run"]).arg(&images).arg(&poses).arg("--work").arg(&reference).status().unwrap();
+    let status = Command::new(bin)
+        .args(["run"])
+        .arg(&images)
+        .arg(&poses)
+        .arg("--work")
+        .arg(&reference)
+        .status()
+        .unwrap();
     assert!(status.success());
 
     let work = d.path().join("work");
@@ -165,7 +250,10 @@ fn resumes_after_sigkill_in_the_middle_of_a_stage() {
     let first_artifact = work.join("motion/motion.csv");
     let start = Instant::now();
     while !first_artifact.exists() {
-        assert!(start.elapsed() < Duration::from_secs(30), "the stage never started");
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "the stage never started"
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
     child.kill().unwrap(); // SIGKILL
@@ -173,18 +261,34 @@ fn resumes_after_sigkill_in_the_middle_of_a_stage() {
     assert!(!work.join("motion/manifest.json").exists());
     assert!(!work.join("motion/motion.json").exists());
 
-    let out = Command::new(bin).args(["status", "--work"]).arg(&work).output().unwrap();
+    let out = Command::new(bin)
+        .args(["status", "--work"])
+        .arg(&work)
+        .output()
+        .unwrap();
     let text = String::from_utf8(out.stdout).unwrap();
-    let mut want = String::from("poses      done\nmotion     missing: an earlier run stopped before it finished\n");
+    let mut want = String::from(
+        "poses      done\nmotion     missing: an earlier run stopped before it finished\n",
+    );
     for name in &pipeline::stage_names()[2..] {
         want += &format!("{name:<10} missing: never run\n");
     }
     assert_eq!(text, want);
 
-    let out = Command::new(bin).args(["run"]).arg(&images).arg(&poses).arg("--work").arg(&work).output().unwrap();
+    let out = Command::new(bin)
+        .args(["run"])
+        .arg(&images)
+        .arg(&poses)
+        .arg("--work")
+        .arg(&work)
+        .output()
+        .unwrap();
     assert!(out.status.success());
     let log = String::from_utf8(out.stderr).unwrap();
     assert!(log.contains("[poses] up to date, skipped"), "{log}");
-    assert!(log.contains("[motion] running (missing: an earlier run stopped before it finished)"), "{log}");
+    assert!(
+        log.contains("[motion] running (missing: an earlier run stopped before it finished)"),
+        "{log}"
+    );
     assert_eq!(artifacts(&work), artifacts(&reference));
 }

@@ -20,7 +20,10 @@ pub struct FundamentalEstimator {
 impl FundamentalEstimator {
     /// Builds the estimator with the normalisation of these correspondences.
     pub fn new(data: &[Correspondence]) -> Self {
-        FundamentalEstimator { t1: hartley(data.iter().map(|c| c.x1)), t2: hartley(data.iter().map(|c| c.x2)) }
+        FundamentalEstimator {
+            t1: hartley(data.iter().map(|c| c.x1)),
+            t2: hartley(data.iter().map(|c| c.x2)),
+        }
     }
 
     fn design(&self, sample: &[&Correspondence]) -> DMatrix<f64> {
@@ -29,7 +32,17 @@ impl FundamentalEstimator {
         for (r, c) in sample.iter().enumerate() {
             let p = apply(&self.t1, c.x1);
             let q = apply(&self.t2, c.x2);
-            let row = [q[0] * p[0], q[0] * p[1], q[0], q[1] * p[0], q[1] * p[1], q[1], p[0], p[1], 1.0];
+            let row = [
+                q[0] * p[0],
+                q[0] * p[1],
+                q[0],
+                q[1] * p[0],
+                q[1] * p[1],
+                q[1],
+                p[0],
+                p[1],
+                1.0,
+            ];
             for (k, v) in row.iter().enumerate() {
                 a[(r, k)] = *v;
             }
@@ -87,7 +100,11 @@ pub fn real_cubic_roots(a: f64, b: f64, c: f64, d: f64) -> Vec<f64> {
     if a.abs() < 1e-14 * (b.abs() + c.abs() + d.abs()).max(1e-300) {
         // Quadratic (or lower).
         if b.abs() < 1e-300 {
-            return if c.abs() > 1e-300 { vec![-d / c] } else { vec![] };
+            return if c.abs() > 1e-300 {
+                vec![-d / c]
+            } else {
+                vec![]
+            };
         }
         let disc = c * c - 4.0 * b * d;
         if disc < 0.0 {
@@ -108,8 +125,14 @@ pub fn real_cubic_roots(a: f64, b: f64, c: f64, d: f64) -> Vec<f64> {
     } else {
         // Three real roots (trigonometric form).
         let r = (-p / 3.0).sqrt();
-        let phi = if r > 0.0 { (-q / (2.0 * r * r * r)).clamp(-1.0, 1.0).acos() } else { 0.0 };
-        (0..3).map(|k| 2.0 * r * ((phi + 2.0 * std::f64::consts::PI * k as f64) / 3.0).cos() + shift).collect()
+        let phi = if r > 0.0 {
+            (-q / (2.0 * r * r * r)).clamp(-1.0, 1.0).acos()
+        } else {
+            0.0
+        };
+        (0..3)
+            .map(|k| 2.0 * r * ((phi + 2.0 * std::f64::consts::PI * k as f64) / 3.0).cos() + shift)
+            .collect()
     };
     // One Newton step each polishes the closed form.
     for x in roots.iter_mut() {
@@ -132,7 +155,9 @@ impl Estimator for FundamentalEstimator {
             return Vec::new();
         }
         let a = self.design(sample);
-        let Some((v1, v2)) = null_vectors(&a) else { return Vec::new() };
+        let Some((v1, v2)) = null_vectors(&a) else {
+            return Vec::new();
+        };
         if sample.len() > 7 {
             return vec![self.denormalize(&enforce_rank2(&to_matrix(&v1)))];
         }
@@ -144,7 +169,10 @@ impl Estimator for FundamentalEstimator {
         let c2 = (d1 + dm1) / 2.0 - c0;
         let c3 = (d2 - 2.0 * d1 + c0 - 2.0 * c2) / 6.0;
         let c1 = d1 - c0 - c2 - c3;
-        real_cubic_roots(c3, c2, c1, c0).into_iter().map(|l| self.denormalize(&(f1 * l + f2 * (1.0 - l)))).collect()
+        real_cubic_roots(c3, c2, c1, c0)
+            .into_iter()
+            .map(|l| self.denormalize(&(f1 * l + f2 * (1.0 - l))))
+            .collect()
     }
 
     fn residuals(&self, f: &Matrix3<f64>, data: &[Correspondence], out: &mut Vec<f64>) {
@@ -184,12 +212,20 @@ pub(crate) mod tests {
         let p2 = k * rt;
         let mut data = Vec::new();
         for i in 0..n {
-            let u = |k: u64| (crate::util::hash::mix(i as u64, k) >> 11) as f64 / (1u64 << 53) as f64;
-            let x = Point3::new(u(1) * 400.0 - 200.0, u(2) * 300.0 - 150.0, 600.0 + u(3) * 500.0);
+            let u =
+                |k: u64| (crate::util::hash::mix(i as u64, k) >> 11) as f64 / (1u64 << 53) as f64;
+            let x = Point3::new(
+                u(1) * 400.0 - 200.0,
+                u(2) * 300.0 - 150.0,
+                600.0 + u(3) * 500.0,
+            );
             let h = x.to_homogeneous();
             let a = p1 * h;
             let b = p2 * h;
-            data.push(Correspondence { x1: [a.x / a.z, a.y / a.z], x2: [b.x / b.z, b.y / b.z] });
+            data.push(Correspondence {
+                x1: [a.x / a.z, a.y / a.z],
+                x2: [b.x / b.z, b.y / b.z],
+            });
         }
         // F = K^-T [t]x R K^-1 (H&Z eq. 9.12).
         let kinv = k.try_inverse().unwrap();
@@ -210,7 +246,11 @@ pub(crate) mod tests {
         let refs: Vec<&Correspondence> = data.iter().collect();
         let got = est.estimate(&refs);
         assert_eq!(got.len(), 1);
-        assert!(same_up_to_sign(&got[0], &f) < 1e-9, "{}", same_up_to_sign(&got[0], &f));
+        assert!(
+            same_up_to_sign(&got[0], &f) < 1e-9,
+            "{}",
+            same_up_to_sign(&got[0], &f)
+        );
         let mut r = Vec::new();
         est.residuals(&got[0], &data, &mut r);
         assert!(r.iter().all(|v| *v < 1e-16));
@@ -223,7 +263,10 @@ pub(crate) mod tests {
         let refs: Vec<&Correspondence> = data.iter().collect();
         let sols = est.estimate(&refs);
         assert!(!sols.is_empty() && sols.len() <= 3);
-        let best = sols.iter().map(|s| same_up_to_sign(s, &f)).fold(f64::INFINITY, f64::min);
+        let best = sols
+            .iter()
+            .map(|s| same_up_to_sign(s, &f))
+            .fold(f64::INFINITY, f64::min);
         assert!(best < 1e-9, "{best}");
     }
 
@@ -231,7 +274,9 @@ pub(crate) mod tests {
     fn cubic_roots() {
         let mut r = real_cubic_roots(1.0, -6.0, 11.0, -6.0);
         r.sort_by(f64::total_cmp);
-        assert!((r[0] - 1.0).abs() < 1e-12 && (r[1] - 2.0).abs() < 1e-12 && (r[2] - 3.0).abs() < 1e-12);
+        assert!(
+            (r[0] - 1.0).abs() < 1e-12 && (r[1] - 2.0).abs() < 1e-12 && (r[2] - 3.0).abs() < 1e-12
+        );
         let r = real_cubic_roots(1.0, 0.0, 1.0, -2.0);
         assert_eq!(r.len(), 1);
         assert!((r[0] - 1.0).abs() < 1e-12);

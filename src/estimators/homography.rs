@@ -15,7 +15,10 @@ pub struct HomographyEstimator {
 
 impl HomographyEstimator {
     pub fn new(data: &[Correspondence]) -> Self {
-        HomographyEstimator { t1: hartley(data.iter().map(|c| c.x1)), t2: hartley(data.iter().map(|c| c.x2)) }
+        HomographyEstimator {
+            t1: hartley(data.iter().map(|c| c.x1)),
+            t2: hartley(data.iter().map(|c| c.x2)),
+        }
     }
 }
 
@@ -34,16 +37,40 @@ impl Estimator for HomographyEstimator {
         for (i, c) in sample.iter().enumerate() {
             let p = apply(&self.t1, c.x1);
             let q = apply(&self.t2, c.x2);
-            let r0 = [0.0, 0.0, 0.0, -p[0], -p[1], -1.0, q[1] * p[0], q[1] * p[1], q[1]];
-            let r1 = [p[0], p[1], 1.0, 0.0, 0.0, 0.0, -q[0] * p[0], -q[0] * p[1], -q[0]];
+            let r0 = [
+                0.0,
+                0.0,
+                0.0,
+                -p[0],
+                -p[1],
+                -1.0,
+                q[1] * p[0],
+                q[1] * p[1],
+                q[1],
+            ];
+            let r1 = [
+                p[0],
+                p[1],
+                1.0,
+                0.0,
+                0.0,
+                0.0,
+                -q[0] * p[0],
+                -q[0] * p[1],
+                -q[0],
+            ];
             for k in 0..9 {
                 a[(2 * i, k)] = r0[k];
                 a[(2 * i + 1, k)] = r1[k];
             }
         }
-        let Some((h, _)) = super::fundamental::null_vectors(&a) else { return Vec::new() };
+        let Some((h, _)) = super::fundamental::null_vectors(&a) else {
+            return Vec::new();
+        };
         let hn = Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], h[8]);
-        let Some(t2inv) = self.t2.try_inverse() else { return Vec::new() };
+        let Some(t2inv) = self.t2.try_inverse() else {
+            return Vec::new();
+        };
         let hm = t2inv * hn * self.t1;
         match hm.try_inverse() {
             Some(inv) => vec![(hm / hm.norm(), inv / inv.norm())],
@@ -56,7 +83,11 @@ impl Estimator for HomographyEstimator {
         out.extend(data.iter().map(|c| {
             let f = apply(h, c.x1);
             let b = apply(hinv, c.x2);
-            let e = ((f[0] - c.x2[0]).powi(2) + (f[1] - c.x2[1]).powi(2) + (b[0] - c.x1[0]).powi(2) + (b[1] - c.x1[1]).powi(2)) / 2.0;
+            let e = ((f[0] - c.x2[0]).powi(2)
+                + (f[1] - c.x2[1]).powi(2)
+                + (b[0] - c.x1[0]).powi(2)
+                + (b[1] - c.x1[1]).powi(2))
+                / 2.0;
             if e.is_finite() {
                 e
             } else {
@@ -75,8 +106,14 @@ mod tests {
         let h = Matrix3::new(1.1, 0.05, 12.0, -0.03, 0.95, -7.0, 1e-4, -2e-4, 1.0);
         let data: Vec<Correspondence> = (0..12)
             .map(|i| {
-                let p = [(i * i * 53 % 640) as f64, (i * 37 % 480) as f64 + (i % 3) as f64 * 70.0];
-                Correspondence { x1: p, x2: apply(&h, p) }
+                let p = [
+                    (i * i * 53 % 640) as f64,
+                    (i * 37 % 480) as f64 + (i % 3) as f64 * 70.0,
+                ];
+                Correspondence {
+                    x1: p,
+                    x2: apply(&h, p),
+                }
             })
             .collect();
         let est = HomographyEstimator::new(&data);

@@ -13,8 +13,15 @@ pub fn hartley(points: impl Iterator<Item = [f64; 2]> + Clone) -> Matrix3<f64> {
     }
     cx /= n;
     cy /= n;
-    let mean_dist = points.map(|p| ((p[0] - cx).powi(2) + (p[1] - cy).powi(2)).sqrt()).sum::<f64>() / n;
-    let s = if mean_dist > 1e-12 { std::f64::consts::SQRT_2 / mean_dist } else { 1.0 };
+    let mean_dist = points
+        .map(|p| ((p[0] - cx).powi(2) + (p[1] - cy).powi(2)).sqrt())
+        .sum::<f64>()
+        / n;
+    let s = if mean_dist > 1e-12 {
+        std::f64::consts::SQRT_2 / mean_dist
+    } else {
+        1.0
+    };
     Matrix3::new(s, 0.0, -s * cx, 0.0, s, -s * cy, 0.0, 0.0, 1.0)
 }
 

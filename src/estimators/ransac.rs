@@ -32,7 +32,14 @@ pub struct RansacOptions {
 
 impl Default for RansacOptions {
     fn default() -> Self {
-        RansacOptions { threshold: 1.0, confidence: 0.9999, min_trials: 30, max_trials: 5000, local_optimization: true, seed: 0 }
+        RansacOptions {
+            threshold: 1.0,
+            confidence: 0.9999,
+            min_trials: 30,
+            max_trials: 5000,
+            local_optimization: true,
+            seed: 0,
+        }
     }
 }
 
@@ -74,10 +81,20 @@ pub fn required_trials(w: f64, s: usize, confidence: f64) -> usize {
 }
 
 /// Runs LO-RANSAC.
-pub fn ransac<E: Estimator>(estimator: &E, data: &[E::Datum], options: &RansacOptions) -> RansacReport<E::Model> {
+pub fn ransac<E: Estimator>(
+    estimator: &E,
+    data: &[E::Datum],
+    options: &RansacOptions,
+) -> RansacReport<E::Model> {
     let n = data.len();
     let t2 = options.threshold * options.threshold;
-    let mut best: RansacReport<E::Model> = RansacReport { model: None, inliers: vec![false; n], num_inliers: 0, trials: 0, score: f64::INFINITY };
+    let mut best: RansacReport<E::Model> = RansacReport {
+        model: None,
+        inliers: vec![false; n],
+        num_inliers: 0,
+        trials: 0,
+        score: f64::INFINITY,
+    };
     if n < E::MIN_SAMPLES {
         return best;
     }
@@ -96,11 +113,18 @@ pub fn ransac<E: Estimator>(estimator: &E, data: &[E::Datum], options: &RansacOp
                 let (mut m, mut s) = (model, s);
                 if options.local_optimization {
                     for _ in 0..LOCAL_OPTIMIZATION_STEPS {
-                        let inl: Vec<&E::Datum> = data.iter().zip(&residuals).filter(|(_, r)| **r < t2).map(|(d, _)| d).collect();
+                        let inl: Vec<&E::Datum> = data
+                            .iter()
+                            .zip(&residuals)
+                            .filter(|(_, r)| **r < t2)
+                            .map(|(d, _)| d)
+                            .collect();
                         if inl.len() <= E::MIN_SAMPLES {
                             break;
                         }
-                        let Some(refit) = estimator.estimate(&inl).into_iter().next() else { break };
+                        let Some(refit) = estimator.estimate(&inl).into_iter().next() else {
+                            break;
+                        };
                         let mut r2 = Vec::with_capacity(n);
                         estimator.residuals(&refit, data, &mut r2);
                         let (s2, _) = score(&r2, t2);
@@ -119,7 +143,8 @@ pub fn ransac<E: Estimator>(estimator: &E, data: &[E::Datum], options: &RansacOp
                 best.num_inliers = count;
                 best.model = Some(m);
                 best.score = s;
-                needed = required_trials(count as f64 / n as f64, E::MIN_SAMPLES, options.confidence);
+                needed =
+                    required_trials(count as f64 / n as f64, E::MIN_SAMPLES, options.confidence);
             }
         }
     }
@@ -139,12 +164,21 @@ mod tests {
         // 40% outliers: the second point replaced by a random one.
         for (i, c) in data.iter_mut().enumerate() {
             if i % 5 < 2 {
-                let u = |k: u64| (crate::util::hash::mix(i as u64, k) >> 11) as f64 / (1u64 << 53) as f64;
-                *c = Correspondence { x1: c.x1, x2: [u(7) * 640.0, u(8) * 480.0] };
+                let u = |k: u64| {
+                    (crate::util::hash::mix(i as u64, k) >> 11) as f64 / (1u64 << 53) as f64
+                };
+                *c = Correspondence {
+                    x1: c.x1,
+                    x2: [u(7) * 640.0, u(8) * 480.0],
+                };
             }
         }
         let est = FundamentalEstimator::new(&data);
-        let opts = RansacOptions { threshold: 1.0, seed: 3, ..Default::default() };
+        let opts = RansacOptions {
+            threshold: 1.0,
+            seed: 3,
+            ..Default::default()
+        };
         let a = ransac(&est, &data, &opts);
         let b = ransac(&est, &data, &opts);
         assert_eq!(a.inliers, b.inliers);

@@ -62,8 +62,13 @@ impl FeatureOptions {
         if !(self.contrast_threshold > 0.0 && self.contrast_threshold < 1.0) {
             return Err("features.contrast_threshold must lie in (0, 1)".into());
         }
-        if !(1..=10).contains(&self.octave_layers) || self.sigma <= 0.0 || self.edge_threshold <= 0.0 {
-            return Err("features: octave_layers in 1..=10, sigma and edge_threshold positive".into());
+        if !(1..=10).contains(&self.octave_layers)
+            || self.sigma <= 0.0
+            || self.edge_threshold <= 0.0
+        {
+            return Err(
+                "features: octave_layers in 1..=10, sigma and edge_threshold positive".into(),
+            );
         }
         Ok(())
     }
@@ -94,7 +99,10 @@ pub enum FeatureError {
         first_height: u32,
     },
     #[error("cannot read {path}: {message}")]
-    Read { path: std::path::PathBuf, message: String },
+    Read {
+        path: std::path::PathBuf,
+        message: String,
+    },
     #[error("the feature file {file} is damaged: {source}")]
     Npy {
         file: String,
@@ -143,7 +151,11 @@ impl ImageFeatures {
     }
 
     pub fn keypoints_npy(&self) -> Vec<u8> {
-        let flat: Vec<f32> = self.keypoints.iter().flat_map(|k| [k.x, k.y, k.size, k.angle, k.response]).collect();
+        let flat: Vec<f32> = self
+            .keypoints
+            .iter()
+            .flat_map(|k| [k.x, k.y, k.size, k.angle, k.response])
+            .collect();
         to_npy(&flat, self.keypoints.len(), KEYPOINT_COLUMNS)
     }
 
@@ -156,68 +168,126 @@ impl ImageFeatures {
         let (k, rows, cols) = from_npy::<f32>(keypoints)?;
         let (d, drows, dcols) = from_npy::<u8>(descriptors)?;
         if cols != KEYPOINT_COLUMNS || dcols != DESCRIPTOR_LEN || rows != drows {
-            return Err(NpyError::Header(format!("keypoints {rows}x{cols} and descriptors {drows}x{dcols} do not pair")));
+            return Err(NpyError::Header(format!(
+                "keypoints {rows}x{cols} and descriptors {drows}x{dcols} do not pair"
+            )));
         }
         let keypoints = k
             .chunks_exact(KEYPOINT_COLUMNS)
-            .map(|c| Keypoint { x: c[0], y: c[1], size: c[2], angle: c[3], response: c[4] })
+            .map(|c| Keypoint {
+                x: c[0],
+                y: c[1],
+                size: c[2],
+                angle: c[3],
+                response: c[4],
+            })
             .collect();
-        Ok(ImageFeatures { keypoints, descriptors: d })
+        Ok(ImageFeatures {
+            keypoints,
+            descriptors: d,
+        })
     }
 }
 
 fn cv_err(image: &str) -> impl Fn(opencv::Error) -> FeatureError + '_ {
-    move |e| FeatureError::OpenCv { image: image.to_string(), message: e.message }
+    move |e| FeatureError::OpenCv {
+        image: image.to_string(),
+        message: e.message,
+    }
 }
 
 /// Decodes image bytes to 8-bit grey.
 pub fn decode_gray(name: &str, bytes: &[u8]) -> Result<Mat, FeatureError> {
     if bytes.is_empty() {
-        return Err(FeatureError::Undecodable { image: name.to_string(), bytes: 0 });
+        return Err(FeatureError::Undecodable {
+            image: name.to_string(),
+            bytes: 0,
+        });
     }
     let buf = Vector::<u8>::from_slice(bytes);
-    let img = opencv::imgcodecs::imdecode(&buf, opencv::imgcodecs::IMREAD_GRAYSCALE).map_err(cv_err(name))?;
+    let img = opencv::imgcodecs::imdecode(&buf, opencv::imgcodecs::IMREAD_GRAYSCALE)
+        .map_err(cv_err(name))?;
     if img.empty() {
-        return Err(FeatureError::Undecodable { image: name.to_string(), bytes: bytes.len() });
+        return Err(FeatureError::Undecodable {
+            image: name.to_string(),
+            bytes: bytes.len(),
+        });
     }
     Ok(img)
 }
 
 /// Detects SIFT features in an 8-bit grey image and computes RootSIFT bytes: a pure function
 /// of the image and the options (OpenCV's SIFT is deterministic).
-pub fn detect(name: &str, gray: &Mat, mask: Option<&Mat>, options: &FeatureOptions) -> Result<ImageFeatures, FeatureError> {
+pub fn detect(
+    name: &str,
+    gray: &Mat,
+    mask: Option<&Mat>,
+    options: &FeatureOptions,
+) -> Result<ImageFeatures, FeatureError> {
     let err = cv_err(name);
     let budget = options.budget((gray.cols() * gray.rows()) as usize);
-    let mut sift = SIFT::create(budget as i32, options.octave_layers, options.contrast_threshold, options.edge_threshold, options.sigma)
-        .map_err(&err)?;
+    let mut sift = SIFT::create(
+        budget as i32,
+        options.octave_layers,
+        options.contrast_threshold,
+        options.edge_threshold,
+        options.sigma,
+    )
+    .map_err(&err)?;
     let mut kps = Vector::new();
     let mut desc = Mat::default();
     let no_mask = Mat::default();
-    sift.detect_and_compute(gray, mask.unwrap_or(&no_mask), &mut kps, &mut desc, false).map_err(&err)?;
+    sift.detect_and_compute(gray, mask.unwrap_or(&no_mask), &mut kps, &mut desc, false)
+        .map_err(&err)?;
     let n = kps.len();
     let mut keypoints = Vec::with_capacity(n);
     for k in kps.iter() {
         let p = k.pt();
-        keypoints.push(Keypoint { x: p.x, y: p.y, size: k.size(), angle: k.angle(), response: k.response() });
+        keypoints.push(Keypoint {
+            x: p.x,
+            y: p.y,
+            size: k.size(),
+            angle: k.angle(),
+            response: k.response(),
+        });
     }
     let mut descriptors = Vec::with_capacity(n * DESCRIPTOR_LEN);
     if n > 0 {
         let raw: &[f32] = desc.data_typed::<f32>().map_err(&err)?;
         for row in raw.chunks_exact(DESCRIPTOR_LEN) {
-            let l1: f32 = row.iter().map(|v| v.abs()).sum::<f32>().max(f32::MIN_POSITIVE);
-            descriptors.extend(row.iter().map(|v| ((v.abs() / l1).sqrt() * ROOTSIFT_SCALE).round().min(255.0) as u8));
+            let l1: f32 = row
+                .iter()
+                .map(|v| v.abs())
+                .sum::<f32>()
+                .max(f32::MIN_POSITIVE);
+            descriptors.extend(
+                row.iter()
+                    .map(|v| ((v.abs() / l1).sqrt() * ROOTSIFT_SCALE).round().min(255.0) as u8),
+            );
         }
     }
-    Ok(ImageFeatures { keypoints, descriptors })
+    Ok(ImageFeatures {
+        keypoints,
+        descriptors,
+    })
 }
 
 /// Reads a mask image (non-zero: keep) for images of the given size.
 pub fn read_mask(path: &std::path::Path, width: i32, height: i32) -> Result<Mat, FeatureError> {
     let name = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|e| FeatureError::Read { path: path.to_path_buf(), message: e.to_string() })?;
+    let bytes = std::fs::read(path).map_err(|e| FeatureError::Read {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
     let m = decode_gray(&name, &bytes)?;
     if m.cols() != width || m.rows() != height {
-        return Err(FeatureError::MaskSize { path: path.to_path_buf(), width: m.cols(), height: m.rows(), image_width: width, image_height: height });
+        return Err(FeatureError::MaskSize {
+            path: path.to_path_buf(),
+            width: m.cols(),
+            height: m.rows(),
+            image_width: width,
+            image_height: height,
+        });
     }
     Ok(m)
 }

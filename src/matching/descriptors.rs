@@ -26,7 +26,12 @@ impl Descriptors {
         let mut data = Vec::with_capacity(rows * DESCRIPTOR_LEN);
         for i in 0..rows {
             let d = f.descriptor(i);
-            let norm = d.iter().map(|&v| (v as f32) * (v as f32)).sum::<f32>().sqrt().max(f32::MIN_POSITIVE);
+            let norm = d
+                .iter()
+                .map(|&v| (v as f32) * (v as f32))
+                .sum::<f32>()
+                .sqrt()
+                .max(f32::MIN_POSITIVE);
             data.extend(d.iter().map(|&v| v as f32 / norm));
         }
         Descriptors { rows, data }
@@ -74,7 +79,11 @@ pub fn match_brute_force(a: &Descriptors, b: &Descriptors, test: RatioTest) -> V
     let mut rows = Vec::with_capacity(na);
     for i in 0..na {
         let col = &s.as_slice()[i * nb..(i + 1) * nb];
-        let mut best = Best2 { s1: f32::NEG_INFINITY, s2: f32::NEG_INFINITY, j: 0 };
+        let mut best = Best2 {
+            s1: f32::NEG_INFINITY,
+            s2: f32::NEG_INFINITY,
+            j: 0,
+        };
         for (j, &v) in col.iter().enumerate() {
             if v > best.s1 {
                 best.s2 = best.s1;
@@ -115,11 +124,19 @@ impl KdTreeMatcher {
                 p
             })
             .collect();
-        KdTreeMatcher { tree: kiddo::ImmutableKdTree::new_from_slice(&points) }
+        KdTreeMatcher {
+            tree: kiddo::ImmutableKdTree::new_from_slice(&points),
+        }
     }
 
     /// Same contract as [`match_brute_force`]; the mutual check queries the other direction.
-    pub fn match_to(&self, a: &Descriptors, b: &Descriptors, back: &KdTreeMatcher, test: RatioTest) -> Vec<(u32, u32)> {
+    pub fn match_to(
+        &self,
+        a: &Descriptors,
+        b: &Descriptors,
+        back: &KdTreeMatcher,
+        test: RatioTest,
+    ) -> Vec<(u32, u32)> {
         let two = NonZero::new(2).unwrap_or(NonZero::<usize>::MIN);
         let ratio2 = test.ratio * test.ratio;
         let mut out = Vec::new();
@@ -152,9 +169,20 @@ mod tests {
     use crate::util::hash::mix;
 
     fn random_features(n: usize, seed: u64) -> ImageFeatures {
-        let k = Keypoint { x: 0.0, y: 0.0, size: 1.0, angle: 0.0, response: 1.0 };
-        let descriptors = (0..n * DESCRIPTOR_LEN).map(|i| (mix(seed, i as u64) % 200) as u8).collect();
-        ImageFeatures { keypoints: vec![k; n], descriptors }
+        let k = Keypoint {
+            x: 0.0,
+            y: 0.0,
+            size: 1.0,
+            angle: 0.0,
+            response: 1.0,
+        };
+        let descriptors = (0..n * DESCRIPTOR_LEN)
+            .map(|i| (mix(seed, i as u64) % 200) as u8)
+            .collect();
+        ImageFeatures {
+            keypoints: vec![k; n],
+            descriptors,
+        }
     }
 
     #[test]
@@ -163,12 +191,22 @@ mod tests {
         let mut fb = random_features(400, 2);
         // Plant 50 near-copies of A's descriptors in B, at shifted positions.
         for i in 0..50 {
-            let src: Vec<u8> = fa.descriptor(i).iter().map(|v| v.saturating_add(1)).collect();
+            let src: Vec<u8> = fa
+                .descriptor(i)
+                .iter()
+                .map(|v| v.saturating_add(1))
+                .collect();
             let j = 7 * i + 3;
             fb.descriptors[j * DESCRIPTOR_LEN..(j + 1) * DESCRIPTOR_LEN].copy_from_slice(&src);
         }
-        let (a, b) = (Descriptors::from_features(&fa), Descriptors::from_features(&fb));
-        let test = RatioTest { ratio: 0.8, mutual: true };
+        let (a, b) = (
+            Descriptors::from_features(&fa),
+            Descriptors::from_features(&fb),
+        );
+        let test = RatioTest {
+            ratio: 0.8,
+            mutual: true,
+        };
         let bf = match_brute_force(&a, &b, test);
         let kd = KdTreeMatcher::new(&b).match_to(&a, &b, &KdTreeMatcher::new(&a), test);
         assert_eq!(bf, kd);

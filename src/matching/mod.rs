@@ -53,7 +53,10 @@ impl Default for MatchOptions {
             pose_angle_deg: 30.0,
             ratio: 0.8,
             mutual: true,
-            ransac: RansacOptions { threshold: 1.5, ..Default::default() },
+            ransac: RansacOptions {
+                threshold: 1.5,
+                ..Default::default()
+            },
             min_inliers: 20,
             homography_ratio: 0.95,
             homography_threshold_px: 2.0,
@@ -67,10 +70,15 @@ impl Default for MatchOptions {
 
 impl MatchOptions {
     pub fn validate(&self) -> Result<(), String> {
-        if !(self.ratio > 0.0 && self.ratio <= 1.0) || !(self.guided_ratio > 0.0 && self.guided_ratio <= 1.0) {
+        if !(self.ratio > 0.0 && self.ratio <= 1.0)
+            || !(self.guided_ratio > 0.0 && self.guided_ratio <= 1.0)
+        {
             return Err("match.ratio and match.guided_ratio must lie in (0, 1]".into());
         }
-        if self.ransac.threshold <= 0.0 || self.guided_distance_px <= 0.0 || self.homography_threshold_px <= 0.0 {
+        if self.ransac.threshold <= 0.0
+            || self.guided_distance_px <= 0.0
+            || self.homography_threshold_px <= 0.0
+        {
             return Err("match thresholds must be positive".into());
         }
         if self.min_inliers < 8 {

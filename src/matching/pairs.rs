@@ -25,7 +25,14 @@ pub enum PairMode {
 }
 
 /// Pairs (i < j) in increasing order.
-pub fn select_pairs(mode: PairMode, poses: &[Rigid], window: usize, neighbors: usize, distance_mm: f64, angle_deg: f64) -> Vec<(usize, usize)> {
+pub fn select_pairs(
+    mode: PairMode,
+    poses: &[Rigid],
+    window: usize,
+    neighbors: usize,
+    distance_mm: f64,
+    angle_deg: f64,
+) -> Vec<(usize, usize)> {
     let n = poses.len();
     let mut set = BTreeSet::new();
     match mode {
@@ -51,10 +58,19 @@ pub fn select_pairs(mode: PairMode, poses: &[Rigid], window: usize, neighbors: u
                     let t = p.translation.vector / distance_mm.max(1e-9);
                     let q = p.rotation.into_inner();
                     let s = if q.w < 0.0 { -1.0 } else { 1.0 };
-                    [t.x, t.y, t.z, s * q.w * angle_scale, s * q.i * angle_scale, s * q.j * angle_scale, s * q.k * angle_scale]
+                    [
+                        t.x,
+                        t.y,
+                        t.z,
+                        s * q.w * angle_scale,
+                        s * q.i * angle_scale,
+                        s * q.j * angle_scale,
+                        s * q.k * angle_scale,
+                    ]
                 })
                 .collect();
-            let tree: kiddo::ImmutableKdTree<f64, 7> = kiddo::ImmutableKdTree::new_from_slice(&points);
+            let tree: kiddo::ImmutableKdTree<f64, 7> =
+                kiddo::ImmutableKdTree::new_from_slice(&points);
             let k = NonZero::new((neighbors + 1).min(n).max(1)).unwrap_or(NonZero::<usize>::MIN);
             for (i, p) in points.iter().enumerate() {
                 for nn in tree.nearest_n::<kiddo::SquaredEuclidean>(p, k) {
@@ -81,13 +97,37 @@ mod tests {
     #[test]
     fn modes_give_the_expected_pairs() {
         let poses: Vec<Rigid> = (0..6)
-            .map(|i| rigid(Rotation3::from_scaled_axis(Vector3::new(0.0, 0.0, 0.05 * i as f64)), Vector3::new(100.0 * i as f64, 0.0, 0.0)))
+            .map(|i| {
+                rigid(
+                    Rotation3::from_scaled_axis(Vector3::new(0.0, 0.0, 0.05 * i as f64)),
+                    Vector3::new(100.0 * i as f64, 0.0, 0.0),
+                )
+            })
             .collect();
-        assert_eq!(select_pairs(PairMode::Exhaustive, &poses, 0, 0, 500.0, 30.0).len(), 15);
-        assert_eq!(select_pairs(PairMode::Window, &poses, 2, 0, 500.0, 30.0), vec![(0, 1), (0, 2), (1, 2), (1, 3), (2, 3), (2, 4), (3, 4), (3, 5), (4, 5)]);
+        assert_eq!(
+            select_pairs(PairMode::Exhaustive, &poses, 0, 0, 500.0, 30.0).len(),
+            15
+        );
+        assert_eq!(
+            select_pairs(PairMode::Window, &poses, 2, 0, 500.0, 30.0),
+            vec![
+                (0, 1),
+                (0, 2),
+                (1, 2),
+                (1, 3),
+                (2, 3),
+                (2, 4),
+                (3, 4),
+                (3, 5),
+                (4, 5)
+            ]
+        );
         // On a line of equally spaced poses, the 2 nearest are the immediate neighbours (and
         // the next-but-one at the ends).
         let g = select_pairs(PairMode::PoseGuided, &poses, 0, 2, 500.0, 30.0);
-        assert_eq!(g, vec![(0, 1), (0, 2), (1, 2), (2, 3), (3, 4), (3, 5), (4, 5)]);
+        assert_eq!(
+            g,
+            vec![(0, 1), (0, 2), (1, 2), (2, 3), (3, 4), (3, 5), (4, 5)]
+        );
     }
 }

@@ -52,12 +52,17 @@ pub struct KeypointIndex {
 impl KeypointIndex {
     pub fn new(kps: &[Keypoint]) -> Self {
         let pts: Vec<[f64; 2]> = kps.iter().map(|k| [k.x as f64, k.y as f64]).collect();
-        KeypointIndex { tree: ImmutableKdTree::new_from_slice(&pts) }
+        KeypointIndex {
+            tree: ImmutableKdTree::new_from_slice(&pts),
+        }
     }
 
     /// Features within `radius` of `p`.
     pub fn within(&self, p: [f64; 2], radius: f64) -> impl Iterator<Item = usize> + '_ {
-        self.tree.within_unsorted::<kiddo::SquaredEuclidean>(&p, radius * radius).into_iter().map(|n| n.item as usize)
+        self.tree
+            .within_unsorted::<kiddo::SquaredEuclidean>(&p, radius * radius)
+            .into_iter()
+            .map(|n| n.item as usize)
     }
 }
 
@@ -65,13 +70,20 @@ fn correspondences(ka: &[Keypoint], kb: &[Keypoint], m: &[(u32, u32)]) -> Vec<Co
     m.iter()
         .map(|&(i, j)| {
             let (p, q) = (&ka[i as usize], &kb[j as usize]);
-            Correspondence { x1: [p.x as f64, p.y as f64], x2: [q.x as f64, q.y as f64] }
+            Correspondence {
+                x1: [p.x as f64, p.y as f64],
+                x2: [q.x as f64, q.y as f64],
+            }
         })
         .collect()
 }
 
 fn to_array(f: &Matrix3<f64>) -> [[f64; 3]; 3] {
-    [[f[(0, 0)], f[(0, 1)], f[(0, 2)]], [f[(1, 0)], f[(1, 1)], f[(1, 2)]], [f[(2, 0)], f[(2, 1)], f[(2, 2)]]]
+    [
+        [f[(0, 0)], f[(0, 1)], f[(0, 2)]],
+        [f[(1, 0)], f[(1, 1)], f[(1, 2)]],
+        [f[(2, 0)], f[(2, 1)], f[(2, 2)]],
+    ]
 }
 
 /// Everything a pair needs: keypoints, descriptors and B's 2-D index.
@@ -83,7 +95,15 @@ pub struct View<'a> {
 }
 
 /// Verifies one pair; returns its report and its final matches (i in A, j in B).
-pub fn verify_pair(a: usize, b: usize, va: &View, vb: &View, putative: &[(u32, u32)], o: &MatchOptions, seed: u64) -> (PairReport, Vec<(u32, u32)>) {
+pub fn verify_pair(
+    a: usize,
+    b: usize,
+    va: &View,
+    vb: &View,
+    putative: &[(u32, u32)],
+    o: &MatchOptions,
+    seed: u64,
+) -> (PairReport, Vec<(u32, u32)>) {
     let mut report = PairReport {
         a,
         b,
@@ -98,11 +118,18 @@ pub fn verify_pair(a: usize, b: usize, va: &View, vb: &View, putative: &[(u32, u
         inlier_ratio: 0.0,
     };
     if putative.len() < o.min_inliers {
-        report.reason = Some(format!("{} putative matches, fewer than {}", putative.len(), o.min_inliers));
+        report.reason = Some(format!(
+            "{} putative matches, fewer than {}",
+            putative.len(),
+            o.min_inliers
+        ));
         return (report, Vec::new());
     }
     let data = correspondences(va.keypoints, vb.keypoints, putative);
-    let ropts = RansacOptions { seed, ..o.ransac.clone() };
+    let ropts = RansacOptions {
+        seed,
+        ..o.ransac.clone()
+    };
     let fr = ransac(&FundamentalEstimator::new(&data), &data, &ropts);
     report.f_inliers = fr.num_inliers;
     report.ransac_trials = fr.trials;
@@ -112,10 +139,17 @@ pub fn verify_pair(a: usize, b: usize, va: &View, vb: &View, putative: &[(u32, u
     };
     report.fundamental = to_array(&f);
     if fr.num_inliers < o.min_inliers {
-        report.reason = Some(format!("{} epipolar inliers, fewer than {}", fr.num_inliers, o.min_inliers));
+        report.reason = Some(format!(
+            "{} epipolar inliers, fewer than {}",
+            fr.num_inliers, o.min_inliers
+        ));
         return (report, Vec::new());
     }
-    let hopts = RansacOptions { threshold: o.homography_threshold_px, seed: seed ^ 0x4, ..o.ransac.clone() };
+    let hopts = RansacOptions {
+        threshold: o.homography_threshold_px,
+        seed: seed ^ 0x4,
+        ..o.ransac.clone()
+    };
     let hr = ransac(&HomographyEstimator::new(&data), &data, &hopts);
     report.h_inliers = hr.num_inliers;
     if hr.num_inliers as f64 >= o.homography_ratio * fr.num_inliers as f64 {
@@ -125,7 +159,12 @@ pub fn verify_pair(a: usize, b: usize, va: &View, vb: &View, putative: &[(u32, u
         ));
         return (report, Vec::new());
     }
-    let mut matches: Vec<(u32, u32)> = putative.iter().zip(&fr.inliers).filter(|(_, ok)| **ok).map(|(m, _)| *m).collect();
+    let mut matches: Vec<(u32, u32)> = putative
+        .iter()
+        .zip(&fr.inliers)
+        .filter(|(_, ok)| **ok)
+        .map(|(m, _)| *m)
+        .collect();
     if o.guided {
         let added = guided(va, vb, &f, &mut matches, o);
         report.guided_added = added;
@@ -136,7 +175,13 @@ pub fn verify_pair(a: usize, b: usize, va: &View, vb: &View, putative: &[(u32, u
 }
 
 /// Adds matches near the epipolar lines; returns how many.
-fn guided(va: &View, vb: &View, f: &Matrix3<f64>, matches: &mut Vec<(u32, u32)>, o: &MatchOptions) -> usize {
+fn guided(
+    va: &View,
+    vb: &View,
+    f: &Matrix3<f64>,
+    matches: &mut Vec<(u32, u32)>,
+    o: &MatchOptions,
+) -> usize {
     let mut used_a = vec![false; va.keypoints.len()];
     let mut used_b = vec![false; vb.keypoints.len()];
     for &(i, j) in matches.iter() {
@@ -167,7 +212,11 @@ fn guided(va: &View, vb: &View, f: &Matrix3<f64>, matches: &mut Vec<(u32, u32)>,
         let mut t = -half;
         while t <= half {
             let p = [foot[0] + dir[0] * t, foot[1] + dir[1] * t];
-            if p[0] >= -GUIDED_QUERY_RADIUS_PX && p[1] >= -GUIDED_QUERY_RADIUS_PX && p[0] <= w + GUIDED_QUERY_RADIUS_PX && p[1] <= h + GUIDED_QUERY_RADIUS_PX {
+            if p[0] >= -GUIDED_QUERY_RADIUS_PX
+                && p[1] >= -GUIDED_QUERY_RADIUS_PX
+                && p[0] <= w + GUIDED_QUERY_RADIUS_PX
+                && p[1] <= h + GUIDED_QUERY_RADIUS_PX
+            {
                 for j in vb.index.within(p, GUIDED_QUERY_RADIUS_PX) {
                     let q = &vb.keypoints[j];
                     let d = (l.x * q.x as f64 + l.y * q.y as f64 + l.z).abs();
@@ -184,7 +233,11 @@ fn guided(va: &View, vb: &View, f: &Matrix3<f64>, matches: &mut Vec<(u32, u32)>,
         let da = va.descriptors.row(i);
         let (mut d1, mut d2, mut best) = (f32::INFINITY, f32::INFINITY, 0usize);
         for &j in &candidates {
-            let s: f32 = da.iter().zip(vb.descriptors.row(j)).map(|(x, y)| x * y).sum();
+            let s: f32 = da
+                .iter()
+                .zip(vb.descriptors.row(j))
+                .map(|(x, y)| x * y)
+                .sum();
             let d = (2.0 - 2.0 * s).max(0.0);
             if d < d1 {
                 d2 = d1;
@@ -194,10 +247,15 @@ fn guided(va: &View, vb: &View, f: &Matrix3<f64>, matches: &mut Vec<(u32, u32)>,
                 d2 = d;
             }
         }
-        if d1 > o.guided_max_distance * o.guided_max_distance || (d2.is_finite() && d1 >= ratio2 * d2) {
+        if d1 > o.guided_max_distance * o.guided_max_distance
+            || (d2.is_finite() && d1 >= ratio2 * d2)
+        {
             continue;
         }
-        let c = Correspondence { x1: [kp.x as f64, kp.y as f64], x2: [vb.keypoints[best].x as f64, vb.keypoints[best].y as f64] };
+        let c = Correspondence {
+            x1: [kp.x as f64, kp.y as f64],
+            x2: [vb.keypoints[best].x as f64, vb.keypoints[best].y as f64],
+        };
         if sampson(f, &c) > o.ransac.threshold * o.ransac.threshold {
             continue;
         }

@@ -45,7 +45,13 @@ impl FeaturesArtifact {
         let e = &self.images[index];
         let k = ws.read_artifact("features", &e.keypoints_file)?;
         let d = ws.read_artifact("features", &e.descriptors_file)?;
-        ImageFeatures::from_npy(&k, &d).map_err(|source| FeatureError::Npy { file: e.keypoints_file.clone(), source }.into())
+        ImageFeatures::from_npy(&k, &d).map_err(|source| {
+            FeatureError::Npy {
+                file: e.keypoints_file.clone(),
+                source,
+            }
+            .into()
+        })
     }
 }
 
@@ -70,7 +76,11 @@ impl Stage for FeaturesStage {
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
         let options = &ctx.config.features;
-        let options_key = hash_bytes(serde_json::to_string(options).unwrap_or_default().as_bytes());
+        let options_key = hash_bytes(
+            serde_json::to_string(options)
+                .unwrap_or_default()
+                .as_bytes(),
+        );
         let previous_threads = opencv::core::get_num_threads().unwrap_or(-1);
         let _ = opencv::core::set_num_threads(1);
         let mask = std::sync::OnceLock::new();
@@ -80,8 +90,12 @@ impl Stage for FeaturesStage {
             .par_iter()
             .map(|frame| -> Result<Done, Error> {
                 let path = poses.images_dir.join(&frame.image);
-                let bytes = std::fs::read(&path).map_err(|e| FeatureError::Read { path: path.clone(), message: e.to_string() })?;
-                let key = &hash_bytes(format!("{options_key}{}", hash_bytes(&bytes)).as_bytes())[..12];
+                let bytes = std::fs::read(&path).map_err(|e| FeatureError::Read {
+                    path: path.clone(),
+                    message: e.to_string(),
+                })?;
+                let key =
+                    &hash_bytes(format!("{options_key}{}", hash_bytes(&bytes)).as_bytes())[..12];
                 let kp_file = format!("{}.{key}.kp.npy", frame.image);
                 let desc_file = format!("{}.{key}.desc.npy", frame.image);
                 let gray = decode_gray(&frame.image, &bytes)?;
@@ -89,20 +103,45 @@ impl Stage for FeaturesStage {
                 drop(bytes);
                 if let (Some(k), Some(d)) = (ctx_ref.reuse(&kp_file), ctx_ref.reuse(&desc_file)) {
                     if let Ok(f) = ImageFeatures::from_npy(&k, &d) {
-                        let entry = FeatureEntry { image: frame.image.clone(), count: f.len(), keypoints_file: kp_file, descriptors_file: desc_file };
-                        return Ok(Done { entry, size, reused: true });
+                        let entry = FeatureEntry {
+                            image: frame.image.clone(),
+                            count: f.len(),
+                            keypoints_file: kp_file,
+                            descriptors_file: desc_file,
+                        };
+                        return Ok(Done {
+                            entry,
+                            size,
+                            reused: true,
+                        });
                     }
                 }
                 let mask = match &options.mask {
-                    Some(p) => Some(mask.get_or_init(|| read_mask(p, size.0 as i32, size.1 as i32)).as_ref().map_err(|e| FeatureError::Read { path: p.clone(), message: e.to_string() })?),
+                    Some(p) => Some(
+                        mask.get_or_init(|| read_mask(p, size.0 as i32, size.1 as i32))
+                            .as_ref()
+                            .map_err(|e| FeatureError::Read {
+                                path: p.clone(),
+                                message: e.to_string(),
+                            })?,
+                    ),
                     None => None,
                 };
                 let f = detect(&frame.image, &gray, mask, options)?;
                 drop(gray);
                 ctx_ref.write(&kp_file, &f.keypoints_npy())?;
                 ctx_ref.write(&desc_file, &f.descriptors_npy())?;
-                let entry = FeatureEntry { image: frame.image.clone(), count: f.len(), keypoints_file: kp_file, descriptors_file: desc_file };
-                Ok(Done { entry, size, reused: false })
+                let entry = FeatureEntry {
+                    image: frame.image.clone(),
+                    count: f.len(),
+                    keypoints_file: kp_file,
+                    descriptors_file: desc_file,
+                };
+                Ok(Done {
+                    entry,
+                    size,
+                    reused: false,
+                })
             })
             .collect();
         if previous_threads > 0 {
@@ -129,11 +168,21 @@ impl Stage for FeaturesStage {
         let warnings: Vec<String> = done
             .iter()
             .filter(|d| d.entry.count < options.warn_below)
-            .map(|d| format!("{}: only {} features (blank, featureless, blurred or badly exposed?)", d.entry.image, d.entry.count))
+            .map(|d| {
+                format!(
+                    "{}: only {} features (blank, featureless, blurred or badly exposed?)",
+                    d.entry.image, d.entry.count
+                )
+            })
             .collect();
         let reused = done.iter().filter(|d| d.reused).count();
         let counts: Vec<usize> = done.iter().map(|d| d.entry.count).collect();
-        let artifact = FeaturesArtifact { width, height, images: done.into_iter().map(|d| d.entry).collect(), warnings };
+        let artifact = FeaturesArtifact {
+            width,
+            height,
+            images: done.into_iter().map(|d| d.entry).collect(),
+            warnings,
+        };
         ctx.write_json(FEATURES_FILE, &artifact)?;
         Ok(serde_json::json!({
             "images": counts.len(),

@@ -43,22 +43,52 @@ impl Stage for MatchStage {
         let o = &ctx.config.matching;
         let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
         let feats: FeaturesArtifact = ctx.ws.read_json("features", FEATURES_FILE)?;
-        let loaded: Vec<_> = (0..feats.images.len()).into_par_iter().map(|i| feats.load(ctx.ws, i)).collect::<Result<_, _>>()?;
-        let descriptors: Vec<Descriptors> = loaded.par_iter().map(Descriptors::from_features).collect();
-        let indexes: Vec<KeypointIndex> = loaded.iter().map(|f| KeypointIndex::new(&f.keypoints)).collect();
+        let loaded: Vec<_> = (0..feats.images.len())
+            .into_par_iter()
+            .map(|i| feats.load(ctx.ws, i))
+            .collect::<Result<_, _>>()?;
+        let descriptors: Vec<Descriptors> =
+            loaded.par_iter().map(Descriptors::from_features).collect();
+        let indexes: Vec<KeypointIndex> = loaded
+            .iter()
+            .map(|f| KeypointIndex::new(&f.keypoints))
+            .collect();
         let size = (feats.width, feats.height);
         let views: Vec<View> = (0..loaded.len())
-            .map(|i| View { keypoints: &loaded[i].keypoints, descriptors: &descriptors[i], index: &indexes[i], size })
+            .map(|i| View {
+                keypoints: &loaded[i].keypoints,
+                descriptors: &descriptors[i],
+                index: &indexes[i],
+                size,
+            })
             .collect();
         let hand: Vec<_> = poses.frames.iter().map(|f| f.base_from_hand).collect();
-        let pairs = select_pairs(o.pairs, &hand, o.window, o.neighbors, o.pose_distance_mm, o.pose_angle_deg);
-        let test = RatioTest { ratio: o.ratio, mutual: o.mutual };
+        let pairs = select_pairs(
+            o.pairs,
+            &hand,
+            o.window,
+            o.neighbors,
+            o.pose_distance_mm,
+            o.pose_angle_deg,
+        );
+        let test = RatioTest {
+            ratio: o.ratio,
+            mutual: o.mutual,
+        };
         let results: Vec<(PairReport, Vec<(u32, u32)>)> = pairs
             .par_iter()
             .enumerate()
             .map(|(k, &(a, b))| {
                 let putative = match_brute_force(&descriptors[a], &descriptors[b], test);
-                verify_pair(a, b, &views[a], &views[b], &putative, o, mix(o.ransac.seed, k as u64))
+                verify_pair(
+                    a,
+                    b,
+                    &views[a],
+                    &views[b],
+                    &putative,
+                    o,
+                    mix(o.ransac.seed, k as u64),
+                )
             })
             .collect();
         let mut rows = Vec::new();
@@ -71,9 +101,19 @@ impl Stage for MatchStage {
         ctx.write(MATCHES_FILE, &to_npy(&rows, n_matches, 3))?;
         let reports: Vec<PairReport> = results.into_iter().map(|(r, _)| r).collect();
         let verified = reports.iter().filter(|r| r.verified).count();
-        let planar = reports.iter().filter(|r| r.reason.as_deref().is_some_and(|s| s.contains("homography"))).count();
+        let planar = reports
+            .iter()
+            .filter(|r| {
+                r.reason
+                    .as_deref()
+                    .is_some_and(|s| s.contains("homography"))
+            })
+            .count();
         let guided: usize = reports.iter().map(|r| r.guided_added).sum();
-        let artifact = PairsArtifact { images: poses.frames.iter().map(|f| f.image.clone()).collect(), pairs: reports };
+        let artifact = PairsArtifact {
+            images: poses.frames.iter().map(|f| f.image.clone()).collect(),
+            pairs: reports,
+        };
         ctx.write_json(PAIRS_FILE, &artifact)?;
         Ok(serde_json::json!({
             "pairs": artifact.pairs.len(),

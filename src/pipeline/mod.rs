@@ -25,7 +25,13 @@ pub use tracks::TracksStage;
 
 /// Every stage built so far, in pipeline order.
 pub fn stages() -> Vec<Box<dyn Stage>> {
-    vec![Box::new(PosesStage), Box::new(MotionStage), Box::new(FeaturesStage), Box::new(MatchStage), Box::new(TracksStage)]
+    vec![
+        Box::new(PosesStage),
+        Box::new(MotionStage),
+        Box::new(FeaturesStage),
+        Box::new(MatchStage),
+        Box::new(TracksStage),
+    ]
 }
 
 /// The names of the stages, in order.

@@ -109,4 +109,3 @@ impl Stage for PosesStage {
         }))
     }
 }
-

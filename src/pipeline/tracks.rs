@@ -4,14 +4,19 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::features::decode_gray;
 use crate::options::Config;
 use crate::runner::{Stage, StageContext, Workspace};
-use crate::tracks::{build_tracks, Match};
+use crate::tracks::refine::Image;
+use crate::tracks::{build_tracks, epipolar_filter, refine_tracks, Match};
 use crate::util::npy::{from_npy, to_npy};
 use crate::Error;
+use opencv::prelude::*;
+use rayon::prelude::*;
 
 use super::features::{FeaturesArtifact, FEATURES_FILE};
 use super::matching::{PairsArtifact, MATCHES_FILE, PAIRS_FILE};
+use super::poses::{PosesArtifact, POSES_FILE};
 
 pub const TRACKS_FILE: &str = "tracks.npy";
 pub const POSITIONS_FILE: &str = "positions.npy";
@@ -32,13 +37,23 @@ pub struct TrackStats {
     pub split: usize,
     pub features_cut: usize,
     pub dropped: usize,
+    /// Observations dropped by the sub-pixel refinement (alignment failed).
+    pub refine_dropped: usize,
+    /// Observations removed for breaking a verified pair's epipolar geometry.
+    pub epipolar_removed: usize,
+    /// Mean and largest move of the refined positions from the SIFT positions, px.
+    pub refine_mean_shift_px: f64,
+    pub refine_max_shift_px: f64,
 }
 
 /// Tracks loaded from the artifacts: per track, (image, feature, x, y).
 pub fn load_tracks(ws: &Workspace) -> Result<Vec<Vec<(u32, u32, f64, f64)>>, Error> {
     let ids = ws.read_artifact("tracks", TRACKS_FILE)?;
     let pos = ws.read_artifact("tracks", POSITIONS_FILE)?;
-    let bad = |e: crate::util::npy::NpyError| crate::runner::RunnerError::Parse { path: ws.artifact_path("tracks", TRACKS_FILE), message: e.to_string() };
+    let bad = |e: crate::util::npy::NpyError| crate::runner::RunnerError::Parse {
+        path: ws.artifact_path("tracks", TRACKS_FILE),
+        message: e.to_string(),
+    };
     let (ids, rows, _) = from_npy::<u32>(&ids).map_err(bad)?;
     let (pos, _, _) = from_npy::<f64>(&pos).map_err(bad)?;
     let mut out: Vec<Vec<(u32, u32, f64, f64)>> = Vec::new();
@@ -59,7 +74,7 @@ impl Stage for TracksStage {
         "tracks"
     }
     fn upstream(&self) -> &'static [&'static str] {
-        &["features", "match"]
+        &["poses", "features", "match"]
     }
     fn options(&self, config: &Config) -> serde_json::Value {
         serde_json::to_value(&config.tracks).unwrap_or_default()
@@ -68,30 +83,91 @@ impl Stage for TracksStage {
         let feats: FeaturesArtifact = ctx.ws.read_json("features", FEATURES_FILE)?;
         let pairs: PairsArtifact = ctx.ws.read_json("match", PAIRS_FILE)?;
         let bytes = ctx.ws.read_artifact("match", MATCHES_FILE)?;
-        let (rows, n, _) = from_npy::<u32>(&bytes)
-            .map_err(|e| crate::runner::RunnerError::Parse { path: ctx.ws.artifact_path("match", MATCHES_FILE), message: e.to_string() })?;
+        let (rows, n, _) =
+            from_npy::<u32>(&bytes).map_err(|e| crate::runner::RunnerError::Parse {
+                path: ctx.ws.artifact_path("match", MATCHES_FILE),
+                message: e.to_string(),
+            })?;
         let matches: Vec<Match> = (0..n)
             .map(|k| {
                 let p = &pairs.pairs[rows[3 * k] as usize];
-                Match { a: p.a as u32, fa: rows[3 * k + 1], b: p.b as u32, fb: rows[3 * k + 2] }
+                Match {
+                    a: p.a as u32,
+                    fa: rows[3 * k + 1],
+                    b: p.b as u32,
+                    fb: rows[3 * k + 2],
+                }
             })
             .collect();
-        let keypoints: Vec<Vec<crate::features::Keypoint>> = (0..feats.images.len()).map(|i| feats.load(ctx.ws, i).map(|f| f.keypoints)).collect::<Result<_, _>>()?;
-        let positions: Vec<Vec<[f32; 2]>> = keypoints.iter().map(|k| k.iter().map(|p| [p.x, p.y]).collect()).collect();
+        let keypoints: Vec<Vec<crate::features::Keypoint>> = (0..feats.images.len())
+            .map(|i| feats.load(ctx.ws, i).map(|f| f.keypoints))
+            .collect::<Result<_, _>>()?;
+        let positions: Vec<Vec<[f32; 2]>> = keypoints
+            .iter()
+            .map(|k| k.iter().map(|p| [p.x, p.y]).collect())
+            .collect();
         let set = build_tracks(&positions, &matches, &ctx.config.tracks);
+        let images: Vec<Image> = if ctx.config.tracks.refine.enabled {
+            let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
+            poses
+                .frames
+                .par_iter()
+                .map(|f| -> Result<Image, Error> {
+                    let path = poses.images_dir.join(&f.image);
+                    let bytes =
+                        std::fs::read(&path).map_err(|e| crate::features::FeatureError::Read {
+                            path: path.clone(),
+                            message: e.to_string(),
+                        })?;
+                    let m = decode_gray(&f.image, &bytes)?;
+                    let data =
+                        m.data_bytes()
+                            .map_err(|e| crate::features::FeatureError::OpenCv {
+                                image: f.image.clone(),
+                                message: e.message,
+                            })?;
+                    Ok(Image::from_gray(m.cols() as usize, m.rows() as usize, data))
+                })
+                .collect::<Result<_, _>>()?
+        } else {
+            Vec::new()
+        };
+        let (mut refined, refine_dropped) =
+            refine_tracks(&set.tracks, &keypoints, &images, &ctx.config.tracks);
+        drop(images);
+        let f_of: std::collections::HashMap<(u32, u32), nalgebra::Matrix3<f64>> = pairs
+            .pairs
+            .iter()
+            .filter(|p| p.verified)
+            .map(|p| {
+                (
+                    (p.a as u32, p.b as u32),
+                    nalgebra::Matrix3::from_fn(|r, c| p.fundamental[r][c]),
+                )
+            })
+            .collect();
+        let epipolar_removed = epipolar_filter(
+            &mut refined,
+            &|a, b| f_of.get(&(a, b)).copied(),
+            &ctx.config.tracks,
+        );
         let mut ids = Vec::new();
         let mut pos = Vec::new();
         let mut per_image = vec![0usize; feats.images.len()];
         let mut hist = vec![0usize; 3];
-        for (t, track) in set.tracks.iter().enumerate() {
+        let (mut shift_sum, mut shift_max) = (0.0f64, 0.0f64);
+        for (t, track) in refined.iter().enumerate() {
             if track.len() >= hist.len() {
                 hist.resize(track.len() + 1, 0);
             }
             hist[track.len()] += 1;
-            for &(img, f) in track {
+            for &(img, f, p) in track {
                 ids.extend_from_slice(&[t as u32, img, f]);
                 let k = &keypoints[img as usize][f as usize];
-                pos.extend_from_slice(&[k.x as f64, k.y as f64]);
+                let shift = ((p[0] - k.x as f64).powi(2) + (p[1] - k.y as f64).powi(2)).sqrt();
+                shift_sum += shift;
+                shift_max = shift_max.max(shift);
+                pos.extend_from_slice(&p);
                 per_image[img as usize] += 1;
             }
         }
@@ -99,11 +175,16 @@ impl Stage for TracksStage {
         ctx.write(TRACKS_FILE, &to_npy(&ids, m, 3))?;
         ctx.write(POSITIONS_FILE, &to_npy(&pos, m, 2))?;
         let images: Vec<String> = feats.images.iter().map(|e| e.image.clone()).collect();
-        let weak_images = images.iter().zip(&per_image).filter(|(_, &c)| c < ctx.config.tracks.warn_below).map(|(n, _)| n.clone()).collect();
+        let weak_images = images
+            .iter()
+            .zip(&per_image)
+            .filter(|(_, &c)| c < ctx.config.tracks.warn_below)
+            .map(|(n, _)| n.clone())
+            .collect();
         let stats = TrackStats {
-            tracks: set.tracks.len(),
+            tracks: refined.len(),
             observations: m,
-            tracks_3_or_longer: set.tracks.iter().filter(|t| t.len() >= 3).count(),
+            tracks_3_or_longer: refined.iter().filter(|t| t.len() >= 3).count(),
             length_histogram: hist,
             tracks_per_image: per_image,
             images,
@@ -111,6 +192,10 @@ impl Stage for TracksStage {
             split: set.split,
             features_cut: set.features_cut,
             dropped: set.dropped,
+            refine_dropped,
+            epipolar_removed,
+            refine_mean_shift_px: shift_sum / m.max(1) as f64,
+            refine_max_shift_px: shift_max,
         };
         ctx.write_json(TRACK_STATS_FILE, &stats)?;
         Ok(serde_json::json!({
@@ -120,6 +205,9 @@ impl Stage for TracksStage {
             "min_tracks_per_image": stats.tracks_per_image.iter().min(),
             "split": stats.split,
             "dropped": stats.dropped,
+            "refine_dropped": stats.refine_dropped,
+            "epipolar_removed": stats.epipolar_removed,
+            "refine_mean_shift_px": stats.refine_mean_shift_px,
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
@@ -128,7 +216,10 @@ impl Stage for TracksStage {
             .iter()
             .map(|n| {
                 let i = s.images.iter().position(|m| m == n).unwrap_or(0);
-                format!("warning: {n} is in only {} tracks; it may not be reconstructed", s.tracks_per_image[i])
+                format!(
+                    "warning: {n} is in only {} tracks; it may not be reconstructed",
+                    s.tracks_per_image[i]
+                )
             })
             .collect())
     }

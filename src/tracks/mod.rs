@@ -11,7 +11,11 @@
 //! and cutting the others loose, then joining again; a track still in conflict after
 //! [`MAX_SPLIT_ROUNDS`] rounds is dropped.
 
+pub mod refine;
+
 use serde::{Deserialize, Serialize};
+
+pub use refine::RefineOptions;
 
 /// Rounds of conflict splitting before conflicting tracks are dropped.
 pub const MAX_SPLIT_ROUNDS: usize = 4;
@@ -23,11 +27,22 @@ pub struct TrackOptions {
     pub min_length: usize,
     /// Images in fewer tracks than this are named in the statistics and warned about.
     pub warn_below: usize,
+    /// Sub-pixel refinement of the positions by patch alignment.
+    pub refine: RefineOptions,
+    /// Largest Sampson distance (px) between two observations of a track in a pair whose F
+    /// was verified; the observation in most violations is removed until none remains
+    /// (0: no check). It catches wrong merges that no single match showed.
+    pub max_epipolar_px: f64,
 }
 
 impl Default for TrackOptions {
     fn default() -> Self {
-        TrackOptions { min_length: 2, warn_below: 50 }
+        TrackOptions {
+            min_length: 2,
+            warn_below: 50,
+            refine: RefineOptions::default(),
+            max_epipolar_px: 1.0,
+        }
     }
 }
 
@@ -58,7 +73,9 @@ struct UnionFind {
 
 impl UnionFind {
     fn new(n: usize) -> Self {
-        UnionFind { parent: (0..n as u32).collect() }
+        UnionFind {
+            parent: (0..n as u32).collect(),
+        }
     }
     fn find(&mut self, mut x: u32) -> u32 {
         while self.parent[x as usize] != x {
@@ -85,12 +102,20 @@ fn representatives(positions: &[[f32; 2]]) -> Vec<u32> {
     positions
         .iter()
         .enumerate()
-        .map(|(i, p)| *first.entry((p[0].to_bits(), p[1].to_bits())).or_insert(i as u32))
+        .map(|(i, p)| {
+            *first
+                .entry((p[0].to_bits(), p[1].to_bits()))
+                .or_insert(i as u32)
+        })
         .collect()
 }
 
 /// Builds the tracks; `positions[i]` holds the keypoint positions of image i.
-pub fn build_tracks(positions: &[Vec<[f32; 2]>], matches: &[Match], options: &TrackOptions) -> TrackSet {
+pub fn build_tracks(
+    positions: &[Vec<[f32; 2]>],
+    matches: &[Match],
+    options: &TrackOptions,
+) -> TrackSet {
     let mut offset = Vec::with_capacity(positions.len() + 1);
     offset.push(0u32);
     for p in positions {
@@ -101,7 +126,12 @@ pub fn build_tracks(positions: &[Vec<[f32; 2]>], matches: &[Match], options: &Tr
     let image_of = |node: u32| -> u32 { (offset.partition_point(|&o| o <= node) - 1) as u32 };
     let mut edges: Vec<(u32, u32)> = matches
         .iter()
-        .map(|m| (offset[m.a as usize] + reps[m.a as usize][m.fa as usize], offset[m.b as usize] + reps[m.b as usize][m.fb as usize]))
+        .map(|m| {
+            (
+                offset[m.a as usize] + reps[m.a as usize][m.fa as usize],
+                offset[m.b as usize] + reps[m.b as usize][m.fb as usize],
+            )
+        })
         .collect();
     edges.sort_unstable();
     edges.dedup();
@@ -119,7 +149,8 @@ pub fn build_tracks(positions: &[Vec<[f32; 2]>], matches: &[Match], options: &Tr
             }
         }
         // Group the matched nodes by root.
-        let mut members: std::collections::BTreeMap<u32, Vec<u32>> = std::collections::BTreeMap::new();
+        let mut members: std::collections::BTreeMap<u32, Vec<u32>> =
+            std::collections::BTreeMap::new();
         for node in 0..total as u32 {
             if alive[node as usize] && degree[node as usize] > 0 {
                 members.entry(uf.find(node)).or_default().push(node);
@@ -128,11 +159,18 @@ pub fn build_tracks(positions: &[Vec<[f32; 2]>], matches: &[Match], options: &Tr
         let mut conflicts = 0;
         let mut tracks = Vec::new();
         for (root, nodes) in members {
-            let mut obs: Vec<(u32, u32, u32)> = nodes.iter().map(|&n| (image_of(n), n, degree[n as usize])).collect();
+            let mut obs: Vec<(u32, u32, u32)> = nodes
+                .iter()
+                .map(|&n| (image_of(n), n, degree[n as usize]))
+                .collect();
             obs.sort_unstable();
             let conflicted = obs.windows(2).any(|w| w[0].0 == w[1].0);
             if !conflicted {
-                tracks.push(obs.iter().map(|&(img, n, _)| (img, n - offset[img as usize])).collect::<Vec<_>>());
+                tracks.push(
+                    obs.iter()
+                        .map(|&(img, n, _)| (img, n - offset[img as usize]))
+                        .collect::<Vec<_>>(),
+                );
                 continue;
             }
             conflicts += 1;
@@ -149,7 +187,10 @@ pub fn build_tracks(positions: &[Vec<[f32; 2]>], matches: &[Match], options: &Tr
                     e += 1;
                 }
                 if e - k > 1 {
-                    let keep = obs[k..e].iter().max_by(|a, b| a.2.cmp(&b.2).then(b.1.cmp(&a.1))).map(|o| o.1);
+                    let keep = obs[k..e]
+                        .iter()
+                        .max_by(|a, b| a.2.cmp(&b.2).then(b.1.cmp(&a.1)))
+                        .map(|o| o.1);
                     for o in &obs[k..e] {
                         if Some(o.1) != keep {
                             alive[o.1 as usize] = false;
@@ -161,7 +202,10 @@ pub fn build_tracks(positions: &[Vec<[f32; 2]>], matches: &[Match], options: &Tr
             }
         }
         if conflicts == 0 || round == MAX_SPLIT_ROUNDS {
-            result.tracks = tracks.into_iter().filter(|t| t.len() >= options.min_length).collect();
+            result.tracks = tracks
+                .into_iter()
+                .filter(|t| t.len() >= options.min_length)
+                .collect();
             break;
         }
     }
@@ -181,7 +225,13 @@ mod tests {
     fn joins_chains_and_splits_conflicts() {
         // Track A: (0,0)-(1,0)-(2,0); track B: (0,1)-(1,1); a wrong match (2,0)-(0,1) merges them,
         // putting features 0 and 1 of image 0 into one track.
-        let matches = [m(0, 0, 1, 0), m(1, 0, 2, 0), m(0, 0, 2, 0), m(0, 1, 1, 1), m(2, 0, 0, 1)];
+        let matches = [
+            m(0, 0, 1, 0),
+            m(1, 0, 2, 0),
+            m(0, 0, 2, 0),
+            m(0, 1, 1, 1),
+            m(2, 0, 0, 1),
+        ];
         let pos = |n: usize| (0..n).map(|k| [k as f32 * 10.0, 0.0]).collect::<Vec<_>>();
         let positions = vec![pos(2), pos(2), pos(1)];
         let t = build_tracks(&positions, &matches, &TrackOptions::default());
@@ -190,7 +240,10 @@ mod tests {
         assert!(t.features_cut >= 1);
         // Without the wrong match both tracks survive, in a deterministic order.
         let t = build_tracks(&positions, &matches[..4], &TrackOptions::default());
-        assert_eq!(t.tracks, vec![vec![(0, 0), (1, 0), (2, 0)], vec![(0, 1), (1, 1)]]);
+        assert_eq!(
+            t.tracks,
+            vec![vec![(0, 0), (1, 0), (2, 0)], vec![(0, 1), (1, 1)]]
+        );
         assert_eq!(t.split, 0);
         // Features at one position (two SIFT orientations) are one point, not a conflict.
         let mut same = positions.clone();
@@ -200,4 +253,150 @@ mod tests {
         assert_eq!(t.split, 0);
         assert_eq!(t.tracks, vec![vec![(0, 0), (1, 0), (2, 0)]]);
     }
+}
+
+/// Refines the positions of every track (see [`refine`]): `keypoints[i]` are image i's
+/// keypoints, `images[i]` the image. Returns, per track, the kept observations with their
+/// refined positions, and the number of observations dropped.
+pub fn refine_tracks(
+    tracks: &[Vec<(u32, u32)>],
+    keypoints: &[Vec<crate::features::Keypoint>],
+    images: &[refine::Image],
+    options: &TrackOptions,
+) -> (Vec<Vec<(u32, u32, [f64; 2])>>, usize) {
+    use rayon::prelude::*;
+    // The orientations of all keypoints at each position, per image.
+    let orientations: Vec<std::collections::HashMap<(u32, u32), Vec<f32>>> = keypoints
+        .par_iter()
+        .map(|kps| {
+            let mut m: std::collections::HashMap<(u32, u32), Vec<f32>> =
+                std::collections::HashMap::new();
+            for k in kps {
+                m.entry((k.x.to_bits(), k.y.to_bits()))
+                    .or_default()
+                    .push(k.angle);
+            }
+            m
+        })
+        .collect();
+    let angles = |o: &(u32, u32)| {
+        let k = &keypoints[o.0 as usize][o.1 as usize];
+        orientations[o.0 as usize]
+            .get(&(k.x.to_bits(), k.y.to_bits()))
+            .cloned()
+            .unwrap_or_else(|| vec![k.angle])
+    };
+    let refined: Vec<Vec<(u32, u32, [f64; 2])>> = tracks
+        .par_iter()
+        .map(|t| {
+            let kp = |o: &(u32, u32)| &keypoints[o.0 as usize][o.1 as usize];
+            let position = |o: &(u32, u32)| [kp(o).x as f64, kp(o).y as f64];
+            if !options.refine.enabled {
+                return t.iter().map(|o| (o.0, o.1, position(o))).collect();
+            }
+            // The finest-scale observation is the reference; ties go to the lowest image.
+            let Some(r) = t
+                .iter()
+                .min_by(|a, b| kp(a).size.total_cmp(&kp(b).size).then(a.0.cmp(&b.0)))
+            else {
+                return Vec::new();
+            };
+            let reference = kp(r);
+            let ref_angles = angles(r);
+            let mut out: Vec<(u32, u32, [f64; 2])> =
+                t.iter()
+                    .filter_map(|o| {
+                        if o == r {
+                            return Some((o.0, o.1, position(o)));
+                        }
+                        let mut rotations: Vec<f32> = Vec::new();
+                        for a in angles(o) {
+                            for b in &ref_angles {
+                                let d = (a - b).rem_euclid(360.0);
+                                if !rotations.iter().any(|r| {
+                                    ((r - d + 180.0).rem_euclid(360.0) - 180.0).abs() < 5.0
+                                }) {
+                                    rotations.push(d);
+                                }
+                            }
+                        }
+                        refine::align_any(
+                            &images[r.0 as usize],
+                            reference,
+                            &images[o.0 as usize],
+                            kp(o),
+                            &rotations,
+                            &options.refine,
+                        )
+                        .map(|p| (o.0, o.1, p))
+                    })
+                    .collect();
+            if out.len() < options.min_length.max(2) {
+                out.clear();
+            }
+            out
+        })
+        .collect();
+    let kept: usize = refined.iter().map(|t| t.len()).sum();
+    let total: usize = tracks.iter().map(|t| t.len()).sum();
+    (
+        refined.into_iter().filter(|t| !t.is_empty()).collect(),
+        total - kept,
+    )
+}
+
+/// Removes observations that break the epipolar geometry of verified pairs (see
+/// [`TrackOptions::max_epipolar_px`]); `fundamental(a, b)` is F with x_b^T F x_a = 0 for a
+/// verified pair a < b. Returns the number of observations removed.
+pub fn epipolar_filter(
+    tracks: &mut Vec<Vec<(u32, u32, [f64; 2])>>,
+    fundamental: &(dyn Fn(u32, u32) -> Option<nalgebra::Matrix3<f64>> + Sync),
+    options: &TrackOptions,
+) -> usize {
+    use rayon::prelude::*;
+    if options.max_epipolar_px <= 0.0 {
+        return 0;
+    }
+    let t2 = options.max_epipolar_px * options.max_epipolar_px;
+    let removed: usize = tracks
+        .par_iter_mut()
+        .map(|t| {
+            let mut removed = 0;
+            loop {
+                let mut violations = vec![0usize; t.len()];
+                for i in 0..t.len() {
+                    for j in i + 1..t.len() {
+                        let (a, b) = (&t[i], &t[j]);
+                        let (lo, hi) = if a.0 < b.0 { (a, b) } else { (b, a) };
+                        if let Some(f) = fundamental(lo.0, hi.0) {
+                            let c = crate::estimators::Correspondence { x1: lo.2, x2: hi.2 };
+                            if crate::estimators::fundamental::sampson(&f, &c) > t2 {
+                                violations[i] += 1;
+                                violations[j] += 1;
+                            }
+                        }
+                    }
+                }
+                let Some((worst, &count)) = violations
+                    .iter()
+                    .enumerate()
+                    .max_by_key(|(k, v)| (**v, std::cmp::Reverse(*k)))
+                else {
+                    break;
+                };
+                if count == 0 {
+                    break;
+                }
+                t.remove(worst);
+                removed += 1;
+            }
+            if t.len() < options.min_length.max(2) {
+                removed += t.len();
+                t.clear();
+            }
+            removed
+        })
+        .sum();
+    tracks.retain(|t| !t.is_empty());
+    removed
 }

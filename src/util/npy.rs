@@ -50,7 +50,10 @@ pub enum NpyError {
 /// Serialises a row-major `rows x cols` array.
 pub fn to_npy<T: NpyElement>(data: &[T], rows: usize, cols: usize) -> Vec<u8> {
     debug_assert_eq!(data.len(), rows * cols);
-    let dict = format!("{{'descr': '{}', 'fortran_order': False, 'shape': ({rows}, {cols}), }}", T::DESCR);
+    let dict = format!(
+        "{{'descr': '{}', 'fortran_order': False, 'shape': ({rows}, {cols}), }}",
+        T::DESCR
+    );
     let unpadded = MAGIC.len() + 2 + 2 + dict.len() + 1;
     let pad = (ALIGN - unpadded % ALIGN) % ALIGN;
     let header_len = dict.len() + pad + 1;
@@ -76,15 +79,26 @@ pub fn from_npy<T: NpyElement>(bytes: &[u8]) -> Result<(Vec<T>, usize, usize), N
     let start = 10 + header_len;
     let header = std::str::from_utf8(bytes.get(10..start).ok_or(NpyError::Magic)?)
         .map_err(|_| NpyError::Header("not ASCII".into()))?;
-    if !header.contains(&format!("'descr': '{}'", T::DESCR)) || !header.contains("'fortran_order': False") {
-        return Err(NpyError::Header(format!("want descr {} in C order, got {}", T::DESCR, header.trim())));
+    if !header.contains(&format!("'descr': '{}'", T::DESCR))
+        || !header.contains("'fortran_order': False")
+    {
+        return Err(NpyError::Header(format!(
+            "want descr {} in C order, got {}",
+            T::DESCR,
+            header.trim()
+        )));
     }
     let shape = header
         .split("'shape': (")
         .nth(1)
         .and_then(|s| s.split(')').next())
         .ok_or_else(|| NpyError::Header("no shape".into()))?;
-    let dims: Vec<usize> = shape.split(',').map(str::trim).filter(|s| !s.is_empty()).map(|s| s.parse().unwrap_or(usize::MAX)).collect();
+    let dims: Vec<usize> = shape
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| s.parse().unwrap_or(usize::MAX))
+        .collect();
     let (rows, cols) = match dims.as_slice() {
         [r, c] if *r != usize::MAX && *c != usize::MAX => (*r, *c),
         _ => return Err(NpyError::Header(format!("want a 2-D shape, got ({shape})"))),
@@ -92,9 +106,16 @@ pub fn from_npy<T: NpyElement>(bytes: &[u8]) -> Result<(Vec<T>, usize, usize), N
     let body = &bytes[start..];
     let want = rows * cols * T::SIZE;
     if body.len() != want {
-        return Err(NpyError::Size { got: body.len(), want });
+        return Err(NpyError::Size {
+            got: body.len(),
+            want,
+        });
     }
-    Ok((body.chunks_exact(T::SIZE).map(T::read_le).collect(), rows, cols))
+    Ok((
+        body.chunks_exact(T::SIZE).map(T::read_le).collect(),
+        rows,
+        cols,
+    ))
 }
 
 #[cfg(test)]
@@ -108,7 +129,10 @@ mod tests {
         assert_eq!((bytes.len() - 15 * 4) % 64, 0);
         assert_eq!(from_npy::<f32>(&bytes).unwrap(), (data, 5, 3));
         assert!(matches!(from_npy::<u8>(&bytes), Err(NpyError::Header(_))));
-        assert_eq!(from_npy::<f32>(&bytes[..bytes.len() - 1]), Err(NpyError::Size { got: 59, want: 60 }));
+        assert_eq!(
+            from_npy::<f32>(&bytes[..bytes.len() - 1]),
+            Err(NpyError::Size { got: 59, want: 60 })
+        );
         let empty = to_npy::<u32>(&[], 0, 3);
         assert_eq!(from_npy::<u32>(&empty).unwrap(), (vec![], 0, 3));
     }

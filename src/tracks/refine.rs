@@ -1,0 +1,243 @@
+//! Sub-pixel refinement of a track's positions by patch alignment.
+//!
+//! SIFT locates a feature at the extremum of a difference of Gaussians at the feature's own
+//! scale, and that extremum moves with the viewpoint by a fraction of the scale: on the
+//! rendered sample, with the ground-truth cameras, a third of the tracks containing a feature
+//! larger than 8 px reproject worse than 1 px somewhere. Here each observation is aligned to
+//! one reference observation of its track (the one of finest scale) by Lucas-Kanade (Baker &
+//! Matthews 2004, forwards additive) with an affine warp and a gain and bias:
+//!   r(x) = alpha I_t(t + A x) + beta - T(x),   T(x) = I_ref(p_ref + x),
+//! over a square patch of the reference, minimised by Gauss-Newton over (t, A, alpha, beta),
+//! A started from the SIFT scales and orientations. An observation that does not converge, or
+//! whose aligned patch correlates worse than `min_ncc`, or moves more than `max_shift_px`,
+//! is dropped from the track rather than kept with a doubtful position.
+
+use nalgebra::{SMatrix, SVector};
+use serde::{Deserialize, Serialize};
+
+use crate::features::Keypoint;
+
+/// Stop when the translation update is below this, px.
+const CONVERGED_PX: f64 = 1e-2;
+/// A translation update below this after the last iteration counts as converged too, px.
+const STALLED_PX: f64 = 5e-2;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RefineOptions {
+    pub enabled: bool,
+    /// Half size of the reference patch, px: the reference keypoint's size times
+    /// `patch_scale`, within [min_half_px, max_half_px].
+    pub patch_scale: f64,
+    pub min_half_px: f64,
+    pub max_half_px: f64,
+    pub iterations: usize,
+    pub min_ncc: f64,
+    pub max_shift_px: f64,
+}
+
+impl Default for RefineOptions {
+    fn default() -> Self {
+        RefineOptions {
+            enabled: true,
+            patch_scale: 1.0,
+            min_half_px: 5.0,
+            max_half_px: 12.0,
+            iterations: 30,
+            min_ncc: 0.85,
+            max_shift_px: 6.0,
+        }
+    }
+}
+
+/// A grey image as floats in [0, 1], with its central-difference gradients.
+pub struct Image {
+    pub width: usize,
+    pub height: usize,
+    data: Vec<f32>,
+    gx: Vec<f32>,
+    gy: Vec<f32>,
+}
+
+impl Image {
+    pub fn from_gray(width: usize, height: usize, bytes: &[u8]) -> Image {
+        let data: Vec<f32> = bytes.iter().map(|&b| b as f32 / 255.0).collect();
+        let mut gx = vec![0.0; data.len()];
+        let mut gy = vec![0.0; data.len()];
+        for y in 1..height.saturating_sub(1) {
+            for x in 1..width.saturating_sub(1) {
+                let k = y * width + x;
+                gx[k] = 0.5 * (data[k + 1] - data[k - 1]);
+                gy[k] = 0.5 * (data[k + width] - data[k - width]);
+            }
+        }
+        Image {
+            width,
+            height,
+            data,
+            gx,
+            gy,
+        }
+    }
+
+    /// Bilinear sample of the image and its gradient; `None` outside the image.
+    fn sample(&self, x: f64, y: f64) -> Option<(f64, f64, f64)> {
+        if !(x >= 1.0 && y >= 1.0 && x < (self.width - 2) as f64 && y < (self.height - 2) as f64) {
+            return None;
+        }
+        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        let (fx, fy) = (x - x0 as f64, y - y0 as f64);
+        let k = y0 * self.width + x0;
+        let (w00, w10, w01, w11) = (
+            (1.0 - fx) * (1.0 - fy),
+            fx * (1.0 - fy),
+            (1.0 - fx) * fy,
+            fx * fy,
+        );
+        let bil = |a: &[f32]| {
+            w00 * a[k] as f64
+                + w10 * a[k + 1] as f64
+                + w01 * a[k + self.width] as f64
+                + w11 * a[k + self.width + 1] as f64
+        };
+        Some((bil(&self.data), bil(&self.gx), bil(&self.gy)))
+    }
+}
+
+/// The initial affine map from reference patch offsets to target offsets: the scale ratio and
+/// the rotation `rotation_deg` (OpenCV's keypoint angle is the orientation in image
+/// coordinates, y down, in degrees, so the difference of two is the rotation between them).
+fn initial_affine(reference: &Keypoint, target: &Keypoint, rotation_deg: f32) -> [f64; 4] {
+    let s = (target.size / reference.size.max(1e-3)) as f64;
+    let d = (rotation_deg as f64).to_radians();
+    [s * d.cos(), -s * d.sin(), s * d.sin(), s * d.cos()]
+}
+
+/// Aligns with each candidate rotation (SIFT gives a point one keypoint per dominant
+/// orientation, and which of them correspond is not known) and keeps the best correlation.
+pub fn align_any(
+    ref_img: &Image,
+    reference: &Keypoint,
+    tgt_img: &Image,
+    target: &Keypoint,
+    rotations_deg: &[f32],
+    o: &RefineOptions,
+) -> Option<[f64; 2]> {
+    let mut best: Option<([f64; 2], f64)> = None;
+    for &r in rotations_deg {
+        if let Some((p, ncc)) = align_with(ref_img, reference, tgt_img, target, r, o) {
+            if best.is_none_or(|b| ncc > b.1) {
+                best = Some((p, ncc));
+            }
+            if ncc > 0.97 {
+                break;
+            }
+        }
+    }
+    best.map(|b| b.0)
+}
+
+/// Aligns the patch of `reference` (in `ref_img`) to `target` (in `tgt_img`); returns the
+/// refined target position, or `None` where the alignment fails.
+fn align_with(
+    ref_img: &Image,
+    reference: &Keypoint,
+    tgt_img: &Image,
+    target: &Keypoint,
+    rotation_deg: f32,
+    o: &RefineOptions,
+) -> Option<([f64; 2], f64)> {
+    let half = (reference.size as f64 * o.patch_scale)
+        .clamp(o.min_half_px, o.max_half_px)
+        .round() as i32;
+    let (rx, ry) = (reference.x as f64, reference.y as f64);
+    let mut offsets = Vec::with_capacity(((2 * half + 1) * (2 * half + 1)) as usize);
+    let mut template = Vec::with_capacity(offsets.capacity());
+    for dy in -half..=half {
+        for dx in -half..=half {
+            let (ox, oy) = (dx as f64, dy as f64);
+            let (v, _, _) = ref_img.sample(rx + ox, ry + oy)?;
+            offsets.push((ox, oy));
+            template.push(v);
+        }
+    }
+    let n = template.len() as f64;
+    let tmean = template.iter().sum::<f64>() / n;
+    let tvar = template.iter().map(|v| (v - tmean).powi(2)).sum::<f64>() / n;
+    if tvar < 1e-5 {
+        return None; // A flat patch cannot be aligned.
+    }
+    let a0 = initial_affine(reference, target, rotation_deg);
+    // p = (tx, ty, a11, a12, a21, a22, alpha, beta)
+    let mut p = SVector::<f64, 8>::from_row_slice(&[
+        target.x as f64,
+        target.y as f64,
+        a0[0],
+        a0[1],
+        a0[2],
+        a0[3],
+        1.0,
+        0.0,
+    ]);
+    let start = (p[0], p[1]);
+    let mut converged = false;
+    let mut last_step = f64::INFINITY;
+    for _ in 0..o.iterations {
+        let mut jtj = SMatrix::<f64, 8, 8>::zeros();
+        let mut jtr = SVector::<f64, 8>::zeros();
+        for (k, &(ox, oy)) in offsets.iter().enumerate() {
+            let wx = p[0] + p[2] * ox + p[3] * oy;
+            let wy = p[1] + p[4] * ox + p[5] * oy;
+            let (i, gx, gy) = tgt_img.sample(wx, wy)?;
+            let r = p[6] * i + p[7] - template[k];
+            let (ax, ay) = (p[6] * gx, p[6] * gy);
+            let j = SVector::<f64, 8>::from_row_slice(&[
+                ax,
+                ay,
+                ax * ox,
+                ax * oy,
+                ay * ox,
+                ay * oy,
+                i,
+                1.0,
+            ]);
+            jtj += j * j.transpose();
+            jtr += j * r;
+        }
+        for d in 0..8 {
+            jtj[(d, d)] *= 1.0 + 1e-6;
+        }
+        let step = jtj.cholesky()?.solve(&jtr);
+        p -= step;
+        if ((p[0] - start.0).powi(2) + (p[1] - start.1).powi(2)).sqrt() > o.max_shift_px {
+            return None;
+        }
+        last_step = (step[0] * step[0] + step[1] * step[1]).sqrt();
+        if last_step < CONVERGED_PX {
+            converged = true;
+            break;
+        }
+    }
+    // Noise can leave the last steps dithering by a few hundredths of a pixel.
+    converged |= last_step < STALLED_PX;
+    if !converged {
+        return None;
+    }
+    // Zero-mean normalised cross-correlation of the aligned patches.
+    let mut warped = Vec::with_capacity(offsets.len());
+    for &(ox, oy) in &offsets {
+        let (i, _, _) =
+            tgt_img.sample(p[0] + p[2] * ox + p[3] * oy, p[1] + p[4] * ox + p[5] * oy)?;
+        warped.push(i);
+    }
+    let wmean = warped.iter().sum::<f64>() / n;
+    let cov: f64 = warped
+        .iter()
+        .zip(&template)
+        .map(|(w, t)| (w - wmean) * (t - tmean))
+        .sum::<f64>()
+        / n;
+    let wvar = warped.iter().map(|w| (w - wmean).powi(2)).sum::<f64>() / n;
+    let ncc = cov / (wvar * tvar).sqrt().max(1e-12);
+    (ncc >= o.min_ncc).then_some(([p[0], p[1]], ncc))
+}
