@@ -36,11 +36,11 @@ enum Command {
     /// Stage `motion`: check that the hand motions determine the calibration (section 4.1).
     Motion(StageArgs),
     /// Stage `features`: SIFT keypoints and RootSIFT descriptors per image.
-    Features(StageArgs),
+    Features(FeaturesArgs),
     /// Stage `match`: pairs, descriptor matches, geometric verification (F, H), guided matching.
-    Match(StageArgs),
+    Match(MatchArgs),
     /// Stage `tracks`: verified matches joined into tracks across the sequence.
-    Tracks(StageArgs),
+    Tracks(FeaturesArgs),
 }
 
 #[derive(Args)]
@@ -82,6 +82,24 @@ struct StageArgs {
     force: bool,
     #[command(flatten)]
     options: OptionFlags,
+}
+
+#[derive(Args)]
+struct FeaturesArgs {
+    #[command(flatten)]
+    stage: StageArgs,
+    /// Also write PNG overlays into WORK/<stage>/draw/.
+    #[arg(long)]
+    draw: bool,
+}
+
+#[derive(Args)]
+struct MatchArgs {
+    #[command(flatten)]
+    stage: StageArgs,
+    /// Also draw the matches of one pair (image names or indices) into WORK/match/draw/.
+    #[arg(long, num_args = 2, value_names = ["A", "B"])]
+    draw: Option<Vec<String>>,
 }
 
 /// Options that override the config file.
@@ -223,16 +241,51 @@ fn real_main() -> anyhow::Result<()> {
                 println!("{name:<10} {}", status.label());
             }
         }
-        Command::Poses(a) => run_stage("poses", a)?,
-        Command::Motion(a) => run_stage("motion", a)?,
-        Command::Features(a) => run_stage("features", a)?,
-        Command::Match(a) => run_stage("match", a)?,
-        Command::Tracks(a) => run_stage("tracks", a)?,
+        Command::Poses(a) => {
+            run_stage("poses", a)?;
+        }
+        Command::Motion(a) => {
+            run_stage("motion", a)?;
+        }
+        Command::Features(a) => {
+            let ws = run_stage("features", a.stage)?;
+            if a.draw {
+                let files = pipeline::draw::draw_features(&ws)?;
+                eprintln!(
+                    "[features] drew {} overlays into {}",
+                    files.len(),
+                    ws.stage_dir("features").join("draw").display()
+                );
+            }
+        }
+        Command::Match(a) => {
+            let ws = run_stage("match", a.stage)?;
+            if let Some(pair) = a.draw {
+                let config = load_work_config(&ws.root)?;
+                let ratio = armcal::matching::descriptors::RatioTest {
+                    ratio: config.matching.ratio,
+                    mutual: config.matching.mutual,
+                };
+                let file = pipeline::draw::draw_match(&ws, &pair[0], &pair[1], ratio)?;
+                eprintln!("[match] drew {}", file.display());
+            }
+        }
+        Command::Tracks(a) => {
+            let ws = run_stage("tracks", a.stage)?;
+            if a.draw {
+                let files = pipeline::draw::draw_tracks(&ws)?;
+                eprintln!(
+                    "[tracks] drew {} overlays and the longest tracks' patches into {}",
+                    files.len() - 1,
+                    ws.stage_dir("tracks").join("draw").display()
+                );
+            }
+        }
     }
     Ok(())
 }
 
-fn run_stage(stage: &str, a: StageArgs) -> anyhow::Result<()> {
+fn run_stage(stage: &str, a: StageArgs) -> anyhow::Result<Workspace> {
     let config = a.options.apply(load_work_config(&a.work)?)?;
     save_work_config(&a.work, &config)?;
     let request = RunRequest {
@@ -244,8 +297,9 @@ fn run_stage(stage: &str, a: StageArgs) -> anyhow::Result<()> {
         },
         ..Default::default()
     };
-    pipeline::run(&Workspace::new(&a.work), &config, &request, &mut print_line)?;
-    Ok(())
+    let ws = Workspace::new(&a.work);
+    pipeline::run(&ws, &config, &request, &mut print_line)?;
+    Ok(ws)
 }
 
 fn main() -> ExitCode {

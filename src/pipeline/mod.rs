@@ -7,6 +7,7 @@
 //! - `motion`: the motion check of section 4.1 on the relative motions B_1i: `motion.json`,
 //!   `motion.csv`.
 
+pub mod draw;
 pub mod features;
 pub mod matching;
 pub mod motion;
