@@ -27,12 +27,16 @@ pub enum Error {
     Features(#[from] FeatureError),
     #[error("the robot motions cannot determine the calibration: {summary}")]
     DegenerateMotion { summary: String },
+    #[error(transparent)]
+    Init(#[from] crate::pipeline::init::InitError),
+    #[error(transparent)]
+    Projective(#[from] crate::pipeline::projective::ProjectiveError),
 }
 
 impl Error {
     pub fn exit_code(&self) -> i32 {
         match self {
-            Error::DegenerateMotion { .. } => EXIT_DATA,
+            Error::DegenerateMotion { .. } | Error::Init(_) | Error::Projective(_) => EXIT_DATA,
             _ => EXIT_INPUT,
         }
     }

@@ -26,6 +26,7 @@ pub mod motion;
 pub mod options;
 pub mod pipeline;
 pub mod poses;
+pub mod projective;
 pub mod render;
 pub mod runner;
 pub mod tracks;

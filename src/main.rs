@@ -41,6 +41,10 @@ enum Command {
     Match(MatchArgs),
     /// Stage `tracks`: verified matches joined into tracks across the sequence.
     Tracks(FeaturesArgs),
+    /// Stage `init`: the initial pair, F, canonical projective cameras, first points.
+    Init(StageArgs),
+    /// Stage `projective`: all views (DLT resection) and the projective bundle adjustment.
+    Projective(StageArgs),
 }
 
 #[derive(Args)]
@@ -240,6 +244,12 @@ fn real_main() -> anyhow::Result<()> {
             for (name, status) in ws.statuses(&pipeline::stages(), &config)? {
                 println!("{name:<10} {}", status.label());
             }
+        }
+        Command::Init(a) => {
+            run_stage("init", a)?;
+        }
+        Command::Projective(a) => {
+            run_stage("projective", a)?;
         }
         Command::Poses(a) => {
             run_stage("poses", a)?;

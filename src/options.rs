@@ -10,6 +10,8 @@ use serde::{Deserialize, Serialize};
 use crate::features::FeatureOptions;
 use crate::matching::MatchOptions;
 use crate::motion::MotionOptions;
+use crate::pipeline::init::InitOptions;
+use crate::pipeline::projective::ProjectiveOptions;
 use crate::poses::PoseOptions;
 use crate::tracks::TrackOptions;
 
@@ -34,6 +36,8 @@ pub struct Config {
     #[serde(rename = "match")]
     pub matching: MatchOptions,
     pub tracks: TrackOptions,
+    pub init: InitOptions,
+    pub projective: ProjectiveOptions,
 }
 
 #[derive(Debug, thiserror::Error)]

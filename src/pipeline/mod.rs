@@ -9,9 +9,11 @@
 
 pub mod draw;
 pub mod features;
+pub mod init;
 pub mod matching;
 pub mod motion;
 pub mod poses;
+pub mod projective;
 pub mod tracks;
 
 use crate::options::Config;
@@ -19,9 +21,11 @@ use crate::runner::{RunnerError, Stage, Status, Workspace};
 use crate::Error;
 
 pub use features::FeaturesStage;
+pub use init::InitStage;
 pub use matching::MatchStage;
 pub use motion::MotionStage;
 pub use poses::{Frame, PosesArtifact, PosesStage};
+pub use projective::ProjectiveStage;
 pub use tracks::TracksStage;
 
 /// Every stage built so far, in pipeline order.
@@ -32,6 +36,8 @@ pub fn stages() -> Vec<Box<dyn Stage>> {
         Box::new(FeaturesStage),
         Box::new(MatchStage),
         Box::new(TracksStage),
+        Box::new(InitStage),
+        Box::new(ProjectiveStage),
     ]
 }
 

@@ -1,0 +1,448 @@
+//! Stage `projective`: every view and every track in one projective frame, refined by the
+//! projective bundle adjustment (the paper's section 2).
+//!
+//! Starting from the two-view initialisation, views are added one at a time, the one that
+//! sees the most reconstructed points first: its camera by the DLT inside the generic RANSAC
+//! (`ResectionEstimator`), then every track seen by two registered views is triangulated. The
+//! bundle adjustment runs every `bundle_every` views and at the end, with the shared radial
+//! distortion from the fourth view on; observations that reproject worse than
+//! `max_reprojection_px` are then removed and the adjustment run once more. Views that cannot
+//! be resected are named in the artifact with the reason.
+
+use nalgebra::{Matrix3x4, Vector4};
+use serde::{Deserialize, Serialize};
+
+use crate::estimators::ransac::{ransac, RansacOptions};
+use crate::options::Config;
+use crate::projective::bundle::{adjust, BundleOptions, BundleReport, Obs, Problem};
+use crate::projective::distortion::RadialDistortion;
+use crate::projective::{reprojection_errors, triangulate, Observation2d3d, ResectionEstimator};
+use crate::runner::{Stage, StageContext, Workspace};
+use crate::util::npy::{from_npy, to_npy};
+use crate::Error;
+
+use super::features::{FeaturesArtifact, FEATURES_FILE};
+use super::init::{load_init_points, InitArtifact, INIT_FILE};
+use super::tracks::load_tracks;
+
+pub const PROJECTIVE_FILE: &str = "projective.json";
+pub const CAMERAS_FILE: &str = "cameras.npy";
+pub const POINTS_FILE: &str = "points.npy";
+pub const RESIDUALS_FILE: &str = "residuals.npy";
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ProjectiveOptions {
+    /// RANSAC of the DLT resection (reprojection error, px).
+    pub resection: RansacOptions,
+    /// Fewest inliers of a resection.
+    pub min_resection_inliers: usize,
+    /// Largest reprojection error of an observation kept, px.
+    pub max_reprojection_px: f64,
+    /// Bundle adjustment after every this many new views.
+    pub bundle_every: usize,
+    /// Estimate the shared radial distortion.
+    pub distortion: bool,
+    pub bundle: BundleOptions,
+}
+
+impl Default for ProjectiveOptions {
+    fn default() -> Self {
+        ProjectiveOptions {
+            resection: RansacOptions {
+                threshold: 4.0,
+                ..Default::default()
+            },
+            min_resection_inliers: 20,
+            max_reprojection_px: 2.0,
+            bundle_every: 5,
+            distortion: true,
+            bundle: BundleOptions::default(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Unregistered {
+    pub image: String,
+    pub reason: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProjectiveArtifact {
+    pub images: Vec<String>,
+    /// Whether each image's camera is in the reconstruction (its row of cameras.npy).
+    pub registered: Vec<bool>,
+    pub unregistered: Vec<Unregistered>,
+    /// The camera held fixed (the gauge).
+    pub fixed_camera: usize,
+    pub distortion: RadialDistortion,
+    pub distortion_max_correction_px: f64,
+    pub points: usize,
+    pub observations: usize,
+    pub rms_px: f64,
+    pub rms_per_view_px: Vec<f64>,
+    pub removed_observations: usize,
+    /// The final bundle adjustment's report (iteration log).
+    pub bundle: BundleReport,
+    /// RMS of every bundle adjustment run, in order.
+    pub bundle_history: Vec<(usize, f64, f64)>,
+}
+
+/// Cameras (None where unregistered) and points (track, S) of a done stage.
+pub fn load_reconstruction(
+    ws: &Workspace,
+) -> Result<(Vec<Option<Matrix3x4<f64>>>, Vec<(usize, Vector4<f64>)>), Error> {
+    let parse = |f: &str| -> Result<(Vec<f64>, usize, usize), Error> {
+        let b = ws.read_artifact("projective", f)?;
+        from_npy::<f64>(&b).map_err(|e| {
+            crate::runner::RunnerError::Parse {
+                path: ws.artifact_path("projective", f),
+                message: e.to_string(),
+            }
+            .into()
+        })
+    };
+    let (c, nc, _) = parse(CAMERAS_FILE)?;
+    let cams = (0..nc).map(|i| {
+        let row = &c[12 * i..12 * i + 12];
+        (!row[0].is_nan()).then(|| Matrix3x4::from_row_slice(row))
+    });
+    let (p, np, _) = parse(POINTS_FILE)?;
+    let pts = (0..np)
+        .map(|j| {
+            (
+                p[5 * j] as usize,
+                Vector4::new(p[5 * j + 1], p[5 * j + 2], p[5 * j + 3], p[5 * j + 4]),
+            )
+        })
+        .collect();
+    Ok((cams.collect(), pts))
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ProjectiveError {
+    #[error("only {registered} of {total} views could be reconstructed; the others see too few reconstructed points (need {need})")]
+    TooFewViews {
+        registered: usize,
+        total: usize,
+        need: usize,
+    },
+}
+
+struct State {
+    cams: Vec<Option<Matrix3x4<f64>>>,
+    /// Track -> point.
+    points: Vec<Option<Vector4<f64>>>,
+    /// Per track, its observations (image, x, y) still in use.
+    obs: Vec<Vec<(usize, [f64; 2])>>,
+    distortion: RadialDistortion,
+}
+
+impl State {
+    fn triangulate_new(&mut self, max_px: f64) {
+        let t2 = max_px * max_px;
+        for t in 0..self.obs.len() {
+            if self.points[t].is_some() {
+                continue;
+            }
+            let seen: Vec<(usize, [f64; 2])> = self.obs[t]
+                .iter()
+                .filter(|o| self.cams[o.0].is_some())
+                .map(|o| (o.0, self.distortion.undistort(o.1)))
+                .collect();
+            if seen.len() < 2 {
+                continue;
+            }
+            let cams: Vec<&Matrix3x4<f64>> = seen
+                .iter()
+                .filter_map(|o| self.cams[o.0].as_ref())
+                .collect();
+            let xs: Vec<[f64; 2]> = seen.iter().map(|o| o.1).collect();
+            if let Some(s) = triangulate(&cams, &xs) {
+                if reprojection_errors(&cams, &xs, &s).iter().all(|e| *e <= t2) {
+                    self.points[t] = Some(s);
+                }
+            }
+        }
+    }
+
+    fn bundle(&mut self, fixed: usize, distortion: bool, o: &BundleOptions) -> BundleReport {
+        let cam_ids: Vec<usize> = (0..self.cams.len())
+            .filter(|&c| self.cams[c].is_some())
+            .collect();
+        let mut cam_slot = vec![usize::MAX; self.cams.len()];
+        for (k, &c) in cam_ids.iter().enumerate() {
+            cam_slot[c] = k;
+        }
+        let pt_ids: Vec<usize> = (0..self.points.len())
+            .filter(|&t| self.points[t].is_some())
+            .collect();
+        let mut obs = Vec::new();
+        for (k, &t) in pt_ids.iter().enumerate() {
+            for o in &self.obs[t] {
+                if cam_slot[o.0] != usize::MAX {
+                    obs.push(Obs {
+                        cam: cam_slot[o.0],
+                        point: k,
+                        x: o.1,
+                    });
+                }
+            }
+        }
+        let mut problem = Problem {
+            cams: cam_ids.iter().filter_map(|&c| self.cams[c]).collect(),
+            points: pt_ids.iter().filter_map(|&t| self.points[t]).collect(),
+            obs,
+            fixed: cam_ids.iter().map(|&c| c == fixed).collect(),
+            distortion: self.distortion,
+            estimate_distortion: distortion,
+        };
+        let report = adjust(&mut problem, o);
+        for (k, &c) in cam_ids.iter().enumerate() {
+            self.cams[c] = Some(problem.cams[k]);
+        }
+        for (k, &t) in pt_ids.iter().enumerate() {
+            self.points[t] = Some(problem.points[k]);
+        }
+        self.distortion = problem.distortion;
+        report
+    }
+
+    /// Removes observations worse than `max_px`, and points left with fewer than two.
+    fn filter(&mut self, max_px: f64) -> usize {
+        let t2 = max_px * max_px;
+        let mut removed = 0;
+        for t in 0..self.obs.len() {
+            let Some(s) = self.points[t] else { continue };
+            let before = self.obs[t].len();
+            let (cams, d) = (&self.cams, &self.distortion);
+            self.obs[t].retain(|o| match &cams[o.0] {
+                Some(p) => reprojection_errors(&[p], &[d.undistort(o.1)], &s)[0] <= t2,
+                None => true,
+            });
+            removed += before - self.obs[t].len();
+            if self.obs[t]
+                .iter()
+                .filter(|o| self.cams[o.0].is_some())
+                .count()
+                < 2
+            {
+                self.points[t] = None;
+            }
+        }
+        removed
+    }
+}
+
+pub struct ProjectiveStage;
+
+impl Stage for ProjectiveStage {
+    fn name(&self) -> &'static str {
+        "projective"
+    }
+    fn upstream(&self) -> &'static [&'static str] {
+        &["features", "tracks", "init"]
+    }
+    fn options(&self, config: &Config) -> serde_json::Value {
+        serde_json::to_value(&config.projective).unwrap_or_default()
+    }
+    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+        let o = &ctx.config.projective;
+        let feats: FeaturesArtifact = ctx.ws.read_json("features", FEATURES_FILE)?;
+        let init: InitArtifact = ctx.ws.read_json("init", INIT_FILE)?;
+        let tracks = load_tracks(ctx.ws)?;
+        let n = feats.images.len();
+        let mut st = State {
+            cams: vec![None; n],
+            points: vec![None; tracks.len()],
+            obs: tracks
+                .iter()
+                .map(|t| t.iter().map(|o| (o.0 as usize, [o.2, o.3])).collect())
+                .collect(),
+            distortion: RadialDistortion::none(feats.width, feats.height),
+        };
+        st.cams[init.a] = Some(Matrix3x4::from_row_slice(&init.cameras[0]));
+        st.cams[init.b] = Some(Matrix3x4::from_row_slice(&init.cameras[1]));
+        for (t, s) in load_init_points(ctx.ws)? {
+            st.points[t] = Some(s);
+        }
+        let mut failed: Vec<Option<String>> = vec![None; n];
+        let mut history = Vec::new();
+        let mut since_bundle = 0;
+        let mut registered = 2;
+        loop {
+            // The unregistered view seeing the most reconstructed points.
+            let mut counts = vec![0usize; n];
+            for (t, p) in st.points.iter().enumerate() {
+                if p.is_some() {
+                    for ob in &st.obs[t] {
+                        counts[ob.0] += 1;
+                    }
+                }
+            }
+            let next = (0..n)
+                .filter(|&i| st.cams[i].is_none() && failed[i].is_none())
+                .max_by_key(|&i| (counts[i], std::cmp::Reverse(i)));
+            let Some(v) = next else { break };
+            let data: Vec<Observation2d3d> = (0..tracks.len())
+                .filter_map(|t| {
+                    let s = st.points[t]?;
+                    st.obs[t]
+                        .iter()
+                        .find(|ob| ob.0 == v)
+                        .map(|ob| Observation2d3d {
+                            x: st.distortion.undistort(ob.1),
+                            s,
+                        })
+                })
+                .collect();
+            if data.len() < o.min_resection_inliers {
+                failed[v] = Some(format!(
+                    "sees {} reconstructed points, fewer than {}",
+                    data.len(),
+                    o.min_resection_inliers
+                ));
+                continue;
+            }
+            let r = ransac(
+                &ResectionEstimator::new(&data),
+                &data,
+                &RansacOptions {
+                    seed: o.resection.seed ^ v as u64,
+                    ..o.resection.clone()
+                },
+            );
+            match r.model {
+                Some(p) if r.num_inliers >= o.min_resection_inliers => {
+                    st.cams[v] = Some(p);
+                    registered += 1;
+                    since_bundle += 1;
+                    st.triangulate_new(o.max_reprojection_px * 2.0);
+                    if since_bundle >= o.bundle_every {
+                        let rep = st.bundle(init.a, o.distortion && registered >= 4, &o.bundle);
+                        history.push((registered, rep.initial_rms_px, rep.final_rms_px));
+                        st.filter(o.max_reprojection_px * 2.0);
+                        since_bundle = 0;
+                    }
+                }
+                _ => {
+                    failed[v] = Some(format!(
+                        "the DLT resection found {} inliers among {} points, fewer than {}",
+                        r.num_inliers,
+                        data.len(),
+                        o.min_resection_inliers
+                    ))
+                }
+            }
+        }
+        if registered < 3 || registered * 2 < n {
+            return Err(ProjectiveError::TooFewViews {
+                registered,
+                total: n,
+                need: o.min_resection_inliers,
+            }
+            .into());
+        }
+        let rep = st.bundle(init.a, o.distortion, &o.bundle);
+        history.push((registered, rep.initial_rms_px, rep.final_rms_px));
+        let removed = st.filter(o.max_reprojection_px);
+        st.triangulate_new(o.max_reprojection_px);
+        let report = st.bundle(init.a, o.distortion, &o.bundle);
+        history.push((registered, report.initial_rms_px, report.final_rms_px));
+        // Artifacts.
+        let mut cam_rows = Vec::with_capacity(12 * n);
+        for c in &st.cams {
+            match c {
+                Some(p) => cam_rows.extend((0..12).map(|k| p[(k / 4, k % 4)])),
+                None => cam_rows.extend([f64::NAN; 12]),
+            }
+        }
+        let mut pt_rows = Vec::new();
+        let mut res_rows = Vec::new();
+        let (mut per_view_sq, mut per_view_n) = (vec![0.0; n], vec![0usize; n]);
+        for (t, p) in st.points.iter().enumerate() {
+            let Some(s) = p else { continue };
+            pt_rows.extend_from_slice(&[t as f64, s[0], s[1], s[2], s[3]]);
+            for ob in &st.obs[t] {
+                if let Some(cam) = &st.cams[ob.0] {
+                    let u = st.distortion.undistort(ob.1);
+                    if let Some(q) = crate::projective::project(cam, s) {
+                        let (rx, ry) = (q[0] - u[0], q[1] - u[1]);
+                        res_rows.extend_from_slice(&[
+                            t as f64,
+                            ob.0 as f64,
+                            ob.1[0],
+                            ob.1[1],
+                            rx,
+                            ry,
+                        ]);
+                        per_view_sq[ob.0] += rx * rx + ry * ry;
+                        per_view_n[ob.0] += 1;
+                    }
+                }
+            }
+        }
+        let points = pt_rows.len() / 5;
+        let observations = res_rows.len() / 6;
+        ctx.write(CAMERAS_FILE, &to_npy(&cam_rows, n, 12))?;
+        ctx.write(POINTS_FILE, &to_npy(&pt_rows, points, 5))?;
+        ctx.write(RESIDUALS_FILE, &to_npy(&res_rows, observations, 6))?;
+        let artifact = ProjectiveArtifact {
+            images: feats.images.iter().map(|e| e.image.clone()).collect(),
+            registered: st.cams.iter().map(|c| c.is_some()).collect(),
+            unregistered: (0..n)
+                .filter(|&i| st.cams[i].is_none())
+                .map(|i| Unregistered {
+                    image: feats.images[i].image.clone(),
+                    reason: failed[i].clone().unwrap_or_default(),
+                })
+                .collect(),
+            fixed_camera: init.a,
+            distortion: st.distortion,
+            distortion_max_correction_px: st
+                .distortion
+                .max_correction_px(feats.width, feats.height),
+            points,
+            observations,
+            rms_px: report.final_rms_px,
+            rms_per_view_px: per_view_sq
+                .iter()
+                .zip(&per_view_n)
+                .map(|(s, &c)| {
+                    if c > 0 {
+                        (s / c as f64).sqrt()
+                    } else {
+                        f64::NAN
+                    }
+                })
+                .collect(),
+            removed_observations: removed,
+            bundle: report,
+            bundle_history: history,
+        };
+        ctx.write_json(PROJECTIVE_FILE, &artifact)?;
+        Ok(serde_json::json!({
+            "registered": registered,
+            "views": n,
+            "points": points,
+            "observations": observations,
+            "rms_px": artifact.rms_px,
+            "distortion_max_correction_px": artifact.distortion_max_correction_px,
+            "bundle_iterations": artifact.bundle.iterations.len(),
+            "bundle_seconds": artifact.bundle.seconds,
+        }))
+    }
+    fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
+        let a: ProjectiveArtifact = ws.read_json("projective", PROJECTIVE_FILE)?;
+        Ok(a.unregistered
+            .iter()
+            .map(|u| {
+                format!(
+                    "warning: {} is not in the reconstruction: {}",
+                    u.image, u.reason
+                )
+            })
+            .collect())
+    }
+}
