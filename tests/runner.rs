@@ -290,5 +290,33 @@ fn resumes_after_sigkill_in_the_middle_of_a_stage() {
         log.contains("[motion] running (missing: an earlier run stopped before it finished)"),
         "{log}"
     );
-    assert_eq!(artifacts(&work), artifacts(&reference));
+    let (got, want) = (artifacts(&work), artifacts(&reference));
+    let names = |v: &[(String, Vec<u8>)]| v.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
+    assert_eq!(names(&got), names(&want));
+    let differ: Vec<&String> = got
+        .iter()
+        .zip(&want)
+        .filter(|(a, b)| a.1 != b.1)
+        .map(|(a, _)| &a.0)
+        .collect();
+    if !differ.is_empty() {
+        for (a, b) in got.iter().zip(&want).filter(|(a, b)| a.1 != b.1) {
+            let (x, y) = (String::from_utf8_lossy(&a.1), String::from_utf8_lossy(&b.1));
+            let first = x
+                .chars()
+                .zip(y.chars())
+                .position(|(p, q)| p != q)
+                .unwrap_or(0);
+            eprintln!(
+                "{}: first difference at {first}: {:?} vs {:?}",
+                a.0,
+                &x[first.saturating_sub(80)..(first + 80).min(x.len())],
+                &y[first.saturating_sub(80)..(first + 80).min(y.len())]
+            );
+        }
+    }
+    assert!(
+        differ.is_empty(),
+        "artifacts differ from an uninterrupted run: {differ:?}"
+    );
 }

@@ -4,7 +4,8 @@
 //! Starting from the two-view initialisation, views are added one at a time, the one that
 //! sees the most reconstructed points first: its camera by the DLT inside the generic RANSAC
 //! (`ResectionEstimator`), then every track seen by two registered views is triangulated. The
-//! bundle adjustment runs every `bundle_every` views and at the end, with the shared radial
+//! bundle adjustment runs whenever the model has grown by `bundle_growth` (at least
+//! `bundle_every` views) and at the end, with the shared radial
 //! distortion from the fourth view on; observations that reproject worse than
 //! `max_reprojection_px` are then removed and the adjustment run once more. Views that cannot
 //! be resected are named in the artifact with the reason.
@@ -39,10 +40,18 @@ pub struct ProjectiveOptions {
     pub min_resection_inliers: usize,
     /// Largest reprojection error of an observation kept, px.
     pub max_reprojection_px: f64,
-    /// Bundle adjustment after every this many new views.
+    /// Bundle adjustment once the model has grown by this many views and by `bundle_growth`
+    /// (a geometric schedule: the cost of an adjustment grows with the model).
     pub bundle_every: usize,
+    pub bundle_growth: f64,
     /// Estimate the shared radial distortion.
     pub distortion: bool,
+    /// Iteration cap of the intermediate adjustments (the final one uses `bundle`'s).
+    pub intermediate_iterations: usize,
+    /// The reconstruction is refused as planar when, distortion removed, a homography explains
+    /// more than this share of the initial pair's matches (within 1 px). Lens distortion hides
+    /// a plane from the match stage's homography test; here it is undone.
+    pub planar_share: f64,
     pub bundle: BundleOptions,
 }
 
@@ -55,8 +64,11 @@ impl Default for ProjectiveOptions {
             },
             min_resection_inliers: 20,
             max_reprojection_px: 2.0,
-            bundle_every: 5,
+            bundle_every: 3,
+            bundle_growth: 1.4,
             distortion: true,
+            intermediate_iterations: 10,
+            planar_share: 0.9,
             bundle: BundleOptions::default(),
         }
     }
@@ -81,8 +93,11 @@ pub struct ProjectiveArtifact {
     pub points: usize,
     pub observations: usize,
     pub rms_px: f64,
-    pub rms_per_view_px: Vec<f64>,
+    /// RMS per view, px (null for views not in the reconstruction).
+    pub rms_per_view_px: Vec<Option<f64>>,
     pub removed_observations: usize,
+    /// Share of the initial pair's matches a homography explains once distortion is removed.
+    pub homography_share: f64,
     /// The final bundle adjustment's report (iteration log).
     pub bundle: BundleReport,
     /// RMS of every bundle adjustment run, in order.
@@ -122,6 +137,13 @@ pub fn load_reconstruction(
 
 #[derive(Debug, thiserror::Error)]
 pub enum ProjectiveError {
+    #[error("the scene is planar: with the lens distortion removed, a homography explains {share:.0}% of the matches of {a} / {b} (limit {limit:.0}%); a plane does not determine the structure: add objects off the plane")]
+    Planar {
+        a: String,
+        b: String,
+        share: f64,
+        limit: f64,
+    },
     #[error("only {registered} of {total} views could be reconstructed; the others see too few reconstructed points (need {need})")]
     TooFewViews {
         registered: usize,
@@ -269,7 +291,7 @@ impl Stage for ProjectiveStage {
         }
         let mut failed: Vec<Option<String>> = vec![None; n];
         let mut history = Vec::new();
-        let mut since_bundle = 0;
+        let mut last_bundle = 2usize;
         let mut registered = 2;
         loop {
             // The unregistered view seeing the most reconstructed points.
@@ -317,13 +339,18 @@ impl Stage for ProjectiveStage {
                 Some(p) if r.num_inliers >= o.min_resection_inliers => {
                     st.cams[v] = Some(p);
                     registered += 1;
-                    since_bundle += 1;
                     st.triangulate_new(o.max_reprojection_px * 2.0);
-                    if since_bundle >= o.bundle_every {
-                        let rep = st.bundle(init.a, o.distortion && registered >= 4, &o.bundle);
+                    if registered >= last_bundle + o.bundle_every
+                        && registered as f64 >= last_bundle as f64 * o.bundle_growth
+                    {
+                        let quick = BundleOptions {
+                            max_iterations: o.intermediate_iterations,
+                            ..o.bundle.clone()
+                        };
+                        let rep = st.bundle(init.a, o.distortion && registered >= 4, &quick);
                         history.push((registered, rep.initial_rms_px, rep.final_rms_px));
                         st.filter(o.max_reprojection_px * 2.0);
-                        since_bundle = 0;
+                        last_bundle = registered;
                     }
                 }
                 _ => {
@@ -350,6 +377,41 @@ impl Stage for ProjectiveStage {
         st.triangulate_new(o.max_reprojection_px);
         let report = st.bundle(init.a, o.distortion, &o.bundle);
         history.push((registered, report.initial_rms_px, report.final_rms_px));
+        // A plane, seen through a distorting lens, passes the match stage's homography test;
+        // with the estimated distortion removed it does not.
+        let homography_share = {
+            let corr: Vec<crate::estimators::Correspondence> = st
+                .obs
+                .iter()
+                .filter_map(|t| {
+                    let pa = t.iter().find(|o| o.0 == init.a)?;
+                    let pb = t.iter().find(|o| o.0 == init.b)?;
+                    Some(crate::estimators::Correspondence {
+                        x1: st.distortion.undistort(pa.1),
+                        x2: st.distortion.undistort(pb.1),
+                    })
+                })
+                .collect();
+            let h = ransac(
+                &crate::estimators::homography::HomographyEstimator::new(&corr),
+                &corr,
+                &RansacOptions {
+                    threshold: 1.0,
+                    ..o.resection.clone()
+                },
+            );
+            let share = h.num_inliers as f64 / corr.len().max(1) as f64;
+            if share > o.planar_share {
+                return Err(ProjectiveError::Planar {
+                    a: init.images[0].clone(),
+                    b: init.images[1].clone(),
+                    share: 100.0 * share,
+                    limit: 100.0 * o.planar_share,
+                }
+                .into());
+            }
+            share
+        };
         // Artifacts.
         let mut cam_rows = Vec::with_capacity(12 * n);
         for c in &st.cams {
@@ -409,15 +471,10 @@ impl Stage for ProjectiveStage {
             rms_per_view_px: per_view_sq
                 .iter()
                 .zip(&per_view_n)
-                .map(|(s, &c)| {
-                    if c > 0 {
-                        (s / c as f64).sqrt()
-                    } else {
-                        f64::NAN
-                    }
-                })
+                .map(|(s, &c)| (c > 0).then(|| (s / c as f64).sqrt()))
                 .collect(),
             removed_observations: removed,
+            homography_share,
             bundle: report,
             bundle_history: history,
         };
@@ -430,7 +487,6 @@ impl Stage for ProjectiveStage {
             "rms_px": artifact.rms_px,
             "distortion_max_correction_px": artifact.distortion_max_correction_px,
             "bundle_iterations": artifact.bundle.iterations.len(),
-            "bundle_seconds": artifact.bundle.seconds,
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {

@@ -20,6 +20,9 @@ use serde::{Deserialize, Serialize};
 use super::distortion::RadialDistortion;
 use super::tangent_basis;
 
+/// Chunks of points whose Schur contributions are summed separately (in parallel).
+const SCHUR_CHUNKS: usize = 4;
+
 type Mat11 = SMatrix<f64, 11, 11>;
 type Mat11x3 = SMatrix<f64, 11, 3>;
 type Mat2x11 = SMatrix<f64, 2, 11>;
@@ -52,7 +55,7 @@ impl Default for BundleOptions {
     fn default() -> Self {
         BundleOptions {
             max_iterations: 60,
-            function_tolerance: 1e-9,
+            function_tolerance: 1e-6,
             step_tolerance: 1e-12,
             initial_lambda: 1e-4,
             min_lambda: 1e-9,
@@ -95,6 +98,8 @@ pub struct BundleReport {
     pub final_rms_px: f64,
     pub iterations: Vec<Iteration>,
     pub termination: String,
+    /// Wall time; not serialised, so artifacts stay identical from run to run.
+    #[serde(skip)]
     pub seconds: f64,
 }
 
@@ -132,7 +137,8 @@ fn weight(loss: Loss, scale: f64, r2: f64) -> (f64, f64) {
 impl Problem {
     /// Half the (robustified) sum of squared residuals, and the plain RMS in px.
     pub fn cost(&self, o: &BundleOptions) -> (f64, f64) {
-        let (c, s2) = self
+        // Collected, then summed in order: deterministic whatever the scheduling.
+        let terms: Vec<(f64, f64)> = self
             .obs
             .par_iter()
             .map(|ob| {
@@ -149,7 +155,8 @@ impl Problem {
                     None => (1e12, 1e12),
                 }
             })
-            .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+            .collect();
+        let (c, s2) = terms.iter().fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
         (0.5 * c, (s2 / self.obs.len().max(1) as f64).sqrt())
     }
 
@@ -305,66 +312,93 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
                 s.view_mut((g, g), (2, 2)).copy_from(&b);
                 rhs.rows_mut(g, 2).copy_from(&(-gg));
             }
-            // Eliminate the points.
-            let mut vinv = vec![Matrix3::<f64>::zeros(); npt];
-            let mut gp = vec![SVector::<f64, 3>::zeros(); npt];
-            for j in 0..npt {
-                let mut v = Matrix3::<f64>::zeros();
-                let mut g = SVector::<f64, 3>::zeros();
-                for &k in &by_point[j] {
-                    if let Some(l) = &lin[k] {
-                        v += l.jp.transpose() * l.jp * l.w;
-                        g += l.jp.transpose() * SVector::<f64, 2>::new(l.r[0], l.r[1]) * l.w;
-                    }
-                }
-                for d in 0..3 {
-                    v[(d, d)] += lambda * v[(d, d)].max(1e-12) + 1e-12;
-                }
-                let Some(vi) = v.try_inverse() else { continue };
-                vinv[j] = vi;
-                gp[j] = g;
-                // Rows of B_j: W_a = Jc_a^T Jp_a (per free camera), Wg = sum_a Jk_a^T Jp_a.
-                let mut rows: Vec<(usize, Mat11x3)> = Vec::new();
-                let mut wg = SMatrix::<f64, 2, 3>::zeros();
-                for &k in &by_point[j] {
-                    if let Some(l) = &lin[k] {
-                        let c = problem.obs[k].cam;
-                        if slot[c] != usize::MAX {
-                            rows.push((11 * slot[c], l.jc.transpose() * l.jp * l.w));
-                        }
-                        if nk > 0 {
-                            wg += l.jk.transpose() * l.jp * l.w;
-                        }
-                    }
-                }
-                let vig = vi * g;
-                for (a, wa) in &rows {
-                    let e = wa * vi;
-                    for (b, wb) in &rows {
-                        let blk = e * wb.transpose();
-                        let mut view = s.view_mut((*a, *b), (11, 11));
-                        view -= blk;
-                    }
-                    let mut rv = rhs.rows_mut(*a, 11);
-                    rv += wa * vig;
-                    if nk > 0 {
-                        let g0 = 11 * free;
-                        let blk = e * wg.transpose();
-                        let mut v1 = s.view_mut((*a, g0), (11, 2));
-                        v1 -= blk;
-                        let mut v2 = s.view_mut((g0, *a), (2, 11));
-                        v2 -= blk.transpose();
-                    }
-                }
-                if nk > 0 {
-                    let g0 = 11 * free;
-                    let eg = wg * vi;
-                    let mut v = s.view_mut((g0, g0), (2, 2));
-                    v -= eg * wg.transpose();
-                    let mut rv = rhs.rows_mut(g0, 2);
-                    rv += wg * vig;
-                }
+            // Eliminate the points: each point's block is inverted, and its contribution
+            // B_j V_j^-1 B_j^T to the reduced system is accumulated by rayon workers into their
+            // own dense copies, summed at the end.
+            struct PointBlock {
+                vinv: Matrix3<f64>,
+                g: SVector<f64, 3>,
+                rows: Vec<(usize, Mat11x3)>,
+                wg: Mat2x3,
             }
+            let blocks: Vec<Option<PointBlock>> = (0..npt)
+                .into_par_iter()
+                .map(|j| {
+                    let mut v = Matrix3::<f64>::zeros();
+                    let mut g = SVector::<f64, 3>::zeros();
+                    let mut rows: Vec<(usize, Mat11x3)> = Vec::new();
+                    let mut wg = Mat2x3::zeros();
+                    for &k in &by_point[j] {
+                        if let Some(l) = &lin[k] {
+                            v += l.jp.transpose() * l.jp * l.w;
+                            g += l.jp.transpose() * SVector::<f64, 2>::new(l.r[0], l.r[1]) * l.w;
+                            let c = problem.obs[k].cam;
+                            if slot[c] != usize::MAX {
+                                rows.push((11 * slot[c], l.jc.transpose() * l.jp * l.w));
+                            }
+                            if nk > 0 {
+                                wg += l.jk.transpose() * l.jp * l.w;
+                            }
+                        }
+                    }
+                    for d in 0..3 {
+                        v[(d, d)] += lambda * v[(d, d)].max(1e-12) + 1e-12;
+                    }
+                    v.try_inverse().map(|vinv| PointBlock { vinv, g, rows, wg })
+                })
+                .collect();
+            let g0 = 11 * free;
+            // A fixed number of chunks, summed in order: the result depends neither on the
+            // scheduling nor on the thread count, so a run is reproducible bit for bit. Each
+            // chunk's copy of the reduced system is n x n.
+            let chunk = npt.div_ceil(SCHUR_CHUNKS).max(1);
+            let partial: Vec<(DMatrix<f64>, DVector<f64>)> = blocks
+                .par_chunks(chunk)
+                .map(|part| {
+                    part.iter().fold(
+                        (DMatrix::<f64>::zeros(n, n), DVector::<f64>::zeros(n)),
+                        |(mut s, mut rhs), b| {
+                            let Some(b) = b else { return (s, rhs) };
+                            let vig = b.vinv * b.g;
+                            for (a, wa) in &b.rows {
+                                let e = wa * b.vinv;
+                                for (c, wc) in &b.rows {
+                                    let mut view = s.view_mut((*a, *c), (11, 11));
+                                    view -= e * wc.transpose();
+                                }
+                                let mut rv = rhs.rows_mut(*a, 11);
+                                rv += wa * vig;
+                                if nk > 0 {
+                                    let blk = e * b.wg.transpose();
+                                    let mut v1 = s.view_mut((*a, g0), (11, 2));
+                                    v1 -= blk;
+                                    let mut v2 = s.view_mut((g0, *a), (2, 11));
+                                    v2 -= blk.transpose();
+                                }
+                            }
+                            if nk > 0 {
+                                let mut v = s.view_mut((g0, g0), (2, 2));
+                                v -= b.wg * b.vinv * b.wg.transpose();
+                                let mut rv = rhs.rows_mut(g0, 2);
+                                rv += b.wg * vig;
+                            }
+                            (s, rhs)
+                        },
+                    )
+                })
+                .collect();
+            for (ds, drhs) in partial {
+                s += ds;
+                rhs += drhs;
+            }
+            let vinv: Vec<Matrix3<f64>> = blocks
+                .iter()
+                .map(|b| b.as_ref().map(|b| b.vinv).unwrap_or_else(Matrix3::zeros))
+                .collect();
+            let gp: Vec<SVector<f64, 3>> = blocks
+                .iter()
+                .map(|b| b.as_ref().map(|b| b.g).unwrap_or_else(SVector::zeros))
+                .collect();
             let Some(chol) = s.clone().cholesky() else {
                 lambda *= 10.0;
                 report.iterations.push(Iteration {

@@ -1,0 +1,281 @@
+//! Projective reconstruction against ground truth (the bundled sample), the acceptance figures
+//! on tabb1, and the planar scene that must stop the pipeline with exit code 1.
+
+mod common;
+
+use std::path::Path;
+
+use armcal::geometry::Rigid;
+use armcal::options::Config;
+use armcal::pipeline::projective::{load_reconstruction, ProjectiveArtifact, PROJECTIVE_FILE};
+use armcal::pipeline::tracks::load_tracks;
+use armcal::pipeline::{self, RunRequest};
+use armcal::runner::Workspace;
+use nalgebra::{DMatrix, Matrix3x4, Matrix4, Point2, Point3, Vector4};
+
+fn run_until(
+    images: &Path,
+    poses: &Path,
+    work: &Path,
+    config: Config,
+    until: &str,
+) -> Result<(Workspace, Vec<String>), armcal::Error> {
+    let mut c = config;
+    c.inputs.images = images.to_path_buf();
+    c.inputs.poses = poses.to_path_buf();
+    let ws = Workspace::new(work);
+    let mut log = Vec::new();
+    pipeline::run(
+        &ws,
+        &c,
+        &RunRequest {
+            until: Some(until.into()),
+            ..Default::default()
+        },
+        &mut |l| log.push(l.to_string()),
+    )?;
+    Ok((ws, log))
+}
+
+/// The DLT of a 4x4 H with X ~ H S (X finite, [x y z 1]).
+fn fit_homography(s: &[Vector4<f64>], x: &[Point3<f64>]) -> Matrix4<f64> {
+    let c = x.iter().map(|p| p.coords).sum::<nalgebra::Vector3<f64>>() / x.len() as f64;
+    let d = x.iter().map(|p| (p.coords - c).norm()).sum::<f64>() / x.len() as f64;
+    let k = 3f64.sqrt() / d;
+    let t = Matrix4::new(
+        k,
+        0.0,
+        0.0,
+        -k * c.x,
+        0.0,
+        k,
+        0.0,
+        -k * c.y,
+        0.0,
+        0.0,
+        k,
+        -k * c.z,
+        0.0,
+        0.0,
+        0.0,
+        1.0,
+    );
+    let mut a = DMatrix::zeros(3 * s.len(), 16);
+    for (j, (sj, xj)) in s.iter().zip(x).enumerate() {
+        let xn = t * xj.to_homogeneous();
+        for r in 0..3 {
+            for q in 0..4 {
+                a[(3 * j + r, 4 * r + q)] = sj[q];
+                a[(3 * j + r, 12 + q)] = -xn[r] * sj[q];
+            }
+        }
+    }
+    let svd = a.svd(false, true);
+    let v_t = svd.v_t.unwrap();
+    let m = svd.singular_values.imin();
+    let hn = Matrix4::from_fn(|r, q| v_t[(m, 4 * r + q)]);
+    t.try_inverse().unwrap() * hn
+}
+
+#[test]
+fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
+    let d = tempfile::tempdir().unwrap();
+    let root = common::root();
+    let (ws, _) = run_until(
+        &root.join("images"),
+        &root.join("poses/poses.txt"),
+        &d.path().join("w"),
+        Config::default(),
+        "projective",
+    )
+    .unwrap();
+    let truth = common::sample_truth();
+    let cam_from_base: Vec<Rigid> = truth
+        .base_from_hand_true
+        .iter()
+        .map(|p| (p * truth.hand_from_cam).inverse())
+        .collect();
+    let art: ProjectiveArtifact = ws.read_json("projective", PROJECTIVE_FILE).unwrap();
+    assert!(art.registered.iter().all(|r| *r), "{:?}", art.unregistered);
+    let (cams, points) = load_reconstruction(&ws).unwrap();
+    let tracks = load_tracks(&ws).unwrap();
+    // Ground-truth points: each track triangulated with the true cameras, through the true lens.
+    let mut gt = Vec::new();
+    let mut rec = Vec::new();
+    let (mut gt_sq, mut nobs) = (0.0, 0usize);
+    for (t, s) in &points {
+        let obs: Vec<(usize, Point2<f64>)> = tracks[*t]
+            .iter()
+            .map(|o| (o.0 as usize, Point2::new(o.2, o.3)))
+            .collect();
+        let mats: Vec<Matrix3x4<f64>> = obs
+            .iter()
+            .map(|(i, _)| {
+                cam_from_base[*i]
+                    .to_homogeneous()
+                    .fixed_view::<3, 4>(0, 0)
+                    .into_owned()
+            })
+            .collect();
+        let refs: Vec<&Matrix3x4<f64>> = mats.iter().collect();
+        let norm: Vec<[f64; 2]> = obs
+            .iter()
+            .map(|(_, p)| {
+                let n = truth.camera.unproject(*p).unwrap();
+                [n.x, n.y]
+            })
+            .collect();
+        let Some(x) = armcal::projective::triangulate_linear(&refs, &norm) else {
+            continue;
+        };
+        let x = Point3::from(x.xyz() / x.w);
+        for (i, p) in &obs {
+            let q = truth.camera.project(&(cam_from_base[*i] * x)).unwrap();
+            gt_sq += (q - p).norm_squared();
+            nobs += 1;
+        }
+        gt.push(x);
+        rec.push(*s);
+    }
+    let gt_rms = (gt_sq / nobs as f64).sqrt();
+    let h = fit_homography(&rec, &gt);
+    // After mapping, the points agree with the truth, and reproject as the truth does.
+    let mut sq = 0.0;
+    let mut dist = Vec::new();
+    for (j, (t, s)) in points.iter().enumerate() {
+        let y = h * s;
+        let y = Point3::from(y.xyz() / y.w);
+        dist.push((y - gt[j]).norm());
+        for o in &tracks[*t] {
+            let q = truth
+                .camera
+                .project(&(cam_from_base[o.0 as usize] * y))
+                .unwrap();
+            sq += (q - Point2::new(o.2, o.3)).norm_squared();
+        }
+    }
+    dist.sort_by(f64::total_cmp);
+    let mapped_rms = (sq / nobs as f64).sqrt();
+    let median_mm = dist[dist.len() / 2];
+    eprintln!(
+        "sample: BA RMS {:.3} px, ground-truth RMS {gt_rms:.3} px, mapped-points RMS {mapped_rms:.3} px, median point distance {median_mm:.3} mm, {} points",
+        art.rms_px,
+        points.len()
+    );
+    assert!(
+        art.rms_px <= 1.1 * gt_rms,
+        "BA RMS {} vs ground truth {gt_rms}",
+        art.rms_px
+    );
+    assert!(
+        mapped_rms <= 1.5 * gt_rms,
+        "mapped {mapped_rms} vs {gt_rms}"
+    );
+    assert!(median_mm < 0.5, "median distance {median_mm} mm");
+    // The cameras, mapped by H^-1, are the true ones (up to scale).
+    let hinv = h.try_inverse().unwrap();
+    for (i, c) in cams.iter().enumerate() {
+        let mapped = c.unwrap() * hinv;
+        let k = truth.camera.intrinsics.matrix();
+        let truth_p = k * cam_from_base[i]
+            .to_homogeneous()
+            .fixed_view::<3, 4>(0, 0)
+            .into_owned();
+        let (a, b) = (mapped / mapped.norm(), truth_p / truth_p.norm());
+        let diff = (a - b).norm().min((a + b).norm());
+        assert!(diff < 0.02, "camera {i} differs by {diff}");
+    }
+}
+
+#[test]
+fn tabb1_reconstructs_all_views_below_half_a_pixel() {
+    let Some(dir) = common::tabb1("tabb1_reconstructs_all_views_below_half_a_pixel") else {
+        return;
+    };
+    let d = tempfile::tempdir().unwrap();
+    let mut c = Config::default();
+    c.poses.direction = armcal::poses::Direction::HandFromBase;
+    let (ws, _) = run_until(
+        &dir,
+        &dir.join("robot_cali.txt"),
+        &d.path().join("w"),
+        c,
+        "projective",
+    )
+    .unwrap();
+    let art: ProjectiveArtifact = ws.read_json("projective", PROJECTIVE_FILE).unwrap();
+    eprintln!(
+        "tabb1: {} views, {} points, RMS {:.3} px, distortion corrects up to {:.1} px",
+        art.registered.iter().filter(|r| **r).count(),
+        art.points,
+        art.rms_px,
+        art.distortion_max_correction_px
+    );
+    assert!(art.registered.iter().all(|r| *r), "{:?}", art.unregistered);
+    assert!(art.rms_px <= 0.5, "RMS {}", art.rms_px);
+    assert!(
+        art.distortion_max_correction_px > 5.0,
+        "the visible barrel distortion was not found"
+    );
+}
+
+#[test]
+fn a_planar_scene_stops_with_a_data_error_and_keeps_upstream() {
+    use armcal::render::scene::{PlaneSpec, SceneSpec};
+    use armcal::render::texture::TextureSpec;
+    use armcal::render::{render_sequence, RenderOptions};
+    let d = tempfile::tempdir().unwrap();
+    let scene = SceneSpec {
+        planes: vec![PlaneSpec {
+            name: "floor".into(),
+            origin: [-500.0, -2000.0, 0.0],
+            u_axis: [1.0, 0.0, 0.0],
+            v_axis: [0.0, 1.0, 0.0],
+            size: [3000.0, 4000.0],
+            texture: TextureSpec::Procedural {
+                seed: 5,
+                density: 1.0,
+            },
+        }],
+        ..Default::default()
+    };
+    let o = RenderOptions {
+        images: 5,
+        supersampling: 2,
+        ..Default::default()
+    };
+    let seq = render_sequence(&scene, &o).unwrap();
+    let images = d.path().join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    for (img, name) in seq.images.iter().zip(&seq.truth.images) {
+        img.save(images.join(name)).unwrap();
+    }
+    let poses = d.path().join("poses.txt");
+    std::fs::write(
+        &poses,
+        armcal::poses::format_matrix_file(&seq.truth.base_from_hand_reported),
+    )
+    .unwrap();
+    let work = d.path().join("w");
+    let err = run_until(&images, &poses, &work, Config::default(), "projective")
+        .map(|_| ())
+        .unwrap_err();
+    assert_eq!(err.exit_code(), 1, "{err}");
+    let msg = err.to_string();
+    assert!(
+        msg.starts_with(
+            "the scene is planar: with the lens distortion removed, a homography explains "
+        ),
+        "{msg}"
+    );
+    assert!(
+        msg.ends_with(
+            "(limit 90%); a plane does not determine the structure: add objects off the plane"
+        ),
+        "{msg}"
+    );
+    // Nothing upstream is lost, and nothing of the refused stage is kept.
+    assert!(work.join("tracks/manifest.json").exists());
+    assert!(work.join("init/manifest.json").exists());
+    assert!(!work.join("projective/manifest.json").exists());
+}
