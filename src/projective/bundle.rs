@@ -206,6 +206,26 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
     for (k, ob) in problem.obs.iter().enumerate() {
         by_point[ob.point].push(k);
     }
+    // The camera pairs (row offsets in the reduced system, a <= c) that share a point: the
+    // non-zero blocks of the Schur complement. A BTreeMap keeps the assembly order fixed.
+    let mut pair_index: std::collections::BTreeMap<(usize, usize), usize> =
+        std::collections::BTreeMap::new();
+    for obs_of in &by_point {
+        let cams: Vec<usize> = obs_of
+            .iter()
+            .map(|&k| problem.obs[k].cam)
+            .filter(|&c| slot[c] != usize::MAX)
+            .map(|c| 11 * slot[c])
+            .collect();
+        for &a in &cams {
+            for &c in &cams {
+                if a <= c {
+                    let next = pair_index.len();
+                    pair_index.entry((a, c)).or_insert(next);
+                }
+            }
+        }
+    }
     let (mut cost, rms0) = problem.cost(o);
     let mut report = BundleReport {
         initial_rms_px: rms0,
@@ -348,48 +368,77 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
                 })
                 .collect();
             let g0 = 11 * free;
-            // A fixed number of chunks, summed in order: the result depends neither on the
-            // scheduling nor on the thread count, so a run is reproducible bit for bit. Each
-            // chunk's copy of the reduced system is n x n.
+            // Block-sparse accumulation of the point terms over the camera pairs that share a
+            // point, in a fixed number of chunks summed in order: the result depends neither on
+            // the scheduling nor on the thread count (bit-for-bit reproducible runs).
+            struct Partial {
+                pairs: Vec<Mat11>,
+                cam_global: Vec<SMatrix<f64, 11, 2>>,
+                global: SMatrix<f64, 2, 2>,
+                rhs: DVector<f64>,
+            }
             let chunk = npt.div_ceil(SCHUR_CHUNKS).max(1);
-            let partial: Vec<(DMatrix<f64>, DVector<f64>)> = blocks
+            let partial: Vec<Partial> = blocks
                 .par_chunks(chunk)
                 .map(|part| {
-                    part.iter().fold(
-                        (DMatrix::<f64>::zeros(n, n), DVector::<f64>::zeros(n)),
-                        |(mut s, mut rhs), b| {
-                            let Some(b) = b else { return (s, rhs) };
-                            let vig = b.vinv * b.g;
-                            for (a, wa) in &b.rows {
-                                let e = wa * b.vinv;
-                                for (c, wc) in &b.rows {
-                                    let mut view = s.view_mut((*a, *c), (11, 11));
-                                    view -= e * wc.transpose();
-                                }
-                                let mut rv = rhs.rows_mut(*a, 11);
-                                rv += wa * vig;
-                                if nk > 0 {
-                                    let blk = e * b.wg.transpose();
-                                    let mut v1 = s.view_mut((*a, g0), (11, 2));
-                                    v1 -= blk;
-                                    let mut v2 = s.view_mut((g0, *a), (2, 11));
-                                    v2 -= blk.transpose();
+                    let mut acc = Partial {
+                        pairs: vec![Mat11::zeros(); pair_index.len()],
+                        cam_global: vec![
+                            SMatrix::<f64, 11, 2>::zeros();
+                            if nk > 0 { free } else { 0 }
+                        ],
+                        global: SMatrix::<f64, 2, 2>::zeros(),
+                        rhs: DVector::<f64>::zeros(n),
+                    };
+                    for b in part.iter().flatten() {
+                        let vig = b.vinv * b.g;
+                        for (a, wa) in &b.rows {
+                            let e = wa * b.vinv;
+                            for (c, wc) in &b.rows {
+                                if a <= c {
+                                    if let Some(&k) = pair_index.get(&(*a, *c)) {
+                                        acc.pairs[k] -= e * wc.transpose();
+                                    }
                                 }
                             }
+                            let mut rv = acc.rhs.rows_mut(*a, 11);
+                            rv += wa * vig;
                             if nk > 0 {
-                                let mut v = s.view_mut((g0, g0), (2, 2));
-                                v -= b.wg * b.vinv * b.wg.transpose();
-                                let mut rv = rhs.rows_mut(g0, 2);
-                                rv += b.wg * vig;
+                                acc.cam_global[*a / 11] -= e * b.wg.transpose();
                             }
-                            (s, rhs)
-                        },
-                    )
+                        }
+                        if nk > 0 {
+                            acc.global -= b.wg * b.vinv * b.wg.transpose();
+                            let mut rv = acc.rhs.rows_mut(g0, 2);
+                            rv += b.wg * vig;
+                        }
+                    }
+                    acc
                 })
                 .collect();
-            for (ds, drhs) in partial {
-                s += ds;
-                rhs += drhs;
+            for acc in partial {
+                for (&(a, c), &k) in pair_index.iter() {
+                    let blk = acc.pairs[k];
+                    {
+                        let mut v = s.view_mut((a, c), (11, 11));
+                        v += blk;
+                    }
+                    if a != c {
+                        let mut v = s.view_mut((c, a), (11, 11));
+                        v += blk.transpose();
+                    }
+                }
+                if nk > 0 {
+                    for (f, cg) in acc.cam_global.iter().enumerate() {
+                        let mut v1 = s.view_mut((11 * f, g0), (11, 2));
+                        v1 += cg;
+                        let mut v2 = s.view_mut((g0, 11 * f), (2, 11));
+                        v2 += cg.transpose();
+                    }
+                    let mut v = s.view_mut((g0, g0), (2, 2));
+                    v += acc.global;
+                }
+                rhs += acc.rhs;
             }
             let vinv: Vec<Matrix3<f64>> = blocks
                 .iter()
@@ -399,7 +448,7 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
                 .iter()
                 .map(|b| b.as_ref().map(|b| b.g).unwrap_or_else(SVector::zeros))
                 .collect();
-            let Some(chol) = s.clone().cholesky() else {
+            let Some(dy) = crate::util::cholesky::solve(s, &rhs) else {
                 lambda *= 10.0;
                 report.iterations.push(Iteration {
                     cost,
@@ -413,7 +462,6 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
                 }
                 continue;
             };
-            let dy = chol.solve(&rhs);
             // Back-substitution and the trial update.
             let dcam = |c: usize| -> SVector<f64, 11> {
                 if slot[c] == usize::MAX {

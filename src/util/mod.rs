@@ -1,5 +1,6 @@
 //! Small shared helpers: content hashes, atomic writes, natural ordering of file names.
 
+pub mod cholesky;
 pub mod fsio;
 pub mod hash;
 pub mod natural;

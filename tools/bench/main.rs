@@ -49,6 +49,21 @@ struct Data {
 enum Command {
     Frontend(Data),
     Matchers(Data),
+    /// The projective bundle adjustment on synthetic problems of 20 to 200 views, beside Ceres.
+    Bundle(BundleArgs),
+}
+
+#[derive(clap::Args)]
+struct BundleArgs {
+    /// Views of each problem (points grow with them: 2k, 8k, 20k, 50k at 20, 50, 100, 200).
+    #[arg(long, value_delimiter = ',', default_value = "20,50,100,200")]
+    views: Vec<usize>,
+    /// Levenberg-Marquardt iterations timed.
+    #[arg(long, default_value_t = 10)]
+    iterations: usize,
+    /// The Ceres peer (built by tools/bench/ceres/build.sh); skipped where absent.
+    #[arg(long, default_value = "target/ceres_projective_ba")]
+    ceres: PathBuf,
 }
 
 fn config(d: &Data) -> anyhow::Result<Config> {
@@ -348,9 +363,172 @@ fn matchers(d: &Data) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A synthetic projective problem: cameras on an arc looking at a cloud, each point seen by a
+/// window of about 8 consecutive views, observations with 0.5 px noise, a perturbed start.
+fn synthetic(views: usize) -> armcal::projective::bundle::Problem {
+    use armcal::projective::bundle::{Obs, Problem};
+    use armcal::util::hash::mix;
+    use nalgebra::{Matrix3, Matrix3x4, Rotation3, Vector3, Vector4};
+    let u = |a: u64, b: u64| (mix(a, b) >> 11) as f64 / (1u64 << 53) as f64;
+    let points = match views {
+        v if v <= 20 => 2000,
+        v if v <= 50 => 8000,
+        v if v <= 100 => 20000,
+        v => 250 * v,
+    };
+    let k = Matrix3::new(800.0, 0.0, 320.0, 0.0, 800.0, 240.0, 0.0, 0.0, 1.0);
+    let cams: Vec<Matrix3x4<f64>> = (0..views)
+        .map(|i| {
+            let a = -0.6 + 1.2 * i as f64 / views as f64;
+            let r =
+                Rotation3::from_scaled_axis(Vector3::new(0.05 * (i as f64 * 0.7).sin(), -a, 0.02));
+            let c = Vector3::new(
+                1500.0 * a.sin(),
+                30.0 * (i as f64 * 0.3).cos(),
+                -1500.0 * a.cos() + 1500.0,
+            );
+            let mut rt = Matrix3x4::zeros();
+            rt.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
+            rt.set_column(3, &(-(r * c)));
+            let p = k * rt;
+            p / p.norm()
+        })
+        .collect();
+    let mut pts = Vec::with_capacity(points);
+    let mut obs = Vec::new();
+    let gauss = |a: u64, b: u64| {
+        (-2.0 * u(a, b).max(1e-300).ln()).sqrt() * (std::f64::consts::TAU * u(a, b ^ 0xFF)).cos()
+    };
+    for j in 0..points {
+        let s = Vector4::new(
+            600.0 * (u(j as u64, 1) - 0.5),
+            400.0 * (u(j as u64, 2) - 0.5),
+            1500.0 + 600.0 * (u(j as u64, 3) - 0.5),
+            1.0,
+        );
+        let first = ((u(j as u64, 4) * views as f64) as usize).min(views.saturating_sub(8));
+        let mut seen = 0;
+        for c in first..(first + 8).min(views) {
+            let h = cams[c] * s;
+            let (x, y) = (h.x / h.z, h.y / h.z);
+            if (0.0..640.0).contains(&x) && (0.0..480.0).contains(&y) {
+                obs.push(Obs {
+                    cam: c,
+                    point: pts.len(),
+                    x: [
+                        x + 0.5 * gauss(j as u64, 10 + c as u64),
+                        y + 0.5 * gauss(j as u64, 1000 + c as u64),
+                    ],
+                });
+                seen += 1;
+            }
+        }
+        if seen < 2 {
+            obs.truncate(obs.len() - seen);
+            continue;
+        }
+        pts.push(s / s.norm());
+    }
+    let jitter = |m: f64, a: u64, b: u64| m * (1.0 + 1e-4 * (u(a, b) - 0.5));
+    Problem {
+        cams: cams
+            .iter()
+            .enumerate()
+            .map(|(c, p)| {
+                if c == 0 {
+                    *p
+                } else {
+                    p.map_with_location(|r, q, v| jitter(v, 7 + c as u64, (4 * r + q) as u64))
+                }
+            })
+            .collect(),
+        points: pts
+            .iter()
+            .enumerate()
+            .map(|(j, s)| {
+                let t = s.map_with_location(|r, _, v| jitter(v, 100_000 + j as u64, r as u64));
+                t / t.norm()
+            })
+            .collect(),
+        obs,
+        fixed: (0..views).map(|c| c == 0).collect(),
+        distortion: armcal::projective::distortion::RadialDistortion::none(640, 480),
+        estimate_distortion: false,
+    }
+}
+
+fn bundle(b: &BundleArgs) -> anyhow::Result<()> {
+    use std::io::Write;
+    let threads = rayon::current_num_threads();
+    println!("projective bundle adjustment, {} LM iterations timed, {threads} threads (Ceres: DENSE_SCHUR, SphereManifold, autodiff)", b.iterations);
+    println!("| views | points | observations | armcal s/iter | Ceres s/iter | armcal / Ceres | final RMS armcal / Ceres (px) |");
+    println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    for &v in &b.views {
+        let mut p = synthetic(v);
+        let file = tempfile::NamedTempFile::new()?;
+        {
+            let mut w = std::io::BufWriter::new(file.as_file());
+            writeln!(w, "{} {} {}", p.cams.len(), p.points.len(), p.obs.len())?;
+            for c in &p.cams {
+                let row: Vec<String> = (0..12)
+                    .map(|k| format!("{:.17e}", c[(k / 4, k % 4)]))
+                    .collect();
+                writeln!(w, "{}", row.join(" "))?;
+            }
+            for s in &p.points {
+                writeln!(w, "{:.17e} {:.17e} {:.17e} {:.17e}", s[0], s[1], s[2], s[3])?;
+            }
+            for o in &p.obs {
+                writeln!(w, "{} {} {:.17e} {:.17e}", o.cam, o.point, o.x[0], o.x[1])?;
+            }
+        }
+        let opts = armcal::projective::bundle::BundleOptions {
+            max_iterations: b.iterations,
+            function_tolerance: 0.0,
+            step_tolerance: 0.0,
+            ..Default::default()
+        };
+        let (npts, nobs) = (p.points.len(), p.obs.len());
+        let rep = armcal::projective::bundle::adjust(&mut p, &opts);
+        let ours = rep.seconds / rep.iterations.len().max(1) as f64;
+        let (theirs, their_rms) = if b.ceres.is_file() {
+            let out = std::process::Command::new(&b.ceres)
+                .arg(file.path())
+                .arg(threads.to_string())
+                .arg(b.iterations.to_string())
+                .output()?;
+            let text = String::from_utf8_lossy(&out.stdout).to_string();
+            let field = |name: &str| {
+                text.split_whitespace()
+                    .skip_while(|t| *t != name)
+                    .nth(1)
+                    .and_then(|v| v.parse::<f64>().ok())
+                    .unwrap_or(f64::NAN)
+            };
+            (field("per_iteration_s"), field("final_rms"))
+        } else {
+            (f64::NAN, f64::NAN)
+        };
+        println!(
+            "| {v} | {npts} | {nobs} | {ours:.4} | {theirs:.4} | {:.2} | {:.4} / {:.4} |",
+            ours / theirs,
+            rep.final_rms_px,
+            their_rms
+        );
+    }
+    if !b.ceres.is_file() {
+        println!(
+            "(no Ceres peer at {}: build it with tools/bench/ceres/build.sh)",
+            b.ceres.display()
+        );
+    }
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Frontend(d) => frontend(&d),
         Command::Matchers(d) => matchers(&d),
+        Command::Bundle(b) => bundle(&b),
     }
 }

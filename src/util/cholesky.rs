@@ -1,0 +1,132 @@
+//! A blocked, right-looking dense Cholesky factorisation A = L L^T (Golub & Van Loan alg.
+//! 4.2.1 in blocks), for the reduced camera systems of the bundle adjustments. nalgebra's
+//! Cholesky is unblocked (scalar, cache-unfriendly at n ~ 2000); here each panel is factorised
+//! unblocked, the column below it solved against it, and the lower triangle of the trailing
+//! matrix updated by GEMM products (matrixmultiply's kernels), one per column block, in
+//! parallel: that is where the O(n^3) work goes.
+
+use nalgebra::{DMatrix, DVector};
+
+/// Panel width.
+const BLOCK: usize = 96;
+
+/// Factorises the symmetric positive definite `a` in place into its lower Cholesky factor
+/// (the upper triangle is left as garbage); `false` if `a` is not positive definite.
+pub fn factor(a: &mut DMatrix<f64>) -> bool {
+    let n = a.nrows();
+    let mut k = 0;
+    while k < n {
+        let b = BLOCK.min(n - k);
+        // Panel: unblocked Cholesky of the diagonal block.
+        let mut d = a.view((k, k), (b, b)).clone_owned();
+        for j in 0..b {
+            let mut s = d[(j, j)];
+            for p in 0..j {
+                s -= d[(j, p)] * d[(j, p)];
+            }
+            if !(s > 0.0) || !s.is_finite() {
+                return false;
+            }
+            let l = s.sqrt();
+            d[(j, j)] = l;
+            for i in j + 1..b {
+                let mut t = d[(i, j)];
+                for p in 0..j {
+                    t -= d[(i, p)] * d[(j, p)];
+                }
+                d[(i, j)] = t / l;
+            }
+        }
+        for j in 0..b {
+            for i in 0..j {
+                d[(i, j)] = 0.0;
+            }
+        }
+        a.view_mut((k, k), (b, b)).copy_from(&d);
+        let rest = n - k - b;
+        if rest > 0 {
+            // L21 = A21 L11^-T: solve L11 Y = A21^T.
+            let a21t = a.view((k + b, k), (rest, b)).transpose();
+            let Some(y) = d.solve_lower_triangular(&a21t) else {
+                return false;
+            };
+            let l21 = y.transpose();
+            a.view_mut((k + b, k), (rest, b)).copy_from(&l21);
+            // A22 -= L21 L21^T, lower triangle only: one product per column block, computed in
+            // parallel (rows from the block's first column down), then subtracted in order.
+            use rayon::prelude::*;
+            let col_blocks: Vec<usize> = (0..rest).step_by(BLOCK).collect();
+            let products: Vec<DMatrix<f64>> = col_blocks
+                .par_iter()
+                .map(|&j0| {
+                    let w = BLOCK.min(rest - j0);
+                    let below = l21.rows(j0, rest - j0);
+                    let cols = l21.rows(j0, w);
+                    below * cols.transpose()
+                })
+                .collect();
+            let mut a22 = a.view_mut((k + b, k + b), (rest, rest));
+            for (&j0, prod) in col_blocks.iter().zip(&products) {
+                for c in 0..prod.ncols() {
+                    for r in c..prod.nrows() {
+                        a22[(j0 + r, j0 + c)] -= prod[(r, c)];
+                    }
+                }
+            }
+        }
+        k += b;
+    }
+    true
+}
+
+/// Solves A x = b for the symmetric positive definite A; `None` if it is not.
+pub fn solve(mut a: DMatrix<f64>, b: &DVector<f64>) -> Option<DVector<f64>> {
+    if !factor(&mut a) {
+        return None;
+    }
+    let n = a.nrows();
+    // Forward: L y = b; backward: L^T x = y.
+    let mut y = b.clone();
+    for i in 0..n {
+        let mut s = y[i];
+        for p in 0..i {
+            s -= a[(i, p)] * y[p];
+        }
+        y[i] = s / a[(i, i)];
+    }
+    let mut x = y;
+    for i in (0..n).rev() {
+        let mut s = x[i];
+        for p in i + 1..n {
+            s -= a[(p, i)] * x[p];
+        }
+        x[i] = s / a[(i, i)];
+    }
+    Some(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn agrees_with_nalgebra_and_solves() {
+        for n in [5, 96, 97, 250] {
+            let m = DMatrix::<f64>::from_fn(n, n, |i, j| {
+                (((i * 31 + j * 17) % 23) as f64 - 11.0) / 7.0
+            });
+            let a = &m * m.transpose() + DMatrix::<f64>::identity(n, n) * n as f64;
+            let b = DVector::<f64>::from_fn(n, |i, _| (i as f64).sin());
+            let x = solve(a.clone(), &b).unwrap();
+            assert!((&a * &x - &b).norm() < 1e-9 * b.norm(), "{n}");
+            let mut l = a.clone();
+            assert!(factor(&mut l));
+            let l = l.lower_triangle();
+            let reference = a.clone().cholesky().unwrap().l();
+            assert!((l - reference).norm() < 1e-9 * a.norm(), "{n}");
+        }
+        let mut not_pd = DMatrix::<f64>::identity(3, 3);
+        not_pd[(2, 2)] = -1.0;
+        assert!(!factor(&mut not_pd));
+    }
+}
