@@ -31,12 +31,17 @@ pub enum Error {
     Init(#[from] crate::pipeline::init::InitError),
     #[error(transparent)]
     Projective(#[from] crate::pipeline::projective::ProjectiveError),
+    #[error(transparent)]
+    Upgrade(#[from] crate::pipeline::upgrade::UpgradeError),
 }
 
 impl Error {
     pub fn exit_code(&self) -> i32 {
         match self {
-            Error::DegenerateMotion { .. } | Error::Init(_) | Error::Projective(_) => EXIT_DATA,
+            Error::DegenerateMotion { .. }
+            | Error::Init(_)
+            | Error::Projective(_)
+            | Error::Upgrade(_) => EXIT_DATA,
             _ => EXIT_INPUT,
         }
     }

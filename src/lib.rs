@@ -30,6 +30,7 @@ pub mod projective;
 pub mod render;
 pub mod runner;
 pub mod tracks;
+pub mod upgrade;
 pub mod util;
 
 pub use error::Error;

@@ -45,6 +45,8 @@ enum Command {
     Init(StageArgs),
     /// Stage `projective`: all views (DLT resection) and the projective bundle adjustment.
     Projective(StageArgs),
+    /// Stage `upgrade`: the metric upgrade by the robot motions (eq. 6), intrinsics and hand-eye.
+    Upgrade(StageArgs),
 }
 
 #[derive(Args)]
@@ -250,6 +252,9 @@ fn real_main() -> anyhow::Result<()> {
         }
         Command::Projective(a) => {
             run_stage("projective", a)?;
+        }
+        Command::Upgrade(a) => {
+            run_stage("upgrade", a)?;
         }
         Command::Poses(a) => {
             run_stage("poses", a)?;

@@ -14,6 +14,7 @@ use crate::pipeline::init::InitOptions;
 use crate::pipeline::projective::ProjectiveOptions;
 use crate::poses::PoseOptions;
 use crate::tracks::TrackOptions;
+use crate::upgrade::UpgradeOptions;
 
 /// Where the data are. Paths are stored absolute in a work directory's config.toml.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -38,6 +39,7 @@ pub struct Config {
     pub tracks: TrackOptions,
     pub init: InitOptions,
     pub projective: ProjectiveOptions,
+    pub upgrade: UpgradeOptions,
 }
 
 #[derive(Debug, thiserror::Error)]

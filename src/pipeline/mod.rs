@@ -15,6 +15,7 @@ pub mod motion;
 pub mod poses;
 pub mod projective;
 pub mod tracks;
+pub mod upgrade;
 
 use crate::options::Config;
 use crate::runner::{RunnerError, Stage, Status, Workspace};
@@ -27,6 +28,7 @@ pub use motion::MotionStage;
 pub use poses::{Frame, PosesArtifact, PosesStage};
 pub use projective::ProjectiveStage;
 pub use tracks::TracksStage;
+pub use upgrade::UpgradeStage;
 
 /// Every stage built so far, in pipeline order.
 pub fn stages() -> Vec<Box<dyn Stage>> {
@@ -38,6 +40,7 @@ pub fn stages() -> Vec<Box<dyn Stage>> {
         Box::new(TracksStage),
         Box::new(InitStage),
         Box::new(ProjectiveStage),
+        Box::new(UpgradeStage),
     ]
 }
 

@@ -1,0 +1,191 @@
+//! Stage `upgrade`: the projective reconstruction made metric by the robot's motions (eq. 6),
+//! refused when the motion check failed. Artifacts: `upgrade.json` (Y_1, the intrinsics and
+//! hand-eye transform from the RQ decomposition of M = N_1 Y_1, every start of the search with
+//! its cost, the residuals) and `points_base.npy` (track, x, y, z: the metric scene in the
+//! robot-base frame, mm).
+
+use nalgebra::{Matrix3x4, Matrix4, Vector4};
+use serde::{Deserialize, Serialize};
+
+use crate::geometry::rigid::{rigid, serde_rigid};
+use crate::geometry::rotation::nearest_rotation;
+use crate::geometry::{Intrinsics, Rigid};
+use crate::motion::{MotionReport, Verdict};
+use crate::options::Config;
+use crate::runner::{Stage, StageContext, Workspace};
+use crate::upgrade::{decompose, solve, Start};
+use crate::util::npy::to_npy;
+use crate::Error;
+
+use super::motion::MOTION_FILE;
+use super::poses::{PosesArtifact, POSES_FILE};
+use super::projective::{load_reconstruction, ProjectiveArtifact, PROJECTIVE_FILE};
+use super::tracks::load_tracks;
+
+pub const UPGRADE_FILE: &str = "upgrade.json";
+pub const POINTS_BASE_FILE: &str = "points_base.npy";
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct UpgradeArtifact {
+    /// Position 1 of the paper: the view whose hand frame the metric points are first in.
+    pub reference: String,
+    pub views: usize,
+    /// Y_1, row-major: hand_1 coordinates (mm) to projective coordinates.
+    pub y: [[f64; 4]; 4],
+    /// The paper's Table 1 row: alpha_u, alpha_v, skew r, u0, v0 (px).
+    pub intrinsics: Intrinsics,
+    /// X of eq. 4: hand coordinates to camera coordinates, mm.
+    #[serde(with = "serde_rigid")]
+    pub cam_from_hand: Rigid,
+    /// X^-1, as OpenCV's calibrateHandEye and ROS report it.
+    #[serde(with = "serde_rigid")]
+    pub hand_from_cam: Rigid,
+    /// RMS of the normalised residuals of eq. 6 at the solution.
+    pub equation_rms: f64,
+    /// Reprojection RMS of the metric points through C X B_1i (with the projective stage's
+    /// distortion correction), px.
+    pub metric_rms_px: f64,
+    pub starts: Vec<Start>,
+    pub motion_verdict: Verdict,
+    pub warnings: Vec<String>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum UpgradeError {
+    #[error("the self-calibration equations (eq. 6) have no well-conditioned solution from any of the {starts} starts; give --focal-guess or a hand-eye rotation guess")]
+    NoSolution { starts: usize },
+}
+
+pub struct UpgradeStage;
+
+impl Stage for UpgradeStage {
+    fn name(&self) -> &'static str {
+        "upgrade"
+    }
+    fn upstream(&self) -> &'static [&'static str] {
+        &["poses", "motion", "projective"]
+    }
+    fn options(&self, config: &Config) -> serde_json::Value {
+        serde_json::to_value(&config.upgrade).unwrap_or_default()
+    }
+    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+        let motion: MotionReport = ctx.ws.read_json("motion", MOTION_FILE)?;
+        if motion.verdict == Verdict::Fail {
+            return Err(Error::DegenerateMotion {
+                summary: motion.summary(),
+            });
+        }
+        let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
+        let proj: ProjectiveArtifact = ctx.ws.read_json("projective", PROJECTIVE_FILE)?;
+        let (cams, points) = load_reconstruction(ctx.ws)?;
+        let ids: Vec<usize> = (0..cams.len()).filter(|&i| cams[i].is_some()).collect();
+        let reference = ids[0];
+        let n: Vec<Matrix3x4<f64>> = ids.iter().filter_map(|&i| cams[i]).collect();
+        let base_from_ref = poses.frames[reference].base_from_hand;
+        let b: Vec<Rigid> = ids
+            .iter()
+            .map(|&i| poses.frames[i].base_from_hand.inverse() * base_from_ref)
+            .collect();
+        let size = (
+            proj.distortion.center[0] * 2.0 + 1.0,
+            proj.distortion.center[1] * 2.0 + 1.0,
+        );
+        let sol = solve(
+            &n,
+            &b,
+            0,
+            size.0.round() as u32,
+            size.1.round() as u32,
+            &ctx.config.upgrade,
+        )
+        .ok_or(UpgradeError::NoSolution { starts: 24 })?;
+        let m = n[0] * sol.y;
+        let (c, r, t) = decompose(&m);
+        let cam_from_hand = rigid(nearest_rotation(&r), t);
+        let intrinsics = Intrinsics {
+            alpha_u: c[(0, 0)],
+            alpha_v: c[(1, 1)],
+            skew: c[(0, 1)],
+            u0: c[(0, 2)],
+            v0: c[(1, 2)],
+        };
+        // Metric points: P = Y^-1 S (hand_1 frame), then base_from_hand_1 P.
+        let yinv: Matrix4<f64> = sol.y.try_inverse().ok_or(UpgradeError::NoSolution {
+            starts: sol.starts.len(),
+        })?;
+        let tracks = load_tracks(ctx.ws)?;
+        let mut rows = Vec::new();
+        let (mut sq, mut count) = (0.0, 0usize);
+        for (track, s) in &points {
+            let p: Vector4<f64> = yinv * s;
+            if p.w.abs() < 1e-12 {
+                continue;
+            }
+            let ph = nalgebra::Point3::from(p.xyz() / p.w);
+            let pb = base_from_ref * ph;
+            rows.extend_from_slice(&[*track as f64, pb.x, pb.y, pb.z]);
+            for o in &tracks[*track] {
+                let i = o.0 as usize;
+                if cams[i].is_none() {
+                    continue;
+                }
+                let pc = cam_from_hand * (poses.frames[i].base_from_hand.inverse() * pb);
+                if pc.z <= 0.0 {
+                    continue;
+                }
+                let q = c * pc.coords;
+                let u = proj.distortion.undistort([o.2, o.3]);
+                sq += (q.x / q.z - u[0]).powi(2) + (q.y / q.z - u[1]).powi(2);
+                count += 1;
+            }
+        }
+        let npts = rows.len() / 4;
+        ctx.write(POINTS_BASE_FILE, &to_npy(&rows, npts, 4))?;
+        let mut warnings = Vec::new();
+        if motion.verdict == Verdict::Weak {
+            warnings.push(format!(
+                "the motions determine the calibration only weakly: {}",
+                motion.summary()
+            ));
+        }
+        if intrinsics.skew.abs() > 0.05 * intrinsics.alpha_u {
+            warnings.push(format!(
+                "the skew r = {:.1} px is large: a sign of a poor solution, not of the camera",
+                intrinsics.skew
+            ));
+        }
+        let art = UpgradeArtifact {
+            reference: poses.frames[reference].image.clone(),
+            views: ids.len(),
+            y: [0, 1, 2, 3].map(|r| [0, 1, 2, 3].map(|k| sol.y[(r, k)])),
+            intrinsics,
+            cam_from_hand,
+            hand_from_cam: cam_from_hand.inverse(),
+            equation_rms: sol.rms,
+            metric_rms_px: (sq / count.max(1) as f64).sqrt(),
+            starts: sol.starts,
+            motion_verdict: motion.verdict,
+            warnings,
+        };
+        ctx.write_json(UPGRADE_FILE, &art)?;
+        let h = art.hand_from_cam;
+        Ok(serde_json::json!({
+            "alpha_u": intrinsics.alpha_u, "alpha_v": intrinsics.alpha_v, "skew": intrinsics.skew,
+            "u0": intrinsics.u0, "v0": intrinsics.v0,
+            "hand_from_cam_translation_mm": [h.translation.vector.x, h.translation.vector.y, h.translation.vector.z],
+            "hand_from_cam_rotation_deg": h.rotation.angle().to_degrees(),
+            "metric_rms_px": art.metric_rms_px,
+            "points": npts,
+        }))
+    }
+    fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
+        let a: UpgradeArtifact = ws.read_json("upgrade", UPGRADE_FILE)?;
+        let c = &a.intrinsics;
+        let mut out = vec![format!(
+            "alpha_u {:.2}  alpha_v {:.2}  alpha_u/alpha_v {:.4}  r {:.2}  u0 {:.2}  v0 {:.2}  (px); metric reprojection RMS {:.3} px",
+            c.alpha_u, c.alpha_v, c.alpha_u / c.alpha_v, c.skew, c.u0, c.v0, a.metric_rms_px
+        )];
+        out.extend(a.warnings.iter().map(|w| format!("warning: {w}")));
+        Ok(out)
+    }
+}

@@ -1,0 +1,446 @@
+//! The self-calibration upgrade (the paper's sections 3 and 4.2): from projective cameras N_i
+//! and the known hand motions B_1i = hand_i_from_hand_1 to the 4x4 Y_1 with
+//!   N_1 Y_1 B_1i = lambda_i N_i Y_1   (eq. 6),
+//! so that M = N_1 Y_1 = C X (eq. 4), P_j = Y_1^-1 S_j (metric points in the hand_1 frame),
+//! and the RQ decomposition of M gives the intrinsics C and X = cam_from_hand (eq. 17).
+//!
+//! - Linear step (section 4.2, conventions.md): from an approximation M_0 = C_0 X_0, each view
+//!   gives N_i Y_1 = mu_i M_0 B_1i, 12 equations linear and homogeneous in the 16 entries of Y_1
+//!   and mu_i; all views are stacked and solved by SVD. Image coordinates are normalised
+//!   (Hartley) and translations divided by their mean length L (hand coordinates in units of L:
+//!   B~ = D B D^-1, Y = Y~ D, D = diag(1, 1, 1, L)), else the system is badly conditioned.
+//! - Nonlinear step: Levenberg-Marquardt on Y_1 (unit Frobenius norm, 15 dof) over all the
+//!   constraints of eq. 6, in a normalised form that stays well conditioned: the scale of both
+//!   sides is divided out, e_i = A_i / |A_i| - sign(<A_i, C_i>) C_i / |C_i| with
+//!   A_i = N_1 Y_1 B_1i, C_i = N_i Y_1 (12 residuals a view, independent of lambda_i).
+
+use nalgebra::{DMatrix, DVector, Matrix3, Matrix3x4, Matrix4, SVector};
+use serde::{Deserialize, Serialize};
+
+use crate::geometry::Rigid;
+
+/// Initial approximation and stopping rules.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct UpgradeOptions {
+    /// Focal length guess, px; 0: the larger image side.
+    pub focal_guess_px: f64,
+    /// Hand-eye rotation guess (cam_from_hand) as a rotation vector, deg; `None`: try the 24
+    /// axis-aligned rotations and keep the start that ends with the lowest cost.
+    pub hand_eye_rotation_guess_deg: Option<[f64; 3]>,
+    /// Hand-eye translation guess (cam_from_hand), mm.
+    pub hand_eye_translation_guess_mm: [f64; 3],
+    pub max_iterations: usize,
+}
+
+impl Default for UpgradeOptions {
+    fn default() -> Self {
+        UpgradeOptions {
+            focal_guess_px: 0.0,
+            hand_eye_rotation_guess_deg: None,
+            hand_eye_translation_guess_mm: [0.0; 3],
+            max_iterations: 100,
+        }
+    }
+}
+
+/// The outcome of one start.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Start {
+    /// cam_from_hand rotation of the start, as a rotation vector (deg).
+    pub rotation_deg: [f64; 3],
+    /// Sum of squared normalised residuals (`None` where not finite).
+    pub linear_cost: Option<f64>,
+    pub final_cost: Option<f64>,
+    pub iterations: usize,
+    /// Condition number of Y at the end (a near-singular Y is a degenerate solution).
+    pub condition: Option<f64>,
+}
+
+/// The solution of eq. 6.
+#[derive(Debug, Clone)]
+pub struct Solution {
+    /// Y_1 (hand_1 coordinates in mm to projective coordinates).
+    pub y: Matrix4<f64>,
+    /// RMS of the normalised residuals e_i.
+    pub rms: f64,
+    pub starts: Vec<Start>,
+}
+
+/// The 24 rotations that map the coordinate axes onto the coordinate axes (det +1).
+pub fn axis_aligned_rotations() -> Vec<Matrix3<f64>> {
+    let mut out = Vec::new();
+    let perms = [
+        [0, 1, 2],
+        [0, 2, 1],
+        [1, 0, 2],
+        [1, 2, 0],
+        [2, 0, 1],
+        [2, 1, 0],
+    ];
+    for p in perms {
+        for signs in 0..8 {
+            let mut m = Matrix3::zeros();
+            for r in 0..3 {
+                m[(r, p[r])] = if signs & (1 << r) != 0 { -1.0 } else { 1.0 };
+            }
+            if m.determinant() > 0.0 {
+                out.push(m);
+            }
+        }
+    }
+    out
+}
+
+fn normalised(m: &Matrix3x4<f64>) -> Matrix3x4<f64> {
+    m / m.norm().max(1e-300)
+}
+
+/// Residuals e_i of the nonlinear step (12 per view, views other than the reference).
+fn residuals(
+    y: &Matrix4<f64>,
+    n: &[Matrix3x4<f64>],
+    b: &[Matrix4<f64>],
+    reference: usize,
+    out: &mut Vec<f64>,
+) {
+    out.clear();
+    let m = n[reference] * y;
+    for i in 0..n.len() {
+        if i == reference {
+            continue;
+        }
+        let a = normalised(&(m * b[i]));
+        let c = normalised(&(n[i] * y));
+        let s = if a.dot(&c) >= 0.0 { 1.0 } else { -1.0 };
+        out.extend((a - c * s).iter().copied());
+    }
+}
+
+fn cost(y: &Matrix4<f64>, n: &[Matrix3x4<f64>], b: &[Matrix4<f64>], reference: usize) -> f64 {
+    let mut r = Vec::new();
+    residuals(y, n, b, reference, &mut r);
+    r.iter().map(|v| v * v).sum()
+}
+
+/// The linear step: Y~ from N_i Y~ = mu_i M0 B~_1i, all views stacked (SVD).
+pub fn linear(
+    n: &[Matrix3x4<f64>],
+    b: &[Matrix4<f64>],
+    m0: &Matrix3x4<f64>,
+) -> Option<Matrix4<f64>> {
+    let k = n.len();
+    let mut a = DMatrix::<f64>::zeros(12 * k, 16 + k);
+    for i in 0..k {
+        let ni = normalised(&n[i]);
+        let rhs = m0 * b[i];
+        let rhs = rhs / rhs.norm().max(1e-300);
+        for r in 0..3 {
+            for c in 0..4 {
+                let row = 12 * i + 4 * r + c;
+                // (N_i Y)_{rc} = sum_q N_i[r, q] Y[q, c]
+                for q in 0..4 {
+                    a[(row, 4 * q + c)] = ni[(r, q)];
+                }
+                a[(row, 16 + i)] = -rhs[(r, c)];
+            }
+        }
+    }
+    let svd = a.svd(false, true);
+    let v_t = svd.v_t?;
+    let j = svd.singular_values.imin();
+    let y = Matrix4::from_fn(|q, c| v_t[(j, 4 * q + c)]);
+    Some(y / y.norm())
+}
+
+/// Levenberg-Marquardt on Y (unit norm), numerical Jacobian in the tangent space.
+pub fn refine(
+    y0: &Matrix4<f64>,
+    n: &[Matrix3x4<f64>],
+    b: &[Matrix4<f64>],
+    reference: usize,
+    max_iterations: usize,
+) -> (Matrix4<f64>, f64, usize) {
+    let mut y = *y0 / y0.norm();
+    let mut c = cost(&y, n, b, reference);
+    let mut lambda = 1e-3;
+    let mut it = 0;
+    let mut r0 = Vec::new();
+    let mut r1 = Vec::new();
+    while it < max_iterations {
+        it += 1;
+        let v = SVector::<f64, 16>::from_iterator(y.transpose().iter().copied());
+        let basis: nalgebra::SMatrix<f64, 16, 15> = crate::projective::tangent_basis(&v);
+        residuals(&y, n, b, reference, &mut r0);
+        let m = r0.len();
+        let mut jac = DMatrix::<f64>::zeros(m, 15);
+        let h = 1e-7;
+        for d in 0..15 {
+            let vp = v + basis.column(d) * h;
+            let yp = Matrix4::from_row_slice(vp.as_slice());
+            residuals(&yp, n, b, reference, &mut r1);
+            for k in 0..m {
+                jac[(k, d)] = (r1[k] - r0[k]) / h;
+            }
+        }
+        let jtj = jac.transpose() * &jac;
+        let jtr = jac.transpose() * DVector::from_vec(r0.clone());
+        let mut improved = false;
+        for _ in 0..10 {
+            let mut damped = jtj.clone();
+            for d in 0..15 {
+                damped[(d, d)] += lambda * jtj[(d, d)].max(1e-12);
+            }
+            let Some(step) = damped.cholesky().map(|ch| ch.solve(&jtr)) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let vn = v - basis * step;
+            let yn = Matrix4::from_row_slice((vn / vn.norm()).as_slice());
+            let cn = cost(&yn, n, b, reference);
+            if cn < c {
+                let rel = (c - cn) / c.max(1e-300);
+                y = yn;
+                c = cn;
+                lambda = (lambda / 3.0).max(1e-12);
+                improved = true;
+                if rel < 1e-12 {
+                    return (y, c, it);
+                }
+                break;
+            }
+            lambda *= 4.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    (y, c, it)
+}
+
+/// Solves eq. 6 for Y_1. `n`: the projective cameras of the views; `hand_from_ref[i]` =
+/// B_1i = hand_i_from_hand_ref (mm); `reference`: the index of position 1; `width, height`:
+/// the image size (for the normalisation and the default focal length).
+pub fn solve(
+    n: &[Matrix3x4<f64>],
+    hand_from_ref: &[Rigid],
+    reference: usize,
+    width: u32,
+    height: u32,
+    o: &UpgradeOptions,
+) -> Option<Solution> {
+    // Hartley-style image normalisation, shared by every camera and by M0.
+    let s = std::f64::consts::SQRT_2 / (0.5 * (width as f64).hypot(height as f64));
+    let t = Matrix3::new(
+        s,
+        0.0,
+        -s * (width as f64 - 1.0) / 2.0,
+        0.0,
+        s,
+        -s * (height as f64 - 1.0) / 2.0,
+        0.0,
+        0.0,
+        1.0,
+    );
+    let nn: Vec<Matrix3x4<f64>> = n.iter().map(|p| normalised(&(t * p))).collect();
+    // Translations in units of their mean length.
+    let l = (hand_from_ref
+        .iter()
+        .map(|b| b.translation.vector.norm())
+        .sum::<f64>()
+        / (hand_from_ref.len().max(2) - 1) as f64)
+        .max(1e-9);
+    let d = Matrix4::from_diagonal(&nalgebra::Vector4::new(1.0, 1.0, 1.0, l));
+    let dinv = Matrix4::from_diagonal(&nalgebra::Vector4::new(1.0, 1.0, 1.0, 1.0 / l));
+    let bs: Vec<Matrix4<f64>> = hand_from_ref
+        .iter()
+        .map(|b| d * b.to_homogeneous() * dinv)
+        .collect();
+    let f = if o.focal_guess_px > 0.0 {
+        o.focal_guess_px
+    } else {
+        width.max(height) as f64
+    };
+    let c0 = t * Matrix3::new(
+        f,
+        0.0,
+        (width as f64 - 1.0) / 2.0,
+        0.0,
+        f,
+        (height as f64 - 1.0) / 2.0,
+        0.0,
+        0.0,
+        1.0,
+    );
+    let rotations: Vec<Matrix3<f64>> = match o.hand_eye_rotation_guess_deg {
+        Some(r) => vec![*nalgebra::Rotation3::from_scaled_axis(
+            nalgebra::Vector3::from(r).map(f64::to_radians),
+        )
+        .matrix()],
+        None => axis_aligned_rotations(),
+    };
+    let tg = nalgebra::Vector3::from(o.hand_eye_translation_guess_mm) / l;
+    let mut best: Option<(Matrix4<f64>, f64)> = None;
+    let mut starts = Vec::new();
+    for r in rotations {
+        let mut x0 = Matrix3x4::zeros();
+        x0.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
+        x0.set_column(3, &tg);
+        let m0 = c0 * x0;
+        let Some(y_lin) = linear(&nn, &bs, &m0) else {
+            continue;
+        };
+        let linear_cost = cost(&y_lin, &nn, &bs, reference);
+        let (y, c, iterations) = refine(&y_lin, &nn, &bs, reference, o.max_iterations);
+        // A (near-)singular Y is a degenerate solution of the homogeneous system, not an upgrade.
+        let sv = y.svd(false, false).singular_values;
+        let cond = sv.max() / sv.min().max(1e-300);
+        let rv = nalgebra::UnitQuaternion::from_rotation_matrix(
+            &nalgebra::Rotation3::from_matrix_unchecked(r),
+        )
+        .scaled_axis()
+        .map(f64::to_degrees);
+        let finite = |v: f64| v.is_finite().then_some(v);
+        starts.push(Start {
+            rotation_deg: [rv.x, rv.y, rv.z],
+            linear_cost: finite(linear_cost),
+            final_cost: finite(c),
+            iterations,
+            condition: finite(cond),
+        });
+        if c.is_finite() && cond < 1e8 && best.as_ref().is_none_or(|b| c < b.1) {
+            best = Some((y, c));
+        }
+    }
+    let (y, c) = best?;
+    let residual_count = 12 * (n.len() - 1);
+    // Back to pixels and mm: N_i = T^-1 N~_i (up to scale), Y = Y~ D.
+    Some(Solution {
+        y: y * d,
+        rms: (c / residual_count as f64).sqrt(),
+        starts,
+    })
+}
+
+/// RQ decomposition of M = (C R | C t) (eq. 17): C upper triangular with positive diagonal and
+/// C[2][2] = 1, R a rotation (det +1; M is negated first if needed), t = C^-1 (last column).
+pub fn decompose(m: &Matrix3x4<f64>) -> (Matrix3<f64>, Matrix3<f64>, nalgebra::Vector3<f64>) {
+    let rq = |a: &Matrix3<f64>| {
+        // With J the exchange matrix: (J A)^T = Q U gives A = (J U^T J)(J Q^T).
+        let j = Matrix3::new(0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0);
+        let qr = (j * a).transpose().qr();
+        let (q, u) = (qr.q(), qr.r());
+        let mut c = j * u.transpose() * j;
+        let mut r = j * q.transpose();
+        let sign = Matrix3::from_diagonal(&c.diagonal().map(|v| if v < 0.0 { -1.0 } else { 1.0 }));
+        c *= sign;
+        r = sign * r;
+        (c, r)
+    };
+    let mut a = m.fixed_view::<3, 3>(0, 0).into_owned();
+    let mut b = m.column(3).into_owned();
+    let (mut c, mut r) = rq(&a);
+    if r.determinant() < 0.0 {
+        a = -a;
+        b = -b;
+        (c, r) = rq(&a);
+    }
+    let k = c[(2, 2)];
+    c /= k;
+    let t = c.try_inverse().map(|ci| ci * (b / k)).unwrap_or_default();
+    (c, r, t)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::rigid::rigid;
+    use nalgebra::{Rotation3, Vector3, Vector4};
+
+    #[test]
+    fn there_are_24_axis_aligned_rotations() {
+        let r = axis_aligned_rotations();
+        assert_eq!(r.len(), 24);
+        assert!(r
+            .iter()
+            .all(|m| (m * m.transpose() - Matrix3::identity()).norm() < 1e-12));
+    }
+
+    #[test]
+    fn rq_recovers_intrinsics_and_pose() {
+        let c = Matrix3::new(810.0, 0.7, 321.0, 0.0, 790.0, 243.0, 0.0, 0.0, 1.0);
+        let r = *Rotation3::from_scaled_axis(Vector3::new(0.3, -1.2, 0.4)).matrix();
+        let t = Vector3::new(10.0, -50.0, 300.0);
+        let mut m = Matrix3x4::zeros();
+        m.fixed_view_mut::<3, 3>(0, 0).copy_from(&(c * r));
+        m.set_column(3, &(c * t));
+        for scale in [2.5, -0.01] {
+            let (c2, r2, t2) = decompose(&(m * scale));
+            assert!(
+                (c2 - c).norm() < 1e-9 && (r2 - r).norm() < 1e-12 && (t2 - t).norm() < 1e-9,
+                "{scale}"
+            );
+        }
+    }
+
+    /// Noise-free projective cameras of a known metric setup, in a random projective frame.
+    #[test]
+    fn noise_free_upgrade_recovers_c_and_x() {
+        let c = Matrix3::new(800.0, 0.0, 323.0, 0.0, 795.0, 237.0, 0.0, 0.0, 1.0);
+        let cam_from_hand = rigid(
+            Rotation3::from_scaled_axis(Vector3::new(0.2, -0.3, 1.4)),
+            Vector3::new(40.0, -60.0, 80.0),
+        );
+        let base_from_hand: Vec<Rigid> = (0..8)
+            .map(|i| {
+                let f = i as f64;
+                rigid(
+                    Rotation3::from_scaled_axis(Vector3::new(
+                        0.3 * (f * 0.9).sin(),
+                        0.25 * (f * 1.3).cos(),
+                        0.4 * (f * 0.5).sin(),
+                    )),
+                    Vector3::new(
+                        500.0 + 40.0 * f,
+                        30.0 * (f * 0.7).sin(),
+                        400.0 + 25.0 * f.cos(),
+                    ),
+                )
+            })
+            .collect();
+        let b: Vec<Rigid> = base_from_hand
+            .iter()
+            .map(|p| p.inverse() * base_from_hand[0])
+            .collect();
+        let h = Matrix4::new(
+            1.0, 0.2, -0.1, 30.0, 0.05, 0.9, 0.3, -20.0, -0.2, 0.1, 1.1, 10.0, 1e-4, -2e-4, 3e-4,
+            1.0,
+        );
+        let n: Vec<Matrix3x4<f64>> = b
+            .iter()
+            .map(|bi| {
+                let mi = c
+                    * (cam_from_hand * bi)
+                        .to_homogeneous()
+                        .fixed_view::<3, 4>(0, 0)
+                        .into_owned();
+                let p = mi * h; // N_i = M_i H, so Y_1 = H^-1
+                p / p.norm()
+            })
+            .collect();
+        let sol = solve(&n, &b, 0, 640, 480, &UpgradeOptions::default()).unwrap();
+        let m = n[0] * sol.y;
+        let (c2, r2, t2) = decompose(&m);
+        assert!((c2 - c).norm() / c.norm() < 1e-6, "{c2}");
+        assert!((r2 - cam_from_hand.rotation.to_rotation_matrix().into_inner()).norm() < 1e-6);
+        assert!(
+            (t2 - cam_from_hand.translation.vector).norm() / 100.0 < 1e-6,
+            "{t2}"
+        );
+        // Metric points: P = Y^-1 S are in the hand_1 frame.
+        let p = Vector4::new(100.0, 50.0, 900.0, 1.0);
+        let s = h.try_inverse().unwrap() * p;
+        let back = sol.y.try_inverse().unwrap() * s;
+        assert!((back.xyz() / back.w - p.xyz()).norm() < 1e-5);
+    }
+}
