@@ -15,6 +15,7 @@
 //! - [`runner`]: the work directory, manifests, staleness and resume logic.
 //! - [`pipeline`]: the stages themselves, wiring pure stage functions to the runner.
 
+pub mod calibrate;
 pub mod draw;
 pub mod error;
 pub mod estimators;

@@ -47,6 +47,8 @@ enum Command {
     Projective(StageArgs),
     /// Stage `upgrade`: the metric upgrade by the robot motions (eq. 6), intrinsics and hand-eye.
     Upgrade(StageArgs),
+    /// Stage `calibrate`: the metric bundle adjustment, calibration.json and the exports.
+    Calibrate(StageArgs),
 }
 
 #[derive(Args)]
@@ -255,6 +257,9 @@ fn real_main() -> anyhow::Result<()> {
         }
         Command::Upgrade(a) => {
             run_stage("upgrade", a)?;
+        }
+        Command::Calibrate(a) => {
+            run_stage("calibrate", a)?;
         }
         Command::Poses(a) => {
             run_stage("poses", a)?;

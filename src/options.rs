@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::calibrate::CalibrateOptions;
 use crate::features::FeatureOptions;
 use crate::matching::MatchOptions;
 use crate::motion::MotionOptions;
@@ -40,6 +41,7 @@ pub struct Config {
     pub init: InitOptions,
     pub projective: ProjectiveOptions,
     pub upgrade: UpgradeOptions,
+    pub calibrate: CalibrateOptions,
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -7,6 +7,7 @@
 //! - `motion`: the motion check of section 4.1 on the relative motions B_1i: `motion.json`,
 //!   `motion.csv`.
 
+pub mod calibrate;
 pub mod draw;
 pub mod features;
 pub mod init;
@@ -21,6 +22,7 @@ use crate::options::Config;
 use crate::runner::{RunnerError, Stage, Status, Workspace};
 use crate::Error;
 
+pub use calibrate::CalibrateStage;
 pub use features::FeaturesStage;
 pub use init::InitStage;
 pub use matching::MatchStage;
@@ -41,6 +43,7 @@ pub fn stages() -> Vec<Box<dyn Stage>> {
         Box::new(InitStage),
         Box::new(ProjectiveStage),
         Box::new(UpgradeStage),
+        Box::new(CalibrateStage),
     ]
 }
 

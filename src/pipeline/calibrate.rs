@@ -1,0 +1,179 @@
+//! Stage `calibrate`: the metric bundle adjustment over intrinsics, OpenCV distortion, hand-eye
+//! and points with the robot poses held fixed ([`crate::calibrate`]), started from the upgrade.
+//! Artifacts: `calibration.json` (everything, with standard deviations), `points.ply` (the
+//! metric scene in the robot-base frame, mm), `camera.yaml` (OpenCV FileStorage),
+//! `camera_info.yaml` (ROS sensor_msgs/CameraInfo).
+
+use nalgebra::Point3;
+use serde::{Deserialize, Serialize};
+
+use crate::calibrate::{fit, FitReport, MetricModel, MetricObs, PARAM_NAMES};
+use crate::geometry::rigid::serde_rigid;
+use crate::geometry::{Distortion, Intrinsics, Rigid};
+use crate::motion::MotionReport;
+use crate::options::Config;
+use crate::runner::{Stage, StageContext, Workspace};
+use crate::util::npy::from_npy;
+use crate::Error;
+
+use super::features::{FeaturesArtifact, FEATURES_FILE};
+use super::motion::MOTION_FILE;
+use super::poses::{PosesArtifact, POSES_FILE};
+use super::tracks::load_tracks;
+use super::upgrade::{UpgradeArtifact, POINTS_BASE_FILE, UPGRADE_FILE};
+
+pub const CALIBRATION_FILE: &str = "calibration.json";
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct HandEye {
+    /// Camera coordinates to hand coordinates (what OpenCV's calibrateHandEye calls cam2gripper).
+    #[serde(with = "serde_rigid")]
+    pub hand_from_cam: Rigid,
+    /// The unit quaternion of hand_from_cam, (x, y, z, w).
+    pub hand_from_cam_quaternion_xyzw: [f64; 4],
+    pub hand_from_cam_translation_mm: [f64; 3],
+    /// The paper's X (eq. 4): hand coordinates to camera coordinates.
+    #[serde(with = "serde_rigid")]
+    pub cam_from_hand: Rigid,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CalibrationArtifact {
+    pub image_width: u32,
+    pub image_height: u32,
+    pub intrinsics: Intrinsics,
+    /// OpenCV's model and order: k1, k2, p1, p2, k3.
+    pub distortion: Distortion,
+    pub hand_eye: HandEye,
+    /// Standard deviation of each estimated parameter (0: held fixed); the rotation's as
+    /// rad about the camera axes (a left perturbation of cam_from_hand), the translation's in mm
+    /// (of cam_from_hand's translation).
+    pub std_dev: std::collections::BTreeMap<String, f64>,
+    /// Standard deviation of the hand-eye rotation, deg (root sum of squares of the three).
+    pub hand_eye_rotation_std_deg: f64,
+    pub fit: FitReport,
+    pub upgrade_start: UpgradeStart,
+    pub motion_check: MotionReport,
+}
+
+/// Where the fit started (the upgrade's values), to see what the bundle adjustment changed.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct UpgradeStart {
+    pub intrinsics: Intrinsics,
+    #[serde(with = "serde_rigid")]
+    pub hand_from_cam: Rigid,
+}
+
+pub struct CalibrateStage;
+
+fn opencv_yaml(a: &CalibrationArtifact) -> String {
+    let c = &a.intrinsics;
+    let d = a.distortion.opencv_coefficients();
+    format!(
+        "%YAML:1.0\n---\nimage_width: {}\nimage_height: {}\ncamera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ {:.10}, {:.10}, {:.10}, 0., {:.10}, {:.10}, 0., 0., 1. ]\ndistortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n   data: [ {:.10}, {:.10}, {:.10}, {:.10}, {:.10} ]\n",
+        a.image_width, a.image_height, c.alpha_u, c.skew, c.u0, c.alpha_v, c.v0, d[0], d[1], d[2], d[3], d[4]
+    )
+}
+
+fn ros_yaml(a: &CalibrationArtifact) -> String {
+    let c = &a.intrinsics;
+    let d = a.distortion.opencv_coefficients();
+    format!(
+        "image_width: {}\nimage_height: {}\ncamera_name: armcal\ncamera_matrix:\n  rows: 3\n  cols: 3\n  data: [{}, {}, {}, 0.0, {}, {}, 0.0, 0.0, 1.0]\ndistortion_model: plumb_bob\ndistortion_coefficients:\n  rows: 1\n  cols: 5\n  data: [{}, {}, {}, {}, {}]\nrectification_matrix:\n  rows: 3\n  cols: 3\n  data: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]\nprojection_matrix:\n  rows: 3\n  cols: 4\n  data: [{}, {}, {}, 0.0, 0.0, {}, {}, 0.0, 0.0, 0.0, 1.0, 0.0]\n",
+        a.image_width, a.image_height, c.alpha_u, c.skew, c.u0, c.alpha_v, c.v0, d[0], d[1], d[2], d[3], d[4], c.alpha_u, c.skew, c.u0, c.alpha_v, c.v0
+    )
+}
+
+fn ply(points: &[Point3<f64>]) -> String {
+    let mut s = format!("ply\nformat ascii 1.0\ncomment armcal metric scene, robot-base frame, mm\nelement vertex {}\nproperty double x\nproperty double y\nproperty double z\nend_header\n", points.len());
+    for p in points {
+        s.push_str(&format!("{:.4} {:.4} {:.4}\n", p.x, p.y, p.z));
+    }
+    s
+}
+
+impl Stage for CalibrateStage {
+    fn name(&self) -> &'static str {
+        "calibrate"
+    }
+    fn upstream(&self) -> &'static [&'static str] {
+        &["poses", "motion", "features", "tracks", "upgrade"]
+    }
+    fn options(&self, config: &Config) -> serde_json::Value {
+        serde_json::to_value(&config.calibrate).unwrap_or_default()
+    }
+    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+        let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
+        let feats: FeaturesArtifact = ctx.ws.read_json("features", FEATURES_FILE)?;
+        let up: UpgradeArtifact = ctx.ws.read_json("upgrade", UPGRADE_FILE)?;
+        let motion: MotionReport = ctx.ws.read_json("motion", MOTION_FILE)?;
+        let tracks = load_tracks(ctx.ws)?;
+        let bytes = ctx.ws.read_artifact("upgrade", POINTS_BASE_FILE)?;
+        let (rows, n, _) = from_npy::<f64>(&bytes).map_err(|e| crate::runner::RunnerError::Parse { path: ctx.ws.artifact_path("upgrade", POINTS_BASE_FILE), message: e.to_string() })?;
+        let mut points = Vec::with_capacity(n);
+        let mut obs = Vec::new();
+        for r in 0..n {
+            let t = rows[4 * r] as usize;
+            let k = points.len();
+            points.push(Point3::new(rows[4 * r + 1], rows[4 * r + 2], rows[4 * r + 3]));
+            for o in &tracks[t] {
+                obs.push(MetricObs { view: o.0 as usize, point: k, x: [o.2, o.3] });
+            }
+        }
+        let hand_from_base: Vec<Rigid> = poses.frames.iter().map(|f| f.base_from_hand.inverse()).collect();
+        let mut model = MetricModel { intrinsics: up.intrinsics, distortion: Distortion::default(), cam_from_hand: up.cam_from_hand, points };
+        if !ctx.config.calibrate.skew {
+            model.intrinsics.skew = 0.0;
+        }
+        let report = fit(&mut model, &mut obs, &hand_from_base, poses.frames.len(), &ctx.config.calibrate);
+        let hand_from_cam = model.cam_from_hand.inverse();
+        let q = hand_from_cam.rotation;
+        let t = hand_from_cam.translation.vector;
+        let std_dev: std::collections::BTreeMap<String, f64> = PARAM_NAMES.iter().zip(&report.std_dev).map(|(k, v)| (k.to_string(), *v)).collect();
+        let rot_std = (report.std_dev[10].powi(2) + report.std_dev[11].powi(2) + report.std_dev[12].powi(2)).sqrt().to_degrees();
+        let art = CalibrationArtifact {
+            image_width: feats.width,
+            image_height: feats.height,
+            intrinsics: model.intrinsics,
+            distortion: model.distortion,
+            hand_eye: HandEye { hand_from_cam, hand_from_cam_quaternion_xyzw: [q.i, q.j, q.k, q.w], hand_from_cam_translation_mm: [t.x, t.y, t.z], cam_from_hand: model.cam_from_hand },
+            std_dev,
+            hand_eye_rotation_std_deg: rot_std,
+            fit: report,
+            upgrade_start: UpgradeStart { intrinsics: up.intrinsics, hand_from_cam: up.hand_from_cam },
+            motion_check: motion,
+        };
+        ctx.write_json(CALIBRATION_FILE, &art)?;
+        ctx.write("points.ply", ply(&model.points).as_bytes())?;
+        ctx.write("camera.yaml", opencv_yaml(&art).as_bytes())?;
+        ctx.write("camera_info.yaml", ros_yaml(&art).as_bytes())?;
+        Ok(serde_json::json!({
+            "rms_px": art.fit.rms_px,
+            "alpha_u": art.intrinsics.alpha_u,
+            "alpha_v": art.intrinsics.alpha_v,
+            "k1": art.distortion.k1,
+            "hand_from_cam_translation_mm": art.hand_eye.hand_from_cam_translation_mm,
+            "observations": art.fit.observations,
+        }))
+    }
+    fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
+        let a: CalibrationArtifact = ws.read_json("calibrate", CALIBRATION_FILE)?;
+        let c = &a.intrinsics;
+        let s = |k: &str| a.std_dev.get(k).copied().unwrap_or(0.0);
+        let t = a.hand_eye.hand_from_cam_translation_mm;
+        let r = a.hand_eye.hand_from_cam.rotation.scaled_axis().map(f64::to_degrees);
+        Ok(vec![
+            "| alpha_u | alpha_v | alpha_u/alpha_v | r | u0 | v0 |".into(),
+            format!(
+                "| {:.2} +- {:.2} | {:.2} +- {:.2} | {:.4} | {:.2} +- {:.2} | {:.2} +- {:.2} | {:.2} +- {:.2} |",
+                c.alpha_u, s("alpha_u"), c.alpha_v, s("alpha_v"), c.alpha_u / c.alpha_v, c.skew, s("skew"), c.u0, s("u0"), c.v0, s("v0")
+            ),
+            format!("distortion k1 {:.5} k2 {:.5} p1 {:.6} p2 {:.6} k3 {:.5}", a.distortion.k1, a.distortion.k2, a.distortion.p1, a.distortion.p2, a.distortion.k3),
+            format!(
+                "hand_from_cam: rotation vector ({:.3}, {:.3}, {:.3}) deg (+- {:.3} deg), translation ({:.2}, {:.2}, {:.2}) mm (cam_from_hand translation std +- {:.2}, {:.2}, {:.2} mm)",
+                r.x, r.y, r.z, a.hand_eye_rotation_std_deg, t[0], t[1], t[2], s("t_x"), s("t_y"), s("t_z")
+            ),
+            format!("reprojection RMS {:.3} px over {} observations, robot poses held fixed", a.fit.rms_px, a.fit.observations),
+        ])
+    }
+}
