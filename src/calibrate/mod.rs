@@ -9,6 +9,12 @@
 //! sigma^2 (J^T J)^-1 reduced over the points (the Schur complement at the solution), with
 //! sigma^2 the residual variance, so every intrinsic and hand-eye parameter has a standard
 //! deviation. Jacobians are central differences (16 global parameters: cheap).
+//!
+//! Robot kinematics are not exact. Optionally each reported pose gets a small correction
+//! hand_i_from_base <- exp([w_i, t_i]) hand_i_from_base, 6 parameters a view, under a Gaussian
+//! prior of `pose_prior_deg` and `pose_prior_mm`; the image residuals then count with weight
+//! 1 / `image_sigma_px`^2, and the corrections are reported per pose in deg and mm. The
+//! covariance is scaled by the reduced chi-square of the fit.
 
 use nalgebra::{DMatrix, DVector, Matrix3, Point3, Rotation3, SMatrix, Vector3};
 use rayon::prelude::*;
@@ -18,12 +24,16 @@ use crate::geometry::rigid::rigid;
 use crate::geometry::{Camera, Distortion, Intrinsics, Rigid};
 
 /// Global parameters: alpha_u, alpha_v, skew, u0, v0, k1, k2, p1, p2, k3, rotation update
-/// (3, rad), translation (3, mm).
+/// (3, rad, left perturbation of cam_from_hand), translation (3, mm).
 pub const GLOBALS: usize = 16;
 pub const PARAM_NAMES: [&str; GLOBALS] = [
-    "alpha_u", "alpha_v", "skew", "u0", "v0", "k1", "k2", "p1", "p2", "k3", "rot_x", "rot_y", "rot_z", "t_x", "t_y", "t_z",
+    "alpha_u", "alpha_v", "skew", "u0", "v0", "k1", "k2", "p1", "p2", "k3", "rot_x", "rot_y",
+    "rot_z", "t_x", "t_y", "t_z",
 ];
-const STEPS: [f64; GLOBALS] = [1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-6, 1e-6, 1e-7, 1e-7, 1e-6, 1e-7, 1e-7, 1e-7, 1e-4, 1e-4, 1e-4];
+const STEPS: [f64; GLOBALS] = [
+    1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-6, 1e-6, 1e-7, 1e-7, 1e-6, 1e-7, 1e-7, 1e-7, 1e-4, 1e-4, 1e-4,
+];
+const POSE_STEPS: [f64; 6] = [1e-7, 1e-7, 1e-7, 1e-4, 1e-4, 1e-4];
 const POINT_STEP_MM: f64 = 1e-4;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -38,11 +48,29 @@ pub struct CalibrateOptions {
     pub max_iterations: usize,
     /// Observations worse than this after a first fit are removed and the fit repeated, px.
     pub max_reprojection_px: f64,
+    /// Per-pose corrections of the robot poses under this prior (deg, per axis); `None`: the
+    /// poses are held as given. The default suits an industrial arm's kinematics; holding the
+    /// poses fixed biased the sample's focal lengths by 0.3% (its robot noise: 0.02 deg).
+    pub pose_prior_deg: Option<f64>,
+    /// ... and this one (mm, per axis).
+    pub pose_prior_mm: Option<f64>,
+    /// Standard deviation of an image measurement, px (weights the image residuals against the
+    /// pose priors).
+    pub image_sigma_px: f64,
 }
 
 impl Default for CalibrateOptions {
     fn default() -> Self {
-        CalibrateOptions { skew: true, tangential: false, k3: false, max_iterations: 50, max_reprojection_px: 3.0 }
+        CalibrateOptions {
+            skew: true,
+            tangential: false,
+            k3: false,
+            max_iterations: 50,
+            max_reprojection_px: 3.0,
+            pose_prior_deg: Some(0.05),
+            pose_prior_mm: Some(0.1),
+            image_sigma_px: 0.3,
+        }
     }
 }
 
@@ -61,6 +89,8 @@ pub struct MetricModel {
     pub distortion: Distortion,
     pub cam_from_hand: Rigid,
     pub points: Vec<Point3<f64>>,
+    /// Per view: rotation vector (rad) and translation (mm) of the pose correction.
+    pub pose_corrections: Vec<[f64; 6]>,
 }
 
 /// What the fit found, with standard deviations.
@@ -74,76 +104,173 @@ pub struct FitReport {
     /// Standard deviation of each global parameter (0 where held fixed), in PARAM_NAMES order;
     /// the rotation's in rad about the camera axes, the translation's in mm.
     pub std_dev: Vec<f64>,
-    pub sigma_px: f64,
+    /// sqrt of the reduced chi-square (1 when the noise model is right).
+    pub sigma_scale: f64,
+    /// Per view: the pose correction's rotation (deg) and translation (mm), if estimated.
+    pub pose_corrections_deg_mm: Vec<[f64; 2]>,
 }
 
 fn apply(model: &MetricModel, g: &[f64; GLOBALS]) -> (Camera, Rigid) {
-    let i = Intrinsics { alpha_u: model.intrinsics.alpha_u + g[0], alpha_v: model.intrinsics.alpha_v + g[1], skew: model.intrinsics.skew + g[2], u0: model.intrinsics.u0 + g[3], v0: model.intrinsics.v0 + g[4] };
+    let i = Intrinsics {
+        alpha_u: model.intrinsics.alpha_u + g[0],
+        alpha_v: model.intrinsics.alpha_v + g[1],
+        skew: model.intrinsics.skew + g[2],
+        u0: model.intrinsics.u0 + g[3],
+        v0: model.intrinsics.v0 + g[4],
+    };
     let d = &model.distortion;
-    let d = Distortion { k1: d.k1 + g[5], k2: d.k2 + g[6], p1: d.p1 + g[7], p2: d.p2 + g[8], k3: d.k3 + g[9] };
-    let r = Rotation3::from_scaled_axis(Vector3::new(g[10], g[11], g[12])) * model.cam_from_hand.rotation.to_rotation_matrix();
+    let d = Distortion {
+        k1: d.k1 + g[5],
+        k2: d.k2 + g[6],
+        p1: d.p1 + g[7],
+        p2: d.p2 + g[8],
+        k3: d.k3 + g[9],
+    };
+    let r = Rotation3::from_scaled_axis(Vector3::new(g[10], g[11], g[12]))
+        * model.cam_from_hand.rotation.to_rotation_matrix();
     let t = model.cam_from_hand.translation.vector + Vector3::new(g[13], g[14], g[15]);
-    (Camera { width: 0, height: 0, intrinsics: i, distortion: d }, rigid(r, t))
+    (
+        Camera {
+            width: 0,
+            height: 0,
+            intrinsics: i,
+            distortion: d,
+        },
+        rigid(r, t),
+    )
 }
 
-fn predict(cam: &Camera, cam_from_hand: &Rigid, hand_from_base: &Rigid, q: &Point3<f64>) -> Option<[f64; 2]> {
-    cam.project(&(cam_from_hand * (hand_from_base * q))).map(|p| [p.x, p.y])
+fn corrected(hand_from_base: &Rigid, c: &[f64; 6], d: &[f64; 6]) -> Rigid {
+    rigid(
+        Rotation3::from_scaled_axis(Vector3::new(c[0] + d[0], c[1] + d[1], c[2] + d[2])),
+        Vector3::new(c[3] + d[3], c[4] + d[4], c[5] + d[5]),
+    ) * hand_from_base
+}
+
+fn predict(
+    cam: &Camera,
+    cam_from_hand: &Rigid,
+    hand_from_base: &Rigid,
+    q: &Point3<f64>,
+) -> Option<[f64; 2]> {
+    cam.project(&(cam_from_hand * (hand_from_base * q)))
+        .map(|p| [p.x, p.y])
 }
 
 /// Which global parameters are estimated.
 fn mask(o: &CalibrateOptions) -> Vec<usize> {
-    (0..GLOBALS).filter(|&k| match k {
-        2 => o.skew,
-        7 | 8 => o.tangential,
-        9 => o.k3,
-        _ => true,
-    }).collect()
-}
-
-struct Lin {
-    r: [f64; 2],
-    jg: Vec<[f64; 2]>,
-    jp: SMatrix<f64, 2, 3>,
-}
-
-fn linearise(model: &MetricModel, obs: &[MetricObs], hand_from_base: &[Rigid], free: &[usize]) -> Vec<Option<Lin>> {
-    let (cam, x) = apply(model, &[0.0; GLOBALS]);
-    obs.par_iter()
-        .map(|o| {
-            let q = model.points[o.point];
-            let h = &hand_from_base[o.view];
-            let p = predict(&cam, &x, h, &q)?;
-            let r = [p[0] - o.x[0], p[1] - o.x[1]];
-            let mut jg = Vec::with_capacity(free.len());
-            for &k in free {
-                let mut g = [0.0; GLOBALS];
-                g[k] = STEPS[k];
-                let (c1, x1) = apply(model, &g);
-                g[k] = -STEPS[k];
-                let (c2, x2) = apply(model, &g);
-                let (a, b) = (predict(&c1, &x1, h, &q)?, predict(&c2, &x2, h, &q)?);
-                jg.push([(a[0] - b[0]) / (2.0 * STEPS[k]), (a[1] - b[1]) / (2.0 * STEPS[k])]);
-            }
-            let mut jp = SMatrix::<f64, 2, 3>::zeros();
-            for c in 0..3 {
-                let mut q1 = q;
-                q1[c] += POINT_STEP_MM;
-                let mut q2 = q;
-                q2[c] -= POINT_STEP_MM;
-                let (a, b) = (predict(&cam, &x, h, &q1)?, predict(&cam, &x, h, &q2)?);
-                jp[(0, c)] = (a[0] - b[0]) / (2.0 * POINT_STEP_MM);
-                jp[(1, c)] = (a[1] - b[1]) / (2.0 * POINT_STEP_MM);
-            }
-            Some(Lin { r, jg, jp })
+    (0..GLOBALS)
+        .filter(|&k| match k {
+            2 => o.skew,
+            7 | 8 => o.tangential,
+            9 => o.k3,
+            _ => true,
         })
         .collect()
 }
 
-fn cost(model: &MetricModel, obs: &[MetricObs], hand_from_base: &[Rigid]) -> (f64, usize) {
+/// The prior's standard deviations (rad x3, mm x3), if pose corrections are estimated.
+fn priors(o: &CalibrateOptions) -> Option<[f64; 6]> {
+    match (o.pose_prior_deg, o.pose_prior_mm) {
+        (Some(d), Some(m)) if d > 0.0 && m > 0.0 => {
+            let r = d.to_radians();
+            Some([r, r, r, m, m, m])
+        }
+        _ => None,
+    }
+}
+
+struct Lin {
+    r: [f64; 2],
+    /// (parameter index, d residual / d parameter), weighted.
+    j: Vec<(usize, [f64; 2])>,
+    jp: SMatrix<f64, 2, 3>,
+}
+
+fn linearise(
+    model: &MetricModel,
+    obs: &[MetricObs],
+    hand_from_base: &[Rigid],
+    free: &[usize],
+    poses: bool,
+    w: f64,
+) -> Vec<Option<Lin>> {
+    let (cam, x) = apply(model, &[0.0; GLOBALS]);
+    let g = free.len();
+    obs.par_iter()
+        .map(|o| {
+            let q = model.points[o.point];
+            let c = &model.pose_corrections[o.view];
+            let h = corrected(&hand_from_base[o.view], c, &[0.0; 6]);
+            let p = predict(&cam, &x, &h, &q)?;
+            let r = [(p[0] - o.x[0]) * w, (p[1] - o.x[1]) * w];
+            let mut j = Vec::with_capacity(g + 6);
+            for (a, &k) in free.iter().enumerate() {
+                let mut d = [0.0; GLOBALS];
+                d[k] = STEPS[k];
+                let (c1, x1) = apply(model, &d);
+                d[k] = -STEPS[k];
+                let (c2, x2) = apply(model, &d);
+                let (u, v) = (predict(&c1, &x1, &h, &q)?, predict(&c2, &x2, &h, &q)?);
+                j.push((
+                    a,
+                    [
+                        w * (u[0] - v[0]) / (2.0 * STEPS[k]),
+                        w * (u[1] - v[1]) / (2.0 * STEPS[k]),
+                    ],
+                ));
+            }
+            if poses {
+                for k in 0..6 {
+                    let mut d = [0.0; 6];
+                    d[k] = POSE_STEPS[k];
+                    let h1 = corrected(&hand_from_base[o.view], c, &d);
+                    d[k] = -POSE_STEPS[k];
+                    let h2 = corrected(&hand_from_base[o.view], c, &d);
+                    let (u, v) = (predict(&cam, &x, &h1, &q)?, predict(&cam, &x, &h2, &q)?);
+                    j.push((
+                        g + 6 * o.view + k,
+                        [
+                            w * (u[0] - v[0]) / (2.0 * POSE_STEPS[k]),
+                            w * (u[1] - v[1]) / (2.0 * POSE_STEPS[k]),
+                        ],
+                    ));
+                }
+            }
+            let mut jp = SMatrix::<f64, 2, 3>::zeros();
+            for a in 0..3 {
+                let mut q1 = q;
+                q1[a] += POINT_STEP_MM;
+                let mut q2 = q;
+                q2[a] -= POINT_STEP_MM;
+                let (u, v) = (predict(&cam, &x, &h, &q1)?, predict(&cam, &x, &h, &q2)?);
+                jp[(0, a)] = w * (u[0] - v[0]) / (2.0 * POINT_STEP_MM);
+                jp[(1, a)] = w * (u[1] - v[1]) / (2.0 * POINT_STEP_MM);
+            }
+            Some(Lin { r, j, jp })
+        })
+        .collect()
+}
+
+/// (image sum of squares in px^2, observations predicted, prior sum of squares in sigma units).
+fn cost(
+    model: &MetricModel,
+    obs: &[MetricObs],
+    hand_from_base: &[Rigid],
+    prior: Option<[f64; 6]>,
+) -> (f64, usize, f64) {
     let (cam, x) = apply(model, &[0.0; GLOBALS]);
     let terms: Vec<Option<f64>> = obs
         .par_iter()
-        .map(|o| predict(&cam, &x, &hand_from_base[o.view], &model.points[o.point]).map(|p| (p[0] - o.x[0]).powi(2) + (p[1] - o.x[1]).powi(2)))
+        .map(|o| {
+            let h = corrected(
+                &hand_from_base[o.view],
+                &model.pose_corrections[o.view],
+                &[0.0; 6],
+            );
+            predict(&cam, &x, &h, &model.points[o.point])
+                .map(|p| (p[0] - o.x[0]).powi(2) + (p[1] - o.x[1]).powi(2))
+        })
         .collect();
     let mut s = 0.0;
     let mut n = 0;
@@ -156,74 +283,127 @@ fn cost(model: &MetricModel, obs: &[MetricObs], hand_from_base: &[Rigid]) -> (f6
             None => s += 1e6,
         }
     }
-    (s, n)
+    let p = prior
+        .map(|sd| {
+            model
+                .pose_corrections
+                .iter()
+                .map(|c| (0..6).map(|k| (c[k] / sd[k]).powi(2)).sum::<f64>())
+                .sum()
+        })
+        .unwrap_or(0.0);
+    (s, n, p)
 }
 
-/// One LM solve; returns (iterations, final reduced normal matrix, final cost).
-fn solve_lm(model: &mut MetricModel, obs: &[MetricObs], hand_from_base: &[Rigid], free: &[usize], o: &CalibrateOptions) -> (usize, DMatrix<f64>) {
+fn total(c: (f64, usize, f64), w: f64) -> f64 {
+    c.0 * w * w + c.2
+}
+
+/// One LM solve; returns (iterations, the undamped reduced normal matrix over the globals and
+/// pose corrections).
+fn solve_lm(
+    model: &mut MetricModel,
+    obs: &[MetricObs],
+    hand_from_base: &[Rigid],
+    free: &[usize],
+    o: &CalibrateOptions,
+) -> (usize, DMatrix<f64>) {
+    let prior = priors(o);
+    let w = if prior.is_some() {
+        1.0 / o.image_sigma_px.max(1e-9)
+    } else {
+        1.0
+    };
     let g = free.len();
+    let nv = model.pose_corrections.len();
+    let np = g + if prior.is_some() { 6 * nv } else { 0 };
     let npt = model.points.len();
     let mut by_point: Vec<Vec<usize>> = vec![Vec::new(); npt];
     for (k, ob) in obs.iter().enumerate() {
         by_point[ob.point].push(k);
     }
-    let mut c = cost(model, obs, hand_from_base).0;
+    let mut c = total(cost(model, obs, hand_from_base, prior), w);
     let mut lambda = 1e-3;
-    let mut last_s = DMatrix::<f64>::zeros(g, g);
+    let mut last_s = DMatrix::<f64>::zeros(np, np);
     let mut it = 0;
     while it < o.max_iterations {
         it += 1;
-        let lin = linearise(model, obs, hand_from_base, free);
-        let mut u = DMatrix::<f64>::zeros(g, g);
-        let mut gg = DVector::<f64>::zeros(g);
+        let lin = linearise(model, obs, hand_from_base, free, prior.is_some(), w);
+        let mut u = DMatrix::<f64>::zeros(np, np);
+        let mut gg = DVector::<f64>::zeros(np);
         for l in lin.iter().flatten() {
-            for a in 0..g {
-                gg[a] += l.jg[a][0] * l.r[0] + l.jg[a][1] * l.r[1];
-                for b in 0..g {
-                    u[(a, b)] += l.jg[a][0] * l.jg[b][0] + l.jg[a][1] * l.jg[b][1];
+            for &(a, ja) in &l.j {
+                gg[a] += ja[0] * l.r[0] + ja[1] * l.r[1];
+                for &(b, jb) in &l.j {
+                    u[(a, b)] += ja[0] * jb[0] + ja[1] * jb[1];
                 }
             }
         }
-        // Per point: V_j, W_j (g x 3), g_j.
-        let blocks: Vec<Option<(Matrix3<f64>, DMatrix<f64>, Vector3<f64>)>> = (0..npt)
+        if let Some(sd) = prior {
+            for (v, corr) in model.pose_corrections.iter().enumerate() {
+                for k in 0..6 {
+                    let i = g + 6 * v + k;
+                    u[(i, i)] += 1.0 / (sd[k] * sd[k]);
+                    gg[i] += corr[k] / (sd[k] * sd[k]);
+                }
+            }
+        }
+        // Per point: V_j, the sparse W_j (parameter -> 1x3 row), g_j.
+        type Block = (
+            Matrix3<f64>,
+            Vec<(usize, nalgebra::RowVector3<f64>)>,
+            Vector3<f64>,
+        );
+        let blocks: Vec<Option<Block>> = (0..npt)
             .into_par_iter()
             .map(|j| {
                 let mut v = Matrix3::zeros();
-                let mut w = DMatrix::<f64>::zeros(g, 3);
+                let mut wmap: std::collections::BTreeMap<usize, nalgebra::RowVector3<f64>> =
+                    std::collections::BTreeMap::new();
                 let mut gp = Vector3::zeros();
                 for &k in &by_point[j] {
                     let Some(l) = &lin[k] else { continue };
                     v += l.jp.transpose() * l.jp;
                     gp += l.jp.transpose() * nalgebra::Vector2::new(l.r[0], l.r[1]);
-                    for a in 0..g {
-                        for c3 in 0..3 {
-                            w[(a, c3)] += l.jg[a][0] * l.jp[(0, c3)] + l.jg[a][1] * l.jp[(1, c3)];
-                        }
+                    for &(a, ja) in &l.j {
+                        let row = nalgebra::RowVector3::new(
+                            ja[0] * l.jp[(0, 0)] + ja[1] * l.jp[(1, 0)],
+                            ja[0] * l.jp[(0, 1)] + ja[1] * l.jp[(1, 1)],
+                            ja[0] * l.jp[(0, 2)] + ja[1] * l.jp[(1, 2)],
+                        );
+                        *wmap.entry(a).or_insert_with(nalgebra::RowVector3::zeros) += row;
                     }
                 }
-                (v.trace() > 0.0).then_some((v, w, gp))
+                (v.trace() > 0.0).then(|| (v, wmap.into_iter().collect(), gp))
             })
             .collect();
         let mut improved = false;
         for _ in 0..12 {
             let mut s = u.clone();
-            for a in 0..g {
+            for a in 0..np {
                 s[(a, a)] += lambda * u[(a, a)].max(1e-12);
             }
             let mut rhs = -gg.clone();
             let mut undamped = u.clone();
             let mut vinvs = vec![None; npt];
             for (j, b) in blocks.iter().enumerate() {
-                let Some((v, w, gp)) = b else { continue };
+                let Some((v, wrows, gp)) = b else { continue };
                 let mut vd = *v;
                 for d in 0..3 {
                     vd[(d, d)] += lambda * v[(d, d)].max(1e-12);
                 }
-                let (Some(vi), Some(vi0)) = (vd.try_inverse(), v.try_inverse()) else { continue };
-                let wv = w * vi;
-                s -= &wv * w.transpose();
-                rhs += &wv * gp;
-                undamped -= w * vi0 * w.transpose();
+                let (Some(vi), Some(vi0)) = (vd.try_inverse(), v.try_inverse()) else {
+                    continue;
+                };
+                for (a, wa) in wrows {
+                    let e = wa * vi;
+                    let e0 = wa * vi0;
+                    rhs[*a] += (e * gp)[0];
+                    for (b2, wb) in wrows {
+                        s[(*a, *b2)] -= (e * wb.transpose())[0];
+                        undamped[(*a, *b2)] -= (e0 * wb.transpose())[0];
+                    }
+                }
                 vinvs[j] = Some(vi);
             }
             let Some(dg) = s.clone().cholesky().map(|ch| ch.solve(&rhs)) else {
@@ -239,12 +419,24 @@ fn solve_lm(model: &mut MetricModel, obs: &[MetricObs], hand_from_base: &[Rigid]
             trial.intrinsics = cam.intrinsics;
             trial.distortion = cam.distortion;
             trial.cam_from_hand = x;
-            for (j, b) in blocks.iter().enumerate() {
-                let (Some((_, w, gp)), Some(vi)) = (b, vinvs[j]) else { continue };
-                let dp = -(vi * (gp + w.transpose() * &dg));
-                trial.points[j] += dp;
+            if prior.is_some() {
+                for (v, corr) in trial.pose_corrections.iter_mut().enumerate() {
+                    for k in 0..6 {
+                        corr[k] += dg[g + 6 * v + k];
+                    }
+                }
             }
-            let cn = cost(&trial, obs, hand_from_base).0;
+            for (j, b) in blocks.iter().enumerate() {
+                let (Some((_, wrows, gp)), Some(vi)) = (b, vinvs[j]) else {
+                    continue;
+                };
+                let mut acc = *gp;
+                for (a, wa) in wrows {
+                    acc += wa.transpose() * dg[*a];
+                }
+                trial.points[j] -= vi * acc;
+            }
+            let cn = total(cost(&trial, obs, hand_from_base, prior), w);
             if cn < c {
                 let rel = (c - cn) / c.max(1e-300);
                 *model = trial;
@@ -268,17 +460,41 @@ fn solve_lm(model: &mut MetricModel, obs: &[MetricObs], hand_from_base: &[Rigid]
 
 /// Fits the model; removes observations worse than `max_reprojection_px` after a first fit
 /// and fits again. `hand_from_base[i]` = (base_from_hand_i)^-1 as the robot reported it.
-pub fn fit(model: &mut MetricModel, obs: &mut Vec<MetricObs>, hand_from_base: &[Rigid], views: usize, o: &CalibrateOptions) -> FitReport {
+pub fn fit(
+    model: &mut MetricModel,
+    obs: &mut Vec<MetricObs>,
+    hand_from_base: &[Rigid],
+    views: usize,
+    o: &CalibrateOptions,
+) -> FitReport {
     let free = mask(o);
+    let prior = priors(o);
+    if model.pose_corrections.len() != hand_from_base.len() {
+        model.pose_corrections = vec![[0.0; 6]; hand_from_base.len()];
+    }
     let (it1, _) = solve_lm(model, obs, hand_from_base, &free, o);
-    let (cam, x) = apply(model, &[0.0; GLOBALS]);
+    let residual = |model: &MetricModel, ob: &MetricObs| {
+        let (cam, x) = apply(model, &[0.0; GLOBALS]);
+        let h = corrected(
+            &hand_from_base[ob.view],
+            &model.pose_corrections[ob.view],
+            &[0.0; 6],
+        );
+        predict(&cam, &x, &h, &model.points[ob.point])
+            .map(|p| (p[0] - ob.x[0]).powi(2) + (p[1] - ob.x[1]).powi(2))
+    };
     let before = obs.len();
     let t2 = o.max_reprojection_px * o.max_reprojection_px;
-    obs.retain(|ob| predict(&cam, &x, &hand_from_base[ob.view], &model.points[ob.point]).map(|p| (p[0] - ob.x[0]).powi(2) + (p[1] - ob.x[1]).powi(2) <= t2).unwrap_or(false));
+    obs.retain(|ob| residual(model, ob).is_some_and(|e| e <= t2));
     let removed = before - obs.len();
     let (it2, s) = solve_lm(model, obs, hand_from_base, &free, o);
-    let (sq, n) = cost(model, obs, hand_from_base);
-    // Degrees of freedom: 2 per observation, less the parameters (globals and 3 a point seen).
+    let (sq, n, pr) = cost(model, obs, hand_from_base, prior);
+    let w = if prior.is_some() {
+        1.0 / o.image_sigma_px.max(1e-9)
+    } else {
+        1.0
+    };
+    // Degrees of freedom: 2 per observation (and 6 prior terms a view), less the parameters.
     let seen = {
         let mut v = vec![false; model.points.len()];
         for ob in obs.iter() {
@@ -286,29 +502,55 @@ pub fn fit(model: &mut MetricModel, obs: &mut Vec<MetricObs>, hand_from_base: &[
         }
         v.iter().filter(|b| **b).count()
     };
-    let dof = (2 * n).saturating_sub(free.len() + 3 * seen).max(1);
-    let sigma2 = sq / dof as f64;
+    let extra = if prior.is_some() {
+        6 * hand_from_base.len()
+    } else {
+        0
+    };
+    let dof = (2 * n + extra)
+        .saturating_sub(free.len() + extra + 3 * seen)
+        .max(1);
+    let chi2 = sq * w * w + pr;
+    let scale2 = chi2 / dof as f64;
     let mut std_dev = vec![0.0; GLOBALS];
     if let Some(inv) = s.clone().try_inverse() {
         for (a, &k) in free.iter().enumerate() {
-            std_dev[k] = (inv[(a, a)].max(0.0) * sigma2).sqrt();
+            std_dev[k] = (inv[(a, a)].max(0.0) * scale2).sqrt();
         }
     }
     let (cam, x) = apply(model, &[0.0; GLOBALS]);
     let mut per = vec![(0.0, 0usize); views];
     for ob in obs.iter() {
-        if let Some(p) = predict(&cam, &x, &hand_from_base[ob.view], &model.points[ob.point]) {
+        let h = corrected(
+            &hand_from_base[ob.view],
+            &model.pose_corrections[ob.view],
+            &[0.0; 6],
+        );
+        if let Some(p) = predict(&cam, &x, &h, &model.points[ob.point]) {
             per[ob.view].0 += (p[0] - ob.x[0]).powi(2) + (p[1] - ob.x[1]).powi(2);
             per[ob.view].1 += 1;
         }
     }
     FitReport {
         rms_px: (sq / n.max(1) as f64).sqrt(),
-        rms_per_view_px: per.iter().map(|(s, c)| (*c > 0).then(|| (s / *c as f64).sqrt())).collect(),
+        rms_per_view_px: per
+            .iter()
+            .map(|(s, c)| (*c > 0).then(|| (s / *c as f64).sqrt()))
+            .collect(),
         iterations: it1 + it2,
         observations: obs.len(),
         removed_observations: removed,
         std_dev,
-        sigma_px: sigma2.sqrt(),
+        sigma_scale: scale2.sqrt(),
+        pose_corrections_deg_mm: model
+            .pose_corrections
+            .iter()
+            .map(|c| {
+                [
+                    Vector3::new(c[0], c[1], c[2]).norm().to_degrees(),
+                    Vector3::new(c[3], c[4], c[5]).norm(),
+                ]
+            })
+            .collect(),
     }
 }

@@ -109,38 +109,81 @@ impl Stage for CalibrateStage {
         let motion: MotionReport = ctx.ws.read_json("motion", MOTION_FILE)?;
         let tracks = load_tracks(ctx.ws)?;
         let bytes = ctx.ws.read_artifact("upgrade", POINTS_BASE_FILE)?;
-        let (rows, n, _) = from_npy::<f64>(&bytes).map_err(|e| crate::runner::RunnerError::Parse { path: ctx.ws.artifact_path("upgrade", POINTS_BASE_FILE), message: e.to_string() })?;
+        let (rows, n, _) =
+            from_npy::<f64>(&bytes).map_err(|e| crate::runner::RunnerError::Parse {
+                path: ctx.ws.artifact_path("upgrade", POINTS_BASE_FILE),
+                message: e.to_string(),
+            })?;
         let mut points = Vec::with_capacity(n);
         let mut obs = Vec::new();
         for r in 0..n {
             let t = rows[4 * r] as usize;
             let k = points.len();
-            points.push(Point3::new(rows[4 * r + 1], rows[4 * r + 2], rows[4 * r + 3]));
+            points.push(Point3::new(
+                rows[4 * r + 1],
+                rows[4 * r + 2],
+                rows[4 * r + 3],
+            ));
             for o in &tracks[t] {
-                obs.push(MetricObs { view: o.0 as usize, point: k, x: [o.2, o.3] });
+                obs.push(MetricObs {
+                    view: o.0 as usize,
+                    point: k,
+                    x: [o.2, o.3],
+                });
             }
         }
-        let hand_from_base: Vec<Rigid> = poses.frames.iter().map(|f| f.base_from_hand.inverse()).collect();
-        let mut model = MetricModel { intrinsics: up.intrinsics, distortion: Distortion::default(), cam_from_hand: up.cam_from_hand, points };
+        let hand_from_base: Vec<Rigid> = poses
+            .frames
+            .iter()
+            .map(|f| f.base_from_hand.inverse())
+            .collect();
+        let mut model = MetricModel {
+            intrinsics: up.intrinsics,
+            distortion: Distortion::default(),
+            cam_from_hand: up.cam_from_hand,
+            points,
+            pose_corrections: Vec::new(),
+        };
         if !ctx.config.calibrate.skew {
             model.intrinsics.skew = 0.0;
         }
-        let report = fit(&mut model, &mut obs, &hand_from_base, poses.frames.len(), &ctx.config.calibrate);
+        let report = fit(
+            &mut model,
+            &mut obs,
+            &hand_from_base,
+            poses.frames.len(),
+            &ctx.config.calibrate,
+        );
         let hand_from_cam = model.cam_from_hand.inverse();
         let q = hand_from_cam.rotation;
         let t = hand_from_cam.translation.vector;
-        let std_dev: std::collections::BTreeMap<String, f64> = PARAM_NAMES.iter().zip(&report.std_dev).map(|(k, v)| (k.to_string(), *v)).collect();
-        let rot_std = (report.std_dev[10].powi(2) + report.std_dev[11].powi(2) + report.std_dev[12].powi(2)).sqrt().to_degrees();
+        let std_dev: std::collections::BTreeMap<String, f64> = PARAM_NAMES
+            .iter()
+            .zip(&report.std_dev)
+            .map(|(k, v)| (k.to_string(), *v))
+            .collect();
+        let rot_std =
+            (report.std_dev[10].powi(2) + report.std_dev[11].powi(2) + report.std_dev[12].powi(2))
+                .sqrt()
+                .to_degrees();
         let art = CalibrationArtifact {
             image_width: feats.width,
             image_height: feats.height,
             intrinsics: model.intrinsics,
             distortion: model.distortion,
-            hand_eye: HandEye { hand_from_cam, hand_from_cam_quaternion_xyzw: [q.i, q.j, q.k, q.w], hand_from_cam_translation_mm: [t.x, t.y, t.z], cam_from_hand: model.cam_from_hand },
+            hand_eye: HandEye {
+                hand_from_cam,
+                hand_from_cam_quaternion_xyzw: [q.i, q.j, q.k, q.w],
+                hand_from_cam_translation_mm: [t.x, t.y, t.z],
+                cam_from_hand: model.cam_from_hand,
+            },
             std_dev,
             hand_eye_rotation_std_deg: rot_std,
             fit: report,
-            upgrade_start: UpgradeStart { intrinsics: up.intrinsics, hand_from_cam: up.hand_from_cam },
+            upgrade_start: UpgradeStart {
+                intrinsics: up.intrinsics,
+                hand_from_cam: up.hand_from_cam,
+            },
             motion_check: motion,
         };
         ctx.write_json(CALIBRATION_FILE, &art)?;
@@ -161,7 +204,12 @@ impl Stage for CalibrateStage {
         let c = &a.intrinsics;
         let s = |k: &str| a.std_dev.get(k).copied().unwrap_or(0.0);
         let t = a.hand_eye.hand_from_cam_translation_mm;
-        let r = a.hand_eye.hand_from_cam.rotation.scaled_axis().map(f64::to_degrees);
+        let r = a
+            .hand_eye
+            .hand_from_cam
+            .rotation
+            .scaled_axis()
+            .map(f64::to_degrees);
         Ok(vec![
             "| alpha_u | alpha_v | alpha_u/alpha_v | r | u0 | v0 |".into(),
             format!(
@@ -173,7 +221,15 @@ impl Stage for CalibrateStage {
                 "hand_from_cam: rotation vector ({:.3}, {:.3}, {:.3}) deg (+- {:.3} deg), translation ({:.2}, {:.2}, {:.2}) mm (cam_from_hand translation std +- {:.2}, {:.2}, {:.2} mm)",
                 r.x, r.y, r.z, a.hand_eye_rotation_std_deg, t[0], t[1], t[2], s("t_x"), s("t_y"), s("t_z")
             ),
-            format!("reprojection RMS {:.3} px over {} observations, robot poses held fixed", a.fit.rms_px, a.fit.observations),
+            format!(
+                "reprojection RMS {:.3} px over {} observations, {}",
+                a.fit.rms_px,
+                a.fit.observations,
+                match a.fit.pose_corrections_deg_mm.iter().map(|c| c[0]).reduce(f64::max) {
+                    Some(m) if m > 0.0 => format!("robot poses corrected under their prior (largest correction {:.3} deg)", m),
+                    _ => "robot poses held fixed".to_string(),
+                }
+            ),
         ])
     }
 }
