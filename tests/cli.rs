@@ -187,11 +187,15 @@ fn default_work_dir_is_beside_the_images_and_one_stage_reruns_alone() {
         "{}",
         stderr(&o)
     );
-    // The option is kept in the work directory: the status is done with it.
+    // The option is kept in the work directory: motion is done with it, and only the stages
+    // that read the motion check are stale.
     let o = armcal(&["status", "--work", s(&work)]);
-    let all_done: String = armcal::pipeline::stage_names()
+    let want: String = armcal::pipeline::stage_names()
         .iter()
-        .map(|n| format!("{n:<10} done\n"))
+        .map(|n| match *n {
+            "upgrade" | "calibrate" => format!("{n:<10} stale: upstream stage `motion` changed\n"),
+            _ => format!("{n:<10} done\n"),
+        })
         .collect();
-    assert_eq!(String::from_utf8_lossy(&o.stdout), all_done);
+    assert_eq!(String::from_utf8_lossy(&o.stdout), want);
 }
