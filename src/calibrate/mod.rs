@@ -49,7 +49,7 @@ pub struct CalibrateOptions {
     /// Observations worse than this after a first fit are removed and the fit repeated, px.
     pub max_reprojection_px: f64,
     /// Per-pose corrections of the robot poses under this prior (deg, per axis); `None`: the
-    /// poses are held as given. The default suits an industrial arm's kinematics; holding the
+    /// poses are held as given (so is 0). The default suits an industrial arm's kinematics; holding the
     /// poses fixed biased the sample's focal lengths by 0.3% (its robot noise: 0.02 deg).
     pub pose_prior_deg: Option<f64>,
     /// ... and this one (mm, per axis).
