@@ -3,33 +3,23 @@
 
 mod common;
 
-use std::path::Path;
-
 use armcal::options::Config;
 use armcal::pipeline::calibrate::{CalibrationArtifact, CALIBRATION_FILE};
 use armcal::pipeline::upgrade::{UpgradeArtifact, UPGRADE_FILE};
-use armcal::pipeline::{self, RunRequest};
-use armcal::runner::Workspace;
-
-fn run_all(images: &Path, poses: &Path, work: &Path, config: Config) -> Workspace {
-    let mut c = config;
-    c.inputs.images = images.to_path_buf();
-    c.inputs.poses = poses.to_path_buf();
-    let ws = Workspace::new(work);
-    pipeline::run(&ws, &c, &RunRequest::default(), &mut |_| {}).unwrap();
-    ws
-}
 
 #[test]
 fn sample_calibration_matches_the_ground_truth_within_its_uncertainty() {
     let d = tempfile::tempdir().unwrap();
     let root = common::root();
-    let ws = run_all(
+    let ws = common::run_pipeline(
         &root.join("images"),
         &root.join("poses/poses.txt"),
         &d.path().join("w"),
         Config::default(),
-    );
+        None,
+    )
+    .unwrap()
+    .0;
     let truth = common::sample_truth();
     let t = truth.camera.intrinsics;
     let a: CalibrationArtifact = ws.read_json("calibrate", CALIBRATION_FILE).unwrap();
@@ -136,7 +126,15 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
     let d = tempfile::tempdir().unwrap();
     let mut c = Config::default();
     c.poses.direction = armcal::poses::Direction::HandFromBase;
-    let ws = run_all(&dir, &dir.join("robot_cali.txt"), &d.path().join("w"), c);
+    let ws = common::run_pipeline(
+        &dir,
+        &dir.join("robot_cali.txt"),
+        &d.path().join("w"),
+        c,
+        None,
+    )
+    .unwrap()
+    .0;
     let a: CalibrationArtifact = ws.read_json("calibrate", CALIBRATION_FILE).unwrap();
     let i = a.intrinsics;
     eprintln!(

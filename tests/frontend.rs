@@ -12,30 +12,6 @@ use armcal::pipeline::{self, RunRequest};
 use armcal::runner::Workspace;
 use nalgebra::{Matrix4, Point2, Point3, Vector4};
 
-fn run_front_end(
-    images: &Path,
-    poses: &Path,
-    work: &Path,
-    config: Config,
-) -> (Workspace, Vec<String>) {
-    let mut c = config;
-    c.inputs.images = images.to_path_buf();
-    c.inputs.poses = poses.to_path_buf();
-    let ws = Workspace::new(work);
-    let mut log = Vec::new();
-    pipeline::run(
-        &ws,
-        &c,
-        &RunRequest {
-            until: Some("tracks".into()),
-            ..Default::default()
-        },
-        &mut |l| log.push(l.to_string()),
-    )
-    .unwrap();
-    (ws, log)
-}
-
 /// Linear triangulation (H&Z 12.2) on undistorted normalised coordinates, then Gauss-Newton on
 /// the pixel reprojection error; returns the point and its largest reprojection error.
 fn triangulate(
@@ -105,12 +81,14 @@ fn triangulate(
 fn sample_tracks_agree_with_the_ground_truth_cameras() {
     let d = tempfile::tempdir().unwrap();
     let root = common::root();
-    let (ws, _) = run_front_end(
+    let (ws, _) = common::run_pipeline(
         &root.join("images"),
         &root.join("poses/poses.txt"),
         &d.path().join("w"),
         Config::default(),
-    );
+        Some("tracks"),
+    )
+    .unwrap();
     let truth = common::sample_truth();
     let cams: Vec<Rigid> = truth
         .base_from_hand_true
@@ -158,7 +136,14 @@ fn tabb1_front_end_meets_its_acceptance_figures() {
     let d = tempfile::tempdir().unwrap();
     let mut c = Config::default();
     c.poses.direction = armcal::poses::Direction::HandFromBase;
-    let (ws, _) = run_front_end(&dir, &dir.join("robot_cali.txt"), &d.path().join("w"), c);
+    let (ws, _) = common::run_pipeline(
+        &dir,
+        &dir.join("robot_cali.txt"),
+        &d.path().join("w"),
+        c,
+        Some("tracks"),
+    )
+    .unwrap();
     let stats: TrackStats = ws.read_json("tracks", TRACK_STATS_FILE).unwrap();
     let min = *stats.tracks_per_image.iter().min().unwrap();
     eprintln!(
@@ -171,22 +156,6 @@ fn tabb1_front_end_meets_its_acceptance_figures() {
         stats.tracks_3_or_longer
     );
     assert!(min >= 200, "an image is in only {min} tracks");
-}
-
-fn copy_sample(dir: &Path, n: usize) -> (std::path::PathBuf, std::path::PathBuf) {
-    let truth = common::sample_truth();
-    let images = dir.join("images");
-    std::fs::create_dir_all(&images).unwrap();
-    for name in &truth.images[..n] {
-        std::fs::copy(common::root().join("images").join(name), images.join(name)).unwrap();
-    }
-    let poses = dir.join("poses.txt");
-    std::fs::write(
-        &poses,
-        armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..n]),
-    )
-    .unwrap();
-    (images, poses)
 }
 
 fn features_error(images: &Path, poses: &Path, work: &Path) -> String {
@@ -206,7 +175,7 @@ fn features_error(images: &Path, poses: &Path, work: &Path) -> String {
 #[test]
 fn bad_images_give_clear_errors_and_keep_the_other_images_features() {
     let d = tempfile::tempdir().unwrap();
-    let (images, poses) = copy_sample(d.path(), 4);
+    let (images, poses) = common::sample_subset(d.path(), 4);
     let work = d.path().join("w");
     std::fs::write(images.join("image02.png"), b"").unwrap();
     assert_eq!(

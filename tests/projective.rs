@@ -3,39 +3,11 @@
 
 mod common;
 
-use std::path::Path;
-
 use armcal::geometry::Rigid;
 use armcal::options::Config;
 use armcal::pipeline::projective::{load_reconstruction, ProjectiveArtifact, PROJECTIVE_FILE};
 use armcal::pipeline::tracks::load_tracks;
-use armcal::pipeline::{self, RunRequest};
-use armcal::runner::Workspace;
 use nalgebra::{DMatrix, Matrix3x4, Matrix4, Point2, Point3, Vector4};
-
-fn run_until(
-    images: &Path,
-    poses: &Path,
-    work: &Path,
-    config: Config,
-    until: &str,
-) -> Result<(Workspace, Vec<String>), armcal::Error> {
-    let mut c = config;
-    c.inputs.images = images.to_path_buf();
-    c.inputs.poses = poses.to_path_buf();
-    let ws = Workspace::new(work);
-    let mut log = Vec::new();
-    pipeline::run(
-        &ws,
-        &c,
-        &RunRequest {
-            until: Some(until.into()),
-            ..Default::default()
-        },
-        &mut |l| log.push(l.to_string()),
-    )?;
-    Ok((ws, log))
-}
 
 /// The DLT of a 4x4 H with X ~ H S (X finite, [x y z 1]).
 fn fit_homography(s: &[Vector4<f64>], x: &[Point3<f64>]) -> Matrix4<f64> {
@@ -81,12 +53,12 @@ fn fit_homography(s: &[Vector4<f64>], x: &[Point3<f64>]) -> Matrix4<f64> {
 fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
     let d = tempfile::tempdir().unwrap();
     let root = common::root();
-    let (ws, _) = run_until(
+    let (ws, _) = common::run_pipeline(
         &root.join("images"),
         &root.join("poses/poses.txt"),
         &d.path().join("w"),
         Config::default(),
-        "projective",
+        Some("projective"),
     )
     .unwrap();
     let truth = common::sample_truth();
@@ -195,12 +167,12 @@ fn tabb1_reconstructs_all_views_below_half_a_pixel() {
     let d = tempfile::tempdir().unwrap();
     let mut c = Config::default();
     c.poses.direction = armcal::poses::Direction::HandFromBase;
-    let (ws, _) = run_until(
+    let (ws, _) = common::run_pipeline(
         &dir,
         &dir.join("robot_cali.txt"),
         &d.path().join("w"),
         c,
-        "projective",
+        Some("projective"),
     )
     .unwrap();
     let art: ProjectiveArtifact = ws.read_json("projective", PROJECTIVE_FILE).unwrap();
@@ -257,9 +229,15 @@ fn a_planar_scene_stops_with_a_data_error_and_keeps_upstream() {
     )
     .unwrap();
     let work = d.path().join("w");
-    let err = run_until(&images, &poses, &work, Config::default(), "projective")
-        .map(|_| ())
-        .unwrap_err();
+    let err = common::run_pipeline(
+        &images,
+        &poses,
+        &work,
+        Config::default(),
+        Some("projective"),
+    )
+    .map(|_| ())
+    .unwrap_err();
     assert_eq!(err.exit_code(), 1, "{err}");
     let msg = err.to_string();
     assert!(

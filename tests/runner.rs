@@ -4,30 +4,13 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
 use armcal::options::Config;
 use armcal::pipeline::{self, RunRequest};
 use armcal::runner::{Status, Workspace};
-
-/// A small dataset: the first `n` sample images and their poses.
-fn dataset(dir: &Path, n: usize) -> (PathBuf, PathBuf) {
-    let truth = common::sample_truth();
-    let images = dir.join("images");
-    std::fs::create_dir_all(&images).unwrap();
-    for name in &truth.images[..n] {
-        std::fs::copy(common::root().join("images").join(name), images.join(name)).unwrap();
-    }
-    let poses = dir.join("poses.txt");
-    std::fs::write(
-        &poses,
-        armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..n]),
-    )
-    .unwrap();
-    (images, poses)
-}
 
 fn config(images: &Path, poses: &Path) -> Config {
     let mut c = Config::default();
@@ -55,7 +38,7 @@ fn skipped(log: &[String], stage: &str) -> bool {
 #[test]
 fn skips_when_unchanged_and_reruns_only_downstream_of_a_change() {
     let d = tempfile::tempdir().unwrap();
-    let (images, poses) = dataset(d.path(), 4);
+    let (images, poses) = common::sample_subset(d.path(), 4);
     let ws = Workspace::new(d.path().join("work"));
     let mut c = config(&images, &poses);
     let all = RunRequest::default();
@@ -156,7 +139,7 @@ fn skips_when_unchanged_and_reruns_only_downstream_of_a_change() {
 #[test]
 fn recomputes_a_truncated_or_edited_artifact() {
     let d = tempfile::tempdir().unwrap();
-    let (images, poses) = dataset(d.path(), 4);
+    let (images, poses) = common::sample_subset(d.path(), 4);
     let ws = Workspace::new(d.path().join("work"));
     let c = config(&images, &poses);
     run(&ws, &c, &RunRequest::default());
@@ -222,7 +205,7 @@ fn artifacts(work: &Path) -> Vec<(String, Vec<u8>)> {
 #[test]
 fn resumes_after_sigkill_in_the_middle_of_a_stage() {
     let d = tempfile::tempdir().unwrap();
-    let (images, poses) = dataset(d.path(), 6);
+    let (images, poses) = common::sample_subset(d.path(), 6);
     let bin = env!("CARGO_BIN_EXE_armcal");
     let reference = d.path().join("reference");
     let status = Command::new(bin)

@@ -25,3 +25,42 @@ pub fn sample_truth() -> armcal::render::GroundTruth {
         std::fs::read(root().join("poses/ground_truth.json")).expect("poses/ground_truth.json");
     serde_json::from_slice(&bytes).expect("ground truth parses")
 }
+
+/// The first `n` sample images, in `dir/images`, and their reported poses in `dir/poses.txt`.
+pub fn sample_subset(dir: &std::path::Path, n: usize) -> (PathBuf, PathBuf) {
+    let truth = sample_truth();
+    let images = dir.join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    for name in &truth.images[..n] {
+        std::fs::copy(root().join("images").join(name), images.join(name)).unwrap();
+    }
+    let poses = dir.join("poses.txt");
+    std::fs::write(
+        &poses,
+        armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..n]),
+    )
+    .unwrap();
+    (images, poses)
+}
+
+/// Runs the pipeline (up to `until`, or all of it) through the library; returns the work
+/// directory and the log lines.
+pub fn run_pipeline(
+    images: &std::path::Path,
+    poses: &std::path::Path,
+    work: &std::path::Path,
+    config: armcal::options::Config,
+    until: Option<&str>,
+) -> Result<(armcal::runner::Workspace, Vec<String>), armcal::Error> {
+    let mut c = config;
+    c.inputs.images = images.to_path_buf();
+    c.inputs.poses = poses.to_path_buf();
+    let ws = armcal::runner::Workspace::new(work);
+    let mut log = Vec::new();
+    let req = armcal::pipeline::RunRequest {
+        until: until.map(str::to_string),
+        ..Default::default()
+    };
+    armcal::pipeline::run(&ws, &c, &req, &mut |l| log.push(l.to_string()))?;
+    Ok((ws, log))
+}
