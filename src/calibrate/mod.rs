@@ -406,6 +406,9 @@ fn solve_lm(
                 }
                 vinvs[j] = Some(vi);
             }
+            // The undamped matrix does not depend on lambda: it is the covariance's, at this
+            // linearisation (the final one when the fit stops).
+            last_s = undamped;
             let Some(dg) = s.clone().cholesky().map(|ch| ch.solve(&rhs)) else {
                 lambda *= 10.0;
                 continue;
@@ -442,7 +445,6 @@ fn solve_lm(
                 *model = trial;
                 c = cn;
                 lambda = (lambda / 3.0).max(1e-12);
-                last_s = undamped;
                 improved = true;
                 if rel < 1e-10 {
                     return (it, last_s);

@@ -51,6 +51,24 @@ enum Command {
     Matchers(Data),
     /// The projective bundle adjustment on synthetic problems of 20 to 200 views, beside Ceres.
     Bundle(BundleArgs),
+    /// Calibration errors against ground truth on rendered sequences, over image and robot noise.
+    Sweep(SweepArgs),
+}
+
+#[derive(clap::Args)]
+struct SweepArgs {
+    /// Sensor noise levels, grey levels (the resulting feature noise in px is measured).
+    #[arg(long, value_delimiter = ',', default_value = "0,1,2,4")]
+    sensor_noise: Vec<f64>,
+    /// Robot noise levels as deg:mm.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "0:0,0.05:0.1,0.2:0.5,0.2:2"
+    )]
+    robot_noise: Vec<String>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
 }
 
 #[derive(clap::Args)]
@@ -525,10 +543,90 @@ fn bundle(b: &BundleArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Renders one sequence, runs the whole pipeline, returns the errors against the truth:
+/// (feature RMS px, focal %, pp px, hand-eye deg, hand-eye mm, focal std %, reprojection RMS).
+fn sweep_one(seed: u64, sensor: f64, robot_deg: f64, robot_mm: f64) -> anyhow::Result<[f64; 7]> {
+    use armcal::pipeline::calibrate::{CalibrationArtifact, CALIBRATION_FILE};
+    use armcal::render::scene::{SceneSpec, DEFAULT_SCENE};
+    use armcal::render::{render_sequence, RenderOptions};
+    let scene = SceneSpec::from_toml(DEFAULT_SCENE).map_err(anyhow::Error::msg)?;
+    let o = RenderOptions {
+        seed,
+        noise_sigma: sensor,
+        robot_noise_deg: robot_deg,
+        robot_noise_mm: robot_mm,
+        ..Default::default()
+    };
+    let seq = render_sequence(&scene, &o).map_err(anyhow::Error::msg)?;
+    let dir = tempfile::tempdir()?;
+    let images = dir.path().join("images");
+    std::fs::create_dir_all(&images)?;
+    for (img, name) in seq.images.iter().zip(&seq.truth.images) {
+        img.save(images.join(name))?;
+    }
+    let poses = dir.path().join("poses.txt");
+    std::fs::write(
+        &poses,
+        armcal::poses::format_matrix_file(&seq.truth.base_from_hand_reported),
+    )?;
+    let mut c = Config::default();
+    c.inputs.images = images;
+    c.inputs.poses = poses;
+    // The prior follows the robot noise (a floor keeps it positive when there is none).
+    c.calibrate.pose_prior_deg = Some(robot_deg.max(0.005));
+    c.calibrate.pose_prior_mm = Some(robot_mm.max(0.01));
+    let ws = Workspace::new(dir.path().join("w"));
+    pipeline::run(&ws, &c, &RunRequest::default(), &mut |_| {})?;
+    let proj: armcal::pipeline::projective::ProjectiveArtifact =
+        ws.read_json("projective", armcal::pipeline::projective::PROJECTIVE_FILE)?;
+    let a: CalibrationArtifact = ws.read_json("calibrate", CALIBRATION_FILE)?;
+    let t = seq.truth.camera.intrinsics;
+    let i = a.intrinsics;
+    let focal =
+        100.0 * ((i.alpha_u / t.alpha_u - 1.0).abs()).max((i.alpha_v / t.alpha_v - 1.0).abs());
+    let pp = (i.u0 - t.u0).hypot(i.v0 - t.v0);
+    let rot = a
+        .hand_eye
+        .hand_from_cam
+        .rotation
+        .angle_to(&seq.truth.hand_from_cam.rotation)
+        .to_degrees();
+    let tr = (a.hand_eye.hand_from_cam.translation.vector
+        - seq.truth.hand_from_cam.translation.vector)
+        .norm();
+    let sd = 100.0 * a.std_dev["alpha_u"] / t.alpha_u;
+    Ok([proj.rms_px, focal, pp, rot, tr, sd, a.fit.rms_px])
+}
+
+fn sweep(a: &SweepArgs) -> anyhow::Result<()> {
+    println!(
+        "calibration errors against ground truth, rendered sample scene (16 views), seed {}",
+        a.seed
+    );
+    println!("| sensor noise (grey) | robot noise (deg / mm) | feature RMS (px) | focal error (%) | focal std (%) | principal point error (px) | hand-eye rotation error (deg) | hand-eye translation error (mm) | reprojection RMS (px) |");
+    println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    let row = |sensor: f64, rd: f64, rm: f64| -> anyhow::Result<()> {
+        match sweep_one(a.seed, sensor, rd, rm) {
+            Ok(e) => println!("| {sensor} | {rd} / {rm} | {:.3} | {:.3} | {:.3} | {:.2} | {:.3} | {:.2} | {:.3} |", e[0], e[1], e[5], e[2], e[3], e[4], e[6]),
+            Err(err) => println!("| {sensor} | {rd} / {rm} | failed: {err} | | | | | | |"),
+        }
+        Ok(())
+    };
+    for &s in &a.sensor_noise {
+        row(s, 0.02, 0.05)?;
+    }
+    for r in &a.robot_noise {
+        let (d, m) = r.split_once(':').context("robot noise as deg:mm")?;
+        row(1.0, d.parse()?, m.parse()?)?;
+    }
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Frontend(d) => frontend(&d),
         Command::Matchers(d) => matchers(&d),
         Command::Bundle(b) => bundle(&b),
+        Command::Sweep(a) => sweep(&a),
     }
 }
