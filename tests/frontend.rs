@@ -90,11 +90,7 @@ fn sample_tracks_agree_with_the_ground_truth_cameras() {
     )
     .unwrap();
     let truth = common::sample_truth();
-    let cams: Vec<Rigid> = truth
-        .base_from_hand_true
-        .iter()
-        .map(|p| (p * truth.hand_from_cam).inverse())
-        .collect();
+    let cams = common::true_cam_from_base(&truth);
     let tracks = load_tracks(&ws).unwrap();
     let mut good = 0;
     let mut long = 0;

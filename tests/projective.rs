@@ -3,7 +3,6 @@
 
 mod common;
 
-use armcal::geometry::Rigid;
 use armcal::options::Config;
 use armcal::pipeline::projective::{load_reconstruction, ProjectiveArtifact, PROJECTIVE_FILE};
 use armcal::pipeline::tracks::load_tracks;
@@ -62,11 +61,7 @@ fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
     )
     .unwrap();
     let truth = common::sample_truth();
-    let cam_from_base: Vec<Rigid> = truth
-        .base_from_hand_true
-        .iter()
-        .map(|p| (p * truth.hand_from_cam).inverse())
-        .collect();
+    let cam_from_base = common::true_cam_from_base(&truth);
     let art: ProjectiveArtifact = ws.read_json("projective", PROJECTIVE_FILE).unwrap();
     assert!(art.registered.iter().all(|r| *r), "{:?}", art.unregistered);
     let (cams, points) = load_reconstruction(&ws).unwrap();

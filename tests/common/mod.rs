@@ -64,3 +64,12 @@ pub fn run_pipeline(
     armcal::pipeline::run(&ws, &c, &req, &mut |l| log.push(l.to_string()))?;
     Ok((ws, log))
 }
+
+/// The sample's true cameras, `cam_from_base` per image (through the true hand poses).
+pub fn true_cam_from_base(truth: &armcal::render::GroundTruth) -> Vec<armcal::geometry::Rigid> {
+    truth
+        .base_from_hand_true
+        .iter()
+        .map(|p| (p * truth.hand_from_cam).inverse())
+        .collect()
+}
