@@ -142,6 +142,12 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
         i.alpha_u, i.alpha_v, i.skew, i.u0, i.v0, a.distortion.k1, a.distortion.k2, a.hand_eye.hand_from_cam_translation_mm, a.fit.rms_px
     );
     assert!(a.fit.rms_px <= 1.2, "{}", a.fit.rms_px);
+    // Every estimated parameter has a real standard deviation (p1, p2, k3 are held at 0).
+    for (k, v) in &a.std_dev {
+        if !["p1", "p2", "k3"].contains(&k.as_str()) {
+            assert!(*v > 0.0 && v.is_finite(), "{k}: {v}");
+        }
+    }
     assert!(i.skew.abs() < 2.0, "{}", i.skew);
     // OpenCV's calibrateCamera on the same images' chessboard (k1, k2 model) gives 1063.5 and
     // 1065.5 px here; armcal is within 5% of it (the 3% is not reached yet).

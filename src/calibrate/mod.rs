@@ -392,7 +392,11 @@ fn solve_lm(
                 for d in 0..3 {
                     vd[(d, d)] += lambda * v[(d, d)].max(1e-12);
                 }
-                let (Some(vi), Some(vi0)) = (vd.try_inverse(), v.try_inverse()) else {
+                // The covariance's V_j carries a relative ridge of 1e-6: a point seen with little
+                // parallax has a nearly singular V_j, whose exact inverse would swamp the
+                // Schur complement with rounding errors.
+                let v0 = v + Matrix3::identity() * (1e-6 * v.trace() / 3.0);
+                let (Some(vi), Some(vi0)) = (vd.try_inverse(), v0.try_inverse()) else {
                     continue;
                 };
                 for (a, wa) in wrows {
