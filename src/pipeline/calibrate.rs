@@ -13,7 +13,6 @@ use crate::geometry::{Distortion, Intrinsics, Rigid};
 use crate::motion::MotionReport;
 use crate::options::Config;
 use crate::runner::{Stage, StageContext, Workspace};
-use crate::util::npy::from_npy;
 use crate::Error;
 
 use super::features::{FeaturesArtifact, FEATURES_FILE};
@@ -108,12 +107,7 @@ impl Stage for CalibrateStage {
         let up: UpgradeArtifact = ctx.ws.read_json("upgrade", UPGRADE_FILE)?;
         let motion: MotionReport = ctx.ws.read_json("motion", MOTION_FILE)?;
         let tracks = load_tracks(ctx.ws)?;
-        let bytes = ctx.ws.read_artifact("upgrade", POINTS_BASE_FILE)?;
-        let (rows, n, _) =
-            from_npy::<f64>(&bytes).map_err(|e| crate::runner::RunnerError::Parse {
-                path: ctx.ws.artifact_path("upgrade", POINTS_BASE_FILE),
-                message: e.to_string(),
-            })?;
+        let (rows, n, _) = ctx.ws.read_npy::<f64>("upgrade", POINTS_BASE_FILE)?;
         let mut points = Vec::with_capacity(n);
         let mut obs = Vec::new();
         for r in 0..n {

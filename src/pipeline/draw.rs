@@ -11,7 +11,6 @@ use crate::draw::{circle, cross, line, to_rgb, CYAN, GREEN, RED, YELLOW};
 use crate::features::{decode_gray, FeatureError};
 use crate::matching::descriptors::{match_brute_force, Descriptors, RatioTest};
 use crate::runner::{RunnerError, Workspace};
-use crate::util::npy::from_npy;
 use crate::Error;
 
 use super::features::{FeaturesArtifact, FEATURES_FILE};
@@ -108,11 +107,7 @@ pub fn draw_match(ws: &Workspace, a: &str, b: &str, ratio: RatioTest) -> Result<
         std::mem::swap(&mut ia, &mut ib);
     }
     let (fa, fb) = (feats.load(ws, ia)?, feats.load(ws, ib)?);
-    let bytes = ws.read_artifact("match", MATCHES_FILE)?;
-    let (rows, n, _) = from_npy::<u32>(&bytes).map_err(|e| RunnerError::Parse {
-        path: ws.artifact_path("match", MATCHES_FILE),
-        message: e.to_string(),
-    })?;
+    let (rows, n, _) = ws.read_npy::<u32>("match", MATCHES_FILE)?;
     let pair = pairs.pairs.iter().position(|p| p.a == ia && p.b == ib);
     let verified: std::collections::HashSet<(u32, u32)> = (0..n)
         .filter(|&k| Some(rows[3 * k] as usize) == pair)

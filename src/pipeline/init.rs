@@ -16,7 +16,7 @@ use crate::estimators::Correspondence;
 use crate::options::Config;
 use crate::projective::{reprojection_errors, triangulate, two_view};
 use crate::runner::{Stage, StageContext, Workspace};
-use crate::util::npy::{from_npy, to_npy};
+use crate::util::npy::to_npy;
 use crate::Error;
 
 use super::matching::{PairsArtifact, PAIRS_FILE};
@@ -89,11 +89,7 @@ pub enum InitError {
 
 /// Initial points: (track, homogeneous 4-vector).
 pub fn load_init_points(ws: &Workspace) -> Result<Vec<(usize, nalgebra::Vector4<f64>)>, Error> {
-    let bytes = ws.read_artifact("init", INIT_POINTS_FILE)?;
-    let (v, rows, _) = from_npy::<f64>(&bytes).map_err(|e| crate::runner::RunnerError::Parse {
-        path: ws.artifact_path("init", INIT_POINTS_FILE),
-        message: e.to_string(),
-    })?;
+    let (v, rows, _) = ws.read_npy::<f64>("init", INIT_POINTS_FILE)?;
     Ok((0..rows)
         .map(|r| {
             (

@@ -19,7 +19,7 @@ use crate::projective::bundle::{adjust, BundleOptions, BundleReport, Obs, Proble
 use crate::projective::distortion::RadialDistortion;
 use crate::projective::{reprojection_errors, triangulate, Observation2d3d, ResectionEstimator};
 use crate::runner::{Stage, StageContext, Workspace};
-use crate::util::npy::{from_npy, to_npy};
+use crate::util::npy::to_npy;
 use crate::Error;
 
 use super::features::{FeaturesArtifact, FEATURES_FILE};
@@ -108,16 +108,7 @@ pub struct ProjectiveArtifact {
 pub fn load_reconstruction(
     ws: &Workspace,
 ) -> Result<(Vec<Option<Matrix3x4<f64>>>, Vec<(usize, Vector4<f64>)>), Error> {
-    let parse = |f: &str| -> Result<(Vec<f64>, usize, usize), Error> {
-        let b = ws.read_artifact("projective", f)?;
-        from_npy::<f64>(&b).map_err(|e| {
-            crate::runner::RunnerError::Parse {
-                path: ws.artifact_path("projective", f),
-                message: e.to_string(),
-            }
-            .into()
-        })
-    };
+    let parse = |f: &str| ws.read_npy::<f64>("projective", f);
     let (c, nc, _) = parse(CAMERAS_FILE)?;
     let cams = (0..nc).map(|i| {
         let row = &c[12 * i..12 * i + 12];

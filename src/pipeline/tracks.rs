@@ -9,7 +9,7 @@ use crate::options::Config;
 use crate::runner::{Stage, StageContext, Workspace};
 use crate::tracks::refine::Image;
 use crate::tracks::{build_tracks, epipolar_filter, refine_tracks, Match};
-use crate::util::npy::{from_npy, to_npy};
+use crate::util::npy::to_npy;
 use crate::Error;
 use opencv::prelude::*;
 use rayon::prelude::*;
@@ -48,14 +48,8 @@ pub struct TrackStats {
 
 /// Tracks loaded from the artifacts: per track, (image, feature, x, y).
 pub fn load_tracks(ws: &Workspace) -> Result<Vec<Vec<(u32, u32, f64, f64)>>, Error> {
-    let ids = ws.read_artifact("tracks", TRACKS_FILE)?;
-    let pos = ws.read_artifact("tracks", POSITIONS_FILE)?;
-    let bad = |e: crate::util::npy::NpyError| crate::runner::RunnerError::Parse {
-        path: ws.artifact_path("tracks", TRACKS_FILE),
-        message: e.to_string(),
-    };
-    let (ids, rows, _) = from_npy::<u32>(&ids).map_err(bad)?;
-    let (pos, _, _) = from_npy::<f64>(&pos).map_err(bad)?;
+    let (ids, rows, _) = ws.read_npy::<u32>("tracks", TRACKS_FILE)?;
+    let (pos, _, _) = ws.read_npy::<f64>("tracks", POSITIONS_FILE)?;
     let mut out: Vec<Vec<(u32, u32, f64, f64)>> = Vec::new();
     for r in 0..rows {
         let t = ids[3 * r] as usize;
@@ -82,12 +76,7 @@ impl Stage for TracksStage {
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let feats: FeaturesArtifact = ctx.ws.read_json("features", FEATURES_FILE)?;
         let pairs: PairsArtifact = ctx.ws.read_json("match", PAIRS_FILE)?;
-        let bytes = ctx.ws.read_artifact("match", MATCHES_FILE)?;
-        let (rows, n, _) =
-            from_npy::<u32>(&bytes).map_err(|e| crate::runner::RunnerError::Parse {
-                path: ctx.ws.artifact_path("match", MATCHES_FILE),
-                message: e.to_string(),
-            })?;
+        let (rows, n, _) = ctx.ws.read_npy::<u32>("match", MATCHES_FILE)?;
         let matches: Vec<Match> = (0..n)
             .map(|k| {
                 let p = &pairs.pairs[rows[3 * k] as usize];

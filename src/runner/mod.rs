@@ -173,6 +173,19 @@ impl Workspace {
         })
     }
 
+    /// Reads and parses a 2-D .npy artifact of a done stage: (data, rows, cols).
+    pub fn read_npy<T: crate::util::npy::NpyElement>(
+        &self,
+        stage: &str,
+        file: &str,
+    ) -> Result<(Vec<T>, usize, usize), RunnerError> {
+        let bytes = self.read_artifact(stage, file)?;
+        crate::util::npy::from_npy::<T>(&bytes).map_err(|e| RunnerError::Parse {
+            path: self.artifact_path(stage, file),
+            message: e.to_string(),
+        })
+    }
+
     /// The inputs a stage would record now; `Err(reason)` when an upstream stage is not done.
     fn expected_inputs(
         &self,
