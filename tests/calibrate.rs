@@ -120,21 +120,11 @@ fn sample_calibration_matches_the_ground_truth_within_its_uncertainty() {
 
 #[test]
 fn tabb1_completes_from_raw_images_with_no_user_guess() {
-    let Some(dir) = common::tabb1("tabb1_completes_from_raw_images_with_no_user_guess") else {
+    let Some((_work, ws)) =
+        common::run_tabb1("tabb1_completes_from_raw_images_with_no_user_guess", None)
+    else {
         return;
     };
-    let d = tempfile::tempdir().unwrap();
-    let mut c = Config::default();
-    c.poses.direction = armcal::poses::Direction::HandFromBase;
-    let ws = common::run_pipeline(
-        &dir,
-        &dir.join("robot_cali.txt"),
-        &d.path().join("w"),
-        c,
-        None,
-    )
-    .unwrap()
-    .0;
     let a: CalibrationArtifact = ws.read_json("calibrate", CALIBRATION_FILE).unwrap();
     let i = a.intrinsics;
     eprintln!(

@@ -8,8 +8,6 @@ use std::path::Path;
 use armcal::geometry::{Camera, Rigid};
 use armcal::options::Config;
 use armcal::pipeline::tracks::{load_tracks, TrackStats, TRACK_STATS_FILE};
-use armcal::pipeline::{self, RunRequest};
-use armcal::runner::Workspace;
 use nalgebra::{Matrix4, Point2, Point3, Vector4};
 
 /// Linear triangulation (H&Z 12.2) on undistorted normalised coordinates, then Gauss-Newton on
@@ -126,20 +124,12 @@ fn sample_tracks_agree_with_the_ground_truth_cameras() {
 
 #[test]
 fn tabb1_front_end_meets_its_acceptance_figures() {
-    let Some(dir) = common::tabb1("tabb1_front_end_meets_its_acceptance_figures") else {
+    let Some((_work, ws)) = common::run_tabb1(
+        "tabb1_front_end_meets_its_acceptance_figures",
+        Some("tracks"),
+    ) else {
         return;
     };
-    let d = tempfile::tempdir().unwrap();
-    let mut c = Config::default();
-    c.poses.direction = armcal::poses::Direction::HandFromBase;
-    let (ws, _) = common::run_pipeline(
-        &dir,
-        &dir.join("robot_cali.txt"),
-        &d.path().join("w"),
-        c,
-        Some("tracks"),
-    )
-    .unwrap();
     let stats: TrackStats = ws.read_json("tracks", TRACK_STATS_FILE).unwrap();
     let min = *stats.tracks_per_image.iter().min().unwrap();
     eprintln!(
@@ -155,14 +145,7 @@ fn tabb1_front_end_meets_its_acceptance_figures() {
 }
 
 fn features_error(images: &Path, poses: &Path, work: &Path) -> String {
-    let mut c = Config::default();
-    c.inputs.images = images.to_path_buf();
-    c.inputs.poses = poses.to_path_buf();
-    let req = RunRequest {
-        until: Some("features".into()),
-        ..Default::default()
-    };
-    pipeline::run(&Workspace::new(work), &c, &req, &mut |_| {})
+    common::run_pipeline(images, poses, work, Config::default(), Some("features"))
         .map(|_| ())
         .unwrap_err()
         .to_string()
@@ -195,20 +178,8 @@ fn bad_images_give_clear_errors_and_keep_the_other_images_features() {
         images.join("image02.png"),
     )
     .unwrap();
-    let mut c = Config::default();
-    c.inputs.images = images.clone();
-    c.inputs.poses = poses.clone();
-    let mut log = Vec::new();
-    pipeline::run(
-        &Workspace::new(&work),
-        &c,
-        &RunRequest {
-            until: Some("features".into()),
-            ..Default::default()
-        },
-        &mut |l| log.push(l.to_string()),
-    )
-    .unwrap();
+    let (_, log) =
+        common::run_pipeline(&images, &poses, &work, Config::default(), Some("features")).unwrap();
     assert!(
         log.iter()
             .any(|l| l.contains("\"reused_from_interrupted_run\":3")),
@@ -227,17 +198,8 @@ fn bad_images_give_clear_errors_and_keep_the_other_images_features() {
     image::GrayImage::from_pixel(640, 480, image::Luma([90u8]))
         .save(images.join("image03.png"))
         .unwrap();
-    let mut log = Vec::new();
-    pipeline::run(
-        &Workspace::new(&work),
-        &c,
-        &RunRequest {
-            until: Some("features".into()),
-            ..Default::default()
-        },
-        &mut |l| log.push(l.to_string()),
-    )
-    .unwrap();
+    let (_, log) =
+        common::run_pipeline(&images, &poses, &work, Config::default(), Some("features")).unwrap();
     assert!(
         log.iter().any(|l| l == "[features] warning: image03.png: only 0 features (blank, featureless, blurred or badly exposed?)"),
         "{log:?}"

@@ -156,20 +156,12 @@ fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
 
 #[test]
 fn tabb1_reconstructs_all_views_below_half_a_pixel() {
-    let Some(dir) = common::tabb1("tabb1_reconstructs_all_views_below_half_a_pixel") else {
+    let Some((_work, ws)) = common::run_tabb1(
+        "tabb1_reconstructs_all_views_below_half_a_pixel",
+        Some("projective"),
+    ) else {
         return;
     };
-    let d = tempfile::tempdir().unwrap();
-    let mut c = Config::default();
-    c.poses.direction = armcal::poses::Direction::HandFromBase;
-    let (ws, _) = common::run_pipeline(
-        &dir,
-        &dir.join("robot_cali.txt"),
-        &d.path().join("w"),
-        c,
-        Some("projective"),
-    )
-    .unwrap();
     let art: ProjectiveArtifact = ws.read_json("projective", PROJECTIVE_FILE).unwrap();
     eprintln!(
         "tabb1: {} views, {} points, RMS {:.3} px, distortion corrects up to {:.1} px",

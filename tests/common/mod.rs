@@ -73,3 +73,24 @@ pub fn true_cam_from_base(truth: &armcal::render::GroundTruth) -> Vec<armcal::ge
         .map(|p| (p * truth.hand_from_cam).inverse())
         .collect()
 }
+
+/// Runs the pipeline on tabb1 (hand_from_base poses, defaults otherwise) up to `until` (or all
+/// of it) in a temporary work directory; `None`, with the skip message, where tabb1 is absent.
+pub fn run_tabb1(
+    test: &str,
+    until: Option<&str>,
+) -> Option<(tempfile::TempDir, armcal::runner::Workspace)> {
+    let dir = tabb1(test)?;
+    let work = tempfile::tempdir().unwrap();
+    let mut c = armcal::options::Config::default();
+    c.poses.direction = armcal::poses::Direction::HandFromBase;
+    let (ws, _) = run_pipeline(
+        &dir,
+        &dir.join("robot_cali.txt"),
+        &work.path().join("w"),
+        c,
+        until,
+    )
+    .unwrap();
+    Some((work, ws))
+}
