@@ -33,6 +33,8 @@ pub enum Error {
     Projective(#[from] crate::pipeline::projective::ProjectiveError),
     #[error(transparent)]
     Upgrade(#[from] crate::pipeline::upgrade::UpgradeError),
+    #[error(transparent)]
+    Classical(#[from] crate::classical::ClassicalError),
 }
 
 impl Error {
@@ -41,7 +43,11 @@ impl Error {
             Error::DegenerateMotion { .. }
             | Error::Init(_)
             | Error::Projective(_)
-            | Error::Upgrade(_) => EXIT_DATA,
+            | Error::Upgrade(_)
+            | Error::Classical(
+                crate::classical::ClassicalError::TooFewViews { .. }
+                | crate::classical::ClassicalError::OpenCv { .. },
+            ) => EXIT_DATA,
             _ => EXIT_INPUT,
         }
     }

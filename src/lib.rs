@@ -16,6 +16,7 @@
 //! - [`pipeline`]: the stages themselves, wiring pure stage functions to the runner.
 
 pub mod calibrate;
+pub mod classical;
 pub mod draw;
 pub mod error;
 pub mod estimators;

@@ -49,6 +49,36 @@ enum Command {
     Upgrade(StageArgs),
     /// Stage `calibrate`: the metric bundle adjustment, calibration.json and the exports.
     Calibrate(StageArgs),
+    /// The classical baseline on a visible chessboard: corners, calibrateCamera (all views and
+    /// disjoint subsets), the OpenCV hand-eye methods, the joint refinement, the hold-out check.
+    Classical(ClassicalArgs),
+    /// Stage `chessboard` alone: the board's corners in every image.
+    Chessboard(StageArgs),
+    /// The paper's Table 1 for a work directory: classical rows, armcal's, the ground truth
+    /// where known, and the hold-out prediction error (compare.json, compare.md).
+    Compare(StageArgs),
+}
+
+#[derive(Args)]
+struct ClassicalArgs {
+    /// Folder of images.
+    images: PathBuf,
+    /// Pose file (or folder of ViSP pose files), one hand pose per image.
+    poses: PathBuf,
+    /// Inner corners of the board, COLSxROWS (e.g. 8x6).
+    #[arg(long)]
+    board: String,
+    /// Square size, mm.
+    #[arg(long)]
+    square: f64,
+    /// Work directory [default: a folder beside the images, IMAGES-armcal].
+    #[arg(long)]
+    work: Option<PathBuf>,
+    /// Rerun the classical stages even if up to date.
+    #[arg(long)]
+    force: bool,
+    #[command(flatten)]
+    options: OptionFlags,
 }
 
 #[derive(Args)]
@@ -69,6 +99,12 @@ struct RunArgs {
     /// Rerun this stage even if up to date (repeatable).
     #[arg(long)]
     force: Vec<String>,
+    /// Also run the classical chessboard baseline: inner corners COLSxROWS (e.g. 8x6).
+    #[arg(long, requires = "square")]
+    board: Option<String>,
+    /// The chessboard's square size, mm.
+    #[arg(long, requires = "board")]
+    square: Option<f64>,
     #[command(flatten)]
     options: OptionFlags,
 }
@@ -224,6 +260,11 @@ fn real_main() -> anyhow::Result<()> {
             let mut config = a.options.apply(Config::default())?;
             config.inputs.images = absolute(&a.images)?;
             config.inputs.poses = absolute(&a.poses)?;
+            if a.board.is_some() {
+                config.classical.board = a.board.clone();
+                config.classical.square_mm = a.square;
+                config.validate()?;
+            }
             let work = match a.work {
                 Some(w) => w,
                 None => default_work_dir(&config.inputs.images),
@@ -242,10 +283,61 @@ fn real_main() -> anyhow::Result<()> {
             };
             pipeline::run(&Workspace::new(&work), &config, &request, &mut print_line)?;
         }
+        Command::Classical(a) => {
+            // A work directory of a pipeline run keeps its options; new inputs replace them.
+            let work = match &a.work {
+                Some(w) => w.clone(),
+                None => default_work_dir(&absolute(&a.images)?),
+            };
+            let base = load_work_config(&work).unwrap_or_default();
+            let mut config = a.options.apply(base)?;
+            config.inputs.images = absolute(&a.images)?;
+            config.inputs.poses = absolute(&a.poses)?;
+            config.classical.board = Some(a.board.clone());
+            config.classical.square_mm = Some(a.square);
+            config.validate()?;
+            eprintln!(
+                "armcal {}: work directory {}",
+                armcal::runner::VERSION,
+                work.display()
+            );
+            save_work_config(&work, &config)?;
+            let request = RunRequest {
+                target: Some("classical".into()),
+                force: if a.force {
+                    vec!["chessboard".into(), "classical".into()]
+                } else {
+                    Vec::new()
+                },
+                ..Default::default()
+            };
+            pipeline::run(&Workspace::new(&work), &config, &request, &mut print_line)?;
+        }
+        Command::Chessboard(a) => {
+            run_stage("chessboard", a)?;
+        }
+        Command::Compare(a) => {
+            let ws = run_stage("compare", a)?;
+            let table = std::fs::read_to_string(
+                ws.artifact_path("compare", pipeline::compare::COMPARE_MARKDOWN),
+            )?;
+            println!("{table}");
+            eprintln!(
+                "[compare] wrote {} and {}",
+                ws.artifact_path("compare", pipeline::compare::COMPARE_FILE)
+                    .display(),
+                ws.artifact_path("compare", pipeline::compare::COMPARE_MARKDOWN)
+                    .display()
+            );
+        }
         Command::Status(a) => {
             let config = load_work_config(&a.work)?;
             let ws = Workspace::new(&a.work);
             for (name, status) in ws.statuses(&pipeline::stages(), &config)? {
+                // The optional stages are listed once they have run or are asked for.
+                if !pipeline::in_whole_run(&name, &config) && ws.manifest(&name).is_none() {
+                    continue;
+                }
                 println!("{name:<10} {}", status.label());
             }
         }

@@ -8,9 +8,11 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::calibrate::CalibrateOptions;
+use crate::classical::ClassicalOptions;
 use crate::features::FeatureOptions;
 use crate::matching::MatchOptions;
 use crate::motion::MotionOptions;
+use crate::pipeline::compare::CompareOptions;
 use crate::pipeline::init::InitOptions;
 use crate::pipeline::projective::ProjectiveOptions;
 use crate::poses::PoseOptions;
@@ -42,6 +44,8 @@ pub struct Config {
     pub projective: ProjectiveOptions,
     pub upgrade: UpgradeOptions,
     pub calibrate: CalibrateOptions,
+    pub classical: ClassicalOptions,
+    pub compare: CompareOptions,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -84,6 +88,7 @@ impl Config {
         self.motion.validate().map_err(OptionsError::Invalid)?;
         self.features.validate().map_err(OptionsError::Invalid)?;
         self.matching.validate().map_err(OptionsError::Invalid)?;
+        self.classical.validate().map_err(OptionsError::Invalid)?;
         Ok(())
     }
 }

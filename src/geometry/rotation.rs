@@ -59,14 +59,24 @@ pub fn angle_deg(r: &Rotation3<f64>) -> f64 {
     r.angle().to_degrees()
 }
 
-/// Angle between two rotations, in degrees: the angle of a^-1 b.
+/// Angle between two rotations, in degrees: the angle of a^-1 b. From the quaternion by
+/// atan2, which stays finite and accurate near 0 (acos of the trace rounds to NaN there).
 pub fn angle_between_deg(a: &Rotation3<f64>, b: &Rotation3<f64>) -> f64 {
-    (a.inverse() * b).angle().to_degrees()
+    let q = nalgebra::UnitQuaternion::from_rotation_matrix(&(a.inverse() * b));
+    (2.0 * q.imag().norm().atan2(q.w.abs())).to_degrees()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn angle_between_is_finite_at_zero_and_exact_elsewhere() {
+        let a = Rotation3::from_scaled_axis(nalgebra::Vector3::new(0.3, -1.2, 0.7));
+        assert_eq!(angle_between_deg(&a, &a), 0.0);
+        let b = a * Rotation3::from_scaled_axis(nalgebra::Vector3::new(0.0, 0.0, 0.25));
+        assert!((angle_between_deg(&a, &b) - 0.25f64.to_degrees()).abs() < 1e-12);
+    }
 
     #[test]
     fn kuka_round_trip_and_order() {

@@ -65,6 +65,64 @@ pub struct UpgradeStart {
 
 pub struct CalibrateStage;
 
+/// The metric fit's problem as the upgrade leaves it: the model started from the upgrade's
+/// intrinsics, hand-eye and base-frame points (no distortion), every track observation of
+/// those points, and the robot poses.
+pub struct MetricProblem {
+    pub model: MetricModel,
+    pub obs: Vec<MetricObs>,
+    /// (base_from_hand_i)^-1 as reported, per image.
+    pub hand_from_base: Vec<Rigid>,
+    /// The track id of each model point.
+    pub track_of_point: Vec<usize>,
+}
+
+pub fn metric_problem(
+    ws: &Workspace,
+    poses: &PosesArtifact,
+    up: &UpgradeArtifact,
+) -> Result<MetricProblem, Error> {
+    let tracks = load_tracks(ws)?;
+    let (rows, n, _) = ws.read_npy::<f64>("upgrade", POINTS_BASE_FILE)?;
+    let mut points = Vec::with_capacity(n);
+    let mut track_of_point = Vec::with_capacity(n);
+    let mut obs = Vec::new();
+    for r in 0..n {
+        let t = rows[4 * r] as usize;
+        let k = points.len();
+        points.push(Point3::new(
+            rows[4 * r + 1],
+            rows[4 * r + 2],
+            rows[4 * r + 3],
+        ));
+        track_of_point.push(t);
+        for o in &tracks[t] {
+            obs.push(MetricObs {
+                view: o.0 as usize,
+                point: k,
+                x: [o.2, o.3],
+            });
+        }
+    }
+    let hand_from_base: Vec<Rigid> = poses
+        .frames
+        .iter()
+        .map(|f| f.base_from_hand.inverse())
+        .collect();
+    Ok(MetricProblem {
+        model: MetricModel {
+            intrinsics: up.intrinsics,
+            distortion: Distortion::default(),
+            cam_from_hand: up.cam_from_hand,
+            points,
+            pose_corrections: Vec::new(),
+        },
+        obs,
+        hand_from_base,
+        track_of_point,
+    })
+}
+
 fn opencv_yaml(a: &CalibrationArtifact) -> String {
     let c = &a.intrinsics;
     let d = a.distortion.opencv_coefficients();
@@ -106,38 +164,12 @@ impl Stage for CalibrateStage {
         let feats: FeaturesArtifact = ctx.ws.read_json("features", FEATURES_FILE)?;
         let up: UpgradeArtifact = ctx.ws.read_json("upgrade", UPGRADE_FILE)?;
         let motion: MotionReport = ctx.ws.read_json("motion", MOTION_FILE)?;
-        let tracks = load_tracks(ctx.ws)?;
-        let (rows, n, _) = ctx.ws.read_npy::<f64>("upgrade", POINTS_BASE_FILE)?;
-        let mut points = Vec::with_capacity(n);
-        let mut obs = Vec::new();
-        for r in 0..n {
-            let t = rows[4 * r] as usize;
-            let k = points.len();
-            points.push(Point3::new(
-                rows[4 * r + 1],
-                rows[4 * r + 2],
-                rows[4 * r + 3],
-            ));
-            for o in &tracks[t] {
-                obs.push(MetricObs {
-                    view: o.0 as usize,
-                    point: k,
-                    x: [o.2, o.3],
-                });
-            }
-        }
-        let hand_from_base: Vec<Rigid> = poses
-            .frames
-            .iter()
-            .map(|f| f.base_from_hand.inverse())
-            .collect();
-        let mut model = MetricModel {
-            intrinsics: up.intrinsics,
-            distortion: Distortion::default(),
-            cam_from_hand: up.cam_from_hand,
-            points,
-            pose_corrections: Vec::new(),
-        };
+        let MetricProblem {
+            mut model,
+            mut obs,
+            hand_from_base,
+            ..
+        } = metric_problem(ctx.ws, &poses, &up)?;
         if !ctx.config.calibrate.skew {
             model.intrinsics.skew = 0.0;
         }

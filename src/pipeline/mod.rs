@@ -8,6 +8,9 @@
 //!   `motion.csv`.
 
 pub mod calibrate;
+pub mod chessboard;
+pub mod classical;
+pub mod compare;
 pub mod draw;
 pub mod features;
 pub mod init;
@@ -23,6 +26,9 @@ use crate::runner::{RunnerError, Stage, Status, Workspace};
 use crate::Error;
 
 pub use calibrate::CalibrateStage;
+pub use chessboard::ChessboardStage;
+pub use classical::ClassicalStage;
+pub use compare::CompareStage;
 pub use features::FeaturesStage;
 pub use init::InitStage;
 pub use matching::MatchStage;
@@ -32,7 +38,8 @@ pub use projective::ProjectiveStage;
 pub use tracks::TracksStage;
 pub use upgrade::UpgradeStage;
 
-/// Every stage built so far, in pipeline order.
+/// Every stage, in order: the pipeline, then the classical baseline and the comparison
+/// (which `armcal run` includes only where asked, see [`in_whole_run`]).
 pub fn stages() -> Vec<Box<dyn Stage>> {
     vec![
         Box::new(PosesStage),
@@ -44,7 +51,21 @@ pub fn stages() -> Vec<Box<dyn Stage>> {
         Box::new(ProjectiveStage),
         Box::new(UpgradeStage),
         Box::new(CalibrateStage),
+        Box::new(ChessboardStage),
+        Box::new(ClassicalStage),
+        Box::new(CompareStage),
     ]
+}
+
+/// Whether `armcal run` (no target stage) runs this stage: the pattern-free pipeline always,
+/// the chessboard baseline when a board is configured, the comparison only on request
+/// (`armcal compare`: its hold-out fit costs as much as the calibration).
+pub fn in_whole_run(stage: &str, config: &Config) -> bool {
+    match stage {
+        "chessboard" | "classical" => config.classical.board.is_some(),
+        "compare" => false,
+        _ => true,
+    }
 }
 
 /// The names of the stages, in order.
@@ -110,7 +131,7 @@ pub fn run(
             needed
         }
         None => (0..stages.len())
-            .map(|i| until.is_none_or(|u| i <= u))
+            .map(|i| until.is_none_or(|u| i <= u) && in_whole_run(names[i], config))
             .collect(),
     };
     for (i, stage) in stages.iter().enumerate() {

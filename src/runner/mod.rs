@@ -84,6 +84,11 @@ pub trait Stage {
     fn name(&self) -> &'static str;
     /// Stages whose artifacts this one reads.
     fn upstream(&self) -> &'static [&'static str];
+    /// Stages whose artifacts this one reads where they exist (their fingerprint, or their
+    /// absence, is an input: one appearing or changing reruns this stage).
+    fn optional_upstream(&self) -> &'static [&'static str] {
+        &[]
+    }
     /// The options this stage depends on, as stored in its manifest.
     fn options(&self, config: &Config) -> serde_json::Value;
     /// Hashes of the external files this stage reads (not produced by a stage).
@@ -200,6 +205,13 @@ impl Workspace {
                 }
                 None => return Ok(Err(format!("needs stage `{up}`, which is not done"))),
             }
+        }
+        for up in stage.optional_upstream() {
+            let value = self
+                .manifest(up)
+                .map(|m| m.fingerprint)
+                .unwrap_or_else(|| "absent".into());
+            inputs.insert(format!("stage:{up}"), value);
         }
         Ok(Ok(inputs))
     }

@@ -48,7 +48,8 @@ struct Args {
     /// Kind of hand motion (the degenerate kinds are for testing the motion check).
     #[arg(long, value_enum)]
     motion: Option<MotionKind>,
-    /// Lay an 8x6-inner-corner chessboard of 28.5 mm squares on the table.
+    /// Lay an 8x6-inner-corner chessboard of 28.5 mm squares on the table, and (unless
+    /// --options is given) aim the cameras at its centre.
     #[arg(long)]
     chessboard: bool,
     /// Sensor noise, grey levels.
@@ -87,7 +88,7 @@ fn main() -> anyhow::Result<()> {
     };
     if a.chessboard {
         scene.chessboard = Some(ChessboardSpec {
-            origin: [340.0, -40.0, 1.0],
+            origin: [510.0, -30.0, 1.0],
             u_axis: [1.0, 0.0, 0.0],
             v_axis: [0.0, 1.0, 0.0],
             rows: 6,
@@ -100,7 +101,15 @@ fn main() -> anyhow::Result<()> {
             &std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?,
         )
         .with_context(|| format!("{}: not render options", p.display()))?,
-        None => RenderOptions::default(),
+        None => {
+            let mut o = RenderOptions::default();
+            if a.chessboard {
+                // Look at the board's centre, so that it is seen whole in most views.
+                o.trajectory.target = [638.0, 70.0, 0.0];
+                o.trajectory.target_jitter_mm = 30.0;
+            }
+            o
+        }
     };
     macro_rules! set {
         ($flag:expr, $field:expr) => {

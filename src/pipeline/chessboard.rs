@@ -1,0 +1,115 @@
+//! Stage `chessboard`: the board's inner corners in every image (findChessboardCornersSB,
+//! sub-pixel), in parallel over images with OpenCV at one thread. Images without the whole
+//! board are listed, not dropped silently. Artifact: `corners.json`.
+
+use opencv::prelude::*;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::classical::{corners, Board};
+use crate::features::{decode_gray, FeatureError};
+use crate::options::Config;
+use crate::runner::{Stage, StageContext, Workspace};
+use crate::Error;
+
+use super::poses::{PosesArtifact, POSES_FILE};
+
+pub const CORNERS_FILE: &str = "corners.json";
+
+/// One image's corners (in the detector's order), if the board was found whole.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ImageCorners {
+    pub image: String,
+    pub corners: Option<Vec<[f64; 2]>>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CornersArtifact {
+    pub board: Board,
+    pub width: u32,
+    pub height: u32,
+    pub images: Vec<ImageCorners>,
+    pub found: usize,
+}
+
+pub struct ChessboardStage;
+
+impl Stage for ChessboardStage {
+    fn name(&self) -> &'static str {
+        "chessboard"
+    }
+    fn upstream(&self) -> &'static [&'static str] {
+        &["poses"]
+    }
+    fn options(&self, config: &Config) -> serde_json::Value {
+        serde_json::json!({
+            "board": config.classical.board,
+            "square_mm": config.classical.square_mm,
+        })
+    }
+    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+        let board = ctx.config.classical.board()?;
+        let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
+        let previous_threads = opencv::core::get_num_threads().unwrap_or(-1);
+        let _ = opencv::core::set_num_threads(1);
+        let results: Vec<Result<(ImageCorners, (u32, u32)), Error>> = poses
+            .frames
+            .par_iter()
+            .map(|frame| {
+                let path = poses.images_dir.join(&frame.image);
+                let bytes = std::fs::read(&path).map_err(|e| FeatureError::Read {
+                    path: path.clone(),
+                    message: e.to_string(),
+                })?;
+                let gray = decode_gray(&frame.image, &bytes)?;
+                let size = (gray.cols() as u32, gray.rows() as u32);
+                let c = corners::detect(&gray, &board)?;
+                Ok((
+                    ImageCorners {
+                        image: frame.image.clone(),
+                        corners: c,
+                    },
+                    size,
+                ))
+            })
+            .collect();
+        let _ = opencv::core::set_num_threads(previous_threads);
+        let mut images = Vec::with_capacity(results.len());
+        let mut size = (0, 0);
+        for r in results {
+            let (c, s) = r?;
+            size = s;
+            images.push(c);
+        }
+        let found = images.iter().filter(|c| c.corners.is_some()).count();
+        let art = CornersArtifact {
+            board,
+            width: size.0,
+            height: size.1,
+            images,
+            found,
+        };
+        ctx.write_json(CORNERS_FILE, &art)?;
+        Ok(serde_json::json!({ "images": art.images.len(), "found": found }))
+    }
+    fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
+        let a: CornersArtifact = ws.read_json("chessboard", CORNERS_FILE)?;
+        let missing: Vec<&str> = a
+            .images
+            .iter()
+            .filter(|c| c.corners.is_none())
+            .map(|c| c.image.as_str())
+            .collect();
+        let mut lines = vec![format!(
+            "board {}x{} found in {} of {} images",
+            a.board.cols,
+            a.board.rows,
+            a.found,
+            a.images.len()
+        )];
+        if !missing.is_empty() {
+            lines.push(format!("not found in: {}", missing.join(", ")));
+        }
+        Ok(lines)
+    }
+}

@@ -1,0 +1,369 @@
+//! Stage `classical`: the chessboard baselines ([`crate::classical`]) on the corners of stage
+//! `chessboard` and the robot poses: the corner order made consistent across images, OpenCV's
+//! calibrateCamera on all views and on disjoint subsets, the seven OpenCV hand-eye methods,
+//! the joint refinement with the robot poses held fixed (started from each method, the best
+//! kept), and the hold-out prediction check. Artifact: `classical.json`.
+
+use serde::{Deserialize, Serialize};
+
+use crate::classical::corners::{check_order, reversed};
+use crate::classical::joint::{self, CornerObs, JointFit, JointModel};
+use crate::classical::{
+    calibrate_camera, hand_eye, is_held_out, mean_base_from_target, Board, ClassicalError,
+    DistortionModel, ErrorSummary, HandEyeEstimate, HandEyeMethod, IntrinsicCalibration,
+    MIN_SUBSET_VIEWS,
+};
+use crate::geometry::Rigid;
+use crate::options::Config;
+use crate::runner::{Stage, StageContext, Workspace};
+use crate::Error;
+
+use super::chessboard::{CornersArtifact, CORNERS_FILE};
+use super::poses::{PosesArtifact, POSES_FILE};
+
+pub const CLASSICAL_FILE: &str = "classical.json";
+
+/// Views the baseline needs at least (calibrateCamera and hand-eye).
+const MIN_VIEWS: usize = 4;
+
+/// A view left out, and why.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Dropped {
+    pub image: String,
+    pub reason: String,
+}
+
+/// Calibrate on the views not held out, predict the held-out views' corners from their robot
+/// poses.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Holdout {
+    pub every: usize,
+    pub train_images: Vec<String>,
+    pub test_images: Vec<String>,
+    pub fit_rms_px: f64,
+    pub prediction: ErrorSummary,
+    /// Per held-out image: the RMS prediction error of its corners, px.
+    pub per_image_rms_px: Vec<(String, f64)>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ClassicalArtifact {
+    pub board: Board,
+    pub image_width: u32,
+    pub image_height: u32,
+    /// The images used (board found, order consistent), in order.
+    pub images: Vec<String>,
+    /// Their indices in the image list.
+    pub image_indices: Vec<usize>,
+    /// Images whose corner order was reversed to agree with the others.
+    pub reversed: Vec<String>,
+    pub dropped: Vec<Dropped>,
+    /// Per used image: the median angle discrepancy of the order check, deg.
+    pub order_discrepancy_deg: Vec<f64>,
+    pub distortion_model: DistortionModel,
+    /// calibrateCamera on all used views.
+    pub all_views: IntrinsicCalibration,
+    /// calibrateCamera on disjoint subsets (view k goes to subset k mod n).
+    pub subsets: Vec<IntrinsicCalibration>,
+    /// Every OpenCV hand-eye method, on the board poses of `all_views`.
+    pub hand_eye: Vec<HandEyeEstimate>,
+    /// The joint refinement (robot poses fixed), from the start that ended lowest.
+    pub joint: JointFit,
+    pub joint_start: HandEyeMethod,
+    pub holdout: Option<Holdout>,
+}
+
+pub struct ClassicalStage;
+
+fn hand_from_base(poses: &PosesArtifact) -> Vec<Rigid> {
+    poses
+        .frames
+        .iter()
+        .map(|f| f.base_from_hand.inverse())
+        .collect()
+}
+
+/// The joint fit from every hand-eye estimate; the lowest RMS is kept.
+fn best_joint(
+    board: &Board,
+    calib: &IntrinsicCalibration,
+    estimates: &[HandEyeEstimate],
+    base_from_hand: &[Rigid],
+    obs: &[CornerObs],
+    hand_from_base: &[Rigid],
+    model: DistortionModel,
+) -> Option<(JointFit, HandEyeMethod)> {
+    let poses_used: Vec<Rigid> = calib.views.iter().map(|&i| base_from_hand[i]).collect();
+    estimates
+        .iter()
+        .map(|e| {
+            let start = JointModel {
+                intrinsics: calib.intrinsics,
+                distortion: calib.distortion,
+                cam_from_hand: e.hand_from_cam.inverse(),
+                base_from_target: mean_base_from_target(
+                    &poses_used,
+                    &e.hand_from_cam,
+                    &calib.cam_from_target,
+                ),
+            };
+            (
+                joint::fit(start, board, obs, hand_from_base, model, false),
+                e.method,
+            )
+        })
+        .filter(|(f, _)| f.rms_px.is_finite())
+        .min_by(|a, b| a.0.rms_px.total_cmp(&b.0.rms_px))
+}
+
+fn observations(views: &[(usize, Vec<[f64; 2]>)], keep: impl Fn(usize) -> bool) -> Vec<CornerObs> {
+    let mut obs = Vec::new();
+    for (i, c) in views {
+        if !keep(*i) {
+            continue;
+        }
+        for (k, x) in c.iter().enumerate() {
+            obs.push(CornerObs {
+                view: *i,
+                corner: k,
+                x: *x,
+            });
+        }
+    }
+    obs
+}
+
+impl Stage for ClassicalStage {
+    fn name(&self) -> &'static str {
+        "classical"
+    }
+    fn upstream(&self) -> &'static [&'static str] {
+        &["poses", "chessboard"]
+    }
+    fn options(&self, config: &Config) -> serde_json::Value {
+        serde_json::json!({
+            "classical": config.classical,
+            "tangential": config.calibrate.tangential,
+            "k3": config.calibrate.k3,
+            "holdout_every": config.compare.holdout_every,
+        })
+    }
+    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+        let o = &ctx.config.classical;
+        let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
+        let found: CornersArtifact = ctx.ws.read_json("chessboard", CORNERS_FILE)?;
+        let board = found.board;
+        let model = DistortionModel {
+            tangential: ctx.config.calibrate.tangential,
+            k3: ctx.config.calibrate.k3,
+        };
+        let size = (found.width, found.height);
+        let base_from_hand: Vec<Rigid> = poses.frames.iter().map(|f| f.base_from_hand).collect();
+        let hfb = hand_from_base(&poses);
+        let mut views: Vec<(usize, Vec<[f64; 2]>)> = found
+            .images
+            .iter()
+            .enumerate()
+            .filter_map(|(i, c)| c.corners.clone().map(|c| (i, c)))
+            .collect();
+        let mut dropped: Vec<Dropped> = found
+            .images
+            .iter()
+            .filter(|c| c.corners.is_none())
+            .map(|c| Dropped {
+                image: c.image.clone(),
+                reason: "board not found".into(),
+            })
+            .collect();
+        if views.len() < MIN_VIEWS {
+            return Err(ClassicalError::TooFewViews {
+                found: views.len(),
+                needed: MIN_VIEWS,
+                what: "the classical calibration".into(),
+            }
+            .into());
+        }
+        // The order check needs board poses: calibrateCamera does not mind the order.
+        let first = {
+            let v: Vec<(usize, &[[f64; 2]])> =
+                views.iter().map(|(i, c)| (*i, c.as_slice())).collect();
+            calibrate_camera(&board, size, &v, model)?
+        };
+        let used_poses: Vec<Rigid> = views.iter().map(|(i, _)| base_from_hand[*i]).collect();
+        let check = check_order(&board, &used_poses, &first.cam_from_target);
+        let mut reversed_images = Vec::new();
+        let mut kept = Vec::new();
+        let mut discrepancy = Vec::new();
+        for (k, (i, c)) in views.drain(..).enumerate() {
+            let name = poses.frames[i].image.clone();
+            if check.discrepancy_deg[k] > o.max_order_discrepancy_deg {
+                dropped.push(Dropped {
+                    image: name,
+                    reason: format!(
+                        "corner order agrees with the robot motions in neither direction (median discrepancy {:.2} deg)",
+                        check.discrepancy_deg[k]
+                    ),
+                });
+                continue;
+            }
+            let c = if check.flipped[k] {
+                reversed_images.push(name);
+                reversed(&c)
+            } else {
+                c
+            };
+            discrepancy.push(check.discrepancy_deg[k]);
+            kept.push((i, c));
+        }
+        let views = kept;
+        if views.len() < MIN_VIEWS {
+            return Err(ClassicalError::TooFewViews {
+                found: views.len(),
+                needed: MIN_VIEWS,
+                what: "the classical calibration after the order check".into(),
+            }
+            .into());
+        }
+        let as_refs = |keep: &dyn Fn(usize) -> bool| -> Vec<(usize, &[[f64; 2]])> {
+            views
+                .iter()
+                .enumerate()
+                .filter(|(k, _)| keep(*k))
+                .map(|(_, (i, c))| (*i, c.as_slice()))
+                .collect()
+        };
+        let all = calibrate_camera(&board, size, &as_refs(&|_| true), model)?;
+        let n_sub = o.subsets.min(views.len() / MIN_SUBSET_VIEWS);
+        let mut subsets = Vec::new();
+        if n_sub >= 2 {
+            for s in 0..n_sub {
+                subsets.push(calibrate_camera(
+                    &board,
+                    size,
+                    &as_refs(&|k| k % n_sub == s),
+                    model,
+                )?);
+            }
+        }
+        let poses_used: Vec<Rigid> = all.views.iter().map(|&i| base_from_hand[i]).collect();
+        let estimates: Vec<HandEyeEstimate> = HandEyeMethod::ALL
+            .iter()
+            .map(|&m| hand_eye(m, &poses_used, &all.cam_from_target))
+            .collect::<Result<_, _>>()?;
+        let obs = observations(&views, |_| true);
+        let (joint_fit, joint_start) =
+            best_joint(&board, &all, &estimates, &base_from_hand, &obs, &hfb, model).ok_or(
+                ClassicalError::TooFewViews {
+                    found: views.len(),
+                    needed: MIN_VIEWS,
+                    what: "a finite joint refinement".into(),
+                },
+            )?;
+        // Hold-out: the joint fit on the training views, from the full fit's values.
+        let every = ctx.config.compare.holdout_every;
+        let train_views = views
+            .iter()
+            .filter(|(i, _)| !is_held_out(*i, every))
+            .count();
+        let holdout = if every >= 2 && train_views >= MIN_VIEWS && train_views < views.len() {
+            let train = observations(&views, |i| !is_held_out(i, every));
+            let f = joint::fit(joint_fit.model.clone(), &board, &train, &hfb, model, false);
+            let object = board.object_points();
+            let mut errors = Vec::new();
+            let mut per_image = Vec::new();
+            for (i, c) in views.iter().filter(|(i, _)| is_held_out(*i, every)) {
+                let mut s = 0.0;
+                for (k, x) in c.iter().enumerate() {
+                    let e = joint::predict(&f.model, &hfb[*i], &object[k])
+                        .map(|p| ((p[0] - x[0]).powi(2) + (p[1] - x[1]).powi(2)).sqrt())
+                        .unwrap_or(f64::INFINITY);
+                    s += e * e;
+                    errors.push(e);
+                }
+                per_image.push((
+                    poses.frames[*i].image.clone(),
+                    (s / c.len().max(1) as f64).sqrt(),
+                ));
+            }
+            Some(Holdout {
+                every,
+                train_images: views
+                    .iter()
+                    .filter(|(i, _)| !is_held_out(*i, every))
+                    .map(|(i, _)| poses.frames[*i].image.clone())
+                    .collect(),
+                test_images: per_image.iter().map(|p| p.0.clone()).collect(),
+                fit_rms_px: f.rms_px,
+                prediction: ErrorSummary::of(&errors),
+                per_image_rms_px: per_image,
+            })
+        } else {
+            None
+        };
+        let art = ClassicalArtifact {
+            board,
+            image_width: size.0,
+            image_height: size.1,
+            images: views
+                .iter()
+                .map(|(i, _)| poses.frames[*i].image.clone())
+                .collect(),
+            image_indices: views.iter().map(|(i, _)| *i).collect(),
+            reversed: reversed_images,
+            dropped,
+            order_discrepancy_deg: discrepancy,
+            distortion_model: model,
+            all_views: all,
+            subsets,
+            hand_eye: estimates,
+            joint: joint_fit,
+            joint_start,
+            holdout,
+        };
+        ctx.write_json(CLASSICAL_FILE, &art)?;
+        Ok(serde_json::json!({
+            "views": art.images.len(),
+            "reversed": art.reversed.len(),
+            "dropped": art.dropped.len(),
+            "calibrate_camera_rms_px": art.all_views.rms_px,
+            "joint_rms_px": art.joint.rms_px,
+        }))
+    }
+    fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
+        let a: ClassicalArtifact = ws.read_json("classical", CLASSICAL_FILE)?;
+        let c = &a.all_views.intrinsics;
+        let j = &a.joint.model.intrinsics;
+        let mut lines = vec![
+            format!(
+                "{} views used, {} reversed to a consistent corner order, {} dropped",
+                a.images.len(),
+                a.reversed.len(),
+                a.dropped.len()
+            ),
+            format!(
+                "calibrateCamera (all views): alpha_u {:.2} alpha_v {:.2} u0 {:.2} v0 {:.2} k1 {:.4} k2 {:.4}, RMS {:.3} px",
+                c.alpha_u, c.alpha_v, c.u0, c.v0, a.all_views.distortion.k1, a.all_views.distortion.k2, a.all_views.rms_px
+            ),
+        ];
+        for e in &a.hand_eye {
+            let t = e.hand_from_cam.translation.vector;
+            let r = e.hand_from_cam.rotation.scaled_axis().map(f64::to_degrees);
+            lines.push(format!(
+                "hand-eye {:<20} hand_from_cam rotation ({:.3}, {:.3}, {:.3}) deg, translation ({:.2}, {:.2}, {:.2}) mm",
+                e.method.label(), r.x, r.y, r.z, t.x, t.y, t.z
+            ));
+        }
+        let t = a.joint.model.cam_from_hand.inverse().translation.vector;
+        lines.push(format!(
+            "joint fit (poses fixed, from {}): alpha_u {:.2} alpha_v {:.2} u0 {:.2} v0 {:.2}, hand_from_cam translation ({:.2}, {:.2}, {:.2}) mm, RMS {:.3} px",
+            a.joint_start.label(), j.alpha_u, j.alpha_v, j.u0, j.v0, t.x, t.y, t.z, a.joint.rms_px
+        ));
+        if let Some(h) = &a.holdout {
+            lines.push(format!(
+                "hold-out ({} views predicted from their robot poses): median {:.3} px, RMS {:.3} px, 90% {:.3} px",
+                h.test_images.len(), h.prediction.median_px, h.prediction.rms_px, h.prediction.p90_px
+            ));
+        }
+        Ok(lines)
+    }
+}

@@ -1,0 +1,591 @@
+//! Stage `compare`: the paper's Table 1 for this dataset. Rows for the classical calibrations
+//! (calibrateCamera on all views and on disjoint subsets, the seven hand-eye methods, the
+//! joint refinement) when stage `classical` has run, for armcal's pattern-free calibration,
+//! and for the ground truth where `ground_truth.json` lies beside the pose file (rendered
+//! data), with every row's error against it. Columns: alpha_u, alpha_v, alpha_u/alpha_v, r,
+//! u0, v0, the distortion, the hand-eye rotation (angle-axis) and translation, their
+//! differences from armcal's and the joint fit's, and the reprojection RMS.
+//!
+//! The hold-out check needs no ground truth: every n-th image is left out, each method is
+//! fitted on the others (armcal's metric fit on the tracks of the training images, started from
+//! the upgrade; the classical joint fit on their corners), and the left-out images are
+//! predicted from their robot poses alone: where the scene's points (armcal) or the board's
+//! corners (classical) appear. The error of that prediction is what a robot user meets.
+//! Artifacts: `compare.json`, `compare.md` (the same tables in Markdown, also printed).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+use crate::calibrate::{fit, MetricModel, MetricObs};
+use crate::classical::{is_held_out, ErrorSummary};
+use crate::geometry::rotation::angle_between_deg;
+use crate::geometry::{Camera, Distortion, Intrinsics, Rigid, RigidMatrix};
+use crate::options::Config;
+use crate::render::GroundTruth;
+use crate::runner::{Stage, StageContext, Workspace};
+use crate::util::hash_file;
+use crate::Error;
+
+use super::calibrate::{metric_problem, CalibrationArtifact, MetricProblem, CALIBRATION_FILE};
+use super::classical::{ClassicalArtifact, CLASSICAL_FILE};
+use super::poses::{PosesArtifact, POSES_FILE};
+use super::upgrade::{UpgradeArtifact, UPGRADE_FILE};
+
+pub const COMPARE_FILE: &str = "compare.json";
+pub const COMPARE_MARKDOWN: &str = "compare.md";
+/// The ground truth the renderer writes, looked for beside the pose file.
+pub const GROUND_TRUTH_FILE: &str = "ground_truth.json";
+
+/// Options of the comparison (`[compare]` in the config).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CompareOptions {
+    /// Every n-th image (the last of each group of n) is held out of the hold-out fits and
+    /// predicted from its robot pose; 0 or 1: no hold-out check.
+    pub holdout_every: usize,
+}
+
+impl Default for CompareOptions {
+    fn default() -> Self {
+        CompareOptions { holdout_every: 4 }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RowKind {
+    Truth,
+    Classical,
+    Armcal,
+}
+
+/// A row's errors against the ground truth.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TruthError {
+    /// (alpha_u, alpha_v) relative error, %.
+    pub focal_pct: Option<[f64; 2]>,
+    /// Distance of (u0, v0) from the truth, px.
+    pub principal_point_px: Option<f64>,
+    pub rotation_deg: Option<f64>,
+    pub translation_mm: Option<f64>,
+}
+
+/// One row of the table; `None` where the method does not estimate the quantity.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Row {
+    pub label: String,
+    pub kind: RowKind,
+    pub views: Option<usize>,
+    pub intrinsics: Option<Intrinsics>,
+    /// Standard deviations in the same layout, where the method gives them.
+    pub intrinsics_std: Option<Intrinsics>,
+    pub distortion: Option<Distortion>,
+    pub hand_from_cam: Option<RigidMatrix>,
+    pub hand_eye_rotation_std_deg: Option<f64>,
+    pub rms_px: Option<f64>,
+    pub truth_error: Option<TruthError>,
+    /// Hand-eye differences (rotation deg, translation mm) from armcal's and from the
+    /// classical joint fit's.
+    pub vs_armcal: Option<[f64; 2]>,
+    pub vs_joint: Option<[f64; 2]>,
+}
+
+/// One method's hold-out result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HoldoutResult {
+    pub method: String,
+    pub train_views: usize,
+    pub test_views: usize,
+    pub fit_rms_px: f64,
+    pub prediction: ErrorSummary,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CompareArtifact {
+    pub rows: Vec<Row>,
+    pub holdout_every: usize,
+    pub holdout: Vec<HoldoutResult>,
+    pub ground_truth: Option<PathBuf>,
+    pub notes: Vec<String>,
+}
+
+pub struct CompareStage;
+
+fn ground_truth_path(config: &Config) -> Option<PathBuf> {
+    let p = config.inputs.poses.parent()?.join(GROUND_TRUTH_FILE);
+    p.is_file().then_some(p)
+}
+
+fn hand_eye_diff(a: &Rigid, b: &Rigid) -> [f64; 2] {
+    [
+        angle_between_deg(
+            &a.rotation.to_rotation_matrix(),
+            &b.rotation.to_rotation_matrix(),
+        ),
+        (a.translation.vector - b.translation.vector).norm(),
+    ]
+}
+
+fn truth_error(
+    truth: &GroundTruth,
+    intrinsics: Option<&Intrinsics>,
+    hand_from_cam: Option<&Rigid>,
+) -> TruthError {
+    let t = &truth.camera.intrinsics;
+    TruthError {
+        focal_pct: intrinsics.map(|c| {
+            [
+                100.0 * (c.alpha_u - t.alpha_u) / t.alpha_u,
+                100.0 * (c.alpha_v - t.alpha_v) / t.alpha_v,
+            ]
+        }),
+        principal_point_px: intrinsics.map(|c| (c.u0 - t.u0).hypot(c.v0 - t.v0)),
+        rotation_deg: hand_from_cam.map(|h| hand_eye_diff(h, &truth.hand_from_cam)[0]),
+        translation_mm: hand_from_cam.map(|h| hand_eye_diff(h, &truth.hand_from_cam)[1]),
+    }
+}
+
+/// armcal's hold-out: the metric fit on the training images' observations (points seen in at
+/// least two of them), then the held-out images' observations of those points predicted from
+/// the robot poses as reported.
+fn armcal_holdout(
+    problem: &MetricProblem,
+    config: &Config,
+    every: usize,
+    views: usize,
+) -> Option<HoldoutResult> {
+    let mut train_count = vec![0usize; problem.model.points.len()];
+    for o in &problem.obs {
+        if !is_held_out(o.view, every) {
+            train_count[o.point] += 1;
+        }
+    }
+    let mut new_index = vec![usize::MAX; problem.model.points.len()];
+    let mut points = Vec::new();
+    for (k, p) in problem.model.points.iter().enumerate() {
+        if train_count[k] >= 2 {
+            new_index[k] = points.len();
+            points.push(*p);
+        }
+    }
+    let remap = |o: &MetricObs| MetricObs {
+        view: o.view,
+        point: new_index[o.point],
+        x: o.x,
+    };
+    let mut train: Vec<MetricObs> = problem
+        .obs
+        .iter()
+        .filter(|o| new_index[o.point] != usize::MAX && !is_held_out(o.view, every))
+        .map(remap)
+        .collect();
+    let test: Vec<MetricObs> = problem
+        .obs
+        .iter()
+        .filter(|o| new_index[o.point] != usize::MAX && is_held_out(o.view, every))
+        .map(remap)
+        .collect();
+    let test_views = (0..views).filter(|&v| is_held_out(v, every)).count();
+    if test.is_empty() || test_views == 0 {
+        return None;
+    }
+    let mut model = MetricModel {
+        points,
+        pose_corrections: Vec::new(),
+        ..problem.model.clone()
+    };
+    if !config.calibrate.skew {
+        model.intrinsics.skew = 0.0;
+    }
+    let report = fit(
+        &mut model,
+        &mut train,
+        &problem.hand_from_base,
+        views,
+        &config.calibrate,
+    );
+    let cam = Camera {
+        width: 0,
+        height: 0,
+        intrinsics: model.intrinsics,
+        distortion: model.distortion,
+    };
+    let errors: Vec<f64> = test
+        .iter()
+        .map(|o| {
+            cam.project(
+                &(model.cam_from_hand * (problem.hand_from_base[o.view] * model.points[o.point])),
+            )
+            .map(|p| (p.x - o.x[0]).hypot(p.y - o.x[1]))
+            .unwrap_or(f64::INFINITY)
+        })
+        .collect();
+    Some(HoldoutResult {
+        method: "armcal (pattern-free)".into(),
+        train_views: views - test_views,
+        test_views,
+        fit_rms_px: report.rms_px,
+        prediction: ErrorSummary::of(&errors),
+    })
+}
+
+fn classical_rows(c: &ClassicalArtifact) -> Vec<Row> {
+    let mut rows = Vec::new();
+    let intrinsic_row = |label: String, k: &crate::classical::IntrinsicCalibration| Row {
+        label,
+        kind: RowKind::Classical,
+        views: Some(k.views.len()),
+        intrinsics: Some(k.intrinsics),
+        intrinsics_std: None,
+        distortion: Some(k.distortion),
+        hand_from_cam: None,
+        hand_eye_rotation_std_deg: None,
+        rms_px: Some(k.rms_px),
+        truth_error: None,
+        vs_armcal: None,
+        vs_joint: None,
+    };
+    rows.push(intrinsic_row(
+        "calibrateCamera, all views".into(),
+        &c.all_views,
+    ));
+    let n = c.subsets.len();
+    for (s, k) in c.subsets.iter().enumerate() {
+        rows.push(intrinsic_row(
+            format!("calibrateCamera, subset {} of {n}", s + 1),
+            k,
+        ));
+    }
+    for e in &c.hand_eye {
+        rows.push(Row {
+            label: format!("hand-eye {}", e.method.label()),
+            kind: RowKind::Classical,
+            views: Some(c.images.len()),
+            intrinsics: None,
+            intrinsics_std: None,
+            distortion: None,
+            hand_from_cam: Some((&e.hand_from_cam).into()),
+            hand_eye_rotation_std_deg: None,
+            rms_px: None,
+            truth_error: None,
+            vs_armcal: None,
+            vs_joint: None,
+        });
+    }
+    let j = &c.joint;
+    let s = |k: &str| j.std_dev.get(k).copied().unwrap_or(0.0);
+    rows.push(Row {
+        label: "joint fit, poses fixed".into(),
+        kind: RowKind::Classical,
+        views: Some(c.images.len()),
+        intrinsics: Some(j.model.intrinsics),
+        intrinsics_std: Some(Intrinsics {
+            alpha_u: s("alpha_u"),
+            alpha_v: s("alpha_v"),
+            skew: s("skew"),
+            u0: s("u0"),
+            v0: s("v0"),
+        }),
+        distortion: Some(j.model.distortion),
+        hand_from_cam: Some((&j.model.cam_from_hand.inverse()).into()),
+        hand_eye_rotation_std_deg: Some(j.hand_eye_rotation_std_deg),
+        rms_px: Some(j.rms_px),
+        truth_error: None,
+        vs_armcal: None,
+        vs_joint: None,
+    });
+    rows
+}
+
+fn armcal_row(a: &CalibrationArtifact, views: usize) -> Row {
+    let s = |k: &str| a.std_dev.get(k).copied().unwrap_or(0.0);
+    Row {
+        label: "armcal, pattern-free".into(),
+        kind: RowKind::Armcal,
+        views: Some(views),
+        intrinsics: Some(a.intrinsics),
+        intrinsics_std: Some(Intrinsics {
+            alpha_u: s("alpha_u"),
+            alpha_v: s("alpha_v"),
+            skew: s("skew"),
+            u0: s("u0"),
+            v0: s("v0"),
+        }),
+        distortion: Some(a.distortion),
+        hand_from_cam: Some((&a.hand_eye.hand_from_cam).into()),
+        hand_eye_rotation_std_deg: Some(a.hand_eye_rotation_std_deg),
+        rms_px: Some(a.fit.rms_px),
+        truth_error: None,
+        vs_armcal: None,
+        vs_joint: None,
+    }
+}
+
+fn opt(v: Option<f64>, digits: usize) -> String {
+    match v {
+        Some(x) if x.is_finite() => format!("{x:.digits$}"),
+        _ => "-".into(),
+    }
+}
+
+fn with_std(v: Option<f64>, s: Option<f64>, digits: usize) -> String {
+    match (v, s) {
+        (Some(v), Some(s)) if s > 0.0 => format!("{v:.digits$} +- {s:.digits$}"),
+        (v, _) => opt(v, digits),
+    }
+}
+
+/// The tables in Markdown (also what the terminal shows).
+pub fn markdown(a: &CompareArtifact) -> String {
+    let mut s = String::new();
+    s.push_str("## Intrinsics (the paper's Table 1)\n\n");
+    s.push_str("| method | views | alpha_u | alpha_v | alpha_u/alpha_v | r | u0 | v0 | k1 | k2 | RMS (px) |\n");
+    s.push_str("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
+    for r in a.rows.iter().filter(|r| r.intrinsics.is_some()) {
+        let c = r.intrinsics.as_ref();
+        let sd = r.intrinsics_std.as_ref();
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            r.label,
+            r.views.map(|v| v.to_string()).unwrap_or_else(|| "-".into()),
+            with_std(c.map(|c| c.alpha_u), sd.map(|s| s.alpha_u), 2),
+            with_std(c.map(|c| c.alpha_v), sd.map(|s| s.alpha_v), 2),
+            opt(c.map(|c| c.alpha_u / c.alpha_v), 4),
+            with_std(c.map(|c| c.skew), sd.map(|s| s.skew), 2),
+            with_std(c.map(|c| c.u0), sd.map(|s| s.u0), 2),
+            with_std(c.map(|c| c.v0), sd.map(|s| s.v0), 2),
+            opt(r.distortion.map(|d| d.k1), 4),
+            opt(r.distortion.map(|d| d.k2), 4),
+            opt(r.rms_px, 3),
+        ));
+    }
+    s.push_str("\n## Hand-eye (hand_from_cam)\n\n");
+    s.push_str("| method | rotation vector (deg) | translation (mm) | vs armcal: rotation (deg), translation (mm) | vs joint fit: rotation (deg), translation (mm) |\n");
+    s.push_str("| --- | --- | --- | ---: | ---: |\n");
+    for r in a.rows.iter().filter(|r| r.hand_from_cam.is_some()) {
+        let Some(h) = r.hand_from_cam.map(|m| m.to_rigid()) else {
+            continue;
+        };
+        let v = h.rotation.scaled_axis().map(f64::to_degrees);
+        let t = h.translation.vector;
+        let pair = |d: Option<[f64; 2]>| match d {
+            Some(d) => format!("{:.3}, {:.2}", d[0], d[1]),
+            None => "-".into(),
+        };
+        let std = r
+            .hand_eye_rotation_std_deg
+            .map(|s| format!(" (+- {s:.3})"))
+            .unwrap_or_default();
+        s.push_str(&format!(
+            "| {} | ({:.3}, {:.3}, {:.3}){} | ({:.2}, {:.2}, {:.2}) | {} | {} |\n",
+            r.label,
+            v.x,
+            v.y,
+            v.z,
+            std,
+            t.x,
+            t.y,
+            t.z,
+            pair(r.vs_armcal),
+            pair(r.vs_joint)
+        ));
+    }
+    if a.ground_truth.is_some() {
+        s.push_str("\n## Errors against the ground truth\n\n");
+        s.push_str("| method | alpha_u (%) | alpha_v (%) | principal point (px) | hand-eye rotation (deg) | hand-eye translation (mm) |\n");
+        s.push_str("| --- | ---: | ---: | ---: | ---: | ---: |\n");
+        for r in a.rows.iter().filter(|r| r.kind != RowKind::Truth) {
+            let Some(e) = &r.truth_error else { continue };
+            s.push_str(&format!(
+                "| {} | {} | {} | {} | {} | {} |\n",
+                r.label,
+                opt(e.focal_pct.map(|f| f[0]), 3),
+                opt(e.focal_pct.map(|f| f[1]), 3),
+                opt(e.principal_point_px, 2),
+                opt(e.rotation_deg, 3),
+                opt(e.translation_mm, 2),
+            ));
+        }
+    }
+    if !a.holdout.is_empty() {
+        s.push_str(&format!(
+            "\n## Hold-out: every {}th image predicted from its robot pose\n\n",
+            a.holdout_every
+        ));
+        s.push_str("| method | fitted on | predicted | fit RMS (px) | predictions | median (px) | RMS (px) | 90% (px) |\n");
+        s.push_str("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
+        for h in &a.holdout {
+            s.push_str(&format!(
+                "| {} | {} | {} | {:.3} | {} | {:.3} | {:.3} | {:.3} |\n",
+                h.method,
+                h.train_views,
+                h.test_views,
+                h.fit_rms_px,
+                h.prediction.count,
+                h.prediction.median_px,
+                h.prediction.rms_px,
+                h.prediction.p90_px
+            ));
+        }
+    }
+    for n in &a.notes {
+        s.push_str(&format!("\n{n}\n"));
+    }
+    s
+}
+
+/// The comparison from what the stages wrote: a pure function of the artifacts.
+pub fn compare(ws: &Workspace, config: &Config) -> Result<CompareArtifact, Error> {
+    let poses: PosesArtifact = ws.read_json("poses", POSES_FILE)?;
+    let calib: CalibrationArtifact = ws.read_json("calibrate", CALIBRATION_FILE)?;
+    let up: UpgradeArtifact = ws.read_json("upgrade", UPGRADE_FILE)?;
+    let classical: Option<ClassicalArtifact> = ws
+        .manifest("classical")
+        .map(|_| ws.read_json("classical", CLASSICAL_FILE))
+        .transpose()?;
+    let gt_path = ground_truth_path(config);
+    let truth: Option<GroundTruth> = match &gt_path {
+        Some(p) => {
+            let bytes = crate::util::fsio::read(p).map_err(crate::runner::RunnerError::from)?;
+            Some(
+                serde_json::from_slice(&bytes).map_err(|e| crate::runner::RunnerError::Parse {
+                    path: p.clone(),
+                    message: e.to_string(),
+                })?,
+            )
+        }
+        None => None,
+    };
+    let mut rows = Vec::new();
+    let mut notes = Vec::new();
+    if let Some(t) = &truth {
+        rows.push(Row {
+            label: "ground truth".into(),
+            kind: RowKind::Truth,
+            views: None,
+            intrinsics: Some(t.camera.intrinsics),
+            intrinsics_std: None,
+            distortion: Some(t.camera.distortion),
+            hand_from_cam: Some((&t.hand_from_cam).into()),
+            hand_eye_rotation_std_deg: None,
+            rms_px: None,
+            truth_error: None,
+            vs_armcal: None,
+            vs_joint: None,
+        });
+    }
+    match &classical {
+        Some(c) => rows.extend(classical_rows(c)),
+        None => notes.push(
+            "No classical rows: stage `classical` has not run (armcal classical IMAGES POSES --board COLSxROWS --square MM --work DIR)."
+                .to_string(),
+        ),
+    }
+    let views_used = calib
+        .fit
+        .rms_per_view_px
+        .iter()
+        .filter(|v| v.is_some())
+        .count();
+    rows.push(armcal_row(&calib, views_used));
+    let armcal_he = calib.hand_eye.hand_from_cam;
+    let joint_he = classical
+        .as_ref()
+        .map(|c| c.joint.model.cam_from_hand.inverse());
+    for r in rows.iter_mut() {
+        let h = r.hand_from_cam.map(|m| m.to_rigid());
+        if let Some(h) = &h {
+            if r.kind != RowKind::Armcal {
+                r.vs_armcal = Some(hand_eye_diff(h, &armcal_he));
+            }
+            if let Some(j) = &joint_he {
+                r.vs_joint = Some(hand_eye_diff(h, j));
+            }
+        }
+        if let (Some(t), true) = (&truth, r.kind != RowKind::Truth) {
+            r.truth_error = Some(truth_error(t, r.intrinsics.as_ref(), h.as_ref()));
+        }
+    }
+    let every = config.compare.holdout_every;
+    let mut holdout = Vec::new();
+    if every >= 2 {
+        let problem = metric_problem(ws, &poses, &up)?;
+        if let Some(h) = armcal_holdout(&problem, config, every, poses.frames.len()) {
+            holdout.push(h);
+        }
+        if let Some(h) = classical.as_ref().and_then(|c| c.holdout.as_ref()) {
+            holdout.push(HoldoutResult {
+                method: "classical joint fit (chessboard)".into(),
+                train_views: h.train_images.len(),
+                test_views: h.test_images.len(),
+                fit_rms_px: h.fit_rms_px,
+                prediction: h.prediction.clone(),
+            });
+        }
+    }
+    Ok(CompareArtifact {
+        rows,
+        holdout_every: every,
+        holdout,
+        ground_truth: gt_path,
+        notes,
+    })
+}
+
+impl Stage for CompareStage {
+    fn name(&self) -> &'static str {
+        "compare"
+    }
+    fn upstream(&self) -> &'static [&'static str] {
+        &["poses", "tracks", "upgrade", "calibrate"]
+    }
+    fn options(&self, config: &Config) -> serde_json::Value {
+        serde_json::json!({ "compare": config.compare, "calibrate": config.calibrate })
+    }
+    fn optional_upstream(&self) -> &'static [&'static str] {
+        &["classical"]
+    }
+    /// The ground truth's hash (or its absence) is an input: it appearing reruns the table.
+    fn external_inputs(&self, config: &Config) -> Result<BTreeMap<String, String>, Error> {
+        let mut m = BTreeMap::new();
+        let value = match ground_truth_path(config) {
+            Some(p) => hash_file(&p).map_err(|source| crate::runner::RunnerError::Hash {
+                path: p.clone(),
+                source,
+            })?,
+            None => "absent".into(),
+        };
+        m.insert(GROUND_TRUTH_FILE.to_string(), value);
+        Ok(m)
+    }
+    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+        let a = compare(ctx.ws, ctx.config)?;
+        ctx.write_json(COMPARE_FILE, &a)?;
+        ctx.write(COMPARE_MARKDOWN, markdown(&a).as_bytes())?;
+        Ok(serde_json::json!({
+            "rows": a.rows.len(),
+            "holdout": a.holdout.iter().map(|h| (h.method.clone(), h.prediction.median_px)).collect::<Vec<_>>(),
+        }))
+    }
+    fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
+        let a: CompareArtifact = ws.read_json("compare", COMPARE_FILE)?;
+        let mut lines = vec![format!(
+            "{} rows{}",
+            a.rows.len(),
+            if a.ground_truth.is_some() {
+                ", with the ground truth"
+            } else {
+                ""
+            }
+        )];
+        for h in &a.holdout {
+            lines.push(format!(
+                "hold-out {}: {} predictions, median {:.3} px, RMS {:.3} px",
+                h.method, h.prediction.count, h.prediction.median_px, h.prediction.rms_px
+            ));
+        }
+        Ok(lines)
+    }
+}
