@@ -139,12 +139,65 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
         }
     }
     assert!(i.skew.abs() < 2.0, "{}", i.skew);
-    // OpenCV's calibrateCamera on the same images' chessboard (k1, k2 model) gives 1063.5 and
-    // 1065.5 px here; armcal is within 5% of it (the 3% is not reached yet).
+    // The classical baseline on the board visible in the same images, then the comparison.
+    let mut c = armcal::options::Config::default();
+    c.poses.direction = armcal::poses::Direction::HandFromBase;
+    c.classical.board = Some("8x6".into());
+    c.classical.square_mm = Some(28.5);
+    let dir = common::tabb1("tabb1 classical").unwrap();
+    c.inputs.images = dir.clone();
+    c.inputs.poses = dir.join("robot_cali.txt");
+    for target in ["classical", "compare"] {
+        let req = armcal::pipeline::RunRequest {
+            target: Some(target.into()),
+            ..Default::default()
+        };
+        armcal::pipeline::run(&ws, &c, &req, &mut |l| eprintln!("{l}")).unwrap();
+    }
+    let cl: armcal::pipeline::classical::ClassicalArtifact =
+        ws.read_json("classical", "classical.json").unwrap();
+    assert_eq!(cl.images.len(), 88, "{:?}", cl.dropped);
+    assert!(cl.all_views.rms_px < 0.15, "{}", cl.all_views.rms_px);
+    let k = cl.all_views.intrinsics;
+    // Measured: calibrateCamera 1072.1 / 1073.3 px (its 7 disjoint subsets span 1023..1108);
+    // the joint fit with the poses fixed 1093.6 / 1096.8 px at 1.55 px RMS; armcal 1106.8 /
+    // 1108.3 px: +3.2% from calibrateCamera (the 3% is not quite met), +1.2% from the
+    // joint fit.
+    let dev = [i.alpha_u / k.alpha_u - 1.0, i.alpha_v / k.alpha_v - 1.0];
+    assert!(dev.iter().all(|d| d.abs() < 0.04), "{dev:?}");
+    let j = cl.joint.model.intrinsics;
     assert!(
-        (i.alpha_u / 1063.5 - 1.0).abs() < 0.05 && (i.alpha_v / 1065.5 - 1.0).abs() < 0.05,
+        (i.alpha_u / j.alpha_u - 1.0).abs() < 0.02,
         "{} {}",
         i.alpha_u,
-        i.alpha_v
+        j.alpha_u
     );
+    assert!(cl.joint.rms_px < 2.0, "{}", cl.joint.rms_px);
+    // Hand-eye rotation: armcal against the joint fit (measured 1.01 deg) and the methods that
+    // agree with each other (Tsai, Park, Horaud within 0.01 deg; 1.56 deg from armcal).
+    let cmp: armcal::pipeline::compare::CompareArtifact =
+        ws.read_json("compare", "compare.json").unwrap();
+    let vs = |label: &str| {
+        cmp.rows
+            .iter()
+            .find(|r| r.label == label)
+            .and_then(|r| r.vs_armcal)
+            .unwrap()
+    };
+    assert!(
+        vs("joint fit, poses fixed")[0] < 1.5,
+        "{:?}",
+        vs("joint fit, poses fixed")
+    );
+    assert!(
+        vs("hand-eye Park-Martin")[0] < 2.0,
+        "{:?}",
+        vs("hand-eye Park-Martin")
+    );
+    // Hold-out: both predict the held-out images from the robot poses within a few pixels
+    // (measured medians 1.57 px armcal, 1.22 px classical).
+    assert_eq!(cmp.holdout.len(), 2);
+    for h in &cmp.holdout {
+        assert!(h.prediction.median_px < 2.5, "{h:?}");
+    }
 }

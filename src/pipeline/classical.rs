@@ -25,6 +25,9 @@ pub const CLASSICAL_FILE: &str = "classical.json";
 
 /// Views the baseline needs at least (calibrateCamera and hand-eye).
 const MIN_VIEWS: usize = 4;
+/// Hand-eye starts of the joint fit closer than this to an earlier start are skipped.
+const DUPLICATE_START_DEG: f64 = 0.5;
+const DUPLICATE_START_MM: f64 = 5.0;
 
 /// A view left out, and why.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -94,8 +97,20 @@ fn best_joint(
     model: DistortionModel,
 ) -> Option<(JointFit, HandEyeMethod)> {
     let poses_used: Vec<Rigid> = calib.views.iter().map(|&i| base_from_hand[i]).collect();
-    estimates
-        .iter()
+    // Starts within 0.5 deg and 5 mm of an earlier one end in the same minimum: skipped.
+    let mut starts: Vec<&HandEyeEstimate> = Vec::new();
+    for e in estimates {
+        let near = starts.iter().any(|s| {
+            let d = s.hand_from_cam.inverse() * e.hand_from_cam;
+            d.rotation.angle().to_degrees() < DUPLICATE_START_DEG
+                && d.translation.vector.norm() < DUPLICATE_START_MM
+        });
+        if !near {
+            starts.push(e);
+        }
+    }
+    starts
+        .into_iter()
         .map(|e| {
             let start = JointModel {
                 intrinsics: calib.intrinsics,
