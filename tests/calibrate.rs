@@ -200,4 +200,50 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
     for h in &cmp.holdout {
         assert!(h.prediction.median_px < 2.5, "{h:?}");
     }
+    // Golden file: statistics and final values of every stage, kept small.
+    let summary = common::golden::summary(
+        &ws,
+        &[
+            "poses",
+            "motion",
+            "features",
+            "match",
+            "tracks",
+            "init",
+            "projective",
+            "upgrade",
+            "calibrate",
+            "chessboard",
+            "classical",
+            "compare",
+        ],
+        &[
+            (
+                "calibrate",
+                "calibration.json",
+                &[
+                    "/intrinsics",
+                    "/distortion",
+                    "/hand_eye/hand_from_cam_quaternion_xyzw",
+                    "/hand_eye/hand_from_cam_translation_mm",
+                    "/std_dev",
+                ],
+            ),
+            (
+                "classical",
+                "classical.json",
+                &[
+                    "/all_views/intrinsics",
+                    "/all_views/distortion",
+                    "/all_views/rms_px",
+                    "/joint/model",
+                    "/joint/rms_px",
+                    "/reversed",
+                    "/dropped",
+                ],
+            ),
+            ("compare", "compare.json", &["/holdout"]),
+        ],
+    );
+    common::golden::check("tabb1", &summary);
 }

@@ -1,0 +1,63 @@
+//! Golden-file regression test of a full run on the bundled sample (images/, poses/): every
+//! stage's statistics and the final calibration, hand-eye, standard deviations, the
+//! comparison with the ground truth and the hold-out check, against tests/golden/sample.json
+//! (tolerances in tests/common/golden.rs). The tabb1 golden file is checked by the tabb1 test
+//! in tests/calibrate.rs, which has the run at hand.
+
+mod common;
+
+use armcal::pipeline::RunRequest;
+
+#[test]
+fn sample_run_matches_the_golden_file() {
+    let root = common::root();
+    let work = tempfile::tempdir().unwrap();
+    let (ws, _) = common::run_pipeline(
+        &root.join("images"),
+        &root.join("poses/poses.txt"),
+        &work.path().join("w"),
+        armcal::options::Config::default(),
+        None,
+    )
+    .unwrap();
+    let mut c = armcal::options::Config::default();
+    c.inputs.images = root.join("images");
+    c.inputs.poses = root.join("poses/poses.txt");
+    let req = RunRequest {
+        target: Some("compare".into()),
+        ..Default::default()
+    };
+    armcal::pipeline::run(&ws, &c, &req, &mut |_| {}).unwrap();
+    let summary = common::golden::summary(
+        &ws,
+        &[
+            "poses",
+            "motion",
+            "features",
+            "match",
+            "tracks",
+            "init",
+            "projective",
+            "upgrade",
+            "calibrate",
+            "compare",
+        ],
+        &[
+            (
+                "calibrate",
+                "calibration.json",
+                &[
+                    "/intrinsics",
+                    "/distortion",
+                    "/hand_eye/hand_from_cam_quaternion_xyzw",
+                    "/hand_eye/hand_from_cam_translation_mm",
+                    "/std_dev",
+                    "/fit/rms_per_view_px",
+                    "/fit/removed_observations",
+                ],
+            ),
+            ("compare", "compare.json", &["/rows", "/holdout"]),
+        ],
+    );
+    common::golden::check("sample", &summary);
+}
