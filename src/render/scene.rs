@@ -75,6 +75,9 @@ pub struct DiscSpec {
     pub value: f64,
 }
 
+/// Jitter of the looked-at point when the cameras aim at the board, mm.
+pub const LAB_BOARD_JITTER_MM: f64 = 30.0;
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ChessboardSpec {
@@ -89,6 +92,33 @@ pub struct ChessboardSpec {
 }
 
 impl ChessboardSpec {
+    /// The board `armcal-render --chessboard` lays on the lab scene's table: 8x6 inner corners
+    /// of 28.5 mm (tabb1's board), in the free space between the boxes.
+    pub fn lab_table() -> ChessboardSpec {
+        ChessboardSpec {
+            origin: [510.0, -30.0, 1.0],
+            u_axis: [1.0, 0.0, 0.0],
+            v_axis: [0.0, 1.0, 0.0],
+            rows: 6,
+            cols: 8,
+            square_mm: 28.5,
+        }
+    }
+
+    /// The board's centre, where the cameras look when it is to be seen whole (with a small
+    /// jitter, [`LAB_BOARD_JITTER_MM`]).
+    pub fn centre(&self) -> [f64; 3] {
+        let (o, u, v) = (
+            Vector3::from(self.origin),
+            unit(self.u_axis),
+            unit(self.v_axis),
+        );
+        let c = o
+            + u * (0.5 * (self.cols + 3) as f64 * self.square_mm)
+            + v * (0.5 * (self.rows + 3) as f64 * self.square_mm);
+        [c.x, c.y, c.z]
+    }
+
     /// The inner corners in the base frame, row-major (rows along v, cols along u), the order
     /// of OpenCV's findChessboardCorners for an unrotated board.
     pub fn corners(&self) -> Vec<[f64; 3]> {

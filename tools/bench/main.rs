@@ -6,6 +6,9 @@
 //! - `matchers IMAGES POSES`: descriptor matchers on the same descriptor sets (the pose-guided
 //!   pairs): armcal's SGEMM brute force, kiddo's exact k-d tree, OpenCV's BFMatcher and FLANN;
 //!   time per pair on one thread, and recall and precision against the exact matches.
+//! - `accuracy`: armcal beside the classical chessboard calibration (see accuracy.rs).
+
+mod accuracy;
 
 use std::collections::HashSet;
 use std::path::PathBuf;
@@ -53,6 +56,9 @@ enum Command {
     Bundle(BundleArgs),
     /// Calibration errors against ground truth on rendered sequences, over image and robot noise.
     Sweep(SweepArgs),
+    /// armcal beside the classical chessboard calibration: rendered sequences against the
+    /// truth over seeds and noise, and a real dataset's comparison table and hold-out.
+    Accuracy(accuracy::AccuracyArgs),
 }
 
 #[derive(clap::Args)]
@@ -628,5 +634,6 @@ fn main() -> anyhow::Result<()> {
         Command::Matchers(d) => matchers(&d),
         Command::Bundle(b) => bundle(&b),
         Command::Sweep(a) => sweep(&a),
+        Command::Accuracy(a) => accuracy::accuracy(&a),
     }
 }

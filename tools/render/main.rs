@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
-use armcal::render::scene::{ChessboardSpec, SceneSpec, DEFAULT_SCENE};
+use armcal::render::scene::{ChessboardSpec, SceneSpec, DEFAULT_SCENE, LAB_BOARD_JITTER_MM};
 use armcal::render::trajectory::MotionKind;
 use armcal::render::{render_sequence, RenderOptions};
 use armcal::util::write_atomic;
@@ -87,14 +87,7 @@ fn main() -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("built-in scene: {e}"))?,
     };
     if a.chessboard {
-        scene.chessboard = Some(ChessboardSpec {
-            origin: [510.0, -30.0, 1.0],
-            u_axis: [1.0, 0.0, 0.0],
-            v_axis: [0.0, 1.0, 0.0],
-            rows: 6,
-            cols: 8,
-            square_mm: 28.5,
-        });
+        scene.chessboard = Some(ChessboardSpec::lab_table());
     }
     let mut o: RenderOptions = match &a.options {
         Some(p) => toml::from_str(
@@ -105,8 +98,9 @@ fn main() -> anyhow::Result<()> {
             let mut o = RenderOptions::default();
             if a.chessboard {
                 // Look at the board's centre, so that it is seen whole in most views.
-                o.trajectory.target = [638.0, 70.0, 0.0];
-                o.trajectory.target_jitter_mm = 30.0;
+                let c = ChessboardSpec::lab_table().centre();
+                o.trajectory.target = [c[0], c[1], 0.0];
+                o.trajectory.target_jitter_mm = LAB_BOARD_JITTER_MM;
             }
             o
         }

@@ -1,0 +1,210 @@
+//! `armcal-bench accuracy`: armcal's pattern-free calibration beside the classical chessboard
+//! calibration, against the ground truth of rendered sequences (the lab scene with the board on
+//! its table, cameras aimed at it), over seeds and noise levels; and on a real dataset with a
+//! board (tabb1), the comparison table and the hold-out prediction error of both.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use armcal::options::Config;
+use armcal::pipeline::compare::{markdown, CompareArtifact, Row, COMPARE_FILE};
+use armcal::pipeline::{self, RunRequest};
+use armcal::poses::Direction;
+use armcal::render::scene::{ChessboardSpec, SceneSpec, DEFAULT_SCENE, LAB_BOARD_JITTER_MM};
+use armcal::render::{render_sequence, RenderOptions};
+use armcal::runner::Workspace;
+
+#[derive(clap::Args)]
+pub struct AccuracyArgs {
+    /// Seeds of the rendered sequences.
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+    seeds: Vec<u64>,
+    /// Sensor noise levels, grey levels.
+    #[arg(long, value_delimiter = ',', default_value = "1,3")]
+    sensor_noise: Vec<f64>,
+    /// Robot noise levels as deg:mm.
+    #[arg(long, value_delimiter = ',', default_value = "0.02:0.05,0.1:0.3")]
+    robot_noise: Vec<String>,
+    /// Images per sequence.
+    #[arg(long, default_value_t = 16)]
+    count: usize,
+    /// A real dataset with a visible board (images folder; its pose file is
+    /// robot_cali.txt, hand_from_base, as tabb1's), run after the rendered ones.
+    #[arg(long)]
+    tabb1: Option<PathBuf>,
+    #[arg(long, default_value = "8x6")]
+    board: String,
+    #[arg(long, default_value_t = 28.5)]
+    square: f64,
+}
+
+/// Per method: focal error (%, worst of the two), principal point (px), hand-eye rotation
+/// (deg) and translation (mm), hold-out median (px).
+type Errors = [f64; 5];
+
+fn errors(cmp: &CompareArtifact, label: &str, holdout: &str) -> Errors {
+    let nan = f64::NAN;
+    let row: Option<&Row> = cmp.rows.iter().find(|r| r.label == label);
+    let e = row.and_then(|r| r.truth_error.clone());
+    let focal = e
+        .as_ref()
+        .and_then(|e| e.focal_pct)
+        .map(|f| f[0].abs().max(f[1].abs()))
+        .unwrap_or(nan);
+    let h = cmp
+        .holdout
+        .iter()
+        .find(|h| h.method.starts_with(holdout))
+        .map(|h| h.prediction.median_px)
+        .unwrap_or(nan);
+    [
+        focal,
+        e.as_ref().and_then(|e| e.principal_point_px).unwrap_or(nan),
+        e.as_ref().and_then(|e| e.rotation_deg).unwrap_or(nan),
+        e.as_ref().and_then(|e| e.translation_mm).unwrap_or(nan),
+        h,
+    ]
+}
+
+fn one(
+    seed: u64,
+    sensor: f64,
+    robot_deg: f64,
+    robot_mm: f64,
+    count: usize,
+) -> anyhow::Result<(Errors, Errors, usize)> {
+    let mut scene = SceneSpec::from_toml(DEFAULT_SCENE).map_err(anyhow::Error::msg)?;
+    let board = ChessboardSpec::lab_table();
+    let c = board.centre();
+    scene.chessboard = Some(board.clone());
+    let mut o = RenderOptions {
+        seed,
+        images: count,
+        noise_sigma: sensor,
+        robot_noise_deg: robot_deg,
+        robot_noise_mm: robot_mm,
+        ..Default::default()
+    };
+    o.trajectory.target = [c[0], c[1], 0.0];
+    o.trajectory.target_jitter_mm = LAB_BOARD_JITTER_MM;
+    let seq = render_sequence(&scene, &o).map_err(anyhow::Error::msg)?;
+    let dir = tempfile::tempdir()?;
+    let images = dir.path().join("images");
+    std::fs::create_dir_all(&images)?;
+    for (img, name) in seq.images.iter().zip(&seq.truth.images) {
+        img.save(images.join(name))?;
+    }
+    let poses = dir.path().join("poses.txt");
+    std::fs::write(
+        &poses,
+        armcal::poses::format_matrix_file(&seq.truth.base_from_hand_reported),
+    )?;
+    std::fs::write(
+        dir.path().join("ground_truth.json"),
+        serde_json::to_vec(&seq.truth)?,
+    )?;
+    let mut cfg = Config::default();
+    cfg.inputs.images = images;
+    cfg.inputs.poses = poses;
+    cfg.classical.board = Some(format!("{}x{}", board.cols, board.rows));
+    cfg.classical.square_mm = Some(board.square_mm);
+    // The prior follows the robot noise, as a user who knows their robot would set it.
+    cfg.calibrate.pose_prior_deg = Some(robot_deg.max(0.005));
+    cfg.calibrate.pose_prior_mm = Some(robot_mm.max(0.01));
+    let ws = Workspace::new(dir.path().join("w"));
+    pipeline::run(&ws, &cfg, &RunRequest::default(), &mut |_| {})?;
+    let req = RunRequest {
+        target: Some("compare".into()),
+        ..Default::default()
+    };
+    pipeline::run(&ws, &cfg, &req, &mut |_| {})?;
+    let cmp: CompareArtifact = ws.read_json("compare", COMPARE_FILE)?;
+    let views = cmp
+        .rows
+        .iter()
+        .find(|r| r.label == "joint fit, poses fixed")
+        .and_then(|r| r.views)
+        .unwrap_or(0);
+    Ok((
+        errors(&cmp, "armcal, pattern-free", "armcal"),
+        errors(&cmp, "joint fit, poses fixed", "classical"),
+        views,
+    ))
+}
+
+fn fmt(e: &Errors) -> String {
+    format!(
+        "{:.3} | {:.2} | {:.3} | {:.2} | {:.3}",
+        e[0], e[1], e[2], e[3], e[4]
+    )
+}
+
+pub fn accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
+    println!("armcal (pattern-free) beside the classical joint fit on the chessboard (robot poses fixed), against the ground truth; rendered lab scene with the board on the table, {} images a sequence; hold-out: every 4th image predicted from its robot pose (median px)", a.count);
+    println!("| seed | sensor noise (grey) | robot noise (deg / mm) | board views | armcal focal (%) | pp (px) | rot (deg) | trans (mm) | hold-out (px) | classical focal (%) | pp (px) | rot (deg) | trans (mm) | hold-out (px) |");
+    println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    let mut levels: Vec<(f64, f64, f64)> = Vec::new();
+    for &s in &a.sensor_noise {
+        for r in &a.robot_noise {
+            let (d, m) = r.split_once(':').context("robot noise as deg:mm")?;
+            levels.push((s, d.parse()?, m.parse()?));
+        }
+    }
+    let mut means = Vec::new();
+    for &(s, d, m) in &levels {
+        let mut sum = ([0.0; 5], [0.0; 5], 0usize);
+        for &seed in &a.seeds {
+            match one(seed, s, d, m, a.count) {
+                Ok((ours, theirs, views)) => {
+                    println!(
+                        "| {seed} | {s} | {d} / {m} | {views} | {} | {} |",
+                        fmt(&ours),
+                        fmt(&theirs)
+                    );
+                    for k in 0..5 {
+                        sum.0[k] += ours[k];
+                        sum.1[k] += theirs[k];
+                    }
+                    sum.2 += 1;
+                }
+                Err(e) => {
+                    println!("| {seed} | {s} | {d} / {m} | failed: {e} | | | | | | | | | | |")
+                }
+            }
+        }
+        if sum.2 > 0 {
+            let n = sum.2 as f64;
+            means.push((s, d, m, sum.0.map(|x| x / n), sum.1.map(|x| x / n), sum.2));
+        }
+    }
+    println!("\nmeans over the seeds");
+    println!("| sensor noise (grey) | robot noise (deg / mm) | runs | armcal focal (%) | pp (px) | rot (deg) | trans (mm) | hold-out (px) | classical focal (%) | pp (px) | rot (deg) | trans (mm) | hold-out (px) |");
+    println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    for (s, d, m, ours, theirs, n) in &means {
+        println!(
+            "| {s} | {d} / {m} | {n} | {} | {} |",
+            fmt(ours),
+            fmt(theirs)
+        );
+    }
+    if let Some(dir) = &a.tabb1 {
+        let work = tempfile::tempdir()?;
+        let mut cfg = Config::default();
+        cfg.inputs.images = std::fs::canonicalize(dir)?;
+        cfg.inputs.poses = cfg.inputs.images.join("robot_cali.txt");
+        cfg.poses.direction = Direction::HandFromBase;
+        cfg.classical.board = Some(a.board.clone());
+        cfg.classical.square_mm = Some(a.square);
+        let ws = Workspace::new(work.path().join("w"));
+        pipeline::run(&ws, &cfg, &RunRequest::default(), &mut |_| {})?;
+        let req = RunRequest {
+            target: Some("compare".into()),
+            ..Default::default()
+        };
+        pipeline::run(&ws, &cfg, &req, &mut |_| {})?;
+        let cmp: CompareArtifact = ws.read_json("compare", COMPARE_FILE)?;
+        println!("\n{}: armcal beside the classical rows\n", dir.display());
+        println!("{}", markdown(&cmp));
+    }
+    Ok(())
+}
