@@ -18,6 +18,7 @@ use crate::Error;
 use super::features::{FeaturesArtifact, FEATURES_FILE};
 use super::motion::MOTION_FILE;
 use super::poses::{PosesArtifact, POSES_FILE};
+use super::projective::{ProjectiveArtifact, PROJECTIVE_FILE};
 use super::tracks::load_tracks;
 use super::upgrade::{UpgradeArtifact, POINTS_BASE_FILE, UPGRADE_FILE};
 
@@ -66,8 +67,8 @@ pub struct UpgradeStart {
 pub struct CalibrateStage;
 
 /// The metric fit's problem as the upgrade leaves it: the model started from the upgrade's
-/// intrinsics, hand-eye and base-frame points (no distortion), every track observation of
-/// those points, and the robot poses.
+/// intrinsics, hand-eye and base-frame points, the projective stage's radial distortion
+/// converted to OpenCV's model, every track observation of those points, and the robot poses.
 pub struct MetricProblem {
     pub model: MetricModel,
     pub obs: Vec<MetricObs>,
@@ -83,6 +84,8 @@ pub fn metric_problem(
     up: &UpgradeArtifact,
 ) -> Result<MetricProblem, Error> {
     let tracks = load_tracks(ws)?;
+    let proj: ProjectiveArtifact = ws.read_json("projective", PROJECTIVE_FILE)?;
+    let feats: FeaturesArtifact = ws.read_json("features", FEATURES_FILE)?;
     let (rows, n, _) = ws.read_npy::<f64>("upgrade", POINTS_BASE_FILE)?;
     let mut points = Vec::with_capacity(n);
     let mut track_of_point = Vec::with_capacity(n);
@@ -112,7 +115,9 @@ pub fn metric_problem(
     Ok(MetricProblem {
         model: MetricModel {
             intrinsics: up.intrinsics,
-            distortion: Distortion::default(),
+            distortion: proj
+                .distortion
+                .to_opencv(&up.intrinsics, feats.width, feats.height),
             cam_from_hand: up.cam_from_hand,
             points,
             pose_corrections: Vec::new(),
@@ -154,7 +159,14 @@ impl Stage for CalibrateStage {
         "calibrate"
     }
     fn upstream(&self) -> &'static [&'static str] {
-        &["poses", "motion", "features", "tracks", "upgrade"]
+        &[
+            "poses",
+            "motion",
+            "features",
+            "tracks",
+            "projective",
+            "upgrade",
+        ]
     }
     fn options(&self, config: &Config) -> serde_json::Value {
         serde_json::to_value(&config.calibrate).unwrap_or_default()

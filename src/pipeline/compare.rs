@@ -539,7 +539,14 @@ impl Stage for CompareStage {
         "compare"
     }
     fn upstream(&self) -> &'static [&'static str] {
-        &["poses", "tracks", "upgrade", "calibrate"]
+        &[
+            "poses",
+            "features",
+            "tracks",
+            "projective",
+            "upgrade",
+            "calibrate",
+        ]
     }
     fn options(&self, config: &Config) -> serde_json::Value {
         serde_json::json!({ "compare": config.compare, "calibrate": config.calibrate })
