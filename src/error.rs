@@ -35,6 +35,8 @@ pub enum Error {
     Upgrade(#[from] crate::pipeline::upgrade::UpgradeError),
     #[error(transparent)]
     Classical(#[from] crate::classical::ClassicalError),
+    #[error(transparent)]
+    Calibrate(#[from] crate::pipeline::calibrate::CalibrateError),
 }
 
 impl Error {
@@ -44,6 +46,7 @@ impl Error {
             | Error::Init(_)
             | Error::Projective(_)
             | Error::Upgrade(_)
+            | Error::Calibrate(_)
             | Error::Classical(
                 crate::classical::ClassicalError::TooFewViews { .. }
                 | crate::classical::ClassicalError::OpenCv { .. },

@@ -176,6 +176,9 @@ struct OptionFlags {
     /// Motion check: warn below this largest angle between axes (deg).
     #[arg(long)]
     weak_axis_angle_deg: Option<f64>,
+    /// Upgrade: a focal length guess, px (default: the larger image side).
+    #[arg(long)]
+    focal_guess: Option<f64>,
 }
 
 impl OptionFlags {
@@ -210,6 +213,7 @@ impl OptionFlags {
         set!(self.min_rotation_deg, c.motion.min_rotation_deg);
         set!(self.fail_axis_angle_deg, c.motion.fail_axis_angle_deg);
         set!(self.weak_axis_angle_deg, c.motion.weak_axis_angle_deg);
+        set!(self.focal_guess, c.upgrade.focal_guess_px);
         c.validate()?;
         Ok(c)
     }
@@ -274,6 +278,8 @@ fn real_main() -> anyhow::Result<()> {
                 armcal::runner::VERSION,
                 work.display()
             );
+            let ws = Workspace::new(&work);
+            let lock = ws.lock()?;
             save_work_config(&work, &config)?;
             let request = RunRequest {
                 target: None,
@@ -281,7 +287,7 @@ fn real_main() -> anyhow::Result<()> {
                 until: a.until,
                 force: a.force,
             };
-            pipeline::run(&Workspace::new(&work), &config, &request, &mut print_line)?;
+            pipeline::run_locked(&ws, &lock, &config, &request, &mut print_line)?;
         }
         Command::Classical(a) => {
             // A work directory of a pipeline run keeps its options; new inputs replace them.
@@ -301,6 +307,8 @@ fn real_main() -> anyhow::Result<()> {
                 armcal::runner::VERSION,
                 work.display()
             );
+            let ws = Workspace::new(&work);
+            let lock = ws.lock()?;
             save_work_config(&work, &config)?;
             let request = RunRequest {
                 target: Some("classical".into()),
@@ -311,7 +319,7 @@ fn real_main() -> anyhow::Result<()> {
                 },
                 ..Default::default()
             };
-            pipeline::run(&Workspace::new(&work), &config, &request, &mut print_line)?;
+            pipeline::run_locked(&ws, &lock, &config, &request, &mut print_line)?;
         }
         Command::Chessboard(a) => {
             run_stage("chessboard", a)?;
@@ -399,6 +407,8 @@ fn real_main() -> anyhow::Result<()> {
 
 fn run_stage(stage: &str, a: StageArgs) -> anyhow::Result<Workspace> {
     let config = a.options.apply(load_work_config(&a.work)?)?;
+    let ws = Workspace::new(&a.work);
+    let lock = ws.lock()?;
     save_work_config(&a.work, &config)?;
     let request = RunRequest {
         target: Some(stage.to_string()),
@@ -409,8 +419,7 @@ fn run_stage(stage: &str, a: StageArgs) -> anyhow::Result<Workspace> {
         },
         ..Default::default()
     };
-    let ws = Workspace::new(&a.work);
-    pipeline::run(&ws, &config, &request, &mut print_line)?;
+    pipeline::run_locked(&ws, &lock, &config, &request, &mut print_line)?;
     Ok(ws)
 }
 

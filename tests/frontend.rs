@@ -182,7 +182,7 @@ fn bad_images_give_clear_errors_and_keep_the_other_images_features() {
         common::run_pipeline(&images, &poses, &work, Config::default(), Some("features")).unwrap();
     assert!(
         log.iter()
-            .any(|l| l.contains("\"reused_from_interrupted_run\":3")),
+            .any(|l| l == "[features] reused the features of 3 images from an interrupted run"),
         "{log:?}"
     );
 

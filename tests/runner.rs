@@ -82,8 +82,11 @@ fn skips_when_unchanged_and_reruns_only_downstream_of_a_change() {
         "{fourth:?}"
     );
 
-    // An input image changes: poses is stale because of it.
-    std::fs::copy(images.join("image03.png"), images.join("image02.png")).unwrap();
+    // An input image's bytes change (a byte after the PNG's end: the picture is the same,
+    // so the sequence stays consistent): poses is stale because of it.
+    let mut bytes = std::fs::read(images.join("image02.png")).unwrap();
+    bytes.push(0);
+    std::fs::write(images.join("image02.png"), bytes).unwrap();
     let st = ws.statuses(&pipeline::stages(), &c).unwrap();
     assert_eq!(
         st[0].1,
@@ -177,9 +180,18 @@ fn recomputes_a_truncated_or_edited_artifact() {
     );
 }
 
+/// The stages `armcal run` runs with the default options.
+fn run_stages() -> Vec<&'static str> {
+    let c = Config::default();
+    pipeline::stage_names()
+        .into_iter()
+        .filter(|s| pipeline::in_whole_run(s, &c))
+        .collect()
+}
+
 fn artifacts(work: &Path) -> Vec<(String, Vec<u8>)> {
     let mut out = Vec::new();
-    for stage in pipeline::stage_names() {
+    for stage in run_stages() {
         let mut files: Vec<_> = std::fs::read_dir(work.join(stage))
             .unwrap()
             .flatten()
@@ -193,6 +205,7 @@ fn artifacts(work: &Path) -> Vec<(String, Vec<u8>)> {
                 let mut m: serde_json::Value =
                     serde_json::from_slice(&std::fs::read(&f).unwrap()).unwrap();
                 m["wall_time_s"] = serde_json::Value::Null;
+                m["notes"] = serde_json::Value::Null;
                 out.push((format!("{stage}/{name}"), m.to_string().into_bytes()));
             } else {
                 out.push((format!("{stage}/{name}"), std::fs::read(&f).unwrap()));
@@ -253,7 +266,7 @@ fn resumes_after_sigkill_in_the_middle_of_a_stage() {
     let mut want = String::from(
         "poses      done\nmotion     missing: an earlier run stopped before it finished\n",
     );
-    for name in &pipeline::stage_names()[2..] {
+    for name in &run_stages()[2..] {
         want += &format!("{name:<10} missing: never run\n");
     }
     assert_eq!(text, want);
@@ -301,5 +314,98 @@ fn resumes_after_sigkill_in_the_middle_of_a_stage() {
     assert!(
         differ.is_empty(),
         "artifacts differ from an uninterrupted run: {differ:?}"
+    );
+}
+
+/// Differences between two runs' artifacts, by name.
+fn differing(got: &[(String, Vec<u8>)], want: &[(String, Vec<u8>)]) -> Vec<String> {
+    let names = |v: &[(String, Vec<u8>)]| v.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
+    assert_eq!(names(got), names(want));
+    got.iter()
+        .zip(want)
+        .filter(|(a, b)| a.1 != b.1)
+        .map(|(a, _)| a.0.clone())
+        .collect()
+}
+
+#[test]
+fn ten_sigkills_at_seeded_random_moments_resume_to_identical_artifacts() {
+    use rand::{Rng, SeedableRng};
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = common::sample_subset(d.path(), 6);
+    let bin = env!("CARGO_BIN_EXE_armcal");
+    let run = |work: &Path| {
+        let mut c = Command::new(bin);
+        c.args(["run"])
+            .arg(&images)
+            .arg(&poses)
+            .arg("--work")
+            .arg(work)
+            .stderr(std::process::Stdio::null());
+        c
+    };
+    let reference = d.path().join("reference");
+    let start = Instant::now();
+    assert!(run(&reference).status().unwrap().success());
+    let whole = start.elapsed();
+    // Ten kills at seeded random moments across the stages: each picks a stage and a moment
+    // inside it (a fraction of the stage's time in the reference run), in pipeline order; the
+    // resumed run is killed that long after the stage has started (its upstream manifests
+    // exist).
+    let stages = run_stages();
+    let durations: Vec<f64> = stages
+        .iter()
+        .map(|s| Workspace::new(&reference).manifest(s).unwrap().wall_time_s)
+        .collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2026);
+    let mut kills: Vec<(usize, f64)> = (0..10)
+        .map(|_| (rng.gen_range(0..stages.len()), rng.gen_range(0.0..1.0)))
+        .collect();
+    kills.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let work = d.path().join("work");
+    let (mut interrupted, mut completed) = (0, 0);
+    let mut stages_hit = std::collections::BTreeSet::new();
+    for (stage, fraction) in kills {
+        let mut child = run(&work).spawn().unwrap();
+        let started = Instant::now();
+        while stages[..stage]
+            .iter()
+            .any(|s| !work.join(s).join("manifest.json").exists())
+            && child.try_wait().unwrap().is_none()
+            && started.elapsed() < whole * 3
+        {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        std::thread::sleep(Duration::from_secs_f64(fraction * durations[stage]));
+        match child.try_wait().unwrap() {
+            Some(status) => {
+                assert!(status.success());
+                completed += 1;
+            }
+            None => {
+                child.kill().unwrap(); // SIGKILL
+                child.wait().unwrap();
+                interrupted += 1;
+                // The stage it was in: the first of the run without a manifest.
+                if let Some(s) = stages
+                    .iter()
+                    .find(|s| !work.join(s).join("manifest.json").exists())
+                {
+                    stages_hit.insert(*s);
+                }
+            }
+        }
+    }
+    eprintln!("{interrupted} kills, in stages {stages_hit:?}; {completed} runs completed first");
+    assert!(
+        interrupted >= 5,
+        "only {interrupted} of 10 runs were interrupted"
+    );
+    assert!(stages_hit.len() >= 3, "kills landed only in {stages_hit:?}");
+    assert!(run(&work).status().unwrap().success());
+    let differ = differing(&artifacts(&work), &artifacts(&reference));
+    assert!(
+        differ.is_empty(),
+        "artifacts differ after {interrupted} kills ({completed} runs completed first): {differ:?}"
     );
 }

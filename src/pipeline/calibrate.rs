@@ -66,6 +66,22 @@ pub struct UpgradeStart {
 
 pub struct CalibrateStage;
 
+/// Observations the metric fit needs at least, per estimated global parameter.
+const MIN_OBSERVATIONS_PER_PARAMETER: usize = 10;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CalibrateError {
+    #[error("the metric fit kept {kept} of {total} observations (the rest reproject worse than {max_px} px or lie behind the camera): the upgrade's camera (alpha_u {alpha_u:.1}, alpha_v {alpha_v:.1}, skew {skew:.1} px) is not the real one; check the motion check, or give a focal length guess (--focal-guess PX) and rerun from `upgrade`")]
+    LostObservations {
+        kept: usize,
+        total: usize,
+        max_px: f64,
+        alpha_u: f64,
+        alpha_v: f64,
+        skew: f64,
+    },
+}
+
 /// The metric fit's problem as the upgrade leaves it: the model started from the upgrade's
 /// intrinsics, hand-eye and base-frame points, the projective stage's radial distortion
 /// converted to OpenCV's model, every track observation of those points, and the robot poses.
@@ -185,6 +201,8 @@ impl Stage for CalibrateStage {
         if !ctx.config.calibrate.skew {
             model.intrinsics.skew = 0.0;
         }
+        let total = obs.len();
+        let start = model.intrinsics;
         let report = fit(
             &mut model,
             &mut obs,
@@ -192,6 +210,17 @@ impl Stage for CalibrateStage {
             poses.frames.len(),
             &ctx.config.calibrate,
         );
+        if report.observations < MIN_OBSERVATIONS_PER_PARAMETER * crate::calibrate::GLOBALS {
+            return Err(CalibrateError::LostObservations {
+                kept: report.observations,
+                total,
+                max_px: ctx.config.calibrate.max_reprojection_px,
+                alpha_u: start.alpha_u,
+                alpha_v: start.alpha_v,
+                skew: start.skew,
+            }
+            .into());
+        }
         let hand_from_cam = model.cam_from_hand.inverse();
         let q = hand_from_cam.rotation;
         let t = hand_from_cam.translation.vector;

@@ -176,6 +176,11 @@ impl Stage for FeaturesStage {
             })
             .collect();
         let reused = done.iter().filter(|d| d.reused).count();
+        if reused > 0 {
+            ctx.note(format!(
+                "reused the features of {reused} images from an interrupted run"
+            ));
+        }
         let counts: Vec<usize> = done.iter().map(|d| d.entry.count).collect();
         let artifact = FeaturesArtifact {
             width,
@@ -189,7 +194,6 @@ impl Stage for FeaturesStage {
             "features_total": counts.iter().sum::<usize>(),
             "features_min": counts.iter().min(),
             "features_max": counts.iter().max(),
-            "reused_from_interrupted_run": reused,
             "warnings": artifact.warnings.len(),
         }))
     }

@@ -76,8 +76,12 @@ pub struct InitArtifact {
 
 #[derive(Debug, thiserror::Error)]
 pub enum InitError {
-    #[error("no verified image pair shares {need} tracks (best: {best}); the scene may be planar, the motions too small, or the images too few: add views with parallax")]
-    NoPair { need: usize, best: usize },
+    #[error("no verified image pair shares {need} tracks (best: {best}); {cause}")]
+    NoPair {
+        need: usize,
+        best: usize,
+        cause: String,
+    },
     #[error("the initial pair {a} / {b} gives only {points} points (need {need}); the scene may be planar or the pair a pure rotation")]
     TooFewPoints {
         a: String,
@@ -148,17 +152,45 @@ impl Stage for InitStage {
                 .total_cmp(&x.score)
                 .then((x.a, x.b).cmp(&(y.a, y.b)))
         });
-        let best = candidates.first().cloned().ok_or(InitError::NoPair {
-            need: o.min_points,
-            best: 0,
-        })?;
-        if best.common_tracks < o.min_points {
+        let cause = || -> Result<String, Error> {
+            // Featureless images are the first thing to rule out.
+            let feats: super::features::FeaturesArtifact = ctx
+                .ws
+                .read_json("features", super::features::FEATURES_FILE)?;
+            let poor: Vec<&str> = feats
+                .images
+                .iter()
+                .filter(|e| e.count < ctx.config.features.warn_below)
+                .map(|e| e.image.as_str())
+                .collect();
+            Ok(if poor.is_empty() {
+                "the scene may be planar, the motions too small, or the images too few: add views with parallax".into()
+            } else {
+                format!(
+                    "{} of {} images have almost no features ({}): the images are blank, featureless, blurred or badly exposed",
+                    poor.len(),
+                    feats.images.len(),
+                    poor.join(", ")
+                )
+            })
+        };
+        let best_common = candidates.first().map(|c| c.common_tracks).unwrap_or(0);
+        if best_common < o.min_points {
             return Err(InitError::NoPair {
                 need: o.min_points,
-                best: best.common_tracks,
+                best: best_common,
+                cause: cause()?,
             }
             .into());
         }
+        let Some(best) = candidates.first().cloned() else {
+            return Err(InitError::NoPair {
+                need: o.min_points,
+                best: 0,
+                cause: cause()?,
+            }
+            .into());
+        };
         let (a, b) = (best.a, best.b);
         let _ = n;
         // Correspondences of the pair, with their tracks.

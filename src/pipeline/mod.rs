@@ -93,9 +93,23 @@ fn index_of(names: &[&str], stage: &str) -> Result<usize, Error> {
         .ok_or_else(|| RunnerError::UnknownStage(stage.to_string()).into())
 }
 
-/// Runs the requested stages in order, skipping those that are done, and verifying each.
+/// Runs the requested stages in order, skipping those that are done, and verifying each;
+/// holds the work directory's lock meanwhile.
 pub fn run(
     ws: &Workspace,
+    config: &Config,
+    request: &RunRequest,
+    log: &mut dyn FnMut(&str),
+) -> Result<(), Error> {
+    let lock = ws.lock()?;
+    run_locked(ws, &lock, config, request, log)
+}
+
+/// [`run`] for a caller that already holds the lock (the CLI takes it before it writes the
+/// work directory's config.toml).
+pub fn run_locked(
+    ws: &Workspace,
+    _lock: &crate::runner::WorkLock,
     config: &Config,
     request: &RunRequest,
     log: &mut dyn FnMut(&str),
@@ -154,6 +168,9 @@ pub fn run(
                     "[{name}] done in {:.2} s: {}",
                     m.wall_time_s, m.counts
                 ));
+                for n in &m.notes {
+                    log(&format!("[{name}] {n}"));
+                }
             }
         }
         for line in stage.verify(ws)? {

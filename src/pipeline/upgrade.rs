@@ -52,9 +52,20 @@ pub struct UpgradeArtifact {
 
 #[derive(Debug, thiserror::Error)]
 pub enum UpgradeError {
-    #[error("the self-calibration equations (eq. 6) have no well-conditioned solution from any of the {starts} starts; give --focal-guess or a hand-eye rotation guess")]
+    #[error("the self-calibration equations (eq. 6) have no well-conditioned solution from any of the {starts} starts; give a focal length guess (--focal-guess PX) or a hand-eye rotation guess (upgrade.hand_eye_rotation_guess_deg in a --config file)")]
     NoSolution { starts: usize },
+    #[error("the robot motions do not match the image motions: the self-calibration equations (eq. 6) are left with an RMS residual of {rms:.4} (a consistent sequence leaves under {limit}) and {plausible} of {starts} starts give a real camera. Most often the pose file's direction is wrong (try --pose-direction base_from_hand or hand_from_base) or its units are (--length-unit, --angle-unit); otherwise the images and poses are not paired in the same order, or the scene is nearly planar")]
+    Inconsistent {
+        rms: f64,
+        limit: f64,
+        plausible: usize,
+        starts: usize,
+    },
 }
+
+/// Largest RMS of the normalised residuals of eq. 6 for a consistent sequence (measured: the
+/// sample 1.9e-4, tabb1 7.2e-4; reversed pose direction 0.046, a nearly planar view 0.031).
+const MAX_EQUATION_RMS: f64 = 0.01;
 
 pub struct UpgradeStage;
 
@@ -99,6 +110,16 @@ impl Stage for UpgradeStage {
             &ctx.config.upgrade,
         )
         .ok_or(UpgradeError::NoSolution { starts: 24 })?;
+        let plausible = sol.starts.iter().filter(|s| s.plausible).count();
+        if plausible == 0 || sol.rms > MAX_EQUATION_RMS {
+            return Err(UpgradeError::Inconsistent {
+                rms: sol.rms,
+                limit: MAX_EQUATION_RMS,
+                plausible,
+                starts: sol.starts.len(),
+            }
+            .into());
+        }
         let m = n[0] * sol.y;
         let (c, r, t) = decompose(&m);
         let cam_from_hand = rigid(nearest_rotation(&r), t);

@@ -48,6 +48,18 @@ pub enum RunnerError {
     },
     #[error("unknown stage `{0}`")]
     UnknownStage(String),
+    #[error("the work directory {dir} is in use by another armcal process ({holder}); wait for it to finish, or give another --work")]
+    Locked { dir: PathBuf, holder: String },
+}
+
+/// The lock file that keeps two armcal processes from writing into one work directory.
+pub const LOCK_FILE: &str = ".armcal.lock";
+
+/// Held while a process works in a work directory (an advisory lock on [`LOCK_FILE`], which
+/// the operating system releases when the process ends, even when it is killed).
+#[derive(Debug)]
+pub struct WorkLock {
+    _file: std::fs::File,
 }
 
 /// What a stage recorded about its last successful run.
@@ -61,7 +73,12 @@ pub struct Manifest {
     /// Artifact file name -> hash.
     pub outputs: BTreeMap<String, String>,
     pub fingerprint: String,
+    /// How this run went, not what it computed (neither is in the fingerprint, and a resumed
+    /// run differs from an uninterrupted one only here): the wall time, and notes such as
+    /// files reused from an interrupted run.
     pub wall_time_s: f64,
+    #[serde(default)]
+    pub notes: Vec<String>,
     pub counts: serde_json::Value,
 }
 
@@ -131,6 +148,46 @@ pub struct Workspace {
 impl Workspace {
     pub fn new(root: impl Into<PathBuf>) -> Self {
         Workspace { root: root.into() }
+    }
+
+    /// Takes the work directory's lock, or says who holds it.
+    pub fn lock(&self) -> Result<WorkLock, RunnerError> {
+        use std::io::{Read, Seek, Write};
+        let path = self.root.join(LOCK_FILE);
+        let werr = |source| {
+            RunnerError::Fs(FsError::Write {
+                path: path.clone(),
+                source,
+            })
+        };
+        std::fs::create_dir_all(&self.root).map_err(werr)?;
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(werr)?;
+        match file.try_lock() {
+            Ok(()) => {
+                file.set_len(0).map_err(werr)?;
+                file.seek(std::io::SeekFrom::Start(0)).map_err(werr)?;
+                write!(file, "pid {}", std::process::id()).map_err(werr)?;
+                Ok(WorkLock { _file: file })
+            }
+            Err(std::fs::TryLockError::WouldBlock) => {
+                let mut holder = String::new();
+                let _ = file.read_to_string(&mut holder);
+                if holder.trim().is_empty() {
+                    holder = "pid unknown".into();
+                }
+                Err(RunnerError::Locked {
+                    dir: self.root.clone(),
+                    holder: holder.trim().to_string(),
+                })
+            }
+            Err(std::fs::TryLockError::Error(e)) => Err(werr(e)),
+        }
     }
 
     pub fn stage_dir(&self, stage: &str) -> PathBuf {
@@ -335,9 +392,11 @@ impl Workspace {
             config,
             dir: dir.clone(),
             outputs: Mutex::new(BTreeMap::new()),
+            notes: Mutex::new(Vec::new()),
             pause,
         };
         let counts = stage.run(&mut ctx)?;
+        let notes = ctx.notes.into_inner().unwrap_or_else(|e| e.into_inner());
         let outputs = ctx.outputs.into_inner().unwrap_or_else(|e| e.into_inner());
         remove_leftovers(&dir, &outputs);
         let options = stage.options(config);
@@ -349,6 +408,7 @@ impl Workspace {
             inputs,
             outputs,
             wall_time_s: start.elapsed().as_secs_f64(),
+            notes,
             counts,
         };
         let bytes = serde_json::to_vec_pretty(&manifest).unwrap_or_default();
@@ -378,6 +438,7 @@ pub struct StageContext<'a> {
     pub config: &'a Config,
     dir: PathBuf,
     outputs: Mutex<BTreeMap<String, String>>,
+    notes: Mutex<Vec<String>>,
     pause: Option<Duration>,
 }
 
@@ -388,6 +449,14 @@ impl StageContext<'_> {
     }
 
     /// Writes an artifact atomically and records its hash.
+    /// A note on how this run went (kept in the manifest's `notes` and printed), for what is
+    /// not part of the result.
+    pub fn note(&self, line: String) {
+        if let Ok(mut n) = self.notes.lock() {
+            n.push(line);
+        }
+    }
+
     pub fn write(&self, file: &str, bytes: &[u8]) -> Result<(), RunnerError> {
         write_atomic(&self.dir.join(file), bytes)?;
         self.record(file, hash_bytes(bytes));

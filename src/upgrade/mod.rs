@@ -55,6 +55,35 @@ pub struct Start {
     pub iterations: usize,
     /// Condition number of Y at the end (a near-singular Y is a degenerate solution).
     pub condition: Option<f64>,
+    /// Whether the intrinsics it implies are those of a real camera ([`plausible`]).
+    #[serde(default)]
+    pub plausible: bool,
+}
+
+/// Bounds of a real camera's intrinsics, against which each start's solution is checked: the
+/// equations (eq. 6) also have degenerate minima whose cost is low but whose camera is not
+/// one (a skew of the order of the focal length, a principal point far outside the image).
+const MAX_ASPECT: f64 = 1.5;
+const MAX_SKEW_RATIO: f64 = 0.2;
+const MIN_FOCAL_RATIO: f64 = 0.1;
+const MAX_FOCAL_RATIO: f64 = 20.0;
+
+/// Whether intrinsics C (pixels) are a real camera's for images of `width` x `height`.
+pub fn plausible(c: &Matrix3<f64>, width: u32, height: u32) -> bool {
+    let (au, av, r, u0, v0) = (c[(0, 0)], c[(1, 1)], c[(0, 1)], c[(0, 2)], c[(1, 2)]);
+    let (w, h) = (width as f64, height as f64);
+    let side = w.max(h);
+    let finite = [au, av, r, u0, v0].iter().all(|v| v.is_finite());
+    finite
+        && au > 0.0
+        && av > 0.0
+        && (au / av) < MAX_ASPECT
+        && (av / au) < MAX_ASPECT
+        && r.abs() < MAX_SKEW_RATIO * au.min(av)
+        && au.min(av) > MIN_FOCAL_RATIO * side
+        && au.max(av) < MAX_FOCAL_RATIO * side
+        && (-0.5 * w..1.5 * w).contains(&u0)
+        && (-0.5 * h..1.5 * h).contains(&v0)
 }
 
 /// The solution of eq. 6.
@@ -280,7 +309,7 @@ pub fn solve(
         None => axis_aligned_rotations(),
     };
     let tg = nalgebra::Vector3::from(o.hand_eye_translation_guess_mm) / l;
-    let mut best: Option<(Matrix4<f64>, f64)> = None;
+    let mut best: Option<(Matrix4<f64>, f64, bool)> = None;
     let mut starts = Vec::new();
     for r in rotations {
         let mut x0 = Matrix3x4::zeros();
@@ -301,18 +330,31 @@ pub fn solve(
         .scaled_axis()
         .map(f64::to_degrees);
         let finite = |v: f64| v.is_finite().then_some(v);
+        // The camera this start implies, in pixels: C = T^-1 C~ (T is upper triangular).
+        let (cn, _, _) = decompose(&(nn[reference] * y));
+        let c_px = t.try_inverse().map(|ti| ti * cn).unwrap_or(cn);
+        let c_px = c_px / c_px[(2, 2)];
+        let real = plausible(&c_px, width, height);
         starts.push(Start {
             rotation_deg: [rv.x, rv.y, rv.z],
             linear_cost: finite(linear_cost),
             final_cost: finite(c),
             iterations,
             condition: finite(cond),
+            plausible: real,
         });
-        if c.is_finite() && cond < 1e8 && best.as_ref().is_none_or(|b| c < b.1) {
-            best = Some((y, c));
+        if c.is_finite() && cond < 1e8 {
+            // A real camera beats any degenerate minimum; among equals the lower cost wins.
+            let better = match &best {
+                None => true,
+                Some((_, bc, breal)) => (real, -c) > (*breal, -*bc),
+            };
+            if better {
+                best = Some((y, c, real));
+            }
         }
     }
-    let (y, c) = best?;
+    let (y, c, _) = best?;
     let residual_count = 12 * (n.len() - 1);
     // Back to pixels and mm: N_i = T^-1 N~_i (up to scale), Y = Y~ D.
     Some(Solution {

@@ -20,7 +20,28 @@ pub enum FsError {
     },
 }
 
-/// Writes `bytes` to `path` atomically; creates the parent folder if needed.
+/// Debugging hook for the fault tests: `N` makes every write after the first N of the
+/// process fail as on a full disk (ENOSPC); `N:ERRNO` with that error instead (30, EROFS: a
+/// read-only file system).
+pub const FAIL_WRITES_ENV: &str = "ARMCAL_DEBUG_FAIL_WRITES_AFTER";
+/// ENOSPC, "No space left on device".
+const ENOSPC: i32 = 28;
+
+static WRITES: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+fn simulated_failure() -> Option<std::io::Error> {
+    let spec = std::env::var(FAIL_WRITES_ENV).ok()?;
+    let (limit, errno) = match spec.split_once(':') {
+        Some((n, e)) => (n.parse::<usize>().ok()?, e.parse::<i32>().ok()?),
+        None => (spec.parse::<usize>().ok()?, ENOSPC),
+    };
+    let done = WRITES.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+    (done >= limit).then(|| std::io::Error::from_raw_os_error(errno))
+}
+
+/// Writes `bytes` to `path` atomically (a temporary file in the same folder, synced, then
+/// renamed over the target); creates the parent folder if needed. On failure the target is
+/// untouched and the temporary file removed.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), FsError> {
     let err = |source| FsError::Write {
         path: path.to_path_buf(),
@@ -33,12 +54,19 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), FsError> {
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
     let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
-    {
-        let mut f = std::fs::File::create(&tmp).map_err(err)?;
-        f.write_all(bytes).map_err(err)?;
-        f.sync_all().map_err(err)?;
+    let written = (|| -> std::io::Result<()> {
+        let mut f = std::fs::File::create(&tmp)?;
+        if let Some(e) = simulated_failure() {
+            return Err(e);
+        }
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if let Err(e) = written {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(err(e));
     }
-    std::fs::rename(&tmp, path).map_err(err)?;
     // The rename is durable only once the folder entry is on disk.
     if let Ok(d) = std::fs::File::open(dir) {
         let _ = d.sync_all();
