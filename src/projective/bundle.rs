@@ -5,23 +5,39 @@
 //! optionally with the shared radial distortion of [`super::distortion`] (2 more).
 //!
 //! Jacobians are analytic and evaluated in parallel (rayon). The normal equations are reduced
-//! to the cameras (and distortion) by the Schur complement over the points (H&Z A6.3), solved
-//! by dense Cholesky, and the points are recovered by back-substitution. Gauge: a projective
+//! to the cameras (and distortion) by the Schur complement over the points (H&Z A6.3), and the
+//! reduced camera system solved by Cholesky, dense ([`crate::util::cholesky`]) or block-sparse
+//! ([`crate::util::sparse_cholesky`], minimum-degree ordering of the camera graph), whichever
+//! needs less work for the graph at hand (a sequence's graph is banded: sparse wins from a few
+//! tens of views); the points are recovered by back-substitution. The point blocks V_j, W_j
+//! are formed once per linearisation, not per damping trial (only V_j's diagonal moves). Gauge: a projective
 //! reconstruction is defined up to a 4x4 homography (15 dof); one camera is held fixed (11),
 //! and the remaining 4 (the plane at infinity, which images alone do not fix) are kept out of
 //! the steps by the Marquardt damping, which never falls below `min_lambda`. An optional robust
 //! loss (Huber, Cauchy) reweights the residuals (IRLS). It stops on a small relative decrease of
 //! the cost, a small step, or the iteration cap, and logs every iteration.
 
+use std::time::Instant;
+
 use nalgebra::{DMatrix, DVector, Matrix3, Matrix3x4, SMatrix, SVector, Vector4};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+
+use crate::util::sparse_cholesky::{CholeskyError, SparseCholesky, Symbolic};
 
 use super::distortion::RadialDistortion;
 use super::tangent_basis;
 
 /// Chunks of points whose Schur contributions are summed separately (in parallel).
 const SCHUR_CHUNKS: usize = 4;
+
+/// The sparse factorisation is taken when its flop count times this is below the dense one's:
+/// per flop, the sparse factor's small (11-wide) GEMMs run slower than the dense panels.
+/// Measured with `armcal-bench cholesky` (see the README).
+const SPARSE_FLOP_COST: f64 = 4.0;
+
+/// Below this order the dense factorisation is always taken (it costs microseconds).
+const SPARSE_MIN_DIM: usize = 100;
 
 type Mat11 = SMatrix<f64, 11, 11>;
 type Mat11x3 = SMatrix<f64, 11, 3>;
@@ -34,6 +50,50 @@ pub enum Loss {
     Squared,
     Huber,
     Cauchy,
+}
+
+/// Which Cholesky factorisation solves the reduced camera system.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RcsSolver {
+    #[default]
+    Dense,
+    Sparse,
+}
+
+/// How the factorisation is chosen: by the work of each (`auto`), or forced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SolverRule {
+    #[default]
+    Auto,
+    Dense,
+    Sparse,
+}
+
+/// The factorisation that ran, with the figures it was chosen by.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct SolverChoice {
+    pub solver: RcsSolver,
+    /// Order of the reduced camera system.
+    pub dim: usize,
+    /// Entries of the sparse factor (after fill) over those of a dense lower triangle.
+    pub fill: f64,
+    /// Estimated flops of one sparse and one dense factorisation.
+    pub sparse_flops: f64,
+    pub dense_flops: f64,
+}
+
+/// Wall time of the phases, s: linearisation (Jacobians, point and camera terms), Schur
+/// complement (point inverses and the reduced system), factorisation and solve,
+/// back-substitution and update, cost evaluations.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct BundleProfile {
+    pub linearise: f64,
+    pub schur: f64,
+    pub factor: f64,
+    pub back: f64,
+    pub cost: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -49,6 +109,8 @@ pub struct BundleOptions {
     pub loss: Loss,
     /// Scale of the robust loss, px.
     pub loss_scale: f64,
+    /// Dense or sparse Cholesky for the reduced camera system.
+    pub rcs_solver: SolverRule,
 }
 
 impl Default for BundleOptions {
@@ -61,6 +123,7 @@ impl Default for BundleOptions {
             min_lambda: 1e-9,
             loss: Loss::Squared,
             loss_scale: 2.0,
+            rcs_solver: SolverRule::Auto,
         }
     }
 }
@@ -98,9 +161,15 @@ pub struct BundleReport {
     pub final_rms_px: f64,
     pub iterations: Vec<Iteration>,
     pub termination: String,
+    /// The factorisation of the reduced camera system.
+    #[serde(default)]
+    pub solver: SolverChoice,
     /// Wall time; not serialised, so artifacts stay identical from run to run.
     #[serde(skip)]
     pub seconds: f64,
+    /// Wall time by phase; not serialised either.
+    #[serde(skip)]
+    pub profile: BundleProfile,
 }
 
 fn residual(
@@ -186,9 +255,67 @@ struct Lin {
     jk: SMatrix<f64, 2, 2>,
 }
 
+/// A reduced camera system of one pattern, dense or block-sparse, to be filled by blocks.
+enum Rcs<'a> {
+    Dense(DMatrix<f64>),
+    Sparse(SparseCholesky<'a>),
+}
+
+impl Rcs<'_> {
+    /// Adds `m` to block (i, j) (block indices: free cameras, then the distortion block) and,
+    /// for the dense matrix, its transpose to (j, i) when i != j.
+    fn add<R: nalgebra::Dim, C: nalgebra::Dim, S: nalgebra::RawStorage<f64, R, C>>(
+        &mut self,
+        i: usize,
+        j: usize,
+        m: &nalgebra::Matrix<f64, R, C, S>,
+    ) -> Result<(), CholeskyError> {
+        match self {
+            Rcs::Dense(s) => {
+                let (ri, cj) = (11 * i, 11 * j);
+                for c in 0..m.ncols() {
+                    for r in 0..m.nrows() {
+                        s[(ri + r, cj + c)] += m[(r, c)];
+                        if i != j {
+                            s[(cj + c, ri + r)] += m[(r, c)];
+                        }
+                    }
+                }
+                Ok(())
+            }
+            Rcs::Sparse(f) => f.add(i, j, m),
+        }
+    }
+
+    fn solve(self, rhs: &DVector<f64>) -> Result<DVector<f64>, CholeskyError> {
+        match self {
+            Rcs::Dense(s) => {
+                crate::util::cholesky::solve(s, rhs).ok_or(CholeskyError::NotPositiveDefinite {
+                    pivot: 0,
+                    value: f64::NAN,
+                })
+            }
+            Rcs::Sparse(mut f) => {
+                f.factor()?;
+                f.solve(rhs)
+            }
+        }
+    }
+}
+
+/// The point terms of the normal equations, which do not depend on the damping: V_j = J_p^T
+/// J_p, g_j = J_p^T r, W_ij = J_c^T J_p per free camera, and the distortion's J_k^T J_p.
+struct PointTerms {
+    v: Matrix3<f64>,
+    g: SVector<f64, 3>,
+    rows: Vec<(usize, Mat11x3)>,
+    wg: Mat2x3,
+}
+
 /// Runs Levenberg-Marquardt; returns the report.
 pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
-    let start = std::time::Instant::now();
+    let start = Instant::now();
+    let mut profile = BundleProfile::default();
     let ncam = problem.cams.len();
     let npt = problem.points.len();
     let mut slot = vec![usize::MAX; ncam];
@@ -206,38 +333,77 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
     for (k, ob) in problem.obs.iter().enumerate() {
         by_point[ob.point].push(k);
     }
-    // The camera pairs (row offsets in the reduced system, a <= c) that share a point: the
-    // non-zero blocks of the Schur complement. A BTreeMap keeps the assembly order fixed.
-    let mut pair_index: std::collections::BTreeMap<(usize, usize), usize> =
-        std::collections::BTreeMap::new();
+    // The pairs of free cameras (a <= c) that share a point, and every (a, a): the non-zero
+    // blocks of the Schur complement, numbered in sorted order, with a dense lookup table.
+    let mut pair_set: std::collections::BTreeSet<(usize, usize)> =
+        (0..free).map(|f| (f, f)).collect();
     for obs_of in &by_point {
         let cams: Vec<usize> = obs_of
             .iter()
-            .map(|&k| problem.obs[k].cam)
-            .filter(|&c| slot[c] != usize::MAX)
-            .map(|c| 11 * slot[c])
+            .map(|&k| slot[problem.obs[k].cam])
+            .filter(|&s| s != usize::MAX)
             .collect();
         for &a in &cams {
             for &c in &cams {
-                if a <= c {
-                    let next = pair_index.len();
-                    pair_index.entry((a, c)).or_insert(next);
+                if a < c {
+                    pair_set.insert((a, c));
                 }
             }
         }
     }
+    let pairs: Vec<(usize, usize)> = pair_set.into_iter().collect();
+    let mut pair_at = vec![u32::MAX; free * free];
+    for (k, &(a, c)) in pairs.iter().enumerate() {
+        pair_at[a * free + c] = k as u32;
+    }
+    // Dense or sparse Cholesky, by the work of each (see SPARSE_FLOP_COST).
+    let mut sizes = vec![11; free];
+    let mut pattern: Vec<(usize, usize)> = pairs
+        .iter()
+        .filter(|(a, c)| a != c)
+        .map(|&(a, c)| (c, a))
+        .collect();
+    if nk > 0 {
+        sizes.push(2);
+        pattern.extend((0..free).map(|f| (free, f)));
+    }
+    let symbolic = Symbolic::new(&sizes, &pattern, None);
+    let (sparse_flops, dense_flops) = symbolic.flops();
+    let solver = match o.rcs_solver {
+        SolverRule::Auto => {
+            if n >= SPARSE_MIN_DIM && sparse_flops * SPARSE_FLOP_COST < dense_flops {
+                RcsSolver::Sparse
+            } else {
+                RcsSolver::Dense
+            }
+        }
+        SolverRule::Dense => RcsSolver::Dense,
+        SolverRule::Sparse => RcsSolver::Sparse,
+    };
+    let solver_choice = SolverChoice {
+        solver,
+        dim: n,
+        fill: symbolic.nnz() as f64 / (n * (n + 1) / 2).max(1) as f64,
+        sparse_flops,
+        dense_flops,
+    };
+    let t = Instant::now();
     let (mut cost, rms0) = problem.cost(o);
+    profile.cost += t.elapsed().as_secs_f64();
     let mut report = BundleReport {
         initial_rms_px: rms0,
         final_rms_px: rms0,
         iterations: Vec::new(),
         termination: "iteration cap".into(),
+        solver: solver_choice,
         seconds: 0.0,
+        profile,
     };
     let mut lambda = o.initial_lambda;
     let mut iter = 0;
     'outer: while iter < o.max_iterations {
         iter += 1;
+        let t = Instant::now();
         let cam_bases: Vec<SMatrix<f64, 12, 11>> = problem
             .cams
             .iter()
@@ -302,153 +468,153 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
                 ugc[ob.cam] += l.jk.transpose() * l.jc * l.w;
             }
         }
-        loop {
-            // Damped, reduced camera system.
-            let mut s = DMatrix::<f64>::zeros(n, n);
-            let mut rhs = DVector::<f64>::zeros(n);
-            for c in 0..ncam {
-                if slot[c] == usize::MAX {
-                    continue;
-                }
-                let i = 11 * slot[c];
-                let mut b = u[c];
-                for d in 0..11 {
-                    b[(d, d)] += lambda * b[(d, d)].max(1e-12) + 1e-12;
-                }
-                s.view_mut((i, i), (11, 11)).copy_from(&b);
-                rhs.rows_mut(i, 11).copy_from(&(-gc[c]));
-                if nk > 0 {
-                    let g = 11 * free;
-                    s.view_mut((g, i), (2, 11)).copy_from(&ugc[c]);
-                    s.view_mut((i, g), (11, 2)).copy_from(&ugc[c].transpose());
-                }
-            }
-            if nk > 0 {
-                let g = 11 * free;
-                let mut b = ug;
-                for d in 0..2 {
-                    b[(d, d)] += lambda * b[(d, d)].max(1e-12) + 1e-12;
-                }
-                s.view_mut((g, g), (2, 2)).copy_from(&b);
-                rhs.rows_mut(g, 2).copy_from(&(-gg));
-            }
-            // Eliminate the points: each point's block is inverted, and its contribution
-            // B_j V_j^-1 B_j^T to the reduced system is accumulated by rayon workers into their
-            // own dense copies, summed at the end.
-            struct PointBlock {
-                vinv: Matrix3<f64>,
-                g: SVector<f64, 3>,
-                rows: Vec<(usize, Mat11x3)>,
-                wg: Mat2x3,
-            }
-            let blocks: Vec<Option<PointBlock>> = (0..npt)
-                .into_par_iter()
-                .map(|j| {
-                    let mut v = Matrix3::<f64>::zeros();
-                    let mut g = SVector::<f64, 3>::zeros();
-                    let mut rows: Vec<(usize, Mat11x3)> = Vec::new();
-                    let mut wg = Mat2x3::zeros();
-                    for &k in &by_point[j] {
-                        if let Some(l) = &lin[k] {
-                            v += l.jp.transpose() * l.jp * l.w;
-                            g += l.jp.transpose() * SVector::<f64, 2>::new(l.r[0], l.r[1]) * l.w;
-                            let c = problem.obs[k].cam;
-                            if slot[c] != usize::MAX {
-                                rows.push((11 * slot[c], l.jc.transpose() * l.jp * l.w));
-                            }
-                            if nk > 0 {
-                                wg += l.jk.transpose() * l.jp * l.w;
-                            }
+        // The point terms, once per linearisation: only V_j's diagonal depends on lambda.
+        let terms: Vec<PointTerms> = (0..npt)
+            .into_par_iter()
+            .map(|j| {
+                let mut t = PointTerms {
+                    v: Matrix3::zeros(),
+                    g: SVector::zeros(),
+                    rows: Vec::with_capacity(by_point[j].len()),
+                    wg: Mat2x3::zeros(),
+                };
+                for &k in &by_point[j] {
+                    if let Some(l) = &lin[k] {
+                        t.v += l.jp.transpose() * l.jp * l.w;
+                        t.g += l.jp.transpose() * SVector::<f64, 2>::new(l.r[0], l.r[1]) * l.w;
+                        let c = problem.obs[k].cam;
+                        if slot[c] != usize::MAX {
+                            t.rows.push((slot[c], l.jc.transpose() * l.jp * l.w));
+                        }
+                        if nk > 0 {
+                            t.wg += l.jk.transpose() * l.jp * l.w;
                         }
                     }
-                    for d in 0..3 {
-                        v[(d, d)] += lambda * v[(d, d)].max(1e-12) + 1e-12;
-                    }
-                    v.try_inverse().map(|vinv| PointBlock { vinv, g, rows, wg })
-                })
-                .collect();
-            let g0 = 11 * free;
-            // Block-sparse accumulation of the point terms over the camera pairs that share a
-            // point, in a fixed number of chunks summed in order: the result depends neither on
-            // the scheduling nor on the thread count (bit-for-bit reproducible runs).
+                }
+                t
+            })
+            .collect();
+        profile.linearise += t.elapsed().as_secs_f64();
+        loop {
+            let t = Instant::now();
+            // Eliminate the points: each point's damped block is inverted, and its contribution
+            // W_j V_j^-1 W_j^T to the reduced system accumulated over the camera pairs that
+            // share it, in a fixed number of chunks summed in order: the result depends neither
+            // on the scheduling nor on the thread count (bit-for-bit reproducible runs).
             struct Partial {
                 pairs: Vec<Mat11>,
                 cam_global: Vec<SMatrix<f64, 11, 2>>,
                 global: SMatrix<f64, 2, 2>,
                 rhs: DVector<f64>,
+                vinv: Vec<Option<Matrix3<f64>>>,
             }
+            let g0 = 11 * free;
             let chunk = npt.div_ceil(SCHUR_CHUNKS).max(1);
-            let partial: Vec<Partial> = blocks
+            let partial: Vec<Partial> = terms
                 .par_chunks(chunk)
                 .map(|part| {
                     let mut acc = Partial {
-                        pairs: vec![Mat11::zeros(); pair_index.len()],
+                        pairs: vec![Mat11::zeros(); pairs.len()],
                         cam_global: vec![
                             SMatrix::<f64, 11, 2>::zeros();
                             if nk > 0 { free } else { 0 }
                         ],
                         global: SMatrix::<f64, 2, 2>::zeros(),
                         rhs: DVector::<f64>::zeros(n),
+                        vinv: Vec::with_capacity(part.len()),
                     };
-                    for b in part.iter().flatten() {
-                        let vig = b.vinv * b.g;
+                    for b in part {
+                        let mut v = b.v;
+                        for d in 0..3 {
+                            v[(d, d)] += lambda * v[(d, d)].max(1e-12) + 1e-12;
+                        }
+                        let Some(vinv) = v.try_inverse() else {
+                            acc.vinv.push(None);
+                            continue;
+                        };
+                        acc.vinv.push(Some(vinv));
+                        let vig = vinv * b.g;
                         for (a, wa) in &b.rows {
-                            let e = wa * b.vinv;
+                            let e = wa * vinv;
                             for (c, wc) in &b.rows {
                                 if a <= c {
-                                    if let Some(&k) = pair_index.get(&(*a, *c)) {
-                                        acc.pairs[k] -= e * wc.transpose();
-                                    }
+                                    let k = pair_at[a * free + c] as usize;
+                                    acc.pairs[k] -= e * wc.transpose();
                                 }
                             }
-                            let mut rv = acc.rhs.rows_mut(*a, 11);
+                            let mut rv = acc.rhs.fixed_rows_mut::<11>(11 * a);
                             rv += wa * vig;
                             if nk > 0 {
-                                acc.cam_global[*a / 11] -= e * b.wg.transpose();
+                                acc.cam_global[*a] -= e * b.wg.transpose();
                             }
                         }
                         if nk > 0 {
-                            acc.global -= b.wg * b.vinv * b.wg.transpose();
-                            let mut rv = acc.rhs.rows_mut(g0, 2);
+                            acc.global -= b.wg * vinv * b.wg.transpose();
+                            let mut rv = acc.rhs.fixed_rows_mut::<2>(g0);
                             rv += b.wg * vig;
                         }
                     }
                     acc
                 })
                 .collect();
-            for acc in partial {
-                for (&(a, c), &k) in pair_index.iter() {
-                    let blk = acc.pairs[k];
-                    {
-                        let mut v = s.view_mut((a, c), (11, 11));
-                        v += blk;
-                    }
-                    if a != c {
-                        let mut v = s.view_mut((c, a), (11, 11));
-                        v += blk.transpose();
-                    }
-                }
-                if nk > 0 {
-                    for (f, cg) in acc.cam_global.iter().enumerate() {
-                        let mut v1 = s.view_mut((11 * f, g0), (11, 2));
-                        v1 += cg;
-                        let mut v2 = s.view_mut((g0, 11 * f), (2, 11));
-                        v2 += cg.transpose();
-                    }
-                    let mut v = s.view_mut((g0, g0), (2, 2));
-                    v += acc.global;
-                }
-                rhs += acc.rhs;
+            // Sum of the chunks, in order, with the damped camera blocks.
+            let mut blocks = vec![Mat11::zeros(); pairs.len()];
+            let mut cam_global =
+                vec![SMatrix::<f64, 11, 2>::zeros(); if nk > 0 { free } else { 0 }];
+            let mut global = ug;
+            for d in 0..nk {
+                global[(d, d)] += lambda * global[(d, d)].max(1e-12) + 1e-12;
             }
-            let vinv: Vec<Matrix3<f64>> = blocks
-                .iter()
-                .map(|b| b.as_ref().map(|b| b.vinv).unwrap_or_else(Matrix3::zeros))
-                .collect();
-            let gp: Vec<SVector<f64, 3>> = blocks
-                .iter()
-                .map(|b| b.as_ref().map(|b| b.g).unwrap_or_else(SVector::zeros))
-                .collect();
-            let Some(dy) = crate::util::cholesky::solve(s, &rhs) else {
+            let mut rhs = DVector::<f64>::zeros(n);
+            for c in 0..ncam {
+                if slot[c] == usize::MAX {
+                    continue;
+                }
+                let f = slot[c];
+                let mut b = u[c];
+                for d in 0..11 {
+                    b[(d, d)] += lambda * b[(d, d)].max(1e-12) + 1e-12;
+                }
+                blocks[pair_at[f * free + f] as usize] += b;
+                rhs.fixed_rows_mut::<11>(11 * f).copy_from(&(-gc[c]));
+                if nk > 0 {
+                    cam_global[f] += ugc[c].transpose();
+                }
+            }
+            if nk > 0 {
+                rhs.fixed_rows_mut::<2>(g0).copy_from(&(-gg));
+            }
+            let mut vinv: Vec<Option<Matrix3<f64>>> = Vec::with_capacity(npt);
+            for acc in partial {
+                for (b, p) in blocks.iter_mut().zip(&acc.pairs) {
+                    *b += p;
+                }
+                for (b, p) in cam_global.iter_mut().zip(&acc.cam_global) {
+                    *b += p;
+                }
+                global += acc.global;
+                rhs += acc.rhs;
+                vinv.extend(acc.vinv);
+            }
+            let mut rcs = match solver {
+                RcsSolver::Dense => Rcs::Dense(DMatrix::zeros(n, n)),
+                RcsSolver::Sparse => Rcs::Sparse(symbolic.zeros()),
+            };
+            let mut filled: Result<(), CholeskyError> = Ok(());
+            for (&(a, c), b) in pairs.iter().zip(&blocks) {
+                filled = filled.and_then(|_| rcs.add(a, c, b));
+            }
+            if nk > 0 {
+                for (f, b) in cam_global.iter().enumerate() {
+                    filled = filled.and_then(|_| rcs.add(f, free, b));
+                }
+                filled = filled.and_then(|_| rcs.add(free, free, &global));
+            }
+            profile.schur += t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let solved = filled.and_then(|_| rcs.solve(&rhs));
+            profile.factor += t.elapsed().as_secs_f64();
+            let Ok(dy) = solved else {
                 lambda *= 10.0;
                 report.iterations.push(Iteration {
                     cost,
@@ -462,38 +628,37 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
                 }
                 continue;
             };
+            let t = Instant::now();
             // Back-substitution and the trial update.
-            let dcam = |c: usize| -> SVector<f64, 11> {
-                if slot[c] == usize::MAX {
-                    SVector::zeros()
-                } else {
-                    dy.fixed_rows::<11>(11 * slot[c]).into_owned()
-                }
-            };
+            let dcam = |f: usize| -> SVector<f64, 11> { dy.fixed_rows::<11>(11 * f).into_owned() };
             let dk = if nk > 0 {
-                SVector::<f64, 2>::new(dy[11 * free], dy[11 * free + 1])
+                SVector::<f64, 2>::new(dy[g0], dy[g0 + 1])
             } else {
                 SVector::zeros()
             };
             let new_points: Vec<Vector4<f64>> = (0..npt)
                 .into_par_iter()
                 .map(|j| {
-                    let mut acc = gp[j];
-                    for &k in &by_point[j] {
-                        if let Some(l) = &lin[k] {
-                            acc += l.jp.transpose()
-                                * (l.jc * dcam(problem.obs[k].cam) + l.jk * dk)
-                                * l.w;
-                        }
+                    let Some(vinv) = vinv[j] else {
+                        return problem.points[j] / problem.points[j].norm();
+                    };
+                    let b = &terms[j];
+                    let mut acc = b.g + b.wg.transpose() * dk;
+                    for (f, w) in &b.rows {
+                        acc += w.transpose() * dcam(*f);
                     }
-                    let dp = -(vinv[j] * acc);
+                    let dp = -(vinv * acc);
                     let s = problem.points[j] + pt_bases[j] * dp;
                     s / s.norm()
                 })
                 .collect();
             let new_cams: Vec<Matrix3x4<f64>> = (0..ncam)
                 .map(|c| {
-                    let d = cam_bases[c] * dcam(c);
+                    let d = if slot[c] == usize::MAX {
+                        SVector::<f64, 12>::zeros()
+                    } else {
+                        cam_bases[c] * dcam(slot[c])
+                    };
                     let p = problem.cams[c] + Matrix3x4::from_row_slice(d.as_slice());
                     p / p.norm()
                 })
@@ -504,7 +669,10 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
             let old_dist = problem.distortion;
             problem.distortion.k1 += dk[0];
             problem.distortion.k2 += dk[1];
+            profile.back += t.elapsed().as_secs_f64();
+            let t = Instant::now();
             let (new_cost, rms) = problem.cost(o);
+            profile.cost += t.elapsed().as_secs_f64();
             if new_cost < cost {
                 let decrease = (cost - new_cost) / cost.max(1e-300);
                 cost = new_cost;
@@ -546,6 +714,7 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
             }
         }
     }
+    report.profile = profile;
     report.seconds = start.elapsed().as_secs_f64();
     report
 }

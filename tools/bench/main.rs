@@ -79,6 +79,9 @@ struct BundleArgs {
     /// Levenberg-Marquardt iterations timed.
     #[arg(long, default_value_t = 10)]
     iterations: usize,
+    /// Also time armcal with the dense and the sparse factorisation forced (the crossover).
+    #[arg(long)]
+    both: bool,
     /// The Ceres peer (built by tools/bench/ceres/build.sh); skipped where absent.
     #[arg(long, default_value = "target/ceres_projective_ba")]
     ceres: PathBuf,
@@ -381,8 +384,9 @@ fn matchers(d: &Data) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// A synthetic projective problem: cameras on an arc looking at a cloud, each point seen by a
-/// window of about 8 consecutive views, observations with 0.5 px noise, a perturbed start.
+/// A synthetic projective problem: cameras on an arc looking at a cloud, each point seen by
+/// (those of) a window of 8 consecutive views that image it, at least 2; observations with
+/// 0.5 px noise, a perturbed start. Exactly 2k, 8k, 20k, 50k points at 20, 50, 100, 200 views.
 fn synthetic(views: usize) -> armcal::projective::bundle::Problem {
     use armcal::projective::bundle::{Obs, Problem};
     use armcal::util::hash::mix;
@@ -417,7 +421,10 @@ fn synthetic(views: usize) -> armcal::projective::bundle::Problem {
     let gauss = |a: u64, b: u64| {
         (-2.0 * u(a, b).max(1e-300).ln()).sqrt() * (std::f64::consts::TAU * u(a, b ^ 0xFF)).cos()
     };
-    for j in 0..points {
+    // Candidates are drawn until `points` of them are seen by at least two views.
+    let mut j = 0usize;
+    while pts.len() < points {
+        j += 1;
         let s = Vector4::new(
             600.0 * (u(j as u64, 1) - 0.5),
             400.0 * (u(j as u64, 2) - 0.5),
@@ -475,16 +482,43 @@ fn synthetic(views: usize) -> armcal::projective::bundle::Problem {
     }
 }
 
+/// Runs the Ceres peer on a problem file with a linear solver; (s per iteration, final RMS).
+fn ceres_run(
+    b: &BundleArgs,
+    file: &std::path::Path,
+    threads: usize,
+    linear: &str,
+) -> anyhow::Result<(f64, f64)> {
+    let out = std::process::Command::new(&b.ceres)
+        .arg(file)
+        .arg(threads.to_string())
+        .arg(b.iterations.to_string())
+        .arg(linear)
+        .output()?;
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    let field = |name: &str| {
+        text.split_whitespace()
+            .skip_while(|t| *t != name)
+            .nth(1)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(f64::NAN)
+    };
+    Ok((field("per_iteration_s"), field("final_rms")))
+}
+
 fn bundle(b: &BundleArgs) -> anyhow::Result<()> {
+    use armcal::projective::bundle::{RcsSolver, SolverRule};
     use std::io::Write;
     let threads = rayon::current_num_threads();
-    println!("projective bundle adjustment, {} LM iterations timed, {threads} threads (Ceres: DENSE_SCHUR, SphereManifold, autodiff)", b.iterations);
-    println!("| views | points | observations | armcal s/iter | Ceres s/iter | armcal / Ceres | final RMS armcal / Ceres (px) |");
-    println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    println!("projective bundle adjustment, {} LM iterations timed, {threads} threads (Ceres: SphereManifold, autodiff, DENSE_SCHUR and SPARSE_SCHUR)", b.iterations);
+    println!("| views | points | observations | armcal s/iter (solver) | Ceres dense-Schur s/iter | Ceres sparse-Schur s/iter | armcal / dense-Schur | armcal / sparse-Schur | final RMS armcal / Ceres dense / sparse (px) |");
+    println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    let mut profiles = Vec::new();
     for &v in &b.views {
-        let mut p = synthetic(v);
+        let problem = synthetic(v);
         let file = tempfile::NamedTempFile::new()?;
         {
+            let p = &problem;
             let mut w = std::io::BufWriter::new(file.as_file());
             writeln!(w, "{} {} {}", p.cams.len(), p.points.len(), p.obs.len())?;
             for c in &p.cams {
@@ -500,39 +534,85 @@ fn bundle(b: &BundleArgs) -> anyhow::Result<()> {
                 writeln!(w, "{} {} {:.17e} {:.17e}", o.cam, o.point, o.x[0], o.x[1])?;
             }
         }
-        let opts = armcal::projective::bundle::BundleOptions {
-            max_iterations: b.iterations,
-            function_tolerance: 0.0,
-            step_tolerance: 0.0,
-            ..Default::default()
+        let (npts, nobs) = (problem.points.len(), problem.obs.len());
+        let rules: &[SolverRule] = if b.both {
+            &[SolverRule::Auto, SolverRule::Dense, SolverRule::Sparse]
+        } else {
+            &[SolverRule::Auto]
         };
-        let (npts, nobs) = (p.points.len(), p.obs.len());
-        let rep = armcal::projective::bundle::adjust(&mut p, &opts);
-        let ours = rep.seconds / rep.iterations.len().max(1) as f64;
-        let (theirs, their_rms) = if b.ceres.is_file() {
-            let out = std::process::Command::new(&b.ceres)
-                .arg(file.path())
-                .arg(threads.to_string())
-                .arg(b.iterations.to_string())
-                .output()?;
-            let text = String::from_utf8_lossy(&out.stdout).to_string();
-            let field = |name: &str| {
-                text.split_whitespace()
-                    .skip_while(|t| *t != name)
-                    .nth(1)
-                    .and_then(|v| v.parse::<f64>().ok())
-                    .unwrap_or(f64::NAN)
+        let mut ours = Vec::new();
+        for &rule in rules {
+            let mut p = armcal::projective::bundle::Problem {
+                cams: problem.cams.clone(),
+                points: problem.points.clone(),
+                obs: problem.obs.clone(),
+                fixed: problem.fixed.clone(),
+                distortion: problem.distortion,
+                estimate_distortion: problem.estimate_distortion,
             };
-            (field("per_iteration_s"), field("final_rms"))
+            let opts = armcal::projective::bundle::BundleOptions {
+                max_iterations: b.iterations,
+                function_tolerance: 0.0,
+                step_tolerance: 0.0,
+                rcs_solver: rule,
+                ..Default::default()
+            };
+            let rep = armcal::projective::bundle::adjust(&mut p, &opts);
+            ours.push((rule, rep));
+        }
+        let (dense, dense_rms) = if b.ceres.is_file() {
+            ceres_run(b, file.path(), threads, "dense_schur")?
         } else {
             (f64::NAN, f64::NAN)
         };
+        let (sparse, sparse_rms) = if b.ceres.is_file() {
+            ceres_run(b, file.path(), threads, "sparse_schur")?
+        } else {
+            (f64::NAN, f64::NAN)
+        };
+        let per = |r: &armcal::projective::bundle::BundleReport| {
+            r.seconds / r.iterations.len().max(1) as f64
+        };
+        let auto = &ours[0].1;
+        let t = per(auto);
+        let name = |s: RcsSolver| match s {
+            RcsSolver::Dense => "dense",
+            RcsSolver::Sparse => "sparse",
+        };
         println!(
-            "| {v} | {npts} | {nobs} | {ours:.4} | {theirs:.4} | {:.2} | {:.4} / {:.4} |",
-            ours / theirs,
-            rep.final_rms_px,
-            their_rms
+            "| {v} | {npts} | {nobs} | {t:.4} ({}) | {dense:.4} | {sparse:.4} | {:.2} | {:.2} | {:.4} / {:.4} / {:.4} |",
+            name(auto.solver.solver),
+            t / dense,
+            t / sparse,
+            auto.final_rms_px,
+            dense_rms,
+            sparse_rms
         );
+        profiles.push((v, ours));
+    }
+    println!();
+    println!("armcal by phase, s per iteration (linearise: Jacobians and point terms; schur: point inverses and the reduced system; factor: Cholesky and solve; back: back-substitution; cost):");
+    println!(
+        "| views | rule | solver | n | fill | s/iter | linearise | schur | factor | back | cost |"
+    );
+    println!("| ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    for (v, ours) in &profiles {
+        for (rule, r) in ours {
+            let k = r.iterations.len().max(1) as f64;
+            let p = &r.profile;
+            println!(
+                "| {v} | {rule:?} | {:?} | {} | {:.3} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} |",
+                r.solver.solver,
+                r.solver.dim,
+                r.solver.fill,
+                r.seconds / k,
+                p.linearise / k,
+                p.schur / k,
+                p.factor / k,
+                p.back / k,
+                p.cost / k
+            );
+        }
     }
     if !b.ceres.is_file() {
         println!(

@@ -2,7 +2,8 @@
 // problem (read from a file armcal writes), the same parameterisation (cameras as unit
 // 12-vectors, points as unit 4-vectors, both on Ceres's SphereManifold; camera 0 constant),
 // Levenberg-Marquardt with the Schur complement, the same thread count and iteration count.
-// Build: tools/bench/ceres/build.sh. Usage: projective_ba PROBLEM THREADS ITERATIONS
+// Build: tools/bench/ceres/build.sh.
+// Usage: projective_ba PROBLEM THREADS ITERATIONS [dense_schur|sparse_schur]
 #include <ceres/ceres.h>
 #include <ceres/manifold.h>
 
@@ -10,6 +11,7 @@
 #include <cstdio>
 #include <fstream>
 #include <iostream>
+#include <string>
 #include <vector>
 
 struct Reprojection {
@@ -28,7 +30,7 @@ struct Reprojection {
 
 int main(int argc, char** argv) {
   if (argc < 4) {
-    std::cerr << "usage: projective_ba PROBLEM THREADS ITERATIONS\n";
+    std::cerr << "usage: projective_ba PROBLEM THREADS ITERATIONS [dense_schur|sparse_schur]\n";
     return 2;
   }
   std::ifstream in(argv[1]);
@@ -49,7 +51,15 @@ int main(int argc, char** argv) {
                              &cams[12 * c], &pts[4 * j]);
   }
   ceres::Solver::Options o;
-  o.linear_solver_type = ceres::DENSE_SCHUR;
+  std::string linear = argc > 4 ? argv[4] : "dense_schur";
+  if (linear == "sparse_schur") {
+    o.linear_solver_type = ceres::SPARSE_SCHUR;
+  } else if (linear == "dense_schur") {
+    o.linear_solver_type = ceres::DENSE_SCHUR;
+  } else {
+    std::cerr << "unknown linear solver " << linear << "\n";
+    return 2;
+  }
   o.num_threads = std::atoi(argv[2]);
   o.max_num_iterations = std::atoi(argv[3]);
   o.function_tolerance = 0;
