@@ -32,9 +32,9 @@ use super::tangent_basis;
 const SCHUR_CHUNKS: usize = 4;
 
 /// The sparse factorisation is taken when its flop count times this is below the dense one's:
-/// per flop, the sparse factor's small (11-wide) GEMMs run slower than the dense panels.
-/// Measured with `armcal-bench cholesky` (see the README).
-const SPARSE_FLOP_COST: f64 = 4.0;
+/// per flop, the sparse factor's small (11-wide) GEMMs run 2 to 3 times slower than the dense
+/// panels (measured with `armcal-bench cholesky`; see the README).
+const SPARSE_FLOP_COST: f64 = 3.0;
 
 /// Below this order the dense factorisation is always taken (it costs microseconds).
 const SPARSE_MIN_DIM: usize = 100;
@@ -791,5 +791,149 @@ mod tests {
             "{:?}",
             problem.distortion
         );
+    }
+
+    /// A sequence: `views` cameras on an arc, each point seen by a window of 4 consecutive
+    /// views (a banded camera graph), exact observations, a perturbed start.
+    fn sequence(views: usize, points: usize) -> Problem {
+        use nalgebra::{Rotation3, Vector3};
+        let k = Matrix3::new(800.0, 0.0, 320.0, 0.0, 800.0, 240.0, 0.0, 0.0, 1.0);
+        let cams: Vec<Matrix3x4<f64>> = (0..views)
+            .map(|i| {
+                let a = -0.3 + 0.6 * i as f64 / views as f64;
+                let r = Rotation3::from_scaled_axis(Vector3::new(0.03 * i as f64, -a, 0.02));
+                let c = Vector3::new(1500.0 * a.sin(), 20.0 * i as f64, 1500.0 - 1500.0 * a.cos());
+                let mut rt = Matrix3x4::zeros();
+                rt.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
+                rt.set_column(3, &(-(r * c)));
+                let p = k * rt;
+                p / p.norm()
+            })
+            .collect();
+        let mut pts = Vec::new();
+        let mut obs = Vec::new();
+        for j in 0..points {
+            let s = Vector4::new(
+                600.0 * (rnd(j as u64, 1) - 0.5),
+                400.0 * (rnd(j as u64, 2) - 0.5),
+                1500.0 + 400.0 * (rnd(j as u64, 3) - 0.5),
+                1.0,
+            );
+            let first = (j * (views - 3)) / points;
+            for (c, p) in cams.iter().enumerate().skip(first).take(4) {
+                obs.push(Obs {
+                    cam: c,
+                    point: j,
+                    x: project(p, &s).unwrap(),
+                });
+            }
+            pts.push(s / s.norm());
+        }
+        let perturb = |m: f64, i: u64, k: u64| m * (1.0 + 1e-3 * (rnd(i, k) - 0.5));
+        Problem {
+            cams: cams
+                .iter()
+                .enumerate()
+                .map(|(c, p)| {
+                    if c == 0 {
+                        *p
+                    } else {
+                        p.map_with_location(|r, q, v| perturb(v, c as u64, (4 * r + q) as u64))
+                    }
+                })
+                .collect(),
+            points: pts
+                .iter()
+                .enumerate()
+                .map(|(j, s)| {
+                    let t = s.map_with_location(|r, _, v| perturb(v, 5000 + j as u64, r as u64));
+                    t / t.norm()
+                })
+                .collect(),
+            obs,
+            fixed: (0..views).map(|c| c == 0).collect(),
+            distortion: RadialDistortion::none(640, 480),
+            estimate_distortion: true,
+        }
+    }
+
+    fn copy(p: &Problem) -> Problem {
+        Problem {
+            cams: p.cams.clone(),
+            points: p.points.clone(),
+            obs: p.obs.clone(),
+            fixed: p.fixed.clone(),
+            distortion: p.distortion,
+            estimate_distortion: p.estimate_distortion,
+        }
+    }
+
+    #[test]
+    fn sparse_and_dense_solvers_agree_and_the_choice_is_reported() {
+        let start = sequence(24, 600);
+        let o = BundleOptions {
+            max_iterations: 8,
+            function_tolerance: 0.0,
+            ..Default::default()
+        };
+        let mut auto = copy(&start);
+        let ra = adjust(&mut auto, &o);
+        assert_eq!(ra.solver.solver, RcsSolver::Sparse, "{:?}", ra.solver);
+        assert_eq!(ra.solver.dim, 23 * 11 + 2);
+        assert!(ra.solver.sparse_flops < ra.solver.dense_flops / 3.0);
+        assert!(ra.final_rms_px < 1e-3 * ra.initial_rms_px, "{ra:?}");
+        let mut dense = copy(&start);
+        let rd = adjust(
+            &mut dense,
+            &BundleOptions {
+                rcs_solver: SolverRule::Dense,
+                ..o.clone()
+            },
+        );
+        assert_eq!(rd.solver.solver, RcsSolver::Dense);
+        assert_eq!(ra.iterations.len(), rd.iterations.len());
+        for (a, d) in ra.iterations.iter().zip(&rd.iterations) {
+            assert_eq!(a.accepted, d.accepted);
+            // Rounding differs (the gauge's 4 free dof are held by the damping alone, so
+            // differences grow through the iterations); the paths are the same.
+            assert!((a.cost - d.cost).abs() <= 1e-6 * d.cost, "{a:?} {d:?}");
+        }
+        for (a, d) in auto.cams.iter().zip(&dense.cams) {
+            assert!((a - d).norm() < 1e-7, "{}", (a - d).norm());
+        }
+        // The choice goes into the artifact.
+        let json = serde_json::to_string(&ra).unwrap();
+        assert!(json.contains("\"solver\":\"sparse\""), "{json}");
+    }
+
+    #[test]
+    fn results_are_identical_whatever_the_thread_count() {
+        let start = sequence(16, 400);
+        let run = |threads: usize, rule: SolverRule| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let mut p = copy(&start);
+            let o = BundleOptions {
+                max_iterations: 5,
+                rcs_solver: rule,
+                ..Default::default()
+            };
+            let r = pool.install(|| adjust(&mut p, &o));
+            (p.cams, p.points, p.distortion, r.iterations)
+        };
+        for rule in [SolverRule::Dense, SolverRule::Sparse] {
+            let one = run(1, rule);
+            for threads in [2, 3] {
+                let other = run(threads, rule);
+                assert!(
+                    one.0 == other.0 && one.1 == other.1,
+                    "{rule:?}, {threads} threads"
+                );
+                assert_eq!(one.2, other.2);
+                assert_eq!(one.3, other.3);
+            }
+        }
     }
 }

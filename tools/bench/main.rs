@@ -6,6 +6,10 @@
 //! - `matchers IMAGES POSES`: descriptor matchers on the same descriptor sets (the pose-guided
 //!   pairs): armcal's SGEMM brute force, kiddo's exact k-d tree, OpenCV's BFMatcher and FLANN;
 //!   time per pair on one thread, and recall and precision against the exact matches.
+//! - `bundle`: the projective bundle adjustment on synthetic sequences beside Ceres (dense and
+//!   sparse Schur), with armcal's time by phase.
+//! - `cholesky`: dense against block-sparse Cholesky on reduced-camera-system patterns of
+//!   growing density: the measured crossover behind the bundle's choice.
 
 use std::collections::HashSet;
 use std::path::PathBuf;
@@ -53,6 +57,25 @@ enum Command {
     Bundle(BundleArgs),
     /// Calibration errors against ground truth on rendered sequences, over image and robot noise.
     Sweep(SweepArgs),
+    /// Dense against block-sparse Cholesky over camera-graph densities (the crossover).
+    Cholesky(CholeskyArgs),
+}
+
+#[derive(clap::Args)]
+struct CholeskyArgs {
+    /// Free cameras (11x11 blocks).
+    #[arg(long, value_delimiter = ',', default_value = "50,100,200")]
+    cameras: Vec<usize>,
+    /// Probabilities that two cameras share a point (besides a band of 7 neighbours).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "0,0.02,0.05,0.1,0.2,0.3,0.5,1"
+    )]
+    density: Vec<f64>,
+    /// Repetitions (the best is reported).
+    #[arg(long, default_value_t = 3)]
+    repeat: usize,
 }
 
 #[derive(clap::Args)]
@@ -623,6 +646,80 @@ fn bundle(b: &BundleArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Times dense and block-sparse Cholesky (factor and solve) on random SPD matrices with the
+/// pattern of a camera graph: a band of 7 neighbours plus random pairs of the given density.
+fn cholesky(a: &CholeskyArgs) -> anyhow::Result<()> {
+    use armcal::util::hash::mix;
+    use armcal::util::sparse_cholesky::Symbolic;
+    use nalgebra::{DMatrix, DVector};
+    let u = |x: u64, y: u64| (mix(x, y) >> 11) as f64 / (1u64 << 53) as f64;
+    println!("dense (blocked, {} threads) against block-sparse Cholesky (minimum degree), factor + solve, best of {}", rayon::current_num_threads(), a.repeat);
+    println!("| cameras | n | density | fill of L | sparse / dense flops | dense s | sparse s | sparse / dense time | time ratio / flop ratio |");
+    println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    for &nb in &a.cameras {
+        for &p in &a.density {
+            let mut pattern = Vec::new();
+            for i in 0..nb {
+                for j in 0..i {
+                    if i - j <= 7 || u(nb as u64 * 1000 + i as u64, j as u64) < p {
+                        pattern.push((i, j));
+                    }
+                }
+            }
+            let n = 11 * nb;
+            let mut m = DMatrix::<f64>::zeros(n, n);
+            for (k, &(i, j)) in pattern.iter().enumerate() {
+                for r in 0..11 {
+                    for c in 0..11 {
+                        let v = u(k as u64, (r * 11 + c) as u64) - 0.5;
+                        m[(11 * i + r, 11 * j + c)] = v;
+                        m[(11 * j + c, 11 * i + r)] = v;
+                    }
+                }
+            }
+            for r in 0..n {
+                let off: f64 = m.row(r).iter().map(|v| v.abs()).sum();
+                m[(r, r)] = off + 1.0;
+            }
+            let b = DVector::<f64>::from_fn(n, |i, _| u(7, i as u64) - 0.5);
+            let sizes = vec![11; nb];
+            let sym = Symbolic::new(&sizes, &pattern, None);
+            let (sf, df) = sym.flops();
+            let mut best = (f64::INFINITY, f64::INFINITY);
+            let mut diff = 0.0;
+            for _ in 0..a.repeat {
+                let t = Instant::now();
+                let xd = armcal::util::cholesky::solve(m.clone(), &b)
+                    .context("dense Cholesky failed")?;
+                best.0 = best.0.min(t.elapsed().as_secs_f64());
+                let t = Instant::now();
+                let mut f = sym.zeros();
+                for i in 0..nb {
+                    f.add(i, i, &m.view((11 * i, 11 * i), (11, 11)))?;
+                }
+                for &(i, j) in &pattern {
+                    f.add(i, j, &m.view((11 * i, 11 * j), (11, 11)))?;
+                }
+                f.factor()?;
+                let xs = f.solve(&b)?;
+                best.1 = best.1.min(t.elapsed().as_secs_f64());
+                diff = (&xs - &xd).norm() / xd.norm();
+            }
+            anyhow::ensure!(diff < 1e-9, "sparse and dense solutions differ by {diff}");
+            println!(
+                "| {nb} | {n} | {p} | {:.3} | {:.3} | {:.5} | {:.5} | {:.3} | {:.2} |",
+                sym.nnz() as f64 / (n * (n + 1) / 2) as f64,
+                sf / df,
+                best.0,
+                best.1,
+                best.1 / best.0,
+                (best.1 / best.0) / (sf / df)
+            );
+        }
+    }
+    Ok(())
+}
+
 /// Renders one sequence, runs the whole pipeline, returns the errors against the truth:
 /// (feature RMS px, focal %, pp px, hand-eye deg, hand-eye mm, focal std %, reprojection RMS).
 fn sweep_one(seed: u64, sensor: f64, robot_deg: f64, robot_mm: f64) -> anyhow::Result<[f64; 7]> {
@@ -708,5 +805,6 @@ fn main() -> anyhow::Result<()> {
         Command::Matchers(d) => matchers(&d),
         Command::Bundle(b) => bundle(&b),
         Command::Sweep(a) => sweep(&a),
+        Command::Cholesky(a) => cholesky(&a),
     }
 }
