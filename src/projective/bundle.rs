@@ -328,10 +328,12 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
     }
     let nk = if problem.estimate_distortion { 2 } else { 0 };
     let n = 11 * free + nk;
-    // Observations grouped by point.
+    // Observations grouped by point and by camera.
     let mut by_point: Vec<Vec<usize>> = vec![Vec::new(); npt];
+    let mut by_cam: Vec<Vec<usize>> = vec![Vec::new(); ncam];
     for (k, ob) in problem.obs.iter().enumerate() {
         by_point[ob.point].push(k);
+        by_cam[ob.cam].push(k);
     }
     // The pairs of free cameras (a <= c) that share a point, and every (a, a): the non-zero
     // blocks of the Schur complement, numbered in sorted order, with a dense lookup table.
@@ -418,55 +420,77 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
             .par_iter()
             .map(|s| tangent_basis::<4, 3>(s))
             .collect();
-        let lin: Vec<Option<Lin>> = problem
-            .obs
-            .par_iter()
-            .map(|ob| {
-                let (p, s) = (&problem.cams[ob.cam], &problem.points[ob.point]);
-                let h = p * s;
-                if h.z.abs() < 1e-300 {
-                    return None;
+        // The Jacobians of one observation. They are not stored (at 50k points they would be
+        // ~100 MB a linearisation): the point terms and the camera terms each evaluate them.
+        let lin_of = |k: usize| -> Option<Lin> {
+            let ob = &problem.obs[k];
+            let (p, s) = (&problem.cams[ob.cam], &problem.points[ob.point]);
+            let h = p * s;
+            if h.z.abs() < 1e-300 {
+                return None;
+            }
+            let (u, v) = (h.x / h.z, h.y / h.z);
+            let xu = problem.distortion.undistort(ob.x);
+            let r = [u - xu[0], v - xu[1]];
+            let (_, w) = weight(o.loss, o.loss_scale, r[0] * r[0] + r[1] * r[1]);
+            // d(u, v) / d(P entries, row-major).
+            let mut jfull = SMatrix::<f64, 2, 12>::zeros();
+            for c in 0..4 {
+                jfull[(0, c)] = s[c] / h.z;
+                jfull[(0, 8 + c)] = -u * s[c] / h.z;
+                jfull[(1, 4 + c)] = s[c] / h.z;
+                jfull[(1, 8 + c)] = -v * s[c] / h.z;
+            }
+            let jc = jfull * cam_bases[ob.cam];
+            let mut js = SMatrix::<f64, 2, 4>::zeros();
+            for c in 0..4 {
+                js[(0, c)] = (p[(0, c)] - u * p[(2, c)]) / h.z;
+                js[(1, c)] = (p[(1, c)] - v * p[(2, c)]) / h.z;
+            }
+            let jp = js * pt_bases[ob.point];
+            let dk = problem.distortion.jacobian(ob.x);
+            let jk = SMatrix::<f64, 2, 2>::new(-dk[0][0], -dk[0][1], -dk[1][0], -dk[1][1]);
+            Some(Lin { r, w, jc, jp, jk })
+        };
+        // Camera terms, per camera over its observations in order (parallel, deterministic):
+        // U_c, g_c, the distortion coupling, and the camera's share of the distortion block.
+        struct CamTerms {
+            u: Mat11,
+            g: SVector<f64, 11>,
+            uk: SMatrix<f64, 2, 11>,
+            kk: SMatrix<f64, 2, 2>,
+            gk: SVector<f64, 2>,
+        }
+        let cam_terms: Vec<CamTerms> = (0..ncam)
+            .into_par_iter()
+            .map(|c| {
+                let mut t = CamTerms {
+                    u: Mat11::zeros(),
+                    g: SVector::zeros(),
+                    uk: SMatrix::zeros(),
+                    kk: SMatrix::zeros(),
+                    gk: SVector::zeros(),
+                };
+                for &k in &by_cam[c] {
+                    let Some(l) = lin_of(k) else { continue };
+                    let r = SVector::<f64, 2>::new(l.r[0], l.r[1]);
+                    let jcw = l.jc.transpose() * l.w;
+                    t.u += jcw * l.jc;
+                    t.g += jcw * r;
+                    if nk > 0 {
+                        t.kk += l.jk.transpose() * l.jk * l.w;
+                        t.gk += l.jk.transpose() * r * l.w;
+                        t.uk += l.jk.transpose() * l.jc * l.w;
+                    }
                 }
-                let (u, v) = (h.x / h.z, h.y / h.z);
-                let xu = problem.distortion.undistort(ob.x);
-                let r = [u - xu[0], v - xu[1]];
-                let (_, w) = weight(o.loss, o.loss_scale, r[0] * r[0] + r[1] * r[1]);
-                // d(u, v) / d(P entries, row-major).
-                let mut jfull = SMatrix::<f64, 2, 12>::zeros();
-                for c in 0..4 {
-                    jfull[(0, c)] = s[c] / h.z;
-                    jfull[(0, 8 + c)] = -u * s[c] / h.z;
-                    jfull[(1, 4 + c)] = s[c] / h.z;
-                    jfull[(1, 8 + c)] = -v * s[c] / h.z;
-                }
-                let jc = jfull * cam_bases[ob.cam];
-                let mut js = SMatrix::<f64, 2, 4>::zeros();
-                for c in 0..4 {
-                    js[(0, c)] = (p[(0, c)] - u * p[(2, c)]) / h.z;
-                    js[(1, c)] = (p[(1, c)] - v * p[(2, c)]) / h.z;
-                }
-                let jp = js * pt_bases[ob.point];
-                let dk = problem.distortion.jacobian(ob.x);
-                let jk = SMatrix::<f64, 2, 2>::new(-dk[0][0], -dk[0][1], -dk[1][0], -dk[1][1]);
-                Some(Lin { r, w, jc, jp, jk })
+                t
             })
             .collect();
-        // Blocks of the normal equations.
-        let mut u = vec![Mat11::zeros(); ncam];
-        let mut gc = vec![SVector::<f64, 11>::zeros(); ncam];
         let mut ug = SMatrix::<f64, 2, 2>::zeros();
         let mut gg = SVector::<f64, 2>::zeros();
-        let mut ugc = vec![SMatrix::<f64, 2, 11>::zeros(); ncam];
-        for (ob, l) in problem.obs.iter().zip(&lin) {
-            let Some(l) = l else { continue };
-            let r = SVector::<f64, 2>::new(l.r[0], l.r[1]);
-            u[ob.cam] += l.jc.transpose() * l.jc * l.w;
-            gc[ob.cam] += l.jc.transpose() * r * l.w;
-            if nk > 0 {
-                ug += l.jk.transpose() * l.jk * l.w;
-                gg += l.jk.transpose() * r * l.w;
-                ugc[ob.cam] += l.jk.transpose() * l.jc * l.w;
-            }
+        for t in &cam_terms {
+            ug += t.kk;
+            gg += t.gk;
         }
         // The point terms, once per linearisation: only V_j's diagonal depends on lambda.
         let terms: Vec<PointTerms> = (0..npt)
@@ -479,9 +503,10 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
                     wg: Mat2x3::zeros(),
                 };
                 for &k in &by_point[j] {
-                    if let Some(l) = &lin[k] {
-                        t.v += l.jp.transpose() * l.jp * l.w;
-                        t.g += l.jp.transpose() * SVector::<f64, 2>::new(l.r[0], l.r[1]) * l.w;
+                    if let Some(l) = lin_of(k) {
+                        let jpw = l.jp.transpose() * l.w;
+                        t.v += jpw * l.jp;
+                        t.g += jpw * SVector::<f64, 2>::new(l.r[0], l.r[1]);
                         let c = problem.obs[k].cam;
                         if slot[c] != usize::MAX {
                             t.rows.push((slot[c], l.jc.transpose() * l.jp * l.w));
@@ -571,14 +596,15 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
                     continue;
                 }
                 let f = slot[c];
-                let mut b = u[c];
+                let mut b = cam_terms[c].u;
                 for d in 0..11 {
                     b[(d, d)] += lambda * b[(d, d)].max(1e-12) + 1e-12;
                 }
                 blocks[pair_at[f * free + f] as usize] += b;
-                rhs.fixed_rows_mut::<11>(11 * f).copy_from(&(-gc[c]));
+                rhs.fixed_rows_mut::<11>(11 * f)
+                    .copy_from(&(-cam_terms[c].g));
                 if nk > 0 {
-                    cam_global[f] += ugc[c].transpose();
+                    cam_global[f] += cam_terms[c].uk.transpose();
                 }
             }
             if nk > 0 {
