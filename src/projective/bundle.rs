@@ -32,9 +32,10 @@ use super::tangent_basis;
 const SCHUR_CHUNKS: usize = 4;
 
 /// The sparse factorisation is taken when its flop count times this is below the dense one's:
-/// per flop, the sparse factor's small (11-wide) GEMMs run 2 to 3 times slower than the dense
-/// panels (measured with `armcal-bench cholesky`; see the README).
-const SPARSE_FLOP_COST: f64 = 3.0;
+/// per flop it runs 1.1 (one wide supernode) to 1.6 times slower than the dense code on
+/// camera graphs of middling density, so it wins below ~0.65 of the dense flops (measured
+/// with `armcal-bench cholesky`; see the README).
+const SPARSE_FLOP_COST: f64 = 1.5;
 
 /// Below this order the dense factorisation is always taken (it costs microseconds).
 const SPARSE_MIN_DIM: usize = 100;
@@ -906,7 +907,7 @@ mod tests {
         let ra = adjust(&mut auto, &o);
         assert_eq!(ra.solver.solver, RcsSolver::Sparse, "{:?}", ra.solver);
         assert_eq!(ra.solver.dim, 23 * 11 + 2);
-        assert!(ra.solver.sparse_flops < ra.solver.dense_flops / 3.0);
+        assert!(ra.solver.sparse_flops < ra.solver.dense_flops / 1.5);
         assert!(ra.final_rms_px < 1e-3 * ra.initial_rms_px, "{ra:?}");
         let mut dense = copy(&start);
         let rd = adjust(

@@ -5,7 +5,7 @@
 //! matrix updated by GEMM products (matrixmultiply's kernels), one per column block, in
 //! parallel: that is where the O(n^3) work goes.
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::{DMatrix, DMatrixViewMut, DVector};
 
 /// Panel width.
 const BLOCK: usize = 96;
@@ -13,6 +13,11 @@ const BLOCK: usize = 96;
 /// Factorises the symmetric positive definite `a` in place into its lower Cholesky factor
 /// (the upper triangle is left as garbage); `false` if `a` is not positive definite.
 pub fn factor(a: &mut DMatrix<f64>) -> bool {
+    factor_view(&mut a.as_view_mut())
+}
+
+/// [`factor`] on a view (a square block of a larger matrix, factorised in place).
+pub fn factor_view(a: &mut DMatrixViewMut<f64>) -> bool {
     let n = a.nrows();
     let mut k = 0;
     while k < n {

@@ -9,10 +9,13 @@
 //!   and quotient graph buy nothing here). Ties go to the lowest index, so it is deterministic;
 //! - symbolic factorisation: the same elimination gives the pattern of each block column of L
 //!   (the neighbours of a node when it is eliminated), with no separate etree pass;
-//! - numeric factorisation: right-looking by block columns (a supernodal method whose
-//!   supernodes are the blocks): each column's diagonal block is factorised densely, the blocks
-//!   below it solved against it, and the outer product of that panel subtracted from the later
-//!   columns by GEMM (matrixmultiply) straight into their storage.
+//! - supernodes: consecutive block columns with the same pattern below the diagonal (the
+//!   fundamental supernodes of Liu, Ng & Peyton 1993) share one dense panel; on a dense-ish
+//!   graph minimum degree leaves a dense trailing clique, which becomes one wide supernode;
+//! - numeric factorisation: right-looking, supernode by supernode: the diagonal block is
+//!   factorised densely (in the panel when narrow, by the blocked [`super::cholesky`] when
+//!   wide), the blocks below solved against it, and the panel's outer product subtracted from
+//!   the later supernodes by GEMM (matrixmultiply), one per run of target columns.
 //!
 //! Why: a camera graph of a sequence (each point seen by a few consecutive views) is banded,
 //! so the factor keeps O(n b^2) work instead of the dense O(n^3 / 3); [`Symbolic::flops`]
@@ -131,32 +134,84 @@ fn eliminate(
     steps
 }
 
+/// Reorders elimination steps by a postorder of their elimination tree (parent: the first
+/// neighbour eliminated after): the same fill (an equivalent ordering, Liu 1990), and each
+/// supernode's columns become consecutive.
+fn postorder(steps: Vec<(usize, Vec<usize>)>) -> Vec<(usize, Vec<usize>)> {
+    let n = steps.len();
+    let mut pos = vec![0; n];
+    for (k, (v, _)) in steps.iter().enumerate() {
+        pos[*v] = k;
+    }
+    let mut children: Vec<Vec<usize>> = vec![Vec::new(); n];
+    let mut roots = Vec::new();
+    for (k, (_, nbrs)) in steps.iter().enumerate() {
+        match nbrs.iter().map(|&o| pos[o]).min() {
+            Some(p) => children[p].push(k),
+            None => roots.push(k),
+        }
+    }
+    let mut order = Vec::with_capacity(n);
+    for r in roots {
+        // Iterative depth-first search: (node, next child).
+        let mut stack = vec![(r, 0usize)];
+        while let Some(&mut (v, ref mut next)) = stack.last_mut() {
+            if *next < children[v].len() {
+                let c = children[v][*next];
+                *next += 1;
+                stack.push((c, 0));
+            } else {
+                order.push(v);
+                stack.pop();
+            }
+        }
+    }
+    let mut steps: Vec<Option<(usize, Vec<usize>)>> = steps.into_iter().map(Some).collect();
+    order.into_iter().filter_map(|k| steps[k].take()).collect()
+}
+
 /// A fill-reducing ordering of the graph's nodes (minimum degree): `perm[new] = old`.
 pub fn minimum_degree(n: usize, edges: &[(usize, usize)]) -> Vec<usize> {
-    eliminate(n, edges, None)
+    postorder(eliminate(n, edges, None))
         .into_iter()
         .map(|(v, _)| v)
         .collect()
 }
 
-/// One block column of L: its block rows (new indices, sorted, the diagonal first), their row
-/// offsets inside the column's dense panel, the panel height and width.
+/// A supernode: consecutive block columns of L (new indices `first..end`) with the same
+/// pattern below their diagonal, stored as one dense panel: its block rows (its own, then those
+/// below, sorted), their row offsets in the panel, the panel height and width.
 #[derive(Debug, Clone)]
-struct Column {
+struct Supernode {
+    first: usize,
+    end: usize,
     rows: Vec<usize>,
     offsets: Vec<usize>,
     height: usize,
     width: usize,
 }
 
-impl Column {
+impl Supernode {
     fn offset_of(&self, block: usize) -> Option<usize> {
         self.rows
             .binary_search(&block)
             .ok()
             .map(|k| self.offsets[k])
     }
+    fn own(&self) -> usize {
+        self.end - self.first
+    }
 }
+
+/// Diagonal blocks up to this width are factorised inside the panel by the unblocked
+/// recurrence; wider ones by the blocked dense code.
+const SMALL_PANEL: usize = 48;
+
+/// A supernode's updates run in parallel above this many flops.
+const PARALLEL_FLOPS: f64 = 2e6;
+
+/// Largest share of explicit zeros in a relaxed supernode's panel.
+const RELAX: f64 = 0.25;
 
 /// The ordering and block pattern of L for one block pattern of A; computed once, reused by
 /// every factorisation with that pattern.
@@ -167,7 +222,14 @@ pub struct Symbolic {
     offsets: Vec<usize>,
     perm: Vec<usize>,
     iperm: Vec<usize>,
-    cols: Vec<Column>,
+    /// Scalar offsets of the blocks in the new ordering.
+    start: Vec<usize>,
+    /// For each block column (new index): its number of blocks in L (with the diagonal).
+    col_counts: Vec<Vec<usize>>,
+    sn: Vec<Supernode>,
+    /// Supernode of each block column, and the column's offset inside it.
+    sn_of: Vec<usize>,
+    col_offset: Vec<usize>,
     n: usize,
 }
 
@@ -177,32 +239,88 @@ impl Symbolic {
     /// minimum degree.
     pub fn new(sizes: &[usize], pattern: &[(usize, usize)], order: Option<&[usize]>) -> Self {
         let nb = sizes.len();
-        let steps = eliminate(nb, pattern, order);
+        let steps = postorder(eliminate(nb, pattern, order));
         let perm: Vec<usize> = steps.iter().map(|(v, _)| *v).collect();
         let mut iperm = vec![0; nb];
         for (new, &old) in perm.iter().enumerate() {
             iperm[old] = new;
         }
-        let cols = steps
+        let size_new: Vec<usize> = perm.iter().map(|&o| sizes[o]).collect();
+        let mut start = Vec::with_capacity(nb);
+        let mut at = 0;
+        for &s in &size_new {
+            start.push(at);
+            at += s;
+        }
+        // Block rows of each column of L (new indices, sorted, the diagonal first).
+        let cols: Vec<Vec<usize>> = steps
             .iter()
             .map(|(v, nbrs)| {
                 let mut rows: Vec<usize> = nbrs.iter().map(|&o| iperm[o]).collect();
                 rows.sort_unstable();
                 rows.insert(0, iperm[*v]);
-                let mut offsets = Vec::with_capacity(rows.len());
-                let mut h = 0;
-                for &r in &rows {
-                    offsets.push(h);
-                    h += sizes[perm[r]];
-                }
-                Column {
-                    rows,
-                    offsets,
-                    height: h,
-                    width: sizes[*v],
-                }
+                rows
             })
             .collect();
+        // Supernodes: column j joins the supernode ending at j - 1 when j is j - 1's parent
+        // and the merged panel's explicit zeros stay below RELAX of it (fundamental supernodes,
+        // Liu, Ng & Peyton 1993, have none; relaxed amalgamation as in CHOLMOD, Davis ch. 4).
+        let height_below = |j: usize| -> usize { cols[j][1..].iter().map(|&r| size_new[r]).sum() };
+        let mut sn: Vec<Supernode> = Vec::new();
+        let mut zeros = 0usize;
+        for j in 0..nb {
+            let mut merge = false;
+            if let Some(last) = sn.last() {
+                if cols[j - 1].get(1) == Some(&j) {
+                    // The supernode's columns gain the rows of j's pattern they lack.
+                    let extra = height_below(j) + size_new[j] - height_below(j - 1);
+                    let z = zeros + last.width * extra;
+                    let w = last.width + size_new[j];
+                    let entries = w * (w + 1) / 2 + w * height_below(j);
+                    if (z as f64) <= RELAX * entries as f64 {
+                        merge = true;
+                        zeros = z;
+                    }
+                }
+            }
+            match sn.last_mut() {
+                Some(last) if merge => {
+                    last.end = j + 1;
+                    last.width += size_new[j];
+                }
+                _ => {
+                    zeros = 0;
+                    sn.push(Supernode {
+                        first: j,
+                        end: j + 1,
+                        rows: Vec::new(),
+                        offsets: Vec::new(),
+                        height: 0,
+                        width: size_new[j],
+                    });
+                }
+            }
+        }
+        let mut sn_of = vec![0; nb];
+        let mut col_offset = vec![0; nb];
+        for (k, s) in sn.iter_mut().enumerate() {
+            let mut w = 0;
+            for j in s.first..s.end {
+                sn_of[j] = k;
+                col_offset[j] = w;
+                w += size_new[j];
+            }
+            debug_assert_eq!(s.width, w);
+            s.rows = (s.first..s.end).collect();
+            s.rows.extend_from_slice(&cols[s.end - 1][1..]);
+            let mut h = 0;
+            for &r in &s.rows {
+                s.offsets.push(h);
+                h += size_new[r];
+            }
+            s.height = h;
+        }
+        let col_counts = cols;
         let mut offsets = Vec::with_capacity(nb);
         let mut n = 0;
         for &s in sizes {
@@ -214,7 +332,11 @@ impl Symbolic {
             offsets,
             perm,
             iperm,
-            cols,
+            start,
+            col_counts,
+            sn,
+            sn_of,
+            col_offset,
             n,
         }
     }
@@ -229,19 +351,38 @@ impl Symbolic {
         self.n
     }
 
-    /// Stored entries of L (its block columns' panels).
+    /// Number of supernodes.
+    pub fn supernodes(&self) -> usize {
+        self.sn.len()
+    }
+
+    fn size_new(&self, block: usize) -> usize {
+        self.sizes[self.perm[block]]
+    }
+
+    /// Entries of L (lower triangle, its block columns).
     pub fn nnz(&self) -> usize {
-        self.cols.iter().map(|c| c.height * c.width).sum()
+        self.col_counts
+            .iter()
+            .enumerate()
+            .map(|(j, rows)| {
+                let w = self.size_new(j);
+                let h: usize = rows.iter().map(|&r| self.size_new(r)).sum();
+                w * (w + 1) / 2 + (h - w) * w
+            })
+            .sum()
     }
 
     /// Floating-point operations of one numeric factorisation (Davis ch. 4: sum over the
     /// columns of the squared column counts), and of a dense one (n^3 / 3).
     pub fn flops(&self) -> (f64, f64) {
         let sparse = self
-            .cols
+            .col_counts
             .iter()
-            .map(|c| {
-                let (w, h) = (c.width as f64, (c.height - c.width) as f64);
+            .enumerate()
+            .map(|(j, rows)| {
+                let w = self.size_new(j) as f64;
+                let h = rows[1..].iter().map(|&r| self.size_new(r)).sum::<usize>() as f64;
                 w * w * w / 3.0 + h * w * w + h * h * w
             })
             .sum();
@@ -254,9 +395,9 @@ impl Symbolic {
         SparseCholesky {
             sym: self,
             panels: self
-                .cols
+                .sn
                 .iter()
-                .map(|c| DMatrix::zeros(c.height, c.width))
+                .map(|s| DMatrix::zeros(s.height, s.width))
                 .collect(),
             factored: false,
         }
@@ -304,115 +445,135 @@ impl SparseCholesky<'_> {
         } else {
             (pj, pi, true)
         };
-        let Some(off) = s.cols[c].offset_of(r) else {
-            return Err(CholeskyError::OutsidePattern {
-                row: i,
-                col: j,
-                blocks: nb,
-            });
+        let outside = CholeskyError::OutsidePattern {
+            row: i,
+            col: j,
+            blocks: nb,
         };
-        let panel = &mut self.panels[c];
+        if s.col_counts[c].binary_search(&r).is_err() {
+            return Err(outside);
+        }
+        let sn = &s.sn[s.sn_of[c]];
+        let Some(off) = sn.offset_of(r) else {
+            return Err(outside);
+        };
+        let c0 = s.col_offset[c];
+        let panel = &mut self.panels[s.sn_of[c]];
         for cc in 0..m.ncols() {
-            for r in 0..m.nrows() {
+            for rr in 0..m.nrows() {
                 if transpose {
-                    panel[(off + cc, r)] += m[(r, cc)];
+                    panel[(off + cc, c0 + rr)] += m[(rr, cc)];
                 } else {
-                    panel[(off + r, cc)] += m[(r, cc)];
+                    panel[(off + rr, c0 + cc)] += m[(rr, cc)];
                 }
             }
         }
         Ok(())
     }
 
-    /// Factorises in place (sequential, so bit-for-bit reproducible).
+    /// Factorises in place, supernode by supernode (right-looking); bit-for-bit reproducible
+    /// whatever the thread count.
     pub fn factor(&mut self) -> Result<(), CholeskyError> {
         let s = self.sym;
-        let mut pivot0 = 0;
-        for j in 0..s.cols.len() {
-            let col = &s.cols[j];
-            let (w, hgt) = (col.width, col.height);
-            let (left, right) = self.panels.split_at_mut(j + 1);
-            let p = &mut left[j];
-            // Diagonal block: unblocked Cholesky (Golub & Van Loan alg. 4.2.2).
-            for c in 0..w {
-                let mut d = p[(c, c)];
-                for k in 0..c {
-                    d -= p[(c, k)] * p[(c, k)];
-                }
-                if !(d > 0.0) || !d.is_finite() {
+        for si in 0..s.sn.len() {
+            let sn = &s.sn[si];
+            let (w, hgt) = (sn.width, sn.height);
+            let pivot0 = s.start[sn.first];
+            let (left, right) = self.panels.split_at_mut(si + 1);
+            let p = &mut left[si];
+            if w <= SMALL_PANEL {
+                factor_panel(p, pivot0)?;
+            } else {
+                // Golub & Van Loan alg. 4.2.1 in blocks on the diagonal block, in place, then
+                // L21 = A21 L11^-T by a blocked triangular solve.
+                if !crate::util::cholesky::factor_view(&mut p.view_mut((0, 0), (w, w))) {
                     return Err(CholeskyError::NotPositiveDefinite {
-                        pivot: pivot0 + c,
-                        value: d,
+                        pivot: pivot0,
+                        value: f64::NAN,
                     });
                 }
-                let l = d.sqrt();
-                p[(c, c)] = l;
-                // The rest of column c, down the whole panel (the diagonal block's lower
-                // part and the blocks below: L21 = A21 L11^-T by the same recurrence).
-                for k in 0..c {
-                    let lck = p[(c, k)];
-                    if lck != 0.0 {
-                        for r in c + 1..hgt {
-                            let v = p[(r, k)];
-                            p[(r, c)] -= v * lck;
-                        }
-                    }
-                }
-                let inv = 1.0 / l;
-                for r in c + 1..hgt {
-                    p[(r, c)] *= inv;
-                }
-                for r in 0..c {
-                    p[(r, c)] = 0.0;
+                if hgt > w {
+                    solve_below(p, w);
                 }
             }
-            pivot0 += w;
-            // Outer-product update of the later columns: A_pq -= L_pj L_qj^T, for block rows
-            // p >= q of this column, written into column q's panel.
-            let below = hgt - w;
-            if below == 0 {
-                continue;
+            // Outer-product update of the later supernodes: A_pq -= L_p L_q^T for the block
+            // rows p >= q below the diagonal, by runs of rows q that are consecutive columns
+            // of one target supernode: one GEMM per run into its own buffer (in parallel when
+            // the work is worth it), then scattered in order, so bit-for-bit reproducible.
+            let nrows = sn.rows.len();
+            let off = |k: usize| if k < nrows { sn.offsets[k] } else { hgt };
+            let mut runs: Vec<(usize, usize)> = Vec::new();
+            let mut k = sn.own();
+            while k < nrows {
+                let t = s.sn_of[sn.rows[k]];
+                let mut e = k + 1;
+                while e < nrows && sn.rows[e] == sn.rows[e - 1] + 1 && s.sn_of[sn.rows[e]] == t {
+                    e += 1;
+                }
+                runs.push((k, e));
+                k = e;
             }
-            let (rs, cs) = (p.strides().0 as isize, p.strides().1 as isize);
-            let base = p.as_ptr();
-            for (qi, &q) in col.rows.iter().enumerate().skip(1) {
-                let target_col = &s.cols[q];
-                let sq = s.sizes[s.perm[q]];
-                let target = &mut right[q - j - 1];
-                let (trs, tcs) = (target.strides().0 as isize, target.strides().1 as isize);
-                let tptr = target.as_mut_ptr();
-                let lq = col.offsets[qi];
-                for (pi, &pb) in col.rows.iter().enumerate().skip(qi) {
-                    let lp = col.offsets[pi];
-                    let sp = s.sizes[s.perm[pb]];
-                    let Some(toff) = target_col.offset_of(pb) else {
-                        // The symbolic factorisation puts every such block in column q.
+            let panel: &DMatrix<f64> = p;
+            let product = |&(k, e): &(usize, usize)| -> Vec<f64> {
+                let (r0, wrun) = (off(k), off(e) - off(k));
+                let hrest = hgt - r0;
+                let mut buf = vec![0.0; hrest * wrun];
+                let (rs, cs) = (panel.strides().0 as isize, panel.strides().1 as isize);
+                // SAFETY: both operands lie inside the panel (rows r0.., columns ..w; strides
+                // from nalgebra) and the buffer is hrest x wrun, column-major.
+                unsafe {
+                    let base = panel.as_ptr().offset(r0 as isize * rs);
+                    matrixmultiply::dgemm(
+                        hrest,
+                        w,
+                        wrun,
+                        1.0,
+                        base,
+                        rs,
+                        cs,
+                        base,
+                        cs,
+                        rs,
+                        0.0,
+                        buf.as_mut_ptr(),
+                        1,
+                        hrest as isize,
+                    );
+                }
+                buf
+            };
+            let below = (hgt - w) as f64;
+            let products: Vec<Vec<f64>> = if below * below * w as f64 > PARALLEL_FLOPS {
+                use rayon::prelude::*;
+                runs.par_iter().map(product).collect()
+            } else {
+                runs.iter().map(product).collect()
+            };
+            for (&(k, e), buf) in runs.iter().zip(&products) {
+                let q0 = sn.rows[k];
+                let t = s.sn_of[q0];
+                let (r0, wrun) = (off(k), off(e) - off(k));
+                let hrest = hgt - r0;
+                let tsn = &s.sn[t];
+                let target = &mut right[t - si - 1];
+                let c0 = s.col_offset[q0];
+                for m in k..nrows {
+                    let pb = sn.rows[m];
+                    let Some(toff) = tsn.offset_of(pb) else {
+                        // The symbolic factorisation puts every such block in the target.
                         return Err(CholeskyError::OutsidePattern {
                             row: pb,
-                            col: q,
-                            blocks: s.cols.len(),
+                            col: q0,
+                            blocks: s.sizes.len(),
                         });
                     };
-                    // SAFETY: the views lie inside the panels (offsets and sizes from the
-                    // symbolic factorisation), `p` and `target` are distinct matrices, and
-                    // matrixmultiply only reads a, b and writes c within the given shapes.
-                    unsafe {
-                        matrixmultiply::dgemm(
-                            sp,
-                            w,
-                            sq,
-                            -1.0,
-                            base.offset(lp as isize * rs),
-                            rs,
-                            cs,
-                            base.offset(lq as isize * rs),
-                            cs,
-                            rs,
-                            1.0,
-                            tptr.offset(toff as isize * trs),
-                            trs,
-                            tcs,
-                        );
+                    let (b0, sp) = (off(m) - r0, s.size_new(pb));
+                    for c in 0..wrun {
+                        let src = &buf[c * hrest + b0..c * hrest + b0 + sp];
+                        let mut dst = target.view_mut((toff, c0 + c), (sp, 1));
+                        for (d, v) in dst.iter_mut().zip(src) {
+                            *d -= v;
+                        }
                     }
                 }
             }
@@ -430,46 +591,43 @@ impl SparseCholesky<'_> {
                 value: f64::NAN,
             });
         }
-        // Permuted right-hand side, block by block.
-        let mut start = Vec::with_capacity(s.cols.len());
         let mut y = DVector::<f64>::zeros(s.n);
-        let mut at = 0;
-        for &old in &s.perm {
-            start.push(at);
+        for (j, &old) in s.perm.iter().enumerate() {
             let (o, k) = (s.offsets[old], s.sizes[old]);
-            y.rows_mut(at, k).copy_from(&b.rows(o, k));
-            at += k;
+            y.rows_mut(s.start[j], k).copy_from(&b.rows(o, k));
         }
         // Forward: L z = y.
-        for (j, col) in s.cols.iter().enumerate() {
-            let p = &self.panels[j];
-            let w = col.width;
-            let y0 = start[j];
+        for (si, sn) in s.sn.iter().enumerate() {
+            let p = &self.panels[si];
+            let (w, y0) = (sn.width, s.start[sn.first]);
+            // Column-oriented (contiguous in the column-major panel).
             for c in 0..w {
-                let mut v = y[y0 + c];
-                for k in 0..c {
-                    v -= p[(c, k)] * y[y0 + k];
+                let v = y[y0 + c] / p[(c, c)];
+                y[y0 + c] = v;
+                if v != 0.0 {
+                    let col = p.column(c);
+                    for r in c + 1..w {
+                        y[y0 + r] -= col[r] * v;
+                    }
                 }
-                y[y0 + c] = v / p[(c, c)];
             }
             let yj: DVector<f64> = y.rows(y0, w).into_owned();
-            for (k, &r) in col.rows.iter().enumerate().skip(1) {
-                let sr = s.sizes[s.perm[r]];
-                let upd = p.view((col.offsets[k], 0), (sr, w)) * &yj;
-                let mut t = y.rows_mut(start[r], sr);
+            for (k, &r) in sn.rows.iter().enumerate().skip(sn.own()) {
+                let sr = s.size_new(r);
+                let upd = p.view((sn.offsets[k], 0), (sr, w)) * &yj;
+                let mut t = y.rows_mut(s.start[r], sr);
                 t -= upd;
             }
         }
         // Backward: L^T x = z.
-        for (j, col) in s.cols.iter().enumerate().rev() {
-            let p = &self.panels[j];
-            let w = col.width;
-            let y0 = start[j];
+        for (si, sn) in s.sn.iter().enumerate().rev() {
+            let p = &self.panels[si];
+            let (w, y0) = (sn.width, s.start[sn.first]);
             let mut acc: DVector<f64> = y.rows(y0, w).into_owned();
-            for (k, &r) in col.rows.iter().enumerate().skip(1) {
-                let sr = s.sizes[s.perm[r]];
-                let yr: DVectorView<f64> = y.rows(start[r], sr);
-                acc -= p.view((col.offsets[k], 0), (sr, w)).tr_mul(&yr);
+            for (k, &r) in sn.rows.iter().enumerate().skip(sn.own()) {
+                let sr = s.size_new(r);
+                let yr: DVectorView<f64> = y.rows(s.start[r], sr);
+                acc -= p.view((sn.offsets[k], 0), (sr, w)).tr_mul(&yr);
             }
             for c in (0..w).rev() {
                 let mut v = acc[c];
@@ -483,10 +641,99 @@ impl SparseCholesky<'_> {
         let mut x = DVector::<f64>::zeros(s.n);
         for (j, &old) in s.perm.iter().enumerate() {
             let (o, k) = (s.offsets[old], s.sizes[old]);
-            x.rows_mut(o, k).copy_from(&y.rows(start[j], k));
+            x.rows_mut(o, k).copy_from(&y.rows(s.start[j], k));
         }
         Ok(x)
     }
+}
+
+/// L21 = A21 L11^-T in place for a panel whose first `w` rows hold L11 (lower triangle): in
+/// column blocks, each first updated by the blocks left of it (GEMM), then solved against
+/// its small diagonal block (Golub & Van Loan sec. 3.1.4, by blocks).
+fn solve_below(p: &mut DMatrix<f64>, w: usize) {
+    let h = p.nrows() - w;
+    let (rs, cs) = (p.strides().0 as isize, p.strides().1 as isize);
+    let mut k = 0;
+    while k < w {
+        let bw = SMALL_PANEL.min(w - k);
+        if k > 0 {
+            let base = p.as_mut_ptr();
+            // SAFETY: A = rows w.., columns ..k; B^T = rows k..k+bw, columns ..k; C = rows
+            // w.., columns k..k+bw: inside the panel, and C overlaps neither A nor B.
+            unsafe {
+                matrixmultiply::dgemm(
+                    h,
+                    k,
+                    bw,
+                    -1.0,
+                    base.offset(w as isize * rs),
+                    rs,
+                    cs,
+                    base.offset(k as isize * rs),
+                    cs,
+                    rs,
+                    1.0,
+                    base.offset(w as isize * rs + k as isize * cs),
+                    rs,
+                    cs,
+                );
+            }
+        }
+        // X L_kk^T = B, column by column of X.
+        for c in k..k + bw {
+            for q in k..c {
+                let l = p[(c, q)];
+                if l != 0.0 {
+                    for r in w..w + h {
+                        let v = p[(r, q)];
+                        p[(r, c)] -= v * l;
+                    }
+                }
+            }
+            let inv = 1.0 / p[(c, c)];
+            for r in w..w + h {
+                p[(r, c)] *= inv;
+            }
+        }
+        k += bw;
+    }
+}
+
+/// Unblocked Cholesky of a narrow panel's diagonal block and, by the same recurrence, the
+/// blocks below it (L21 = A21 L11^-T); Golub & Van Loan alg. 4.2.2.
+fn factor_panel(p: &mut DMatrix<f64>, pivot0: usize) -> Result<(), CholeskyError> {
+    let (hgt, w) = (p.nrows(), p.ncols());
+    for c in 0..w {
+        let mut d = p[(c, c)];
+        for k in 0..c {
+            d -= p[(c, k)] * p[(c, k)];
+        }
+        if !(d > 0.0) || !d.is_finite() {
+            return Err(CholeskyError::NotPositiveDefinite {
+                pivot: pivot0 + c,
+                value: d,
+            });
+        }
+        let l = d.sqrt();
+        p[(c, c)] = l;
+        for k in 0..c {
+            let lck = p[(c, k)];
+            if lck != 0.0 {
+                for r in c + 1..hgt {
+                    let v = p[(r, k)];
+                    p[(r, c)] -= v * lck;
+                }
+            }
+        }
+        let inv = 1.0 / l;
+        for r in c + 1..hgt {
+            p[(r, c)] *= inv;
+        }
+        for r in 0..c {
+            p[(r, c)] = 0.0;
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -597,8 +844,8 @@ mod tests {
         let natural: Vec<usize> = (0..nb).collect();
         let md = Symbolic::new(&sizes, &edges, None);
         let nat = Symbolic::new(&sizes, &edges, Some(&natural));
-        assert_eq!(md.nnz(), 9 * (nb + nb - 1));
-        assert_eq!(nat.nnz(), 9 * nb * (nb + 1) / 2);
+        assert_eq!(md.nnz(), 6 * nb + 9 * (nb - 1));
+        assert_eq!(nat.nnz(), 6 * nb + 9 * nb * (nb - 1) / 2);
         // Random banded patterns: a permutation every time.
         for seed in 0..5 {
             let p = banded_pattern(40, 3, seed);
@@ -609,9 +856,66 @@ mod tests {
         }
     }
 
+    /// Factorises a random SPD matrix of the pattern and checks the solution and the factor
+    /// against the dense code.
+    fn check(
+        sizes: &[usize],
+        pattern: &[(usize, usize)],
+        order: Option<&[usize]>,
+        seed: u64,
+    ) -> Symbolic {
+        let a = random_spd(sizes, pattern, seed);
+        let n = a.nrows();
+        let b = DVector::<f64>::from_fn(n, |i, _| u(seed + 100, i as u64) - 0.5);
+        let sym = Symbolic::new(sizes, pattern, order);
+        assert_eq!(sym.dim(), n);
+        let mut m = fill(&sym, &a, sizes, pattern);
+        m.factor().unwrap();
+        let x = m.solve(&b).unwrap();
+        let reference = crate::util::cholesky::solve(a.clone(), &b).unwrap();
+        let rel = (&x - &reference).norm() / reference.norm();
+        assert!(rel < 1e-9, "seed {seed}: relative difference {rel}");
+        assert!((&a * &x - &b).norm() < 1e-9 * b.norm());
+        // The factor itself: L L^T = P A P^T.
+        let mut l = DMatrix::<f64>::zeros(n, n);
+        let starts = sym.start.clone();
+        for (si, sn) in sym.sn.iter().enumerate() {
+            let c0 = starts[sn.first];
+            for (k, &r) in sn.rows.iter().enumerate() {
+                let sr = sizes[sym.perm[r]];
+                l.view_mut((starts[r], c0), (sr, sn.width))
+                    .copy_from(&m.panels[si].view((sn.offsets[k], 0), (sr, sn.width)));
+            }
+        }
+        let l = l.lower_triangle();
+        let mut pap = DMatrix::<f64>::zeros(n, n);
+        for (bi, &oi) in sym.perm.iter().enumerate() {
+            for (bj, &oj) in sym.perm.iter().enumerate() {
+                let oi0: usize = sizes[..oi].iter().sum();
+                let oj0: usize = sizes[..oj].iter().sum();
+                pap.view_mut((starts[bi], starts[bj]), (sizes[oi], sizes[oj]))
+                    .copy_from(&a.view((oi0, oj0), (sizes[oi], sizes[oj])));
+            }
+        }
+        let mut dense_l = pap.clone();
+        assert!(crate::util::cholesky::factor(&mut dense_l));
+        let dense_l = dense_l.lower_triangle();
+        let rel = (&l - &dense_l).norm() / dense_l.norm();
+        assert!(rel < 1e-9, "seed {seed}: factor differs by {rel}");
+        sym
+    }
+
     #[test]
     fn agrees_with_the_dense_factorisation() {
-        for (seed, nb, band) in [(1u64, 12usize, 2usize), (2, 40, 4), (3, 25, 24), (4, 1, 0)] {
+        let mut wide_with_below = false;
+        for (seed, nb, band) in [
+            (1u64, 12usize, 2usize),
+            (2, 40, 4),
+            (3, 25, 24),
+            (4, 1, 0),
+            (5, 30, 12),
+            (6, 60, 20),
+        ] {
             let mut sizes = vec![11; nb];
             // A trailing small block coupled to everything (the distortion parameters).
             sizes.push(2);
@@ -619,51 +923,36 @@ mod tests {
             for i in 0..nb {
                 pattern.push((nb, i));
             }
-            let a = random_spd(&sizes, &pattern, seed);
-            let n = a.nrows();
-            let b = DVector::<f64>::from_fn(n, |i, _| u(seed + 100, i as u64) - 0.5);
-            let sym = Symbolic::new(&sizes, &pattern, None);
-            assert_eq!(sym.dim(), n);
-            let mut m = fill(&sym, &a, &sizes, &pattern);
-            m.factor().unwrap();
-            let x = m.solve(&b).unwrap();
-            let reference = crate::util::cholesky::solve(a.clone(), &b).unwrap();
-            let rel = (&x - &reference).norm() / reference.norm();
-            assert!(rel < 1e-9, "seed {seed}: relative difference {rel}");
-            assert!((&a * &x - &b).norm() < 1e-9 * b.norm());
-            // The factor itself: L L^T = P A P^T.
-            let mut l = DMatrix::<f64>::zeros(n, n);
-            let starts: Vec<usize> = sym
-                .perm
+            let sym = check(&sizes, &pattern, None, seed);
+            wide_with_below |= sym
+                .sn
                 .iter()
-                .scan(0, |acc, &o| {
-                    let s = *acc;
-                    *acc += sizes[o];
-                    Some(s)
-                })
-                .collect();
-            for (j, col) in sym.cols.iter().enumerate() {
-                for (k, &r) in col.rows.iter().enumerate() {
-                    let sr = sizes[sym.perm[r]];
-                    l.view_mut((starts[r], starts[j]), (sr, col.width))
-                        .copy_from(&m.panels[j].view((col.offsets[k], 0), (sr, col.width)));
-                }
-            }
-            let mut pap = DMatrix::<f64>::zeros(n, n);
-            for (bi, &oi) in sym.perm.iter().enumerate() {
-                for (bj, &oj) in sym.perm.iter().enumerate() {
-                    let oi0: usize = sizes[..oi].iter().sum();
-                    let oj0: usize = sizes[..oj].iter().sum();
-                    pap.view_mut((starts[bi], starts[bj]), (sizes[oi], sizes[oj]))
-                        .copy_from(&a.view((oi0, oj0), (sizes[oi], sizes[oj])));
-                }
-            }
-            let mut dense_l = pap.clone();
-            assert!(crate::util::cholesky::factor(&mut dense_l));
-            let dense_l = dense_l.lower_triangle();
-            let rel = (&l - &dense_l).norm() / dense_l.norm();
-            assert!(rel < 1e-9, "seed {seed}: factor differs by {rel}");
+                .any(|s| s.width > SMALL_PANEL && s.height > s.width);
         }
+        // A clique of 7 blocks coupled to the last two of a chain, in natural order: one wide
+        // supernode (77 columns) with blocks below it.
+        let sizes = vec![11; 12];
+        let mut pattern = Vec::new();
+        for i in 0..7 {
+            for j in 0..i {
+                pattern.push((i, j));
+            }
+            pattern.push((10, i));
+            pattern.push((11, i));
+        }
+        for i in 7..11 {
+            pattern.push((i + 1, i));
+        }
+        let natural: Vec<usize> = (0..12).collect();
+        let sym = check(&sizes, &pattern, Some(&natural), 7);
+        wide_with_below |= sym
+            .sn
+            .iter()
+            .any(|s| s.width > SMALL_PANEL && s.height > s.width);
+        assert!(
+            wide_with_below,
+            "no case took the wide-supernode path with blocks below"
+        );
     }
 
     #[test]
