@@ -979,4 +979,33 @@ mod tests {
             Err(CholeskyError::BlockShape { .. })
         ));
     }
+
+    #[test]
+    fn the_factor_is_identical_whatever_the_thread_count() {
+        let nb = 60;
+        let sizes = vec![11; nb];
+        let pattern = banded_pattern(nb, 25, 11);
+        let a = random_spd(&sizes, &pattern, 11);
+        let b = DVector::<f64>::from_fn(a.nrows(), |i, _| u(3, i as u64) - 0.5);
+        let sym = Symbolic::new(&sizes, &pattern, None);
+        // The parallel update path is taken.
+        assert!(sym.sn.iter().any(|s| {
+            let h = (s.height - s.width) as f64;
+            h * h * s.width as f64 > PARALLEL_FLOPS
+        }));
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let mut m = fill(&sym, &a, &sizes, &pattern);
+                m.factor().unwrap();
+                m.solve(&b).unwrap()
+            })
+        };
+        let one = run(1);
+        assert_eq!(one, run(2));
+        assert_eq!(one, run(3));
+    }
 }
