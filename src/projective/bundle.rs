@@ -31,6 +31,9 @@ use super::tangent_basis;
 /// Chunks of points whose Schur contributions are summed separately (in parallel).
 const SCHUR_CHUNKS: usize = 4;
 
+/// Chunks of points whose Jacobians and camera terms are formed separately (in parallel).
+const LIN_CHUNKS: usize = 8;
+
 /// The sparse factorisation is taken when its flop count times this is below the dense one's:
 /// per flop it runs 1.1 (one wide supernode) to 1.6 times slower than the dense code on
 /// camera graphs of middling density, so it wins below ~0.65 of the dense flops (measured
@@ -304,6 +307,19 @@ impl Rcs<'_> {
     }
 }
 
+/// block -= e wc^T for 11x3 factors (the Schur complement's inner kernel), column by column
+/// of the block so that the compiler vectorises it.
+#[inline(always)]
+fn sub_outer(block: &mut Mat11, e: &Mat11x3, wc: &Mat11x3) {
+    let (e, w) = (e.as_slice(), wc.as_slice());
+    for (j, col) in block.as_mut_slice().chunks_exact_mut(11).enumerate() {
+        let (w0, w1, w2) = (w[j], w[j + 11], w[j + 22]);
+        for (i, b) in col.iter_mut().enumerate() {
+            *b -= e[i] * w0 + e[i + 11] * w1 + e[i + 22] * w2;
+        }
+    }
+}
+
 /// The point terms of the normal equations, which do not depend on the damping: V_j = J_p^T
 /// J_p, g_j = J_p^T r, W_ij = J_c^T J_p per free camera, and the distortion's J_k^T J_p.
 struct PointTerms {
@@ -329,12 +345,10 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
     }
     let nk = if problem.estimate_distortion { 2 } else { 0 };
     let n = 11 * free + nk;
-    // Observations grouped by point and by camera.
+    // Observations grouped by point.
     let mut by_point: Vec<Vec<usize>> = vec![Vec::new(); npt];
-    let mut by_cam: Vec<Vec<usize>> = vec![Vec::new(); ncam];
     for (k, ob) in problem.obs.iter().enumerate() {
         by_point[ob.point].push(k);
-        by_cam[ob.cam].push(k);
     }
     // The pairs of free cameras (a <= c) that share a point, and every (a, a): the non-zero
     // blocks of the Schur complement, numbered in sorted order, with a dense lookup table.
@@ -421,8 +435,8 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
             .par_iter()
             .map(|s| tangent_basis::<4, 3>(s))
             .collect();
-        // The Jacobians of one observation. They are not stored (at 50k points they would be
-        // ~100 MB a linearisation): the point terms and the camera terms each evaluate them.
+        // The Jacobians of one observation; not stored (at 50k points they would be ~100 MB
+        // a linearisation), but folded into the point and camera terms as they come.
         let lin_of = |k: usize| -> Option<Lin> {
             let ob = &problem.obs[k];
             let (p, s) = (&problem.cams[ob.cam], &problem.points[ob.point]);
@@ -453,73 +467,82 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
             let jk = SMatrix::<f64, 2, 2>::new(-dk[0][0], -dk[0][1], -dk[1][0], -dk[1][1]);
             Some(Lin { r, w, jc, jp, jk })
         };
-        // Camera terms, per camera over its observations in order (parallel, deterministic):
-        // U_c, g_c, the distortion coupling, and the camera's share of the distortion block.
+        // One pass over the points, in a fixed number of chunks (parallel): each point's
+        // terms, and the camera terms (U_c, g_c, the distortion coupling and block) summed per
+        // chunk, then over the chunks in order: deterministic whatever the thread count.
+        #[derive(Clone)]
         struct CamTerms {
             u: Mat11,
             g: SVector<f64, 11>,
             uk: SMatrix<f64, 2, 11>,
-            kk: SMatrix<f64, 2, 2>,
-            gk: SVector<f64, 2>,
         }
-        let cam_terms: Vec<CamTerms> = (0..ncam)
+        let zero_cam = CamTerms {
+            u: Mat11::zeros(),
+            g: SVector::zeros(),
+            uk: SMatrix::zeros(),
+        };
+        let chunk = npt.div_ceil(LIN_CHUNKS).max(1);
+        type ChunkTerms = (
+            Vec<PointTerms>,
+            Vec<CamTerms>,
+            SMatrix<f64, 2, 2>,
+            SVector<f64, 2>,
+        );
+        let parts: Vec<ChunkTerms> = (0..LIN_CHUNKS)
             .into_par_iter()
-            .map(|c| {
-                let mut t = CamTerms {
-                    u: Mat11::zeros(),
-                    g: SVector::zeros(),
-                    uk: SMatrix::zeros(),
-                    kk: SMatrix::zeros(),
-                    gk: SVector::zeros(),
-                };
-                for &k in &by_cam[c] {
-                    let Some(l) = lin_of(k) else { continue };
-                    let r = SVector::<f64, 2>::new(l.r[0], l.r[1]);
-                    let jcw = l.jc.transpose() * l.w;
-                    t.u += jcw * l.jc;
-                    t.g += jcw * r;
-                    if nk > 0 {
-                        t.kk += l.jk.transpose() * l.jk * l.w;
-                        t.gk += l.jk.transpose() * r * l.w;
-                        t.uk += l.jk.transpose() * l.jc * l.w;
-                    }
-                }
-                t
-            })
-            .collect();
-        let mut ug = SMatrix::<f64, 2, 2>::zeros();
-        let mut gg = SVector::<f64, 2>::zeros();
-        for t in &cam_terms {
-            ug += t.kk;
-            gg += t.gk;
-        }
-        // The point terms, once per linearisation: only V_j's diagonal depends on lambda.
-        let terms: Vec<PointTerms> = (0..npt)
-            .into_par_iter()
-            .map(|j| {
-                let mut t = PointTerms {
-                    v: Matrix3::zeros(),
-                    g: SVector::zeros(),
-                    rows: Vec::with_capacity(by_point[j].len()),
-                    wg: Mat2x3::zeros(),
-                };
-                for &k in &by_point[j] {
-                    if let Some(l) = lin_of(k) {
+            .map(|ci| {
+                let (lo, hi) = ((ci * chunk).min(npt), ((ci + 1) * chunk).min(npt));
+                let mut cams = vec![zero_cam.clone(); ncam];
+                let (mut kk, mut gk) = (SMatrix::<f64, 2, 2>::zeros(), SVector::<f64, 2>::zeros());
+                let mut pts = Vec::with_capacity(hi - lo);
+                for j in lo..hi {
+                    let mut t = PointTerms {
+                        v: Matrix3::zeros(),
+                        g: SVector::zeros(),
+                        rows: Vec::with_capacity(by_point[j].len()),
+                        wg: Mat2x3::zeros(),
+                    };
+                    for &k in &by_point[j] {
+                        let Some(l) = lin_of(k) else { continue };
+                        let r = SVector::<f64, 2>::new(l.r[0], l.r[1]);
                         let jpw = l.jp.transpose() * l.w;
                         t.v += jpw * l.jp;
-                        t.g += jpw * SVector::<f64, 2>::new(l.r[0], l.r[1]);
+                        t.g += jpw * r;
                         let c = problem.obs[k].cam;
+                        let jcw = l.jc.transpose() * l.w;
                         if slot[c] != usize::MAX {
-                            t.rows.push((slot[c], l.jc.transpose() * l.jp * l.w));
+                            t.rows.push((slot[c], jcw * l.jp));
                         }
+                        let ct = &mut cams[c];
+                        ct.u += jcw * l.jc;
+                        ct.g += jcw * r;
                         if nk > 0 {
-                            t.wg += l.jk.transpose() * l.jp * l.w;
+                            let jkw = l.jk.transpose() * l.w;
+                            t.wg += jkw * l.jp;
+                            kk += jkw * l.jk;
+                            gk += jkw * r;
+                            ct.uk += jkw * l.jc;
                         }
                     }
+                    pts.push(t);
                 }
-                t
+                (pts, cams, kk, gk)
             })
             .collect();
+        let mut terms: Vec<PointTerms> = Vec::with_capacity(npt);
+        let mut cam_terms = vec![zero_cam.clone(); ncam];
+        let mut ug = SMatrix::<f64, 2, 2>::zeros();
+        let mut gg = SVector::<f64, 2>::zeros();
+        for (pts, cams, kk, gk) in parts {
+            terms.extend(pts);
+            for (acc, c) in cam_terms.iter_mut().zip(&cams) {
+                acc.u += c.u;
+                acc.g += c.g;
+                acc.uk += c.uk;
+            }
+            ug += kk;
+            gg += gk;
+        }
         profile.linearise += t.elapsed().as_secs_f64();
         loop {
             let t = Instant::now();
@@ -565,7 +588,7 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
                             for (c, wc) in &b.rows {
                                 if a <= c {
                                     let k = pair_at[a * free + c] as usize;
-                                    acc.pairs[k] -= e * wc.transpose();
+                                    sub_outer(&mut acc.pairs[k], &e, wc);
                                 }
                             }
                             let mut rv = acc.rhs.fixed_rows_mut::<11>(11 * a);
