@@ -105,6 +105,9 @@ struct BundleArgs {
     /// Also time armcal with the dense and the sparse factorisation forced (the crossover).
     #[arg(long)]
     both: bool,
+    /// Runs of each solver, armcal's and Ceres's; the fastest is reported (a shared machine).
+    #[arg(long, default_value_t = 1)]
+    repeat: usize,
     /// The Ceres peer (built by tools/bench/ceres/build.sh); skipped where absent.
     #[arg(long, default_value = "target/ceres_projective_ba")]
     ceres: PathBuf,
@@ -533,7 +536,7 @@ fn bundle(b: &BundleArgs) -> anyhow::Result<()> {
     use armcal::projective::bundle::{RcsSolver, SolverRule};
     use std::io::Write;
     let threads = rayon::current_num_threads();
-    println!("projective bundle adjustment, {} LM iterations timed, {threads} threads (Ceres: SphereManifold, autodiff, DENSE_SCHUR and SPARSE_SCHUR)", b.iterations);
+    println!("projective bundle adjustment, {} LM iterations timed, {threads} threads, best of {} (Ceres: SphereManifold, autodiff, DENSE_SCHUR and SPARSE_SCHUR)", b.iterations, b.repeat.max(1));
     println!("| views | points | observations | armcal s/iter (solver) | Ceres dense-Schur s/iter | Ceres sparse-Schur s/iter | armcal / dense-Schur | armcal / sparse-Schur | final RMS armcal / Ceres dense / sparse (px) |");
     println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
     let mut profiles = Vec::new();
@@ -563,25 +566,37 @@ fn bundle(b: &BundleArgs) -> anyhow::Result<()> {
         } else {
             &[SolverRule::Auto]
         };
-        let mut ours = Vec::new();
+        let mut ours: Vec<(SolverRule, armcal::projective::bundle::BundleReport)> = Vec::new();
+        let per = |r: &armcal::projective::bundle::BundleReport| {
+            r.seconds / r.iterations.len().max(1) as f64
+        };
         for &rule in rules {
-            let mut p = armcal::projective::bundle::Problem {
-                cams: problem.cams.clone(),
-                points: problem.points.clone(),
-                obs: problem.obs.clone(),
-                fixed: problem.fixed.clone(),
-                distortion: problem.distortion,
-                estimate_distortion: problem.estimate_distortion,
-            };
-            let opts = armcal::projective::bundle::BundleOptions {
-                max_iterations: b.iterations,
-                function_tolerance: 0.0,
-                step_tolerance: 0.0,
-                rcs_solver: rule,
-                ..Default::default()
-            };
-            let rep = armcal::projective::bundle::adjust(&mut p, &opts);
-            ours.push((rule, rep));
+            for _ in 0..b.repeat.max(1) {
+                let mut p = armcal::projective::bundle::Problem {
+                    cams: problem.cams.clone(),
+                    points: problem.points.clone(),
+                    obs: problem.obs.clone(),
+                    fixed: problem.fixed.clone(),
+                    distortion: problem.distortion,
+                    estimate_distortion: problem.estimate_distortion,
+                };
+                let opts = armcal::projective::bundle::BundleOptions {
+                    max_iterations: b.iterations,
+                    function_tolerance: 0.0,
+                    step_tolerance: 0.0,
+                    rcs_solver: rule,
+                    ..Default::default()
+                };
+                let rep = armcal::projective::bundle::adjust(&mut p, &opts);
+                match ours.last_mut() {
+                    Some(last) if last.0 == rule => {
+                        if per(&rep) < per(&last.1) {
+                            last.1 = rep;
+                        }
+                    }
+                    _ => ours.push((rule, rep)),
+                }
+            }
         }
         let (dense, dense_rms) = if b.ceres.is_file() {
             ceres_run(b, file.path(), threads, "dense_schur")?
