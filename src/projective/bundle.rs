@@ -9,9 +9,11 @@
 //! reduced camera system solved by Cholesky, dense ([`crate::util::cholesky`]) or block-sparse
 //! ([`crate::util::sparse_cholesky`], minimum-degree ordering of the camera graph), whichever
 //! needs less work for the graph at hand (a sequence's graph is banded: sparse wins from a few
-//! tens of views); the points are recovered by back-substitution. The point blocks V_j, W_j
-//! are formed once per linearisation, not per damping trial (only V_j's diagonal moves). Gauge: a projective
-//! reconstruction is defined up to a 4x4 homography (15 dof); one camera is held fixed (11),
+//! tens of views; the choice is in the report); the points are recovered by
+//! back-substitution. The point blocks V_j, W_j are formed once per linearisation, not per
+//! damping trial (only V_j's diagonal moves with lambda). Sums over points run in a fixed
+//! number of chunks added in order, so results do not depend on the thread count. Gauge: a
+//! projective reconstruction is defined up to a 4x4 homography (15 dof); one camera is fixed (11),
 //! and the remaining 4 (the plane at infinity, which images alone do not fix) are kept out of
 //! the steps by the Marquardt damping, which never falls below `min_lambda`. An optional robust
 //! loss (Huber, Cauchy) reweights the residuals (IRLS). It stops on a small relative decrease of

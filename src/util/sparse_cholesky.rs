@@ -8,14 +8,17 @@
 //!   adjacency (exact degrees; the graphs have a few hundred nodes, so AMD's approximate degrees
 //!   and quotient graph buy nothing here). Ties go to the lowest index, so it is deterministic;
 //! - symbolic factorisation: the same elimination gives the pattern of each block column of L
-//!   (the neighbours of a node when it is eliminated), with no separate etree pass;
-//! - supernodes: consecutive block columns with the same pattern below the diagonal (the
-//!   fundamental supernodes of Liu, Ng & Peyton 1993) share one dense panel; on a dense-ish
-//!   graph minimum degree leaves a dense trailing clique, which becomes one wide supernode;
+//!   (the neighbours of a node when it is eliminated); the elimination tree is then
+//!   postordered (the same fill, Liu 1990), so that related columns are consecutive;
+//! - supernodes: consecutive block columns with (nearly) the same pattern below the diagonal
+//!   share one dense panel (fundamental supernodes, Liu, Ng & Peyton 1993, relaxed to at most
+//!   25% explicit zeros as CHOLMOD does); on a dense-ish graph minimum degree leaves a dense
+//!   trailing clique, which becomes one wide supernode;
 //! - numeric factorisation: right-looking, supernode by supernode: the diagonal block is
 //!   factorised densely (in the panel when narrow, by the blocked [`super::cholesky`] when
 //!   wide), the blocks below solved against it, and the panel's outer product subtracted from
-//!   the later supernodes by GEMM (matrixmultiply), one per run of target columns.
+//!   the later supernodes by GEMM (matrixmultiply), one per run of target columns, computed
+//!   in parallel into buffers and scattered in a fixed order (bit-for-bit reproducible).
 //!
 //! Why: a camera graph of a sequence (each point seen by a few consecutive views) is banded,
 //! so the factor keeps O(n b^2) work instead of the dense O(n^3 / 3); [`Symbolic::flops`]
