@@ -6,6 +6,10 @@
 //! - `matchers IMAGES POSES`: descriptor matchers on the same descriptor sets (the pose-guided
 //!   pairs): armcal's SGEMM brute force, kiddo's exact k-d tree, OpenCV's BFMatcher and FLANN;
 //!   time per pair on one thread, and recall and precision against the exact matches.
+//! - `bundle`: the projective bundle adjustment on synthetic sequences beside Ceres (dense and
+//!   sparse Schur), with armcal's time by phase.
+//! - `cholesky`: dense against block-sparse Cholesky on reduced-camera-system patterns of
+//!   growing density: the measured crossover behind the bundle's choice.
 //! - `accuracy`: armcal beside the classical chessboard calibration (see accuracy.rs).
 
 mod accuracy;
@@ -59,6 +63,25 @@ enum Command {
     /// armcal beside the classical chessboard calibration: rendered sequences against the
     /// truth over seeds and noise, and a real dataset's comparison table and hold-out.
     Accuracy(accuracy::AccuracyArgs),
+    /// Dense against block-sparse Cholesky over camera-graph densities (the crossover).
+    Cholesky(CholeskyArgs),
+}
+
+#[derive(clap::Args)]
+struct CholeskyArgs {
+    /// Free cameras (11x11 blocks).
+    #[arg(long, value_delimiter = ',', default_value = "50,100,200")]
+    cameras: Vec<usize>,
+    /// Probabilities that two cameras share a point (besides a band of 7 neighbours).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "0,0.02,0.05,0.1,0.2,0.3,0.5,1"
+    )]
+    density: Vec<f64>,
+    /// Repetitions (the best is reported).
+    #[arg(long, default_value_t = 3)]
+    repeat: usize,
 }
 
 #[derive(clap::Args)]
@@ -85,6 +108,12 @@ struct BundleArgs {
     /// Levenberg-Marquardt iterations timed.
     #[arg(long, default_value_t = 10)]
     iterations: usize,
+    /// Also time armcal with the dense and the sparse factorisation forced (the crossover).
+    #[arg(long)]
+    both: bool,
+    /// Runs of each solver, armcal's and Ceres's; the fastest is reported (a shared machine).
+    #[arg(long, default_value_t = 1)]
+    repeat: usize,
     /// The Ceres peer (built by tools/bench/ceres/build.sh); skipped where absent.
     #[arg(long, default_value = "target/ceres_projective_ba")]
     ceres: PathBuf,
@@ -387,8 +416,9 @@ fn matchers(d: &Data) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// A synthetic projective problem: cameras on an arc looking at a cloud, each point seen by a
-/// window of about 8 consecutive views, observations with 0.5 px noise, a perturbed start.
+/// A synthetic projective problem: cameras on an arc looking at a cloud, each point seen by
+/// (those of) a window of 8 consecutive views that image it, at least 2; observations with
+/// 0.5 px noise, a perturbed start. Exactly 2k, 8k, 20k, 50k points at 20, 50, 100, 200 views.
 fn synthetic(views: usize) -> armcal::projective::bundle::Problem {
     use armcal::projective::bundle::{Obs, Problem};
     use armcal::util::hash::mix;
@@ -423,7 +453,10 @@ fn synthetic(views: usize) -> armcal::projective::bundle::Problem {
     let gauss = |a: u64, b: u64| {
         (-2.0 * u(a, b).max(1e-300).ln()).sqrt() * (std::f64::consts::TAU * u(a, b ^ 0xFF)).cos()
     };
-    for j in 0..points {
+    // Candidates are drawn until `points` of them are seen by at least two views.
+    let mut j = 0usize;
+    while pts.len() < points {
+        j += 1;
         let s = Vector4::new(
             600.0 * (u(j as u64, 1) - 0.5),
             400.0 * (u(j as u64, 2) - 0.5),
@@ -481,16 +514,43 @@ fn synthetic(views: usize) -> armcal::projective::bundle::Problem {
     }
 }
 
+/// Runs the Ceres peer on a problem file with a linear solver; (s per iteration, final RMS).
+fn ceres_run(
+    b: &BundleArgs,
+    file: &std::path::Path,
+    threads: usize,
+    linear: &str,
+) -> anyhow::Result<(f64, f64)> {
+    let out = std::process::Command::new(&b.ceres)
+        .arg(file)
+        .arg(threads.to_string())
+        .arg(b.iterations.to_string())
+        .arg(linear)
+        .output()?;
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    let field = |name: &str| {
+        text.split_whitespace()
+            .skip_while(|t| *t != name)
+            .nth(1)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(f64::NAN)
+    };
+    Ok((field("per_iteration_s"), field("final_rms")))
+}
+
 fn bundle(b: &BundleArgs) -> anyhow::Result<()> {
+    use armcal::projective::bundle::{RcsSolver, SolverRule};
     use std::io::Write;
     let threads = rayon::current_num_threads();
-    println!("projective bundle adjustment, {} LM iterations timed, {threads} threads (Ceres: DENSE_SCHUR, SphereManifold, autodiff)", b.iterations);
-    println!("| views | points | observations | armcal s/iter | Ceres s/iter | armcal / Ceres | final RMS armcal / Ceres (px) |");
-    println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    println!("projective bundle adjustment, {} LM iterations timed, {threads} threads, best of {} (Ceres: SphereManifold, autodiff, DENSE_SCHUR and SPARSE_SCHUR)", b.iterations, b.repeat.max(1));
+    println!("| views | points | observations | armcal s/iter (solver) | Ceres dense-Schur s/iter | Ceres sparse-Schur s/iter | armcal / dense-Schur | armcal / sparse-Schur | final RMS armcal / Ceres dense / sparse (px) |");
+    println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    let mut profiles = Vec::new();
     for &v in &b.views {
-        let mut p = synthetic(v);
+        let problem = synthetic(v);
         let file = tempfile::NamedTempFile::new()?;
         {
+            let p = &problem;
             let mut w = std::io::BufWriter::new(file.as_file());
             writeln!(w, "{} {} {}", p.cams.len(), p.points.len(), p.obs.len())?;
             for c in &p.cams {
@@ -506,45 +566,177 @@ fn bundle(b: &BundleArgs) -> anyhow::Result<()> {
                 writeln!(w, "{} {} {:.17e} {:.17e}", o.cam, o.point, o.x[0], o.x[1])?;
             }
         }
-        let opts = armcal::projective::bundle::BundleOptions {
-            max_iterations: b.iterations,
-            function_tolerance: 0.0,
-            step_tolerance: 0.0,
-            ..Default::default()
+        let (npts, nobs) = (problem.points.len(), problem.obs.len());
+        let rules: &[SolverRule] = if b.both {
+            &[SolverRule::Auto, SolverRule::Dense, SolverRule::Sparse]
+        } else {
+            &[SolverRule::Auto]
         };
-        let (npts, nobs) = (p.points.len(), p.obs.len());
-        let rep = armcal::projective::bundle::adjust(&mut p, &opts);
-        let ours = rep.seconds / rep.iterations.len().max(1) as f64;
-        let (theirs, their_rms) = if b.ceres.is_file() {
-            let out = std::process::Command::new(&b.ceres)
-                .arg(file.path())
-                .arg(threads.to_string())
-                .arg(b.iterations.to_string())
-                .output()?;
-            let text = String::from_utf8_lossy(&out.stdout).to_string();
-            let field = |name: &str| {
-                text.split_whitespace()
-                    .skip_while(|t| *t != name)
-                    .nth(1)
-                    .and_then(|v| v.parse::<f64>().ok())
-                    .unwrap_or(f64::NAN)
-            };
-            (field("per_iteration_s"), field("final_rms"))
+        let mut ours: Vec<(SolverRule, armcal::projective::bundle::BundleReport)> = Vec::new();
+        let per = |r: &armcal::projective::bundle::BundleReport| {
+            r.seconds / r.iterations.len().max(1) as f64
+        };
+        for &rule in rules {
+            for _ in 0..b.repeat.max(1) {
+                let mut p = armcal::projective::bundle::Problem {
+                    cams: problem.cams.clone(),
+                    points: problem.points.clone(),
+                    obs: problem.obs.clone(),
+                    fixed: problem.fixed.clone(),
+                    distortion: problem.distortion,
+                    estimate_distortion: problem.estimate_distortion,
+                };
+                let opts = armcal::projective::bundle::BundleOptions {
+                    max_iterations: b.iterations,
+                    function_tolerance: 0.0,
+                    step_tolerance: 0.0,
+                    rcs_solver: rule,
+                    ..Default::default()
+                };
+                let rep = armcal::projective::bundle::adjust(&mut p, &opts);
+                match ours.last_mut() {
+                    Some(last) if last.0 == rule => {
+                        if per(&rep) < per(&last.1) {
+                            last.1 = rep;
+                        }
+                    }
+                    _ => ours.push((rule, rep)),
+                }
+            }
+        }
+        let (dense, dense_rms) = if b.ceres.is_file() {
+            ceres_run(b, file.path(), threads, "dense_schur")?
         } else {
             (f64::NAN, f64::NAN)
         };
+        let (sparse, sparse_rms) = if b.ceres.is_file() {
+            ceres_run(b, file.path(), threads, "sparse_schur")?
+        } else {
+            (f64::NAN, f64::NAN)
+        };
+        let per = |r: &armcal::projective::bundle::BundleReport| {
+            r.seconds / r.iterations.len().max(1) as f64
+        };
+        let auto = &ours[0].1;
+        let t = per(auto);
+        let name = |s: RcsSolver| match s {
+            RcsSolver::Dense => "dense",
+            RcsSolver::Sparse => "sparse",
+        };
         println!(
-            "| {v} | {npts} | {nobs} | {ours:.4} | {theirs:.4} | {:.2} | {:.4} / {:.4} |",
-            ours / theirs,
-            rep.final_rms_px,
-            their_rms
+            "| {v} | {npts} | {nobs} | {t:.4} ({}) | {dense:.4} | {sparse:.4} | {:.2} | {:.2} | {:.4} / {:.4} / {:.4} |",
+            name(auto.solver.solver),
+            t / dense,
+            t / sparse,
+            auto.final_rms_px,
+            dense_rms,
+            sparse_rms
         );
+        profiles.push((v, ours));
+    }
+    println!();
+    println!("armcal by phase, s per iteration (linearise: Jacobians and point terms; schur: point inverses and the reduced system; factor: Cholesky and solve; back: back-substitution; cost):");
+    println!(
+        "| views | rule | solver | n | fill | s/iter | linearise | schur | factor | back | cost |"
+    );
+    println!("| ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    for (v, ours) in &profiles {
+        for (rule, r) in ours {
+            let k = r.iterations.len().max(1) as f64;
+            let p = &r.profile;
+            println!(
+                "| {v} | {rule:?} | {:?} | {} | {:.3} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} |",
+                r.solver.solver,
+                r.solver.dim,
+                r.solver.fill,
+                r.seconds / k,
+                p.linearise / k,
+                p.schur / k,
+                p.factor / k,
+                p.back / k,
+                p.cost / k
+            );
+        }
     }
     if !b.ceres.is_file() {
         println!(
             "(no Ceres peer at {}: build it with tools/bench/ceres/build.sh)",
             b.ceres.display()
         );
+    }
+    Ok(())
+}
+
+/// Times dense and block-sparse Cholesky (factor and solve) on random SPD matrices with the
+/// pattern of a camera graph: a band of 7 neighbours plus random pairs of the given density.
+fn cholesky(a: &CholeskyArgs) -> anyhow::Result<()> {
+    use armcal::util::hash::mix;
+    use armcal::util::sparse_cholesky::Symbolic;
+    use nalgebra::{DMatrix, DVector};
+    let u = |x: u64, y: u64| (mix(x, y) >> 11) as f64 / (1u64 << 53) as f64;
+    println!("dense (blocked, {} threads) against block-sparse Cholesky (minimum degree), factor + solve, best of {}", rayon::current_num_threads(), a.repeat);
+    println!("| cameras | n | density | fill of L | sparse / dense flops | dense s | sparse s | sparse / dense time | time ratio / flop ratio |");
+    println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    for &nb in &a.cameras {
+        for &p in &a.density {
+            let mut pattern = Vec::new();
+            for i in 0..nb {
+                for j in 0..i {
+                    if i - j <= 7 || u(nb as u64 * 1000 + i as u64, j as u64) < p {
+                        pattern.push((i, j));
+                    }
+                }
+            }
+            let n = 11 * nb;
+            let mut m = DMatrix::<f64>::zeros(n, n);
+            for (k, &(i, j)) in pattern.iter().enumerate() {
+                for r in 0..11 {
+                    for c in 0..11 {
+                        let v = u(k as u64, (r * 11 + c) as u64) - 0.5;
+                        m[(11 * i + r, 11 * j + c)] = v;
+                        m[(11 * j + c, 11 * i + r)] = v;
+                    }
+                }
+            }
+            for r in 0..n {
+                let off: f64 = m.row(r).iter().map(|v| v.abs()).sum();
+                m[(r, r)] = off + 1.0;
+            }
+            let b = DVector::<f64>::from_fn(n, |i, _| u(7, i as u64) - 0.5);
+            let sizes = vec![11; nb];
+            let sym = Symbolic::new(&sizes, &pattern, None);
+            let (sf, df) = sym.flops();
+            let mut best = (f64::INFINITY, f64::INFINITY);
+            let mut diff = 0.0;
+            for _ in 0..a.repeat {
+                let t = Instant::now();
+                let xd = armcal::util::cholesky::solve(m.clone(), &b)
+                    .context("dense Cholesky failed")?;
+                best.0 = best.0.min(t.elapsed().as_secs_f64());
+                let t = Instant::now();
+                let mut f = sym.zeros();
+                for i in 0..nb {
+                    f.add(i, i, &m.view((11 * i, 11 * i), (11, 11)))?;
+                }
+                for &(i, j) in &pattern {
+                    f.add(i, j, &m.view((11 * i, 11 * j), (11, 11)))?;
+                }
+                f.factor()?;
+                let xs = f.solve(&b)?;
+                best.1 = best.1.min(t.elapsed().as_secs_f64());
+                diff = (&xs - &xd).norm() / xd.norm();
+            }
+            anyhow::ensure!(diff < 1e-9, "sparse and dense solutions differ by {diff}");
+            println!(
+                "| {nb} | {n} | {p} | {:.3} | {:.3} | {:.5} | {:.5} | {:.3} | {:.2} |",
+                sym.nnz() as f64 / (n * (n + 1) / 2) as f64,
+                sf / df,
+                best.0,
+                best.1,
+                best.1 / best.0,
+                (best.1 / best.0) / (sf / df)
+            );
+        }
     }
     Ok(())
 }
@@ -635,5 +827,6 @@ fn main() -> anyhow::Result<()> {
         Command::Bundle(b) => bundle(&b),
         Command::Sweep(a) => sweep(&a),
         Command::Accuracy(a) => accuracy::accuracy(&a),
+        Command::Cholesky(a) => cholesky(&a),
     }
 }
