@@ -33,6 +33,9 @@ pub const PARAM_NAMES: [&str; GLOBALS] = [
 const STEPS: [f64; GLOBALS] = [
     1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-6, 1e-6, 1e-7, 1e-7, 1e-6, 1e-7, 1e-7, 1e-7, 1e-4, 1e-4, 1e-4,
 ];
+/// Observations further off than this many times `max_reprojection_px` at the start are
+/// removed before the first solve.
+const START_GATE_FACTOR: f64 = 10.0;
 const POSE_STEPS: [f64; 6] = [1e-7, 1e-7, 1e-7, 1e-4, 1e-4, 1e-4];
 const POINT_STEP_MM: f64 = 1e-4;
 
@@ -478,7 +481,6 @@ pub fn fit(
     if model.pose_corrections.len() != hand_from_base.len() {
         model.pose_corrections = vec![[0.0; 6]; hand_from_base.len()];
     }
-    let (it1, _) = solve_lm(model, obs, hand_from_base, &free, o);
     let residual = |model: &MetricModel, ob: &MetricObs| {
         let (cam, x) = apply(model, &[0.0; GLOBALS]);
         let h = corrected(
@@ -489,7 +491,13 @@ pub fn fit(
         predict(&cam, &x, &h, &model.points[ob.point])
             .map(|p| (p[0] - ob.x[0]).powi(2) + (p[1] - ob.x[1]).powi(2))
     };
+    // Gross outliers of the start (a point the upgrade put near a camera's plane reprojects
+    // millions of pixels off) would dominate the first solve, which could then lower the cost
+    // most by pushing such points behind the cameras: they go before it.
     let before = obs.len();
+    let gate = (START_GATE_FACTOR * o.max_reprojection_px).powi(2);
+    obs.retain(|ob| residual(model, ob).is_some_and(|e| e <= gate));
+    let (it1, _) = solve_lm(model, obs, hand_from_base, &free, o);
     let t2 = o.max_reprojection_px * o.max_reprojection_px;
     obs.retain(|ob| residual(model, ob).is_some_and(|e| e <= t2));
     let removed = before - obs.len();
