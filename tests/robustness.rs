@@ -1,0 +1,214 @@
+//! Bad input, faults and concurrency, through the command line: each case ends with a message
+//! naming the file and the problem, the documented exit code (1 data, 2 usage, input or
+//! environment), and no artifact lost or half-written.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn armcal(args: &[&str], env: &[(&str, &str)]) -> Output {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_armcal"));
+    c.args(args);
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    c.output().unwrap()
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Every file under `dir` (recursively) with its bytes, the lock file left out.
+fn tree(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.file_name().unwrap() != armcal::runner::LOCK_FILE {
+                out.push((p.clone(), std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn a_second_process_is_refused_while_the_first_holds_the_work_directory() {
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = common::sample_subset(d.path(), 4);
+    let work = d.path().join("w");
+    let ws = armcal::runner::Workspace::new(&work);
+    let lock = ws.lock().unwrap();
+    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&work), "--until", "poses"], &[]);
+    assert_eq!(o.status.code(), Some(2));
+    let want = format!(
+        "error: the work directory {} is in use by another armcal process (pid {}); wait for it to finish, or give another --work\n",
+        work.display(),
+        std::process::id()
+    );
+    assert!(stderr(&o).ends_with(&want), "{}", stderr(&o));
+    assert!(!work.join("poses").exists(), "the refused process wrote into the work directory");
+    drop(lock);
+    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&work), "--until", "poses"], &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
+#[test]
+fn a_full_or_read_only_disk_fails_cleanly_and_loses_nothing() {
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = common::sample_subset(d.path(), 5);
+    let work = d.path().join("w");
+    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&work), "--until", "tracks"], &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let before = tree(&work);
+    for (spec, text) in [
+        ("2", "No space left on device (os error 28)"),
+        ("0:30", "Read-only file system (os error 30)"),
+    ] {
+        let o = armcal(
+            &["features", "--work", s(&work), "--force"],
+            &[(armcal::util::fsio::FAIL_WRITES_ENV, spec)],
+        );
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        let e = stderr(&o);
+        let last = e.lines().last().unwrap();
+        assert!(
+            last.starts_with(&format!("error: cannot write {}/", work.display()))
+                && last.ends_with(&format!(": {text}")),
+            "{e}"
+        );
+        // No temporary file is left behind, and the stages before are intact.
+        let leftovers: Vec<_> = tree(&work)
+            .into_iter()
+            .filter(|(p, _)| p.file_name().unwrap().to_string_lossy().contains(".tmp"))
+            .collect();
+        assert!(leftovers.is_empty(), "{:?}", leftovers.iter().map(|l| &l.0).collect::<Vec<_>>());
+        let st = armcal(&["status", "--work", s(&work)], &[]);
+        let st = String::from_utf8_lossy(&st.stdout).into_owned();
+        assert!(st.starts_with("poses      done\nmotion     done\nfeatures   missing"), "{st}");
+    }
+    // Once the disk takes writes again, the rerun gives back the very same artifacts.
+    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&work), "--until", "tracks"], &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let strip = |t: Vec<(PathBuf, Vec<u8>)>| -> Vec<(PathBuf, Vec<u8>)> {
+        t.into_iter()
+            .map(|(p, b)| {
+                if p.file_name().unwrap() == "manifest.json" {
+                    let mut m: serde_json::Value = serde_json::from_slice(&b).unwrap();
+                    m["wall_time_s"] = serde_json::Value::Null;
+                    m["notes"] = serde_json::Value::Null;
+                    (p, m.to_string().into_bytes())
+                } else {
+                    (p, b)
+                }
+            })
+            .collect()
+    };
+    assert!(strip(tree(&work)) == strip(before), "artifacts differ after the recovery");
+}
+
+#[test]
+fn empty_folder_truncated_image_and_bad_config_values() {
+    let d = tempfile::tempdir().unwrap();
+    let poses = d.path().join("poses.txt");
+    std::fs::write(&poses, "0\n").unwrap();
+    let empty = d.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    std::fs::write(empty.join("notes.txt"), "not an image").unwrap();
+    let o = armcal(&["run", s(&empty), s(&poses), "--work", s(&d.path().join("w0"))], &[]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).ends_with(&format!(
+            "error: the images folder {} holds no images (looked for .png, .jpg, .tif, .bmp, .pgm files)\n",
+            std::fs::canonicalize(&empty).unwrap().display()
+        )),
+        "{}",
+        stderr(&o)
+    );
+
+    // A PNG cut short (a copy that stopped half way).
+    let (images, poses) = common::sample_subset(&d.path().join("s"), 4);
+    let bytes = std::fs::read(images.join("image01.png")).unwrap();
+    std::fs::write(images.join("image01.png"), &bytes[..bytes.len() / 2]).unwrap();
+    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&d.path().join("w1"))], &[]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).ends_with(&format!(
+            "error: image01.png cannot be decoded as an image ({} bytes); replace or remove it\n",
+            bytes.len() / 2
+        )),
+        "{}",
+        stderr(&o)
+    );
+
+    // A config file with a bad value, and one with an unknown key: file and line.
+    let cfg = d.path().join("bad.toml");
+    std::fs::write(&cfg, "[features]\n\n[match]\nratio = \"high\"\n").unwrap();
+    let o = armcal(
+        &["run", s(&images), s(&poses), "--work", s(&d.path().join("w2")), "--config", s(&cfg)],
+        &[],
+    );
+    assert_eq!(o.status.code(), Some(2));
+    assert_eq!(
+        stderr(&o),
+        format!("error: {}: invalid type: string \"high\", expected f32 (at line 4)\n", cfg.display())
+    );
+    std::fs::write(&cfg, "[calibrate]\npose_prior = 0.1\n").unwrap();
+    let o = armcal(
+        &["run", s(&images), s(&poses), "--work", s(&d.path().join("w2")), "--config", s(&cfg)],
+        &[],
+    );
+    assert_eq!(o.status.code(), Some(2));
+    let e = stderr(&o);
+    assert!(
+        e.starts_with(&format!("error: {}: unknown field `pose_prior`", cfg.display()))
+            && e.ends_with("(at line 2)\n"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_reversed_pose_direction_and_a_featureless_sequence_are_diagnosed() {
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = common::sample_subset(d.path(), 8);
+    let work = d.path().join("w");
+    let o = armcal(
+        &["run", s(&images), s(&poses), "--work", s(&work), "--pose-direction", "hand_from_base"],
+        &[],
+    );
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let e = stderr(&o);
+    let last = e.lines().last().unwrap();
+    assert!(
+        last.starts_with("error: the robot motions do not match the image motions: the self-calibration equations (eq. 6) are left with an RMS residual of ")
+            && last.contains("Most often the pose file's direction is wrong (try --pose-direction base_from_hand or hand_from_base)"),
+        "{e}"
+    );
+    // Everything upstream of the upgrade is kept.
+    assert!(work.join("projective/manifest.json").is_file());
+    assert!(!work.join("upgrade/manifest.json").exists());
+
+    // Blank images: named at the first stage that needs features.
+    for i in 0..8 {
+        image::GrayImage::from_pixel(640, 480, image::Luma([100u8]))
+            .save(images.join(format!("image{i:02}.png")))
+            .unwrap();
+    }
+    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&d.path().join("w2"))], &[]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(
+        stderr(&o).ends_with("error: no verified image pair shares 50 tracks (best: 0); 8 of 8 images have almost no features (image00.png, image01.png, image02.png, image03.png, image04.png, image05.png, image06.png, image07.png): the images are blank, featureless, blurred or badly exposed\n"),
+        "{}",
+        stderr(&o)
+    );
+}
