@@ -49,7 +49,18 @@ fn a_second_process_is_refused_while_the_first_holds_the_work_directory() {
     let work = d.path().join("w");
     let ws = armcal::runner::Workspace::new(&work);
     let lock = ws.lock().unwrap();
-    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&work), "--until", "poses"], &[]);
+    let o = armcal(
+        &[
+            "run",
+            s(&images),
+            s(&poses),
+            "--work",
+            s(&work),
+            "--until",
+            "poses",
+        ],
+        &[],
+    );
     assert_eq!(o.status.code(), Some(2));
     let want = format!(
         "error: the work directory {} is in use by another armcal process (pid {}); wait for it to finish, or give another --work\n",
@@ -57,9 +68,23 @@ fn a_second_process_is_refused_while_the_first_holds_the_work_directory() {
         std::process::id()
     );
     assert!(stderr(&o).ends_with(&want), "{}", stderr(&o));
-    assert!(!work.join("poses").exists(), "the refused process wrote into the work directory");
+    assert!(
+        !work.join("poses").exists(),
+        "the refused process wrote into the work directory"
+    );
     drop(lock);
-    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&work), "--until", "poses"], &[]);
+    let o = armcal(
+        &[
+            "run",
+            s(&images),
+            s(&poses),
+            "--work",
+            s(&work),
+            "--until",
+            "poses",
+        ],
+        &[],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
 }
 
@@ -68,7 +93,18 @@ fn a_full_or_read_only_disk_fails_cleanly_and_loses_nothing() {
     let d = tempfile::tempdir().unwrap();
     let (images, poses) = common::sample_subset(d.path(), 5);
     let work = d.path().join("w");
-    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&work), "--until", "tracks"], &[]);
+    let o = armcal(
+        &[
+            "run",
+            s(&images),
+            s(&poses),
+            "--work",
+            s(&work),
+            "--until",
+            "tracks",
+        ],
+        &[],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let before = tree(&work);
     for (spec, text) in [
@@ -92,13 +128,31 @@ fn a_full_or_read_only_disk_fails_cleanly_and_loses_nothing() {
             .into_iter()
             .filter(|(p, _)| p.file_name().unwrap().to_string_lossy().contains(".tmp"))
             .collect();
-        assert!(leftovers.is_empty(), "{:?}", leftovers.iter().map(|l| &l.0).collect::<Vec<_>>());
+        assert!(
+            leftovers.is_empty(),
+            "{:?}",
+            leftovers.iter().map(|l| &l.0).collect::<Vec<_>>()
+        );
         let st = armcal(&["status", "--work", s(&work)], &[]);
         let st = String::from_utf8_lossy(&st.stdout).into_owned();
-        assert!(st.starts_with("poses      done\nmotion     done\nfeatures   missing"), "{st}");
+        assert!(
+            st.starts_with("poses      done\nmotion     done\nfeatures   missing"),
+            "{st}"
+        );
     }
     // Once the disk takes writes again, the rerun gives back the very same artifacts.
-    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&work), "--until", "tracks"], &[]);
+    let o = armcal(
+        &[
+            "run",
+            s(&images),
+            s(&poses),
+            "--work",
+            s(&work),
+            "--until",
+            "tracks",
+        ],
+        &[],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let strip = |t: Vec<(PathBuf, Vec<u8>)>| -> Vec<(PathBuf, Vec<u8>)> {
         t.into_iter()
@@ -114,7 +168,10 @@ fn a_full_or_read_only_disk_fails_cleanly_and_loses_nothing() {
             })
             .collect()
     };
-    assert!(strip(tree(&work)) == strip(before), "artifacts differ after the recovery");
+    assert!(
+        strip(tree(&work)) == strip(before),
+        "artifacts differ after the recovery"
+    );
 }
 
 #[test]
@@ -125,7 +182,16 @@ fn empty_folder_truncated_image_and_bad_config_values() {
     let empty = d.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();
     std::fs::write(empty.join("notes.txt"), "not an image").unwrap();
-    let o = armcal(&["run", s(&empty), s(&poses), "--work", s(&d.path().join("w0"))], &[]);
+    let o = armcal(
+        &[
+            "run",
+            s(&empty),
+            s(&poses),
+            "--work",
+            s(&d.path().join("w0")),
+        ],
+        &[],
+    );
     assert_eq!(o.status.code(), Some(2));
     assert!(
         stderr(&o).ends_with(&format!(
@@ -140,7 +206,16 @@ fn empty_folder_truncated_image_and_bad_config_values() {
     let (images, poses) = common::sample_subset(&d.path().join("s"), 4);
     let bytes = std::fs::read(images.join("image01.png")).unwrap();
     std::fs::write(images.join("image01.png"), &bytes[..bytes.len() / 2]).unwrap();
-    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&d.path().join("w1"))], &[]);
+    let o = armcal(
+        &[
+            "run",
+            s(&images),
+            s(&poses),
+            "--work",
+            s(&d.path().join("w1")),
+        ],
+        &[],
+    );
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(
         stderr(&o).ends_with(&format!(
@@ -155,24 +230,45 @@ fn empty_folder_truncated_image_and_bad_config_values() {
     let cfg = d.path().join("bad.toml");
     std::fs::write(&cfg, "[features]\n\n[match]\nratio = \"high\"\n").unwrap();
     let o = armcal(
-        &["run", s(&images), s(&poses), "--work", s(&d.path().join("w2")), "--config", s(&cfg)],
+        &[
+            "run",
+            s(&images),
+            s(&poses),
+            "--work",
+            s(&d.path().join("w2")),
+            "--config",
+            s(&cfg),
+        ],
         &[],
     );
     assert_eq!(o.status.code(), Some(2));
     assert_eq!(
         stderr(&o),
-        format!("error: {}: invalid type: string \"high\", expected f32 (at line 4)\n", cfg.display())
+        format!(
+            "error: {}: invalid type: string \"high\", expected f32 (at line 4)\n",
+            cfg.display()
+        )
     );
     std::fs::write(&cfg, "[calibrate]\npose_prior = 0.1\n").unwrap();
     let o = armcal(
-        &["run", s(&images), s(&poses), "--work", s(&d.path().join("w2")), "--config", s(&cfg)],
+        &[
+            "run",
+            s(&images),
+            s(&poses),
+            "--work",
+            s(&d.path().join("w2")),
+            "--config",
+            s(&cfg),
+        ],
         &[],
     );
     assert_eq!(o.status.code(), Some(2));
     let e = stderr(&o);
     assert!(
-        e.starts_with(&format!("error: {}: unknown field `pose_prior`", cfg.display()))
-            && e.ends_with("(at line 2)\n"),
+        e.starts_with(&format!(
+            "error: {}: unknown field `pose_prior`",
+            cfg.display()
+        )) && e.ends_with("(at line 2)\n"),
         "{e}"
     );
 }
@@ -183,7 +279,15 @@ fn a_reversed_pose_direction_and_a_featureless_sequence_are_diagnosed() {
     let (images, poses) = common::sample_subset(d.path(), 8);
     let work = d.path().join("w");
     let o = armcal(
-        &["run", s(&images), s(&poses), "--work", s(&work), "--pose-direction", "hand_from_base"],
+        &[
+            "run",
+            s(&images),
+            s(&poses),
+            "--work",
+            s(&work),
+            "--pose-direction",
+            "hand_from_base",
+        ],
         &[],
     );
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
@@ -204,7 +308,16 @@ fn a_reversed_pose_direction_and_a_featureless_sequence_are_diagnosed() {
             .save(images.join(format!("image{i:02}.png")))
             .unwrap();
     }
-    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&d.path().join("w2"))], &[]);
+    let o = armcal(
+        &[
+            "run",
+            s(&images),
+            s(&poses),
+            "--work",
+            s(&d.path().join("w2")),
+        ],
+        &[],
+    );
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     assert!(
         stderr(&o).ends_with("error: no verified image pair shares 50 tracks (best: 0); 8 of 8 images have almost no features (image00.png, image01.png, image02.png, image03.png, image04.png, image05.png, image06.png, image07.png): the images are blank, featureless, blurred or badly exposed\n"),

@@ -102,7 +102,7 @@ pub fn metric_problem(
     let tracks = load_tracks(ws)?;
     let proj: ProjectiveArtifact = ws.read_json("projective", PROJECTIVE_FILE)?;
     let feats: FeaturesArtifact = ws.read_json("features", FEATURES_FILE)?;
-    let (rows, n, _) = ws.read_npy::<f64>("upgrade", POINTS_BASE_FILE)?;
+    let (rows, n) = ws.read_npy::<f64>("upgrade", POINTS_BASE_FILE, 4)?;
     let mut points = Vec::with_capacity(n);
     let mut track_of_point = Vec::with_capacity(n);
     let mut obs = Vec::new();

@@ -107,7 +107,7 @@ pub fn draw_match(ws: &Workspace, a: &str, b: &str, ratio: RatioTest) -> Result<
         std::mem::swap(&mut ia, &mut ib);
     }
     let (fa, fb) = (feats.load(ws, ia)?, feats.load(ws, ib)?);
-    let (rows, n, _) = ws.read_npy::<u32>("match", MATCHES_FILE)?;
+    let (rows, n) = ws.read_npy::<u32>("match", MATCHES_FILE, 3)?;
     let pair = pairs.pairs.iter().position(|p| p.a == ia && p.b == ib);
     let verified: std::collections::HashSet<(u32, u32)> = (0..n)
         .filter(|&k| Some(rows[3 * k] as usize) == pair)

@@ -93,7 +93,7 @@ pub enum InitError {
 
 /// Initial points: (track, homogeneous 4-vector).
 pub fn load_init_points(ws: &Workspace) -> Result<Vec<(usize, nalgebra::Vector4<f64>)>, Error> {
-    let (v, rows, _) = ws.read_npy::<f64>("init", INIT_POINTS_FILE)?;
+    let (v, rows) = ws.read_npy::<f64>("init", INIT_POINTS_FILE, 5)?;
     Ok((0..rows)
         .map(|r| {
             (

@@ -108,13 +108,12 @@ pub struct ProjectiveArtifact {
 pub fn load_reconstruction(
     ws: &Workspace,
 ) -> Result<(Vec<Option<Matrix3x4<f64>>>, Vec<(usize, Vector4<f64>)>), Error> {
-    let parse = |f: &str| ws.read_npy::<f64>("projective", f);
-    let (c, nc, _) = parse(CAMERAS_FILE)?;
+    let (c, nc) = ws.read_npy::<f64>("projective", CAMERAS_FILE, 12)?;
     let cams = (0..nc).map(|i| {
         let row = &c[12 * i..12 * i + 12];
         (!row[0].is_nan()).then(|| Matrix3x4::from_row_slice(row))
     });
-    let (p, np, _) = parse(POINTS_FILE)?;
+    let (p, np) = ws.read_npy::<f64>("projective", POINTS_FILE, 5)?;
     let pts = (0..np)
         .map(|j| {
             (

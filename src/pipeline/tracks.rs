@@ -48,8 +48,26 @@ pub struct TrackStats {
 
 /// Tracks loaded from the artifacts: per track, (image, feature, x, y).
 pub fn load_tracks(ws: &Workspace) -> Result<Vec<Vec<(u32, u32, f64, f64)>>, Error> {
-    let (ids, rows, _) = ws.read_npy::<u32>("tracks", TRACKS_FILE)?;
-    let (pos, _, _) = ws.read_npy::<f64>("tracks", POSITIONS_FILE)?;
+    let (ids, rows) = ws.read_npy::<u32>("tracks", TRACKS_FILE, 3)?;
+    let (pos, prows) = ws.read_npy::<f64>("tracks", POSITIONS_FILE, 2)?;
+    let bad = |message: String| -> Error {
+        crate::runner::RunnerError::Parse {
+            path: ws.artifact_path("tracks", TRACKS_FILE),
+            message,
+        }
+        .into()
+    };
+    if prows != rows {
+        return Err(bad(format!(
+            "{rows} observations but {prows} positions in {POSITIONS_FILE}"
+        )));
+    }
+    // Tracks are numbered densely, each with at least one observation.
+    if let Some(t) = (0..rows).map(|r| ids[3 * r]).find(|&t| t as usize >= rows) {
+        return Err(bad(format!(
+            "track id {t} out of range for {rows} observations"
+        )));
+    }
     let mut out: Vec<Vec<(u32, u32, f64, f64)>> = Vec::new();
     for r in 0..rows {
         let t = ids[3 * r] as usize;
@@ -76,7 +94,7 @@ impl Stage for TracksStage {
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let feats: FeaturesArtifact = ctx.ws.read_json("features", FEATURES_FILE)?;
         let pairs: PairsArtifact = ctx.ws.read_json("match", PAIRS_FILE)?;
-        let (rows, n, _) = ctx.ws.read_npy::<u32>("match", MATCHES_FILE)?;
+        let (rows, n) = ctx.ws.read_npy::<u32>("match", MATCHES_FILE, 3)?;
         let matches: Vec<Match> = (0..n)
             .map(|k| {
                 let p = &pairs.pairs[rows[3 * k] as usize];

@@ -235,17 +235,25 @@ impl Workspace {
         })
     }
 
-    /// Reads and parses a 2-D .npy artifact of a done stage: (data, rows, cols).
+    /// Reads and parses a 2-D .npy artifact of a done stage with `cols` columns: (data, rows).
+    /// A file of another shape is a parse error (readers index rows by the column count).
     pub fn read_npy<T: crate::util::npy::NpyElement>(
         &self,
         stage: &str,
         file: &str,
-    ) -> Result<(Vec<T>, usize, usize), RunnerError> {
+        cols: usize,
+    ) -> Result<(Vec<T>, usize), RunnerError> {
         let bytes = self.read_artifact(stage, file)?;
-        crate::util::npy::from_npy::<T>(&bytes).map_err(|e| RunnerError::Parse {
+        let parse = |message: String| RunnerError::Parse {
             path: self.artifact_path(stage, file),
-            message: e.to_string(),
-        })
+            message,
+        };
+        let (data, rows, c) =
+            crate::util::npy::from_npy::<T>(&bytes).map_err(|e| parse(e.to_string()))?;
+        if c != cols && rows > 0 {
+            return Err(parse(format!("want {cols} columns, got {c}")));
+        }
+        Ok((data, rows))
     }
 
     /// The inputs a stage would record now; `Err(reason)` when an upstream stage is not done.

@@ -104,7 +104,10 @@ pub fn from_npy<T: NpyElement>(bytes: &[u8]) -> Result<(Vec<T>, usize, usize), N
         _ => return Err(NpyError::Header(format!("want a 2-D shape, got ({shape})"))),
     };
     let body = &bytes[start..];
-    let want = rows * cols * T::SIZE;
+    let want = rows
+        .checked_mul(cols)
+        .and_then(|n| n.checked_mul(T::SIZE))
+        .ok_or_else(|| NpyError::Header(format!("shape ({shape}) is too large")))?;
     if body.len() != want {
         return Err(NpyError::Size {
             got: body.len(),
