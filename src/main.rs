@@ -49,6 +49,9 @@ enum Command {
     Upgrade(StageArgs),
     /// Stage `calibrate`: the metric bundle adjustment, calibration.json and the exports.
     Calibrate(StageArgs),
+    /// Stage `export`: COLMAP text model, coloured PLY, hand-eye as a matrix, URDF joint and
+    /// ROS static transform arguments.
+    Export(StageArgs),
     /// The classical baseline on a visible chessboard: corners, calibrateCamera (all views and
     /// disjoint subsets), the OpenCV hand-eye methods, the joint refinement, the hold-out check.
     Classical(ClassicalArgs),
@@ -320,6 +323,10 @@ fn real_main() -> anyhow::Result<()> {
                 ..Default::default()
             };
             pipeline::run_locked(&ws, &lock, &config, &request, &mut print_line)?;
+        }
+        Command::Export(a) => {
+            let ws = run_stage("export", a)?;
+            eprintln!("[export] wrote {}", ws.stage_dir("export").display());
         }
         Command::Chessboard(a) => {
             run_stage("chessboard", a)?;

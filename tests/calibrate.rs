@@ -116,6 +116,105 @@ fn sample_calibration_matches_the_ground_truth_within_its_uncertainty() {
         .unwrap();
     assert!(vertices > 3000);
     assert_eq!(ply.lines().count(), vertices + 8);
+
+    // The COLMAP model reads back: every 2-D point reprojects from its 3-D point through the
+    // image's pose and the OPENCV camera (COLMAP's half-pixel convention) within the fit's
+    // outlier limit, and the images are the 16 of the sample.
+    let colmap = |f: &str| {
+        std::fs::read_to_string(ws.artifact_path("export", &format!("colmap/{f}"))).unwrap()
+    };
+    let cam_line = colmap("cameras.txt");
+    let cam: Vec<f64> = cam_line
+        .lines()
+        .find(|l| !l.starts_with('#'))
+        .unwrap()
+        .split_whitespace()
+        .skip(2)
+        .map(|v| v.parse().unwrap())
+        .collect();
+    let (w, h, fx, fy, cx, cy, k1, k2) = (
+        cam[0], cam[1], cam[2], cam[3], cam[4], cam[5], cam[6], cam[7],
+    );
+    assert_eq!((w, h), (640.0, 480.0));
+    let mut xyz = std::collections::HashMap::new();
+    for l in colmap("points3D.txt")
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+    {
+        let v: Vec<f64> = l
+            .split_whitespace()
+            .take(4)
+            .map(|x| x.parse().unwrap())
+            .collect();
+        xyz.insert(v[0] as u64, nalgebra::Point3::new(v[1], v[2], v[3]));
+    }
+    let images_txt = colmap("images.txt");
+    let lines: Vec<&str> = images_txt.lines().filter(|l| !l.starts_with('#')).collect();
+    assert_eq!(lines.len(), 32);
+    let mut worst: f64 = 0.0;
+    for pair in lines.chunks(2) {
+        let v: Vec<f64> = pair[0]
+            .split_whitespace()
+            .skip(1)
+            .take(7)
+            .map(|x| x.parse().unwrap())
+            .collect();
+        let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            v[0], v[1], v[2], v[3],
+        ));
+        let t = nalgebra::Vector3::new(v[4], v[5], v[6]);
+        let p2: Vec<&str> = pair[1].split_whitespace().collect();
+        for o in p2.chunks(3) {
+            let (x, y, id): (f64, f64, u64) = (
+                o[0].parse().unwrap(),
+                o[1].parse().unwrap(),
+                o[2].parse().unwrap(),
+            );
+            let pc = q * xyz[&id].coords + t;
+            let (a, b) = (pc.x / pc.z, pc.y / pc.z);
+            let r2 = a * a + b * b;
+            let f = 1.0 + k1 * r2 + k2 * r2 * r2;
+            let (u, vv) = (fx * a * f + cx, fy * b * f + cy);
+            worst = worst.max((u - x).hypot(vv - y));
+        }
+    }
+    // 3 px is the fit's outlier limit; the skew COLMAP cannot hold adds r * y / alpha_v.
+    assert!(worst < 3.0 + a.intrinsics.skew.abs(), "{worst}");
+    // The hand-eye forms agree with calibration.json.
+    let hfc = a.hand_eye.hand_from_cam;
+    let urdf = std::fs::read_to_string(ws.artifact_path("export", "hand_eye.urdf.xml")).unwrap();
+    let rpy: Vec<f64> = urdf
+        .split("rpy=\"")
+        .nth(1)
+        .unwrap()
+        .split('"')
+        .next()
+        .unwrap()
+        .split_whitespace()
+        .map(|v| v.parse().unwrap())
+        .collect();
+    let r = nalgebra::Rotation3::from_euler_angles(rpy[0], rpy[1], rpy[2]);
+    assert!(r.angle_to(&hfc.rotation.to_rotation_matrix()) < 1e-9);
+    let tf = std::fs::read_to_string(ws.artifact_path("export", "static_transform_publisher.txt"))
+        .unwrap();
+    let args: Vec<f64> = tf
+        .lines()
+        .last()
+        .unwrap()
+        .split_whitespace()
+        .map(|v| v.parse().unwrap())
+        .collect();
+    for k in 0..3 {
+        assert!((args[k] * 1000.0 - hfc.translation.vector[k]).abs() < 1e-5);
+    }
+    let q = hfc.rotation;
+    assert!(
+        (args[3] - q.i).abs()
+            + (args[4] - q.j).abs()
+            + (args[5] - q.k).abs()
+            + (args[6] - q.w).abs()
+            < 1e-9
+    );
 }
 
 #[test]

@@ -192,14 +192,24 @@ fn run_stages() -> Vec<&'static str> {
 fn artifacts(work: &Path) -> Vec<(String, Vec<u8>)> {
     let mut out = Vec::new();
     for stage in run_stages() {
-        let mut files: Vec<_> = std::fs::read_dir(work.join(stage))
-            .unwrap()
-            .flatten()
-            .map(|e| e.path())
-            .collect();
+        let mut files: Vec<_> = Vec::new();
+        let mut dirs = vec![work.join(stage)];
+        while let Some(dir) = dirs.pop() {
+            for e in std::fs::read_dir(dir).unwrap().flatten() {
+                if e.path().is_dir() {
+                    dirs.push(e.path());
+                } else {
+                    files.push(e.path());
+                }
+            }
+        }
         files.sort();
         for f in files {
-            let name = f.file_name().unwrap().to_string_lossy().into_owned();
+            let name = f
+                .strip_prefix(work.join(stage))
+                .unwrap()
+                .to_string_lossy()
+                .into_owned();
             if name == "manifest.json" {
                 // Everything but the wall time must agree.
                 let mut m: serde_json::Value =

@@ -23,6 +23,8 @@ use super::tracks::load_tracks;
 use super::upgrade::{UpgradeArtifact, POINTS_BASE_FILE, UPGRADE_FILE};
 
 pub const CALIBRATION_FILE: &str = "calibration.json";
+/// The fitted metric points: (track, x, y, z) in the robot-base frame, mm.
+pub const POINTS_FILE: &str = "points.npy";
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct HandEye {
@@ -196,7 +198,7 @@ impl Stage for CalibrateStage {
             mut model,
             mut obs,
             hand_from_base,
-            ..
+            track_of_point,
         } = metric_problem(ctx.ws, &poses, &up)?;
         if !ctx.config.calibrate.skew {
             model.intrinsics.skew = 0.0;
@@ -255,6 +257,16 @@ impl Stage for CalibrateStage {
         };
         ctx.write_json(CALIBRATION_FILE, &art)?;
         ctx.write("points.ply", ply(&model.points).as_bytes())?;
+        let rows: Vec<f64> = model
+            .points
+            .iter()
+            .zip(&track_of_point)
+            .flat_map(|(p, t)| [*t as f64, p.x, p.y, p.z])
+            .collect();
+        ctx.write(
+            POINTS_FILE,
+            &crate::util::npy::to_npy(&rows, model.points.len(), 4),
+        )?;
         ctx.write("camera.yaml", opencv_yaml(&art).as_bytes())?;
         ctx.write("camera_info.yaml", ros_yaml(&art).as_bytes())?;
         Ok(serde_json::json!({

@@ -12,6 +12,7 @@ pub mod chessboard;
 pub mod classical;
 pub mod compare;
 pub mod draw;
+pub mod export;
 pub mod features;
 pub mod init;
 pub mod matching;
@@ -29,6 +30,7 @@ pub use calibrate::CalibrateStage;
 pub use chessboard::ChessboardStage;
 pub use classical::ClassicalStage;
 pub use compare::CompareStage;
+pub use export::ExportStage;
 pub use features::FeaturesStage;
 pub use init::InitStage;
 pub use matching::MatchStage;
@@ -51,6 +53,7 @@ pub fn stages() -> Vec<Box<dyn Stage>> {
         Box::new(ProjectiveStage),
         Box::new(UpgradeStage),
         Box::new(CalibrateStage),
+        Box::new(ExportStage),
         Box::new(ChessboardStage),
         Box::new(ClassicalStage),
         Box::new(CompareStage),

@@ -1,0 +1,252 @@
+//! Stage `export`: the calibration in the forms other tools read, in `WORK/export/`:
+//! - `colmap/cameras.txt`, `images.txt`, `points3D.txt`: the metric reconstruction as a COLMAP
+//!   text model (opens in COLMAP's GUI: File > Import model). One OPENCV camera (fx, fy, cx,
+//!   cy, k1, k2, p1, p2; COLMAP has no skew, so r is dropped, and its pixel centres sit at +0.5,
+//!   so cx, cy and the 2-D points are shifted by half a pixel); each image's pose is
+//!   cam_from_base = cam_from_hand hand_i_from_base (the robot pose as reported); the world
+//!   frame is the robot base, in mm.
+//! - `points.ply`: the metric points with the grey level of the images at their observations
+//!   (as RGB), in the base frame, mm.
+//! - `hand_from_cam.txt`: the hand-eye transform as a 4x4 matrix (mm);
+//!   `hand_eye.urdf.xml`: a fixed URDF joint from the flange to the camera's optical frame
+//!   (metres, rpy = URDF's fixed-axis roll, pitch, yaw); `static_transform_publisher.txt`: the
+//!   arguments of ROS's static transform publisher (metres, quaternion x y z w), ROS 2 and
+//!   ROS 1 forms.
+//! Only observations that the metric fit kept (within `calibrate.max_reprojection_px`) are
+//! exported.
+
+use nalgebra::Point3;
+
+use crate::geometry::{Camera, Rigid};
+use crate::options::Config;
+use crate::runner::{Stage, StageContext};
+use crate::Error;
+
+use super::calibrate::{CalibrationArtifact, CALIBRATION_FILE, POINTS_FILE};
+use super::poses::{PosesArtifact, POSES_FILE};
+use super::tracks::load_tracks;
+
+/// Frame names written into the URDF and ROS snippets (rename to your robot's).
+const PARENT_FRAME: &str = "tool0";
+const CHILD_FRAME: &str = "camera_optical_frame";
+
+pub struct ExportStage;
+
+/// One exported observation: image, the point's index, pixel (OpenCV convention).
+struct Obs {
+    image: usize,
+    point: usize,
+    x: [f64; 2],
+}
+
+fn grey_at(img: &image::GrayImage, x: [f64; 2]) -> Option<u8> {
+    let (u, v) = (x[0].round(), x[1].round());
+    if u < 0.0 || v < 0.0 || u >= img.width() as f64 || v >= img.height() as f64 {
+        return None;
+    }
+    Some(img.get_pixel(u as u32, v as u32)[0])
+}
+
+fn matrix_text(t: &Rigid) -> String {
+    let m = t.to_homogeneous();
+    (0..4)
+        .map(|r| {
+            (0..4)
+                .map(|c| format!("{:.12}", m[(r, c)]))
+                .collect::<Vec<_>>()
+                .join(" ")
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+        + "\n"
+}
+
+/// URDF `<origin>` of a transform: xyz in metres, rpy with R = Rz(yaw) Ry(pitch) Rx(roll).
+pub fn urdf_origin(t: &Rigid) -> ([f64; 3], [f64; 3]) {
+    let v = t.translation.vector / 1000.0;
+    let (r, p, y) = t.rotation.euler_angles();
+    ([v.x, v.y, v.z], [r, p, y])
+}
+
+impl Stage for ExportStage {
+    fn name(&self) -> &'static str {
+        "export"
+    }
+    fn upstream(&self) -> &'static [&'static str] {
+        &["poses", "tracks", "calibrate"]
+    }
+    fn options(&self, config: &Config) -> serde_json::Value {
+        serde_json::json!({ "max_reprojection_px": config.calibrate.max_reprojection_px })
+    }
+    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+        let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
+        let cal: CalibrationArtifact = ctx.ws.read_json("calibrate", CALIBRATION_FILE)?;
+        let (rows, n) = ctx.ws.read_npy::<f64>("calibrate", POINTS_FILE, 4)?;
+        let tracks = load_tracks(ctx.ws)?;
+        let cam = Camera {
+            width: cal.image_width,
+            height: cal.image_height,
+            intrinsics: cal.intrinsics,
+            distortion: cal.distortion,
+        };
+        let cam_from_hand = cal.hand_eye.cam_from_hand;
+        let cam_from_base: Vec<Rigid> = poses
+            .frames
+            .iter()
+            .map(|f| cam_from_hand * f.base_from_hand.inverse())
+            .collect();
+        let points: Vec<Point3<f64>> = (0..n)
+            .map(|r| Point3::new(rows[4 * r + 1], rows[4 * r + 2], rows[4 * r + 3]))
+            .collect();
+        let limit = ctx.config.calibrate.max_reprojection_px;
+        let mut obs = Vec::new();
+        let mut err_sum = vec![(0.0, 0usize); n];
+        for (k, p) in points.iter().enumerate() {
+            let t = rows[4 * k] as usize;
+            for o in tracks.get(t).map(Vec::as_slice).unwrap_or(&[]) {
+                let i = o.0 as usize;
+                let Some(pose) = cam_from_base.get(i) else {
+                    continue;
+                };
+                let Some(q) = cam.project(&(pose * p)) else {
+                    continue;
+                };
+                let e = (q.x - o.2).hypot(q.y - o.3);
+                if e <= limit {
+                    obs.push(Obs {
+                        image: i,
+                        point: k,
+                        x: [o.2, o.3],
+                    });
+                    err_sum[k].0 += e * e;
+                    err_sum[k].1 += 1;
+                }
+            }
+        }
+        // Grey levels at the observations, image by image (one decoded image at a time).
+        let mut grey = vec![(0u64, 0u64); n];
+        let mut by_image: Vec<Vec<&Obs>> = vec![Vec::new(); poses.frames.len()];
+        for o in &obs {
+            by_image[o.image].push(o);
+        }
+        for (i, list) in by_image.iter().enumerate() {
+            if list.is_empty() {
+                continue;
+            }
+            let path = poses.images_dir.join(&poses.frames[i].image);
+            let Ok(img) = image::open(&path).map(|d| d.to_luma8()) else {
+                continue;
+            };
+            for o in list {
+                if let Some(g) = grey_at(&img, o.x) {
+                    grey[o.point].0 += g as u64;
+                    grey[o.point].1 += 1;
+                }
+            }
+        }
+        let kept: Vec<usize> = (0..n).filter(|&k| err_sum[k].1 >= 2).collect();
+        let mut id = vec![0usize; n];
+        for (j, &k) in kept.iter().enumerate() {
+            id[k] = j + 1; // COLMAP ids start at 1
+        }
+        let g = |k: usize| {
+            let (s, c) = grey[k];
+            if c == 0 {
+                128
+            } else {
+                (s / c) as u8
+            }
+        };
+        // COLMAP text model.
+        let c = &cal.intrinsics;
+        let d = &cal.distortion;
+        let cameras = format!(
+            "# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n# Number of cameras: 1\n1 OPENCV {} {} {:.10} {:.10} {:.10} {:.10} {:.10} {:.10} {:.10} {:.10}\n",
+            cal.image_width, cal.image_height, c.alpha_u, c.alpha_v, c.u0 + 0.5, c.v0 + 0.5, d.k1, d.k2, d.p1, d.p2
+        );
+        let mut images = String::from("# Image list with two lines of data per image:\n#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n#   POINTS2D[] as (X, Y, POINT3D_ID)\n");
+        let mut track_of: Vec<Vec<(usize, usize)>> = vec![Vec::new(); n];
+        let mut registered = 0;
+        for (i, f) in poses.frames.iter().enumerate() {
+            let list: Vec<&&Obs> = by_image[i].iter().filter(|o| id[o.point] > 0).collect();
+            if list.is_empty() {
+                continue;
+            }
+            registered += 1;
+            let pose = &cam_from_base[i];
+            let q = pose.rotation;
+            let t = pose.translation.vector;
+            images.push_str(&format!(
+                "{} {:.12} {:.12} {:.12} {:.12} {:.6} {:.6} {:.6} 1 {}\n",
+                i + 1,
+                q.w,
+                q.i,
+                q.j,
+                q.k,
+                t.x,
+                t.y,
+                t.z,
+                f.image
+            ));
+            let line: Vec<String> = list
+                .iter()
+                .enumerate()
+                .map(|(idx, o)| {
+                    track_of[o.point].push((i + 1, idx));
+                    format!("{:.4} {:.4} {}", o.x[0] + 0.5, o.x[1] + 0.5, id[o.point])
+                })
+                .collect();
+            images.push_str(&line.join(" "));
+            images.push('\n');
+        }
+        let mut points3d = format!("# 3D point list with one line of data per point:\n#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n# Number of points: {}\n", kept.len());
+        let mut ply = format!("ply\nformat ascii 1.0\ncomment armcal metric scene, robot-base frame, mm; colour = grey level at the observations\nelement vertex {}\nproperty double x\nproperty double y\nproperty double z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n", kept.len());
+        for &k in &kept {
+            let p = points[k];
+            let v = g(k);
+            let rms = (err_sum[k].0 / err_sum[k].1 as f64).sqrt();
+            let tr: Vec<String> = track_of[k]
+                .iter()
+                .map(|(im, idx)| format!("{im} {idx}"))
+                .collect();
+            points3d.push_str(&format!(
+                "{} {:.6} {:.6} {:.6} {v} {v} {v} {:.6} {}\n",
+                id[k],
+                p.x,
+                p.y,
+                p.z,
+                rms,
+                tr.join(" ")
+            ));
+            ply.push_str(&format!("{:.4} {:.4} {:.4} {v} {v} {v}\n", p.x, p.y, p.z));
+        }
+        ctx.write("colmap/cameras.txt", cameras.as_bytes())?;
+        ctx.write("colmap/images.txt", images.as_bytes())?;
+        ctx.write("colmap/points3D.txt", points3d.as_bytes())?;
+        ctx.write("points.ply", ply.as_bytes())?;
+        // The hand-eye transform for robot software.
+        let h = cal.hand_eye.hand_from_cam;
+        ctx.write("hand_from_cam.txt", matrix_text(&h).as_bytes())?;
+        let (xyz, rpy) = urdf_origin(&h);
+        let urdf = format!(
+            "<!-- armcal hand-eye calibration: the camera's optical frame (x right, y down, z forward) on the flange -->\n<joint name=\"{PARENT_FRAME}_to_{CHILD_FRAME}\" type=\"fixed\">\n  <parent link=\"{PARENT_FRAME}\"/>\n  <child link=\"{CHILD_FRAME}\"/>\n  <origin xyz=\"{:.9} {:.9} {:.9}\" rpy=\"{:.12} {:.12} {:.12}\"/>\n</joint>\n",
+            xyz[0], xyz[1], xyz[2], rpy[0], rpy[1], rpy[2]
+        );
+        ctx.write("hand_eye.urdf.xml", urdf.as_bytes())?;
+        let q = h.rotation;
+        let args = format!(
+            "{:.9} {:.9} {:.9} {:.12} {:.12} {:.12} {:.12}",
+            xyz[0], xyz[1], xyz[2], q.i, q.j, q.k, q.w
+        );
+        let tf = format!(
+            "# ROS 2: ros2 run tf2_ros static_transform_publisher --x {:.9} --y {:.9} --z {:.9} --qx {:.12} --qy {:.12} --qz {:.12} --qw {:.12} --frame-id {PARENT_FRAME} --child-frame-id {CHILD_FRAME}\n# ROS 1: rosrun tf2_ros static_transform_publisher {args} {PARENT_FRAME} {CHILD_FRAME}\n{args}\n",
+            xyz[0], xyz[1], xyz[2], q.i, q.j, q.k, q.w
+        );
+        ctx.write("static_transform_publisher.txt", tf.as_bytes())?;
+        Ok(serde_json::json!({
+            "colmap_images": registered,
+            "colmap_points": kept.len(),
+            "observations": obs.len(),
+        }))
+    }
+}
