@@ -243,7 +243,7 @@ fn classical_bad_input_messages_and_exit_codes() {
         "{e}"
     );
     assert!(
-        e.ends_with("error: the chessboard was found in 0 images; 4 are needed for the classical calibration\n"),
+        e.ends_with("error: the chessboard was found usable in 0 images; 4 are needed for the classical calibration\n"),
         "{e}"
     );
     assert!(w.join("chessboard/manifest.json").is_file());

@@ -38,7 +38,7 @@ pub enum ClassicalError {
     BadSquare(f64),
     #[error("OpenCV failed in {context}: {message}")]
     OpenCv { context: String, message: String },
-    #[error("the chessboard was found in {found} images; {needed} are needed for {what}")]
+    #[error("the chessboard was found usable in {found} images; {needed} are needed for {what}")]
     TooFewViews {
         found: usize,
         needed: usize,

@@ -25,6 +25,11 @@ pub const CLASSICAL_FILE: &str = "classical.json";
 
 /// Views the baseline needs at least (calibrateCamera and hand-eye).
 const MIN_VIEWS: usize = 4;
+/// calibrateCamera RMS above which the views are checked one by one, px (clean detections
+/// give about 0.1 px: 0.108 on tabb1, 0.08 on the rendered sample).
+const SUSPECT_RMS_PX: f64 = 0.3;
+/// A view is dropped when leaving it out multiplies the RMS by less than this.
+const LEAVE_ONE_OUT_GAIN: f64 = 0.7;
 /// Hand-eye starts of the joint fit closer than this to an earlier start are skipped.
 const DUPLICATE_START_DEG: f64 = 0.5;
 const DUPLICATE_START_MM: f64 = 5.0;
@@ -198,11 +203,43 @@ impl Stage for ClassicalStage {
             }
             .into());
         }
-        // The order check needs board poses: calibrateCamera does not mind the order.
-        let first = {
+        // The order check needs board poses: calibrateCamera does not mind the order. A wrong
+        // detection (corners found out of their grid on a partly hidden board) spoils it for
+        // every view: such views go first, one at a time, by leave-one-out.
+        let first = loop {
             let v: Vec<(usize, &[[f64; 2]])> =
                 views.iter().map(|(i, c)| (*i, c.as_slice())).collect();
-            calibrate_camera(&board, size, &v, model)?
+            let all = calibrate_camera(&board, size, &v, model)?;
+            if all.rms_px <= SUSPECT_RMS_PX || views.len() <= MIN_VIEWS {
+                break all;
+            }
+            let mut best: Option<(usize, f64)> = None;
+            for k in 0..v.len() {
+                let rest: Vec<(usize, &[[f64; 2]])> = v
+                    .iter()
+                    .enumerate()
+                    .filter(|(j, _)| *j != k)
+                    .map(|(_, x)| *x)
+                    .collect();
+                if let Ok(c) = calibrate_camera(&board, size, &rest, model) {
+                    if best.is_none_or(|b| c.rms_px < b.1) {
+                        best = Some((k, c.rms_px));
+                    }
+                }
+            }
+            match best {
+                Some((k, rms)) if rms < LEAVE_ONE_OUT_GAIN * all.rms_px => {
+                    let (i, _) = views.remove(k);
+                    dropped.push(Dropped {
+                        image: poses.frames[i].image.clone(),
+                        reason: format!(
+                            "corners inconsistent with the other views (calibrateCamera RMS {:.3} px with it, {rms:.3} px without)",
+                            all.rms_px
+                        ),
+                    });
+                }
+                _ => break all,
+            }
         };
         let used_poses: Vec<Rigid> = views.iter().map(|(i, _)| base_from_hand[*i]).collect();
         let check = check_order(&board, &used_poses, &first.cam_from_target);

@@ -112,12 +112,42 @@ fn one(
     cfg.calibrate.pose_prior_deg = Some(robot_deg.max(0.005));
     cfg.calibrate.pose_prior_mm = Some(robot_mm.max(0.01));
     let ws = Workspace::new(dir.path().join("w"));
-    pipeline::run(&ws, &cfg, &RunRequest::default(), &mut |_| {})?;
-    let req = RunRequest {
-        target: Some("compare".into()),
+    // The pattern-free pipeline, then the classical baseline on its own, so that either
+    // failing leaves the other's figures (a failure is reported as NaN).
+    let target = |t: &str| RunRequest {
+        target: Some(t.into()),
         ..Default::default()
     };
-    pipeline::run(&ws, &cfg, &req, &mut |_| {})?;
+    let armcal_ok = pipeline::run(&ws, &cfg, &target("calibrate"), &mut |_| {});
+    let classical_ok = pipeline::run(&ws, &cfg, &target("classical"), &mut |_| {});
+    if let (Err(a), Err(c)) = (&armcal_ok, &classical_ok) {
+        anyhow::bail!("armcal: {a}; classical: {c}");
+    }
+    if armcal_ok.is_err() {
+        // The comparison needs armcal's calibration: the classical figures from its artifact.
+        let c: armcal::pipeline::classical::ClassicalArtifact =
+            ws.read_json("classical", armcal::pipeline::classical::CLASSICAL_FILE)?;
+        let t = &seq.truth;
+        let j = &c.joint.model;
+        let focal = 100.0
+            * (j.intrinsics.alpha_u / t.camera.intrinsics.alpha_u - 1.0)
+                .abs()
+                .max((j.intrinsics.alpha_v / t.camera.intrinsics.alpha_v - 1.0).abs());
+        let pp = (j.intrinsics.u0 - t.camera.intrinsics.u0)
+            .hypot(j.intrinsics.v0 - t.camera.intrinsics.v0);
+        let he = j.cam_from_hand.inverse();
+        let rot = armcal::geometry::rotation::angle_between_deg(
+            &he.rotation.to_rotation_matrix(),
+            &t.hand_from_cam.rotation.to_rotation_matrix(),
+        );
+        let tr = (he.translation.vector - t.hand_from_cam.translation.vector).norm();
+        let h = c
+            .holdout
+            .map(|h| h.prediction.median_px)
+            .unwrap_or(f64::NAN);
+        return Ok(([f64::NAN; 5], [focal, pp, rot, tr, h], c.images.len()));
+    }
+    pipeline::run(&ws, &cfg, &target("compare"), &mut |_| {})?;
     let cmp: CompareArtifact = ws.read_json("compare", COMPARE_FILE)?;
     let views = cmp
         .rows
@@ -140,7 +170,7 @@ fn fmt(e: &Errors) -> String {
 }
 
 pub fn accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
-    println!("armcal (pattern-free) beside the classical joint fit on the chessboard (robot poses fixed), against the ground truth; rendered lab scene with the board on the table, {} images a sequence; hold-out: every 4th image predicted from its robot pose (median px)", a.count);
+    println!("armcal (pattern-free) beside the classical joint fit on the chessboard (robot poses fixed), against the ground truth; rendered lab scene with the board on the table, {} images a sequence; hold-out: every 4th image predicted from its robot pose (median px); NaN: the method failed on that sequence", a.count);
     println!("| seed | sensor noise (grey) | robot noise (deg / mm) | board views | armcal focal (%) | pp (px) | rot (deg) | trans (mm) | hold-out (px) | classical focal (%) | pp (px) | rot (deg) | trans (mm) | hold-out (px) |");
     println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
     let mut levels: Vec<(f64, f64, f64)> = Vec::new();
@@ -150,39 +180,47 @@ pub fn accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
             levels.push((s, d.parse()?, m.parse()?));
         }
     }
-    let mut means = Vec::new();
+    let mut summary = Vec::new();
     for &(s, d, m) in &levels {
-        let mut sum = ([0.0; 5], [0.0; 5], 0usize);
+        // Per method: sums of the errors where it succeeded, successes, failures.
+        let mut sums = [[0.0; 5]; 2];
+        let mut ok = [0usize; 2];
         for &seed in &a.seeds {
-            match one(seed, s, d, m, a.count) {
+            let (ours, theirs) = match one(seed, s, d, m, a.count) {
                 Ok((ours, theirs, views)) => {
                     println!(
                         "| {seed} | {s} | {d} / {m} | {views} | {} | {} |",
                         fmt(&ours),
                         fmt(&theirs)
                     );
-                    for k in 0..5 {
-                        sum.0[k] += ours[k];
-                        sum.1[k] += theirs[k];
-                    }
-                    sum.2 += 1;
+                    (ours, theirs)
                 }
                 Err(e) => {
-                    println!("| {seed} | {s} | {d} / {m} | failed: {e} | | | | | | | | | | |")
+                    println!("| {seed} | {s} | {d} / {m} | failed: {e} | | | | | | | | | | |");
+                    ([f64::NAN; 5], [f64::NAN; 5])
+                }
+            };
+            for (k, e) in [ours, theirs].iter().enumerate() {
+                if e[0].is_finite() {
+                    ok[k] += 1;
+                    for q in 0..5 {
+                        sums[k][q] += e[q];
+                    }
                 }
             }
         }
-        if sum.2 > 0 {
-            let n = sum.2 as f64;
-            means.push((s, d, m, sum.0.map(|x| x / n), sum.1.map(|x| x / n), sum.2));
-        }
+        let mean = |k: usize| sums[k].map(|x| x / ok[k].max(1) as f64);
+        summary.push((s, d, m, mean(0), mean(1), ok));
     }
-    println!("\nmeans over the seeds");
-    println!("| sensor noise (grey) | robot noise (deg / mm) | runs | armcal focal (%) | pp (px) | rot (deg) | trans (mm) | hold-out (px) | classical focal (%) | pp (px) | rot (deg) | trans (mm) | hold-out (px) |");
+    let n = a.seeds.len();
+    println!("\nmeans over the seeds where each method succeeded");
+    println!("| sensor noise (grey) | robot noise (deg / mm) | succeeded: armcal / classical (of {n}) | armcal focal (%) | pp (px) | rot (deg) | trans (mm) | hold-out (px) | classical focal (%) | pp (px) | rot (deg) | trans (mm) | hold-out (px) |");
     println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
-    for (s, d, m, ours, theirs, n) in &means {
+    for (s, d, m, ours, theirs, ok) in &summary {
         println!(
-            "| {s} | {d} / {m} | {n} | {} | {} |",
+            "| {s} | {d} / {m} | {} / {} | {} | {} |",
+            ok[0],
+            ok[1],
             fmt(ours),
             fmt(theirs)
         );
