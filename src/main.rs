@@ -23,6 +23,113 @@ const WORK_CONFIG: &str = "config.toml";
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// Print only warnings and errors (no progress bars).
+    #[arg(long, short, global = true)]
+    quiet: bool,
+    /// Detailed logs (-v: each stage's inputs and outputs, every solver iteration; -vv: more).
+    #[arg(long, short, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
+    /// Logs as JSON lines on stderr, for machines (no progress bars).
+    #[arg(long, global = true)]
+    log_json: bool,
+}
+
+/// How the run is shown: progress bars (on a terminal only) and log lines that do not tear
+/// them.
+struct Ui {
+    multi: indicatif::MultiProgress,
+    bars: bool,
+}
+
+/// Writes log lines above the bars.
+struct AboveBars(indicatif::MultiProgress);
+
+impl std::io::Write for AboveBars {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0.suspend(|| std::io::stderr().write_all(buf))?;
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        std::io::stderr().flush()
+    }
+}
+
+struct IndicatifBar(indicatif::ProgressBar);
+
+impl armcal::util::progress::Bar for IndicatifBar {
+    fn inc(&self, n: u64) {
+        self.0.inc(n);
+    }
+    fn message(&self, text: String) {
+        self.0.set_message(text);
+    }
+    fn finish(&self) {
+        self.0.finish_and_clear();
+    }
+}
+
+impl Drop for IndicatifBar {
+    fn drop(&mut self) {
+        self.0.finish_and_clear();
+    }
+}
+
+impl armcal::util::progress::Progress for Ui {
+    fn bar(&self, stage: &str, what: &str, total: u64) -> Box<dyn armcal::util::progress::Bar> {
+        if !self.bars {
+            return armcal::util::progress::Silent.bar(stage, what, total);
+        }
+        let pb = self.multi.add(indicatif::ProgressBar::new(total));
+        let style = indicatif::ProgressStyle::with_template(
+            "[{prefix}] {bar:30} {pos}/{len} {wide_msg} {per_sec} eta {eta}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+        pb.set_style(style);
+        pb.set_prefix(stage.to_string());
+        pb.set_message(what.to_string());
+        Box::new(IndicatifBar(pb))
+    }
+}
+
+impl Ui {
+    /// Sets up logging (tracing) and the bars from the global flags.
+    fn new(cli: &Cli) -> Ui {
+        use std::io::IsTerminal;
+        let terminal = std::io::stderr().is_terminal();
+        let bars = terminal && !cli.quiet && !cli.log_json;
+        let multi = if bars {
+            indicatif::MultiProgress::new()
+        } else {
+            indicatif::MultiProgress::with_draw_target(indicatif::ProgressDrawTarget::hidden())
+        };
+        let level = match (cli.quiet, cli.verbose) {
+            (true, _) => tracing::Level::WARN,
+            (false, 0) => tracing::Level::INFO,
+            (false, 1) => tracing::Level::DEBUG,
+            _ => tracing::Level::TRACE,
+        };
+        let writer = {
+            let m = multi.clone();
+            move || AboveBars(m.clone())
+        };
+        let builder = tracing_subscriber::fmt()
+            .with_max_level(level)
+            .with_writer(writer)
+            .with_ansi(terminal);
+        // Plain lines by default (what the stages say), timestamps and sources with -v.
+        let _ = if cli.log_json {
+            builder.json().try_init()
+        } else if cli.verbose > 0 {
+            builder.try_init()
+        } else {
+            builder
+                .without_time()
+                .with_level(false)
+                .with_target(false)
+                .try_init()
+        };
+        Ui { multi, bars }
+    }
 }
 
 #[derive(Subcommand)]
@@ -256,12 +363,22 @@ fn save_work_config(work: &Path, config: &Config) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn print_line(line: &str) {
-    eprintln!("{line}");
+/// A line of results on stdout; a closed pipe (`| head`) is not an error.
+fn stdout_line(line: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stdout(), "{line}");
 }
 
-fn real_main() -> anyhow::Result<()> {
-    let cli = Cli::parse();
+/// A line from the pipeline: warnings at warn level, the rest at info.
+fn print_line(line: &str) {
+    if line.contains("] warning:") || line.starts_with("warning:") {
+        tracing::warn!("{line}");
+    } else {
+        tracing::info!("{line}");
+    }
+}
+
+fn real_main(cli: Cli, ui: &Ui) -> anyhow::Result<()> {
     match cli.command {
         Command::Run(a) => {
             let mut config = a.options.apply(Config::default())?;
@@ -276,7 +393,7 @@ fn real_main() -> anyhow::Result<()> {
                 Some(w) => w,
                 None => default_work_dir(&config.inputs.images),
             };
-            eprintln!(
+            tracing::info!(
                 "armcal {}: work directory {}",
                 armcal::runner::VERSION,
                 work.display()
@@ -290,7 +407,7 @@ fn real_main() -> anyhow::Result<()> {
                 until: a.until,
                 force: a.force,
             };
-            pipeline::run_locked(&ws, &lock, &config, &request, &mut print_line)?;
+            pipeline::run_with(&ws, &lock, &config, &request, &mut print_line, ui)?;
         }
         Command::Classical(a) => {
             // A work directory of a pipeline run keeps its options; new inputs replace them.
@@ -305,7 +422,7 @@ fn real_main() -> anyhow::Result<()> {
             config.classical.board = Some(a.board.clone());
             config.classical.square_mm = Some(a.square);
             config.validate()?;
-            eprintln!(
+            tracing::info!(
                 "armcal {}: work directory {}",
                 armcal::runner::VERSION,
                 work.display()
@@ -322,22 +439,22 @@ fn real_main() -> anyhow::Result<()> {
                 },
                 ..Default::default()
             };
-            pipeline::run_locked(&ws, &lock, &config, &request, &mut print_line)?;
+            pipeline::run_with(&ws, &lock, &config, &request, &mut print_line, ui)?;
         }
         Command::Export(a) => {
-            let ws = run_stage("export", a)?;
-            eprintln!("[export] wrote {}", ws.stage_dir("export").display());
+            let ws = run_stage("export", a, ui)?;
+            tracing::info!("[export] wrote {}", ws.stage_dir("export").display());
         }
         Command::Chessboard(a) => {
-            run_stage("chessboard", a)?;
+            run_stage("chessboard", a, ui)?;
         }
         Command::Compare(a) => {
-            let ws = run_stage("compare", a)?;
+            let ws = run_stage("compare", a, ui)?;
             let table = std::fs::read_to_string(
                 ws.artifact_path("compare", pipeline::compare::COMPARE_MARKDOWN),
             )?;
-            println!("{table}");
-            eprintln!(
+            stdout_line(&table);
+            tracing::info!(
                 "[compare] wrote {} and {}",
                 ws.artifact_path("compare", pipeline::compare::COMPARE_FILE)
                     .display(),
@@ -353,32 +470,32 @@ fn real_main() -> anyhow::Result<()> {
                 if !pipeline::in_whole_run(&name, &config) && ws.manifest(&name).is_none() {
                     continue;
                 }
-                println!("{name:<10} {}", status.label());
+                stdout_line(&format!("{name:<10} {}", status.label()));
             }
         }
         Command::Init(a) => {
-            run_stage("init", a)?;
+            run_stage("init", a, ui)?;
         }
         Command::Projective(a) => {
-            run_stage("projective", a)?;
+            run_stage("projective", a, ui)?;
         }
         Command::Upgrade(a) => {
-            run_stage("upgrade", a)?;
+            run_stage("upgrade", a, ui)?;
         }
         Command::Calibrate(a) => {
-            run_stage("calibrate", a)?;
+            run_stage("calibrate", a, ui)?;
         }
         Command::Poses(a) => {
-            run_stage("poses", a)?;
+            run_stage("poses", a, ui)?;
         }
         Command::Motion(a) => {
-            run_stage("motion", a)?;
+            run_stage("motion", a, ui)?;
         }
         Command::Features(a) => {
-            let ws = run_stage("features", a.stage)?;
+            let ws = run_stage("features", a.stage, ui)?;
             if a.draw {
                 let files = pipeline::draw::draw_features(&ws)?;
-                eprintln!(
+                tracing::info!(
                     "[features] drew {} overlays into {}",
                     files.len(),
                     ws.stage_dir("features").join("draw").display()
@@ -386,7 +503,7 @@ fn real_main() -> anyhow::Result<()> {
             }
         }
         Command::Match(a) => {
-            let ws = run_stage("match", a.stage)?;
+            let ws = run_stage("match", a.stage, ui)?;
             if let Some(pair) = a.draw {
                 let config = load_work_config(&ws.root)?;
                 let ratio = armcal::matching::descriptors::RatioTest {
@@ -394,14 +511,14 @@ fn real_main() -> anyhow::Result<()> {
                     mutual: config.matching.mutual,
                 };
                 let file = pipeline::draw::draw_match(&ws, &pair[0], &pair[1], ratio)?;
-                eprintln!("[match] drew {}", file.display());
+                tracing::info!("[match] drew {}", file.display());
             }
         }
         Command::Tracks(a) => {
-            let ws = run_stage("tracks", a.stage)?;
+            let ws = run_stage("tracks", a.stage, ui)?;
             if a.draw {
                 let files = pipeline::draw::draw_tracks(&ws)?;
-                eprintln!(
+                tracing::info!(
                     "[tracks] drew {} overlays and the longest tracks' patches into {}",
                     files.len() - 1,
                     ws.stage_dir("tracks").join("draw").display()
@@ -412,7 +529,7 @@ fn real_main() -> anyhow::Result<()> {
     Ok(())
 }
 
-fn run_stage(stage: &str, a: StageArgs) -> anyhow::Result<Workspace> {
+fn run_stage(stage: &str, a: StageArgs, ui: &Ui) -> anyhow::Result<Workspace> {
     let config = a.options.apply(load_work_config(&a.work)?)?;
     let ws = Workspace::new(&a.work);
     let lock = ws.lock()?;
@@ -426,15 +543,23 @@ fn run_stage(stage: &str, a: StageArgs) -> anyhow::Result<Workspace> {
         },
         ..Default::default()
     };
-    pipeline::run_locked(&ws, &lock, &config, &request, &mut print_line)?;
+    pipeline::run_with(&ws, &lock, &config, &request, &mut print_line, ui)?;
     Ok(ws)
 }
 
 fn main() -> ExitCode {
-    match real_main() {
+    let cli = Cli::parse();
+    let ui = Ui::new(&cli);
+    let json = cli.log_json;
+    match real_main(cli, &ui) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            let _ = ui.multi.clear();
+            if json {
+                tracing::error!("{e}");
+            } else {
+                eprintln!("error: {e}");
+            }
             let code = e
                 .downcast_ref::<armcal::Error>()
                 .map(|e| e.exit_code())

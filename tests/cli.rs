@@ -190,10 +190,13 @@ fn default_work_dir_is_beside_the_images_and_one_stage_reruns_alone() {
     // The option is kept in the work directory: motion is done with it, and only the stages
     // that read the motion check are stale.
     let o = armcal(&["status", "--work", s(&work)]);
+    let config = armcal::options::Config::default();
     let want: String = armcal::pipeline::stage_names()
         .iter()
+        .filter(|n| armcal::pipeline::in_whole_run(n, &config))
         .map(|n| match *n {
             "upgrade" | "calibrate" => format!("{n:<10} stale: upstream stage `motion` changed\n"),
+            "export" => format!("{n:<10} stale: upstream stage `calibrate` is not done\n"),
             _ => format!("{n:<10} done\n"),
         })
         .collect();

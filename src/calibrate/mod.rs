@@ -449,6 +449,7 @@ fn solve_lm(
             let cn = total(cost(&trial, obs, hand_from_base, prior), w);
             if cn < c {
                 let rel = (c - cn) / c.max(1e-300);
+                tracing::debug!(target: "armcal::calibrate", iteration = it, cost = cn, lambda, "metric fit step");
                 *model = trial;
                 c = cn;
                 lambda = (lambda / 3.0).max(1e-12);

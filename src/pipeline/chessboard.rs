@@ -52,6 +52,7 @@ impl Stage for ChessboardStage {
         let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
         let previous_threads = opencv::core::get_num_threads().unwrap_or(-1);
         let _ = opencv::core::set_num_threads(1);
+        let bar = ctx.bar("chessboard", "images", poses.frames.len() as u64);
         let results: Vec<Result<(ImageCorners, (u32, u32)), Error>> = poses
             .frames
             .par_iter()
@@ -64,6 +65,7 @@ impl Stage for ChessboardStage {
                 let gray = decode_gray(&frame.image, &bytes)?;
                 let size = (gray.cols() as u32, gray.rows() as u32);
                 let c = corners::detect(&gray, &board)?;
+                bar.inc(1);
                 Ok((
                     ImageCorners {
                         image: frame.image.clone(),
@@ -74,6 +76,7 @@ impl Stage for ChessboardStage {
             })
             .collect();
         let _ = opencv::core::set_num_threads(previous_threads);
+        bar.finish();
         let mut images = Vec::with_capacity(results.len());
         let mut size = (0, 0);
         for r in results {

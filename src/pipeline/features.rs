@@ -84,6 +84,7 @@ impl Stage for FeaturesStage {
         let previous_threads = opencv::core::get_num_threads().unwrap_or(-1);
         let _ = opencv::core::set_num_threads(1);
         let mask = std::sync::OnceLock::new();
+        let bar = ctx.bar("features", "images", poses.frames.len() as u64);
         let ctx_ref = &*ctx;
         let results: Vec<Result<Done, Error>> = poses
             .frames
@@ -101,6 +102,7 @@ impl Stage for FeaturesStage {
                 let gray = decode_gray(&frame.image, &bytes)?;
                 let size = (gray.cols() as u32, gray.rows() as u32);
                 drop(bytes);
+                bar.inc(1);
                 if let (Some(k), Some(d)) = (ctx_ref.reuse(&kp_file), ctx_ref.reuse(&desc_file)) {
                     if let Ok(f) = ImageFeatures::from_npy(&k, &d) {
                         let entry = FeatureEntry {

@@ -75,11 +75,13 @@ impl Stage for MatchStage {
             ratio: o.ratio,
             mutual: o.mutual,
         };
+        let bar = ctx.bar("match", "pairs", pairs.len() as u64);
         let results: Vec<(PairReport, Vec<(u32, u32)>)> = pairs
             .par_iter()
             .enumerate()
             .map(|(k, &(a, b))| {
                 let putative = match_brute_force(&descriptors[a], &descriptors[b], test);
+                bar.inc(1);
                 verify_pair(
                     a,
                     b,

@@ -112,10 +112,29 @@ pub fn run(
 /// work directory's config.toml).
 pub fn run_locked(
     ws: &Workspace,
+    lock: &crate::runner::WorkLock,
+    config: &Config,
+    request: &RunRequest,
+    log: &mut dyn FnMut(&str),
+) -> Result<(), Error> {
+    run_with(
+        ws,
+        lock,
+        config,
+        request,
+        log,
+        &crate::util::progress::Silent,
+    )
+}
+
+/// [`run_locked`], with the stages' progress shown through `progress`.
+pub fn run_with(
+    ws: &Workspace,
     _lock: &crate::runner::WorkLock,
     config: &Config,
     request: &RunRequest,
     log: &mut dyn FnMut(&str),
+    progress: &dyn crate::util::progress::Progress,
 ) -> Result<(), Error> {
     config.validate()?;
     let stages = stages();
@@ -166,7 +185,7 @@ pub fn run_locked(
                     other => other.label(),
                 };
                 log(&format!("[{name}] running ({why})"));
-                let m = ws.execute(stage.as_ref(), config)?;
+                let m = ws.execute_with(stage.as_ref(), config, progress)?;
                 log(&format!(
                     "[{name}] done in {:.2} s: {}",
                     m.wall_time_s, m.counts

@@ -283,6 +283,7 @@ impl Stage for ProjectiveStage {
         let mut history = Vec::new();
         let mut last_bundle = 2usize;
         let mut registered = 2;
+        let bar = ctx.bar("projective", "views", n.saturating_sub(2) as u64);
         loop {
             // The unregistered view seeing the most reconstructed points.
             let mut counts = vec![0usize; n];
@@ -297,6 +298,7 @@ impl Stage for ProjectiveStage {
                 .filter(|&i| st.cams[i].is_none() && failed[i].is_none())
                 .max_by_key(|&i| (counts[i], std::cmp::Reverse(i)));
             let Some(v) = next else { break };
+            bar.inc(1);
             let data: Vec<Observation2d3d> = (0..tracks.len())
                 .filter_map(|t| {
                     let s = st.points[t]?;

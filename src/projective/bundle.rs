@@ -730,6 +730,7 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
                 cost = new_cost;
                 lambda = (lambda / 3.0).max(o.min_lambda);
                 report.final_rms_px = rms;
+                tracing::debug!(target: "armcal::bundle", cost, rms_px = rms, lambda, "projective bundle adjustment step");
                 report.iterations.push(Iteration {
                     cost,
                     rms_px: rms,

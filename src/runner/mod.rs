@@ -363,6 +363,16 @@ impl Workspace {
 
     /// Runs one stage unconditionally: removes its manifest, runs it, writes the manifest.
     pub fn execute(&self, stage: &dyn Stage, config: &Config) -> Result<Manifest, crate::Error> {
+        self.execute_with(stage, config, &crate::util::progress::Silent)
+    }
+
+    /// [`Self::execute`], with the stage's progress shown through `progress`.
+    pub fn execute_with(
+        &self,
+        stage: &dyn Stage,
+        config: &Config,
+        progress: &dyn crate::util::progress::Progress,
+    ) -> Result<Manifest, crate::Error> {
         let name = stage.name();
         let inputs = match self.expected_inputs(stage, config)? {
             Ok(i) => i,
@@ -402,7 +412,9 @@ impl Workspace {
             outputs: Mutex::new(BTreeMap::new()),
             notes: Mutex::new(Vec::new()),
             pause,
+            progress,
         };
+        tracing::debug!(stage = name, inputs = ?inputs, "running");
         let counts = stage.run(&mut ctx)?;
         let notes = ctx.notes.into_inner().unwrap_or_else(|e| e.into_inner());
         let outputs = ctx.outputs.into_inner().unwrap_or_else(|e| e.into_inner());
@@ -421,6 +433,7 @@ impl Workspace {
         };
         let bytes = serde_json::to_vec_pretty(&manifest).unwrap_or_default();
         write_atomic(&manifest_path, &bytes).map_err(RunnerError::from)?;
+        tracing::debug!(stage = name, outputs = ?manifest.outputs, fingerprint = %manifest.fingerprint, "done");
         Ok(manifest)
     }
 }
@@ -448,6 +461,7 @@ pub struct StageContext<'a> {
     outputs: Mutex<BTreeMap<String, String>>,
     notes: Mutex<Vec<String>>,
     pause: Option<Duration>,
+    progress: &'a dyn crate::util::progress::Progress,
 }
 
 impl StageContext<'_> {
@@ -457,6 +471,11 @@ impl StageContext<'_> {
     }
 
     /// Writes an artifact atomically and records its hash.
+    /// A progress bar for `total` units of `what` in this stage.
+    pub fn bar(&self, stage: &str, what: &str, total: u64) -> Box<dyn crate::util::progress::Bar> {
+        self.progress.bar(stage, what, total)
+    }
+
     /// A note on how this run went (kept in the manifest's `notes` and printed), for what is
     /// not part of the result.
     pub fn note(&self, line: String) {

@@ -335,6 +335,7 @@ pub fn solve(
         let c_px = t.try_inverse().map(|ti| ti * cn).unwrap_or(cn);
         let c_px = c_px / c_px[(2, 2)];
         let real = plausible(&c_px, width, height);
+        tracing::debug!(target: "armcal::upgrade", rotation_deg = ?[rv.x, rv.y, rv.z], linear_cost, final_cost = c, condition = cond, plausible = real, "start");
         starts.push(Start {
             rotation_deg: [rv.x, rv.y, rv.z],
             linear_cost: finite(linear_cost),

@@ -5,6 +5,7 @@ pub mod fsio;
 pub mod hash;
 pub mod natural;
 pub mod npy;
+pub mod progress;
 pub mod sparse_cholesky;
 
 pub use fsio::{write_atomic, FsError};
