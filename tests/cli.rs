@@ -202,3 +202,62 @@ fn default_work_dir_is_beside_the_images_and_one_stage_reruns_alone() {
         .collect();
     assert_eq!(String::from_utf8_lossy(&o.stdout), want);
 }
+
+#[test]
+fn quiet_json_logs_and_progress_bars_only_on_a_terminal() {
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = common::sample_subset(d.path(), 4);
+    let run = |work: &str, extra: &[&str]| {
+        let mut args = vec![
+            "run",
+            s(&images),
+            s(&poses),
+            "--work",
+            work,
+            "--until",
+            "features",
+        ];
+        args.extend_from_slice(extra);
+        armcal(&args)
+    };
+    let w1 = d.path().join("w1");
+    let o = run(s(&w1), &["--quiet"]);
+    assert!(o.status.success());
+    assert_eq!(stderr(&o), "", "--quiet prints nothing on success");
+    let w2 = d.path().join("w2");
+    let o = run(s(&w2), &["--log-json"]);
+    assert!(o.status.success());
+    let lines: Vec<serde_json::Value> = stderr(&o)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{l}: {e}")))
+        .collect();
+    assert!(lines.iter().all(|l| l["level"] == "INFO"));
+    assert!(lines
+        .iter()
+        .any(|l| l["fields"]["message"] == "[features] running (missing: never run)"));
+    // Not a terminal: no bar characters in the plain log either.
+    let o = run(s(&d.path().join("w3")), &[]);
+    assert!(!stderr(&o).contains('\u{2588}') && !stderr(&o).contains("eta"), "{}", stderr(&o));
+    // On a terminal (util-linux `script` gives the process a pseudo-terminal) the features
+    // stage draws its bar.
+    if std::process::Command::new("script").arg("--version").output().is_err() {
+        eprintln!("SKIPPED the terminal half: `script` (util-linux) is absent");
+        return;
+    }
+    let w4 = d.path().join("w4");
+    let cmd = format!(
+        "{} run {} {} --work {} --until features",
+        env!("CARGO_BIN_EXE_armcal"),
+        s(&images),
+        s(&poses),
+        s(&w4)
+    );
+    let o = std::process::Command::new("script")
+        .args(["-qec", &cmd, "/dev/null"])
+        .output()
+        .unwrap();
+    let shown = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{shown}");
+    assert!(shown.contains("[features]") && shown.contains("images"), "{shown}");
+    assert!(shown.contains("4/4") || shown.contains("eta"), "no bar drawn: {shown}");
+}
