@@ -30,6 +30,7 @@ pub mod pipeline;
 pub mod poses;
 pub mod projective;
 pub mod render;
+pub mod report;
 pub mod runner;
 pub mod tracks;
 pub mod upgrade;

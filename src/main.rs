@@ -162,6 +162,8 @@ enum Command {
     /// The classical baseline on a visible chessboard: corners, calibrateCamera (all views and
     /// disjoint subsets), the OpenCV hand-eye methods, the joint refinement, the hold-out check.
     Classical(ClassicalArgs),
+    /// The HTML report of a work directory (also written at the end of `run`).
+    Report(StageArgs),
     /// Stage `chessboard` alone: the board's corners in every image.
     Chessboard(StageArgs),
     /// The paper's Table 1 for a work directory: classical rows, armcal's, the ground truth
@@ -445,6 +447,14 @@ fn real_main(cli: Cli, ui: &Ui) -> anyhow::Result<()> {
             let ws = run_stage("export", a, ui)?;
             tracing::info!("[export] wrote {}", ws.stage_dir("export").display());
         }
+        Command::Report(a) => {
+            let ws = run_stage("report", a, ui)?;
+            tracing::info!(
+                "[report] wrote {}",
+                ws.artifact_path("report", armcal::pipeline::report::REPORT_FILE)
+                    .display()
+            );
+        }
         Command::Chessboard(a) => {
             run_stage("chessboard", a, ui)?;
         }
@@ -461,6 +471,14 @@ fn real_main(cli: Cli, ui: &Ui) -> anyhow::Result<()> {
                 ws.artifact_path("compare", pipeline::compare::COMPARE_MARKDOWN)
                     .display()
             );
+            // The report shows the comparison: refresh it.
+            let config = load_work_config(&ws.root)?;
+            let lock = ws.lock()?;
+            let request = RunRequest {
+                target: Some("report".into()),
+                ..Default::default()
+            };
+            pipeline::run_with(&ws, &lock, &config, &request, &mut print_line, ui)?;
         }
         Command::Status(a) => {
             let config = load_work_config(&a.work)?;

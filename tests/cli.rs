@@ -237,10 +237,18 @@ fn quiet_json_logs_and_progress_bars_only_on_a_terminal() {
         .any(|l| l["fields"]["message"] == "[features] running (missing: never run)"));
     // Not a terminal: no bar characters in the plain log either.
     let o = run(s(&d.path().join("w3")), &[]);
-    assert!(!stderr(&o).contains('\u{2588}') && !stderr(&o).contains("eta"), "{}", stderr(&o));
+    assert!(
+        !stderr(&o).contains('\u{2588}') && !stderr(&o).contains("eta"),
+        "{}",
+        stderr(&o)
+    );
     // On a terminal (util-linux `script` gives the process a pseudo-terminal) the features
     // stage draws its bar.
-    if std::process::Command::new("script").arg("--version").output().is_err() {
+    if std::process::Command::new("script")
+        .arg("--version")
+        .output()
+        .is_err()
+    {
         eprintln!("SKIPPED the terminal half: `script` (util-linux) is absent");
         return;
     }
@@ -258,6 +266,12 @@ fn quiet_json_logs_and_progress_bars_only_on_a_terminal() {
         .unwrap();
     let shown = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{shown}");
-    assert!(shown.contains("[features]") && shown.contains("images"), "{shown}");
-    assert!(shown.contains("4/4") || shown.contains("eta"), "no bar drawn: {shown}");
+    assert!(
+        shown.contains("[features]") && shown.contains("images"),
+        "{shown}"
+    );
+    assert!(
+        shown.contains("4/4") || shown.contains("eta"),
+        "no bar drawn: {shown}"
+    );
 }

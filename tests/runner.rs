@@ -180,12 +180,13 @@ fn recomputes_a_truncated_or_edited_artifact() {
     );
 }
 
-/// The stages `armcal run` runs with the default options.
+/// The stages `armcal run` runs with the default options, but the report: it shows the stage
+/// timings, a record of the run rather than a result.
 fn run_stages() -> Vec<&'static str> {
     let c = Config::default();
     pipeline::stage_names()
         .into_iter()
-        .filter(|s| pipeline::in_whole_run(s, &c))
+        .filter(|s| pipeline::in_whole_run(s, &c) && *s != "report")
         .collect()
 }
 

@@ -1,11 +1,14 @@
 #!/usr/bin/env bash
 # Installs what armcal needs and a fresh Debian machine lacks: the Debian packages of OpenCV
 # and clang (the opencv crate's bindings are generated with libclang), then the Rust crates.
+# With --tests, also Debian's chromium (the report test renders the HTML report headless).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+packages=(libopencv-dev clang libclang-dev pkg-config)
+[ "${1:-}" = "--tests" ] && packages+=(chromium)
 missing=()
-for pkg in libopencv-dev clang libclang-dev pkg-config; do
+for pkg in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
 done
 if [ ${#missing[@]} -gt 0 ]; then

@@ -4,5 +4,5 @@
 # it is absent.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-tools/setup.sh
+tools/setup.sh --tests
 cargo test --release --locked "$@"

@@ -143,6 +143,11 @@ fn apply(model: &MetricModel, g: &[f64; GLOBALS]) -> (Camera, Rigid) {
     )
 }
 
+/// A reported pose with its estimated correction applied: exp([w, t]) hand_i_from_base.
+pub fn corrected_pose(hand_from_base: &Rigid, correction: &[f64; 6]) -> Rigid {
+    corrected(hand_from_base, correction, &[0.0; 6])
+}
+
 fn corrected(hand_from_base: &Rigid, c: &[f64; 6], d: &[f64; 6]) -> Rigid {
     rigid(
         Rotation3::from_scaled_axis(Vector3::new(c[0] + d[0], c[1] + d[1], c[2] + d[2])),

@@ -56,6 +56,10 @@ pub struct CalibrationArtifact {
     pub fit: FitReport,
     pub upgrade_start: UpgradeStart,
     pub motion_check: MotionReport,
+    /// Per image, the estimated pose correction (rotation vector rad, translation mm): the fit
+    /// predicts with exp([w, t]) hand_i_from_base (all zero when the poses are held fixed).
+    #[serde(default)]
+    pub pose_corrections: Vec<[f64; 6]>,
 }
 
 /// Where the fit started (the upgrade's values), to see what the bundle adjustment changed.
@@ -254,6 +258,7 @@ impl Stage for CalibrateStage {
                 hand_from_cam: up.hand_from_cam,
             },
             motion_check: motion,
+            pose_corrections: model.pose_corrections.clone(),
         };
         ctx.write_json(CALIBRATION_FILE, &art)?;
         ctx.write("points.ply", ply(&model.points).as_bytes())?;

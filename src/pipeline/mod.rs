@@ -19,6 +19,7 @@ pub mod matching;
 pub mod motion;
 pub mod poses;
 pub mod projective;
+pub mod report;
 pub mod tracks;
 pub mod upgrade;
 
@@ -37,6 +38,7 @@ pub use matching::MatchStage;
 pub use motion::MotionStage;
 pub use poses::{Frame, PosesArtifact, PosesStage};
 pub use projective::ProjectiveStage;
+pub use report::ReportStage;
 pub use tracks::TracksStage;
 pub use upgrade::UpgradeStage;
 
@@ -57,6 +59,7 @@ pub fn stages() -> Vec<Box<dyn Stage>> {
         Box::new(ChessboardStage),
         Box::new(ClassicalStage),
         Box::new(CompareStage),
+        Box::new(ReportStage),
     ]
 }
 

@@ -1,0 +1,261 @@
+//! Stage `report`: one self-contained HTML page (`report.html`: inline SVG and CSS, no script,
+//! no network) drawn from the artifacts: the result as the paper's Table 1 row with standard
+//! deviations, the hand-eye transform, the motion-check figures, the reprojection residual
+//! histogram, the RMS per view, the residual vectors over the image (distortion left over
+//! shows there), the track lengths, the camera trajectory and the metric scene from above and
+//! from the side in the base frame, the comparison tables where stage `compare` has run, and
+//! the stage timings. Also `armcal report --work DIR`.
+
+use std::fmt::Write;
+
+use crate::calibrate::corrected_pose;
+use crate::geometry::{Camera, Rigid};
+use crate::motion::MotionReport;
+use crate::options::Config;
+use crate::report::{bars, histogram, map, markdown_to_html, quiver};
+use crate::runner::{Stage, StageContext};
+use crate::Error;
+
+use super::calibrate::{CalibrationArtifact, CALIBRATION_FILE, POINTS_FILE};
+use super::motion::MOTION_FILE;
+use super::poses::{PosesArtifact, POSES_FILE};
+use super::tracks::{load_tracks, TrackStats, TRACK_STATS_FILE};
+
+pub const REPORT_FILE: &str = "report.html";
+/// At most this many residual arrows and map points are drawn (a subsample in a fixed order).
+const MAX_ARROWS: usize = 3000;
+const MAX_MAP_POINTS: usize = 6000;
+/// Residual arrows are drawn this many times longer than they are.
+const ARROW_SCALE: f64 = 20.0;
+
+pub struct ReportStage;
+
+fn esc(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+}
+
+/// Every k-th element so that at most `max` remain (deterministic).
+fn thin<T: Clone>(v: &[T], max: usize) -> Vec<T> {
+    let k = v.len().div_ceil(max.max(1)).max(1);
+    v.iter().step_by(k).cloned().collect()
+}
+
+impl Stage for ReportStage {
+    fn name(&self) -> &'static str {
+        "report"
+    }
+    fn upstream(&self) -> &'static [&'static str] {
+        &["poses", "motion", "tracks", "calibrate"]
+    }
+    fn optional_upstream(&self) -> &'static [&'static str] {
+        &["compare"]
+    }
+    fn options(&self, _config: &Config) -> serde_json::Value {
+        serde_json::json!({})
+    }
+    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+        let ws = ctx.ws;
+        let poses: PosesArtifact = ws.read_json("poses", POSES_FILE)?;
+        let motion: MotionReport = ws.read_json("motion", MOTION_FILE)?;
+        let stats: TrackStats = ws.read_json("tracks", TRACK_STATS_FILE)?;
+        let cal: CalibrationArtifact = ws.read_json("calibrate", CALIBRATION_FILE)?;
+        let (rows, n) = ws.read_npy::<f64>("calibrate", POINTS_FILE, 4)?;
+        let tracks = load_tracks(ws)?;
+        let cam = Camera {
+            width: cal.image_width,
+            height: cal.image_height,
+            intrinsics: cal.intrinsics,
+            distortion: cal.distortion,
+        };
+        let x = cal.hand_eye.cam_from_hand;
+        // The cameras as the fit has them (reported poses with their corrections).
+        let cam_from_base: Vec<Rigid> = poses
+            .frames
+            .iter()
+            .enumerate()
+            .map(|(i, f)| {
+                let h = f.base_from_hand.inverse();
+                let h = cal
+                    .pose_corrections
+                    .get(i)
+                    .map(|c| corrected_pose(&h, c))
+                    .unwrap_or(h);
+                x * h
+            })
+            .collect();
+        let limit = ctx.config.calibrate.max_reprojection_px;
+        let mut residuals = Vec::new();
+        let mut arrows = Vec::new();
+        let mut pts = Vec::with_capacity(n);
+        for r in 0..n {
+            let t = rows[4 * r] as usize;
+            let p = nalgebra::Point3::new(rows[4 * r + 1], rows[4 * r + 2], rows[4 * r + 3]);
+            pts.push(p);
+            for o in tracks.get(t).map(Vec::as_slice).unwrap_or(&[]) {
+                let Some(c) = cam_from_base.get(o.0 as usize) else {
+                    continue;
+                };
+                if let Some(q) = cam.project(&(c * p)) {
+                    let d = [q.x - o.2, q.y - o.3];
+                    let e = d[0].hypot(d[1]);
+                    if e <= limit {
+                        residuals.push(e);
+                        arrows.push(([o.2, o.3], d));
+                    }
+                }
+            }
+        }
+        let c = &cal.intrinsics;
+        let sd = |k: &str| cal.std_dev.get(k).copied().unwrap_or(0.0);
+        let t = cal.hand_eye.hand_from_cam_translation_mm;
+        let rv = cal
+            .hand_eye
+            .hand_from_cam
+            .rotation
+            .scaled_axis()
+            .map(f64::to_degrees);
+        let d = &cal.distortion;
+        let mut html = String::new();
+        let _ = write!(
+            html,
+            r#"<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>armcal report</title>
+<style>body{{font-family:sans-serif;max-width:1180px;margin:1em auto;color:#222}}table{{border-collapse:collapse;margin:0.5em 0}}td,th{{border:1px solid #bbb;padding:3px 8px;text-align:right}}th{{background:#eee}}.plots{{display:flex;flex-wrap:wrap;gap:8px}}h2{{border-bottom:1px solid #ccc}}</style>
+</head><body>
+<h1>armcal calibration report</h1>
+<p>{} images from <code>{}</code>, poses from <code>{}</code>; armcal {}.</p>
+<h2>Result</h2>
+<table id="result"><tr><th>alpha_u</th><th>alpha_v</th><th>alpha_u/alpha_v</th><th>r</th><th>u0</th><th>v0</th><th>RMS (px)</th></tr>
+<tr><td>{:.2} &plusmn; {:.2}</td><td>{:.2} &plusmn; {:.2}</td><td>{:.4}</td><td>{:.2} &plusmn; {:.2}</td><td>{:.2} &plusmn; {:.2}</td><td>{:.2} &plusmn; {:.2}</td><td>{:.3}</td></tr></table>
+<p>Distortion (OpenCV): k1 {:.5} &plusmn; {:.5}, k2 {:.5} &plusmn; {:.5}, p1 {:.6}, p2 {:.6}, k3 {:.5}.</p>
+<p>hand_from_cam: rotation vector ({:.3}, {:.3}, {:.3}) deg (&plusmn; {:.3} deg), translation ({:.2}, {:.2}, {:.2}) mm (cam_from_hand translation &plusmn; {:.2}, {:.2}, {:.2} mm).</p>
+<h2>Motion check (section 4.1)</h2>
+<p>Verdict: <b>{:?}</b> over {} motions ({} rotating); largest angle between rotation axes {:.2} deg; largest |t.n|/|t| {:.3}; singular values of the stacked axes {:.3} {:.3} {:.3}.{}</p>
+"#,
+            poses.frames.len(),
+            esc(&poses.images_dir.display().to_string()),
+            esc(&poses.pose_source.display().to_string()),
+            crate::runner::VERSION,
+            c.alpha_u,
+            sd("alpha_u"),
+            c.alpha_v,
+            sd("alpha_v"),
+            c.alpha_u / c.alpha_v,
+            c.skew,
+            sd("skew"),
+            c.u0,
+            sd("u0"),
+            c.v0,
+            sd("v0"),
+            cal.fit.rms_px,
+            d.k1,
+            sd("k1"),
+            d.k2,
+            sd("k2"),
+            d.p1,
+            d.p2,
+            d.k3,
+            rv.x,
+            rv.y,
+            rv.z,
+            cal.hand_eye_rotation_std_deg,
+            t[0],
+            t[1],
+            t[2],
+            sd("t_x"),
+            sd("t_y"),
+            sd("t_z"),
+            motion.verdict,
+            motion.motions.len(),
+            motion.rotating_motions,
+            motion.max_axis_angle_deg,
+            motion.max_axial_ratio,
+            motion.axis_singular_values[0],
+            motion.axis_singular_values[1],
+            motion.axis_singular_values[2],
+            if motion.reasons.is_empty() {
+                String::new()
+            } else {
+                format!(" {}", esc(&motion.reasons.join(" ")))
+            }
+        );
+        html.push_str("<h2>Reprojection</h2><div class=\"plots\">");
+        html.push_str(&histogram(
+            "Reprojection residuals",
+            "residual (px)",
+            &residuals,
+            40,
+            Some(limit.min(2.0)),
+        ));
+        html.push_str(&bars("RMS per view", "RMS (px)", &cal.fit.rms_per_view_px));
+        html.push_str(&quiver(
+            &format!("Residual vectors (x{ARROW_SCALE})"),
+            cal.image_width as f64,
+            cal.image_height as f64,
+            &thin(&arrows, MAX_ARROWS),
+            ARROW_SCALE,
+        ));
+        let lengths: Vec<f64> = stats
+            .length_histogram
+            .iter()
+            .enumerate()
+            .flat_map(|(len, &count)| std::iter::repeat_n(len as f64, count))
+            .collect();
+        html.push_str(&histogram(
+            "Track lengths",
+            "images per track",
+            &lengths,
+            stats.length_histogram.len().max(2),
+            Some(stats.length_histogram.len() as f64),
+        ));
+        html.push_str(
+            "</div><h2>Cameras and scene (robot base frame, mm)</h2><div class=\"plots\">",
+        );
+        let base_from_cam: Vec<Rigid> = cam_from_base.iter().map(|c| c.inverse()).collect();
+        let axis = |b: &Rigid| b.rotation * nalgebra::Vector3::z();
+        let pts = thin(&pts, MAX_MAP_POINTS);
+        let top: Vec<[f64; 2]> = pts.iter().map(|p| [p.x, p.y]).collect();
+        let side: Vec<[f64; 2]> = pts.iter().map(|p| [p.x, p.z]).collect();
+        let cams_top: Vec<([f64; 2], [f64; 2])> = base_from_cam
+            .iter()
+            .map(|b| {
+                let (o, a) = (b.translation.vector, axis(b));
+                ([o.x, o.y], [a.x, a.y])
+            })
+            .collect();
+        let cams_side: Vec<([f64; 2], [f64; 2])> = base_from_cam
+            .iter()
+            .map(|b| {
+                let (o, a) = (b.translation.vector, axis(b));
+                ([o.x, o.z], [a.x, a.z])
+            })
+            .collect();
+        html.push_str(&map("From above", "x (mm)", "y (mm)", &top, &cams_top));
+        html.push_str(&map("From the side", "x (mm)", "z (mm)", &side, &cams_side));
+        html.push_str("</div>");
+        if ws.manifest("compare").is_some() {
+            let md = ws.read_artifact("compare", super::compare::COMPARE_MARKDOWN)?;
+            html.push_str("<h2>Comparison</h2>");
+            html.push_str(&markdown_to_html(&String::from_utf8_lossy(&md)));
+        }
+        html.push_str("<h2>Stage timings</h2><table id=\"timings\"><tr><th>stage</th><th>wall time (s)</th></tr>");
+        let mut total = 0.0;
+        for s in super::stage_names() {
+            if let Some(m) = ws.manifest(s) {
+                total += m.wall_time_s;
+                let _ = write!(html, "<tr><td>{s}</td><td>{:.2}</td></tr>", m.wall_time_s);
+            }
+        }
+        let _ = write!(
+            html,
+            "<tr><th>total</th><th>{total:.2}</th></tr></table>\n<p>{} residuals within {limit} px, {} points, {} tracks.</p>\n</body></html>\n",
+            residuals.len(),
+            n,
+            stats.tracks
+        );
+        ctx.write(REPORT_FILE, html.as_bytes())?;
+        Ok(serde_json::json!({ "residuals": residuals.len(), "points": n }))
+    }
+}

@@ -1,0 +1,100 @@
+//! The HTML report: self-contained (no network, no script), holding the calibration's
+//! numbers, and rendered by a real headless browser (Debian's chromium; tools/test.sh
+//! installs it, the test skips with a message where it is absent).
+
+mod common;
+
+use armcal::pipeline::calibrate::{CalibrationArtifact, CALIBRATION_FILE};
+use armcal::pipeline::report::REPORT_FILE;
+
+#[test]
+fn report_is_self_contained_and_renders_in_a_headless_browser() {
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = common::sample_subset(d.path(), 6);
+    let (ws, log) = common::run_pipeline(
+        &images,
+        &poses,
+        &d.path().join("w"),
+        armcal::options::Config::default(),
+        None,
+    )
+    .unwrap();
+    assert!(
+        log.iter().any(|l| l.starts_with("[report] done")),
+        "{log:?}"
+    );
+    let path = ws.artifact_path("report", REPORT_FILE);
+    let html = std::fs::read_to_string(&path).unwrap();
+    let cal: CalibrationArtifact = ws.read_json("calibrate", CALIBRATION_FILE).unwrap();
+    let alpha_u = format!("{:.2}", cal.intrinsics.alpha_u);
+    assert!(html.contains(&alpha_u), "alpha_u {alpha_u} missing");
+    assert!(
+        !html.contains("<script"),
+        "the report must not need scripts"
+    );
+    for remote in ["src=\"http", "href=\"http", "url(http", "@import"] {
+        assert!(!html.contains(remote), "the report fetches {remote}");
+    }
+    assert_eq!(html.matches("<svg").count(), 6, "six plots");
+
+    let chromium = ["chromium", "chromium-browser"].into_iter().find(|c| {
+        std::process::Command::new(c)
+            .arg("--version")
+            .output()
+            .is_ok()
+    });
+    let Some(chromium) = chromium else {
+        eprintln!("SKIPPED the browser half: no chromium (tools/setup.sh --tests installs it)");
+        return;
+    };
+    let url = format!("file://{}", path.display());
+    let flags = [
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--hide-scrollbars",
+    ];
+    let dom = std::process::Command::new(chromium)
+        .args(flags)
+        .args(["--dump-dom", &url])
+        .output()
+        .unwrap();
+    assert!(
+        dom.status.success(),
+        "{}",
+        String::from_utf8_lossy(&dom.stderr)
+    );
+    let dom = String::from_utf8_lossy(&dom.stdout);
+    // The browser parsed the page: the tables and plots are in its DOM with the numbers.
+    assert!(dom.contains("<table id=\"result\">"), "{dom:.300}");
+    assert!(dom.contains(&alpha_u));
+    assert!(dom.contains("Reprojection residuals") && dom.matches("<svg").count() == 6);
+    let png = d.path().join("report.png");
+    let shot = std::process::Command::new(chromium)
+        .args(flags)
+        .args([
+            "--window-size=1200,2400",
+            &format!("--screenshot={}", png.display()),
+            &url,
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        shot.status.success(),
+        "{}",
+        String::from_utf8_lossy(&shot.stderr)
+    );
+    // A rendered page of plots is far from blank: many distinct bytes in a large PNG.
+    let bytes = std::fs::read(&png).unwrap();
+    assert!(
+        bytes.starts_with(b"\x89PNG") && bytes.len() > 50_000,
+        "{} bytes",
+        bytes.len()
+    );
+    let img = image::load_from_memory(&bytes).unwrap().to_luma8();
+    let dark = img.pixels().filter(|p| p[0] < 128).count();
+    assert!(
+        dark > 10_000,
+        "only {dark} dark pixels: the page did not render"
+    );
+}
