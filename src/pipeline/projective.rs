@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::estimators::ransac::{ransac, RansacOptions};
 use crate::options::Config;
-use crate::projective::bundle::{adjust, BundleOptions, BundleReport, Obs, Problem};
+use crate::projective::bundle::{adjust_with, BundleOptions, BundleReport, Obs, Problem};
 use crate::projective::distortion::RadialDistortion;
 use crate::projective::{reprojection_errors, triangulate, Observation2d3d, ResectionEstimator};
 use crate::runner::{Stage, StageContext, Workspace};
@@ -179,7 +179,13 @@ impl State {
         }
     }
 
-    fn bundle(&mut self, fixed: usize, distortion: bool, o: &BundleOptions) -> BundleReport {
+    fn bundle(
+        &mut self,
+        fixed: usize,
+        distortion: bool,
+        o: &BundleOptions,
+        bar: &dyn crate::util::progress::Bar,
+    ) -> BundleReport {
         let cam_ids: Vec<usize> = (0..self.cams.len())
             .filter(|&c| self.cams[c].is_some())
             .collect();
@@ -210,7 +216,12 @@ impl State {
             distortion: self.distortion,
             estimate_distortion: distortion,
         };
-        let report = adjust(&mut problem, o);
+        let report = adjust_with(&mut problem, o, &|it| {
+            bar.message(format!(
+                "bundle adjustment: cost {:.4e}, RMS {:.3} px",
+                it.cost, it.rms_px
+            ))
+        });
         for (k, &c) in cam_ids.iter().enumerate() {
             self.cams[c] = Some(problem.cams[k]);
         }
@@ -339,7 +350,12 @@ impl Stage for ProjectiveStage {
                             max_iterations: o.intermediate_iterations,
                             ..o.bundle.clone()
                         };
-                        let rep = st.bundle(init.a, o.distortion && registered >= 4, &quick);
+                        let rep = st.bundle(
+                            init.a,
+                            o.distortion && registered >= 4,
+                            &quick,
+                            bar.as_ref(),
+                        );
                         history.push((registered, rep.initial_rms_px, rep.final_rms_px));
                         st.filter(o.max_reprojection_px * 2.0);
                         last_bundle = registered;
@@ -363,11 +379,11 @@ impl Stage for ProjectiveStage {
             }
             .into());
         }
-        let rep = st.bundle(init.a, o.distortion, &o.bundle);
+        let rep = st.bundle(init.a, o.distortion, &o.bundle, bar.as_ref());
         history.push((registered, rep.initial_rms_px, rep.final_rms_px));
         let removed = st.filter(o.max_reprojection_px);
         st.triangulate_new(o.max_reprojection_px);
-        let report = st.bundle(init.a, o.distortion, &o.bundle);
+        let report = st.bundle(init.a, o.distortion, &o.bundle, bar.as_ref());
         history.push((registered, report.initial_rms_px, report.final_rms_px));
         // A plane, seen through a distorting lens, passes the match stage's homography test;
         // with the estimated distortion removed it does not.

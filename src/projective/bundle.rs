@@ -333,6 +333,15 @@ struct PointTerms {
 
 /// Runs Levenberg-Marquardt; returns the report.
 pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
+    adjust_with(problem, o, &|_| {})
+}
+
+/// [`adjust`], calling `on_step` after each accepted iteration (for progress displays).
+pub fn adjust_with(
+    problem: &mut Problem,
+    o: &BundleOptions,
+    on_step: &dyn Fn(&Iteration),
+) -> BundleReport {
     let start = Instant::now();
     let mut profile = BundleProfile::default();
     let ncam = problem.cams.len();
@@ -737,6 +746,9 @@ pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
                     lambda,
                     accepted: true,
                 });
+                if let Some(last) = report.iterations.last() {
+                    on_step(last);
+                }
                 if decrease < o.function_tolerance {
                     report.termination = "relative cost decrease below tolerance".into();
                     break 'outer;
