@@ -181,39 +181,30 @@ fn classical_bad_input_messages_and_exit_codes() {
     let d = tempfile::tempdir().unwrap();
     let (images, poses) = common::sample_subset(d.path(), 4);
     let exe = env!("CARGO_BIN_EXE_armcal");
-    let o = run(
-        exe,
-        &[
-            "classical",
-            s(&images),
-            s(&poses),
-            "--board",
-            "8",
-            "--square",
-            "28.5",
-            "--work",
-            s(&d.path().join("w")),
-        ],
-    );
+    let w = d.path().join("w");
+    let classical = |board: &str, square: &str| {
+        run(
+            exe,
+            &[
+                "classical",
+                s(&images),
+                s(&poses),
+                "--board",
+                board,
+                "--square",
+                square,
+                "--work",
+                s(&w),
+            ],
+        )
+    };
+    let o = classical("8", "28.5");
     assert_eq!(o.status.code(), Some(2));
     assert_eq!(
         stderr(&o),
         "error: invalid option: invalid board `8`: expected COLSxROWS inner corners, e.g. 8x6, both at least 2\n"
     );
-    let o = run(
-        exe,
-        &[
-            "classical",
-            s(&images),
-            s(&poses),
-            "--board",
-            "8x6",
-            "--square",
-            "0",
-            "--work",
-            s(&d.path().join("w")),
-        ],
-    );
+    let o = classical("8x6", "0");
     assert_eq!(o.status.code(), Some(2));
     assert_eq!(
         stderr(&o),
@@ -221,21 +212,7 @@ fn classical_bad_input_messages_and_exit_codes() {
     );
     // The bundled sample shows no chessboard: the corners stage completes and says so, the
     // calibration stops with exit code 1.
-    let w = d.path().join("w");
-    let o = run(
-        exe,
-        &[
-            "classical",
-            s(&images),
-            s(&poses),
-            "--board",
-            "8x6",
-            "--square",
-            "28.5",
-            "--work",
-            s(&w),
-        ],
-    );
+    let o = classical("8x6", "28.5");
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     let e = stderr(&o);
     assert!(

@@ -228,19 +228,23 @@ fn empty_folder_truncated_image_and_bad_config_values() {
 
     // A config file with a bad value, and one with an unknown key: file and line.
     let cfg = d.path().join("bad.toml");
+    let w2 = d.path().join("w2");
+    let with_config = || {
+        armcal(
+            &[
+                "run",
+                s(&images),
+                s(&poses),
+                "--work",
+                s(&w2),
+                "--config",
+                s(&cfg),
+            ],
+            &[],
+        )
+    };
     std::fs::write(&cfg, "[features]\n\n[match]\nratio = \"high\"\n").unwrap();
-    let o = armcal(
-        &[
-            "run",
-            s(&images),
-            s(&poses),
-            "--work",
-            s(&d.path().join("w2")),
-            "--config",
-            s(&cfg),
-        ],
-        &[],
-    );
+    let o = with_config();
     assert_eq!(o.status.code(), Some(2));
     assert_eq!(
         stderr(&o),
@@ -250,18 +254,7 @@ fn empty_folder_truncated_image_and_bad_config_values() {
         )
     );
     std::fs::write(&cfg, "[calibrate]\npose_prior = 0.1\n").unwrap();
-    let o = armcal(
-        &[
-            "run",
-            s(&images),
-            s(&poses),
-            "--work",
-            s(&d.path().join("w2")),
-            "--config",
-            s(&cfg),
-        ],
-        &[],
-    );
+    let o = with_config();
     assert_eq!(o.status.code(), Some(2));
     let e = stderr(&o);
     assert!(

@@ -38,6 +38,29 @@ pub struct AccuracyArgs {
     square: f64,
 }
 
+/// Writes a rendered sequence into a temporary folder: `images/`, `poses.txt` (the reported
+/// poses, base_from_hand, mm) and `ground_truth.json` beside it.
+pub fn write_sequence(
+    seq: &armcal::render::Sequence,
+) -> anyhow::Result<(tempfile::TempDir, PathBuf, PathBuf)> {
+    let dir = tempfile::tempdir()?;
+    let images = dir.path().join("images");
+    std::fs::create_dir_all(&images)?;
+    for (img, name) in seq.images.iter().zip(&seq.truth.images) {
+        img.save(images.join(name))?;
+    }
+    let poses = dir.path().join("poses.txt");
+    std::fs::write(
+        &poses,
+        armcal::poses::format_matrix_file(&seq.truth.base_from_hand_reported),
+    )?;
+    std::fs::write(
+        dir.path().join("ground_truth.json"),
+        serde_json::to_vec(&seq.truth)?,
+    )?;
+    Ok((dir, images, poses))
+}
+
 /// Per method: focal error (%, worst of the two), principal point (px), hand-eye rotation
 /// (deg) and translation (mm), hold-out median (px).
 type Errors = [f64; 5];
@@ -88,21 +111,7 @@ fn one(
     o.trajectory.target = [c[0], c[1], 0.0];
     o.trajectory.target_jitter_mm = LAB_BOARD_JITTER_MM;
     let seq = render_sequence(&scene, &o).map_err(anyhow::Error::msg)?;
-    let dir = tempfile::tempdir()?;
-    let images = dir.path().join("images");
-    std::fs::create_dir_all(&images)?;
-    for (img, name) in seq.images.iter().zip(&seq.truth.images) {
-        img.save(images.join(name))?;
-    }
-    let poses = dir.path().join("poses.txt");
-    std::fs::write(
-        &poses,
-        armcal::poses::format_matrix_file(&seq.truth.base_from_hand_reported),
-    )?;
-    std::fs::write(
-        dir.path().join("ground_truth.json"),
-        serde_json::to_vec(&seq.truth)?,
-    )?;
+    let (dir, images, poses) = write_sequence(&seq)?;
     let mut cfg = Config::default();
     cfg.inputs.images = images;
     cfg.inputs.poses = poses;

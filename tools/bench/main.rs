@@ -756,17 +756,7 @@ fn sweep_one(seed: u64, sensor: f64, robot_deg: f64, robot_mm: f64) -> anyhow::R
         ..Default::default()
     };
     let seq = render_sequence(&scene, &o).map_err(anyhow::Error::msg)?;
-    let dir = tempfile::tempdir()?;
-    let images = dir.path().join("images");
-    std::fs::create_dir_all(&images)?;
-    for (img, name) in seq.images.iter().zip(&seq.truth.images) {
-        img.save(images.join(name))?;
-    }
-    let poses = dir.path().join("poses.txt");
-    std::fs::write(
-        &poses,
-        armcal::poses::format_matrix_file(&seq.truth.base_from_hand_reported),
-    )?;
+    let (dir, images, poses) = accuracy::write_sequence(&seq)?;
     let mut c = Config::default();
     c.inputs.images = images;
     c.inputs.poses = poses;
