@@ -195,7 +195,9 @@ fn default_work_dir_is_beside_the_images_and_one_stage_reruns_alone() {
         .iter()
         .filter(|n| armcal::pipeline::in_whole_run(n, &config))
         .map(|n| match *n {
-            "upgrade" | "calibrate" => format!("{n:<10} stale: upstream stage `motion` changed\n"),
+            "upgrade" | "calibrate" | "report" => {
+                format!("{n:<10} stale: upstream stage `motion` changed\n")
+            }
             "export" => format!("{n:<10} stale: upstream stage `calibrate` is not done\n"),
             _ => format!("{n:<10} done\n"),
         })

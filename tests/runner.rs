@@ -277,7 +277,12 @@ fn resumes_after_sigkill_in_the_middle_of_a_stage() {
     let mut want = String::from(
         "poses      done\nmotion     missing: an earlier run stopped before it finished\n",
     );
-    for name in &run_stages()[2..] {
+    let c = Config::default();
+    let listed: Vec<&str> = pipeline::stage_names()
+        .into_iter()
+        .filter(|s| pipeline::in_whole_run(s, &c))
+        .collect();
+    for name in &listed[2..] {
         want += &format!("{name:<10} missing: never run\n");
     }
     assert_eq!(text, want);

@@ -3,8 +3,9 @@
 //!
 //! Tolerances: strings, booleans and integers (counts, ids) exact; floats within a relative
 //! 1e-6 (the pipeline is deterministic bit for bit on one build, so this only absorbs
-//! compiler and libm differences), and fields in pixels (their key contains `px`) also
-//! within 1e-4 px absolute. `UPDATE_GOLDEN=1` rewrites the file instead of comparing: do it
+//! compiler and libm differences), fields in pixels (their key contains `px`) also within
+//! 1e-4 px absolute, and errors in percent (`pct`) within 1e-6 % absolute (they sit near zero,
+//! where a relative tolerance means nothing). `UPDATE_GOLDEN=1` rewrites the file instead of comparing: do it
 //! only after a change meant to move the results, and say in the commit why they moved.
 
 use std::path::PathBuf;
@@ -14,6 +15,7 @@ use serde_json::Value;
 const RELATIVE: f64 = 1e-6;
 const ABSOLUTE: f64 = 1e-12;
 const PX_ABSOLUTE: f64 = 1e-4;
+const PCT_ABSOLUTE: f64 = 1e-6;
 
 pub fn path(name: &str) -> PathBuf {
     super::root()
@@ -58,8 +60,12 @@ fn compare(path: &str, golden: &Value, actual: &Value, diffs: &mut Vec<String>) 
                 a.as_f64().unwrap_or(f64::NAN),
             );
             let mut tol = (RELATIVE * gf.abs()).max(ABSOLUTE);
-            if path.rsplit('.').next().is_some_and(|k| k.contains("px")) {
+            let key = path.rsplit('.').next().unwrap_or("");
+            if key.contains("px") {
                 tol = tol.max(PX_ABSOLUTE);
+            }
+            if key.contains("pct") {
+                tol = tol.max(PCT_ABSOLUTE);
             }
             if !((gf - af).abs() <= tol) {
                 diffs.push(format!(
