@@ -212,8 +212,15 @@ fn armcal_holdout(
         intrinsics: model.intrinsics,
         distortion: model.distortion,
     };
+    // Only points the fit kept: one whose training observations it removed as outliers keeps
+    // its start position and would be predicted from that.
+    let mut kept = vec![0usize; model.points.len()];
+    for o in &train {
+        kept[o.point] += 1;
+    }
     let errors: Vec<f64> = test
         .iter()
+        .filter(|o| kept[o.point] >= 2)
         .map(|o| {
             cam.project(
                 &(model.cam_from_hand * (problem.hand_from_base[o.view] * model.points[o.point])),
