@@ -296,14 +296,10 @@ struct OptionFlags {
 impl OptionFlags {
     /// Applies the config file, then the flags, on top of `base`.
     fn apply(&self, base: Config) -> anyhow::Result<Config> {
+        // A config file changes the keys it sets, on top of `base` (the work directory's
+        // options, or the defaults for a new run).
         let mut c = match &self.config {
-            Some(p) => {
-                let mut file = Config::from_toml_file(p)?;
-                if file.inputs == Default::default() {
-                    file.inputs = base.inputs.clone();
-                }
-                file
-            }
+            Some(p) => Config::merged_with_file(&base, p)?,
             None => base,
         };
         macro_rules! set {

@@ -78,6 +78,38 @@ impl Config {
         })
     }
 
+    /// `base` with the keys a TOML file sets replaced (sections merged key by key): a file
+    /// that sets `[calibrate] pose_prior_deg` changes that and keeps, say, the work directory's
+    /// pose direction. The file is checked as [`Self::from_toml_file`] does (unknown keys,
+    /// types, with the line).
+    pub fn merged_with_file(base: &Config, path: &Path) -> Result<Config, OptionsError> {
+        Config::from_toml_file(path)?;
+        let text = std::fs::read_to_string(path).map_err(|source| OptionsError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let invalid = |message: String| OptionsError::Parse {
+            path: path.to_path_buf(),
+            message,
+        };
+        let file: toml::Table = toml::from_str(&text).map_err(|e| invalid(e.to_string()))?;
+        let mut merged = toml::Table::try_from(base).map_err(|e| invalid(e.to_string()))?;
+        fn merge(into: &mut toml::Table, from: toml::Table) {
+            for (k, v) in from {
+                match (into.get_mut(&k), v) {
+                    (Some(toml::Value::Table(a)), toml::Value::Table(b)) => merge(a, b),
+                    (_, v) => {
+                        into.insert(k, v);
+                    }
+                }
+            }
+        }
+        merge(&mut merged, file);
+        toml::Value::Table(merged)
+            .try_into()
+            .map_err(|e: toml::de::Error| invalid(e.to_string()))
+    }
+
     pub fn to_toml(&self) -> String {
         // Serialising plain structs of numbers, strings and enums cannot fail.
         toml::to_string_pretty(self).unwrap_or_default()
@@ -100,6 +132,27 @@ fn line_of(text: &str, offset: usize) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_config_file_changes_only_the_keys_it_sets() {
+        let mut base = Config::default();
+        base.poses.direction = crate::poses::Direction::HandFromBase;
+        base.inputs.images = "/data/images".into();
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("c.toml");
+        std::fs::write(&p, "[calibrate]\npose_prior_deg = 0.2\n").unwrap();
+        let c = Config::merged_with_file(&base, &p).unwrap();
+        assert_eq!(c.calibrate.pose_prior_deg, Some(0.2));
+        assert_eq!(c.poses.direction, crate::poses::Direction::HandFromBase);
+        assert_eq!(c.inputs.images, base.inputs.images);
+        assert_eq!(c.calibrate.pose_prior_mm, base.calibrate.pose_prior_mm);
+        std::fs::write(&p, "[calibrate]\npose_prior = 0.2\n").unwrap();
+        let e = Config::merged_with_file(&base, &p).unwrap_err().to_string();
+        assert!(
+            e.contains("unknown field `pose_prior`") && e.contains("line 2"),
+            "{e}"
+        );
+    }
 
     #[test]
     fn toml_round_trip_and_unknown_keys() {

@@ -45,6 +45,9 @@ pub struct UpgradeArtifact {
     /// Reprojection RMS of the metric points through C X B_1i (with the projective stage's
     /// distortion correction), px.
     pub metric_rms_px: f64,
+    /// Its median, px.
+    #[serde(default)]
+    pub metric_median_px: f64,
     pub starts: Vec<Start>,
     pub motion_verdict: Verdict,
     pub warnings: Vec<String>,
@@ -54,18 +57,17 @@ pub struct UpgradeArtifact {
 pub enum UpgradeError {
     #[error("the self-calibration equations (eq. 6) have no well-conditioned solution from any of the {starts} starts; give a focal length guess (--focal-guess PX) or a hand-eye rotation guess (upgrade.hand_eye_rotation_guess_deg in a --config file)")]
     NoSolution { starts: usize },
-    #[error("the robot motions do not match the image motions: the self-calibration equations (eq. 6) are left with an RMS residual of {rms:.4} (a consistent sequence leaves under {limit}) and {plausible} of {starts} starts give a real camera. Most often the pose file's direction is wrong (try --pose-direction base_from_hand or hand_from_base) or its units are (--length-unit, --angle-unit); otherwise the images and poses are not paired in the same order, or the scene is nearly planar")]
-    Inconsistent {
-        rms: f64,
-        limit: f64,
-        plausible: usize,
-        starts: usize,
-    },
+    #[error("the robot motions do not match the image motions: {finding}. Most often the pose file's direction is wrong (try --pose-direction base_from_hand or hand_from_base) or its units are (--length-unit, --angle-unit); otherwise the images and poses are not paired in the same order, or the scene is nearly planar")]
+    Inconsistent { finding: String },
 }
 
 /// Largest RMS of the normalised residuals of eq. 6 for a consistent sequence (measured: the
 /// sample 1.9e-4, tabb1 7.2e-4; reversed pose direction 0.046, a nearly planar view 0.031).
 const MAX_EQUATION_RMS: f64 = 0.01;
+/// Largest median reprojection of the upgraded scene through C X B_1i for a consistent
+/// sequence, px (measured: tabb1 2.3; tabb1 with its poses read in reverse 873, where the
+/// equations alone were satisfied to 0.0046).
+const MAX_METRIC_MEDIAN_PX: f64 = 50.0;
 
 pub struct UpgradeStage;
 
@@ -113,10 +115,11 @@ impl Stage for UpgradeStage {
         let plausible = sol.starts.iter().filter(|s| s.plausible).count();
         if plausible == 0 || sol.rms > MAX_EQUATION_RMS {
             return Err(UpgradeError::Inconsistent {
-                rms: sol.rms,
-                limit: MAX_EQUATION_RMS,
-                plausible,
-                starts: sol.starts.len(),
+                finding: format!(
+                    "the self-calibration equations (eq. 6) are left with an RMS residual of {:.4} (a consistent sequence leaves under {MAX_EQUATION_RMS}) and {plausible} of {} starts give a real camera",
+                    sol.rms,
+                    sol.starts.len()
+                ),
             }
             .into());
         }
@@ -137,6 +140,7 @@ impl Stage for UpgradeStage {
         let tracks = load_tracks(ctx.ws)?;
         let mut rows = Vec::new();
         let (mut sq, mut count) = (0.0, 0usize);
+        let mut errors = Vec::new();
         for (track, s) in &points {
             let p: Vector4<f64> = yinv * s;
             if p.w.abs() < 1e-12 {
@@ -156,9 +160,27 @@ impl Stage for UpgradeStage {
                 }
                 let q = c * pc.coords;
                 let u = proj.distortion.undistort([o.2, o.3]);
-                sq += (q.x / q.z - u[0]).powi(2) + (q.y / q.z - u[1]).powi(2);
+                let e2 = (q.x / q.z - u[0]).powi(2) + (q.y / q.z - u[1]).powi(2);
+                sq += e2;
+                errors.push(e2.sqrt());
                 count += 1;
             }
+        }
+        let metric_rms_px = (sq / count.max(1) as f64).sqrt();
+        // The median, not the RMS: a few points near a camera's plane reproject millions of
+        // pixels off in a good upgrade too (the metric fit removes them).
+        errors.sort_by(|a, b| a.total_cmp(b));
+        let metric_median_px = errors
+            .get(errors.len() / 2)
+            .copied()
+            .unwrap_or(f64::INFINITY);
+        if metric_median_px > MAX_METRIC_MEDIAN_PX {
+            return Err(UpgradeError::Inconsistent {
+                finding: format!(
+                    "the upgraded scene reprojects at a median {metric_median_px:.1} px through the robot poses ({count} observations in front of the cameras; a consistent sequence gives a few px, limit {MAX_METRIC_MEDIAN_PX} px)"
+                ),
+            }
+            .into());
         }
         let npts = rows.len() / 4;
         ctx.write(POINTS_BASE_FILE, &to_npy(&rows, npts, 4))?;
@@ -183,7 +205,8 @@ impl Stage for UpgradeStage {
             cam_from_hand,
             hand_from_cam: cam_from_hand.inverse(),
             equation_rms: sol.rms,
-            metric_rms_px: (sq / count.max(1) as f64).sqrt(),
+            metric_rms_px,
+            metric_median_px,
             starts: sol.starts,
             motion_verdict: motion.verdict,
             warnings,
