@@ -46,6 +46,10 @@ pub struct ProjectiveOptions {
     pub bundle_growth: f64,
     /// Estimate the shared radial distortion.
     pub distortion: bool,
+    /// An intermediate adjustment also runs as soon as a newly registered view reprojects
+    /// (RMS) worse than this many times the last adjustment's RMS, whatever `bundle_every`
+    /// says (on tabb1 most views do: the stage takes 18 s instead of 9).
+    pub bundle_trigger_ratio: f64,
     /// Iteration cap of the intermediate adjustments (the final one uses `bundle`'s).
     pub intermediate_iterations: usize,
     /// The reconstruction is refused as planar when, distortion removed, a homography explains
@@ -67,6 +71,7 @@ impl Default for ProjectiveOptions {
             bundle_every: 3,
             bundle_growth: 1.4,
             distortion: true,
+            bundle_trigger_ratio: 3.0,
             intermediate_iterations: 10,
             planar_share: 0.9,
             bundle: BundleOptions::default(),
@@ -152,6 +157,31 @@ struct State {
 }
 
 impl State {
+    /// RMS reprojection of one view's observations of reconstructed points, px (0 if none).
+    /// The RMS, not a median: the wrong minimum starts with views whose errors are mostly
+    /// small and partly large.
+    fn view_rms(&self, v: usize) -> f64 {
+        let Some(cam) = self.cams[v] else { return 0.0 };
+        let (mut sq, mut n) = (0.0, 0usize);
+        for (t, p) in self.points.iter().enumerate() {
+            let Some(s) = p else { continue };
+            for ob in self.obs[t].iter().filter(|ob| ob.0 == v) {
+                let q = cam * s;
+                if q.z.abs() < 1e-12 {
+                    continue;
+                }
+                let u = self.distortion.undistort(ob.1);
+                sq += (q.x / q.z - u[0]).powi(2) + (q.y / q.z - u[1]).powi(2);
+                n += 1;
+            }
+        }
+        if n == 0 {
+            0.0
+        } else {
+            (sq / n as f64).sqrt()
+        }
+    }
+
     fn triangulate_new(&mut self, max_px: f64) {
         let t2 = max_px * max_px;
         for t in 0..self.obs.len() {
@@ -260,6 +290,9 @@ impl State {
 
 pub struct ProjectiveStage;
 
+/// Floor of the RMS the trigger of intermediate adjustments compares with, px.
+const MIN_TRIGGER_RMS_PX: f64 = 0.2;
+
 impl Stage for ProjectiveStage {
     fn name(&self) -> &'static str {
         "projective"
@@ -293,6 +326,8 @@ impl Stage for ProjectiveStage {
         let mut failed: Vec<Option<String>> = vec![None; n];
         let mut history = Vec::new();
         let mut last_bundle = 2usize;
+        // The RMS of the last adjustment (the initial pair's triangulation until the first).
+        let mut last_rms = init.rms_px.max(MIN_TRIGGER_RMS_PX);
         let mut registered = 2;
         let bar = ctx.bar("projective", "views", n.saturating_sub(2) as u64);
         loop {
@@ -343,8 +378,14 @@ impl Stage for ProjectiveStage {
                     st.cams[v] = Some(p);
                     registered += 1;
                     st.triangulate_new(o.max_reprojection_px * 2.0);
-                    if registered >= last_bundle + o.bundle_every
-                        && registered as f64 >= last_bundle as f64 * o.bundle_growth
+                    // A view that reprojects poorly right after its resection is adjusted at
+                    // once: several such views between adjustments can drive the model into a
+                    // wrong minimum that still fits the images (seen on a view of a nearly
+                    // planar table: 0.23 px RMS, yet not projectively the scene).
+                    let new_view_rms = st.view_rms(v);
+                    if (registered >= last_bundle + o.bundle_every
+                        && registered as f64 >= last_bundle as f64 * o.bundle_growth)
+                        || new_view_rms > o.bundle_trigger_ratio * last_rms
                     {
                         let quick = BundleOptions {
                             max_iterations: o.intermediate_iterations,
@@ -359,6 +400,7 @@ impl Stage for ProjectiveStage {
                         history.push((registered, rep.initial_rms_px, rep.final_rms_px));
                         st.filter(o.max_reprojection_px * 2.0);
                         last_bundle = registered;
+                        last_rms = rep.final_rms_px.max(MIN_TRIGGER_RMS_PX);
                     }
                 }
                 _ => {
