@@ -93,18 +93,21 @@ fn a_full_or_read_only_disk_fails_cleanly_and_loses_nothing() {
     let d = tempfile::tempdir().unwrap();
     let (images, poses) = common::sample_subset(d.path(), 5);
     let work = d.path().join("w");
-    let o = armcal(
-        &[
-            "run",
-            s(&images),
-            s(&poses),
-            "--work",
-            s(&work),
-            "--until",
-            "tracks",
-        ],
-        &[],
-    );
+    let run_until_tracks = || {
+        armcal(
+            &[
+                "run",
+                s(&images),
+                s(&poses),
+                "--work",
+                s(&work),
+                "--until",
+                "tracks",
+            ],
+            &[],
+        )
+    };
+    let o = run_until_tracks();
     assert!(o.status.success(), "{}", stderr(&o));
     let before = tree(&work);
     for (spec, text) in [
@@ -141,18 +144,7 @@ fn a_full_or_read_only_disk_fails_cleanly_and_loses_nothing() {
         );
     }
     // Once the disk takes writes again, the rerun gives back the very same artifacts.
-    let o = armcal(
-        &[
-            "run",
-            s(&images),
-            s(&poses),
-            "--work",
-            s(&work),
-            "--until",
-            "tracks",
-        ],
-        &[],
-    );
+    let o = run_until_tracks();
     assert!(o.status.success(), "{}", stderr(&o));
     let strip = |t: Vec<(PathBuf, Vec<u8>)>| -> Vec<(PathBuf, Vec<u8>)> {
         t.into_iter()

@@ -317,3 +317,76 @@ impl Stage for CalibrateStage {
         ])
     }
 }
+
+/// The calibration as the later stages (export, report) read it: the artifact, the camera,
+/// and the fitted points with their tracks.
+pub struct Fitted {
+    pub calibration: CalibrationArtifact,
+    pub camera: crate::geometry::Camera,
+    pub points: Vec<Point3<f64>>,
+    /// The track of each point.
+    pub track_of_point: Vec<usize>,
+}
+
+/// A track observation of a fitted point that reprojects within the limit.
+pub struct FittedObs {
+    pub image: usize,
+    pub point: usize,
+    /// The measured pixel (OpenCV convention).
+    pub x: [f64; 2],
+    /// Predicted minus measured, px.
+    pub residual: [f64; 2],
+}
+
+pub fn load_fitted(ws: &Workspace) -> Result<Fitted, Error> {
+    let calibration: CalibrationArtifact = ws.read_json("calibrate", CALIBRATION_FILE)?;
+    let (rows, n) = ws.read_npy::<f64>("calibrate", POINTS_FILE, 4)?;
+    let camera = crate::geometry::Camera {
+        width: calibration.image_width,
+        height: calibration.image_height,
+        intrinsics: calibration.intrinsics,
+        distortion: calibration.distortion,
+    };
+    Ok(Fitted {
+        calibration,
+        camera,
+        points: (0..n)
+            .map(|r| Point3::new(rows[4 * r + 1], rows[4 * r + 2], rows[4 * r + 3]))
+            .collect(),
+        track_of_point: (0..n).map(|r| rows[4 * r] as usize).collect(),
+    })
+}
+
+impl Fitted {
+    /// The observations of the fitted points (from `tracks`) that reproject within
+    /// `limit_px` through `cam_from_base` (one pose per image), point by point.
+    pub fn observations(
+        &self,
+        tracks: &[Vec<(u32, u32, f64, f64)>],
+        cam_from_base: &[Rigid],
+        limit_px: f64,
+    ) -> Vec<FittedObs> {
+        let mut out = Vec::new();
+        for (k, (p, &t)) in self.points.iter().zip(&self.track_of_point).enumerate() {
+            for o in tracks.get(t).map(Vec::as_slice).unwrap_or(&[]) {
+                let image = o.0 as usize;
+                let Some(pose) = cam_from_base.get(image) else {
+                    continue;
+                };
+                let Some(q) = self.camera.project(&(pose * p)) else {
+                    continue;
+                };
+                let residual = [q.x - o.2, q.y - o.3];
+                if residual[0].hypot(residual[1]) <= limit_px {
+                    out.push(FittedObs {
+                        image,
+                        point: k,
+                        x: [o.2, o.3],
+                        residual,
+                    });
+                }
+            }
+        }
+        out
+    }
+}

@@ -15,14 +15,12 @@
 //! Only observations that the metric fit kept (within `calibrate.max_reprojection_px`) are
 //! exported.
 
-use nalgebra::Point3;
-
-use crate::geometry::{Camera, Rigid};
+use crate::geometry::Rigid;
 use crate::options::Config;
 use crate::runner::{Stage, StageContext};
 use crate::Error;
 
-use super::calibrate::{CalibrationArtifact, CALIBRATION_FILE, POINTS_FILE};
+use super::calibrate::{load_fitted, FittedObs};
 use super::poses::{PosesArtifact, POSES_FILE};
 use super::tracks::load_tracks;
 
@@ -31,13 +29,6 @@ const PARENT_FRAME: &str = "tool0";
 const CHILD_FRAME: &str = "camera_optical_frame";
 
 pub struct ExportStage;
-
-/// One exported observation: image, the point's index, pixel (OpenCV convention).
-struct Obs {
-    image: usize,
-    point: usize,
-    x: [f64; 2],
-}
 
 fn grey_at(img: &image::GrayImage, x: [f64; 2]) -> Option<u8> {
     let (u, v) = (x[0].round(), x[1].round());
@@ -80,52 +71,30 @@ impl Stage for ExportStage {
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
-        let cal: CalibrationArtifact = ctx.ws.read_json("calibrate", CALIBRATION_FILE)?;
-        let (rows, n) = ctx.ws.read_npy::<f64>("calibrate", POINTS_FILE, 4)?;
+        let fitted = load_fitted(ctx.ws)?;
+        let cal = &fitted.calibration;
+        let points = &fitted.points;
+        let n = points.len();
         let tracks = load_tracks(ctx.ws)?;
-        let cam = Camera {
-            width: cal.image_width,
-            height: cal.image_height,
-            intrinsics: cal.intrinsics,
-            distortion: cal.distortion,
-        };
         let cam_from_hand = cal.hand_eye.cam_from_hand;
         let cam_from_base: Vec<Rigid> = poses
             .frames
             .iter()
             .map(|f| cam_from_hand * f.base_from_hand.inverse())
             .collect();
-        let points: Vec<Point3<f64>> = (0..n)
-            .map(|r| Point3::new(rows[4 * r + 1], rows[4 * r + 2], rows[4 * r + 3]))
-            .collect();
-        let limit = ctx.config.calibrate.max_reprojection_px;
-        let mut obs = Vec::new();
+        let obs = fitted.observations(
+            &tracks,
+            &cam_from_base,
+            ctx.config.calibrate.max_reprojection_px,
+        );
         let mut err_sum = vec![(0.0, 0usize); n];
-        for (k, p) in points.iter().enumerate() {
-            let t = rows[4 * k] as usize;
-            for o in tracks.get(t).map(Vec::as_slice).unwrap_or(&[]) {
-                let i = o.0 as usize;
-                let Some(pose) = cam_from_base.get(i) else {
-                    continue;
-                };
-                let Some(q) = cam.project(&(pose * p)) else {
-                    continue;
-                };
-                let e = (q.x - o.2).hypot(q.y - o.3);
-                if e <= limit {
-                    obs.push(Obs {
-                        image: i,
-                        point: k,
-                        x: [o.2, o.3],
-                    });
-                    err_sum[k].0 += e * e;
-                    err_sum[k].1 += 1;
-                }
-            }
+        for o in &obs {
+            err_sum[o.point].0 += o.residual[0].powi(2) + o.residual[1].powi(2);
+            err_sum[o.point].1 += 1;
         }
         // Grey levels at the observations, image by image (one decoded image at a time).
         let mut grey = vec![(0u64, 0u64); n];
-        let mut by_image: Vec<Vec<&Obs>> = vec![Vec::new(); poses.frames.len()];
+        let mut by_image: Vec<Vec<&FittedObs>> = vec![Vec::new(); poses.frames.len()];
         for o in &obs {
             by_image[o.image].push(o);
         }
@@ -168,7 +137,7 @@ impl Stage for ExportStage {
         let mut track_of: Vec<Vec<(usize, usize)>> = vec![Vec::new(); n];
         let mut registered = 0;
         for (i, f) in poses.frames.iter().enumerate() {
-            let list: Vec<&&Obs> = by_image[i].iter().filter(|o| id[o.point] > 0).collect();
+            let list: Vec<&&FittedObs> = by_image[i].iter().filter(|o| id[o.point] > 0).collect();
             if list.is_empty() {
                 continue;
             }

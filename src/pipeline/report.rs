@@ -9,14 +9,14 @@
 use std::fmt::Write;
 
 use crate::calibrate::corrected_pose;
-use crate::geometry::{Camera, Rigid};
+use crate::geometry::Rigid;
 use crate::motion::MotionReport;
 use crate::options::Config;
 use crate::report::{bars, histogram, map, markdown_to_html, quiver};
 use crate::runner::{Stage, StageContext};
 use crate::Error;
 
-use super::calibrate::{CalibrationArtifact, CALIBRATION_FILE, POINTS_FILE};
+use super::calibrate::load_fitted;
 use super::motion::MOTION_FILE;
 use super::poses::{PosesArtifact, POSES_FILE};
 use super::tracks::{load_tracks, TrackStats, TRACK_STATS_FILE};
@@ -60,15 +60,10 @@ impl Stage for ReportStage {
         let poses: PosesArtifact = ws.read_json("poses", POSES_FILE)?;
         let motion: MotionReport = ws.read_json("motion", MOTION_FILE)?;
         let stats: TrackStats = ws.read_json("tracks", TRACK_STATS_FILE)?;
-        let cal: CalibrationArtifact = ws.read_json("calibrate", CALIBRATION_FILE)?;
-        let (rows, n) = ws.read_npy::<f64>("calibrate", POINTS_FILE, 4)?;
+        let fitted = load_fitted(ws)?;
+        let cal = &fitted.calibration;
+        let n = fitted.points.len();
         let tracks = load_tracks(ws)?;
-        let cam = Camera {
-            width: cal.image_width,
-            height: cal.image_height,
-            intrinsics: cal.intrinsics,
-            distortion: cal.distortion,
-        };
         let x = cal.hand_eye.cam_from_hand;
         // The cameras as the fit has them (reported poses with their corrections).
         let cam_from_base: Vec<Rigid> = poses
@@ -86,27 +81,13 @@ impl Stage for ReportStage {
             })
             .collect();
         let limit = ctx.config.calibrate.max_reprojection_px;
-        let mut residuals = Vec::new();
-        let mut arrows = Vec::new();
-        let mut pts = Vec::with_capacity(n);
-        for r in 0..n {
-            let t = rows[4 * r] as usize;
-            let p = nalgebra::Point3::new(rows[4 * r + 1], rows[4 * r + 2], rows[4 * r + 3]);
-            pts.push(p);
-            for o in tracks.get(t).map(Vec::as_slice).unwrap_or(&[]) {
-                let Some(c) = cam_from_base.get(o.0 as usize) else {
-                    continue;
-                };
-                if let Some(q) = cam.project(&(c * p)) {
-                    let d = [q.x - o.2, q.y - o.3];
-                    let e = d[0].hypot(d[1]);
-                    if e <= limit {
-                        residuals.push(e);
-                        arrows.push(([o.2, o.3], d));
-                    }
-                }
-            }
-        }
+        let obs = fitted.observations(&tracks, &cam_from_base, limit);
+        let residuals: Vec<f64> = obs
+            .iter()
+            .map(|o| o.residual[0].hypot(o.residual[1]))
+            .collect();
+        let arrows: Vec<([f64; 2], [f64; 2])> = obs.iter().map(|o| (o.x, o.residual)).collect();
+        let pts = &fitted.points;
         let c = &cal.intrinsics;
         let sd = |k: &str| cal.std_dev.get(k).copied().unwrap_or(0.0);
         let t = cal.hand_eye.hand_from_cam_translation_mm;
@@ -215,7 +196,7 @@ impl Stage for ReportStage {
         );
         let base_from_cam: Vec<Rigid> = cam_from_base.iter().map(|c| c.inverse()).collect();
         let axis = |b: &Rigid| b.rotation * nalgebra::Vector3::z();
-        let pts = thin(&pts, MAX_MAP_POINTS);
+        let pts = thin(pts, MAX_MAP_POINTS);
         let top: Vec<[f64; 2]> = pts.iter().map(|p| [p.x, p.y]).collect();
         let side: Vec<[f64; 2]> = pts.iter().map(|p| [p.x, p.z]).collect();
         let cams_top: Vec<([f64; 2], [f64; 2])> = base_from_cam

@@ -331,6 +331,39 @@ struct PointTerms {
     wg: Mat2x3,
 }
 
+/// A start for tests and benchmarks: `cams` (camera 0 kept, the gauge) and unit `points`
+/// with every entry scaled by 1 + `relative` (noise - 1/2), the noise (in [0, 1)) keyed by
+/// (`cam_key` + camera, entry) and (`point_key` + point, entry); points renormalised.
+pub fn perturbed_start(
+    cams: &[Matrix3x4<f64>],
+    points: &[Vector4<f64>],
+    relative: f64,
+    (cam_key, point_key): (u64, u64),
+    noise: &dyn Fn(u64, u64) -> f64,
+) -> (Vec<Matrix3x4<f64>>, Vec<Vector4<f64>>) {
+    let perturb = |m: f64, i: u64, k: u64| m * (1.0 + relative * (noise(i, k) - 0.5));
+    let cams = cams
+        .iter()
+        .enumerate()
+        .map(|(c, p)| {
+            if c == 0 {
+                *p
+            } else {
+                p.map_with_location(|r, q, v| perturb(v, cam_key + c as u64, (4 * r + q) as u64))
+            }
+        })
+        .collect();
+    let points = points
+        .iter()
+        .enumerate()
+        .map(|(j, s)| {
+            let t = s.map_with_location(|r, _, v| perturb(v, point_key + j as u64, r as u64));
+            t / t.norm()
+        })
+        .collect();
+    (cams, points)
+}
+
 /// Runs Levenberg-Marquardt; returns the report.
 pub fn adjust(problem: &mut Problem, o: &BundleOptions) -> BundleReport {
     adjust_with(problem, o, &|_| {})
@@ -816,27 +849,10 @@ mod tests {
                 });
             }
         }
-        let perturb = |m: f64, i: u64, k: u64| m * (1.0 + 2e-3 * (rnd(i, k) - 0.5));
+        let (start_cams, start_points) = perturbed_start(&cams, &pts, 2e-3, (0, 1000), &rnd);
         let mut problem = Problem {
-            cams: cams
-                .iter()
-                .enumerate()
-                .map(|(c, p)| {
-                    if c == 0 {
-                        *p
-                    } else {
-                        p.map_with_location(|r, q, v| perturb(v, c as u64, (4 * r + q) as u64))
-                    }
-                })
-                .collect(),
-            points: pts
-                .iter()
-                .enumerate()
-                .map(|(j, s)| {
-                    let t = s.map_with_location(|r, _, v| perturb(v, 1000 + j as u64, r as u64));
-                    t / t.norm()
-                })
-                .collect(),
+            cams: start_cams,
+            points: start_points,
             obs,
             fixed: vec![true, false, false, false],
             distortion: RadialDistortion::none(640, 480),
@@ -894,27 +910,10 @@ mod tests {
             }
             pts.push(s / s.norm());
         }
-        let perturb = |m: f64, i: u64, k: u64| m * (1.0 + 1e-3 * (rnd(i, k) - 0.5));
+        let (start_cams, start_points) = perturbed_start(&cams, &pts, 1e-3, (0, 5000), &rnd);
         Problem {
-            cams: cams
-                .iter()
-                .enumerate()
-                .map(|(c, p)| {
-                    if c == 0 {
-                        *p
-                    } else {
-                        p.map_with_location(|r, q, v| perturb(v, c as u64, (4 * r + q) as u64))
-                    }
-                })
-                .collect(),
-            points: pts
-                .iter()
-                .enumerate()
-                .map(|(j, s)| {
-                    let t = s.map_with_location(|r, _, v| perturb(v, 5000 + j as u64, r as u64));
-                    t / t.norm()
-                })
-                .collect(),
+            cams: start_cams,
+            points: start_points,
             obs,
             fixed: (0..views).map(|c| c == 0).collect(),
             distortion: RadialDistortion::none(640, 480),

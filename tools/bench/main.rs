@@ -486,27 +486,11 @@ fn synthetic(views: usize) -> armcal::projective::bundle::Problem {
         }
         pts.push(s / s.norm());
     }
-    let jitter = |m: f64, a: u64, b: u64| m * (1.0 + 1e-4 * (u(a, b) - 0.5));
+    let (start_cams, start_points) =
+        armcal::projective::bundle::perturbed_start(&cams, &pts, 1e-4, (7, 100_000), &u);
     Problem {
-        cams: cams
-            .iter()
-            .enumerate()
-            .map(|(c, p)| {
-                if c == 0 {
-                    *p
-                } else {
-                    p.map_with_location(|r, q, v| jitter(v, 7 + c as u64, (4 * r + q) as u64))
-                }
-            })
-            .collect(),
-        points: pts
-            .iter()
-            .enumerate()
-            .map(|(j, s)| {
-                let t = s.map_with_location(|r, _, v| jitter(v, 100_000 + j as u64, r as u64));
-                t / t.norm()
-            })
-            .collect(),
+        cams: start_cams,
+        points: start_points,
         obs,
         fixed: (0..views).map(|c| c == 0).collect(),
         distortion: armcal::projective::distortion::RadialDistortion::none(640, 480),
