@@ -205,3 +205,73 @@ fn bad_images_give_clear_errors_and_keep_the_other_images_features() {
         "{log:?}"
     );
 }
+
+/// A features stage while other threads run SIFT in the same process (the test harness runs
+/// tests in parallel; a library user may too). OpenCV's thread count is process-global and
+/// `setNumThreads` while another thread is inside SIFT's `parallel_for_` corrupts OpenCV's pool (a
+/// SIGSEGV in CI): the stage must leave it alone. Forced reruns that reuse the images' features
+/// enter and leave the stage hundreds of times a second, which is where a stage that set and
+/// restored the thread count crashed.
+#[test]
+fn a_features_stage_beside_other_sift_threads_does_not_crash() {
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = common::sample_subset(d.path(), 3);
+    let work = d.path().join("w");
+    let (ws, _) =
+        common::run_pipeline(&images, &poses, &work, Config::default(), Some("features")).unwrap();
+    let total = |ws: &armcal::runner::Workspace| -> usize {
+        let f: armcal::pipeline::features::FeaturesArtifact =
+            ws.read_json("features", "features.json").unwrap();
+        f.images.iter().map(|e| e.count).sum()
+    };
+    let first = total(&ws);
+    let bytes = std::fs::read(images.join("image00.png")).unwrap();
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    // Stops the SIFT threads however the scope ends (a panic too, or the scope would wait forever).
+    struct StopOnDrop<'a>(&'a std::sync::atomic::AtomicBool);
+    impl Drop for StopOnDrop<'_> {
+        fn drop(&mut self) {
+            self.0.store(true, std::sync::atomic::Ordering::Relaxed);
+        }
+    }
+    let mut c = Config::default();
+    c.inputs.images = images.clone();
+    c.inputs.poses = poses.clone();
+    let req = armcal::pipeline::RunRequest {
+        until: Some("features".into()),
+        force: vec!["features".into()],
+        ..Default::default()
+    };
+    let (sift_runs, reruns) = std::thread::scope(|s| {
+        let _stop = StopOnDrop(&stop);
+        let sift: Vec<_> = (0..2)
+            .map(|_| {
+                s.spawn(|| {
+                    let gray = armcal::features::decode_gray("image00.png", &bytes).unwrap();
+                    let options = armcal::features::FeatureOptions::default();
+                    let mut runs = 0;
+                    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                        armcal::features::detect("image00.png", &gray, None, &options).unwrap();
+                        runs += 1;
+                    }
+                    runs
+                })
+            })
+            .collect();
+        let started = std::time::Instant::now();
+        let mut reruns = 0;
+        while reruns < 30 || started.elapsed() < std::time::Duration::from_secs(3) {
+            armcal::pipeline::run(&ws, &c, &req, &mut |_| {}).unwrap();
+            assert_eq!(total(&ws), first);
+            reruns += 1;
+        }
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        let sift_runs: usize = sift.into_iter().map(|h| h.join().unwrap()).sum();
+        (sift_runs, reruns)
+    });
+    assert!(first > 3000, "{first}");
+    assert!(
+        sift_runs > 4 && reruns > 20,
+        "{sift_runs} SIFT runs, {reruns} reruns"
+    );
+}

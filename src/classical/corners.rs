@@ -28,6 +28,7 @@ const MAX_PASSES: usize = 10;
 /// Detects the inner corners of `board` in an 8-bit grey image; `None` where the board is not
 /// found whole.
 pub fn detect(gray: &Mat, board: &Board) -> Result<Option<Vec<[f64; 2]>>, ClassicalError> {
+    crate::util::opencv::serial();
     let mut corners = Vector::<Point2f>::new();
     let flags = opencv::calib3d::CALIB_CB_NORMALIZE_IMAGE
         | opencv::calib3d::CALIB_CB_EXHAUSTIVE

@@ -179,6 +179,7 @@ pub fn calibrate_camera(
     views: &[(usize, &[[f64; 2]])],
     model: DistortionModel,
 ) -> Result<IntrinsicCalibration, ClassicalError> {
+    crate::util::opencv::serial();
     if views.len() < 3 {
         return Err(ClassicalError::TooFewViews {
             found: views.len(),
@@ -316,6 +317,7 @@ pub fn hand_eye(
     base_from_hand: &[Rigid],
     cam_from_target: &[Rigid],
 ) -> Result<HandEyeEstimate, ClassicalError> {
+    crate::util::opencv::serial();
     if base_from_hand.len() < 3 || base_from_hand.len() != cam_from_target.len() {
         return Err(ClassicalError::TooFewViews {
             found: base_from_hand.len().min(cam_from_target.len()),

@@ -198,6 +198,7 @@ fn cv_err(image: &str) -> impl Fn(opencv::Error) -> FeatureError + '_ {
 
 /// Decodes image bytes to 8-bit grey.
 pub fn decode_gray(name: &str, bytes: &[u8]) -> Result<Mat, FeatureError> {
+    crate::util::opencv::serial();
     if bytes.is_empty() {
         return Err(FeatureError::Undecodable {
             image: name.to_string(),
@@ -224,6 +225,7 @@ pub fn detect(
     mask: Option<&Mat>,
     options: &FeatureOptions,
 ) -> Result<ImageFeatures, FeatureError> {
+    crate::util::opencv::serial();
     let err = cv_err(name);
     let budget = options.budget((gray.cols() * gray.rows()) as usize);
     let mut sift = SIFT::create(

@@ -50,8 +50,7 @@ impl Stage for ChessboardStage {
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let board = ctx.config.classical.board()?;
         let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
-        let previous_threads = opencv::core::get_num_threads().unwrap_or(-1);
-        let _ = opencv::core::set_num_threads(1);
+        crate::util::opencv::serial();
         let bar = ctx.bar("chessboard", "images", poses.frames.len() as u64);
         let results: Vec<Result<(ImageCorners, (u32, u32)), Error>> = poses
             .frames
@@ -75,7 +74,6 @@ impl Stage for ChessboardStage {
                 ))
             })
             .collect();
-        let _ = opencv::core::set_num_threads(previous_threads);
         bar.finish();
         let mut images = Vec::with_capacity(results.len());
         let mut size = (0, 0);

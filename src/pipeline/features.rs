@@ -1,5 +1,6 @@
 //! Stage `features`: SIFT/RootSIFT per image, in parallel over images (rayon) with OpenCV's
-//! own thread pool set to one thread, so the two pools do not fight over the cores. Images are
+//! own thread pool at one thread for the whole process (`util::opencv`), so the two pools do
+//! not fight over the cores. Images are
 //! streamed: each worker holds one decoded image at a time. Each image's files are named after
 //! the hash of its bytes and of the options, and written as soon as they are computed, so an
 //! interrupted run keeps the images already done and the rerun reuses them.
@@ -81,8 +82,7 @@ impl Stage for FeaturesStage {
                 .unwrap_or_default()
                 .as_bytes(),
         );
-        let previous_threads = opencv::core::get_num_threads().unwrap_or(-1);
-        let _ = opencv::core::set_num_threads(1);
+        crate::util::opencv::serial();
         let mask = std::sync::OnceLock::new();
         let bar = ctx.bar("features", "images", poses.frames.len() as u64);
         let ctx_ref = &*ctx;
@@ -146,9 +146,6 @@ impl Stage for FeaturesStage {
                 })
             })
             .collect();
-        if previous_threads > 0 {
-            let _ = opencv::core::set_num_threads(previous_threads);
-        }
         let mut done = Vec::with_capacity(results.len());
         for r in results {
             done.push(r?);

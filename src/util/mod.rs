@@ -5,6 +5,7 @@ pub mod fsio;
 pub mod hash;
 pub mod natural;
 pub mod npy;
+pub mod opencv;
 pub mod progress;
 pub mod sparse_cholesky;
 

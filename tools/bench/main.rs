@@ -178,9 +178,13 @@ fn frontend(d: &Data) -> anyhow::Result<()> {
         (f64::INFINITY, f64::INFINITY, f64::INFINITY, f64::INFINITY);
     let mut cv_count = 0;
     let mut dir = tempfile::tempdir()?;
+    // armcal sets OpenCV to one thread once (util::opencv); the peer gets all threads for its
+    // own run, and armcal's run gets one again. Safe here: nothing else runs meanwhile.
+    armcal::util::opencv::serial();
     for _ in 0..d.repeat {
         let _ = opencv::core::set_num_threads(threads as i32);
         let (t, n) = opencv_sift(&c, &c.features, &images)?;
+        let _ = opencv::core::set_num_threads(1);
         best_cv = best_cv.min(t);
         cv_count = n;
         // A fresh work directory each time: nothing is reused.
