@@ -258,10 +258,10 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
     assert_eq!(cl.images.len(), 88, "{:?}", cl.dropped);
     assert!(cl.all_views.rms_px < 0.15, "{}", cl.all_views.rms_px);
     let k = cl.all_views.intrinsics;
-    // Measured: calibrateCamera 1072.1 / 1073.3 px (its 7 disjoint subsets span 1023..1108);
-    // the joint fit with the poses fixed 1093.6 / 1096.8 px at 1.55 px RMS; armcal 1106.8 /
-    // 1108.3 px: +3.2% from calibrateCamera (the 3% is not quite met), +1.2% from the
-    // joint fit.
+    // Measured: calibrateCamera 1072.1 / 1073.3 px +- 10.8 (OpenCV's standard deviation; its
+    // 7 disjoint subsets span 1023..1108); the joint fit with the poses fixed 1093.6 / 1096.8
+    // px at 1.55 px RMS; armcal 1106.7 / 1108.1 px: +3.2% from calibrateCamera (the 3%
+    // is not quite met), +1.2% from the joint fit.
     let dev = [i.alpha_u / k.alpha_u - 1.0, i.alpha_v / k.alpha_v - 1.0];
     assert!(dev.iter().all(|d| d.abs() < 0.04), "{dev:?}");
     let j = cl.joint.model.intrinsics;
@@ -292,6 +292,31 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
         vs("hand-eye Park-Martin")[0] < 2.0,
         "{:?}",
         vs("hand-eye Park-Martin")
+    );
+    // The board cannot tell armcal's camera from calibrateCamera's: with either held fixed and
+    // the board poses refitted, the corners are left at 0.1077 and 0.1087 px RMS (every subset
+    // row at 0.108..0.109 px too). And the board is no exact plane: released, it bows by
+    // -1.01..+0.60 mm (a rendered flat board: -0.19..+0.05 mm) and the RMS falls to 0.086 px.
+    let board = |label: &str| {
+        cmp.rows
+            .iter()
+            .find(|r| r.label == label)
+            .and_then(|r| r.board_check.clone())
+            .unwrap()
+    };
+    let cv_board = board("calibrateCamera, all views");
+    let ours_board = board("armcal, pattern-free");
+    assert!(
+        ours_board.rms_px < 1.02 * cv_board.rms_px,
+        "{ours_board:?} {cv_board:?}"
+    );
+    let released = cl.released.as_ref().unwrap();
+    let bow = released.board.out_of_plane_mm;
+    assert!(bow[1] - bow[0] > 0.8, "{bow:?}");
+    assert!(
+        released.calibration.rms_px < 0.095,
+        "{}",
+        released.calibration.rms_px
     );
     // Hold-out: both predict the held-out images from the robot poses within a few pixels
     // (measured medians 1.57 px armcal, 1.22 px classical).
@@ -337,6 +362,8 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
                     "/all_views/rms_px",
                     "/joint/model",
                     "/joint/rms_px",
+                    "/released/calibration/intrinsics",
+                    "/released/board/out_of_plane_mm",
                     "/reversed",
                     "/dropped",
                 ],

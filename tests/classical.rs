@@ -160,6 +160,37 @@ fn rendered_board_classical_rows_and_armcal_against_the_truth() {
         "{ours:?}"
     );
     assert_eq!(cmp.rows[0].kind, RowKind::Truth);
+    // The board's verdict on each camera model (poses refitted): calibrateCamera's is the
+    // least-squares optimum of these corners, the truth's and armcal's leave about as little.
+    let board = |label: &str| row(label).board_check.clone().unwrap();
+    let cv = board("calibrateCamera, all views");
+    let truth_board = board("ground truth");
+    let ours_board = board("armcal, pattern-free");
+    assert!(
+        cv.rms_px <= truth_board.rms_px * 1.0001,
+        "{cv:?} {truth_board:?}"
+    );
+    assert!(
+        truth_board.rms_px < 1.2 * cv.rms_px,
+        "{cv:?} {truth_board:?}"
+    );
+    assert!(ours_board.rms_px < 1.2 * cv.rms_px, "{cv:?} {ours_board:?}");
+    assert_eq!(cv.count, truth_board.count);
+    // The rendered board is exactly flat: calibrateCameraRO finds it so (measured -0.19..+0.05
+    // mm from 12 views; tabb1's paper board: -1.01..+0.60 mm).
+    let classical: armcal::pipeline::classical::ClassicalArtifact = ws
+        .read_json("classical", armcal::pipeline::classical::CLASSICAL_FILE)
+        .unwrap();
+    let released = classical.released.unwrap().board;
+    assert!(
+        released.out_of_plane_mm.iter().all(|z| z.abs() < 0.3),
+        "{:?}",
+        released.out_of_plane_mm
+    );
+    assert!(cmp
+        .rows
+        .iter()
+        .any(|r| r.label.starts_with("calibrateCameraRO") && r.board_check.is_some()));
     // Seven hand-eye rows, one per OpenCV method.
     assert_eq!(
         cmp.rows

@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 use nalgebra::{DMatrix, DVector, Point3, Rotation3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use super::{Board, DistortionModel};
+use super::DistortionModel;
 use crate::geometry::rigid::{rigid, serde_rigid};
 use crate::geometry::{Camera, Distortion, Intrinsics, Rigid};
 
@@ -185,13 +185,12 @@ fn jacobian(
 /// Fits the model from `start`. `hand_from_base[i]` is (base_from_hand_i)^-1 as reported.
 pub fn fit(
     start: JointModel,
-    board: &Board,
+    object: &[Point3<f64>],
     obs: &[CornerObs],
     hand_from_base: &[Rigid],
     model: DistortionModel,
     skew: bool,
 ) -> JointFit {
-    let object = board.object_points();
     let free = free_params(model, skew);
     let mut m = start;
     if !skew {
@@ -294,7 +293,7 @@ mod tests {
 
     #[test]
     fn recovers_the_truth_from_a_perturbed_start() {
-        let board = Board::parse("8x6", 28.5).unwrap();
+        let board = crate::classical::Board::parse("8x6", 28.5).unwrap();
         let truth = JointModel {
             intrinsics: Intrinsics {
                 alpha_u: 1000.0,
@@ -356,7 +355,7 @@ mod tests {
         ) * start.cam_from_hand;
         let f = fit(
             start,
-            &board,
+            &object,
             &obs,
             &hand_from_base,
             DistortionModel::default(),

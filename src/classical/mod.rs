@@ -13,6 +13,7 @@
 
 pub mod corners;
 pub mod joint;
+pub mod pnp;
 
 use nalgebra::{Matrix3, Point3, Rotation3, Vector3};
 use opencv::core::{Mat, Point2f, Point3f, Size, TermCriteria, Vector};
@@ -125,6 +126,9 @@ pub struct DistortionModel {
 pub struct IntrinsicCalibration {
     pub intrinsics: Intrinsics,
     pub distortion: Distortion,
+    /// OpenCV's standard deviations of the intrinsics (skew 0: not estimated).
+    #[serde(default)]
+    pub intrinsics_std: Option<Intrinsics>,
     /// OpenCV's returned RMS reprojection error, px.
     pub rms_px: f64,
     /// The image indices used.
@@ -179,6 +183,52 @@ pub fn calibrate_camera(
     views: &[(usize, &[[f64; 2]])],
     model: DistortionModel,
 ) -> Result<IntrinsicCalibration, ClassicalError> {
+    calibrate(board, size, views, model, false).map(|(c, _)| c)
+}
+
+/// calibrateCameraRO (Strobl & Hirzinger 2011): calibrateCamera with the board's points
+/// released, for a target that is not the exact plane its specification says (a printed sheet
+/// on a clipboard). The first corner, the last of the first row and the last are held, which
+/// fixes the gauge; OpenCV's LU solver (its QR default is ~7x slower here, same result).
+pub fn calibrate_camera_released(
+    board: &Board,
+    size: (u32, u32),
+    views: &[(usize, &[[f64; 2]])],
+    model: DistortionModel,
+) -> Result<ReleasedCalibration, ClassicalError> {
+    let (calibration, board) = calibrate(board, size, views, model, true)?;
+    let board = board.ok_or_else(|| ClassicalError::OpenCv {
+        context: "calibrateCameraRO".into(),
+        message: "no refined board points returned".into(),
+    })?;
+    Ok(ReleasedCalibration { calibration, board })
+}
+
+/// calibrateCameraRO's result.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ReleasedCalibration {
+    pub calibration: IntrinsicCalibration,
+    pub board: ReleasedBoard,
+}
+
+/// The board as calibrateCameraRO refined it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReleasedBoard {
+    /// Refined corner positions in the board frame, mm, in corner order.
+    pub points_mm: Vec<[f64; 3]>,
+    /// Out of the board's plane: the lowest and highest corner, mm.
+    pub out_of_plane_mm: [f64; 2],
+    /// The largest in-plane displacement from the specified grid, mm.
+    pub in_plane_max_mm: f64,
+}
+
+fn calibrate(
+    board: &Board,
+    size: (u32, u32),
+    views: &[(usize, &[[f64; 2]])],
+    model: DistortionModel,
+    release: bool,
+) -> Result<(IntrinsicCalibration, Option<ReleasedBoard>), ClassicalError> {
     crate::util::opencv::serial();
     if views.len() < 3 {
         return Err(ClassicalError::TooFewViews {
@@ -219,18 +269,85 @@ pub fn calibrate_camera(
         CALIBRATE_EPSILON,
     )
     .map_err(cv("calibrateCamera"))?;
-    let rms = opencv::calib3d::calibrate_camera(
-        &object_points,
-        &image_points,
-        Size::new(size.0 as i32, size.1 as i32),
-        &mut k,
-        &mut d,
-        &mut rvecs,
-        &mut tvecs,
-        flags,
-        criteria,
-    )
-    .map_err(cv("calibrateCamera"))?;
+    let mut std_intrinsics = Mat::default();
+    let mut std_extrinsics = Mat::default();
+    let mut per_view = Mat::default();
+    let mut new_points = Mat::default();
+    let mut std_points = Mat::default();
+    let rms = if release {
+        opencv::calib3d::calibrate_camera_ro_extended(
+            &object_points,
+            &image_points,
+            Size::new(size.0 as i32, size.1 as i32),
+            board.cols as i32 - 1,
+            &mut k,
+            &mut d,
+            &mut rvecs,
+            &mut tvecs,
+            &mut new_points,
+            &mut std_intrinsics,
+            &mut std_extrinsics,
+            &mut std_points,
+            &mut per_view,
+            flags | opencv::calib3d::CALIB_USE_LU,
+            criteria,
+        )
+        .map_err(cv("calibrateCameraRO"))?
+    } else {
+        opencv::calib3d::calibrate_camera_extended(
+            &object_points,
+            &image_points,
+            Size::new(size.0 as i32, size.1 as i32),
+            &mut k,
+            &mut d,
+            &mut rvecs,
+            &mut tvecs,
+            &mut std_intrinsics,
+            &mut std_extrinsics,
+            &mut per_view,
+            flags,
+            criteria,
+        )
+        .map_err(cv("calibrateCamera"))?
+    };
+    let released = if release {
+        let spec = board.object_points();
+        let mut points_mm = Vec::with_capacity(spec.len());
+        for i in 0..new_points.total() as i32 {
+            let p = new_points
+                .at::<opencv::core::Vec3f>(i)
+                .map_err(cv("reading the refined board"))?;
+            points_mm.push([p[0] as f64, p[1] as f64, p[2] as f64]);
+        }
+        let z = points_mm.iter().map(|p| p[2]);
+        let in_plane_max_mm = points_mm
+            .iter()
+            .zip(&spec)
+            .map(|(p, q)| (p[0] - q.x).hypot(p[1] - q.y))
+            .fold(0.0, f64::max);
+        Some(ReleasedBoard {
+            out_of_plane_mm: [
+                z.clone().fold(f64::INFINITY, f64::min),
+                z.fold(f64::NEG_INFINITY, f64::max),
+            ],
+            points_mm,
+            in_plane_max_mm,
+        })
+    } else {
+        None
+    };
+    // OpenCV's standard deviations: fx, fy, cx, cy, k1, k2, p1, p2, k3, ... (from J^T J at the
+    // solution, scaled by the residual variance).
+    let sd: Vec<f64> = (0..std_intrinsics.total() as i32)
+        .map(|i| std_intrinsics.at::<f64>(i).copied().unwrap_or(f64::NAN))
+        .collect();
+    let intrinsics_std = (sd.len() >= 4).then(|| Intrinsics {
+        alpha_u: sd[0],
+        alpha_v: sd[1],
+        skew: 0.0,
+        u0: sd[2],
+        v0: sd[3],
+    });
     let km = mat3(&k)?;
     let dc: Vec<f64> = (0..d.total() as i32)
         .map(|i| d.at::<f64>(i).copied().unwrap_or(0.0))
@@ -242,25 +359,29 @@ pub fn calibrate_camera(
         let t = vec3(&tv)?;
         cam_from_target.push(rigid(Rotation3::from_scaled_axis(r), t));
     }
-    Ok(IntrinsicCalibration {
-        intrinsics: Intrinsics {
-            alpha_u: km[(0, 0)],
-            alpha_v: km[(1, 1)],
-            skew: km[(0, 1)],
-            u0: km[(0, 2)],
-            v0: km[(1, 2)],
+    Ok((
+        IntrinsicCalibration {
+            intrinsics: Intrinsics {
+                alpha_u: km[(0, 0)],
+                alpha_v: km[(1, 1)],
+                skew: km[(0, 1)],
+                u0: km[(0, 2)],
+                v0: km[(1, 2)],
+            },
+            distortion: Distortion {
+                k1: get(0),
+                k2: get(1),
+                p1: get(2),
+                p2: get(3),
+                k3: get(4),
+            },
+            intrinsics_std,
+            rms_px: rms,
+            views: views.iter().map(|v| v.0).collect(),
+            cam_from_target,
         },
-        distortion: Distortion {
-            k1: get(0),
-            k2: get(1),
-            p1: get(2),
-            p2: get(3),
-            k3: get(4),
-        },
-        rms_px: rms,
-        views: views.iter().map(|v| v.0).collect(),
-        cam_from_target,
-    })
+        released,
+    ))
 }
 
 /// The hand-eye methods OpenCV offers.
@@ -411,6 +532,9 @@ pub struct ClassicalOptions {
     /// Views whose corner order disagrees with the robot motions by more than this (deg, the
     /// median over the other views) are dropped.
     pub max_order_discrepancy_deg: f64,
+    /// Also calibrate with the board's points released (calibrateCameraRO): a printed board is
+    /// rarely flat to the tenth of a millimetre that a 0.1 px calibration assumes.
+    pub release_board: bool,
 }
 
 impl Default for ClassicalOptions {
@@ -420,6 +544,7 @@ impl Default for ClassicalOptions {
             square_mm: None,
             subsets: 7,
             max_order_discrepancy_deg: 2.0,
+            release_board: true,
         }
     }
 }

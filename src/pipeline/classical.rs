@@ -9,9 +9,9 @@ use serde::{Deserialize, Serialize};
 use crate::classical::corners::{check_order, reversed};
 use crate::classical::joint::{self, CornerObs, JointFit, JointModel};
 use crate::classical::{
-    calibrate_camera, hand_eye, is_held_out, mean_base_from_target, Board, ClassicalError,
-    DistortionModel, ErrorSummary, HandEyeEstimate, HandEyeMethod, IntrinsicCalibration,
-    MIN_SUBSET_VIEWS,
+    calibrate_camera, calibrate_camera_released, hand_eye, is_held_out, mean_base_from_target,
+    Board, ClassicalError, DistortionModel, ErrorSummary, HandEyeEstimate, HandEyeMethod,
+    IntrinsicCalibration, ReleasedCalibration, MIN_SUBSET_VIEWS,
 };
 use crate::geometry::Rigid;
 use crate::options::Config;
@@ -71,6 +71,9 @@ pub struct ClassicalArtifact {
     pub distortion_model: DistortionModel,
     /// calibrateCamera on all used views.
     pub all_views: IntrinsicCalibration,
+    /// calibrateCameraRO on all used views (board points released), where asked for.
+    #[serde(default)]
+    pub released: Option<ReleasedCalibration>,
     /// calibrateCamera on disjoint subsets (view k goes to subset k mod n).
     pub subsets: Vec<IntrinsicCalibration>,
     /// Every OpenCV hand-eye method, on the board poses of `all_views`.
@@ -128,7 +131,14 @@ fn best_joint(
                 ),
             };
             (
-                joint::fit(start, board, obs, hand_from_base, model, false),
+                joint::fit(
+                    start,
+                    &board.object_points(),
+                    obs,
+                    hand_from_base,
+                    model,
+                    false,
+                ),
                 e.method,
             )
         })
@@ -297,6 +307,19 @@ impl Stage for ClassicalStage {
                 )?);
             }
         }
+        let released = if o.release_board {
+            match calibrate_camera_released(&board, size, &as_refs(&|_| true), model) {
+                Ok(r) => Some(r),
+                Err(e) => {
+                    ctx.note(format!(
+                        "calibrateCameraRO failed ({e}); its row is left out"
+                    ));
+                    None
+                }
+            }
+        } else {
+            None
+        };
         let poses_used: Vec<Rigid> = all.views.iter().map(|&i| base_from_hand[i]).collect();
         let estimates: Vec<HandEyeEstimate> = HandEyeMethod::ALL
             .iter()
@@ -319,7 +342,14 @@ impl Stage for ClassicalStage {
             .count();
         let holdout = if every >= 2 && train_views >= MIN_VIEWS && train_views < views.len() {
             let train = observations(&views, |i| !is_held_out(i, every));
-            let f = joint::fit(joint_fit.model.clone(), &board, &train, &hfb, model, false);
+            let f = joint::fit(
+                joint_fit.model.clone(),
+                &board.object_points(),
+                &train,
+                &hfb,
+                model,
+                false,
+            );
             let object = board.object_points();
             let mut errors = Vec::new();
             let mut per_image = Vec::new();
@@ -366,6 +396,7 @@ impl Stage for ClassicalStage {
             order_discrepancy_deg: discrepancy,
             distortion_model: model,
             all_views: all,
+            released,
             subsets,
             hand_eye: estimates,
             joint: joint_fit,
@@ -397,6 +428,13 @@ impl Stage for ClassicalStage {
                 c.alpha_u, c.alpha_v, c.u0, c.v0, a.all_views.distortion.k1, a.all_views.distortion.k2, a.all_views.rms_px
             ),
         ];
+        if let Some(r) = &a.released {
+            let c = &r.calibration.intrinsics;
+            lines.push(format!(
+                "calibrateCameraRO (board points released): alpha_u {:.2} alpha_v {:.2} u0 {:.2} v0 {:.2}, RMS {:.3} px; the board {:+.2}..{:+.2} mm out of its plane",
+                c.alpha_u, c.alpha_v, c.u0, c.v0, r.calibration.rms_px, r.board.out_of_plane_mm[0], r.board.out_of_plane_mm[1]
+            ));
+        }
         for e in &a.hand_eye {
             let t = e.hand_from_cam.translation.vector;
             let r = e.hand_from_cam.rotation.scaled_axis().map(f64::to_degrees);

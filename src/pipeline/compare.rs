@@ -11,6 +11,9 @@
 //! the upgrade; the classical joint fit on their corners), and the left-out images are
 //! predicted from their robot poses alone: where the scene's points (armcal) or the board's
 //! corners (classical) appear. The error of that prediction is what a robot user meets.
+//! The chessboard also judges every camera model, armcal's included: with a row's intrinsics
+//! and distortion held fixed and each board pose refitted, what the corners have left over
+//! says whether the board can tell that model from calibrateCamera's (`classical::pnp`).
 //! Artifacts: `compare.json`, `compare.md` (the same tables in Markdown, also printed).
 
 use std::collections::BTreeMap;
@@ -19,7 +22,8 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 use crate::calibrate::{fit, MetricModel, MetricObs};
-use crate::classical::{is_held_out, ErrorSummary};
+use crate::classical::corners::reversed;
+use crate::classical::{is_held_out, pnp, ErrorSummary};
 use crate::geometry::rotation::angle_between_deg;
 use crate::geometry::{Camera, Distortion, Intrinsics, Rigid, RigidMatrix};
 use crate::options::Config;
@@ -29,6 +33,7 @@ use crate::util::hash_file;
 use crate::Error;
 
 use super::calibrate::{metric_problem, CalibrationArtifact, MetricProblem, CALIBRATION_FILE};
+use super::chessboard::{CornersArtifact, CORNERS_FILE};
 use super::classical::{ClassicalArtifact, CLASSICAL_FILE};
 use super::poses::{PosesArtifact, POSES_FILE};
 use super::upgrade::{UpgradeArtifact, UPGRADE_FILE};
@@ -90,6 +95,10 @@ pub struct Row {
     /// classical joint fit's.
     pub vs_armcal: Option<[f64; 2]>,
     pub vs_joint: Option<[f64; 2]>,
+    /// The chessboard's corners under this row's intrinsics and distortion, every board pose
+    /// refitted ([`crate::classical::pnp`]): the board's verdict on the camera model.
+    #[serde(default)]
+    pub board_check: Option<ErrorSummary>,
 }
 
 /// One method's hold-out result.
@@ -245,7 +254,7 @@ fn classical_rows(c: &ClassicalArtifact) -> Vec<Row> {
         kind: RowKind::Classical,
         views: Some(k.views.len()),
         intrinsics: Some(k.intrinsics),
-        intrinsics_std: None,
+        intrinsics_std: k.intrinsics_std,
         distortion: Some(k.distortion),
         hand_from_cam: None,
         hand_eye_rotation_std_deg: None,
@@ -253,11 +262,22 @@ fn classical_rows(c: &ClassicalArtifact) -> Vec<Row> {
         truth_error: None,
         vs_armcal: None,
         vs_joint: None,
+        board_check: None,
     };
     rows.push(intrinsic_row(
         "calibrateCamera, all views".into(),
         &c.all_views,
     ));
+    if let Some(r) = &c.released {
+        let b = &r.board;
+        rows.push(intrinsic_row(
+            format!(
+                "calibrateCameraRO, board points refined (out of plane {:+.2}..{:+.2} mm)",
+                b.out_of_plane_mm[0], b.out_of_plane_mm[1]
+            ),
+            &r.calibration,
+        ));
+    }
     let n = c.subsets.len();
     for (s, k) in c.subsets.iter().enumerate() {
         rows.push(intrinsic_row(
@@ -279,6 +299,7 @@ fn classical_rows(c: &ClassicalArtifact) -> Vec<Row> {
             truth_error: None,
             vs_armcal: None,
             vs_joint: None,
+            board_check: None,
         });
     }
     let j = &c.joint;
@@ -302,6 +323,7 @@ fn classical_rows(c: &ClassicalArtifact) -> Vec<Row> {
         truth_error: None,
         vs_armcal: None,
         vs_joint: None,
+        board_check: None,
     });
     rows
 }
@@ -327,6 +349,7 @@ fn armcal_row(a: &CalibrationArtifact, views: usize) -> Row {
         truth_error: None,
         vs_armcal: None,
         vs_joint: None,
+        board_check: None,
     }
 }
 
@@ -342,6 +365,49 @@ fn with_std(v: Option<f64>, s: Option<f64>, digits: usize) -> String {
         (Some(v), Some(s)) if s > 0.0 => format!("{v:.digits$} +- {s:.digits$}"),
         (v, _) => opt(v, digits),
     }
+}
+
+/// Each row's camera model judged on the chessboard corners of the views the classical stage
+/// used (in the order it settled on), from calibrateCamera's board poses.
+fn board_checks(ws: &Workspace, c: &ClassicalArtifact, rows: &mut [Row]) -> Result<(), Error> {
+    use rayon::prelude::*;
+    let found: CornersArtifact = ws.read_json("chessboard", CORNERS_FILE)?;
+    let object = c.board.object_points();
+    let corners: Vec<Vec<[f64; 2]>> = c
+        .all_views
+        .views
+        .iter()
+        .filter_map(|&i| {
+            let f = found.images.get(i)?;
+            let k = f.corners.as_ref()?;
+            Some(if c.reversed.contains(&f.image) {
+                reversed(k)
+            } else {
+                k.clone()
+            })
+        })
+        .collect();
+    if corners.len() != c.all_views.cam_from_target.len() {
+        // The corners no longer match the classical stage's views (rerun it).
+        return Ok(());
+    }
+    let views: Vec<(&[[f64; 2]], Rigid)> = corners
+        .iter()
+        .zip(&c.all_views.cam_from_target)
+        .map(|(k, p)| (k.as_slice(), *p))
+        .collect();
+    rows.par_iter_mut().for_each(|r| {
+        if let (Some(intrinsics), Some(distortion)) = (r.intrinsics, r.distortion) {
+            let camera = Camera {
+                width: c.image_width,
+                height: c.image_height,
+                intrinsics,
+                distortion,
+            };
+            r.board_check = Some(pnp::check(&camera, &object, &views).corners);
+        }
+    });
+    Ok(())
 }
 
 /// The tables in Markdown (also what the terminal shows).
@@ -367,6 +433,25 @@ pub fn markdown(a: &CompareArtifact) -> String {
             opt(r.distortion.map(|d| d.k2), 4),
             opt(r.rms_px, 3),
         ));
+    }
+    if a.rows
+        .iter()
+        .any(|r| r.label.starts_with("calibrateCameraRO"))
+    {
+        s.push_str("\ncalibrateCameraRO frees the board's points but three; its aspect ratio can trade against the board's row spacing where the views do not tell them apart: read its row as how far the board is from its specification, not as a reference.\n");
+    }
+    if a.rows.iter().any(|r| r.board_check.is_some()) {
+        s.push_str("\n## The chessboard's corners under each camera model\n\n");
+        s.push_str("Intrinsics and distortion held as the row gives them, every board pose refitted; a subset's row is judged on all views, most of which it did not see.\n\n");
+        s.push_str("| method | corners | median (px) | RMS (px) | 90% (px) | max (px) |\n");
+        s.push_str("| --- | ---: | ---: | ---: | ---: | ---: |\n");
+        for r in a.rows.iter() {
+            let Some(b) = &r.board_check else { continue };
+            s.push_str(&format!(
+                "| {} | {} | {:.3} | {:.3} | {:.3} | {:.3} |\n",
+                r.label, b.count, b.median_px, b.rms_px, b.p90_px, b.max_px
+            ));
+        }
     }
     s.push_str("\n## Hand-eye (hand_from_cam)\n\n");
     s.push_str("| method | rotation vector (deg) | translation (mm) | vs armcal: rotation (deg), translation (mm) | vs joint fit: rotation (deg), translation (mm) |\n");
@@ -481,6 +566,7 @@ pub fn compare(ws: &Workspace, config: &Config) -> Result<CompareArtifact, Error
             truth_error: None,
             vs_armcal: None,
             vs_joint: None,
+            board_check: None,
         });
     }
     match &classical {
@@ -497,6 +583,9 @@ pub fn compare(ws: &Workspace, config: &Config) -> Result<CompareArtifact, Error
         .filter(|v| v.is_some())
         .count();
     rows.push(armcal_row(&calib, views_used));
+    if let Some(c) = &classical {
+        board_checks(ws, c, &mut rows)?;
+    }
     let armcal_he = calib.hand_eye.hand_from_cam;
     let joint_he = classical
         .as_ref()
@@ -559,7 +648,7 @@ impl Stage for CompareStage {
         serde_json::json!({ "compare": config.compare, "calibrate": config.calibrate })
     }
     fn optional_upstream(&self) -> &'static [&'static str] {
-        &["classical"]
+        &["chessboard", "classical"]
     }
     /// The ground truth's hash (or its absence) is an input: it appearing reruns the table.
     fn external_inputs(&self, config: &Config) -> Result<BTreeMap<String, String>, Error> {
