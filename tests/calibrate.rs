@@ -293,6 +293,32 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
         "{:?}",
         vs("hand-eye Park-Martin")
     );
+    // Where the camera looks, through the image centre in the hand frame: a principal point
+    // shift (joint fit - armcal: 11.4, 16.1 px) is absorbed by the hand-eye rotation (0.6 and
+    // 0.8 deg at these focal lengths), so the rays compare the methods without it. Measured:
+    // joint fit 0.31 deg from armcal, Tsai/Park/Horaud/Shah 0.44, Andreff 0.59, Li 0.60.
+    let ray = |label: &str| {
+        cmp.rows
+            .iter()
+            .find(|r| r.label == label)
+            .and_then(|r| r.centre_ray_vs_armcal_deg)
+            .unwrap()
+    };
+    assert!(
+        ray("joint fit, poses fixed") < 0.5,
+        "{}",
+        ray("joint fit, poses fixed")
+    );
+    for m in [
+        "Tsai-Lenz",
+        "Park-Martin",
+        "Horaud-Dornaika",
+        "Andreff",
+        "Li (robot-world)",
+    ] {
+        let d = ray(&format!("hand-eye {m}"));
+        assert!(d < 1.0, "{m}: {d}");
+    }
     // The board cannot tell armcal's camera from calibrateCamera's: with either held fixed and
     // the board poses refitted, the corners are left at 0.1077 and 0.1087 px RMS (every subset
     // row at 0.108..0.109 px too). And the board is no exact plane: released, it bows by

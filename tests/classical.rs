@@ -160,6 +160,9 @@ fn rendered_board_classical_rows_and_armcal_against_the_truth() {
         "{ours:?}"
     );
     assert_eq!(cmp.rows[0].kind, RowKind::Truth);
+    // armcal looks where the true camera looks, through the image centre.
+    let ray = row("ground truth").centre_ray_vs_armcal_deg.unwrap();
+    assert!(ray < 0.05, "{ray}");
     // The board's verdict on each camera model (poses refitted): calibrateCamera's is the
     // least-squares optimum of these corners, the truth's and armcal's leave about as little.
     let board = |label: &str| row(label).board_check.clone().unwrap();

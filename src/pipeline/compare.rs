@@ -99,6 +99,12 @@ pub struct Row {
     /// refitted ([`crate::classical::pnp`]): the board's verdict on the camera model.
     #[serde(default)]
     pub board_check: Option<ErrorSummary>,
+    /// The angle between this row's and armcal's rays through the image centre, in the hand
+    /// frame, deg (a hand-eye row takes calibrateCamera's intrinsics). Unlike the hand-eye
+    /// rotation, it does not count a principal point shift that the rotation absorbs
+    /// (12 px ~ 0.6 deg at these focal lengths): it compares where the camera looks.
+    #[serde(default)]
+    pub centre_ray_vs_armcal_deg: Option<f64>,
 }
 
 /// One method's hold-out result.
@@ -263,6 +269,7 @@ fn classical_rows(c: &ClassicalArtifact) -> Vec<Row> {
         vs_armcal: None,
         vs_joint: None,
         board_check: None,
+        centre_ray_vs_armcal_deg: None,
     };
     rows.push(intrinsic_row(
         "calibrateCamera, all views".into(),
@@ -300,6 +307,7 @@ fn classical_rows(c: &ClassicalArtifact) -> Vec<Row> {
             vs_armcal: None,
             vs_joint: None,
             board_check: None,
+            centre_ray_vs_armcal_deg: None,
         });
     }
     let j = &c.joint;
@@ -324,6 +332,7 @@ fn classical_rows(c: &ClassicalArtifact) -> Vec<Row> {
         vs_armcal: None,
         vs_joint: None,
         board_check: None,
+        centre_ray_vs_armcal_deg: None,
     });
     rows
 }
@@ -350,6 +359,7 @@ fn armcal_row(a: &CalibrationArtifact, views: usize) -> Row {
         vs_armcal: None,
         vs_joint: None,
         board_check: None,
+        centre_ray_vs_armcal_deg: None,
     }
 }
 
@@ -454,8 +464,8 @@ pub fn markdown(a: &CompareArtifact) -> String {
         }
     }
     s.push_str("\n## Hand-eye (hand_from_cam)\n\n");
-    s.push_str("| method | rotation vector (deg) | translation (mm) | vs armcal: rotation (deg), translation (mm) | vs joint fit: rotation (deg), translation (mm) |\n");
-    s.push_str("| --- | --- | --- | ---: | ---: |\n");
+    s.push_str("| method | rotation vector (deg) | translation (mm) | vs armcal: rotation (deg), translation (mm) | image-centre ray vs armcal's (deg) | vs joint fit: rotation (deg), translation (mm) |\n");
+    s.push_str("| --- | --- | --- | ---: | ---: | ---: |\n");
     for r in a.rows.iter().filter(|r| r.hand_from_cam.is_some()) {
         let Some(h) = r.hand_from_cam.map(|m| m.to_rigid()) else {
             continue;
@@ -471,7 +481,7 @@ pub fn markdown(a: &CompareArtifact) -> String {
             .map(|s| format!(" (+- {s:.3})"))
             .unwrap_or_default();
         s.push_str(&format!(
-            "| {} | ({:.3}, {:.3}, {:.3}){} | ({:.2}, {:.2}, {:.2}) | {} | {} |\n",
+            "| {} | ({:.3}, {:.3}, {:.3}){} | ({:.2}, {:.2}, {:.2}) | {} | {} | {} |\n",
             r.label,
             v.x,
             v.y,
@@ -481,6 +491,7 @@ pub fn markdown(a: &CompareArtifact) -> String {
             t.y,
             t.z,
             pair(r.vs_armcal),
+            opt(r.centre_ray_vs_armcal_deg, 3),
             pair(r.vs_joint)
         ));
     }
@@ -567,6 +578,7 @@ pub fn compare(ws: &Workspace, config: &Config) -> Result<CompareArtifact, Error
             vs_armcal: None,
             vs_joint: None,
             board_check: None,
+            centre_ray_vs_armcal_deg: None,
         });
     }
     match &classical {
@@ -587,6 +599,26 @@ pub fn compare(ws: &Workspace, config: &Config) -> Result<CompareArtifact, Error
         board_checks(ws, c, &mut rows)?;
     }
     let armcal_he = calib.hand_eye.hand_from_cam;
+    let centre = nalgebra::Point2::new(
+        calib.image_width as f64 / 2.0,
+        calib.image_height as f64 / 2.0,
+    );
+    // The ray through the image centre in the hand frame.
+    let centre_ray = |intrinsics: Intrinsics, distortion: Distortion, hand_from_cam: &Rigid| {
+        let camera = Camera {
+            width: calib.image_width,
+            height: calib.image_height,
+            intrinsics,
+            distortion,
+        };
+        camera
+            .unproject(centre)
+            .map(|n| hand_from_cam.rotation * nalgebra::Vector3::new(n.x, n.y, 1.0))
+    };
+    let armcal_ray = centre_ray(calib.intrinsics, calib.distortion, &armcal_he);
+    let fallback = classical
+        .as_ref()
+        .map(|c| (c.all_views.intrinsics, c.all_views.distortion));
     let joint_he = classical
         .as_ref()
         .map(|c| c.joint.model.cam_from_hand.inverse());
@@ -595,6 +627,14 @@ pub fn compare(ws: &Workspace, config: &Config) -> Result<CompareArtifact, Error
         if let Some(h) = &h {
             if r.kind != RowKind::Armcal {
                 r.vs_armcal = Some(hand_eye_diff(h, &armcal_he));
+                let model = match (r.intrinsics, r.distortion) {
+                    (Some(i), Some(d)) => Some((i, d)),
+                    _ => fallback,
+                };
+                if let (Some((i, d)), Some(a)) = (model, armcal_ray) {
+                    r.centre_ray_vs_armcal_deg =
+                        centre_ray(i, d, h).map(|b| a.angle(&b).to_degrees());
+                }
             }
             if let Some(j) = &joint_he {
                 r.vs_joint = Some(hand_eye_diff(h, j));
