@@ -336,6 +336,19 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
         ours_board.rms_px < 1.02 * cv_board.rms_px,
         "{ours_board:?} {cv_board:?}"
     );
+    // With a quadratic bow of the board (its grid kept in its plane), calibrateCamera's model
+    // fits the corners at 0.1066 px and gives 1088.7 / 1089.4 px +- 7.7 (bow +0.277, -0.179,
+    // +0.128 mm at 100 mm, each 4 to 10 standard deviations): armcal is +1.7% from it.
+    let bowed = cl.bowed.as_ref().unwrap();
+    assert!(
+        bowed.bow_mm[0] > 5.0 * bowed.bow_std_mm[0],
+        "{:?} +- {:?}",
+        bowed.bow_mm,
+        bowed.bow_std_mm
+    );
+    let kb = bowed.calibration.intrinsics;
+    let dev_bowed = [i.alpha_u / kb.alpha_u - 1.0, i.alpha_v / kb.alpha_v - 1.0];
+    assert!(dev_bowed.iter().all(|d| d.abs() < 0.03), "{dev_bowed:?}");
     let released = cl.released.as_ref().unwrap();
     let bow = released.board.out_of_plane_mm;
     assert!(bow[1] - bow[0] > 0.8, "{bow:?}");
@@ -389,6 +402,8 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
                     "/joint/model",
                     "/joint/rms_px",
                     "/released/calibration/intrinsics",
+                    "/bowed/calibration/intrinsics",
+                    "/bowed/bow_mm",
                     "/released/board/out_of_plane_mm",
                     "/reversed",
                     "/dropped",

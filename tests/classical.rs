@@ -194,6 +194,15 @@ fn rendered_board_classical_rows_and_armcal_against_the_truth() {
         .rows
         .iter()
         .any(|r| r.label.starts_with("calibrateCameraRO") && r.board_check.is_some()));
+    // ... and the bowed-board fit finds next to no bow (measured -0.044, +0.015, -0.002 mm at
+    // 100 mm from the centre; tabb1's paper board: +0.277, -0.179, +0.128 +- 0.03..0.05).
+    let bowed = classical.bowed.unwrap();
+    assert!(
+        bowed.bow_mm.iter().all(|b| b.abs() < 0.1),
+        "{:?} +- {:?}",
+        bowed.bow_mm,
+        bowed.bow_std_mm
+    );
     // Seven hand-eye rows, one per OpenCV method.
     assert_eq!(
         cmp.rows

@@ -11,6 +11,7 @@
 //! The board's inner corner (c, r) is at (c s, r s, 0) in the target frame, row-major with
 //! the column index fastest, as OpenCV orders findChessboardCorners' output.
 
+pub mod bowed;
 pub mod corners;
 pub mod joint;
 pub mod pnp;
@@ -535,6 +536,9 @@ pub struct ClassicalOptions {
     /// Also calibrate with the board's points released (calibrateCameraRO): a printed board is
     /// rarely flat to the tenth of a millimetre that a 0.1 px calibration assumes.
     pub release_board: bool,
+    /// Also calibrate with a quadratic bow of the board (`classical::bowed`), the grid kept in
+    /// its plane.
+    pub bow_board: bool,
 }
 
 impl Default for ClassicalOptions {
@@ -545,6 +549,7 @@ impl Default for ClassicalOptions {
             subsets: 7,
             max_order_discrepancy_deg: 2.0,
             release_board: true,
+            bow_board: true,
         }
     }
 }

@@ -6,6 +6,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::classical::bowed::{self, BowedCalibration};
 use crate::classical::corners::{check_order, reversed};
 use crate::classical::joint::{self, CornerObs, JointFit, JointModel};
 use crate::classical::{
@@ -74,6 +75,9 @@ pub struct ClassicalArtifact {
     /// calibrateCameraRO on all used views (board points released), where asked for.
     #[serde(default)]
     pub released: Option<ReleasedCalibration>,
+    /// calibrateCamera's model with a bowed board (`classical::bowed`), where asked for.
+    #[serde(default)]
+    pub bowed: Option<BowedCalibration>,
     /// calibrateCamera on disjoint subsets (view k goes to subset k mod n).
     pub subsets: Vec<IntrinsicCalibration>,
     /// Every OpenCV hand-eye method, on the board poses of `all_views`.
@@ -320,6 +324,10 @@ impl Stage for ClassicalStage {
         } else {
             None
         };
+        let bowed = o.bow_board.then(|| {
+            let images: Vec<&[[f64; 2]]> = views.iter().map(|(_, c)| c.as_slice()).collect();
+            bowed::fit(&board, &all, &images, model)
+        });
         let poses_used: Vec<Rigid> = all.views.iter().map(|&i| base_from_hand[i]).collect();
         let estimates: Vec<HandEyeEstimate> = HandEyeMethod::ALL
             .iter()
@@ -397,6 +405,7 @@ impl Stage for ClassicalStage {
             distortion_model: model,
             all_views: all,
             released,
+            bowed,
             subsets,
             hand_eye: estimates,
             joint: joint_fit,
@@ -428,6 +437,13 @@ impl Stage for ClassicalStage {
                 c.alpha_u, c.alpha_v, c.u0, c.v0, a.all_views.distortion.k1, a.all_views.distortion.k2, a.all_views.rms_px
             ),
         ];
+        if let Some(b) = &a.bowed {
+            let c = &b.calibration.intrinsics;
+            lines.push(format!(
+                "calibrateCamera's model, bowed board: alpha_u {:.2} alpha_v {:.2} u0 {:.2} v0 {:.2}, RMS {:.3} px; bow ({:+.3}, {:+.3}, {:+.3}) mm at 100 mm, corners {:+.2}..{:+.2} mm off the plane",
+                c.alpha_u, c.alpha_v, c.u0, c.v0, b.calibration.rms_px, b.bow_mm[0], b.bow_mm[1], b.bow_mm[2], b.corner_heights_mm[0], b.corner_heights_mm[1]
+            ));
+        }
         if let Some(r) = &a.released {
             let c = &r.calibration.intrinsics;
             lines.push(format!(

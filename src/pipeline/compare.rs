@@ -275,6 +275,15 @@ fn classical_rows(c: &ClassicalArtifact) -> Vec<Row> {
         "calibrateCamera, all views".into(),
         &c.all_views,
     ));
+    if let Some(b) = &c.bowed {
+        rows.push(intrinsic_row(
+            format!(
+                "calibrateCamera's model, bowed board (corners {:+.2}..{:+.2} mm off the plane)",
+                b.corner_heights_mm[0], b.corner_heights_mm[1]
+            ),
+            &b.calibration,
+        ));
+    }
     if let Some(r) = &c.released {
         let b = &r.board;
         rows.push(intrinsic_row(

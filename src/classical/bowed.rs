@@ -1,0 +1,436 @@
+//! calibrateCamera's model with the board allowed to bow. A printed sheet on a clipboard is not
+//! the plane z = 0 that calibrateCamera assumes (tabb1's board, released point by point with
+//! calibrateCameraRO, lies -1.0..+0.6 mm off it), and a board's flatness error trades against
+//! the focal length. Here the board's corners are
+//!   P_j = (x_j, y_j, b0 u_j^2 + b1 v_j^2 + b2 u_j v_j),  (u, v) = (x - x_c, y - y_c) / 100 mm,
+//! a quadratic bow about the board's centre (b in mm at 100 mm from it; the constant and linear
+//! terms would only move the board's pose), and the maximum-likelihood fit is over the
+//! intrinsics (alpha_u, alpha_v, u0, v0; skew 0 as in OpenCV), the distortion of the pipeline's
+//! model, the three bow coefficients and every view's board pose:
+//!   min sum_ij | x_ij - C dist(cam_from_target_i P_j) |^2.
+//! Unlike calibrateCameraRO, the board keeps its printed grid in its plane, so the aspect ratio
+//! cannot trade against the row spacing.
+//!
+//! Levenberg-Marquardt from calibrateCamera's solution with the bow at 0; central-difference
+//! Jacobians (each view's residuals depend on the 12 shared parameters and its own 6); the
+//! normal equations reduced to the shared parameters by the Schur complement over the poses
+//! (H&Z A6.3). Covariance of the shared parameters: sigma^2 S^-1 at the solution, sigma^2 the
+//! residual variance.
+
+use nalgebra::{DMatrix, DVector, Matrix6, Point3, Rotation3, SMatrix, Vector3, Vector6};
+use serde::{Deserialize, Serialize};
+
+use super::{Board, DistortionModel, IntrinsicCalibration};
+use crate::geometry::rigid::rigid;
+use crate::geometry::{Camera, Distortion, Intrinsics, Rigid};
+
+/// Shared parameters: alpha_u, alpha_v, u0, v0, k1, k2, p1, p2, k3, b0, b1, b2.
+const SHARED: usize = 12;
+const STEPS: [f64; SHARED] = [
+    1e-3, 1e-3, 1e-3, 1e-3, 1e-6, 1e-6, 1e-7, 1e-7, 1e-6, 1e-4, 1e-4, 1e-4,
+];
+const STEP_ROTATION: f64 = 1e-7;
+const STEP_TRANSLATION_MM: f64 = 1e-4;
+/// The bow's unit length: coefficients are mm of height at this distance from the centre.
+const BOW_UNIT_MM: f64 = 100.0;
+const MAX_ITERATIONS: usize = 100;
+const RELATIVE_DECREASE: f64 = 1e-12;
+const BEHIND_PX: f64 = 1e6;
+
+/// The fit's result.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct BowedCalibration {
+    /// Intrinsics (with standard deviations), distortion, RMS and the refitted board poses.
+    pub calibration: IntrinsicCalibration,
+    /// b0, b1, b2: mm of height at 100 mm from the board's centre along x, along y, and the
+    /// cross term.
+    pub bow_mm: [f64; 3],
+    pub bow_std_mm: [f64; 3],
+    /// The corners' heights off the plane: lowest and highest, mm.
+    pub corner_heights_mm: [f64; 2],
+    pub iterations: usize,
+}
+
+struct Shared {
+    g: [f64; SHARED],
+}
+
+impl Shared {
+    fn camera(&self) -> Camera {
+        let g = &self.g;
+        Camera {
+            width: 0,
+            height: 0,
+            intrinsics: Intrinsics {
+                alpha_u: g[0],
+                alpha_v: g[1],
+                skew: 0.0,
+                u0: g[2],
+                v0: g[3],
+            },
+            distortion: Distortion {
+                k1: g[4],
+                k2: g[5],
+                p1: g[6],
+                p2: g[7],
+                k3: g[8],
+            },
+        }
+    }
+    fn board(&self, flat: &[Point3<f64>], centre: (f64, f64)) -> Vec<Point3<f64>> {
+        flat.iter()
+            .map(|p| {
+                let u = (p.x - centre.0) / BOW_UNIT_MM;
+                let v = (p.y - centre.1) / BOW_UNIT_MM;
+                Point3::new(
+                    p.x,
+                    p.y,
+                    self.g[9] * u * u + self.g[10] * v * v + self.g[11] * u * v,
+                )
+            })
+            .collect()
+    }
+}
+
+fn perturbed(pose: &Rigid, d: &Vector6<f64>) -> Rigid {
+    rigid(
+        Rotation3::from_scaled_axis(Vector3::new(d[0], d[1], d[2]))
+            * pose.rotation.to_rotation_matrix(),
+        pose.translation.vector + Vector3::new(d[3], d[4], d[5]),
+    )
+}
+
+fn view_residuals(
+    camera: &Camera,
+    pose: &Rigid,
+    object: &[Point3<f64>],
+    image: &[[f64; 2]],
+) -> Vec<f64> {
+    let mut r = Vec::with_capacity(2 * image.len());
+    for (p, x) in object.iter().zip(image) {
+        match camera.project(&(pose * p)) {
+            Some(q) => {
+                r.push(q.x - x[0]);
+                r.push(q.y - x[1]);
+            }
+            None => {
+                r.push(BEHIND_PX);
+                r.push(BEHIND_PX);
+            }
+        }
+    }
+    r
+}
+
+fn total_cost(
+    shared: &Shared,
+    poses: &[Rigid],
+    flat: &[Point3<f64>],
+    centre: (f64, f64),
+    images: &[&[[f64; 2]]],
+) -> f64 {
+    let camera = shared.camera();
+    let object = shared.board(flat, centre);
+    poses
+        .iter()
+        .zip(images)
+        .map(|(p, i)| {
+            view_residuals(&camera, p, &object, i)
+                .iter()
+                .map(|v| v * v)
+                .sum::<f64>()
+        })
+        .sum()
+}
+
+/// The free shared parameters under the distortion model.
+fn free_shared(model: DistortionModel) -> Vec<usize> {
+    let mut f = vec![0, 1, 2, 3, 4, 5];
+    if model.tangential {
+        f.extend([6, 7]);
+    }
+    if model.k3 {
+        f.push(8);
+    }
+    f.extend([9, 10, 11]);
+    f
+}
+
+/// Fits the bowed board from calibrateCamera's solution `start` (its views and poses).
+pub fn fit(
+    board: &Board,
+    start: &IntrinsicCalibration,
+    images: &[&[[f64; 2]]],
+    model: DistortionModel,
+) -> BowedCalibration {
+    let flat = board.object_points();
+    let centre = (
+        (board.cols as f64 - 1.0) * board.square_mm / 2.0,
+        (board.rows as f64 - 1.0) * board.square_mm / 2.0,
+    );
+    let i = &start.intrinsics;
+    let d = &start.distortion;
+    let mut shared = Shared {
+        g: [
+            i.alpha_u, i.alpha_v, i.u0, i.v0, d.k1, d.k2, d.p1, d.p2, d.k3, 0.0, 0.0, 0.0,
+        ],
+    };
+    let free = free_shared(model);
+    let nf = free.len();
+    let mut poses: Vec<Rigid> = start.cam_from_target.clone();
+    let mut cost = total_cost(&shared, &poses, &flat, centre, images);
+    let mut lambda = 1e-3;
+    let mut iterations = 0;
+    let mut last_s = DMatrix::<f64>::zeros(nf, nf);
+    let n_res: usize = images.iter().map(|i| 2 * i.len()).sum();
+    for _ in 0..MAX_ITERATIONS {
+        iterations += 1;
+        // Linearise: per view, the Jacobian over the free shared parameters and the pose.
+        let camera = shared.camera();
+        let object = shared.board(&flat, centre);
+        let mut g_mat = DMatrix::<f64>::zeros(nf, nf);
+        let mut g_rhs = DVector::<f64>::zeros(nf);
+        let mut blocks: Vec<(Matrix6<f64>, DMatrix<f64>, Vector6<f64>)> =
+            Vec::with_capacity(poses.len());
+        for (pose, image) in poses.iter().zip(images) {
+            let r = view_residuals(&camera, pose, &object, image);
+            let m = r.len();
+            let mut js = DMatrix::<f64>::zeros(m, nf);
+            for (col, &k) in free.iter().enumerate() {
+                let mut plus = Shared { g: shared.g };
+                let mut minus = Shared { g: shared.g };
+                plus.g[k] += STEPS[k];
+                minus.g[k] -= STEPS[k];
+                let rp = view_residuals(&plus.camera(), pose, &plus.board(&flat, centre), image);
+                let rm = view_residuals(&minus.camera(), pose, &minus.board(&flat, centre), image);
+                for row in 0..m {
+                    js[(row, col)] = (rp[row] - rm[row]) / (2.0 * STEPS[k]);
+                }
+            }
+            let mut jp = SMatrix::<f64, 6, 1>::zeros();
+            let mut jp_rows: Vec<Vector6<f64>> = vec![Vector6::zeros(); m];
+            for k in 0..6 {
+                let h = if k < 3 {
+                    STEP_ROTATION
+                } else {
+                    STEP_TRANSLATION_MM
+                };
+                jp.fill(0.0);
+                jp[k] = h;
+                let rp = view_residuals(&camera, &perturbed(pose, &jp), &object, image);
+                jp[k] = -h;
+                let rm = view_residuals(&camera, &perturbed(pose, &jp), &object, image);
+                for row in 0..m {
+                    jp_rows[row][k] = (rp[row] - rm[row]) / (2.0 * h);
+                }
+            }
+            let mut p = Matrix6::zeros();
+            let mut w = DMatrix::<f64>::zeros(nf, 6);
+            let mut gp = Vector6::zeros();
+            for row in 0..m {
+                let a = &jp_rows[row];
+                p += a * a.transpose();
+                gp += a * r[row];
+                for c in 0..nf {
+                    let s = js[(row, c)];
+                    g_rhs[c] += s * r[row];
+                    for k in 0..6 {
+                        w[(c, k)] += s * a[k];
+                    }
+                }
+            }
+            g_mat += js.transpose() * &js;
+            blocks.push((p, w, gp));
+        }
+        // Damped steps until one lowers the cost.
+        let mut accepted = false;
+        let mut decrease = 0.0;
+        while lambda < 1e12 {
+            let mut s = g_mat.clone();
+            let mut rhs = -g_rhs.clone();
+            for k in 0..nf {
+                s[(k, k)] *= 1.0 + lambda;
+            }
+            let mut inverses = Vec::with_capacity(blocks.len());
+            let mut ok = true;
+            for (p, w, gp) in &blocks {
+                let mut pd = *p;
+                for k in 0..6 {
+                    pd[(k, k)] *= 1.0 + lambda;
+                }
+                let Some(pinv) = pd.try_inverse() else {
+                    ok = false;
+                    break;
+                };
+                let wp = w * pinv;
+                s -= &wp * w.transpose();
+                rhs += &wp * gp;
+                inverses.push(pinv);
+            }
+            if !ok {
+                lambda *= 10.0;
+                continue;
+            }
+            let Some(dg) = s.clone().cholesky().map(|c| c.solve(&rhs)) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let mut candidate = Shared { g: shared.g };
+            for (col, &k) in free.iter().enumerate() {
+                candidate.g[k] += dg[col];
+            }
+            let candidate_poses: Vec<Rigid> = poses
+                .iter()
+                .zip(blocks.iter().zip(&inverses))
+                .map(|(pose, ((_, w, gp), pinv))| {
+                    let wt = w.transpose() * &dg;
+                    let rhs_p = -(gp + Vector6::from_iterator(wt.iter().copied()));
+                    perturbed(pose, &(pinv * rhs_p))
+                })
+                .collect();
+            let c = total_cost(&candidate, &candidate_poses, &flat, centre, images);
+            if c.is_finite() && c < cost {
+                decrease = (cost - c) / cost.max(f64::MIN_POSITIVE);
+                shared = candidate;
+                poses = candidate_poses;
+                cost = c;
+                lambda = (lambda / 10.0).max(1e-12);
+                accepted = true;
+                break;
+            }
+            lambda *= 10.0;
+        }
+        // The undamped reduced system at this linearisation, for the covariance.
+        let mut s = g_mat.clone();
+        for (p, w, _) in &blocks {
+            if let Some(pinv) = p.try_inverse() {
+                s -= w * pinv * w.transpose();
+            }
+        }
+        last_s = s;
+        if !accepted || decrease < RELATIVE_DECREASE {
+            break;
+        }
+    }
+    let dof = n_res.saturating_sub(nf + 6 * poses.len()).max(1);
+    let sigma2 = cost / dof as f64;
+    let cov = last_s
+        .clone()
+        .try_inverse()
+        .unwrap_or_else(|| DMatrix::from_element(nf, nf, f64::NAN));
+    let std_of = |k: usize| -> f64 {
+        free.iter()
+            .position(|&f| f == k)
+            .map(|c| (sigma2 * cov[(c, c)]).max(0.0).sqrt())
+            .unwrap_or(0.0)
+    };
+    let camera = shared.camera();
+    let object = shared.board(&flat, centre);
+    let heights = object.iter().map(|p| p.z);
+    let corner_heights_mm = [
+        heights.clone().fold(f64::INFINITY, f64::min),
+        heights.fold(f64::NEG_INFINITY, f64::max),
+    ];
+    BowedCalibration {
+        calibration: IntrinsicCalibration {
+            intrinsics: camera.intrinsics,
+            distortion: camera.distortion,
+            intrinsics_std: Some(Intrinsics {
+                alpha_u: std_of(0),
+                alpha_v: std_of(1),
+                skew: 0.0,
+                u0: std_of(2),
+                v0: std_of(3),
+            }),
+            rms_px: (cost / (n_res / 2).max(1) as f64).sqrt(),
+            views: start.views.clone(),
+            cam_from_target: poses,
+        },
+        bow_mm: [shared.g[9], shared.g[10], shared.g[11]],
+        bow_std_mm: [std_of(9), std_of(10), std_of(11)],
+        corner_heights_mm,
+        iterations,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recovers_a_bowed_board_and_the_focal_it_would_bias() {
+        let board = Board::parse("8x6", 28.5).unwrap();
+        let truth = Shared {
+            g: [
+                1100.0, 1101.0, 322.0, 241.0, -0.2, 0.15, 0.0, 0.0, 0.0, 0.4, -0.25, 0.1,
+            ],
+        };
+        let flat = board.object_points();
+        let centre = (3.5 * 28.5, 2.5 * 28.5);
+        let object = truth.board(&flat, centre);
+        let camera = truth.camera();
+        let poses: Vec<Rigid> = (0..10)
+            .map(|k| {
+                let a = k as f64;
+                rigid(
+                    Rotation3::from_euler_angles(
+                        0.5 * (0.9 * a).sin(),
+                        0.45 * (1.3 * a).cos(),
+                        0.3 * a,
+                    ),
+                    Vector3::new(-90.0 + 8.0 * a, -60.0, 420.0 + 25.0 * a),
+                )
+            })
+            .collect();
+        let images: Vec<Vec<[f64; 2]>> = poses
+            .iter()
+            .map(|p| {
+                object
+                    .iter()
+                    .map(|o| {
+                        let q = camera.project(&(p * o)).unwrap();
+                        [q.x, q.y]
+                    })
+                    .collect()
+            })
+            .collect();
+        let refs: Vec<&[[f64; 2]]> = images.iter().map(|v| v.as_slice()).collect();
+        // A flat-board calibration's answer as the start: 2% off in focal, poses 1 deg off.
+        let start = IntrinsicCalibration {
+            intrinsics: Intrinsics {
+                alpha_u: 1078.0,
+                alpha_v: 1080.0,
+                skew: 0.0,
+                u0: 318.0,
+                v0: 245.0,
+            },
+            distortion: Distortion {
+                k1: -0.18,
+                k2: 0.1,
+                ..Default::default()
+            },
+            intrinsics_std: None,
+            rms_px: 0.0,
+            views: (0..10).collect(),
+            cam_from_target: poses
+                .iter()
+                .map(|p| perturbed(p, &Vector6::new(0.01, -0.015, 0.01, 3.0, -2.0, 5.0)))
+                .collect(),
+        };
+        let f = fit(&board, &start, &refs, DistortionModel::default());
+        let c = &f.calibration;
+        assert!(c.rms_px < 1e-6, "{}", c.rms_px);
+        let i = c.intrinsics;
+        assert!((i.alpha_u / 1100.0 - 1.0).abs() < 1e-6, "{i:?}");
+        assert!((i.alpha_v / 1101.0 - 1.0).abs() < 1e-6, "{i:?}");
+        assert!(
+            (i.u0 - 322.0).abs() < 1e-4 && (i.v0 - 241.0).abs() < 1e-4,
+            "{i:?}"
+        );
+        for (got, want) in f.bow_mm.iter().zip([0.4, -0.25, 0.1]) {
+            assert!((got - want).abs() < 1e-5, "{:?}", f.bow_mm);
+        }
+        // The corners at (+-99.75, +-71.25) mm: heights from the bow.
+        assert!(f.corner_heights_mm[1] > 0.3, "{:?}", f.corner_heights_mm);
+    }
+}
