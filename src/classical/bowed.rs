@@ -17,11 +17,11 @@
 //! (H&Z A6.3). Covariance of the shared parameters: sigma^2 S^-1 at the solution, sigma^2 the
 //! residual variance.
 
-use nalgebra::{DMatrix, DVector, Matrix6, Point3, Rotation3, SMatrix, Vector3, Vector6};
+use nalgebra::{DMatrix, DVector, Matrix6, Point3, SMatrix, Vector6};
 use serde::{Deserialize, Serialize};
 
+use super::pnp::{perturbed, residuals};
 use super::{Board, DistortionModel, IntrinsicCalibration};
-use crate::geometry::rigid::rigid;
 use crate::geometry::{Camera, Distortion, Intrinsics, Rigid};
 
 /// Shared parameters: alpha_u, alpha_v, u0, v0, k1, k2, p1, p2, k3, b0, b1, b2.
@@ -35,7 +35,6 @@ const STEP_TRANSLATION_MM: f64 = 1e-4;
 const BOW_UNIT_MM: f64 = 100.0;
 const MAX_ITERATIONS: usize = 100;
 const RELATIVE_DECREASE: f64 = 1e-12;
-const BEHIND_PX: f64 = 1e6;
 
 /// The fit's result.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -92,36 +91,6 @@ impl Shared {
     }
 }
 
-fn perturbed(pose: &Rigid, d: &Vector6<f64>) -> Rigid {
-    rigid(
-        Rotation3::from_scaled_axis(Vector3::new(d[0], d[1], d[2]))
-            * pose.rotation.to_rotation_matrix(),
-        pose.translation.vector + Vector3::new(d[3], d[4], d[5]),
-    )
-}
-
-fn view_residuals(
-    camera: &Camera,
-    pose: &Rigid,
-    object: &[Point3<f64>],
-    image: &[[f64; 2]],
-) -> Vec<f64> {
-    let mut r = Vec::with_capacity(2 * image.len());
-    for (p, x) in object.iter().zip(image) {
-        match camera.project(&(pose * p)) {
-            Some(q) => {
-                r.push(q.x - x[0]);
-                r.push(q.y - x[1]);
-            }
-            None => {
-                r.push(BEHIND_PX);
-                r.push(BEHIND_PX);
-            }
-        }
-    }
-    r
-}
-
 fn total_cost(
     shared: &Shared,
     poses: &[Rigid],
@@ -135,7 +104,7 @@ fn total_cost(
         .iter()
         .zip(images)
         .map(|(p, i)| {
-            view_residuals(&camera, p, &object, i)
+            residuals(&camera, p, &object, i)
                 .iter()
                 .map(|v| v * v)
                 .sum::<f64>()
@@ -193,7 +162,7 @@ pub fn fit(
         let mut blocks: Vec<(Matrix6<f64>, DMatrix<f64>, Vector6<f64>)> =
             Vec::with_capacity(poses.len());
         for (pose, image) in poses.iter().zip(images) {
-            let r = view_residuals(&camera, pose, &object, image);
+            let r = residuals(&camera, pose, &object, image);
             let m = r.len();
             let mut js = DMatrix::<f64>::zeros(m, nf);
             for (col, &k) in free.iter().enumerate() {
@@ -201,8 +170,8 @@ pub fn fit(
                 let mut minus = Shared { g: shared.g };
                 plus.g[k] += STEPS[k];
                 minus.g[k] -= STEPS[k];
-                let rp = view_residuals(&plus.camera(), pose, &plus.board(&flat, centre), image);
-                let rm = view_residuals(&minus.camera(), pose, &minus.board(&flat, centre), image);
+                let rp = residuals(&plus.camera(), pose, &plus.board(&flat, centre), image);
+                let rm = residuals(&minus.camera(), pose, &minus.board(&flat, centre), image);
                 for row in 0..m {
                     js[(row, col)] = (rp[row] - rm[row]) / (2.0 * STEPS[k]);
                 }
@@ -217,9 +186,9 @@ pub fn fit(
                 };
                 jp.fill(0.0);
                 jp[k] = h;
-                let rp = view_residuals(&camera, &perturbed(pose, &jp), &object, image);
+                let rp = residuals(&camera, &perturbed(pose, &jp), &object, image);
                 jp[k] = -h;
-                let rm = view_residuals(&camera, &perturbed(pose, &jp), &object, image);
+                let rm = residuals(&camera, &perturbed(pose, &jp), &object, image);
                 for row in 0..m {
                     jp_rows[row][k] = (rp[row] - rm[row]) / (2.0 * h);
                 }
@@ -356,6 +325,8 @@ pub fn fit(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::rigid::rigid;
+    use nalgebra::{Rotation3, Vector3};
 
     #[test]
     fn recovers_a_bowed_board_and_the_focal_it_would_bias() {

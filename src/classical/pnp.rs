@@ -31,7 +31,8 @@ pub struct BoardCheck {
     pub rms_per_view_px: Vec<f64>,
 }
 
-fn perturbed(pose: &Rigid, g: &Vector6<f64>) -> Rigid {
+/// `pose` moved by a left rotation (rotation vector g[0..3], rad) and a translation (g[3..6], mm).
+pub(crate) fn perturbed(pose: &Rigid, g: &Vector6<f64>) -> Rigid {
     rigid(
         Rotation3::from_scaled_axis(Vector3::new(g[0], g[1], g[2]))
             * pose.rotation.to_rotation_matrix(),
@@ -41,7 +42,7 @@ fn perturbed(pose: &Rigid, g: &Vector6<f64>) -> Rigid {
 
 /// Residuals (2 per corner; a corner behind the camera counts 1e6 px, so a step there is
 /// refused).
-fn residuals(
+pub(crate) fn residuals(
     camera: &Camera,
     pose: &Rigid,
     object: &[Point3<f64>],
