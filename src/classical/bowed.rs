@@ -125,6 +125,92 @@ fn free_shared(model: DistortionModel) -> Vec<usize> {
     f
 }
 
+/// The normal equations at one state: the shared block J_s^T J_s and gradient J_s^T r, and per
+/// view the pose block J_p^T J_p, the coupling J_s^T J_p and the pose gradient J_p^T r.
+struct Linearisation {
+    shared: DMatrix<f64>,
+    rhs: DVector<f64>,
+    blocks: Vec<(Matrix6<f64>, DMatrix<f64>, Vector6<f64>)>,
+}
+
+fn linearise(
+    shared: &Shared,
+    poses: &[Rigid],
+    free: &[usize],
+    flat: &[Point3<f64>],
+    centre: (f64, f64),
+    images: &[&[[f64; 2]]],
+) -> Linearisation {
+    let nf = free.len();
+    let camera = shared.camera();
+    let object = shared.board(flat, centre);
+    // Each free shared parameter moved either way: the camera and the board, for every view.
+    let shifted: Vec<[(Camera, Vec<Point3<f64>>); 2]> = free
+        .iter()
+        .map(|&k| {
+            [STEPS[k], -STEPS[k]].map(|h| {
+                let mut moved = Shared { g: shared.g };
+                moved.g[k] += h;
+                (moved.camera(), moved.board(flat, centre))
+            })
+        })
+        .collect();
+    let mut g_mat = DMatrix::<f64>::zeros(nf, nf);
+    let mut g_rhs = DVector::<f64>::zeros(nf);
+    let mut blocks = Vec::with_capacity(poses.len());
+    for (pose, image) in poses.iter().zip(images) {
+        let r = residuals(&camera, pose, &object, image);
+        let m = r.len();
+        let mut js = DMatrix::<f64>::zeros(m, nf);
+        for (col, (&k, [(cp, bp), (cm, bm)])) in free.iter().zip(&shifted).enumerate() {
+            let rp = residuals(cp, pose, bp, image);
+            let rm = residuals(cm, pose, bm, image);
+            for row in 0..m {
+                js[(row, col)] = (rp[row] - rm[row]) / (2.0 * STEPS[k]);
+            }
+        }
+        let mut jp = SMatrix::<f64, 6, 1>::zeros();
+        let mut jp_rows: Vec<Vector6<f64>> = vec![Vector6::zeros(); m];
+        for k in 0..6 {
+            let h = if k < 3 {
+                STEP_ROTATION
+            } else {
+                STEP_TRANSLATION_MM
+            };
+            jp.fill(0.0);
+            jp[k] = h;
+            let rp = residuals(&camera, &perturbed(pose, &jp), &object, image);
+            jp[k] = -h;
+            let rm = residuals(&camera, &perturbed(pose, &jp), &object, image);
+            for row in 0..m {
+                jp_rows[row][k] = (rp[row] - rm[row]) / (2.0 * h);
+            }
+        }
+        let mut p = Matrix6::zeros();
+        let mut w = DMatrix::<f64>::zeros(nf, 6);
+        let mut gp = Vector6::zeros();
+        for row in 0..m {
+            let a = &jp_rows[row];
+            p += a * a.transpose();
+            gp += a * r[row];
+            for c in 0..nf {
+                let s = js[(row, c)];
+                g_rhs[c] += s * r[row];
+                for k in 0..6 {
+                    w[(c, k)] += s * a[k];
+                }
+            }
+        }
+        g_mat += js.transpose() * &js;
+        blocks.push((p, w, gp));
+    }
+    Linearisation {
+        shared: g_mat,
+        rhs: g_rhs,
+        blocks,
+    }
+}
+
 /// Fits the bowed board from calibrateCamera's solution `start` (its views and poses).
 pub fn fit(
     board: &Board,
@@ -150,67 +236,14 @@ pub fn fit(
     let mut cost = total_cost(&shared, &poses, &flat, centre, images);
     let mut lambda = 1e-3;
     let mut iterations = 0;
-    let mut last_s = DMatrix::<f64>::zeros(nf, nf);
     let n_res: usize = images.iter().map(|i| 2 * i.len()).sum();
     for _ in 0..MAX_ITERATIONS {
         iterations += 1;
-        // Linearise: per view, the Jacobian over the free shared parameters and the pose.
-        let camera = shared.camera();
-        let object = shared.board(&flat, centre);
-        let mut g_mat = DMatrix::<f64>::zeros(nf, nf);
-        let mut g_rhs = DVector::<f64>::zeros(nf);
-        let mut blocks: Vec<(Matrix6<f64>, DMatrix<f64>, Vector6<f64>)> =
-            Vec::with_capacity(poses.len());
-        for (pose, image) in poses.iter().zip(images) {
-            let r = residuals(&camera, pose, &object, image);
-            let m = r.len();
-            let mut js = DMatrix::<f64>::zeros(m, nf);
-            for (col, &k) in free.iter().enumerate() {
-                let mut plus = Shared { g: shared.g };
-                let mut minus = Shared { g: shared.g };
-                plus.g[k] += STEPS[k];
-                minus.g[k] -= STEPS[k];
-                let rp = residuals(&plus.camera(), pose, &plus.board(&flat, centre), image);
-                let rm = residuals(&minus.camera(), pose, &minus.board(&flat, centre), image);
-                for row in 0..m {
-                    js[(row, col)] = (rp[row] - rm[row]) / (2.0 * STEPS[k]);
-                }
-            }
-            let mut jp = SMatrix::<f64, 6, 1>::zeros();
-            let mut jp_rows: Vec<Vector6<f64>> = vec![Vector6::zeros(); m];
-            for k in 0..6 {
-                let h = if k < 3 {
-                    STEP_ROTATION
-                } else {
-                    STEP_TRANSLATION_MM
-                };
-                jp.fill(0.0);
-                jp[k] = h;
-                let rp = residuals(&camera, &perturbed(pose, &jp), &object, image);
-                jp[k] = -h;
-                let rm = residuals(&camera, &perturbed(pose, &jp), &object, image);
-                for row in 0..m {
-                    jp_rows[row][k] = (rp[row] - rm[row]) / (2.0 * h);
-                }
-            }
-            let mut p = Matrix6::zeros();
-            let mut w = DMatrix::<f64>::zeros(nf, 6);
-            let mut gp = Vector6::zeros();
-            for row in 0..m {
-                let a = &jp_rows[row];
-                p += a * a.transpose();
-                gp += a * r[row];
-                for c in 0..nf {
-                    let s = js[(row, c)];
-                    g_rhs[c] += s * r[row];
-                    for k in 0..6 {
-                        w[(c, k)] += s * a[k];
-                    }
-                }
-            }
-            g_mat += js.transpose() * &js;
-            blocks.push((p, w, gp));
-        }
+        let Linearisation {
+            shared: g_mat,
+            rhs: g_rhs,
+            blocks,
+        } = linearise(&shared, &poses, &free, &flat, centre, images);
         // Damped steps until one lowers the cost.
         let mut accepted = false;
         let mut decrease = 0.0;
@@ -269,22 +302,21 @@ pub fn fit(
             }
             lambda *= 10.0;
         }
-        // The undamped reduced system at this linearisation, for the covariance.
-        let mut s = g_mat.clone();
-        for (p, w, _) in &blocks {
-            if let Some(pinv) = p.try_inverse() {
-                s -= w * pinv * w.transpose();
-            }
-        }
-        last_s = s;
         if !accepted || decrease < RELATIVE_DECREASE {
             break;
         }
     }
     let dof = n_res.saturating_sub(nf + 6 * poses.len()).max(1);
     let sigma2 = cost / dof as f64;
-    let cov = last_s
-        .clone()
+    // The undamped reduced system at the solution.
+    let at_solution = linearise(&shared, &poses, &free, &flat, centre, images);
+    let mut reduced = at_solution.shared;
+    for (p, w, _) in &at_solution.blocks {
+        if let Some(pinv) = p.try_inverse() {
+            reduced -= w * pinv * w.transpose();
+        }
+    }
+    let cov = reduced
         .try_inverse()
         .unwrap_or_else(|| DMatrix::from_element(nf, nf, f64::NAN));
     let std_of = |k: usize| -> f64 {
