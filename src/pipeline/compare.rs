@@ -107,6 +107,29 @@ pub struct Row {
     pub centre_ray_vs_armcal_deg: Option<f64>,
 }
 
+impl Row {
+    /// A row that estimates nothing yet, with nothing derived from the others yet (the
+    /// comparisons are filled in once all rows are there).
+    fn new(label: impl Into<String>, kind: RowKind) -> Row {
+        Row {
+            label: label.into(),
+            kind,
+            views: None,
+            intrinsics: None,
+            intrinsics_std: None,
+            distortion: None,
+            hand_from_cam: None,
+            hand_eye_rotation_std_deg: None,
+            rms_px: None,
+            truth_error: None,
+            vs_armcal: None,
+            vs_joint: None,
+            board_check: None,
+            centre_ray_vs_armcal_deg: None,
+        }
+    }
+}
+
 /// One method's hold-out result.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct HoldoutResult {
@@ -256,20 +279,12 @@ fn armcal_holdout(
 fn classical_rows(c: &ClassicalArtifact) -> Vec<Row> {
     let mut rows = Vec::new();
     let intrinsic_row = |label: String, k: &crate::classical::IntrinsicCalibration| Row {
-        label,
-        kind: RowKind::Classical,
         views: Some(k.views.len()),
         intrinsics: Some(k.intrinsics),
         intrinsics_std: k.intrinsics_std,
         distortion: Some(k.distortion),
-        hand_from_cam: None,
-        hand_eye_rotation_std_deg: None,
         rms_px: Some(k.rms_px),
-        truth_error: None,
-        vs_armcal: None,
-        vs_joint: None,
-        board_check: None,
-        centre_ray_vs_armcal_deg: None,
+        ..Row::new(label, RowKind::Classical)
     };
     rows.push(intrinsic_row(
         "calibrateCamera, all views".into(),
@@ -303,72 +318,47 @@ fn classical_rows(c: &ClassicalArtifact) -> Vec<Row> {
     }
     for e in &c.hand_eye {
         rows.push(Row {
-            label: format!("hand-eye {}", e.method.label()),
-            kind: RowKind::Classical,
             views: Some(c.images.len()),
-            intrinsics: None,
-            intrinsics_std: None,
-            distortion: None,
             hand_from_cam: Some((&e.hand_from_cam).into()),
-            hand_eye_rotation_std_deg: None,
-            rms_px: None,
-            truth_error: None,
-            vs_armcal: None,
-            vs_joint: None,
-            board_check: None,
-            centre_ray_vs_armcal_deg: None,
+            ..Row::new(format!("hand-eye {}", e.method.label()), RowKind::Classical)
         });
     }
     let j = &c.joint;
-    let s = |k: &str| j.std_dev.get(k).copied().unwrap_or(0.0);
     rows.push(Row {
-        label: "joint fit, poses fixed".into(),
-        kind: RowKind::Classical,
         views: Some(c.images.len()),
         intrinsics: Some(j.model.intrinsics),
-        intrinsics_std: Some(Intrinsics {
-            alpha_u: s("alpha_u"),
-            alpha_v: s("alpha_v"),
-            skew: s("skew"),
-            u0: s("u0"),
-            v0: s("v0"),
-        }),
+        intrinsics_std: Some(intrinsics_std(&j.std_dev)),
         distortion: Some(j.model.distortion),
         hand_from_cam: Some((&j.model.cam_from_hand.inverse()).into()),
         hand_eye_rotation_std_deg: Some(j.hand_eye_rotation_std_deg),
         rms_px: Some(j.rms_px),
-        truth_error: None,
-        vs_armcal: None,
-        vs_joint: None,
-        board_check: None,
-        centre_ray_vs_armcal_deg: None,
+        ..Row::new("joint fit, poses fixed", RowKind::Classical)
     });
     rows
 }
 
 fn armcal_row(a: &CalibrationArtifact, views: usize) -> Row {
-    let s = |k: &str| a.std_dev.get(k).copied().unwrap_or(0.0);
     Row {
-        label: "armcal, pattern-free".into(),
-        kind: RowKind::Armcal,
         views: Some(views),
         intrinsics: Some(a.intrinsics),
-        intrinsics_std: Some(Intrinsics {
-            alpha_u: s("alpha_u"),
-            alpha_v: s("alpha_v"),
-            skew: s("skew"),
-            u0: s("u0"),
-            v0: s("v0"),
-        }),
+        intrinsics_std: Some(intrinsics_std(&a.std_dev)),
         distortion: Some(a.distortion),
         hand_from_cam: Some((&a.hand_eye.hand_from_cam).into()),
         hand_eye_rotation_std_deg: Some(a.hand_eye_rotation_std_deg),
         rms_px: Some(a.fit.rms_px),
-        truth_error: None,
-        vs_armcal: None,
-        vs_joint: None,
-        board_check: None,
-        centre_ray_vs_armcal_deg: None,
+        ..Row::new("armcal, pattern-free", RowKind::Armcal)
+    }
+}
+
+/// The intrinsics' standard deviations from a fit's table of them (0 where held fixed).
+fn intrinsics_std(std_dev: &BTreeMap<String, f64>) -> Intrinsics {
+    let s = |k: &str| std_dev.get(k).copied().unwrap_or(0.0);
+    Intrinsics {
+        alpha_u: s("alpha_u"),
+        alpha_v: s("alpha_v"),
+        skew: s("skew"),
+        u0: s("u0"),
+        v0: s("v0"),
     }
 }
 
@@ -574,20 +564,10 @@ pub fn compare(ws: &Workspace, config: &Config) -> Result<CompareArtifact, Error
     let mut notes = Vec::new();
     if let Some(t) = &truth {
         rows.push(Row {
-            label: "ground truth".into(),
-            kind: RowKind::Truth,
-            views: None,
             intrinsics: Some(t.camera.intrinsics),
-            intrinsics_std: None,
             distortion: Some(t.camera.distortion),
             hand_from_cam: Some((&t.hand_from_cam).into()),
-            hand_eye_rotation_std_deg: None,
-            rms_px: None,
-            truth_error: None,
-            vs_armcal: None,
-            vs_joint: None,
-            board_check: None,
-            centre_ray_vs_armcal_deg: None,
+            ..Row::new("ground truth", RowKind::Truth)
         });
     }
     match &classical {
