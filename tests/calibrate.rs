@@ -276,13 +276,13 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
     // agree with each other (Tsai, Park, Horaud within 0.01 deg; 1.56 deg from armcal).
     let cmp: armcal::pipeline::compare::CompareArtifact =
         ws.read_json("compare", "compare.json").unwrap();
-    let vs = |label: &str| {
+    let row = |label: &str| {
         cmp.rows
             .iter()
             .find(|r| r.label == label)
-            .and_then(|r| r.vs_armcal)
-            .unwrap()
+            .unwrap_or_else(|| panic!("no row {label}"))
     };
+    let vs = |label: &str| row(label).vs_armcal.unwrap();
     assert!(
         vs("joint fit, poses fixed")[0] < 1.5,
         "{:?}",
@@ -297,13 +297,7 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
     // shift (joint fit - armcal: 11.4, 16.1 px) is absorbed by the hand-eye rotation (0.6 and
     // 0.8 deg at these focal lengths), so the rays compare the methods without it. Measured:
     // joint fit 0.31 deg from armcal, Tsai/Park/Horaud/Shah 0.44, Andreff 0.59, Li 0.60.
-    let ray = |label: &str| {
-        cmp.rows
-            .iter()
-            .find(|r| r.label == label)
-            .and_then(|r| r.centre_ray_vs_armcal_deg)
-            .unwrap()
-    };
+    let ray = |label: &str| row(label).centre_ray_vs_armcal_deg.unwrap();
     assert!(
         ray("joint fit, poses fixed") < 0.5,
         "{}",
@@ -323,13 +317,7 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
     // the board poses refitted, the corners are left at 0.1077 and 0.1087 px RMS (every subset
     // row at 0.108..0.109 px too). And the board is no exact plane: released, it bows by
     // -1.01..+0.60 mm (a rendered flat board: -0.19..+0.05 mm) and the RMS falls to 0.086 px.
-    let board = |label: &str| {
-        cmp.rows
-            .iter()
-            .find(|r| r.label == label)
-            .and_then(|r| r.board_check.clone())
-            .unwrap()
-    };
+    let board = |label: &str| row(label).board_check.clone().unwrap();
     let cv_board = board("calibrateCamera, all views");
     let ours_board = board("armcal, pattern-free");
     assert!(

@@ -385,18 +385,7 @@ mod tests {
                 )
             })
             .collect();
-        let images: Vec<Vec<[f64; 2]>> = poses
-            .iter()
-            .map(|p| {
-                object
-                    .iter()
-                    .map(|o| {
-                        let q = camera.project(&(p * o)).unwrap();
-                        [q.x, q.y]
-                    })
-                    .collect()
-            })
-            .collect();
+        let images = crate::classical::pnp::project_views(&camera, &object, &poses);
         let refs: Vec<&[[f64; 2]]> = images.iter().map(|v| v.as_slice()).collect();
         // A flat-board calibration's answer as the start: 2% off in focal, poses 1 deg off.
         let start = IntrinsicCalibration {

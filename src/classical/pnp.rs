@@ -156,6 +156,29 @@ pub fn check(
     }
 }
 
+/// Test data: the board's corners as `camera` sees them from each of `poses` (noise-free).
+#[cfg(test)]
+pub(crate) fn project_views(
+    camera: &Camera,
+    object: &[Point3<f64>],
+    poses: &[Rigid],
+) -> Vec<Vec<[f64; 2]>> {
+    poses
+        .iter()
+        .map(|p| {
+            object
+                .iter()
+                .map(|o| {
+                    let q = camera
+                        .project(&(p * o))
+                        .expect("test views see the board from the front");
+                    [q.x, q.y]
+                })
+                .collect()
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -195,18 +218,7 @@ mod tests {
                 )
             })
             .collect();
-        let images: Vec<Vec<[f64; 2]>> = poses
-            .iter()
-            .map(|p| {
-                object
-                    .iter()
-                    .map(|o| {
-                        let q = truth.project(&(p * o)).unwrap();
-                        [q.x, q.y]
-                    })
-                    .collect()
-            })
-            .collect();
+        let images = project_views(&truth, &object, &poses);
         // Starts off by 2 deg and 10 mm.
         let start = |p: &Rigid| perturbed(p, &Vector6::new(0.02, -0.03, 0.01, 10.0, -5.0, 8.0));
         let views: Vec<(&[[f64; 2]], Rigid)> = images

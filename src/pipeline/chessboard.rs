@@ -50,7 +50,6 @@ impl Stage for ChessboardStage {
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let board = ctx.config.classical.board()?;
         let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
-        crate::util::opencv::serial();
         let bar = ctx.bar("chessboard", "images", poses.frames.len() as u64);
         let results: Vec<Result<(ImageCorners, (u32, u32)), Error>> = poses
             .frames

@@ -82,7 +82,6 @@ impl Stage for FeaturesStage {
                 .unwrap_or_default()
                 .as_bytes(),
         );
-        crate::util::opencv::serial();
         let mask = std::sync::OnceLock::new();
         let bar = ctx.bar("features", "images", poses.frames.len() as u64);
         let ctx_ref = &*ctx;
