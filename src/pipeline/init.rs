@@ -1,62 +1,26 @@
-//! Stage `init`: two-view epipolar initialisation of the projective reconstruction.
-//!
-//! The initial pair is chosen by measure: among the verified pairs, the most tracks seen in
-//! both images, weighted by how badly a homography explains the pair (1 - h_inliers /
-//! f_inliers: a wide baseline with parallax, not a plane or a pure rotation). F is estimated
-//! again (LO-RANSAC, 7/8-point) on the refined track positions, the canonical cameras
-//! P1 = [I | 0], P2 = [[e']x F | e'] follow (H&Z result 9.14), and the tracks are triangulated
-//! (linear, then the reprojection error of each point minimised); the frame is projective, so
-//! no cheirality test applies.
+//! Stage `init`: two-view epipolar initialisation of the projective reconstruction
+//! ([`crate::projective::init`]): the verified pairs ranked, the best one's F, canonical
+//! cameras and triangulated points written, with the runners-up the projective stage tries
+//! when a model grown from the best one stalls.
 
 use serde::{Deserialize, Serialize};
 
-use crate::estimators::fundamental::FundamentalEstimator;
-use crate::estimators::ransac::{ransac, RansacOptions};
-use crate::estimators::Correspondence;
 use crate::options::Config;
-use crate::projective::{reprojection_errors, triangulate, two_view};
+use crate::projective::init::{rank_pairs, two_view, TwoView, VerifiedPair};
 use crate::runner::{Stage, StageContext, Workspace};
 use crate::util::npy::to_npy;
 use crate::Error;
 
 use super::matching::{PairsArtifact, PAIRS_FILE};
-use super::tracks::load_tracks;
+use super::tracks::load_track_set;
 
 pub const INIT_FILE: &str = "init.json";
 pub const INIT_POINTS_FILE: &str = "init_points.npy";
+/// Candidate pairs recorded in init.json (the projective stage tries them in order when a
+/// model stalls).
+const INIT_CANDIDATES_KEPT: usize = 10;
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct InitOptions {
-    /// RANSAC of F on the tracks of the pair (Sampson distance, px).
-    pub ransac: RansacOptions,
-    /// Largest reprojection error of an initial point, px.
-    pub max_reprojection_px: f64,
-    /// Fewest initial points.
-    pub min_points: usize,
-}
-
-impl Default for InitOptions {
-    fn default() -> Self {
-        InitOptions {
-            ransac: RansacOptions {
-                threshold: 2.0,
-                ..Default::default()
-            },
-            max_reprojection_px: 3.0,
-            min_points: 50,
-        }
-    }
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PairCandidate {
-    pub a: usize,
-    pub b: usize,
-    pub common_tracks: usize,
-    pub homography_share: f64,
-    pub score: f64,
-}
+pub use crate::projective::init::{InitOptions, PairCandidate};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct InitArtifact {
@@ -91,6 +55,27 @@ pub enum InitError {
     },
 }
 
+/// The stage's two-view reconstruction, as the mapper takes it.
+pub fn load_two_view(ws: &Workspace) -> Result<(InitArtifact, TwoView), Error> {
+    let init: InitArtifact = ws.read_json("init", INIT_FILE)?;
+    let f = &init.fundamental;
+    let tv = TwoView {
+        a: init.a,
+        b: init.b,
+        fundamental: nalgebra::Matrix3::new(
+            f[0][0], f[0][1], f[0][2], f[1][0], f[1][1], f[1][2], f[2][0], f[2][1], f[2][2],
+        ),
+        cameras: [
+            nalgebra::Matrix3x4::from_row_slice(&init.cameras[0]),
+            nalgebra::Matrix3x4::from_row_slice(&init.cameras[1]),
+        ],
+        f_inliers: init.f_inliers,
+        points: load_init_points(ws)?,
+        rms_px: init.rms_px,
+    };
+    Ok((init, tv))
+}
+
 /// Initial points: (track, homogeneous 4-vector).
 pub fn load_init_points(ws: &Workspace) -> Result<Vec<(usize, nalgebra::Vector4<f64>)>, Error> {
     let (v, rows) = ws.read_npy::<f64>("init", INIT_POINTS_FILE, 5)?;
@@ -119,39 +104,25 @@ impl Stage for InitStage {
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let o = &ctx.config.init;
         let pairs: PairsArtifact = ctx.ws.read_json("match", PAIRS_FILE)?;
-        let tracks = load_tracks(ctx.ws)?;
+        let tracks = load_track_set(ctx.ws)?;
         let n = pairs.images.len();
-        // Tracks seen by both images of each verified pair.
-        let mut common = std::collections::HashMap::<(usize, usize), usize>::new();
-        for t in &tracks {
-            for (x, oa) in t.iter().enumerate() {
-                for ob in &t[x + 1..] {
-                    let (a, b) = (oa.0.min(ob.0) as usize, oa.0.max(ob.0) as usize);
-                    *common.entry((a, b)).or_default() += 1;
-                }
-            }
-        }
-        let mut candidates: Vec<PairCandidate> = pairs
+        let verified: Vec<VerifiedPair> = pairs
             .pairs
             .iter()
             .filter(|p| p.verified)
-            .map(|p| {
-                let c = common.get(&(p.a, p.b)).copied().unwrap_or(0);
-                let h = p.h_inliers as f64 / p.f_inliers.max(1) as f64;
-                PairCandidate {
-                    a: p.a,
-                    b: p.b,
-                    common_tracks: c,
-                    homography_share: h,
-                    score: c as f64 * (1.0 - h).max(0.0),
-                }
+            .map(|p| VerifiedPair {
+                a: p.a,
+                b: p.b,
+                f_inliers: p.f_inliers,
+                h_inliers: p.h_inliers,
             })
             .collect();
-        candidates.sort_by(|x, y| {
-            y.score
-                .total_cmp(&x.score)
-                .then((x.a, x.b).cmp(&(y.a, y.b)))
-        });
+        let candidates = rank_pairs(
+            &verified,
+            &tracks,
+            n,
+            ctx.config.projective.min_resection_inliers,
+        );
         let cause = || -> Result<String, Error> {
             // Featureless images are the first thing to rule out.
             let feats: super::features::FeaturesArtifact = ctx
@@ -192,55 +163,19 @@ impl Stage for InitStage {
             .into());
         };
         let (a, b) = (best.a, best.b);
-        let _ = n;
-        // Correspondences of the pair, with their tracks.
-        let mut corr = Vec::new();
-        let mut ids = Vec::new();
-        for (tid, t) in tracks.iter().enumerate() {
-            let pa = t.iter().find(|o| o.0 as usize == a);
-            let pb = t.iter().find(|o| o.0 as usize == b);
-            if let (Some(pa), Some(pb)) = (pa, pb) {
-                corr.push(Correspondence {
-                    x1: [pa.2, pa.3],
-                    x2: [pb.2, pb.3],
-                });
-                ids.push(tid);
-            }
-        }
-        let fr = ransac(&FundamentalEstimator::new(&corr), &corr, &o.ransac);
-        let f = fr.model.ok_or(InitError::TooFewPoints {
+        let tv = two_view(&tracks, a, b, o).map_err(|e| InitError::TooFewPoints {
             a: pairs.images[a].clone(),
             b: pairs.images[b].clone(),
-            points: 0,
-            need: o.min_points,
+            points: e.points,
+            need: e.need,
         })?;
-        let (p1, p2) = two_view(&f);
-        let t2 = o.max_reprojection_px * o.max_reprojection_px;
-        let mut rows = Vec::new();
-        let mut sq = 0.0;
-        for ((c, tid), inl) in corr.iter().zip(&ids).zip(&fr.inliers) {
-            if !*inl {
-                continue;
-            }
-            let Some(s) = triangulate(&[&p1, &p2], &[c.x1, c.x2]) else {
-                continue;
-            };
-            let e = reprojection_errors(&[&p1, &p2], &[c.x1, c.x2], &s);
-            if e.iter().all(|v| *v <= t2) {
-                sq += e[0] + e[1];
-                rows.extend_from_slice(&[*tid as f64, s[0], s[1], s[2], s[3]]);
-            }
-        }
-        let points = rows.len() / 5;
-        if points < o.min_points {
-            return Err(InitError::TooFewPoints {
-                a: pairs.images[a].clone(),
-                b: pairs.images[b].clone(),
-                points,
-                need: o.min_points,
-            }
-            .into());
-        }
+        let points = tv.points.len();
+        let rows: Vec<f64> = tv
+            .points
+            .iter()
+            .flat_map(|(t, s)| [*t as f64, s[0], s[1], s[2], s[3]])
+            .collect();
+        let (f, p1, p2) = (tv.fundamental, tv.cameras[0], tv.cameras[1]);
         ctx.write(INIT_POINTS_FILE, &to_npy(&rows, points, 5))?;
         let flat = |p: &nalgebra::Matrix3x4<f64>| {
             let mut v = [0.0; 12];
@@ -265,15 +200,15 @@ impl Stage for InitStage {
             b,
             images: [pairs.images[a].clone(), pairs.images[b].clone()],
             reason: format!(
-                "highest score = common tracks x (1 - homography share): {} x (1 - {:.2}) = {:.0}{runner_up}",
-                best.common_tracks, best.homography_share, best.score
+                "highest score = common tracks x (1 - homography share) x connectivity: {} x (1 - {:.2}) x {:.2} = {:.0}{runner_up}",
+                best.common_tracks, best.homography_share, best.connectivity, best.score
             ),
-            candidates: candidates.into_iter().take(5).collect(),
+            candidates: candidates.into_iter().take(INIT_CANDIDATES_KEPT).collect(),
             fundamental: [[f[(0, 0)], f[(0, 1)], f[(0, 2)]], [f[(1, 0)], f[(1, 1)], f[(1, 2)]], [f[(2, 0)], f[(2, 1)], f[(2, 2)]]],
             cameras: [flat(&p1), flat(&p2)],
-            f_inliers: fr.num_inliers,
+            f_inliers: tv.f_inliers,
             points,
-            rms_px: (sq / (2 * points) as f64).sqrt(),
+            rms_px: tv.rms_px,
         };
         ctx.write_json(INIT_FILE, &artifact)?;
         Ok(

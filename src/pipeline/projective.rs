@@ -1,83 +1,31 @@
 //! Stage `projective`: every view and every track in one projective frame, refined by the
-//! projective bundle adjustment (the paper's section 2).
-//!
-//! Starting from the two-view initialisation, views are added one at a time, the one that
-//! sees the most reconstructed points first: its camera by the DLT inside the generic RANSAC
-//! (`ResectionEstimator`), then every track seen by two registered views is triangulated. The
-//! bundle adjustment runs whenever the model has grown by `bundle_growth` (at least
-//! `bundle_every` views) and at the end, with the shared radial
-//! distortion from the fourth view on; observations that reproject worse than
-//! `max_reprojection_px` are then removed and the adjustment run once more. Views that cannot
-//! be resected are named in the artifact with the reason.
+//! projective bundle adjustment (the paper's section 2). The incremental mapper is
+//! [`crate::projective::mapper`]; this stage feeds it the init stage's pair and runners-up,
+//! runs the final adjustments and the planar-scene check, and writes the artifacts. Views left
+//! out are named with the reason.
 
 use nalgebra::{Matrix3x4, Vector4};
 use serde::{Deserialize, Serialize};
 
 use crate::estimators::ransac::{ransac, RansacOptions};
 use crate::options::Config;
-use crate::projective::bundle::{adjust_with, BundleOptions, BundleReport, Obs, Problem};
+use crate::projective::bundle::BundleReport;
 use crate::projective::distortion::RadialDistortion;
-use crate::projective::{reprojection_errors, triangulate, Observation2d3d, ResectionEstimator};
+use crate::projective::mapper::{reconstruct, Attempt, Model};
 use crate::runner::{Stage, StageContext, Workspace};
 use crate::util::npy::to_npy;
 use crate::Error;
 
+pub use crate::projective::mapper::ProjectiveOptions;
+
 use super::features::{FeaturesArtifact, FEATURES_FILE};
-use super::init::{load_init_points, InitArtifact, INIT_FILE};
-use super::tracks::load_tracks;
+use super::init::load_two_view;
+use super::tracks::load_track_set;
 
 pub const PROJECTIVE_FILE: &str = "projective.json";
 pub const CAMERAS_FILE: &str = "cameras.npy";
 pub const POINTS_FILE: &str = "points.npy";
 pub const RESIDUALS_FILE: &str = "residuals.npy";
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct ProjectiveOptions {
-    /// RANSAC of the DLT resection (reprojection error, px).
-    pub resection: RansacOptions,
-    /// Fewest inliers of a resection.
-    pub min_resection_inliers: usize,
-    /// Largest reprojection error of an observation kept, px.
-    pub max_reprojection_px: f64,
-    /// Bundle adjustment once the model has grown by this many views and by `bundle_growth`
-    /// (a geometric schedule: the cost of an adjustment grows with the model).
-    pub bundle_every: usize,
-    pub bundle_growth: f64,
-    /// Estimate the shared radial distortion.
-    pub distortion: bool,
-    /// An intermediate adjustment also runs as soon as a newly registered view reprojects
-    /// (RMS) worse than this many times the last adjustment's RMS, whatever `bundle_every`
-    /// says (on tabb1 most views do: the stage takes 18 s instead of 9).
-    pub bundle_trigger_ratio: f64,
-    /// Iteration cap of the intermediate adjustments (the final one uses `bundle`'s).
-    pub intermediate_iterations: usize,
-    /// The reconstruction is refused as planar when, distortion removed, a homography explains
-    /// more than this share of the initial pair's matches (within 1 px). Lens distortion hides
-    /// a plane from the match stage's homography test; here it is undone.
-    pub planar_share: f64,
-    pub bundle: BundleOptions,
-}
-
-impl Default for ProjectiveOptions {
-    fn default() -> Self {
-        ProjectiveOptions {
-            resection: RansacOptions {
-                threshold: 4.0,
-                ..Default::default()
-            },
-            min_resection_inliers: 20,
-            max_reprojection_px: 2.0,
-            bundle_every: 3,
-            bundle_growth: 1.4,
-            distortion: true,
-            bundle_trigger_ratio: 3.0,
-            intermediate_iterations: 10,
-            planar_share: 0.9,
-            bundle: BundleOptions::default(),
-        }
-    }
-}
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Unregistered {
@@ -107,6 +55,12 @@ pub struct ProjectiveArtifact {
     pub bundle: BundleReport,
     /// RMS of every bundle adjustment run, in order.
     pub bundle_history: Vec<(usize, f64, f64)>,
+    /// The initial pairs tried, in order (the model kept is the largest).
+    #[serde(default)]
+    pub initial_pairs: Vec<Attempt>,
+    /// The initial pair of the model kept.
+    #[serde(default)]
+    pub initial_pair: [String; 2],
 }
 
 /// Cameras (None where unregistered) and points (track, S) of a done stage.
@@ -139,159 +93,18 @@ pub enum ProjectiveError {
         share: f64,
         limit: f64,
     },
-    #[error("only {registered} of {total} views could be reconstructed; the others see too few reconstructed points (need {need})")]
+    #[error("only {registered} of {total} views could be reconstructed from any of {tried} initial pairs; the views left out: {reasons}. Views need {need} points they share with the others: add views between them, or more texture")]
     TooFewViews {
         registered: usize,
         total: usize,
+        tried: usize,
         need: usize,
+        reasons: String,
     },
-}
-
-struct State {
-    cams: Vec<Option<Matrix3x4<f64>>>,
-    /// Track -> point.
-    points: Vec<Option<Vector4<f64>>>,
-    /// Per track, its observations (image, x, y) still in use.
-    obs: Vec<Vec<(usize, [f64; 2])>>,
-    distortion: RadialDistortion,
-}
-
-impl State {
-    /// RMS reprojection of one view's observations of reconstructed points, px (0 if none).
-    /// The RMS, not a median: the wrong minimum starts with views whose errors are mostly
-    /// small and partly large.
-    fn view_rms(&self, v: usize) -> f64 {
-        let Some(cam) = self.cams[v] else { return 0.0 };
-        let (mut sq, mut n) = (0.0, 0usize);
-        for (t, p) in self.points.iter().enumerate() {
-            let Some(s) = p else { continue };
-            for ob in self.obs[t].iter().filter(|ob| ob.0 == v) {
-                let q = cam * s;
-                if q.z.abs() < 1e-12 {
-                    continue;
-                }
-                let u = self.distortion.undistort(ob.1);
-                sq += (q.x / q.z - u[0]).powi(2) + (q.y / q.z - u[1]).powi(2);
-                n += 1;
-            }
-        }
-        if n == 0 {
-            0.0
-        } else {
-            (sq / n as f64).sqrt()
-        }
-    }
-
-    fn triangulate_new(&mut self, max_px: f64) {
-        let t2 = max_px * max_px;
-        for t in 0..self.obs.len() {
-            if self.points[t].is_some() {
-                continue;
-            }
-            let seen: Vec<(usize, [f64; 2])> = self.obs[t]
-                .iter()
-                .filter(|o| self.cams[o.0].is_some())
-                .map(|o| (o.0, self.distortion.undistort(o.1)))
-                .collect();
-            if seen.len() < 2 {
-                continue;
-            }
-            let cams: Vec<&Matrix3x4<f64>> = seen
-                .iter()
-                .filter_map(|o| self.cams[o.0].as_ref())
-                .collect();
-            let xs: Vec<[f64; 2]> = seen.iter().map(|o| o.1).collect();
-            if let Some(s) = triangulate(&cams, &xs) {
-                if reprojection_errors(&cams, &xs, &s).iter().all(|e| *e <= t2) {
-                    self.points[t] = Some(s);
-                }
-            }
-        }
-    }
-
-    fn bundle(
-        &mut self,
-        fixed: usize,
-        distortion: bool,
-        o: &BundleOptions,
-        bar: &dyn crate::util::progress::Bar,
-    ) -> BundleReport {
-        let cam_ids: Vec<usize> = (0..self.cams.len())
-            .filter(|&c| self.cams[c].is_some())
-            .collect();
-        let mut cam_slot = vec![usize::MAX; self.cams.len()];
-        for (k, &c) in cam_ids.iter().enumerate() {
-            cam_slot[c] = k;
-        }
-        let pt_ids: Vec<usize> = (0..self.points.len())
-            .filter(|&t| self.points[t].is_some())
-            .collect();
-        let mut obs = Vec::new();
-        for (k, &t) in pt_ids.iter().enumerate() {
-            for o in &self.obs[t] {
-                if cam_slot[o.0] != usize::MAX {
-                    obs.push(Obs {
-                        cam: cam_slot[o.0],
-                        point: k,
-                        x: o.1,
-                    });
-                }
-            }
-        }
-        let mut problem = Problem {
-            cams: cam_ids.iter().filter_map(|&c| self.cams[c]).collect(),
-            points: pt_ids.iter().filter_map(|&t| self.points[t]).collect(),
-            obs,
-            fixed: cam_ids.iter().map(|&c| c == fixed).collect(),
-            distortion: self.distortion,
-            estimate_distortion: distortion,
-        };
-        let report = adjust_with(&mut problem, o, &|it| {
-            bar.message(format!(
-                "bundle adjustment: cost {:.4e}, RMS {:.3} px",
-                it.cost, it.rms_px
-            ))
-        });
-        for (k, &c) in cam_ids.iter().enumerate() {
-            self.cams[c] = Some(problem.cams[k]);
-        }
-        for (k, &t) in pt_ids.iter().enumerate() {
-            self.points[t] = Some(problem.points[k]);
-        }
-        self.distortion = problem.distortion;
-        report
-    }
-
-    /// Removes observations worse than `max_px`, and points left with fewer than two.
-    fn filter(&mut self, max_px: f64) -> usize {
-        let t2 = max_px * max_px;
-        let mut removed = 0;
-        for t in 0..self.obs.len() {
-            let Some(s) = self.points[t] else { continue };
-            let before = self.obs[t].len();
-            let (cams, d) = (&self.cams, &self.distortion);
-            self.obs[t].retain(|o| match &cams[o.0] {
-                Some(p) => reprojection_errors(&[p], &[d.undistort(o.1)], &s)[0] <= t2,
-                None => true,
-            });
-            removed += before - self.obs[t].len();
-            if self.obs[t]
-                .iter()
-                .filter(|o| self.cams[o.0].is_some())
-                .count()
-                < 2
-            {
-                self.points[t] = None;
-            }
-        }
-        removed
-    }
 }
 
 pub struct ProjectiveStage;
 
-/// Floor of the RMS the trigger of intermediate adjustments compares with, px.
-const MIN_TRIGGER_RMS_PX: f64 = 0.2;
 
 impl Stage for ProjectiveStage {
     fn name(&self) -> &'static str {
@@ -301,132 +114,57 @@ impl Stage for ProjectiveStage {
         &["features", "tracks", "init"]
     }
     fn options(&self, config: &Config) -> serde_json::Value {
-        serde_json::to_value(&config.projective).unwrap_or_default()
+        // The runners-up are initialised with the init stage's options.
+        serde_json::json!({ "projective": &config.projective, "init": &config.init })
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let o = &ctx.config.projective;
         let feats: FeaturesArtifact = ctx.ws.read_json("features", FEATURES_FILE)?;
-        let init: InitArtifact = ctx.ws.read_json("init", INIT_FILE)?;
-        let tracks = load_tracks(ctx.ws)?;
+        let (init, first) = load_two_view(ctx.ws)?;
+        let tracks = load_track_set(ctx.ws)?;
         let n = feats.images.len();
-        let mut st = State {
-            cams: vec![None; n],
-            points: vec![None; tracks.len()],
-            obs: tracks
-                .iter()
-                .map(|t| t.iter().map(|o| (o.0 as usize, [o.2, o.3])).collect())
-                .collect(),
-            distortion: RadialDistortion::none(feats.width, feats.height),
-        };
-        st.cams[init.a] = Some(Matrix3x4::from_row_slice(&init.cameras[0]));
-        st.cams[init.b] = Some(Matrix3x4::from_row_slice(&init.cameras[1]));
-        for (t, s) in load_init_points(ctx.ws)? {
-            st.points[t] = Some(s);
-        }
-        let mut failed: Vec<Option<String>> = vec![None; n];
-        let mut history = Vec::new();
-        let mut last_bundle = 2usize;
-        // The RMS of the last adjustment (the initial pair's triangulation until the first).
-        let mut last_rms = init.rms_px.max(MIN_TRIGGER_RMS_PX);
-        let mut registered = 2;
         let bar = ctx.bar("projective", "views", n.saturating_sub(2) as u64);
-        loop {
-            // The unregistered view seeing the most reconstructed points.
-            let mut counts = vec![0usize; n];
-            for (t, p) in st.points.iter().enumerate() {
-                if p.is_some() {
-                    for ob in &st.obs[t] {
-                        counts[ob.0] += 1;
-                    }
-                }
-            }
-            let next = (0..n)
-                .filter(|&i| st.cams[i].is_none() && failed[i].is_none())
-                .max_by_key(|&i| (counts[i], std::cmp::Reverse(i)));
-            let Some(v) = next else { break };
-            bar.inc(1);
-            let data: Vec<Observation2d3d> = (0..tracks.len())
-                .filter_map(|t| {
-                    let s = st.points[t]?;
-                    st.obs[t]
-                        .iter()
-                        .find(|ob| ob.0 == v)
-                        .map(|ob| Observation2d3d {
-                            x: st.distortion.undistort(ob.1),
-                            s,
-                        })
+        let (model, attempts) = reconstruct(
+            &tracks,
+            n,
+            RadialDistortion::none(feats.width, feats.height),
+            Some(&first),
+            &init.candidates,
+            &ctx.config.init,
+            o,
+            bar.as_ref(),
+        );
+        let name = |i: usize| feats.images[i].image.clone();
+        let reasons = |m: &Model| -> String {
+            (0..n)
+                .filter(|&i| m.cams[i].is_none())
+                .map(|i| {
+                    let why = m.failed[i].as_ref().map(|f| f.0.clone()).unwrap_or_default();
+                    format!("{} ({why})", name(i))
                 })
-                .collect();
-            if data.len() < o.min_resection_inliers {
-                failed[v] = Some(format!(
-                    "sees {} reconstructed points, fewer than {}",
-                    data.len(),
-                    o.min_resection_inliers
-                ));
-                continue;
-            }
-            let r = ransac(
-                &ResectionEstimator::new(&data),
-                &data,
-                &RansacOptions {
-                    seed: o.resection.seed ^ v as u64,
-                    ..o.resection.clone()
-                },
-            );
-            match r.model {
-                Some(p) if r.num_inliers >= o.min_resection_inliers => {
-                    st.cams[v] = Some(p);
-                    registered += 1;
-                    st.triangulate_new(o.max_reprojection_px * 2.0);
-                    // A view that reprojects poorly right after its resection is adjusted at
-                    // once: several such views between adjustments can drive the model into a
-                    // wrong minimum that still fits the images (seen on a view of a nearly
-                    // planar table: 0.23 px RMS, yet not projectively the scene).
-                    let new_view_rms = st.view_rms(v);
-                    if (registered >= last_bundle + o.bundle_every
-                        && registered as f64 >= last_bundle as f64 * o.bundle_growth)
-                        || new_view_rms > o.bundle_trigger_ratio * last_rms
-                    {
-                        let quick = BundleOptions {
-                            max_iterations: o.intermediate_iterations,
-                            ..o.bundle.clone()
-                        };
-                        let rep = st.bundle(
-                            init.a,
-                            o.distortion && registered >= 4,
-                            &quick,
-                            bar.as_ref(),
-                        );
-                        history.push((registered, rep.initial_rms_px, rep.final_rms_px));
-                        st.filter(o.max_reprojection_px * 2.0);
-                        last_bundle = registered;
-                        last_rms = rep.final_rms_px.max(MIN_TRIGGER_RMS_PX);
-                    }
-                }
-                _ => {
-                    failed[v] = Some(format!(
-                        "the DLT resection found {} inliers among {} points, fewer than {}",
-                        r.num_inliers,
-                        data.len(),
-                        o.min_resection_inliers
-                    ))
-                }
-            }
-        }
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        let too_few = |m: Option<&Model>| ProjectiveError::TooFewViews {
+            registered: m.map(|m| m.registered()).unwrap_or(0),
+            total: n,
+            tried: attempts.len(),
+            need: o.min_resection_inliers,
+            reasons: m.map(reasons).unwrap_or_default(),
+        };
+        let Some(mut st) = model else {
+            return Err(too_few(None).into());
+        };
+        let registered = st.registered();
         if registered < 3 || registered * 2 < n {
-            return Err(ProjectiveError::TooFewViews {
-                registered,
-                total: n,
-                need: o.min_resection_inliers,
-            }
-            .into());
+            return Err(too_few(Some(&st)).into());
         }
-        let rep = st.bundle(init.a, o.distortion, &o.bundle, bar.as_ref());
-        history.push((registered, rep.initial_rms_px, rep.final_rms_px));
+        let (ia, ib) = st.initial;
+        st.bundle(o.distortion, &o.bundle, bar.as_ref());
         let removed = st.filter(o.max_reprojection_px);
         st.triangulate_new(o.max_reprojection_px);
-        let report = st.bundle(init.a, o.distortion, &o.bundle, bar.as_ref());
-        history.push((registered, report.initial_rms_px, report.final_rms_px));
+        let report = st.bundle(o.distortion, &o.bundle, bar.as_ref());
+        let history = st.history.clone();
         // A plane, seen through a distorting lens, passes the match stage's homography test;
         // with the estimated distortion removed it does not.
         let homography_share = {
@@ -434,8 +172,8 @@ impl Stage for ProjectiveStage {
                 .obs
                 .iter()
                 .filter_map(|t| {
-                    let pa = t.iter().find(|o| o.0 == init.a)?;
-                    let pb = t.iter().find(|o| o.0 == init.b)?;
+                    let pa = t.iter().find(|o| o.0 == ia)?;
+                    let pb = t.iter().find(|o| o.0 == ib)?;
                     Some(crate::estimators::Correspondence {
                         x1: st.distortion.undistort(pa.1),
                         x2: st.distortion.undistort(pb.1),
@@ -453,8 +191,8 @@ impl Stage for ProjectiveStage {
             let share = h.num_inliers as f64 / corr.len().max(1) as f64;
             if share > o.planar_share {
                 return Err(ProjectiveError::Planar {
-                    a: init.images[0].clone(),
-                    b: init.images[1].clone(),
+                    a: name(ia),
+                    b: name(ib),
                     share: 100.0 * share,
                     limit: 100.0 * o.planar_share,
                 }
@@ -507,10 +245,10 @@ impl Stage for ProjectiveStage {
                 .filter(|&i| st.cams[i].is_none())
                 .map(|i| Unregistered {
                     image: feats.images[i].image.clone(),
-                    reason: failed[i].clone().unwrap_or_default(),
+                    reason: st.failed[i].as_ref().map(|f| f.0.clone()).unwrap_or_default(),
                 })
                 .collect(),
-            fixed_camera: init.a,
+            fixed_camera: ia,
             distortion: st.distortion,
             distortion_max_correction_px: st
                 .distortion
@@ -527,6 +265,8 @@ impl Stage for ProjectiveStage {
             homography_share,
             bundle: report,
             bundle_history: history,
+            initial_pairs: attempts.clone(),
+            initial_pair: [name(ia), name(ib)],
         };
         ctx.write_json(PROJECTIVE_FILE, &artifact)?;
         Ok(serde_json::json!({
@@ -537,6 +277,7 @@ impl Stage for ProjectiveStage {
             "rms_px": artifact.rms_px,
             "distortion_max_correction_px": artifact.distortion_max_correction_px,
             "bundle_iterations": artifact.bundle.iterations.len(),
+            "initial_pairs_tried": artifact.initial_pairs.len(),
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {

@@ -46,6 +46,22 @@ pub struct TrackStats {
     pub refine_max_shift_px: f64,
 }
 
+/// Tracks loaded from the artifacts as named observations.
+pub fn load_track_set(ws: &Workspace) -> Result<Vec<crate::projective::Track>, Error> {
+    Ok(load_tracks(ws)?
+        .into_iter()
+        .map(|t| {
+            t.into_iter()
+                .map(|o| crate::projective::TrackObs {
+                    image: o.0 as usize,
+                    feature: o.1,
+                    x: [o.2, o.3],
+                })
+                .collect()
+        })
+        .collect())
+}
+
 /// Tracks loaded from the artifacts: per track, (image, feature, x, y).
 pub fn load_tracks(ws: &Workspace) -> Result<Vec<Vec<(u32, u32, f64, f64)>>, Error> {
     let (ids, rows) = ws.read_npy::<u32>("tracks", TRACKS_FILE, 3)?;

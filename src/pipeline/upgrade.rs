@@ -13,7 +13,7 @@ use crate::geometry::{Intrinsics, Rigid};
 use crate::motion::{MotionReport, Verdict};
 use crate::options::Config;
 use crate::runner::{Stage, StageContext, Workspace};
-use crate::upgrade::{decompose, solve, Start};
+use crate::upgrade::{decompose, solve_robust, Start};
 use crate::util::npy::to_npy;
 use crate::Error;
 
@@ -49,8 +49,19 @@ pub struct UpgradeArtifact {
     #[serde(default)]
     pub metric_median_px: f64,
     pub starts: Vec<Start>,
+    /// Views whose projective camera disagrees with the robot motion, left out of eq. 6 (the
+    /// metric fit still uses their observations, through their robot poses).
+    #[serde(default)]
+    pub outlier_views: Vec<OutlierView>,
     pub motion_verdict: Verdict,
     pub warnings: Vec<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OutlierView {
+    pub image: String,
+    /// The view's RMS residual of eq. 6 when it was left out.
+    pub equation_rms: f64,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -70,6 +81,12 @@ const MAX_EQUATION_RMS: f64 = 0.01;
 const MAX_METRIC_MEDIAN_PX: f64 = 50.0;
 
 pub struct UpgradeStage;
+
+fn median(v: &[f64]) -> f64 {
+    let mut s: Vec<f64> = v.iter().copied().filter(|x| *x > 0.0).collect();
+    s.sort_by(|a, b| a.total_cmp(b));
+    s.get(s.len() / 2).copied().unwrap_or(0.0)
+}
 
 impl Stage for UpgradeStage {
     fn name(&self) -> &'static str {
@@ -103,7 +120,7 @@ impl Stage for UpgradeStage {
             proj.distortion.center[0] * 2.0 + 1.0,
             proj.distortion.center[1] * 2.0 + 1.0,
         );
-        let sol = solve(
+        let robust = solve_robust(
             &n,
             &b,
             0,
@@ -112,18 +129,42 @@ impl Stage for UpgradeStage {
             &ctx.config.upgrade,
         )
         .ok_or(UpgradeError::NoSolution { starts: 24 })?;
+        let sol = &robust.solution;
+        tracing::debug!(target: "armcal::upgrade", view_rms = ?sol.view_rms, outliers = ?robust.outliers, "eq. 6 residual per view");
+        let outlier_views: Vec<OutlierView> = robust
+            .outliers
+            .iter()
+            .map(|&(k, r)| OutlierView {
+                image: poses.frames[ids[k]].image.clone(),
+                equation_rms: r,
+            })
+            .collect();
         let plausible = sol.starts.iter().filter(|s| s.plausible).count();
         if plausible == 0 || sol.rms > MAX_EQUATION_RMS {
-            return Err(UpgradeError::Inconsistent {
-                finding: format!(
-                    "the self-calibration equations (eq. 6) are left with an RMS residual of {:.4} (a consistent sequence leaves under {MAX_EQUATION_RMS}) and {plausible} of {} starts give a real camera",
+            let mut failed = Vec::new();
+            if sol.rms > MAX_EQUATION_RMS {
+                failed.push(format!(
+                    "the self-calibration equations (eq. 6) are left with an RMS residual of {:.4} over {} views (a consistent sequence leaves under {MAX_EQUATION_RMS}; {} views were left out as outliers, at most a third may be)",
                     sol.rms,
-                    sol.starts.len()
-                ),
+                    robust.kept.len(),
+                    robust.outliers.len()
+                ));
+            }
+            if plausible == 0 {
+                failed.push(format!(
+                    "none of the {} starts gives a real camera (aspect below {}, skew below {} of the focal length, principal point near the image)",
+                    sol.starts.len(),
+                    crate::upgrade::MAX_ASPECT,
+                    crate::upgrade::MAX_SKEW_RATIO
+                ));
+            }
+            return Err(UpgradeError::Inconsistent {
+                finding: failed.join("; and "),
             }
             .into());
         }
         let m = n[0] * sol.y;
+        let ids: Vec<usize> = robust.kept.iter().map(|&k| ids[k]).collect();
         let (c, r, t) = decompose(&m);
         let cam_from_hand = rigid(nearest_rotation(&r), t);
         let intrinsics = Intrinsics {
@@ -185,6 +226,14 @@ impl Stage for UpgradeStage {
         let npts = rows.len() / 4;
         ctx.write(POINTS_BASE_FILE, &to_npy(&rows, npts, 4))?;
         let mut warnings = Vec::new();
+        for v in &outlier_views {
+            warnings.push(format!(
+                "{} disagrees with the robot motion (eq. 6 residual {:.4}, the other views' median {:.4}); left out of the upgrade, kept in the metric fit through its robot pose",
+                v.image,
+                v.equation_rms,
+                median(&sol.view_rms)
+            ));
+        }
         if motion.verdict == Verdict::Weak {
             warnings.push(format!(
                 "the motions determine the calibration only weakly: {}",
@@ -207,7 +256,8 @@ impl Stage for UpgradeStage {
             equation_rms: sol.rms,
             metric_rms_px,
             metric_median_px,
-            starts: sol.starts,
+            starts: sol.starts.clone(),
+            outlier_views: outlier_views.clone(),
             motion_verdict: motion.verdict,
             warnings,
         };

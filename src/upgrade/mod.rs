@@ -47,6 +47,9 @@ impl Default for UpgradeOptions {
 /// The outcome of one start.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Start {
+    /// Focal length guess of the start, px.
+    #[serde(default)]
+    pub focal_px: f64,
     /// cam_from_hand rotation of the start, as a rotation vector (deg).
     pub rotation_deg: [f64; 3],
     /// Sum of squared normalised residuals (`None` where not finite).
@@ -63,10 +66,10 @@ pub struct Start {
 /// Bounds of a real camera's intrinsics, against which each start's solution is checked: the
 /// equations (eq. 6) also have degenerate minima whose cost is low but whose camera is not
 /// one (a skew of the order of the focal length, a principal point far outside the image).
-const MAX_ASPECT: f64 = 1.5;
-const MAX_SKEW_RATIO: f64 = 0.2;
-const MIN_FOCAL_RATIO: f64 = 0.1;
-const MAX_FOCAL_RATIO: f64 = 20.0;
+pub const MAX_ASPECT: f64 = 1.5;
+pub const MAX_SKEW_RATIO: f64 = 0.2;
+pub const MIN_FOCAL_RATIO: f64 = 0.1;
+pub const MAX_FOCAL_RATIO: f64 = 20.0;
 
 /// Whether intrinsics C (pixels) are a real camera's for images of `width` x `height`.
 pub fn plausible(c: &Matrix3<f64>, width: u32, height: u32) -> bool {
@@ -93,6 +96,8 @@ pub struct Solution {
     pub y: Matrix4<f64>,
     /// RMS of the normalised residuals e_i.
     pub rms: f64,
+    /// RMS of the normalised residuals e_i of each view (0 for the reference).
+    pub view_rms: Vec<f64>,
     pub starts: Vec<Start>,
 }
 
@@ -247,20 +252,16 @@ pub fn refine(
     (y, c, it)
 }
 
-/// Solves eq. 6 for Y_1. `n`: the projective cameras of the views; `hand_from_ref[i]` =
-/// B_1i = hand_i_from_hand_ref (mm); `reference`: the index of position 1; `width, height`:
-/// the image size (for the normalisation and the default focal length).
-pub fn solve(
-    n: &[Matrix3x4<f64>],
-    hand_from_ref: &[Rigid],
-    reference: usize,
-    width: u32,
-    height: u32,
-    o: &UpgradeOptions,
-) -> Option<Solution> {
-    // Hartley-style image normalisation, shared by every camera and by M0.
+/// Focal length guesses of the default search, as multiples of the larger image side: lenses
+/// range from wide angle (f about half the side) to narrow (f about twice the side); each guess
+/// lies within a factor of sqrt(2) of any focal length in that range, well inside the linear
+/// step's basin (the sample converges from -60% to +200%).
+pub const FOCAL_GUESS_FACTORS: [f64; 3] = [1.0, 0.5, 2.0];
+
+/// Hartley-style normalisation of the image, shared by every camera and by M0.
+fn image_normalisation(width: u32, height: u32) -> Matrix3<f64> {
     let s = std::f64::consts::SQRT_2 / (0.5 * (width as f64).hypot(height as f64));
-    let t = Matrix3::new(
+    Matrix3::new(
         s,
         0.0,
         -s * (width as f64 - 1.0) / 2.0,
@@ -270,7 +271,26 @@ pub fn solve(
         0.0,
         0.0,
         1.0,
-    );
+    )
+}
+
+/// Solves eq. 6 for Y_1. `n`: the projective cameras of the views; `hand_from_ref[i]` =
+/// B_1i = hand_i_from_hand_ref (mm); `reference`: the index of position 1; `width, height`:
+/// the image size (for the normalisation and the default focal length).
+///
+/// Starts: each focal guess (`focal_guess_px`, or [`FOCAL_GUESS_FACTORS`] times the larger
+/// side) with each hand-eye rotation guess (the given one, or the 24 axis-aligned ones). The
+/// kept start is the lowest-cost one whose camera is real ([`plausible`]), else the
+/// lowest-cost one.
+pub fn solve(
+    n: &[Matrix3x4<f64>],
+    hand_from_ref: &[Rigid],
+    reference: usize,
+    width: u32,
+    height: u32,
+    o: &UpgradeOptions,
+) -> Option<Solution> {
+    let t = image_normalisation(width, height);
     let nn: Vec<Matrix3x4<f64>> = n.iter().map(|p| normalised(&(t * p))).collect();
     // Translations in units of their mean length.
     let l = (hand_from_ref
@@ -285,22 +305,12 @@ pub fn solve(
         .iter()
         .map(|b| d * b.to_homogeneous() * dinv)
         .collect();
-    let f = if o.focal_guess_px > 0.0 {
-        o.focal_guess_px
+    let side = width.max(height) as f64;
+    let focals: Vec<f64> = if o.focal_guess_px > 0.0 {
+        vec![o.focal_guess_px]
     } else {
-        width.max(height) as f64
+        FOCAL_GUESS_FACTORS.iter().map(|k| k * side).collect()
     };
-    let c0 = t * Matrix3::new(
-        f,
-        0.0,
-        (width as f64 - 1.0) / 2.0,
-        0.0,
-        f,
-        (height as f64 - 1.0) / 2.0,
-        0.0,
-        0.0,
-        1.0,
-    );
     let rotations: Vec<Matrix3<f64>> = match o.hand_eye_rotation_guess_deg {
         Some(r) => vec![*nalgebra::Rotation3::from_scaled_axis(
             nalgebra::Vector3::from(r).map(f64::to_radians),
@@ -311,58 +321,153 @@ pub fn solve(
     let tg = nalgebra::Vector3::from(o.hand_eye_translation_guess_mm) / l;
     let mut best: Option<(Matrix4<f64>, f64, bool)> = None;
     let mut starts = Vec::new();
-    for r in rotations {
-        let mut x0 = Matrix3x4::zeros();
-        x0.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-        x0.set_column(3, &tg);
-        let m0 = c0 * x0;
-        let Some(y_lin) = linear(&nn, &bs, &m0) else {
-            continue;
-        };
-        let linear_cost = cost(&y_lin, &nn, &bs, reference);
-        let (y, c, iterations) = refine(&y_lin, &nn, &bs, reference, o.max_iterations);
-        // A (near-)singular Y is a degenerate solution of the homogeneous system, not an upgrade.
-        let sv = y.svd(false, false).singular_values;
-        let cond = sv.max() / sv.min().max(1e-300);
-        let rv = nalgebra::UnitQuaternion::from_rotation_matrix(
-            &nalgebra::Rotation3::from_matrix_unchecked(r),
-        )
-        .scaled_axis()
-        .map(f64::to_degrees);
-        let finite = |v: f64| v.is_finite().then_some(v);
-        // The camera this start implies, in pixels: C = T^-1 C~ (T is upper triangular).
-        let (cn, _, _) = decompose(&(nn[reference] * y));
-        let c_px = t.try_inverse().map(|ti| ti * cn).unwrap_or(cn);
-        let c_px = c_px / c_px[(2, 2)];
-        let real = plausible(&c_px, width, height);
-        tracing::debug!(target: "armcal::upgrade", rotation_deg = ?[rv.x, rv.y, rv.z], linear_cost, final_cost = c, condition = cond, plausible = real, "start");
-        starts.push(Start {
-            rotation_deg: [rv.x, rv.y, rv.z],
-            linear_cost: finite(linear_cost),
-            final_cost: finite(c),
-            iterations,
-            condition: finite(cond),
-            plausible: real,
-        });
-        if c.is_finite() && cond < 1e8 {
-            // A real camera beats any degenerate minimum; among equals the lower cost wins.
-            let better = match &best {
-                None => true,
-                Some((_, bc, breal)) => (real, -c) > (*breal, -*bc),
+    for &f in &focals {
+        let c0 = t * Matrix3::new(
+            f,
+            0.0,
+            (width as f64 - 1.0) / 2.0,
+            0.0,
+            f,
+            (height as f64 - 1.0) / 2.0,
+            0.0,
+            0.0,
+            1.0,
+        );
+        for r in &rotations {
+            let mut x0 = Matrix3x4::zeros();
+            x0.fixed_view_mut::<3, 3>(0, 0).copy_from(r);
+            x0.set_column(3, &tg);
+            let m0 = c0 * x0;
+            let Some(y_lin) = linear(&nn, &bs, &m0) else {
+                continue;
             };
-            if better {
-                best = Some((y, c, real));
+            let linear_cost = cost(&y_lin, &nn, &bs, reference);
+            let (y, c, iterations) = refine(&y_lin, &nn, &bs, reference, o.max_iterations);
+            // A (near-)singular Y is a degenerate solution of the homogeneous system, not an
+            // upgrade.
+            let sv = y.svd(false, false).singular_values;
+            let cond = sv.max() / sv.min().max(1e-300);
+            let rv = nalgebra::UnitQuaternion::from_rotation_matrix(
+                &nalgebra::Rotation3::from_matrix_unchecked(*r),
+            )
+            .scaled_axis()
+            .map(f64::to_degrees);
+            let finite = |v: f64| v.is_finite().then_some(v);
+            // The camera this start implies, in pixels: C = T^-1 C~ (T is upper triangular).
+            let (cn, _, _) = decompose(&(nn[reference] * y));
+            let c_px = t.try_inverse().map(|ti| ti * cn).unwrap_or(cn);
+            let c_px = c_px / c_px[(2, 2)];
+            let real = plausible(&c_px, width, height);
+            tracing::debug!(target: "armcal::upgrade", camera = ?[c_px[(0,0)], c_px[(1,1)], c_px[(0,1)], c_px[(0,2)], c_px[(1,2)]], focal_px = f, rotation_deg = ?[rv.x, rv.y, rv.z], linear_cost, final_cost = c, condition = cond, plausible = real, "start");
+            starts.push(Start {
+                focal_px: f,
+                rotation_deg: [rv.x, rv.y, rv.z],
+                linear_cost: finite(linear_cost),
+                final_cost: finite(c),
+                iterations,
+                condition: finite(cond),
+                plausible: real,
+            });
+            if c.is_finite() && cond < 1e8 {
+                // A real camera beats any degenerate minimum; among equals the lower cost wins.
+                let better = match &best {
+                    None => true,
+                    Some((_, bc, breal)) => (real, -c) > (*breal, -*bc),
+                };
+                if better {
+                    best = Some((y, c, real));
+                }
             }
         }
     }
     let (y, c, _) = best?;
     let residual_count = 12 * (n.len() - 1);
+    let mut r = Vec::new();
+    residuals(&y, &nn, &bs, reference, &mut r);
+    let mut view_rms = vec![0.0; n.len()];
+    let others = (0..n.len()).filter(|&i| i != reference);
+    for (k, i) in others.enumerate() {
+        view_rms[i] = (r[12 * k..12 * k + 12].iter().map(|v| v * v).sum::<f64>() / 12.0).sqrt();
+    }
     // Back to pixels and mm: N_i = T^-1 N~_i (up to scale), Y = Y~ D.
     Some(Solution {
         y: y * d,
         rms: (c / residual_count as f64).sqrt(),
+        view_rms,
         starts,
     })
+}
+
+/// A view whose eq. 6 residual exceeds this multiple of the views' median is an outlier of
+/// the projective reconstruction (a camera resected into a wrong configuration), ...
+pub const OUTLIER_VIEW_RATIO: f64 = 4.0;
+/// ... provided it also exceeds this floor: below it a view agrees with the robot motion to
+/// the level of image noise (the sample's and tabb1's views: 1e-4 to 1e-3).
+pub const OUTLIER_VIEW_FLOOR: f64 = 2e-3;
+/// At most this share of the views may be left out as outliers; a reconstruction with more is
+/// wrong as a whole, not in a few views.
+pub const MAX_OUTLIER_VIEW_SHARE: f64 = 1.0 / 3.0;
+
+/// The solution of eq. 6 on the views that agree with it.
+#[derive(Debug, Clone)]
+pub struct RobustSolution {
+    pub solution: Solution,
+    /// Indices (into the input) of the views kept.
+    pub kept: Vec<usize>,
+    /// Views left out, in order, with their residual when they were left out.
+    pub outliers: Vec<(usize, f64)>,
+}
+
+/// [`solve`], then the view with the largest residual left out and eq. 6 solved again, while
+/// that residual is an outlier of the residuals' distribution ([`OUTLIER_VIEW_RATIO`] times
+/// the median and above [`OUTLIER_VIEW_FLOOR`]), up to [`MAX_OUTLIER_VIEW_SHARE`] of the
+/// views. The reference view is never left out.
+pub fn solve_robust(
+    n: &[Matrix3x4<f64>],
+    hand_from_ref: &[Rigid],
+    reference: usize,
+    width: u32,
+    height: u32,
+    o: &UpgradeOptions,
+) -> Option<RobustSolution> {
+    let mut kept: Vec<usize> = (0..n.len()).collect();
+    let mut outliers = Vec::new();
+    let max_out = (MAX_OUTLIER_VIEW_SHARE * n.len() as f64).floor() as usize;
+    loop {
+        let sub_n: Vec<Matrix3x4<f64>> = kept.iter().map(|&i| n[i]).collect();
+        let sub_b: Vec<Rigid> = kept.iter().map(|&i| hand_from_ref[i]).collect();
+        let r = kept.iter().position(|&i| i == reference)?;
+        let sol = solve(&sub_n, &sub_b, r, width, height, o)?;
+        let mut others: Vec<f64> = (0..kept.len())
+            .filter(|&k| k != r)
+            .map(|k| sol.view_rms[k])
+            .collect();
+        others.sort_by(|a, b| a.total_cmp(b));
+        let median = others.get(others.len() / 2).copied().unwrap_or(0.0);
+        let worst = (0..kept.len())
+            .filter(|&k| k != r)
+            .max_by(|&a, &b| sol.view_rms[a].total_cmp(&sol.view_rms[b]));
+        let drop = worst.filter(|&k| {
+            let v = sol.view_rms[k];
+            v > OUTLIER_VIEW_RATIO * median
+                && v > OUTLIER_VIEW_FLOOR
+                && outliers.len() < max_out
+                && kept.len() > 4
+        });
+        match drop {
+            Some(k) => {
+                outliers.push((kept[k], sol.view_rms[k]));
+                kept.remove(k);
+            }
+            None => {
+                return Some(RobustSolution {
+                    solution: sol,
+                    kept,
+                    outliers,
+                })
+            }
+        }
+    }
 }
 
 /// RQ decomposition of M = (C R | C t) (eq. 17): C upper triangular with positive diagonal and

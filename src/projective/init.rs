@@ -1,0 +1,254 @@
+//! Two-view epipolar initialisation of the projective reconstruction.
+//!
+//! - [`rank_pairs`]: the candidate initial pairs, best first. A pair's score is the tracks
+//!   seen in both images times how badly a homography explains it (1 - h_inliers / f_inliers:
+//!   a baseline with parallax, not a plane or a pure rotation), times how well its two images
+//!   are connected to the rest of the sequence (the share of the other views that share tracks
+//!   with either image): a pair that sees many points but only a corner of the sequence grows a
+//!   model that stalls, as COLMAP's FindInitialImagePair starts from well connected images.
+//! - [`two_view`]: F by LO-RANSAC (7/8-point) on the refined track positions, the canonical
+//!   cameras P1 = [I | 0], P2 = [[e']x F | e'] (H&Z result 9.14) and the tracks triangulated
+//!   (linear, then the reprojection error of each point minimised); the frame is projective,
+//!   so no cheirality test applies.
+
+use nalgebra::{Matrix3, Matrix3x4, Vector4};
+use serde::{Deserialize, Serialize};
+
+use crate::estimators::fundamental::FundamentalEstimator;
+use crate::estimators::ransac::{ransac, RansacOptions};
+use crate::estimators::Correspondence;
+
+use super::{reprojection_errors, triangulate, two_view as canonical_cameras, Track};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct InitOptions {
+    /// RANSAC of F on the tracks of the pair (Sampson distance, px).
+    pub ransac: RansacOptions,
+    /// Largest reprojection error of an initial point, px.
+    pub max_reprojection_px: f64,
+    /// Fewest initial points.
+    pub min_points: usize,
+}
+
+impl Default for InitOptions {
+    fn default() -> Self {
+        InitOptions {
+            ransac: RansacOptions {
+                threshold: 2.0,
+                ..Default::default()
+            },
+            max_reprojection_px: 3.0,
+            min_points: 50,
+        }
+    }
+}
+
+impl InitOptions {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.max_reprojection_px > 0.0) || !(self.ransac.threshold > 0.0) {
+            return Err("init.max_reprojection_px and init.ransac.threshold must be positive".into());
+        }
+        if self.min_points < 8 {
+            return Err("init.min_points must be at least 8 (the 8-point algorithm)".into());
+        }
+        Ok(())
+    }
+}
+
+/// A verified pair as the match stage reports it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VerifiedPair {
+    pub a: usize,
+    pub b: usize,
+    pub f_inliers: usize,
+    pub h_inliers: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairCandidate {
+    pub a: usize,
+    pub b: usize,
+    pub common_tracks: usize,
+    pub homography_share: f64,
+    /// Share of the other views that share a track with a or b.
+    #[serde(default)]
+    pub connectivity: f64,
+    pub score: f64,
+}
+
+/// Candidate initial pairs, best first (ties by image index). Two views count as linked when
+/// they share at least `min_shared` tracks (what a resection needs).
+pub fn rank_pairs(
+    pairs: &[VerifiedPair],
+    tracks: &[Track],
+    n_images: usize,
+    min_shared: usize,
+) -> Vec<PairCandidate> {
+    let mut common = std::collections::HashMap::<(usize, usize), usize>::new();
+    for t in tracks {
+        for (x, oa) in t.iter().enumerate() {
+            for ob in &t[x + 1..] {
+                let (a, b) = (oa.image.min(ob.image), oa.image.max(ob.image));
+                *common.entry((a, b)).or_default() += 1;
+            }
+        }
+    }
+    // Which views share a track with each view.
+    let mut linked = vec![vec![false; n_images]; n_images];
+    for (&(a, b), &c) in &common {
+        if c >= min_shared.max(1) && a < n_images && b < n_images {
+            linked[a][b] = true;
+            linked[b][a] = true;
+        }
+    }
+    let others = n_images.saturating_sub(2).max(1) as f64;
+    let mut out: Vec<PairCandidate> = pairs
+        .iter()
+        .map(|p| {
+            let c = common.get(&(p.a.min(p.b), p.a.max(p.b))).copied().unwrap_or(0);
+            let h = p.h_inliers as f64 / p.f_inliers.max(1) as f64;
+            let reach = (0..n_images)
+                .filter(|&k| k != p.a && k != p.b)
+                .filter(|&k| {
+                    linked.get(p.a).is_some_and(|l| l[k]) || linked.get(p.b).is_some_and(|l| l[k])
+                })
+                .count() as f64
+                / others;
+            PairCandidate {
+                a: p.a,
+                b: p.b,
+                common_tracks: c,
+                homography_share: h,
+                connectivity: reach,
+                score: c as f64 * (1.0 - h).max(0.0) * reach,
+            }
+        })
+        .collect();
+    out.sort_by(|x, y| y.score.total_cmp(&x.score).then((x.a, x.b).cmp(&(y.a, y.b))));
+    out
+}
+
+/// The two-view reconstruction a model grows from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TwoView {
+    pub a: usize,
+    pub b: usize,
+    /// x_b^T F x_a = 0, pixels.
+    pub fundamental: Matrix3<f64>,
+    pub cameras: [Matrix3x4<f64>; 2],
+    pub f_inliers: usize,
+    /// (track, S).
+    pub points: Vec<(usize, Vector4<f64>)>,
+    pub rms_px: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("the pair gives only {points} points (need {need})")]
+pub struct TooFewPoints {
+    pub points: usize,
+    pub need: usize,
+}
+
+/// The canonical two-view reconstruction of images `a` and `b` from the tracks they share.
+pub fn two_view(tracks: &[Track], a: usize, b: usize, o: &InitOptions) -> Result<TwoView, TooFewPoints> {
+    let mut corr = Vec::new();
+    let mut ids = Vec::new();
+    for (tid, t) in tracks.iter().enumerate() {
+        let pa = t.iter().find(|o| o.image == a);
+        let pb = t.iter().find(|o| o.image == b);
+        if let (Some(pa), Some(pb)) = (pa, pb) {
+            corr.push(Correspondence { x1: pa.x, x2: pb.x });
+            ids.push(tid);
+        }
+    }
+    let none = TooFewPoints {
+        points: 0,
+        need: o.min_points,
+    };
+    if corr.len() < o.min_points {
+        return Err(TooFewPoints {
+            points: corr.len(),
+            need: o.min_points,
+        });
+    }
+    let fr = ransac(&FundamentalEstimator::new(&corr), &corr, &o.ransac);
+    let f = fr.model.ok_or(none)?;
+    let (p1, p2) = canonical_cameras(&f);
+    let t2 = o.max_reprojection_px * o.max_reprojection_px;
+    let mut points = Vec::new();
+    let mut sq = 0.0;
+    for ((c, tid), inl) in corr.iter().zip(&ids).zip(&fr.inliers) {
+        if !*inl {
+            continue;
+        }
+        let Some(s) = triangulate(&[&p1, &p2], &[c.x1, c.x2]) else {
+            continue;
+        };
+        let e = reprojection_errors(&[&p1, &p2], &[c.x1, c.x2], &s);
+        if e.iter().all(|v| *v <= t2) {
+            sq += e[0] + e[1];
+            points.push((*tid, s));
+        }
+    }
+    if points.len() < o.min_points {
+        return Err(TooFewPoints {
+            points: points.len(),
+            need: o.min_points,
+        });
+    }
+    let rms_px = (sq / (2 * points.len()) as f64).sqrt();
+    Ok(TwoView {
+        a,
+        b,
+        fundamental: f,
+        cameras: [p1, p2],
+        f_inliers: fr.num_inliers,
+        points,
+        rms_px,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::projective::TrackObs;
+
+    fn pair(a: usize, b: usize) -> VerifiedPair {
+        VerifiedPair {
+            a,
+            b,
+            f_inliers: 100,
+            h_inliers: 10,
+        }
+    }
+
+    fn track(images: &[usize]) -> Track {
+        images
+            .iter()
+            .map(|&i| TrackObs {
+                image: i,
+                feature: 0,
+                x: [0.0, 0.0],
+            })
+            .collect()
+    }
+
+    /// A pair that sees the most points but links to nothing else loses to a pair in the
+    /// well connected part of the sequence.
+    #[test]
+    fn an_isolated_pair_ranks_below_a_connected_one() {
+        let mut tracks = Vec::new();
+        for _ in 0..100 {
+            tracks.push(track(&[0, 1])); // 0-1: many points, no other view
+        }
+        for _ in 0..60 {
+            tracks.push(track(&[2, 3, 4, 5]));
+        }
+        let ranked = rank_pairs(&[pair(0, 1), pair(2, 3)], &tracks, 6, 20);
+        assert_eq!((ranked[0].a, ranked[0].b), (2, 3));
+        assert_eq!(ranked[1].connectivity, 0.0);
+        assert!((ranked[0].connectivity - 0.5).abs() < 1e-12);
+        assert!((ranked[0].score - 60.0 * 0.9 * 0.5).abs() < 1e-9);
+    }
+}

@@ -1,0 +1,468 @@
+//! The incremental projective mapper: every view and every track in one projective frame
+//! (the paper's section 2), grown from a two-view reconstruction ([`super::init`]).
+//!
+//! - Next view ([`Model::next_view`]): the unregistered view that sees the most reconstructed
+//!   points, its camera by the DLT inside the generic RANSAC ([`ResectionEstimator`]).
+//! - Triangulation ([`Model::triangulate_new`]): every track seen by two registered views.
+//! - Adjustment: the projective bundle adjustment whenever the model has grown by
+//!   `bundle_growth` (at least `bundle_every` views), and at once when a newly registered view
+//!   reprojects worse than `bundle_trigger_ratio` times the last adjustment's RMS (several
+//!   poorly resected views between adjustments can drive the model into a wrong minimum that
+//!   still fits the images); the shared radial distortion from the fourth view on.
+//! - Filtering ([`Model::filter`]): observations reprojecting worse than a bound are removed,
+//!   points left with fewer than two dropped.
+//! - Views that could not be resected are tried again whenever they see more reconstructed
+//!   points than when they failed (after an adjustment has triangulated more of the scene).
+//! - [`reconstruct`]: when a model stalls before it holds every view, further initial pairs are
+//!   tried (up to `initial_pairs`) and the model with the most views is kept, as COLMAP's
+//!   incremental mapper does with its initial pair search.
+
+use nalgebra::{Matrix3x4, Vector4};
+use serde::{Deserialize, Serialize};
+
+use crate::estimators::ransac::{ransac, RansacOptions};
+use crate::util::progress::Bar;
+
+use super::bundle::{adjust_with, BundleOptions, BundleReport, Obs, Problem};
+use super::distortion::RadialDistortion;
+use super::init::{two_view, InitOptions, PairCandidate, TwoView};
+use super::{reprojection_errors, triangulate, Observation2d3d, ResectionEstimator, Track};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ProjectiveOptions {
+    /// RANSAC of the DLT resection (reprojection error, px).
+    pub resection: RansacOptions,
+    /// Fewest inliers of a resection.
+    pub min_resection_inliers: usize,
+    /// Largest reprojection error of an observation kept, px.
+    pub max_reprojection_px: f64,
+    /// Bundle adjustment once the model has grown by this many views and by `bundle_growth`
+    /// (a geometric schedule: the cost of an adjustment grows with the model).
+    pub bundle_every: usize,
+    pub bundle_growth: f64,
+    /// Estimate the shared radial distortion.
+    pub distortion: bool,
+    /// An intermediate adjustment also runs as soon as a newly registered view reprojects
+    /// (RMS) worse than this many times the last adjustment's RMS, whatever `bundle_every`
+    /// says.
+    pub bundle_trigger_ratio: f64,
+    /// Iteration cap of the intermediate adjustments (the final one uses `bundle`'s).
+    pub intermediate_iterations: usize,
+    /// The reconstruction is refused as planar when, distortion removed, a homography explains
+    /// more than this share of the initial pair's matches (within 1 px). Lens distortion hides
+    /// a plane from the match stage's homography test; here it is undone.
+    pub planar_share: f64,
+    /// Initial pairs tried, best first, while the model stalls before holding every view.
+    pub initial_pairs: usize,
+    pub bundle: BundleOptions,
+}
+
+impl Default for ProjectiveOptions {
+    fn default() -> Self {
+        ProjectiveOptions {
+            resection: RansacOptions {
+                threshold: 4.0,
+                ..Default::default()
+            },
+            min_resection_inliers: 20,
+            max_reprojection_px: 2.0,
+            bundle_every: 3,
+            bundle_growth: 1.4,
+            distortion: true,
+            bundle_trigger_ratio: 3.0,
+            intermediate_iterations: 10,
+            planar_share: 0.9,
+            initial_pairs: 5,
+            bundle: BundleOptions::default(),
+        }
+    }
+}
+
+impl ProjectiveOptions {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.min_resection_inliers < 6 {
+            return Err("projective.min_resection_inliers must be at least 6 (the DLT)".into());
+        }
+        if !(self.max_reprojection_px > 0.0) || !(self.resection.threshold > 0.0) {
+            return Err(
+                "projective.max_reprojection_px and projective.resection.threshold must be positive"
+                    .into(),
+            );
+        }
+        if self.initial_pairs == 0 {
+            return Err("projective.initial_pairs must be at least 1".into());
+        }
+        if !(self.bundle_growth >= 1.0) || !(self.bundle_trigger_ratio > 1.0) {
+            return Err("projective.bundle_growth must be >= 1 and bundle_trigger_ratio > 1".into());
+        }
+        if !(0.0..=1.0).contains(&self.planar_share) {
+            return Err("projective.planar_share must lie in [0, 1]".into());
+        }
+        Ok(())
+    }
+}
+
+/// Floor of the RMS the trigger of intermediate adjustments compares with, px.
+const MIN_TRIGGER_RMS_PX: f64 = 0.2;
+
+/// A growing projective model.
+#[derive(Debug, Clone)]
+pub struct Model {
+    pub cams: Vec<Option<Matrix3x4<f64>>>,
+    /// Track -> point.
+    pub points: Vec<Option<Vector4<f64>>>,
+    /// Per track, its observations (image, x, y) still in use.
+    pub obs: Vec<Vec<(usize, [f64; 2])>>,
+    pub distortion: RadialDistortion,
+    /// The initial pair, whose first camera is the gauge.
+    pub initial: (usize, usize),
+    /// Why each view is not (yet) in the model, and how many reconstructed points it saw then.
+    pub failed: Vec<Option<(String, usize)>>,
+    /// (views, RMS before, RMS after) of every adjustment.
+    pub history: Vec<(usize, f64, f64)>,
+}
+
+impl Model {
+    /// The model of a two-view reconstruction.
+    pub fn new(tracks: &[Track], n_images: usize, init: &TwoView, distortion: RadialDistortion) -> Model {
+        let mut m = Model {
+            cams: vec![None; n_images],
+            points: vec![None; tracks.len()],
+            obs: tracks
+                .iter()
+                .map(|t| t.iter().map(|o| (o.image, o.x)).collect())
+                .collect(),
+            distortion,
+            initial: (init.a, init.b),
+            failed: vec![None; n_images],
+            history: Vec::new(),
+        };
+        m.cams[init.a] = Some(init.cameras[0]);
+        m.cams[init.b] = Some(init.cameras[1]);
+        for (t, s) in &init.points {
+            if *t < m.points.len() {
+                m.points[*t] = Some(*s);
+            }
+        }
+        m
+    }
+
+    pub fn registered(&self) -> usize {
+        self.cams.iter().filter(|c| c.is_some()).count()
+    }
+
+    /// Reconstructed points each view sees.
+    pub fn visible_counts(&self) -> Vec<usize> {
+        let mut counts = vec![0usize; self.cams.len()];
+        for (t, p) in self.points.iter().enumerate() {
+            if p.is_some() {
+                for ob in &self.obs[t] {
+                    counts[ob.0] += 1;
+                }
+            }
+        }
+        counts
+    }
+
+    /// The unregistered view seeing the most reconstructed points, among those not failed or
+    /// seeing more points than when they failed.
+    pub fn next_view(&self) -> Option<usize> {
+        let counts = self.visible_counts();
+        (0..self.cams.len())
+            .filter(|&i| self.cams[i].is_none())
+            .filter(|&i| self.failed[i].as_ref().is_none_or(|f| counts[i] > f.1))
+            .max_by_key(|&i| (counts[i], std::cmp::Reverse(i)))
+    }
+
+    /// The view's 2-D / projective 3-D correspondences.
+    fn correspondences(&self, v: usize) -> Vec<Observation2d3d> {
+        (0..self.obs.len())
+            .filter_map(|t| {
+                let s = self.points[t]?;
+                self.obs[t]
+                    .iter()
+                    .find(|ob| ob.0 == v)
+                    .map(|ob| Observation2d3d {
+                        x: self.distortion.undistort(ob.1),
+                        s,
+                    })
+            })
+            .collect()
+    }
+
+    /// Resects view `v`; on failure records why (and returns false).
+    pub fn register(&mut self, v: usize, o: &ProjectiveOptions) -> bool {
+        let data = self.correspondences(v);
+        tracing::debug!(target: "armcal::projective", view = v, points = data.len(), "resecting");
+        if data.len() < o.min_resection_inliers {
+            self.failed[v] = Some((
+                format!(
+                    "sees {} reconstructed points, fewer than {}",
+                    data.len(),
+                    o.min_resection_inliers
+                ),
+                data.len(),
+            ));
+            return false;
+        }
+        let r = ransac(
+            &ResectionEstimator::new(&data),
+            &data,
+            &RansacOptions {
+                seed: o.resection.seed ^ v as u64,
+                ..o.resection.clone()
+            },
+        );
+        match r.model {
+            Some(p) if r.num_inliers >= o.min_resection_inliers => {
+                self.cams[v] = Some(p);
+                self.failed[v] = None;
+                true
+            }
+            _ => {
+                tracing::debug!(target: "armcal::projective", view = v, inliers = r.num_inliers, points = data.len(), "resection failed");
+                self.failed[v] = Some((
+                    format!(
+                        "the DLT resection found {} inliers among {} points, fewer than {}",
+                        r.num_inliers,
+                        data.len(),
+                        o.min_resection_inliers
+                    ),
+                    data.len(),
+                ));
+                false
+            }
+        }
+    }
+
+    /// RMS reprojection of one view's observations of reconstructed points, px (0 if none).
+    /// The RMS, not a median: the wrong minimum starts with views whose errors are mostly
+    /// small and partly large.
+    pub fn view_rms(&self, v: usize) -> f64 {
+        let Some(cam) = self.cams[v] else { return 0.0 };
+        let (mut sq, mut n) = (0.0, 0usize);
+        for (t, p) in self.points.iter().enumerate() {
+            let Some(s) = p else { continue };
+            for ob in self.obs[t].iter().filter(|ob| ob.0 == v) {
+                let q = cam * s;
+                if q.z.abs() < 1e-12 {
+                    continue;
+                }
+                let u = self.distortion.undistort(ob.1);
+                sq += (q.x / q.z - u[0]).powi(2) + (q.y / q.z - u[1]).powi(2);
+                n += 1;
+            }
+        }
+        if n == 0 {
+            0.0
+        } else {
+            (sq / n as f64).sqrt()
+        }
+    }
+
+    /// Triangulates every track seen by two registered views that has no point yet, keeping
+    /// the points that reproject within `max_px` in all of them.
+    pub fn triangulate_new(&mut self, max_px: f64) {
+        let t2 = max_px * max_px;
+        for t in 0..self.obs.len() {
+            if self.points[t].is_some() {
+                continue;
+            }
+            let seen: Vec<(usize, [f64; 2])> = self.obs[t]
+                .iter()
+                .filter(|o| self.cams[o.0].is_some())
+                .map(|o| (o.0, self.distortion.undistort(o.1)))
+                .collect();
+            if seen.len() < 2 {
+                continue;
+            }
+            let cams: Vec<&Matrix3x4<f64>> = seen
+                .iter()
+                .filter_map(|o| self.cams[o.0].as_ref())
+                .collect();
+            let xs: Vec<[f64; 2]> = seen.iter().map(|o| o.1).collect();
+            if let Some(s) = triangulate(&cams, &xs) {
+                if reprojection_errors(&cams, &xs, &s).iter().all(|e| *e <= t2) {
+                    self.points[t] = Some(s);
+                }
+            }
+        }
+    }
+
+    /// The projective bundle adjustment of every registered view and reconstructed point.
+    pub fn bundle(&mut self, distortion: bool, o: &BundleOptions, bar: &dyn Bar) -> BundleReport {
+        let fixed = self.initial.0;
+        let cam_ids: Vec<usize> = (0..self.cams.len())
+            .filter(|&c| self.cams[c].is_some())
+            .collect();
+        let mut cam_slot = vec![usize::MAX; self.cams.len()];
+        for (k, &c) in cam_ids.iter().enumerate() {
+            cam_slot[c] = k;
+        }
+        let pt_ids: Vec<usize> = (0..self.points.len())
+            .filter(|&t| self.points[t].is_some())
+            .collect();
+        let mut obs = Vec::new();
+        for (k, &t) in pt_ids.iter().enumerate() {
+            for o in &self.obs[t] {
+                if cam_slot[o.0] != usize::MAX {
+                    obs.push(Obs {
+                        cam: cam_slot[o.0],
+                        point: k,
+                        x: o.1,
+                    });
+                }
+            }
+        }
+        let mut problem = Problem {
+            cams: cam_ids.iter().filter_map(|&c| self.cams[c]).collect(),
+            points: pt_ids.iter().filter_map(|&t| self.points[t]).collect(),
+            obs,
+            fixed: cam_ids.iter().map(|&c| c == fixed).collect(),
+            distortion: self.distortion,
+            estimate_distortion: distortion,
+        };
+        let report = adjust_with(&mut problem, o, &|it| {
+            bar.message(format!(
+                "bundle adjustment: cost {:.4e}, RMS {:.3} px",
+                it.cost, it.rms_px
+            ))
+        });
+        for (k, &c) in cam_ids.iter().enumerate() {
+            self.cams[c] = Some(problem.cams[k]);
+        }
+        for (k, &t) in pt_ids.iter().enumerate() {
+            self.points[t] = Some(problem.points[k]);
+        }
+        self.distortion = problem.distortion;
+        self.history
+            .push((cam_ids.len(), report.initial_rms_px, report.final_rms_px));
+        report
+    }
+
+    /// Removes observations worse than `max_px`, and points left with fewer than two.
+    pub fn filter(&mut self, max_px: f64) -> usize {
+        let t2 = max_px * max_px;
+        let mut removed = 0;
+        for t in 0..self.obs.len() {
+            let Some(s) = self.points[t] else { continue };
+            let before = self.obs[t].len();
+            let (cams, d) = (&self.cams, &self.distortion);
+            self.obs[t].retain(|o| match &cams[o.0] {
+                Some(p) => reprojection_errors(&[p], &[d.undistort(o.1)], &s)[0] <= t2,
+                None => true,
+            });
+            removed += before - self.obs[t].len();
+            if self.obs[t]
+                .iter()
+                .filter(|o| self.cams[o.0].is_some())
+                .count()
+                < 2
+            {
+                self.points[t] = None;
+            }
+        }
+        removed
+    }
+
+    /// Grows the model one view at a time until no view can be added, with the intermediate
+    /// adjustments of the module's schedule.
+    pub fn grow(&mut self, init_rms_px: f64, o: &ProjectiveOptions, bar: &dyn Bar) {
+        let mut last_bundle = self.registered();
+        let mut last_rms = init_rms_px.max(MIN_TRIGGER_RMS_PX);
+        while let Some(v) = self.next_view() {
+            if !self.register(v, o) {
+                continue;
+            }
+            bar.inc(1);
+            let registered = self.registered();
+            self.triangulate_new(o.max_reprojection_px * 2.0);
+            let new_view_rms = self.view_rms(v);
+            if (registered >= last_bundle + o.bundle_every
+                && registered as f64 >= last_bundle as f64 * o.bundle_growth)
+                || new_view_rms > o.bundle_trigger_ratio * last_rms
+            {
+                let quick = BundleOptions {
+                    max_iterations: o.intermediate_iterations,
+                    ..o.bundle.clone()
+                };
+                let rep = self.bundle(o.distortion && registered >= 4, &quick, bar);
+                self.filter(o.max_reprojection_px * 2.0);
+                // Points the adjusted cameras now agree on; views that failed see them.
+                self.triangulate_new(o.max_reprojection_px * 2.0);
+                last_bundle = registered;
+                last_rms = rep.final_rms_px.max(MIN_TRIGGER_RMS_PX);
+            }
+        }
+    }
+}
+
+/// One initial pair tried.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Attempt {
+    pub a: usize,
+    pub b: usize,
+    /// Views the model grew to (0 where the pair gave no two-view reconstruction).
+    pub registered: usize,
+    pub note: String,
+}
+
+/// The incremental reconstruction from the first initial pair that grows to every view, or
+/// the largest of up to `o.initial_pairs` tried (the given `first`, then the `candidates` in
+/// order), before the final adjustments. Returns the model (None if no pair gave one) and
+/// every attempt.
+pub fn reconstruct(
+    tracks: &[Track],
+    n_images: usize,
+    distortion: RadialDistortion,
+    first: Option<&TwoView>,
+    candidates: &[PairCandidate],
+    init: &InitOptions,
+    o: &ProjectiveOptions,
+    bar: &dyn Bar,
+) -> (Option<Model>, Vec<Attempt>) {
+    let mut attempts = Vec::new();
+    let mut best: Option<Model> = None;
+    let mut pairs: Vec<(usize, usize)> = first.iter().map(|t| (t.a, t.b)).collect();
+    for c in candidates {
+        if !pairs.contains(&(c.a, c.b)) {
+            pairs.push((c.a, c.b));
+        }
+    }
+    for (k, &(a, b)) in pairs.iter().take(o.initial_pairs).enumerate() {
+        let tv = match (k, first) {
+            (0, Some(t)) => Ok(t.clone()),
+            _ => two_view(tracks, a, b, init),
+        };
+        let tv = match tv {
+            Ok(tv) => tv,
+            Err(e) => {
+                attempts.push(Attempt {
+                    a,
+                    b,
+                    registered: 0,
+                    note: e.to_string(),
+                });
+                continue;
+            }
+        };
+        let mut model = Model::new(tracks, n_images, &tv, distortion);
+        model.grow(tv.rms_px, o, bar);
+        let registered = model.registered();
+        tracing::debug!(target: "armcal::projective", a, b, registered, "initial pair tried");
+        attempts.push(Attempt {
+            a,
+            b,
+            registered,
+            note: format!("{registered} of {n_images} views"),
+        });
+        if best.as_ref().is_none_or(|m| registered > m.registered()) {
+            best = Some(model);
+        }
+        if registered == n_images {
+            break;
+        }
+    }
+    (best, attempts)
+}
