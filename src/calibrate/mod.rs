@@ -16,7 +16,7 @@
 //! 1 / `image_sigma_px`^2, and the corrections are reported per pose in deg and mm. The
 //! covariance is scaled by the reduced chi-square of the fit.
 
-use nalgebra::{DMatrix, DVector, Matrix3, Point3, Rotation3, SMatrix, Vector3};
+use nalgebra::{DMatrix, DVector, Matrix3, Point2, Point3, Rotation3, SMatrix, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -36,6 +36,74 @@ const STEPS: [f64; GLOBALS] = [
 /// Observations further off than this many times `max_reprojection_px` at the start are
 /// removed before the first solve.
 const START_GATE_FACTOR: f64 = 10.0;
+/// Rounds of the robust start, the scale shrinking by this factor each round, and the LM
+/// iterations of each round.
+const MAX_ROBUST_ROUNDS: usize = 8;
+const ROBUST_SHRINK: f64 = 3.0;
+const ROBUST_ROUND_ITERATIONS: usize = 15;
+
+/// Each point whose median reprojection error exceeds `scale` px is triangulated again from
+/// its observations through the current cameras (linear, in normalised coordinates), and the
+/// new position kept where its median error is lower.
+fn retriangulate(model: &mut MetricModel, obs: &[MetricObs], hand_from_base: &[Rigid], scale: f64) {
+    let (cam, x) = apply(model, &[0.0; GLOBALS]);
+    let mut by_point: Vec<Vec<&MetricObs>> = vec![Vec::new(); model.points.len()];
+    for ob in obs {
+        by_point[ob.point].push(ob);
+    }
+    let poses: Vec<Rigid> = hand_from_base
+        .iter()
+        .zip(&model.pose_corrections)
+        .map(|(h, c)| x * corrected(h, c, &[0.0; 6]))
+        .collect();
+    let median_error = |q: &Point3<f64>, list: &[&MetricObs]| -> f64 {
+        let mut e: Vec<f64> = list
+            .iter()
+            .map(|ob| {
+                cam.project(&(poses[ob.view] * q))
+                    .map(|p| ((p.x - ob.x[0]).powi(2) + (p.y - ob.x[1]).powi(2)).sqrt())
+                    .unwrap_or(f64::INFINITY)
+            })
+            .collect();
+        e.sort_by(|a, b| a.total_cmp(b));
+        e.get(e.len() / 2).copied().unwrap_or(f64::INFINITY)
+    };
+    let updates: Vec<Option<Point3<f64>>> = by_point
+        .par_iter()
+        .enumerate()
+        .map(|(j, list)| {
+            if list.len() < 2 {
+                return None;
+            }
+            let now = median_error(&model.points[j], list);
+            if now <= scale {
+                return None;
+            }
+            let mut a = DMatrix::<f64>::zeros(2 * list.len(), 4);
+            for (k, ob) in list.iter().enumerate() {
+                let n = cam.unproject(Point2::new(ob.x[0], ob.x[1]))?;
+                let m = poses[ob.view].to_homogeneous();
+                for c in 0..4 {
+                    a[(2 * k, c)] = n.x * m[(2, c)] - m[(0, c)];
+                    a[(2 * k + 1, c)] = n.y * m[(2, c)] - m[(1, c)];
+                }
+            }
+            let svd = a.svd(false, true);
+            let k = svd.singular_values.imin();
+            let h = svd.v_t?.row(k).into_owned();
+            if h[3].abs() < 1e-12 {
+                return None;
+            }
+            let q = Point3::new(h[0] / h[3], h[1] / h[3], h[2] / h[3]);
+            (median_error(&q, list) < now).then_some(q)
+        })
+        .collect();
+    for (p, u) in model.points.iter_mut().zip(updates) {
+        if let Some(q) = u {
+            *p = q;
+        }
+    }
+}
 const POSE_STEPS: [f64; 6] = [1e-7, 1e-7, 1e-7, 1e-4, 1e-4, 1e-4];
 const POINT_STEP_MM: f64 = 1e-4;
 
@@ -201,12 +269,15 @@ fn linearise(
     hand_from_base: &[Rigid],
     free: &[usize],
     poses: bool,
-    w: f64,
+    w_image: f64,
+    ow: &[f64],
 ) -> Vec<Option<Lin>> {
     let (cam, x) = apply(model, &[0.0; GLOBALS]);
     let g = free.len();
     obs.par_iter()
-        .map(|o| {
+        .zip(ow.par_iter())
+        .map(|(o, f)| {
+            let w = w_image * f;
             let q = model.points[o.point];
             let c = &model.pose_corrections[o.view];
             let h = corrected(&hand_from_base[o.view], c, &[0.0; 6]);
@@ -266,18 +337,20 @@ fn cost(
     obs: &[MetricObs],
     hand_from_base: &[Rigid],
     prior: Option<[f64; 6]>,
+    ow: &[f64],
 ) -> (f64, usize, f64) {
     let (cam, x) = apply(model, &[0.0; GLOBALS]);
     let terms: Vec<Option<f64>> = obs
         .par_iter()
-        .map(|o| {
+        .zip(ow.par_iter())
+        .map(|(o, f)| {
             let h = corrected(
                 &hand_from_base[o.view],
                 &model.pose_corrections[o.view],
                 &[0.0; 6],
             );
             predict(&cam, &x, &h, &model.points[o.point])
-                .map(|p| (p[0] - o.x[0]).powi(2) + (p[1] - o.x[1]).powi(2))
+                .map(|p| f * f * ((p[0] - o.x[0]).powi(2) + (p[1] - o.x[1]).powi(2)))
         })
         .collect();
     let mut s = 0.0;
@@ -315,6 +388,8 @@ fn solve_lm(
     hand_from_base: &[Rigid],
     free: &[usize],
     o: &CalibrateOptions,
+    ow: &[f64],
+    max_iterations: usize,
 ) -> (usize, DMatrix<f64>) {
     let prior = priors(o);
     let w = if prior.is_some() {
@@ -330,13 +405,13 @@ fn solve_lm(
     for (k, ob) in obs.iter().enumerate() {
         by_point[ob.point].push(k);
     }
-    let mut c = total(cost(model, obs, hand_from_base, prior), w);
+    let mut c = total(cost(model, obs, hand_from_base, prior, ow), w);
     let mut lambda = 1e-3;
     let mut last_s = DMatrix::<f64>::zeros(np, np);
     let mut it = 0;
-    while it < o.max_iterations {
+    while it < max_iterations {
         it += 1;
-        let lin = linearise(model, obs, hand_from_base, free, prior.is_some(), w);
+        let lin = linearise(model, obs, hand_from_base, free, prior.is_some(), w, ow);
         let mut u = DMatrix::<f64>::zeros(np, np);
         let mut gg = DVector::<f64>::zeros(np);
         for l in lin.iter().flatten() {
@@ -451,7 +526,7 @@ fn solve_lm(
                 }
                 trial.points[j] -= vi * acc;
             }
-            let cn = total(cost(&trial, obs, hand_from_base, prior), w);
+            let cn = total(cost(&trial, obs, hand_from_base, prior, ow), w);
             if cn < c {
                 let rel = (c - cn) / c.max(1e-300);
                 tracing::debug!(target: "armcal::calibrate", iteration = it, cost = cn, lambda, "metric fit step");
@@ -497,18 +572,52 @@ pub fn fit(
         predict(&cam, &x, &h, &model.points[ob.point])
             .map(|p| (p[0] - ob.x[0]).powi(2) + (p[1] - ob.x[1]).powi(2))
     };
-    // Gross outliers of the start (a point the upgrade put near a camera's plane reprojects
-    // millions of pixels off) would dominate the first solve, which could then lower the cost
-    // most by pushing such points behind the cameras: they go before it.
-    let before = obs.len();
-    let gate = (START_GATE_FACTOR * o.max_reprojection_px).powi(2);
-    obs.retain(|ob| residual(model, ob).is_some_and(|e| e <= gate));
-    let (it1, _) = solve_lm(model, obs, hand_from_base, &free, o);
+    // A robust start: the upgrade's camera may be some way off (its translation most, where
+    // few motions rotate), and the observations that would correct it are then the ones
+    // furthest off. Rounds of Cauchy-weighted fits (IRLS, w = 1 / (1 + e^2 / s^2)) over every
+    // observation within START_GATE_FACTOR s, the scale s shrinking by ROBUST_SHRINK from the
+    // start's median error to max_reprojection_px, with points whose observations disagree
+    // triangulated again from the current cameras, keep them in play; gross outliers of the
+    // start (a point the upgrade put near a camera's plane reprojects millions of pixels off)
+    // stay out of every round.
+    let all = obs.clone();
+    let before = all.len();
+    let errors = |model: &MetricModel| -> Vec<Option<f64>> {
+        all.par_iter().map(|ob| residual(model, ob).map(f64::sqrt)).collect()
+    };
+    let mut scale = {
+        let mut e: Vec<f64> = errors(model).into_iter().flatten().collect();
+        e.sort_by(|a, b| a.total_cmp(b));
+        e.get(e.len() / 2).copied().unwrap_or(0.0).max(o.max_reprojection_px)
+    };
+    let mut it1 = 0;
+    for _ in 0..MAX_ROBUST_ROUNDS {
+        retriangulate(model, &all, hand_from_base, scale);
+        let e = errors(model);
+        let gate = START_GATE_FACTOR * scale;
+        let (round, ow): (Vec<MetricObs>, Vec<f64>) = all
+            .iter()
+            .zip(&e)
+            .filter_map(|(ob, e)| {
+                e.filter(|e| *e <= gate)
+                    .map(|e| (*ob, 1.0 / (1.0 + (e / scale).powi(2)).sqrt()))
+            })
+            .unzip();
+        tracing::debug!(target: "armcal::calibrate", scale_px = scale, observations = round.len(), "robust round");
+        it1 += solve_lm(model, &round, hand_from_base, &free, o, &ow, ROBUST_ROUND_ITERATIONS).0;
+        if scale <= o.max_reprojection_px {
+            break;
+        }
+        scale = (scale / ROBUST_SHRINK).max(o.max_reprojection_px);
+    }
+    retriangulate(model, &all, hand_from_base, o.max_reprojection_px);
     let t2 = o.max_reprojection_px * o.max_reprojection_px;
+    *obs = all;
     obs.retain(|ob| residual(model, ob).is_some_and(|e| e <= t2));
     let removed = before - obs.len();
-    let (it2, s) = solve_lm(model, obs, hand_from_base, &free, o);
-    let (sq, n, pr) = cost(model, obs, hand_from_base, prior);
+    let ones = vec![1.0; obs.len()];
+    let (it2, s) = solve_lm(model, obs, hand_from_base, &free, o, &ones, o.max_iterations);
+    let (sq, n, pr) = cost(model, obs, hand_from_base, prior, &ones);
     let w = if prior.is_some() {
         1.0 / o.image_sigma_px.max(1e-9)
     } else {

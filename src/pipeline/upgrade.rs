@@ -13,7 +13,7 @@ use crate::geometry::{Intrinsics, Rigid};
 use crate::motion::{MotionReport, Verdict};
 use crate::options::Config;
 use crate::runner::{Stage, StageContext, Workspace};
-use crate::upgrade::{decompose, solve_robust, Start};
+use crate::upgrade::{decompose, observation_weights, solve_robust, Start};
 use crate::util::npy::to_npy;
 use crate::Error;
 
@@ -68,17 +68,26 @@ pub struct OutlierView {
 pub enum UpgradeError {
     #[error("the self-calibration equations (eq. 6) have no well-conditioned solution from any of the {starts} starts; give a focal length guess (--focal-guess PX) or a hand-eye rotation guess (upgrade.hand_eye_rotation_guess_deg in a --config file)")]
     NoSolution { starts: usize },
-    #[error("the robot motions do not match the image motions: {finding}. Most often the pose file's direction is wrong (try --pose-direction base_from_hand or hand_from_base) or its units are (--length-unit, --angle-unit); otherwise the images and poses are not paired in the same order, or the scene is nearly planar")]
+    #[error("the robot motions do not match the image motions: {finding}. Otherwise the images and poses may not be paired in the same order, the angle unit may be wrong (--angle-unit), or the scene may be nearly planar or the views too few with parallax")]
     Inconsistent { finding: String },
 }
 
-/// Largest RMS of the normalised residuals of eq. 6 for a consistent sequence (measured: the
-/// sample 1.9e-4, tabb1 7.2e-4; reversed pose direction 0.046, a nearly planar view 0.031).
-const MAX_EQUATION_RMS: f64 = 0.01;
-/// Largest median reprojection of the upgraded scene through C X B_1i for a consistent
-/// sequence, px (measured: tabb1 2.3; tabb1 with its poses read in reverse 873, where the
-/// equations alone were satisfied to 0.0046).
-const MAX_METRIC_MEDIAN_PX: f64 = 50.0;
+/// Largest RMS of the (weighted, normalised) residuals of eq. 6 accepted: the residuals are
+/// relative errors of the 3x4 camera matrices, and a start more than 5% off a camera is no
+/// start for the metric fit. Measured on consistent sequences: the sample 2e-4, tabb1 7e-4,
+/// kuka_1 1e-3, CS_synthetic_1 0.014 (wide baselines, far scene, three rotating views); the
+/// sample with its poses reversed 0.046. Consistency itself is judged by the comparisons
+/// below, not by this bound.
+const MAX_EQUATION_RMS: f64 = 0.05;
+/// The other reading of the pose file (the inverse transforms) is reported as the likely one
+/// when it satisfies eq. 6 this many times better (tabb1: the right reading 7e-4, the reverse
+/// 4.6e-3).
+const ALTERNATIVE_RATIO: f64 = 2.0;
+/// Largest median reprojection of the upgraded scene through C X B_1i, as a share of the image
+/// diagonal: an upgrade that starts the metric fit in its basin predicts the images to a few
+/// percent of their size (tabb1 2.3 px on 800, kuka_1 and CS_synthetic_1 under 2%); poses read
+/// in the wrong direction are off by the order of the image (tabb1 reversed: 873 px).
+const MAX_METRIC_MEDIAN_SHARE: f64 = 0.06;
 
 pub struct UpgradeStage;
 
@@ -120,9 +129,22 @@ impl Stage for UpgradeStage {
             proj.distortion.center[0] * 2.0 + 1.0,
             proj.distortion.center[1] * 2.0 + 1.0,
         );
+        // Observations of reconstructed points per view: how well each camera is known.
+        let tracks = load_tracks(ctx.ws)?;
+        let mut seen = vec![0usize; cams.len()];
+        for (track, _) in &points {
+            for o in tracks.get(*track).into_iter().flatten() {
+                if let Some(c) = seen.get_mut(o.0 as usize) {
+                    *c += 1;
+                }
+            }
+        }
+        let counts: Vec<usize> = ids.iter().map(|&i| seen[i]).collect();
+        let weights = observation_weights(&counts);
         let robust = solve_robust(
             &n,
             &b,
+            &weights,
             0,
             size.0.round() as u32,
             size.1.round() as u32,
@@ -140,11 +162,41 @@ impl Stage for UpgradeStage {
             })
             .collect();
         let plausible = sol.starts.iter().filter(|s| s.plausible).count();
-        if plausible == 0 || sol.rms > MAX_EQUATION_RMS {
+        // The other reading of the pose file: each transform inverted.
+        let alternative = {
+            let inv_ref = poses.frames[reference].base_from_hand.inverse();
+            let b_alt: Vec<Rigid> = ids
+                .iter()
+                .map(|&i| poses.frames[i].base_from_hand * inv_ref)
+                .collect();
+            solve_robust(
+                &n,
+                &b_alt,
+                &weights,
+                0,
+                size.0.round() as u32,
+                size.1.round() as u32,
+                &ctx.config.upgrade,
+            )
+            .filter(|a| a.solution.starts.iter().any(|s| s.plausible))
+            .map(|a| a.solution.rms)
+        };
+        let other_direction = match ctx.config.poses.direction {
+            crate::poses::Direction::BaseFromHand => "hand_from_base",
+            crate::poses::Direction::HandFromBase => "base_from_hand",
+        };
+        let alternative_better = alternative.filter(|a| *a * ALTERNATIVE_RATIO < sol.rms);
+        if plausible == 0 || sol.rms > MAX_EQUATION_RMS || alternative_better.is_some() {
             let mut failed = Vec::new();
+            if let Some(a) = alternative_better {
+                failed.push(format!(
+                    "read as {other_direction} the motions agree better (eq. 6 RMS {a:.4} against {:.4}): pass --pose-direction {other_direction}",
+                    sol.rms
+                ));
+            }
             if sol.rms > MAX_EQUATION_RMS {
                 failed.push(format!(
-                    "the self-calibration equations (eq. 6) are left with an RMS residual of {:.4} over {} views (a consistent sequence leaves under {MAX_EQUATION_RMS}; {} views were left out as outliers, at most a third may be)",
+                    "the self-calibration equations (eq. 6) are left with an RMS residual of {:.4} over {} views (accepted up to {MAX_EQUATION_RMS}; {} views were left out as outliers, at most a third may be)",
                     sol.rms,
                     robust.kept.len(),
                     robust.outliers.len()
@@ -158,8 +210,14 @@ impl Stage for UpgradeStage {
                     crate::upgrade::MAX_SKEW_RATIO
                 ));
             }
+            if alternative_better.is_none() {
+                failed.push(match alternative {
+                    Some(a) => format!("read as {other_direction} the poses do no better (eq. 6 RMS {a:.4})"),
+                    None => format!("read as {other_direction} the poses give no real camera either"),
+                });
+            }
             return Err(UpgradeError::Inconsistent {
-                finding: failed.join("; and "),
+                finding: failed.join("; "),
             }
             .into());
         }
@@ -178,7 +236,6 @@ impl Stage for UpgradeStage {
         let yinv: Matrix4<f64> = sol.y.try_inverse().ok_or(UpgradeError::NoSolution {
             starts: sol.starts.len(),
         })?;
-        let tracks = load_tracks(ctx.ws)?;
         let mut rows = Vec::new();
         let (mut sq, mut count) = (0.0, 0usize);
         let mut errors = Vec::new();
@@ -215,10 +272,12 @@ impl Stage for UpgradeStage {
             .get(errors.len() / 2)
             .copied()
             .unwrap_or(f64::INFINITY);
-        if metric_median_px > MAX_METRIC_MEDIAN_PX {
+        let max_median_px = MAX_METRIC_MEDIAN_SHARE * size.0.hypot(size.1);
+        if metric_median_px > max_median_px {
             return Err(UpgradeError::Inconsistent {
                 finding: format!(
-                    "the upgraded scene reprojects at a median {metric_median_px:.1} px through the robot poses ({count} observations in front of the cameras; a consistent sequence gives a few px, limit {MAX_METRIC_MEDIAN_PX} px)"
+                    "the upgraded scene reprojects at a median {metric_median_px:.1} px through the robot poses ({count} observations in front of the cameras; a consistent sequence gives a few px, limit {max_median_px:.0} px, {:.0}% of the image diagonal)",
+                    100.0 * MAX_METRIC_MEDIAN_SHARE
                 ),
             }
             .into());

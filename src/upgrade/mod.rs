@@ -94,9 +94,9 @@ pub fn plausible(c: &Matrix3<f64>, width: u32, height: u32) -> bool {
 pub struct Solution {
     /// Y_1 (hand_1 coordinates in mm to projective coordinates).
     pub y: Matrix4<f64>,
-    /// RMS of the normalised residuals e_i.
+    /// RMS of the weighted normalised residuals e_i.
     pub rms: f64,
-    /// RMS of the normalised residuals e_i of each view (0 for the reference).
+    /// RMS of the weighted normalised residuals e_i of each view (0 for the reference).
     pub view_rms: Vec<f64>,
     pub starts: Vec<Start>,
 }
@@ -131,10 +131,12 @@ fn normalised(m: &Matrix3x4<f64>) -> Matrix3x4<f64> {
 }
 
 /// Residuals e_i of the nonlinear step (12 per view, views other than the reference).
+/// Each view's residuals are weighted by `w[i]` (the inverse of their expected spread).
 fn residuals(
     y: &Matrix4<f64>,
     n: &[Matrix3x4<f64>],
     b: &[Matrix4<f64>],
+    w: &[f64],
     reference: usize,
     out: &mut Vec<f64>,
 ) {
@@ -147,13 +149,19 @@ fn residuals(
         let a = normalised(&(m * b[i]));
         let c = normalised(&(n[i] * y));
         let s = if a.dot(&c) >= 0.0 { 1.0 } else { -1.0 };
-        out.extend((a - c * s).iter().copied());
+        out.extend((a - c * s).iter().map(|v| v * w[i]));
     }
 }
 
-fn cost(y: &Matrix4<f64>, n: &[Matrix3x4<f64>], b: &[Matrix4<f64>], reference: usize) -> f64 {
+fn cost(
+    y: &Matrix4<f64>,
+    n: &[Matrix3x4<f64>],
+    b: &[Matrix4<f64>],
+    w: &[f64],
+    reference: usize,
+) -> f64 {
     let mut r = Vec::new();
-    residuals(y, n, b, reference, &mut r);
+    residuals(y, n, b, w, reference, &mut r);
     r.iter().map(|v| v * v).sum()
 }
 
@@ -161,14 +169,15 @@ fn cost(y: &Matrix4<f64>, n: &[Matrix3x4<f64>], b: &[Matrix4<f64>], reference: u
 pub fn linear(
     n: &[Matrix3x4<f64>],
     b: &[Matrix4<f64>],
+    w: &[f64],
     m0: &Matrix3x4<f64>,
 ) -> Option<Matrix4<f64>> {
     let k = n.len();
     let mut a = DMatrix::<f64>::zeros(12 * k, 16 + k);
     for i in 0..k {
-        let ni = normalised(&n[i]);
+        let ni = normalised(&n[i]) * w[i];
         let rhs = m0 * b[i];
-        let rhs = rhs / rhs.norm().max(1e-300);
+        let rhs = rhs / rhs.norm().max(1e-300) * w[i];
         for r in 0..3 {
             for c in 0..4 {
                 let row = 12 * i + 4 * r + c;
@@ -192,11 +201,12 @@ pub fn refine(
     y0: &Matrix4<f64>,
     n: &[Matrix3x4<f64>],
     b: &[Matrix4<f64>],
+    w: &[f64],
     reference: usize,
     max_iterations: usize,
 ) -> (Matrix4<f64>, f64, usize) {
     let mut y = *y0 / y0.norm();
-    let mut c = cost(&y, n, b, reference);
+    let mut c = cost(&y, n, b, w, reference);
     let mut lambda = 1e-3;
     let mut it = 0;
     let mut r0 = Vec::new();
@@ -205,14 +215,14 @@ pub fn refine(
         it += 1;
         let v = SVector::<f64, 16>::from_iterator(y.transpose().iter().copied());
         let basis: nalgebra::SMatrix<f64, 16, 15> = crate::projective::tangent_basis(&v);
-        residuals(&y, n, b, reference, &mut r0);
+        residuals(&y, n, b, w, reference, &mut r0);
         let m = r0.len();
         let mut jac = DMatrix::<f64>::zeros(m, 15);
         let h = 1e-7;
         for d in 0..15 {
             let vp = v + basis.column(d) * h;
             let yp = Matrix4::from_row_slice(vp.as_slice());
-            residuals(&yp, n, b, reference, &mut r1);
+            residuals(&yp, n, b, w, reference, &mut r1);
             for k in 0..m {
                 jac[(k, d)] = (r1[k] - r0[k]) / h;
             }
@@ -231,7 +241,7 @@ pub fn refine(
             };
             let vn = v - basis * step;
             let yn = Matrix4::from_row_slice((vn / vn.norm()).as_slice());
-            let cn = cost(&yn, n, b, reference);
+            let cn = cost(&yn, n, b, w, reference);
             if cn < c {
                 let rel = (c - cn) / c.max(1e-300);
                 y = yn;
@@ -276,7 +286,8 @@ fn image_normalisation(width: u32, height: u32) -> Matrix3<f64> {
 
 /// Solves eq. 6 for Y_1. `n`: the projective cameras of the views; `hand_from_ref[i]` =
 /// B_1i = hand_i_from_hand_ref (mm); `reference`: the index of position 1; `width, height`:
-/// the image size (for the normalisation and the default focal length).
+/// the image size (for the normalisation and the default focal length); `weights[i]`: the
+/// weight of view i's residuals (see [`observation_weights`]).
 ///
 /// Starts: each focal guess (`focal_guess_px`, or [`FOCAL_GUESS_FACTORS`] times the larger
 /// side) with each hand-eye rotation guess (the given one, or the 24 axis-aligned ones). The
@@ -285,11 +296,13 @@ fn image_normalisation(width: u32, height: u32) -> Matrix3<f64> {
 pub fn solve(
     n: &[Matrix3x4<f64>],
     hand_from_ref: &[Rigid],
+    weights: &[f64],
     reference: usize,
     width: u32,
     height: u32,
     o: &UpgradeOptions,
 ) -> Option<Solution> {
+    let w = weights;
     let t = image_normalisation(width, height);
     let nn: Vec<Matrix3x4<f64>> = n.iter().map(|p| normalised(&(t * p))).collect();
     // Translations in units of their mean length.
@@ -338,11 +351,11 @@ pub fn solve(
             x0.fixed_view_mut::<3, 3>(0, 0).copy_from(r);
             x0.set_column(3, &tg);
             let m0 = c0 * x0;
-            let Some(y_lin) = linear(&nn, &bs, &m0) else {
+            let Some(y_lin) = linear(&nn, &bs, w, &m0) else {
                 continue;
             };
-            let linear_cost = cost(&y_lin, &nn, &bs, reference);
-            let (y, c, iterations) = refine(&y_lin, &nn, &bs, reference, o.max_iterations);
+            let linear_cost = cost(&y_lin, &nn, &bs, w, reference);
+            let (y, c, iterations) = refine(&y_lin, &nn, &bs, w, reference, o.max_iterations);
             // A (near-)singular Y is a degenerate solution of the homogeneous system, not an
             // upgrade.
             let sv = y.svd(false, false).singular_values;
@@ -383,7 +396,7 @@ pub fn solve(
     let (y, c, _) = best?;
     let residual_count = 12 * (n.len() - 1);
     let mut r = Vec::new();
-    residuals(&y, &nn, &bs, reference, &mut r);
+    residuals(&y, &nn, &bs, w, reference, &mut r);
     let mut view_rms = vec![0.0; n.len()];
     let others = (0..n.len()).filter(|&i| i != reference);
     for (k, i) in others.enumerate() {
@@ -396,6 +409,18 @@ pub fn solve(
         view_rms,
         starts,
     })
+}
+
+/// The weight of each view's residuals in eq. 6: a projective camera resected from n points is
+/// known to about 1/sqrt(n), so its residual is divided by that spread relative to the
+/// best-observed view's, w_i = sqrt(n_i / n_max). A view on a dozen points then counts for
+/// little beside views on thousands, instead of pulling the solution as much as they do.
+pub fn observation_weights(observations: &[usize]) -> Vec<f64> {
+    let most = observations.iter().copied().max().unwrap_or(1).max(1) as f64;
+    observations
+        .iter()
+        .map(|&k| (k as f64 / most).sqrt())
+        .collect()
 }
 
 /// A view whose eq. 6 residual exceeds this multiple of the views' median is an outlier of
@@ -425,6 +450,7 @@ pub struct RobustSolution {
 pub fn solve_robust(
     n: &[Matrix3x4<f64>],
     hand_from_ref: &[Rigid],
+    weights: &[f64],
     reference: usize,
     width: u32,
     height: u32,
@@ -436,8 +462,9 @@ pub fn solve_robust(
     loop {
         let sub_n: Vec<Matrix3x4<f64>> = kept.iter().map(|&i| n[i]).collect();
         let sub_b: Vec<Rigid> = kept.iter().map(|&i| hand_from_ref[i]).collect();
+        let sub_w: Vec<f64> = kept.iter().map(|&i| weights[i]).collect();
         let r = kept.iter().position(|&i| i == reference)?;
-        let sol = solve(&sub_n, &sub_b, r, width, height, o)?;
+        let sol = solve(&sub_n, &sub_b, &sub_w, r, width, height, o)?;
         let mut others: Vec<f64> = (0..kept.len())
             .filter(|&k| k != r)
             .map(|k| sol.view_rms[k])
@@ -576,7 +603,7 @@ mod tests {
                 p / p.norm()
             })
             .collect();
-        let sol = solve(&n, &b, 0, 640, 480, &UpgradeOptions::default()).unwrap();
+        let sol = solve(&n, &b, &vec![1.0; n.len()], 0, 640, 480, &UpgradeOptions::default()).unwrap();
         let m = n[0] * sol.y;
         let (c2, r2, t2) = decompose(&m);
         assert!((c2 - c).norm() / c.norm() < 1e-6, "{c2}");
