@@ -96,7 +96,11 @@ fn sample_calibration_matches_the_ground_truth_within_its_uncertainty() {
         "{}",
         up.intrinsics.alpha_u
     );
-    assert!(up.starts.len() == 24);
+    // 24 axis-aligned hand-eye rotations at each of the 3 focal guesses.
+    assert_eq!(
+        up.starts.len(),
+        24 * armcal::upgrade::FOCAL_GUESS_FACTORS.len()
+    );
     // Exports.
     let yaml = std::fs::read_to_string(ws.artifact_path("calibrate", "camera.yaml")).unwrap();
     assert!(

@@ -138,6 +138,7 @@ fn vouched(ws: &armcal::runner::Workspace, stage: &str, files: &[(&str, &[u8])])
     }
     let m = armcal::runner::Manifest {
         armcal_version: armcal::runner::VERSION.into(),
+        code: armcal::runner::CODE.into(),
         stage: stage.into(),
         options: serde_json::Value::Null,
         inputs: Default::default(),

@@ -279,8 +279,8 @@ fn a_reversed_pose_direction_and_a_featureless_sequence_are_diagnosed() {
     let e = stderr(&o);
     let last = e.lines().last().unwrap();
     assert!(
-        last.starts_with("error: the robot motions do not match the image motions: the self-calibration equations (eq. 6) are left with an RMS residual of ")
-            && last.contains("Most often the pose file's direction is wrong (try --pose-direction base_from_hand or hand_from_base)"),
+        last.starts_with("error: the robot motions do not match the image motions: read as base_from_hand the motions agree better (eq. 6 RMS ")
+            && last.contains("pass --pose-direction base_from_hand"),
         "{e}"
     );
     // Everything upstream of the upgrade is kept.

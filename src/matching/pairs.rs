@@ -88,6 +88,48 @@ pub fn select_pairs(
     set.into_iter().collect()
 }
 
+/// Verified neighbours a view needs before the match graph around it counts as dense enough:
+/// a view is registered from points it shares with others, and one link is one wrong pair
+/// away from none.
+pub const MIN_VERIFIED_NEIGHBOURS: usize = 3;
+
+/// Extra pairs for the views with fewer than [`MIN_VERIFIED_NEIGHBOURS`] verified pairs: each
+/// such view with its `count` nearest views (in the pose space of [`PairMode::PoseGuided`])
+/// that it has not been matched with yet. `tried` holds every pair matched so far (i < j),
+/// `verified` the ones that passed.
+pub fn densify(
+    poses: &[Rigid],
+    tried: &BTreeSet<(usize, usize)>,
+    verified: &[(usize, usize)],
+    count: usize,
+    distance_mm: f64,
+    angle_deg: f64,
+) -> Vec<(usize, usize)> {
+    let n = poses.len();
+    let mut degree = vec![0usize; n];
+    for &(a, b) in verified {
+        degree[a] += 1;
+        degree[b] += 1;
+    }
+    let distance = |a: &Rigid, b: &Rigid| {
+        let d = a.inverse() * b;
+        d.translation.vector.norm() / distance_mm.max(1e-9)
+            + d.rotation.angle().to_degrees() / angle_deg.max(1e-9)
+    };
+    let mut out = BTreeSet::new();
+    for v in (0..n).filter(|&v| degree[v] < MIN_VERIFIED_NEIGHBOURS) {
+        let mut others: Vec<(f64, usize)> = (0..n)
+            .filter(|&u| u != v && !tried.contains(&(u.min(v), u.max(v))))
+            .map(|u| (distance(&poses[v], &poses[u]), u))
+            .collect();
+        others.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+        for (_, u) in others.into_iter().take(count) {
+            out.insert((u.min(v), u.max(v)));
+        }
+    }
+    out.into_iter().collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -129,5 +171,26 @@ mod tests {
             g,
             vec![(0, 1), (0, 2), (1, 2), (2, 3), (3, 4), (3, 5), (4, 5)]
         );
+    }
+
+    /// A view left with one verified neighbour is paired with its nearest untried views; views
+    /// with enough verified neighbours get nothing.
+    #[test]
+    fn densify_adds_pairs_only_around_thin_views() {
+        let poses: Vec<Rigid> = (0..6)
+            .map(|i| rigid(Rotation3::identity(), Vector3::new(100.0 * i as f64, 0.0, 0.0)))
+            .collect();
+        let tried: BTreeSet<(usize, usize)> = [(0, 1), (1, 2), (1, 3), (2, 3), (2, 4), (3, 4), (3, 5), (4, 5), (2, 5)]
+            .into_iter()
+            .collect();
+        let verified: Vec<(usize, usize)> = tried.iter().copied().collect();
+        // View 0 has one verified neighbour (1): its two nearest untried views are 2 and 3.
+        assert_eq!(
+            densify(&poses, &tried, &verified, 2, 500.0, 30.0),
+            vec![(0, 2), (0, 3)]
+        );
+        let all: Vec<(usize, usize)> = (0..6).flat_map(|a| (a + 1..6).map(move |b| (a, b))).collect();
+        let tried_all: BTreeSet<(usize, usize)> = all.iter().copied().collect();
+        assert!(densify(&poses, &tried_all, &all, 2, 500.0, 30.0).is_empty());
     }
 }

@@ -6,7 +6,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::matching::descriptors::{match_brute_force, Descriptors, RatioTest};
-use crate::matching::pairs::select_pairs;
+use crate::matching::pairs::{densify, select_pairs};
 use crate::matching::verify::{verify_pair, KeypointIndex, PairReport, View};
 use crate::options::Config;
 use crate::runner::{Stage, StageContext};
@@ -19,6 +19,8 @@ use super::poses::{PosesArtifact, POSES_FILE};
 
 pub const PAIRS_FILE: &str = "pairs.json";
 pub const MATCHES_FILE: &str = "matches.npy";
+/// Rounds of extra pairs around views with too few verified neighbours.
+const DENSIFY_ROUNDS: usize = 2;
 
 /// The `match` stage's index artifact.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -76,23 +78,51 @@ impl Stage for MatchStage {
             mutual: o.mutual,
         };
         let bar = ctx.bar("match", "pairs", pairs.len() as u64);
-        let results: Vec<(PairReport, Vec<(u32, u32)>)> = pairs
-            .par_iter()
-            .enumerate()
-            .map(|(k, &(a, b))| {
-                let putative = match_brute_force(&descriptors[a], &descriptors[b], test);
-                bar.inc(1);
-                verify_pair(
-                    a,
-                    b,
-                    &views[a],
-                    &views[b],
-                    &putative,
-                    o,
-                    mix(o.ransac.seed, k as u64),
-                )
-            })
-            .collect();
+        let match_pairs = |list: &[(usize, usize)], first: usize| -> Vec<(PairReport, Vec<(u32, u32)>)> {
+            list.par_iter()
+                .enumerate()
+                .map(|(k, &(a, b))| {
+                    let putative = match_brute_force(&descriptors[a], &descriptors[b], test);
+                    bar.inc(1);
+                    verify_pair(
+                        a,
+                        b,
+                        &views[a],
+                        &views[b],
+                        &putative,
+                        o,
+                        mix(o.ransac.seed, (first + k) as u64),
+                    )
+                })
+                .collect()
+        };
+        let mut results = match_pairs(&pairs, 0);
+        // Views left with too few verified neighbours are matched with their next nearest
+        // views (by hand pose), in rounds, until each has enough or none is left to try.
+        let mut tried: std::collections::BTreeSet<(usize, usize)> = pairs.iter().copied().collect();
+        for _ in 0..DENSIFY_ROUNDS {
+            let verified: Vec<(usize, usize)> = results
+                .iter()
+                .filter(|(r, _)| r.verified)
+                .map(|(r, _)| (r.a, r.b))
+                .collect();
+            let extra = densify(
+                &hand,
+                &tried,
+                &verified,
+                o.neighbors.max(1),
+                o.pose_distance_mm,
+                o.pose_angle_deg,
+            );
+            if extra.is_empty() {
+                break;
+            }
+            bar.message(format!("{} more pairs around views with few verified neighbours", extra.len()));
+            tried.extend(extra.iter().copied());
+            let more = match_pairs(&extra, results.len());
+            results.extend(more);
+        }
+        let pairs_added = results.len() - pairs.len();
         let mut rows = Vec::new();
         for (k, (_, m)) in results.iter().enumerate() {
             for &(i, j) in m {
@@ -124,6 +154,7 @@ impl Stage for MatchStage {
             "rejected_too_few": artifact.pairs.len() - verified - planar,
             "matches": n_matches,
             "guided_added": guided,
+            "pairs_added_for_thin_views": pairs_added,
         }))
     }
 }

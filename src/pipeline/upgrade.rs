@@ -84,10 +84,12 @@ const MAX_EQUATION_RMS: f64 = 0.05;
 /// 4.6e-3).
 const ALTERNATIVE_RATIO: f64 = 2.0;
 /// Largest median reprojection of the upgraded scene through C X B_1i, as a share of the image
-/// diagonal: an upgrade that starts the metric fit in its basin predicts the images to a few
-/// percent of their size (tabb1 2.3 px on 800, kuka_1 and CS_synthetic_1 under 2%); poses read
-/// in the wrong direction are off by the order of the image (tabb1 reversed: 873 px).
-const MAX_METRIC_MEDIAN_SHARE: f64 = 0.06;
+/// diagonal. The upgrade only starts the metric fit, whose robust rounds recover from starts a
+/// tenth of the image off (kuka_1 less its first image: a median of 230 px on a 2275 px
+/// diagonal; tabb1 2.3 px on 800); poses read in the wrong direction are off by the order of
+/// the image itself (tabb1 reversed: 873 px on 800). The metric fit's own checks judge the
+/// result.
+const MAX_METRIC_MEDIAN_SHARE: f64 = 0.25;
 
 pub struct UpgradeStage;
 

@@ -24,6 +24,9 @@ use crate::util::{hash_bytes, hash_file, write_atomic, FsError};
 
 /// armcal's version, recorded in every manifest.
 pub const VERSION: &str = env!("CARGO_PKG_VERSION");
+/// A fingerprint of armcal's source code (build.rs), recorded in every manifest: artifacts
+/// written by other code are stale even within one version.
+pub const CODE: &str = env!("ARMCAL_CODE_HASH");
 /// The manifest's file name inside a stage folder.
 pub const MANIFEST: &str = "manifest.json";
 /// Debugging hook for the resume tests: pause this many ms after each artifact write, so a
@@ -66,6 +69,9 @@ pub struct WorkLock {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Manifest {
     pub armcal_version: String,
+    /// [`CODE`] of the build that wrote it.
+    #[serde(default)]
+    pub code: String,
     pub stage: String,
     pub options: serde_json::Value,
     /// Input name (an external file, or `stage:<name>` for an upstream stage) -> hash.
@@ -89,7 +95,7 @@ fn fingerprint(
     outputs: &BTreeMap<String, String>,
 ) -> String {
     let v = serde_json::json!({
-        "version": VERSION, "stage": stage, "options": options,
+        "version": VERSION, "code": CODE, "stage": stage, "options": options,
         "inputs": inputs, "outputs": outputs,
     });
     hash_bytes(v.to_string().as_bytes())
@@ -301,6 +307,12 @@ impl Workspace {
                 m.armcal_version
             )));
         }
+        if m.code != CODE {
+            return Ok(Status::Stale(format!(
+                "armcal's code changed (build {} -> {CODE})",
+                if m.code.is_empty() { "unknown" } else { &m.code }
+            )));
+        }
         let options = stage.options(config);
         if m.options != options {
             return Ok(Status::Stale(describe_option_change(
@@ -422,6 +434,7 @@ impl Workspace {
         let options = stage.options(config);
         let manifest = Manifest {
             armcal_version: VERSION.into(),
+            code: CODE.into(),
             stage: name.into(),
             fingerprint: fingerprint(name, &options, &inputs, &outputs),
             options,

@@ -11,8 +11,11 @@
 //! - `cholesky`: dense against block-sparse Cholesky on reduced-camera-system patterns of
 //!   growing density: the measured crossover behind the bundle's choice.
 //! - `accuracy`: armcal beside the classical chessboard calibration (see accuracy.rs).
+//! - `corpus [DIR...]`: armcal with its defaults on every data set of a corpus, against each
+//!   set's reference.json, with COLMAP beside it where pycolmap is installed (see corpus.rs).
 
 mod accuracy;
+mod corpus;
 
 use std::collections::HashSet;
 use std::path::PathBuf;
@@ -65,6 +68,9 @@ enum Command {
     Accuracy(accuracy::AccuracyArgs),
     /// Dense against block-sparse Cholesky over camera-graph densities (the crossover).
     Cholesky(CholeskyArgs),
+    /// armcal with its defaults on every data set of a corpus, one table against the
+    /// references (and COLMAP where pycolmap is installed).
+    Corpus(corpus::CorpusArgs),
 }
 
 #[derive(clap::Args)]
@@ -806,5 +812,6 @@ fn main() -> anyhow::Result<()> {
         Command::Sweep(a) => sweep(&a),
         Command::Accuracy(a) => accuracy::accuracy(&a),
         Command::Cholesky(a) => cholesky(&a),
+        Command::Corpus(a) => corpus::corpus(&a),
     }
 }

@@ -1,0 +1,206 @@
+//! Sequences from other labs (../shared/data, each with reference.json), calibrated with the
+//! defaults and the pose options of reference.json: the figures against the references, and
+//! the stability of the result (kuka_1: the set, the set in reverse order, the set less its
+//! first image, and colour copies of its images must agree within 3 standard deviations).
+//! Skipped, saying so, where ../shared/data is absent.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use armcal::options::Config;
+use armcal::pipeline::calibrate::{CalibrationArtifact, CALIBRATION_FILE};
+use armcal::pipeline::projective::{ProjectiveArtifact, PROJECTIVE_FILE};
+use armcal::poses::{Direction, LengthUnit, PoseFormat};
+
+fn data_set(name: &str, test: &str) -> Option<PathBuf> {
+    let p = common::root().join("../shared/data").join(name);
+    if p.join("reference.json").is_file() {
+        Some(p)
+    } else {
+        eprintln!("SKIPPED {test}: ../shared/data/{name} is absent (CI has it)");
+        None
+    }
+}
+
+/// The options a user passes for these sets: a matrix file in metres, base_from_hand.
+fn config() -> Config {
+    let mut c = Config::default();
+    c.poses.format = PoseFormat::Matrix;
+    c.poses.length_unit = Some(LengthUnit::M);
+    c.poses.direction = Direction::BaseFromHand;
+    c
+}
+
+fn calibrate(images: &Path, poses: &Path, work: &Path) -> (CalibrationArtifact, ProjectiveArtifact) {
+    let (ws, _) = common::run_pipeline(images, poses, work, config(), Some("calibrate"))
+        .unwrap_or_else(|e| panic!("{}: {e}", images.display()));
+    (
+        ws.read_json("calibrate", CALIBRATION_FILE).unwrap(),
+        ws.read_json("projective", PROJECTIVE_FILE).unwrap(),
+    )
+}
+
+fn reference(dir: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(dir.join("reference.json")).unwrap()).unwrap()
+}
+
+fn rotvec(v: &serde_json::Value) -> nalgebra::Rotation3<f64> {
+    let a: Vec<f64> = v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    nalgebra::Rotation3::from_scaled_axis(nalgebra::Vector3::new(a[0], a[1], a[2]))
+}
+
+/// A copy of the set under `dir`: images (renamed so they sort in `order`) and the pose file's
+/// lines in the same order; `colour` writes 3-channel PNGs.
+fn variant(src: &Path, dir: &Path, order: &[usize], colour: bool) -> (PathBuf, PathBuf) {
+    let images = dir.join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    let names = armcal::imageio::list_images(src).unwrap();
+    let lines: Vec<String> = std::fs::read_to_string(src.join("poses.txt"))
+        .unwrap()
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(str::to_string)
+        .collect();
+    let mut out = String::new();
+    for (k, &i) in order.iter().enumerate() {
+        let to = images.join(format!("v{k:03}.png"));
+        if colour {
+            // A tinted colour copy: the grey level in three channels of different gains.
+            let g = image::open(src.join(&names[i])).unwrap().to_luma8();
+            let rgb = image::RgbImage::from_fn(g.width(), g.height(), |x, y| {
+                let v = g.get_pixel(x, y)[0] as f32;
+                image::Rgb([
+                    (v * 0.9).round() as u8,
+                    v as u8,
+                    (v * 0.8 + 20.0).min(255.0).round() as u8,
+                ])
+            });
+            rgb.save(&to).unwrap();
+        } else {
+            std::fs::copy(src.join(&names[i]), &to).unwrap();
+        }
+        out.push_str(&lines[i]);
+        out.push('\n');
+    }
+    let poses = dir.join("poses.txt");
+    std::fs::write(&poses, out).unwrap();
+    (images, poses)
+}
+
+/// kuka_1 with the defaults: focal within 0.5% of the chessboard, principal point within 10
+/// px, hand-eye within 0.5 deg and 10 mm of the joint fit, all 30 views used; and the same
+/// calibration, within 3 of its standard deviations, from the set in reverse order, less its
+/// first image, and from colour copies of its images.
+#[test]
+fn kuka_1_calibrates_with_the_defaults_and_stays_stable() {
+    let Some(dir) = data_set("kuka_1", "kuka_1_calibrates_with_the_defaults_and_stays_stable")
+    else {
+        return;
+    };
+    let r = reference(&dir);
+    let work = tempfile::tempdir().unwrap();
+    let (cal, proj) = calibrate(&dir, &dir.join("poses.txt"), &work.path().join("set"));
+    let c = &cal.intrinsics;
+    let au = r["chessboard"]["alpha_u"].as_f64().unwrap();
+    let (u0, v0) = (r["chessboard"]["u0"].as_f64().unwrap(), r["chessboard"]["v0"].as_f64().unwrap());
+    let joint = &r["joint_fit"];
+    let rot = rotvec(&joint["hand_from_cam_rotvec_rad"]);
+    let t: Vec<f64> = joint["hand_from_cam_t_mm"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    let h = cal.hand_eye.hand_from_cam;
+    let rot_err = (rot.inverse() * h.rotation.to_rotation_matrix()).angle().to_degrees();
+    let t_err = (h.translation.vector - nalgebra::Vector3::new(t[0], t[1], t[2])).norm();
+    eprintln!(
+        "kuka_1: alpha_u {:.1} ({:+.3}%), pp ({:.1}, {:.1}) {:.2} px off, hand-eye {:.3} deg / {:.2} mm from the joint fit",
+        c.alpha_u,
+        100.0 * (c.alpha_u - au) / au,
+        c.u0,
+        c.v0,
+        (c.u0 - u0).hypot(c.v0 - v0),
+        rot_err,
+        t_err
+    );
+    assert!((c.alpha_u - au).abs() / au < 0.005, "alpha_u {}", c.alpha_u);
+    assert!((c.u0 - u0).hypot(c.v0 - v0) < 10.0);
+    assert!(rot_err < 0.5 && t_err < 10.0, "{rot_err} deg, {t_err} mm");
+    assert!(proj.registered.iter().all(|b| *b), "{:?}", proj.unregistered);
+    assert!(cal.fit.rms_per_view_px.iter().all(|v| v.is_some()));
+
+    let n = proj.images.len();
+    let variants: Vec<(&str, Vec<usize>, bool)> = vec![
+        ("reverse order", (0..n).rev().collect(), false),
+        ("less the first image", (1..n).collect(), false),
+        ("colour", (0..n).collect(), true),
+    ];
+    let sd = |k: &str| cal.std_dev.get(k).copied().unwrap_or(0.0);
+    for (what, order, colour) in variants {
+        let vdir = work.path().join(what.replace(' ', "_"));
+        let (images, poses) = variant(&dir, &vdir, &order, colour);
+        let (other, _) = calibrate(&images, &poses, &vdir.join("w"));
+        let o = &other.intrinsics;
+        for (name, a, b) in [
+            ("alpha_u", c.alpha_u, o.alpha_u),
+            ("alpha_v", c.alpha_v, o.alpha_v),
+            ("u0", c.u0, o.u0),
+            ("v0", c.v0, o.v0),
+        ] {
+            // Both estimates carry their own error: 3 sigma of the difference.
+            let s = (sd(name).powi(2) + other.std_dev.get(name).copied().unwrap_or(0.0).powi(2)).sqrt();
+            eprintln!("kuka_1 {what}: {name} {b:.2} against {a:.2} (3 sd of the difference {:.2})", 3.0 * s);
+            assert!((a - b).abs() <= 3.0 * s, "{what}: {name} {b} against {a} (sd {s})");
+        }
+        let d = cal.hand_eye.hand_from_cam.inverse() * other.hand_eye.hand_from_cam;
+        let rs = (cal.hand_eye_rotation_std_deg.powi(2) + other.hand_eye_rotation_std_deg.powi(2)).sqrt();
+        let ts = ["t_x", "t_y", "t_z"]
+            .iter()
+            .map(|k| sd(k).powi(2) + other.std_dev.get(*k).copied().unwrap_or(0.0).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        eprintln!(
+            "kuka_1 {what}: hand-eye differs by {:.4} deg (3 sd {:.4}) and {:.3} mm (3 sd {:.3})",
+            d.rotation.angle().to_degrees(),
+            3.0 * rs,
+            d.translation.vector.norm(),
+            3.0 * ts
+        );
+        assert!(d.rotation.angle().to_degrees() <= 3.0 * rs, "{what}: rotation");
+        assert!(d.translation.vector.norm() <= 3.0 * ts, "{what}: translation");
+    }
+}
+
+/// CS_synthetic_1 (rendered, wide baselines, hand-eye truth published) with the defaults: focal
+/// within 0.3% of the chessboard, principal point within 3 px, hand-eye within 0.2 deg and 10
+/// mm of the truth.
+#[test]
+fn cs_synthetic_1_calibrates_with_the_defaults() {
+    let Some(dir) = data_set("CS_synthetic_1", "cs_synthetic_1_calibrates_with_the_defaults") else {
+        return;
+    };
+    let r = reference(&dir);
+    let work = tempfile::tempdir().unwrap();
+    let (cal, proj) = calibrate(&dir, &dir.join("poses.txt"), &work.path().join("w"));
+    let c = &cal.intrinsics;
+    let au = r["chessboard"]["alpha_u"].as_f64().unwrap();
+    let (u0, v0) = (r["chessboard"]["u0"].as_f64().unwrap(), r["chessboard"]["v0"].as_f64().unwrap());
+    let h = cal.hand_eye.hand_from_cam;
+    // Truth: hand_from_cam = diag(1, -1, -1), zero translation.
+    let truth = nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_diagonal(
+        &nalgebra::Vector3::new(1.0, -1.0, -1.0),
+    ));
+    let rot_err = (truth.inverse() * h.rotation.to_rotation_matrix()).angle().to_degrees();
+    let t_err = h.translation.vector.norm();
+    eprintln!(
+        "CS_synthetic_1: alpha_u {:.1} ({:+.3}%), pp {:.2} px off, hand-eye {:.3} deg / {:.2} mm from the truth; {} of {} views registered, {} used",
+        c.alpha_u,
+        100.0 * (c.alpha_u - au) / au,
+        (c.u0 - u0).hypot(c.v0 - v0),
+        rot_err,
+        t_err,
+        proj.registered.iter().filter(|b| **b).count(),
+        proj.images.len(),
+        cal.fit.rms_per_view_px.iter().filter(|v| v.is_some()).count()
+    );
+    assert!((c.alpha_u - au).abs() / au < 0.003, "alpha_u {}", c.alpha_u);
+    assert!((c.u0 - u0).hypot(c.v0 - v0) < 3.0);
+    assert!(rot_err < 0.2 && t_err < 10.0, "{rot_err} deg, {t_err} mm");
+}

@@ -1,0 +1,434 @@
+//! `armcal-bench corpus [DIR...]`: armcal with its defaults on every eye-in-hand data set of a
+//! corpus (default: each folder of ../shared/data holding a reference.json), one table.
+//!
+//! Per set: `armcal run` as a user would run it (the pose options of reference.json, nothing
+//! else), timed as a child process (wall time and peak resident memory from wait4), then the
+//! classical stages (`armcal classical --board`, timed apart) for the board corners and the
+//! joint fit's hold-out. Figures: exit code, views registered by the projective stage and
+//! used by the metric fit, alpha_u against the chessboard calibration (%), the principal
+//! point's distance from it (px), the hand-eye rotation (deg) and translation (mm) against the
+//! published truth where there is one, else against the classical joint fit, and the
+//! hold-out prediction of the board corners for both methods on the same corners: every 4th
+//! view is held out; armcal triangulates each corner from the training views with its own
+//! cameras (robot poses as reported, hand-eye, intrinsics, distortion) and predicts it in the
+//! held-out views from their robot poses alone; the joint fit is refitted on the training
+//! views and predicts the same corners. Where `pycolmap` is importable (tools/setup.sh
+//! --bench), COLMAP's figures on the same images are printed beside armcal's.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{anyhow, Context};
+use armcal::classical::is_held_out;
+use armcal::geometry::{Camera, Rigid};
+use armcal::pipeline::calibrate::CalibrationArtifact;
+use armcal::pipeline::chessboard::CornersArtifact;
+use armcal::pipeline::classical::ClassicalArtifact;
+use armcal::pipeline::poses::PosesArtifact;
+use armcal::pipeline::projective::ProjectiveArtifact;
+use nalgebra::{DMatrix, Point2, Point3, Rotation3, Vector3};
+use serde_json::Value;
+
+#[derive(clap::Args)]
+pub struct CorpusArgs {
+    /// Data set folders (each with reference.json); default: every one under --data.
+    dirs: Vec<PathBuf>,
+    #[arg(long, default_value = "../shared/data")]
+    data: PathBuf,
+    /// Where the work directories go (one per set, recreated).
+    #[arg(long, default_value = "target/corpus")]
+    work: PathBuf,
+    /// Skip the classical stages (no corner hold-out).
+    #[arg(long)]
+    no_classical: bool,
+    /// Skip COLMAP even where pycolmap is installed.
+    #[arg(long)]
+    no_colmap: bool,
+    /// Every k-th view is held out.
+    #[arg(long, default_value_t = 4)]
+    holdout_every: usize,
+}
+
+/// A child process's exit code, wall time (s) and peak resident memory (MB).
+struct Timed {
+    code: i32,
+    seconds: f64,
+    peak_mb: f64,
+}
+
+fn run_timed(cmd: &mut std::process::Command, log: &Path) -> anyhow::Result<Timed> {
+    let out = std::fs::File::create(log)?;
+    let err = out.try_clone()?;
+    let start = Instant::now();
+    let child = cmd
+        .stdout(out)
+        .stderr(err)
+        .spawn()
+        .with_context(|| format!("cannot start {cmd:?}"))?;
+    let pid = child.id() as libc::pid_t;
+    let mut status = 0;
+    // SAFETY: rusage is plain data, filled by the kernel; pid is our own child, reaped here.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    let r = unsafe { libc::wait4(pid, &mut status, 0, &mut usage) };
+    if r < 0 {
+        return Err(anyhow!("wait4 failed: {}", std::io::Error::last_os_error()));
+    }
+    std::mem::forget(child);
+    let code = if libc::WIFEXITED(status) {
+        libc::WEXITSTATUS(status)
+    } else {
+        -1
+    };
+    Ok(Timed {
+        code,
+        seconds: start.elapsed().as_secs_f64(),
+        peak_mb: usage.ru_maxrss as f64 / 1024.0,
+    })
+}
+
+fn armcal_binary() -> anyhow::Result<PathBuf> {
+    let me = std::env::current_exe()?;
+    let p = me.with_file_name("armcal");
+    if p.exists() {
+        Ok(p)
+    } else {
+        Err(anyhow!("no armcal binary beside {}; build it with cargo build --release", me.display()))
+    }
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(p: &Path) -> anyhow::Result<T> {
+    let s = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
+    serde_json::from_str(&s).with_context(|| format!("cannot parse {}", p.display()))
+}
+
+fn rotation_from_rotvec(v: &Value) -> Option<Rotation3<f64>> {
+    let a: Vec<f64> = v.as_array()?.iter().filter_map(Value::as_f64).collect();
+    (a.len() == 3).then(|| Rotation3::from_scaled_axis(Vector3::new(a[0], a[1], a[2])))
+}
+
+fn vec3(v: &Value) -> Option<Vector3<f64>> {
+    let a: Vec<f64> = v.as_array()?.iter().filter_map(Value::as_f64).collect();
+    (a.len() == 3).then(|| Vector3::new(a[0], a[1], a[2]))
+}
+
+/// The reference hand_from_cam: the published truth (4x4, mm) where there is one, else the
+/// joint fit's; with its label.
+fn reference_hand_eye(r: &Value) -> Option<(Rotation3<f64>, Vector3<f64>, &'static str)> {
+    if let Some(m) = r["truth"]["hand_from_cam"].as_array() {
+        let rows: Vec<Vec<f64>> = m
+            .iter()
+            .map(|row| row.as_array().map(|x| x.iter().filter_map(Value::as_f64).collect()).unwrap_or_default())
+            .collect();
+        if rows.len() == 4 && rows.iter().all(|r| r.len() == 4) {
+            let rot = nalgebra::Matrix3::from_fn(|i, j| rows[i][j]);
+            return Some((
+                Rotation3::from_matrix(&rot),
+                Vector3::new(rows[0][3], rows[1][3], rows[2][3]),
+                "truth",
+            ));
+        }
+    }
+    let j = &r["joint_fit"];
+    Some((
+        rotation_from_rotvec(&j["hand_from_cam_rotvec_rad"])?,
+        vec3(&j["hand_from_cam_t_mm"])?,
+        "joint fit",
+    ))
+}
+
+/// armcal's corner hold-out: every corner triangulated (base frame) from the training views'
+/// detections through armcal's cameras, then predicted in the held-out views from their robot
+/// poses. Returns (median, RMS, count) of the prediction errors, px.
+fn armcal_corner_holdout(
+    cal: &CalibrationArtifact,
+    poses: &PosesArtifact,
+    corners: &[(usize, Vec<[f64; 2]>)],
+    every: usize,
+) -> Option<(f64, f64, usize)> {
+    let cam = Camera {
+        width: cal.image_width,
+        height: cal.image_height,
+        intrinsics: cal.intrinsics,
+        distortion: cal.distortion,
+    };
+    let cam_from_hand = cal.hand_eye.cam_from_hand;
+    let cam_from_base: Vec<Rigid> = poses
+        .frames
+        .iter()
+        .map(|f| cam_from_hand * f.base_from_hand.inverse())
+        .collect();
+    let n_corners = corners.first()?.1.len();
+    let mut errors = Vec::new();
+    for k in 0..n_corners {
+        let train: Vec<(usize, [f64; 2])> = corners
+            .iter()
+            .filter(|(i, _)| !is_held_out(*i, every))
+            .map(|(i, c)| (*i, c[k]))
+            .collect();
+        if train.len() < 2 {
+            continue;
+        }
+        let mut a = DMatrix::<f64>::zeros(2 * train.len(), 4);
+        for (r, (i, x)) in train.iter().enumerate() {
+            let n = cam.unproject(Point2::new(x[0], x[1]))?;
+            let m = cam_from_base[*i].to_homogeneous();
+            for c in 0..4 {
+                a[(2 * r, c)] = n.x * m[(2, c)] - m[(0, c)];
+                a[(2 * r + 1, c)] = n.y * m[(2, c)] - m[(1, c)];
+            }
+        }
+        let svd = a.svd(false, true);
+        let s = svd.singular_values.imin();
+        let h = svd.v_t?.row(s).into_owned();
+        if h[3].abs() < 1e-12 {
+            continue;
+        }
+        let q = Point3::new(h[0] / h[3], h[1] / h[3], h[2] / h[3]);
+        for (i, c) in corners.iter().filter(|(i, _)| is_held_out(*i, every)) {
+            let e = cam
+                .project(&(cam_from_base[*i] * q))
+                .map(|p| (p.x - c[k][0]).hypot(p.y - c[k][1]))
+                .unwrap_or(f64::INFINITY);
+            errors.push(e);
+        }
+    }
+    if errors.is_empty() {
+        return None;
+    }
+    errors.sort_by(|a, b| a.total_cmp(b));
+    let rms = (errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64).sqrt();
+    Some((errors[errors.len() / 2], rms, errors.len()))
+}
+
+/// The Python that has pycolmap: tools/setup.sh --bench's virtual environment, else python3.
+fn python() -> String {
+    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/bench-venv/bin/python");
+    if venv.exists() {
+        venv.to_string_lossy().into_owned()
+    } else {
+        "python3".into()
+    }
+}
+
+/// COLMAP's figures on the same images (tools/bench/colmap_peer.py through pycolmap, two
+/// threads as armcal has, exhaustive matching, one shared SIMPLE_RADIAL camera).
+fn colmap(images: &Path, work: &Path) -> Option<(Timed, Value)> {
+    let py = python();
+    let ok = std::process::Command::new(&py)
+        .args(["-c", "import pycolmap"])
+        .output()
+        .ok()?
+        .status
+        .success();
+    if !ok {
+        return None;
+    }
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/bench/colmap_peer.py");
+    let out = work.join("colmap.json");
+    let mut cmd = std::process::Command::new("sh");
+    cmd.arg("-c").arg(format!(
+        "exec '{}' '{}' '{}' --work '{}' --threads 2 > '{}'",
+        py,
+        script.display(),
+        images.display(),
+        work.join("colmap").display(),
+        out.display()
+    ));
+    let t = run_timed(&mut cmd, &work.join("colmap.log")).ok()?;
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(&out).ok()?).ok()?;
+    Some((t, v))
+}
+
+struct Row {
+    name: String,
+    cells: Vec<String>,
+}
+
+fn f(v: Option<f64>, digits: usize) -> String {
+    v.filter(|x| x.is_finite())
+        .map(|x| format!("{x:.digits$}"))
+        .unwrap_or_else(|| "-".into())
+}
+
+fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>> {
+    let r: Value = read_json(&dir.join("reference.json"))?;
+    let name = r["name"].as_str().unwrap_or("?").to_string();
+    let images = dir.join(r["images"].as_str().unwrap_or("."));
+    let poses = dir.join(r["poses"].as_str().unwrap_or("poses.txt"));
+    let po = &r["pose_options"];
+    let mut opts: Vec<String> = Vec::new();
+    for (key, flag) in [
+        ("format", "--pose-format"),
+        ("length_unit", "--length-unit"),
+        ("direction", "--pose-direction"),
+    ] {
+        if let Some(v) = po[key].as_str() {
+            opts.push(flag.into());
+            opts.push(v.into());
+        }
+    }
+    let work = a.work.join(&name);
+    let _ = std::fs::remove_dir_all(&work);
+    std::fs::create_dir_all(&work)?;
+    let wd = work.join("armcal");
+    eprintln!("[corpus] {name}: armcal run");
+    let t = run_timed(
+        std::process::Command::new(armcal)
+            .arg("--quiet")
+            .arg("run")
+            .arg(&images)
+            .arg(&poses)
+            .args(&opts)
+            .arg("--work")
+            .arg(&wd),
+        &work.join("armcal.log"),
+    )?;
+    let n_images = armcal::imageio::list_images(&images).map(|v| v.len()).unwrap_or(0);
+    let proj: Option<ProjectiveArtifact> = read_json(&wd.join("projective/projective.json")).ok();
+    let cal: Option<CalibrationArtifact> = read_json(&wd.join("calibrate/calibration.json")).ok();
+    let pos: Option<PosesArtifact> = read_json(&wd.join("poses/poses.json")).ok();
+    let registered = proj.as_ref().map(|p| p.registered.iter().filter(|b| **b).count());
+    let used = cal
+        .as_ref()
+        .map(|c| c.fit.rms_per_view_px.iter().filter(|v| v.is_some()).count());
+    let cb = &r["chessboard"];
+    let (ref_au, ref_u0, ref_v0) = (cb["alpha_u"].as_f64(), cb["u0"].as_f64(), cb["v0"].as_f64());
+    let focal_pct = cal
+        .as_ref()
+        .zip(ref_au)
+        .map(|(c, au)| 100.0 * (c.intrinsics.alpha_u - au) / au);
+    let pp = cal.as_ref().and_then(|c| {
+        Some((c.intrinsics.u0 - ref_u0?).hypot(c.intrinsics.v0 - ref_v0?))
+    });
+    let he_ref = reference_hand_eye(&r);
+    let (rot_err, t_err) = match (&cal, &he_ref) {
+        (Some(c), Some((rr, tr, _))) => {
+            let h = c.hand_eye.hand_from_cam;
+            let d = rr.inverse() * h.rotation.to_rotation_matrix();
+            (
+                Some(d.angle().to_degrees()),
+                Some((h.translation.vector - tr).norm()),
+            )
+        }
+        _ => (None, None),
+    };
+    // Classical stages for the corners and the joint fit's hold-out.
+    let mut armcal_hold = None;
+    let mut joint_hold = None;
+    let mut classical_s = None;
+    if !a.no_classical {
+        if let (Some(b), Some(sq)) = (r["board"]["inner_corners"].as_str(), r["board"]["square_mm"].as_f64()) {
+            eprintln!("[corpus] {name}: armcal classical");
+            let tc = run_timed(
+                std::process::Command::new(armcal)
+                    .arg("--quiet")
+                    .arg("classical")
+                    .arg(&images)
+                    .arg(&poses)
+                    .args(&opts)
+                    .args(["--board", b, "--square", &sq.to_string()])
+                    .arg("--work")
+                    .arg(&wd),
+                &work.join("classical.log"),
+            )?;
+            classical_s = Some(tc.seconds);
+            let corners: Option<CornersArtifact> = read_json(&wd.join("chessboard/corners.json")).ok();
+            let classical: Option<ClassicalArtifact> = read_json(&wd.join("classical/classical.json")).ok();
+            if let (Some(co), Some(cl)) = (corners, classical) {
+                let used: Vec<(usize, Vec<[f64; 2]>)> = cl
+                    .image_indices
+                    .iter()
+                    .zip(&cl.images)
+                    .filter_map(|(&i, img)| {
+                        let c = co.images.iter().find(|e| &e.image == img)?.corners.clone()?;
+                        let c = if cl.reversed.contains(img) { c.into_iter().rev().collect() } else { c };
+                        Some((i, c))
+                    })
+                    .collect();
+                if let (Some(c), Some(p)) = (&cal, &pos) {
+                    armcal_hold = armcal_corner_holdout(c, p, &used, a.holdout_every);
+                }
+                joint_hold = cl.holdout.as_ref().map(|h| (h.prediction.median_px, h.prediction.rms_px, h.prediction.count));
+            }
+        }
+    }
+    let hold = |h: Option<(f64, f64, usize)>| {
+        h.map(|(m, r, n)| format!("{m:.2} / {r:.2} ({n})")).unwrap_or_else(|| "-".into())
+    };
+    let mut rows = vec![Row {
+        name: format!("{name} armcal"),
+        cells: vec![
+            t.code.to_string(),
+            format!("{:.1}", t.seconds),
+            format!("{:.0}", t.peak_mb),
+            format!("{} / {} / {}", f(registered.map(|v| v as f64), 0), f(used.map(|v| v as f64), 0), n_images),
+            f(cal.as_ref().map(|c| c.intrinsics.alpha_u), 1),
+            f(focal_pct, 3),
+            f(pp, 2),
+            f(rot_err, 3),
+            f(t_err, 2),
+            he_ref.map(|h| h.2.to_string()).unwrap_or_default(),
+            hold(armcal_hold),
+            hold(joint_hold),
+            f(classical_s, 1),
+        ],
+    }];
+    if !a.no_colmap {
+        eprintln!("[corpus] {name}: COLMAP (where pycolmap is installed)");
+        if let Some((tc, v)) = colmap(&images, &work) {
+            let fpx = v["focal_px"].as_f64();
+            rows.push(Row {
+                name: format!("{name} COLMAP"),
+                cells: vec![
+                    tc.code.to_string(),
+                    format!("{:.1}", tc.seconds),
+                    format!("{:.0}", tc.peak_mb),
+                    format!("{} / - / {}", f(v["registered"].as_f64(), 0), n_images),
+                    f(fpx, 1),
+                    f(fpx.zip(ref_au).map(|(x, au)| 100.0 * (x - au) / au), 3),
+                    f(v["cx"].as_f64().zip(v["cy"].as_f64()).zip(ref_u0.zip(ref_v0)).map(|((x, y), (u, w))| (x - u).hypot(y - w)), 2),
+                    "-".into(),
+                    "-".into(),
+                    String::new(),
+                    "-".into(),
+                    "-".into(),
+                    "-".into(),
+                ],
+            });
+        }
+    }
+    Ok(rows)
+}
+
+pub fn corpus(a: &CorpusArgs) -> anyhow::Result<()> {
+    let armcal = armcal_binary()?;
+    let dirs: Vec<PathBuf> = if a.dirs.is_empty() {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(&a.data)
+            .with_context(|| format!("cannot read {}", a.data.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.join("reference.json").exists())
+            .collect();
+        v.sort();
+        v
+    } else {
+        a.dirs.clone()
+    };
+    if dirs.is_empty() {
+        return Err(anyhow!("no data set with a reference.json under {}", a.data.display()));
+    }
+    let mut rows = Vec::new();
+    for d in &dirs {
+        match one_set(d, a, &armcal) {
+            Ok(r) => rows.extend(r),
+            Err(e) => eprintln!("[corpus] {}: {e:#}", d.display()),
+        }
+    }
+    println!(
+        "| set | exit | wall (s) | peak (MB) | views registered / used / all | alpha_u (px) | alpha_u vs chessboard (%) | principal point vs chessboard (px) | hand-eye rot (deg) | hand-eye trans (mm) | against | corner hold-out armcal median / RMS (n) | joint fit median / RMS (n) | classical stages (s) |"
+    );
+    println!("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: | ---: | ---: |");
+    for r in rows {
+        println!("| {} | {} |", r.name, r.cells.join(" | "));
+    }
+    Ok(())
+}
