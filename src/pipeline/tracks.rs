@@ -39,6 +39,9 @@ pub struct TrackStats {
     pub dropped: usize,
     /// Observations dropped by the sub-pixel refinement (alignment failed).
     pub refine_dropped: usize,
+    /// Observations the refinement could not improve, kept at their SIFT position.
+    #[serde(default)]
+    pub refine_unimproved: usize,
     /// Observations removed for breaking a verified pair's epipolar geometry.
     pub epipolar_removed: usize,
     /// Mean and largest move of the refined positions from the SIFT positions, px.
@@ -155,7 +158,7 @@ impl Stage for TracksStage {
         } else {
             Vec::new()
         };
-        let (mut refined, refine_dropped) =
+        let (mut refined, refine_dropped, refine_unimproved) =
             refine_tracks(&set.tracks, &keypoints, &images, &ctx.config.tracks);
         drop(images);
         let f_of: std::collections::HashMap<(u32, u32), nalgebra::Matrix3<f64>> = pairs
@@ -216,6 +219,7 @@ impl Stage for TracksStage {
             features_cut: set.features_cut,
             dropped: set.dropped,
             refine_dropped,
+            refine_unimproved,
             epipolar_removed,
             refine_mean_shift_px: shift_sum / m.max(1) as f64,
             refine_max_shift_px: shift_max,
@@ -229,6 +233,7 @@ impl Stage for TracksStage {
             "split": stats.split,
             "dropped": stats.dropped,
             "refine_dropped": stats.refine_dropped,
+            "refine_unimproved": stats.refine_unimproved,
             "epipolar_removed": stats.epipolar_removed,
             "refine_mean_shift_px": stats.refine_mean_shift_px,
         }))

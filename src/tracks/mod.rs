@@ -257,13 +257,14 @@ mod tests {
 
 /// Refines the positions of every track (see [`refine`]): `keypoints[i]` are image i's
 /// keypoints, `images[i]` the image. Returns, per track, the kept observations with their
-/// refined positions, and the number of observations dropped.
+/// refined positions (the SIFT position where the alignment could not improve it), the number
+/// of observations dropped as mismatches, and the number kept unimproved.
 pub fn refine_tracks(
     tracks: &[Vec<(u32, u32)>],
     keypoints: &[Vec<crate::features::Keypoint>],
     images: &[refine::Image],
     options: &TrackOptions,
-) -> (Vec<Vec<(u32, u32, [f64; 2])>>, usize) {
+) -> (Vec<Vec<(u32, u32, [f64; 2])>>, usize, usize) {
     use rayon::prelude::*;
     // The orientations of all keypoints at each position, per image.
     let orientations: Vec<std::collections::HashMap<(u32, u32), Vec<f32>>> = keypoints
@@ -286,6 +287,7 @@ pub fn refine_tracks(
             .cloned()
             .unwrap_or_else(|| vec![k.angle])
     };
+    let unimproved = std::sync::atomic::AtomicUsize::new(0);
     let refined: Vec<Vec<(u32, u32, [f64; 2])>> = tracks
         .par_iter()
         .map(|t| {
@@ -320,15 +322,21 @@ pub fn refine_tracks(
                                 }
                             }
                         }
-                        refine::align_any(
+                        match refine::align_any(
                             &images[r.0 as usize],
                             reference,
                             &images[o.0 as usize],
                             kp(o),
                             &rotations,
                             &options.refine,
-                        )
-                        .map(|p| (o.0, o.1, p))
+                        ) {
+                            refine::Alignment::Refined(p) => Some((o.0, o.1, p)),
+                            refine::Alignment::Unimproved => {
+                                unimproved.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                                Some((o.0, o.1, position(o)))
+                            }
+                            refine::Alignment::Mismatch => None,
+                        }
                     })
                     .collect();
             if out.len() < options.min_length.max(2) {
@@ -342,6 +350,7 @@ pub fn refine_tracks(
     (
         refined.into_iter().filter(|t| !t.is_empty()).collect(),
         total - kept,
+        unimproved.into_inner(),
     )
 }
 

@@ -8,9 +8,13 @@
 //! Matthews 2004, forwards additive) with an affine warp and a gain and bias:
 //!   r(x) = alpha I_t(t + A x) + beta - T(x),   T(x) = I_ref(p_ref + x),
 //! over a square patch of the reference, minimised by Gauss-Newton over (t, A, alpha, beta),
-//! A started from the SIFT scales and orientations. An observation that does not converge, or
-//! whose aligned patch correlates worse than `min_ncc`, or moves more than `max_shift_px`,
-//! is dropped from the track rather than kept with a doubtful position.
+//! A started from the SIFT scales and orientations. An observation whose aligned patch
+//! correlates worse than `min_ncc` does not look like the reference: a wrong match, dropped
+//! from the track. One the alignment cannot improve (a flat or clipped patch, no convergence, a
+//! move beyond `max_shift_px`) keeps its SIFT position: the later geometric checks (the
+//! epipolar filter, the bundle adjustments' outlier removal) judge it, instead of the track
+//! losing a view it may well see (on other labs' sequences 30 to 50% of the observations
+//! were dropped this way).
 
 use nalgebra::{SMatrix, SVector};
 use serde::{Deserialize, Serialize};
@@ -115,6 +119,17 @@ fn initial_affine(reference: &Keypoint, target: &Keypoint, rotation_deg: f32) ->
 
 /// Aligns with each candidate rotation (SIFT gives a point one keypoint per dominant
 /// orientation, and which of them correspond is not known) and keeps the best correlation.
+/// What the alignment of one observation gave.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Alignment {
+    /// The refined position.
+    Refined([f64; 2]),
+    /// The alignment could not improve the SIFT position (kept as it is).
+    Unimproved,
+    /// The aligned patch does not look like the reference (a wrong match).
+    Mismatch,
+}
+
 pub fn align_any(
     ref_img: &Image,
     reference: &Keypoint,
@@ -122,23 +137,33 @@ pub fn align_any(
     target: &Keypoint,
     rotations_deg: &[f32],
     o: &RefineOptions,
-) -> Option<[f64; 2]> {
+) -> Alignment {
     let mut best: Option<([f64; 2], f64)> = None;
+    let mut unimproved = false;
     for &r in rotations_deg {
-        if let Some((p, ncc)) = align_with(ref_img, reference, tgt_img, target, r, o) {
-            if best.is_none_or(|b| ncc > b.1) {
-                best = Some((p, ncc));
+        match align_with(ref_img, reference, tgt_img, target, r, o) {
+            Some((p, ncc)) if ncc >= o.min_ncc => {
+                if best.is_none_or(|b| ncc > b.1) {
+                    best = Some((p, ncc));
+                }
+                if ncc > 0.97 {
+                    break;
+                }
             }
-            if ncc > 0.97 {
-                break;
-            }
+            Some(_) => {}
+            None => unimproved = true,
         }
     }
-    best.map(|b| b.0)
+    match best {
+        Some((p, _)) => Alignment::Refined(p),
+        None if unimproved => Alignment::Unimproved,
+        None => Alignment::Mismatch,
+    }
 }
 
 /// Aligns the patch of `reference` (in `ref_img`) to `target` (in `tgt_img`); returns the
-/// refined target position, or `None` where the alignment fails.
+/// refined target position and the patches' correlation, or `None` where the alignment
+/// cannot be done or does not converge.
 fn align_with(
     ref_img: &Image,
     reference: &Keypoint,
@@ -239,5 +264,5 @@ fn align_with(
         / n;
     let wvar = warped.iter().map(|w| (w - wmean).powi(2)).sum::<f64>() / n;
     let ncc = cov / (wvar * tvar).sqrt().max(1e-12);
-    (ncc >= o.min_ncc).then_some(([p[0], p[1]], ncc))
+    Some(([p[0], p[1]], ncc))
 }
