@@ -37,6 +37,8 @@ pub enum Error {
     Classical(#[from] crate::classical::ClassicalError),
     #[error(transparent)]
     Calibrate(#[from] crate::pipeline::calibrate::CalibrateError),
+    #[error(transparent)]
+    PoseScale(#[from] crate::pipeline::poses::PosesStageError),
 }
 
 impl Error {
@@ -47,6 +49,7 @@ impl Error {
             | Error::Projective(_)
             | Error::Upgrade(_)
             | Error::Calibrate(_)
+            | Error::PoseScale(_)
             | Error::Classical(
                 crate::classical::ClassicalError::TooFewViews { .. }
                 | crate::classical::ClassicalError::OpenCv { .. },

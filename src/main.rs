@@ -217,6 +217,9 @@ struct RunArgs {
     /// The chessboard's square size, mm.
     #[arg(long, requires = "board")]
     square: Option<f64>,
+    /// Start from the default options instead of the ones the work directory keeps.
+    #[arg(long)]
+    defaults: bool,
     #[command(flatten)]
     options: OptionFlags,
 }
@@ -379,23 +382,47 @@ fn print_line(line: &str) {
 fn real_main(cli: Cli, ui: &Ui) -> anyhow::Result<()> {
     match cli.command {
         Command::Run(a) => {
-            let mut config = a.options.apply(Config::default())?;
-            config.inputs.images = absolute(&a.images)?;
+            let images = absolute(&a.images)?;
+            let work = match &a.work {
+                Some(w) => w.clone(),
+                None => default_work_dir(&images),
+            };
+            // A work directory keeps its options: flags and a config file change only the
+            // keys they set, unless --defaults starts afresh.
+            let kept = if a.defaults || !work.join(WORK_CONFIG).exists() {
+                None
+            } else {
+                Some(load_work_config(&work)?)
+            };
+            let mut config = a.options.apply(kept.clone().unwrap_or_default())?;
+            config.inputs.images = images;
             config.inputs.poses = absolute(&a.poses)?;
             if a.board.is_some() {
                 config.classical.board = a.board.clone();
                 config.classical.square_mm = a.square;
                 config.validate()?;
             }
-            let work = match a.work {
-                Some(w) => w,
-                None => default_work_dir(&config.inputs.images),
-            };
+            // The inputs must be readable before the work directory's options change.
+            armcal::imageio::list_images(&config.inputs.images)?;
+            if !config.inputs.poses.exists() {
+                anyhow::bail!(
+                    "cannot read the pose file {}: no such file or folder",
+                    config.inputs.poses.display()
+                );
+            }
             tracing::info!(
                 "armcal {}: work directory {}",
                 armcal::runner::VERSION,
                 work.display()
             );
+            if let Some(old) = &kept {
+                let (o, n) = (serde_json::to_value(old)?, serde_json::to_value(&config)?);
+                for line in armcal::runner::option_changes(None, &o, &n) {
+                    tracing::info!("{line} from the work directory's");
+                }
+            } else if a.defaults && work.join(WORK_CONFIG).exists() {
+                tracing::info!("starting from the default options (--defaults)");
+            }
             let ws = Workspace::new(&work);
             let lock = ws.lock()?;
             save_work_config(&work, &config)?;
@@ -521,7 +548,7 @@ fn real_main(cli: Cli, ui: &Ui) -> anyhow::Result<()> {
             if let Some(pair) = a.draw {
                 let config = load_work_config(&ws.root)?;
                 let ratio = armcal::matching::descriptors::RatioTest {
-                    ratio: config.matching.ratio,
+                    ratio: config.matching.ratio as f32,
                     mutual: config.matching.mutual,
                 };
                 let file = pipeline::draw::draw_match(&ws, &pair[0], &pair[1], ratio)?;

@@ -121,6 +121,9 @@ impl Config {
         self.features.validate().map_err(OptionsError::Invalid)?;
         self.matching.validate().map_err(OptionsError::Invalid)?;
         self.classical.validate().map_err(OptionsError::Invalid)?;
+        self.init.validate().map_err(OptionsError::Invalid)?;
+        self.projective.validate().map_err(OptionsError::Invalid)?;
+        self.calibrate.validate().map_err(OptionsError::Invalid)?;
         Ok(())
     }
 }
@@ -132,6 +135,19 @@ fn line_of(text: &str, offset: usize) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn invalid_mapper_and_fit_options_name_their_key() {
+        let mut c = Config::default();
+        c.projective.initial_pairs = 0;
+        assert_eq!(
+            c.validate().unwrap_err().to_string(),
+            OptionsError::Invalid("projective.initial_pairs must be at least 1".into()).to_string()
+        );
+        let mut c = Config::default();
+        c.calibrate.max_hand_eye_mm = -1.0;
+        assert!(c.validate().unwrap_err().to_string().contains("calibrate.max_hand_eye_mm"));
+    }
 
     #[test]
     fn a_config_file_changes_only_the_keys_it_sets() {

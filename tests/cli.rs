@@ -277,3 +277,103 @@ fn quiet_json_logs_and_progress_bars_only_on_a_terminal() {
         "no bar drawn: {shown}"
     );
 }
+
+/// A rerun of `armcal run` on a work directory keeps the options it was given before (a flag
+/// or file changes only its keys, and the changes are printed); `--defaults` starts afresh.
+#[test]
+fn a_rerun_keeps_the_work_directorys_options() {
+    let d = tempfile::tempdir().unwrap();
+    let truth = common::sample_truth();
+    let (images, poses) = dataset(
+        d.path(),
+        3,
+        &armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..3]),
+    );
+    let work = d.path().join("w");
+    let cfg = d.path().join("c.toml");
+    std::fs::write(&cfg, "[features]\ncontrast_threshold = 0.02\n").unwrap();
+    let base = ["run", s(&images), s(&poses), "--work", s(&work), "--until", "poses"];
+    let o = armcal(&[&base[..], &["--config", s(&cfg), "--length-unit", "m"]].concat());
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let o = armcal(&[&base[..], &["--focal-guess", "900"]].concat());
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("option upgrade.focal_guess_px changed (0.0 -> 900.0) from the work directory's"),
+        "{}",
+        stderr(&o)
+    );
+    let kept = std::fs::read_to_string(work.join("config.toml")).unwrap();
+    assert!(kept.contains("contrast_threshold = 0.02"), "{kept}");
+    assert!(kept.contains("length_unit = \"m\""), "{kept}");
+    assert!(kept.contains("focal_guess_px = 900.0"), "{kept}");
+    // No float32 leftovers in the stored options.
+    assert!(kept.contains("ratio = 0.8\n"), "{kept}");
+    let o = armcal(&[&base[..], &["--defaults"]].concat());
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let fresh = std::fs::read_to_string(work.join("config.toml")).unwrap();
+    assert!(fresh.contains("contrast_threshold = 0.01"), "{fresh}");
+    assert!(!fresh.contains("length_unit"), "{fresh}");
+}
+
+/// A run whose inputs cannot be read leaves the work directory's options as they were.
+#[test]
+fn a_failed_run_does_not_overwrite_the_work_directorys_options() {
+    let d = tempfile::tempdir().unwrap();
+    let truth = common::sample_truth();
+    let (images, poses) = dataset(
+        d.path(),
+        3,
+        &armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..3]),
+    );
+    let work = d.path().join("w");
+    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&work), "--until", "poses"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let before = std::fs::read(work.join("config.toml")).unwrap();
+    let typo = d.path().join("typo");
+    let o = armcal(&["run", s(&typo), s(&poses), "--work", s(&work)]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("cannot read the images folder"), "{}", stderr(&o));
+    let o = armcal(&["run", s(&images), s(&typo), "--work", s(&work)]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains(&format!("cannot read the pose file {}: no such file or folder", typo.display())),
+        "{}",
+        stderr(&o)
+    );
+    assert_eq!(std::fs::read(work.join("config.toml")).unwrap(), before);
+}
+
+/// A pose file read in the wrong length unit is refused at once, both ways, with the spread
+/// of the hand positions and the option to pass.
+#[test]
+fn a_wrong_length_unit_is_refused_in_both_directions() {
+    let d = tempfile::tempdir().unwrap();
+    let truth = common::sample_truth();
+    let (images, poses) = dataset(
+        d.path(),
+        4,
+        &armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..4]),
+    );
+    // Millimetres read as metres.
+    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&d.path().join("w1")), "--length-unit", "m"]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(e.contains("error: the hand positions spread over "), "{e}");
+    assert!(e.ends_with("the pose file's lengths are most likely millimetres read as metres; pass --length-unit mm\n"), "{e}");
+    // Metres read as millimetres.
+    let metres: Vec<armcal::geometry::Rigid> = truth.base_from_hand_reported[..4]
+        .iter()
+        .map(|p| {
+            let mut q = *p;
+            q.translation.vector /= 1000.0;
+            q
+        })
+        .collect();
+    let pm = d.path().join("poses_m.txt");
+    std::fs::write(&pm, armcal::poses::format_matrix_file(&metres)).unwrap();
+    let o = armcal(&["run", s(&images), s(&pm), "--work", s(&d.path().join("w2"))]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(e.contains("error: the hand positions spread over only "), "{e}");
+    assert!(e.ends_with("the pose file's lengths are most likely metres read as millimetres; pass --length-unit m\n"), "{e}");
+}

@@ -194,6 +194,19 @@ fn bad_images_give_clear_errors_and_keep_the_other_images_features() {
         "image03.png is 320x240 but image00.png is 640x480; all images must come from one camera at one resolution"
     );
 
+    // A huge image among them is refused from its header, before SIFT reads it (SIFT on it took
+    // 44 s and 11 GB before the size check).
+    image::GrayImage::from_pixel(8000, 6000, image::Luma([128u8]))
+        .save(images.join("image03.png"))
+        .unwrap();
+    let before: usize = std::fs::read_dir(work.join("features")).map(|d| d.count()).unwrap_or(0);
+    assert_eq!(
+        features_error(&images, &poses, &work),
+        "image03.png is 8000x6000 but image00.png is 640x480; all images must come from one camera at one resolution"
+    );
+    let after: usize = std::fs::read_dir(work.join("features")).map(|d| d.count()).unwrap_or(0);
+    assert_eq!(before, after, "no image's features were computed");
+
     // A blank image: a named warning, not a failure.
     image::GrayImage::from_pixel(640, 480, image::Luma([90u8]))
         .save(images.join("image03.png"))

@@ -344,6 +344,22 @@ fn err(path: &Path, format: PoseFormat) -> String {
         .to_string()
 }
 
+/// A UTF-8 byte-order mark (as Windows editors write it) is not part of the text.
+#[test]
+fn a_byte_order_mark_is_ignored() {
+    let d = tempfile::tempdir().unwrap();
+    let f = write(
+        d.path(),
+        "bom.txt",
+        "\u{feff}1 0 0 5 0 1 0 6 0 0 1 7 0 0 0 1\n1 0 0 8 0 1 0 6 0 0 1 7 0 0 0 1\n",
+    );
+    for format in [PoseFormat::Auto, PoseFormat::Matrix] {
+        let poses = read_poses(&f, &opts(format)).unwrap();
+        assert_eq!(poses.len(), 2);
+        assert_eq!(poses[1].base_from_hand.translation.vector.x, 8.0);
+    }
+}
+
 #[test]
 fn bad_rotations_and_numbers_give_their_exact_errors() {
     let d = tempfile::tempdir().unwrap();
@@ -366,6 +382,18 @@ fn bad_rotations_and_numbers_give_their_exact_errors() {
         err(&f, PoseFormat::Matrix),
         format!(
             "{}:1: the pose holds a number that is not finite (NaN or infinity)",
+            f.display()
+        )
+    );
+    // In a file of four lines a pose, the NaN's own line.
+    let f = p(
+        "nan4.txt",
+        "1 0 0 5\n0 1 0 6\n0 0 1 nan\n0 0 0 1\n",
+    );
+    assert_eq!(
+        err(&f, PoseFormat::Matrix),
+        format!(
+            "{}:3: the pose holds a number that is not finite (NaN or infinity)",
             f.display()
         )
     );

@@ -68,7 +68,7 @@ fn skips_when_unchanged_and_reruns_only_downstream_of_a_change() {
     c.poses.rotation_tolerance = 2e-3;
     let st = ws.statuses(&pipeline::stages(), &c).unwrap();
     assert!(
-        matches!(&st[0].1, Status::Stale(r) if r == "option poses.poses.rotation_tolerance changed (0.001 -> 0.002)"),
+        matches!(&st[0].1, Status::Stale(r) if r == "option poses.rotation_tolerance changed (0.001 -> 0.002)"),
         "{:?}",
         st[0]
     );

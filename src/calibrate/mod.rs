@@ -128,6 +128,9 @@ pub struct CalibrateOptions {
     /// Standard deviation of an image measurement, px (weights the image residuals against the
     /// pose priors).
     pub image_sigma_px: f64,
+    /// A hand-eye translation longer than this is refused as implausible, mm (a camera on a
+    /// robot's hand sits within its tool's reach; the sets measured here: 0 to 280 mm).
+    pub max_hand_eye_mm: f64,
 }
 
 impl Default for CalibrateOptions {
@@ -141,7 +144,23 @@ impl Default for CalibrateOptions {
             pose_prior_deg: Some(0.05),
             pose_prior_mm: Some(0.1),
             image_sigma_px: 0.3,
+            max_hand_eye_mm: 1500.0,
         }
+    }
+}
+
+impl CalibrateOptions {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.max_reprojection_px > 0.0) || !(self.image_sigma_px > 0.0) {
+            return Err("calibrate.max_reprojection_px and calibrate.image_sigma_px must be positive".into());
+        }
+        if !(self.max_hand_eye_mm > 0.0) {
+            return Err("calibrate.max_hand_eye_mm must be positive".into());
+        }
+        if self.pose_prior_deg.is_some_and(|v| v < 0.0) || self.pose_prior_mm.is_some_and(|v| v < 0.0) {
+            return Err("calibrate.pose_prior_deg and calibrate.pose_prior_mm must not be negative".into());
+        }
+        Ok(())
     }
 }
 

@@ -27,25 +27,30 @@ const MAX_PASSES: usize = 10;
 
 /// Detects the inner corners of `board` in an 8-bit grey image; `None` where the board is not
 /// found whole.
+///
+/// First with the image's histogram equalised (CALIB_CB_NORMALIZE_IMAGE, which helps a dull,
+/// low-contrast view), then, where that fails, without: a bright board in a dark scene
+/// saturates once equalised (kuka_1: the board is found in 5 of 30 views with it, in every
+/// view without).
 pub fn detect(gray: &Mat, board: &Board) -> Result<Option<Vec<[f64; 2]>>, ClassicalError> {
     crate::util::opencv::serial();
-    let mut corners = Vector::<Point2f>::new();
-    let flags = opencv::calib3d::CALIB_CB_NORMALIZE_IMAGE
-        | opencv::calib3d::CALIB_CB_EXHAUSTIVE
-        | opencv::calib3d::CALIB_CB_ACCURACY;
-    let found = opencv::calib3d::find_chessboard_corners_sb(
-        gray,
-        Size::new(board.cols as i32, board.rows as i32),
-        &mut corners,
-        flags,
-    )
-    .map_err(cv("findChessboardCornersSB"))?;
-    if !found || corners.len() != board.corners() {
-        return Ok(None);
+    let base = opencv::calib3d::CALIB_CB_EXHAUSTIVE | opencv::calib3d::CALIB_CB_ACCURACY;
+    for flags in [base | opencv::calib3d::CALIB_CB_NORMALIZE_IMAGE, base] {
+        let mut corners = Vector::<Point2f>::new();
+        let found = opencv::calib3d::find_chessboard_corners_sb(
+            gray,
+            Size::new(board.cols as i32, board.rows as i32),
+            &mut corners,
+            flags,
+        )
+        .map_err(cv("findChessboardCornersSB"))?;
+        if found && corners.len() == board.corners() {
+            return Ok(Some(
+                corners.iter().map(|p| [p.x as f64, p.y as f64]).collect(),
+            ));
+        }
     }
-    Ok(Some(
-        corners.iter().map(|p| [p.x as f64, p.y as f64]).collect(),
-    ))
+    Ok(None)
 }
 
 /// The flip bit and the agreement of each view.
@@ -195,3 +200,4 @@ mod tests {
         }
     }
 }
+

@@ -22,14 +22,17 @@ pub const ROOTSIFT_SCALE: f32 = 512.0;
 pub const KEYPOINT_COLUMNS: usize = 5;
 /// Pixels per feature of the automatic feature budget (3072 features at 640x480).
 const PIXELS_PER_FEATURE: usize = 100;
-/// Bounds of the automatic feature budget.
-const AUTO_FEATURES: (usize, usize) = (2000, 16000);
+/// Bounds of the automatic feature budget. The upper one is COLMAP's default: matching costs
+/// grow with the square of the count, and past it the added features are weak ones that
+/// rarely match (CS_synthetic_1, 2 MP: capping 10k features at 8192 gave the same calibration,
+/// within its standard deviations, with the match stage 12% faster).
+const AUTO_FEATURES: (usize, usize) = (2000, 8192);
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct FeatureOptions {
     /// Most features kept per image (the strongest); 0: automatic, one per 100 pixels within
-    /// 2000..16000 (3072 at 640x480, 16000 at 12 MP). Matching costs grow with its square.
+    /// 2000..8192 (3072 at 640x480, 8192 from 0.8 MP). Matching costs grow with its square.
     pub max_features: usize,
     /// SIFT's contrast threshold (OpenCV's default is 0.04; lower finds more, weaker features:
     /// on tabb1, 0.01 gives 1460 a view and 6456 tracks of length >= 3, 0.02 only 885 and 5128).
@@ -97,6 +100,13 @@ pub enum FeatureError {
         first: String,
         first_width: u32,
         first_height: u32,
+    },
+    #[error("{image} is {width}x{height}, more than {limit_mp:.0} megapixels (SIFT's scale space of such an image needs several GB); downscale the images")]
+    TooLarge {
+        image: String,
+        width: u32,
+        height: u32,
+        limit_mp: f64,
     },
     #[error("cannot read {path}: {message}")]
     Read {

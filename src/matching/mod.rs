@@ -23,7 +23,7 @@ pub struct MatchOptions {
     /// `pose-guided` mode: rotation counting as one unit of pose distance, deg.
     pub pose_angle_deg: f64,
     /// Lowe's ratio.
-    pub ratio: f32,
+    pub ratio: f64,
     pub mutual: bool,
     /// RANSAC of F; its threshold is the Sampson distance in px.
     pub ransac: RansacOptions,
@@ -38,9 +38,9 @@ pub struct MatchOptions {
     /// Guided matching: distance to the epipolar line, px.
     pub guided_distance_px: f64,
     /// Guided matching: ratio against the runner-up among the candidates near the line.
-    pub guided_ratio: f32,
+    pub guided_ratio: f64,
     /// Guided matching: largest RootSIFT distance accepted.
-    pub guided_max_distance: f32,
+    pub guided_max_distance: f64,
 }
 
 impl Default for MatchOptions {

@@ -190,7 +190,7 @@ fn guided(
     }
     let (w, h) = (vb.size.0 as f64, vb.size.1 as f64);
     let step = GUIDED_QUERY_RADIUS_PX * std::f64::consts::SQRT_2;
-    let ratio2 = o.guided_ratio * o.guided_ratio;
+    let ratio2 = (o.guided_ratio * o.guided_ratio) as f32;
     // Best claim on each feature of B: (distance^2, i).
     let mut claims: Vec<Option<(f32, u32)>> = vec![None; vb.keypoints.len()];
     let mut candidates = Vec::new();
@@ -247,7 +247,7 @@ fn guided(
                 d2 = d;
             }
         }
-        if d1 > o.guided_max_distance * o.guided_max_distance
+        if d1 > (o.guided_max_distance * o.guided_max_distance) as f32
             || (d2.is_finite() && d1 >= ratio2 * d2)
         {
             continue;

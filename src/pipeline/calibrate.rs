@@ -86,6 +86,8 @@ pub enum CalibrateError {
         alpha_v: f64,
         skew: f64,
     },
+    #[error("the metric fit ended with a calibration that cannot be right: {findings}. Check the pose file (--pose-direction, --length-unit) and the order of images and poses")]
+    Implausible { findings: String },
 }
 
 /// The metric fit's problem as the upgrade leaves it: the model started from the upgrade's
@@ -230,6 +232,40 @@ impl Stage for CalibrateStage {
         let hand_from_cam = model.cam_from_hand.inverse();
         let q = hand_from_cam.rotation;
         let t = hand_from_cam.translation.vector;
+        // What a real camera on a robot's hand must satisfy (a fit that ends elsewhere fits the
+        // images with a camera that is not one).
+        let c_fit = model.intrinsics;
+        let c_mat = nalgebra::Matrix3::new(
+            c_fit.alpha_u,
+            c_fit.skew,
+            c_fit.u0,
+            0.0,
+            c_fit.alpha_v,
+            c_fit.v0,
+            0.0,
+            0.0,
+            1.0,
+        );
+        let mut implausible = Vec::new();
+        if !crate::upgrade::plausible(&c_mat, feats.width, feats.height) {
+            implausible.push(format!(
+                "its camera is not a real one (alpha_u {:.1}, alpha_v {:.1}, skew {:.1}, u0 {:.1}, v0 {:.1} px for {}x{} images)",
+                c_fit.alpha_u, c_fit.alpha_v, c_fit.skew, c_fit.u0, c_fit.v0, feats.width, feats.height
+            ));
+        }
+        let max_offset = ctx.config.calibrate.max_hand_eye_mm;
+        if t.norm() > max_offset {
+            implausible.push(format!(
+                "the camera sits {:.0} mm from the hand's origin (limit calibrate.max_hand_eye_mm = {max_offset:.0} mm; raise it if the camera really is mounted that far)",
+                t.norm()
+            ));
+        }
+        if !implausible.is_empty() {
+            return Err(CalibrateError::Implausible {
+                findings: implausible.join("; "),
+            }
+            .into());
+        }
         let std_dev: std::collections::BTreeMap<String, f64> = PARAM_NAMES
             .iter()
             .zip(&report.std_dev)

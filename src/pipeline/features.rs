@@ -58,6 +58,10 @@ impl FeaturesArtifact {
 
 pub struct FeaturesStage;
 
+/// Largest image accepted, pixels: SIFT's scale space of a 50 MP image takes several GB per
+/// worker; larger images are refused with their size rather than exhausting the memory.
+const MAX_IMAGE_PIXELS: u64 = 50_000_000;
+
 struct Done {
     entry: FeatureEntry,
     size: (u32, u32),
@@ -82,6 +86,43 @@ impl Stage for FeaturesStage {
                 .unwrap_or_default()
                 .as_bytes(),
         );
+        // Every image's size from its header first (PNG), so that a mismatched or oversized
+        // image is refused before SIFT has run on the others, with memory bounded.
+        let headers: Vec<(String, Option<(u32, u32)>)> = poses
+            .frames
+            .par_iter()
+            .map(|f| {
+                let dims = image::image_dimensions(poses.images_dir.join(&f.image)).ok();
+                (f.image.clone(), dims)
+            })
+            .collect();
+        let known: Vec<&(String, Option<(u32, u32)>)> =
+            headers.iter().filter(|h| h.1.is_some()).collect();
+        if let Some((first, Some((w0, h0)))) = known.first().map(|h| (*h).clone()) {
+            for (name, dims) in &known[1..] {
+                let Some((w, h)) = *dims else { continue };
+                if (w, h) != (w0, h0) {
+                    return Err(FeatureError::SizeMismatch {
+                        image: name.clone(),
+                        width: w,
+                        height: h,
+                        first: first.clone(),
+                        first_width: w0,
+                        first_height: h0,
+                    }
+                    .into());
+                }
+            }
+            if (w0 as u64) * (h0 as u64) > MAX_IMAGE_PIXELS {
+                return Err(FeatureError::TooLarge {
+                    image: first,
+                    width: w0,
+                    height: h0,
+                    limit_mp: MAX_IMAGE_PIXELS as f64 / 1e6,
+                }
+                .into());
+            }
+        }
         let mask = std::sync::OnceLock::new();
         let bar = ctx.bar("features", "images", poses.frames.len() as u64);
         let ctx_ref = &*ctx;

@@ -74,7 +74,7 @@ impl Stage for MatchStage {
             o.pose_angle_deg,
         );
         let test = RatioTest {
-            ratio: o.ratio,
+            ratio: o.ratio as f32,
             mutual: o.mutual,
         };
         let bar = ctx.bar("match", "pairs", pairs.len() as u64);

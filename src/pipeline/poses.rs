@@ -63,6 +63,40 @@ pub struct PosesStage;
 
 pub const POSES_FILE: &str = "poses.json";
 
+/// Largest distance between two hand positions of a sequence, mm, beyond which the lengths are
+/// refused as read in the wrong unit (a robot arm's reach is a few metres; millimetres read as
+/// metres multiply it by 1000), and beyond which they are only unusual (a gantry).
+const MAX_HAND_SPREAD_MM: f64 = 20_000.0;
+const WARN_HAND_SPREAD_MM: f64 = 5_000.0;
+/// ... and the smallest: the method needs the camera to move by centimetres (metres read as
+/// millimetres divide the travel by 1000); below the warning bound only a macro setup moves
+/// so little.
+const MIN_HAND_SPREAD_MM: f64 = 2.0;
+const WARN_MIN_HAND_SPREAD_MM: f64 = 10.0;
+
+#[derive(Debug, thiserror::Error)]
+pub enum PosesStageError {
+    #[error("the hand positions spread over {spread_mm:.0} mm ({:.1} m); no robot arm's hand travels that far in a calibration sequence (limit {MAX_HAND_SPREAD_MM:.0} mm): the pose file's lengths are most likely millimetres read as metres; pass --length-unit mm", spread_mm / 1000.0)]
+    TooLarge { spread_mm: f64 },
+    #[error("the hand positions spread over only {spread_mm:.3} mm; the calibration needs the camera to move by centimetres (limit {MIN_HAND_SPREAD_MM} mm): the pose file's lengths are most likely metres read as millimetres; pass --length-unit m")]
+    TooSmall { spread_mm: f64 },
+}
+
+/// The largest distance between two hand positions, mm.
+pub fn hand_spread_mm(frames: &[Frame]) -> f64 {
+    let p: Vec<nalgebra::Vector3<f64>> = frames
+        .iter()
+        .map(|f| f.base_from_hand.translation.vector)
+        .collect();
+    let mut most = 0.0f64;
+    for i in 0..p.len() {
+        for j in i + 1..p.len() {
+            most = most.max((p[i] - p[j]).norm());
+        }
+    }
+    most
+}
+
 impl Stage for PosesStage {
     fn name(&self) -> &'static str {
         "poses"
@@ -102,10 +136,31 @@ impl Stage for PosesStage {
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let artifact = load_frames(ctx.config)?;
+        let spread_mm = hand_spread_mm(&artifact.frames);
+        if artifact.frames.len() >= 2 {
+            if spread_mm > MAX_HAND_SPREAD_MM {
+                return Err(PosesStageError::TooLarge { spread_mm }.into());
+            }
+            if spread_mm < MIN_HAND_SPREAD_MM {
+                return Err(PosesStageError::TooSmall { spread_mm }.into());
+            }
+        }
         ctx.write_json(POSES_FILE, &artifact)?;
         Ok(serde_json::json!({
             "images": artifact.frames.len(),
             "format": artifact.format.name(),
+            "hand_spread_mm": spread_mm,
         }))
+    }
+    fn verify(&self, ws: &crate::runner::Workspace) -> Result<Vec<String>, Error> {
+        let a: PosesArtifact = ws.read_json("poses", POSES_FILE)?;
+        let spread = hand_spread_mm(&a.frames);
+        Ok(if spread > WARN_HAND_SPREAD_MM {
+            vec![format!("warning: the hand positions spread over {:.1} m, more than an arm's usual reach; check the pose file's length unit (--length-unit)", spread / 1000.0)]
+        } else if a.frames.len() >= 2 && spread < WARN_MIN_HAND_SPREAD_MM {
+            vec![format!("warning: the hand positions spread over only {spread:.2} mm; check the pose file's length unit (--length-unit)")]
+        } else {
+            Vec::new()
+        })
     }
 }

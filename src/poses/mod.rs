@@ -311,10 +311,15 @@ pub fn detect_format(path: &Path) -> Result<PoseFormat, PoseError> {
     text::detect(path, &text)
 }
 
-fn read_text(path: &Path) -> Result<String, PoseError> {
-    std::fs::read_to_string(path).map_err(|source| PoseError::Io {
+/// The file's text, without a UTF-8 byte-order mark (Windows editors and Excel write one).
+pub(crate) fn read_text(path: &Path) -> Result<String, PoseError> {
+    let text = std::fs::read_to_string(path).map_err(|source| PoseError::Io {
         path: path.to_path_buf(),
         source,
+    })?;
+    Ok(match text.strip_prefix('\u{feff}') {
+        Some(rest) => rest.to_string(),
+        None => text,
     })
 }
 

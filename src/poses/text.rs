@@ -150,6 +150,16 @@ pub(crate) fn read_matrices(
                 reason: "the file ends in the middle of a matrix".into(),
             });
         }
+        // A NaN or infinity is reported on its own line, not the pose's first.
+        if let Some(l) = chunk
+            .iter()
+            .find(|l| l.values.iter().any(|v| !v.is_finite()))
+        {
+            return Err(PoseError::NonFinite {
+                path: path.to_path_buf(),
+                line: l.number,
+            });
+        }
         let bottom = [m[12], m[13], m[14], m[15]];
         if bottom.iter().all(|v| v.is_finite())
             && (bottom[0].abs() + bottom[1].abs() + bottom[2].abs() + (bottom[3] - 1.0).abs())

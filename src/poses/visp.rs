@@ -52,10 +52,7 @@ pub(crate) fn read(path: &Path, units: &Units) -> Result<Vec<PoseRecord>, PoseEr
 }
 
 fn read_one(path: &Path, units: &Units) -> Result<PoseRecord, PoseError> {
-    let text = std::fs::read_to_string(path).map_err(|source| PoseError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let text = super::read_text(path)?;
     // YAML's own `%YAML:1.0` directive line (OpenCV FileStorage style) is not YAML 1.2: skip it.
     let body: String = text
         .lines()

@@ -466,3 +466,144 @@ pub fn reconstruct(
     }
     (best, attempts)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::projective::init::two_view;
+    use crate::projective::tests::rnd;
+    use crate::projective::{project, TrackObs};
+    use crate::util::progress::{Progress, Silent};
+    use nalgebra::{Matrix3, Rotation3, Vector3};
+
+    /// `n` metric cameras on an arc around a box of points, as pinhole 640x480 images.
+    fn cameras(n: usize) -> Vec<Matrix3x4<f64>> {
+        let k = Matrix3::new(800.0, 0.0, 320.0, 0.0, 800.0, 240.0, 0.0, 0.0, 1.0);
+        (0..n)
+            .map(|c| {
+                let a = 0.08 * c as f64 - 0.04 * n as f64;
+                let r = Rotation3::from_scaled_axis(Vector3::new(0.02 * (c % 3) as f64, a, 0.0));
+                let centre = Vector3::new(1500.0 * a.sin(), 30.0 * (c % 2) as f64, -1500.0 * a.cos());
+                let t = -(r.matrix() * centre);
+                let mut rt = Matrix3x4::zeros();
+                rt.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
+                rt.set_column(3, &t);
+                k * rt
+            })
+            .collect()
+    }
+
+    /// Tracks of `points` random points in a box, seen by the views `seen(point)` returns.
+    fn tracks(
+        cams: &[Matrix3x4<f64>],
+        points: usize,
+        seen: &dyn Fn(usize) -> Vec<usize>,
+        seed: u64,
+    ) -> Vec<Track> {
+        (0..points)
+            .map(|j| {
+                let s = Vector4::new(
+                    rnd(j as u64 + seed, 1) * 800.0 - 400.0,
+                    rnd(j as u64 + seed, 2) * 600.0 - 300.0,
+                    rnd(j as u64 + seed, 3) * 600.0 - 300.0,
+                    1.0,
+                );
+                seen(j)
+                    .into_iter()
+                    .filter_map(|v| {
+                        project(&cams[v], &s).map(|x| TrackObs {
+                            image: v,
+                            feature: j as u32,
+                            x,
+                        })
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    fn options() -> ProjectiveOptions {
+        ProjectiveOptions {
+            distortion: false,
+            ..Default::default()
+        }
+    }
+
+    /// A model grown from a good pair holds every view, and reprojects its noise-free tracks.
+    #[test]
+    fn a_model_grows_to_every_view_from_a_pair() {
+        let cams = cameras(6);
+        let t = tracks(&cams, 300, &|_| (0..6).collect(), 0);
+        let tv = two_view(&t, 0, 3, &InitOptions::default()).unwrap();
+        let bar = Silent.bar("t", "views", 0);
+        let mut m = Model::new(&t, 6, &tv, RadialDistortion::none(640, 480));
+        m.grow(tv.rms_px, &options(), bar.as_ref());
+        assert_eq!(m.registered(), 6);
+        for v in 0..6 {
+            assert!(m.view_rms(v) < 1e-3, "view {v}: {}", m.view_rms(v));
+        }
+    }
+
+    /// The first pair sees a corner of the sequence that links to nothing else (views 4, 5 share
+    /// points only with each other); the mapper tries the next pair and keeps the larger model,
+    /// naming why the views it could not add are out.
+    #[test]
+    fn a_stalled_model_makes_way_for_the_next_initial_pair() {
+        let cams = cameras(6);
+        let t = tracks(
+            &cams,
+            400,
+            &|j| if j < 150 { vec![4, 5] } else { vec![0, 1, 2, 3] },
+            7,
+        );
+        let first = two_view(&t, 4, 5, &InitOptions::default()).unwrap();
+        let candidates = [PairCandidate {
+            a: 0,
+            b: 2,
+            common_tracks: 250,
+            homography_share: 0.1,
+            connectivity: 1.0,
+            score: 1.0,
+        }];
+        let bar = Silent.bar("t", "views", 0);
+        let (model, attempts) = reconstruct(
+            &t,
+            6,
+            RadialDistortion::none(640, 480),
+            Some(&first),
+            &candidates,
+            &InitOptions::default(),
+            &options(),
+            bar.as_ref(),
+        );
+        let m = model.unwrap();
+        assert_eq!(attempts.len(), 2);
+        assert_eq!((attempts[0].a, attempts[0].b, attempts[0].registered), (4, 5, 2));
+        assert_eq!((attempts[1].a, attempts[1].b, attempts[1].registered), (0, 2, 4));
+        assert_eq!(m.initial, (0, 2));
+        assert!(m.cams[4].is_none() && m.cams[5].is_none());
+        let why = m.failed[4].as_ref().unwrap();
+        assert!(why.0.starts_with("sees 0 reconstructed points"), "{}", why.0);
+    }
+
+    /// Filtering removes the observations a wrong position gives, and drops a point left with
+    /// fewer than two.
+    #[test]
+    fn filtering_removes_bad_observations() {
+        let cams = cameras(4);
+        let mut t = tracks(&cams, 100, &|_| (0..4).collect(), 3);
+        // One track's observation in view 3 moved by 20 px; another's in views 2 and 3.
+        t[10][3].x[0] += 20.0;
+        t[11][2].x[1] += 20.0;
+        t[11][3].x[1] -= 20.0;
+        let tv = two_view(&t, 0, 1, &InitOptions::default()).unwrap();
+        let mut m = Model::new(&t, 4, &tv, RadialDistortion::none(640, 480));
+        let bar = Silent.bar("t", "views", 0);
+        m.grow(tv.rms_px, &options(), bar.as_ref());
+        assert_eq!(m.registered(), 4);
+        let removed = m.filter(2.0);
+        assert!(removed >= 3, "{removed}");
+        assert!(m.obs[10].iter().all(|o| o.0 != 3));
+        assert!(m.points[12].is_some());
+    }
+}

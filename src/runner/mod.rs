@@ -530,21 +530,40 @@ impl StageContext<'_> {
 }
 
 fn describe_option_change(stage: &str, old: &serde_json::Value, new: &serde_json::Value) -> String {
+    option_changes(Some(stage), old, new).join("; ")
+}
+
+/// Each option that differs between two option trees, as `option KEY changed (OLD -> NEW)`.
+/// Keys are named as in config.toml: a stage's options that already start with a section of
+/// the configuration (`poses.length_unit`) are not prefixed again with the stage's name; a
+/// null is an option left at its default.
+pub fn option_changes(
+    stage: Option<&str>,
+    old: &serde_json::Value,
+    new: &serde_json::Value,
+) -> Vec<String> {
     let (mut a, mut b) = (BTreeMap::new(), BTreeMap::new());
     flatten("", old, &mut a);
     flatten("", new, &mut b);
+    let sections: Vec<String> = match serde_json::to_value(Config::default()) {
+        Ok(serde_json::Value::Object(m)) => m.keys().cloned().collect(),
+        _ => Vec::new(),
+    };
     let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
-    let changes: Vec<String> = keys
-        .into_iter()
+    keys.into_iter()
         .filter(|k| a.get(*k) != b.get(*k))
         .map(|k| {
             let show = |m: &BTreeMap<String, String>| {
                 m.get(k).cloned().unwrap_or_else(|| "(unset)".into())
             };
-            format!("option {stage}.{k} changed ({} -> {})", show(&a), show(&b))
+            let first = k.split('.').next().unwrap_or("");
+            let name = match stage {
+                Some(s) if !sections.iter().any(|x| x == first) => format!("{s}.{k}"),
+                _ => k.clone(),
+            };
+            format!("option {name} changed ({} -> {})", show(&a), show(&b))
         })
-        .collect();
-    changes.join("; ")
+        .collect()
 }
 
 fn flatten(prefix: &str, v: &serde_json::Value, out: &mut BTreeMap<String, String>) {
@@ -558,6 +577,9 @@ fn flatten(prefix: &str, v: &serde_json::Value, out: &mut BTreeMap<String, Strin
                 };
                 flatten(&key, v, out);
             }
+        }
+        serde_json::Value::Null => {
+            out.insert(prefix.to_string(), "default".to_string());
         }
         other => {
             out.insert(prefix.to_string(), other.to_string());

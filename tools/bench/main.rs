@@ -288,7 +288,7 @@ fn matchers(d: &Data) -> anyhow::Result<()> {
         .collect::<Result<_, _>>()?;
     let mats: Vec<Mat> = descs.iter().map(to_mat).collect::<anyhow::Result<_>>()?;
     let t = RatioTest {
-        ratio: c.matching.ratio,
+        ratio: c.matching.ratio as f32,
         mutual: c.matching.mutual,
     };
     let _ = opencv::core::set_num_threads(1);
