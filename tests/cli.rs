@@ -293,7 +293,7 @@ fn a_rerun_keeps_the_work_directorys_options() {
     let cfg = d.path().join("c.toml");
     std::fs::write(&cfg, "[features]\ncontrast_threshold = 0.02\n").unwrap();
     let base = ["run", s(&images), s(&poses), "--work", s(&work), "--until", "poses"];
-    let o = armcal(&[&base[..], &["--config", s(&cfg), "--length-unit", "m"]].concat());
+    let o = armcal(&[&base[..], &["--config", s(&cfg), "--pose-direction", "hand_from_base"]].concat());
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let o = armcal(&[&base[..], &["--focal-guess", "900"]].concat());
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
@@ -304,7 +304,7 @@ fn a_rerun_keeps_the_work_directorys_options() {
     );
     let kept = std::fs::read_to_string(work.join("config.toml")).unwrap();
     assert!(kept.contains("contrast_threshold = 0.02"), "{kept}");
-    assert!(kept.contains("length_unit = \"m\""), "{kept}");
+    assert!(kept.contains("direction = \"hand_from_base\""), "{kept}");
     assert!(kept.contains("focal_guess_px = 900.0"), "{kept}");
     // No float32 leftovers in the stored options.
     assert!(kept.contains("ratio = 0.8\n"), "{kept}");
@@ -312,7 +312,7 @@ fn a_rerun_keeps_the_work_directorys_options() {
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let fresh = std::fs::read_to_string(work.join("config.toml")).unwrap();
     assert!(fresh.contains("contrast_threshold = 0.01"), "{fresh}");
-    assert!(!fresh.contains("length_unit"), "{fresh}");
+    assert!(fresh.contains("direction = \"base_from_hand\""), "{fresh}");
 }
 
 /// A run whose inputs cannot be read leaves the work directory's options as they were.

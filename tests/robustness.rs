@@ -241,7 +241,7 @@ fn empty_folder_truncated_image_and_bad_config_values() {
     assert_eq!(
         stderr(&o),
         format!(
-            "error: {}: invalid type: string \"high\", expected f32 (at line 4)\n",
+            "error: {}: invalid type: string \"high\", expected f64 (at line 4)\n",
             cfg.display()
         )
     );

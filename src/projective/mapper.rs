@@ -591,19 +591,24 @@ mod tests {
     #[test]
     fn filtering_removes_bad_observations() {
         let cams = cameras(4);
-        let mut t = tracks(&cams, 100, &|_| (0..4).collect(), 3);
-        // One track's observation in view 3 moved by 20 px; another's in views 2 and 3.
-        t[10][3].x[0] += 20.0;
-        t[11][2].x[1] += 20.0;
-        t[11][3].x[1] -= 20.0;
+        let t = tracks(&cams, 100, &|_| (0..4).collect(), 3);
         let tv = two_view(&t, 0, 1, &InitOptions::default()).unwrap();
         let mut m = Model::new(&t, 4, &tv, RadialDistortion::none(640, 480));
         let bar = Silent.bar("t", "views", 0);
         m.grow(tv.rms_px, &options(), bar.as_ref());
         assert_eq!(m.registered(), 4);
-        let removed = m.filter(2.0);
-        assert!(removed >= 3, "{removed}");
-        assert!(m.obs[10].iter().all(|o| o.0 != 3));
-        assert!(m.points[12].is_some());
+        assert_eq!(m.filter(2.0), 0);
+        // Track 10: its observation in view 3 moved by 20 px; track 11: two of four; track 12:
+        // three of four.
+        m.obs[10][3].1[0] += 20.0;
+        m.obs[11][2].1[1] += 20.0;
+        m.obs[11][3].1[1] -= 20.0;
+        for k in 1..4 {
+            m.obs[12][k].1[0] += 20.0;
+        }
+        assert_eq!(m.filter(2.0), 6);
+        assert!(m.obs[10].iter().all(|o| o.0 != 3) && m.obs[10].len() == 3);
+        assert!(m.points[11].is_some() && m.obs[11].len() == 2);
+        assert!(m.points[12].is_none());
     }
 }

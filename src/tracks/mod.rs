@@ -331,10 +331,11 @@ pub fn refine_tracks(
                             &options.refine,
                         ) {
                             refine::Alignment::Refined(p) => Some((o.0, o.1, p)),
-                            refine::Alignment::Unimproved => {
+                            refine::Alignment::Unimproved if options.refine.keep_unimproved => {
                                 unimproved.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                                 Some((o.0, o.1, position(o)))
                             }
+                            refine::Alignment::Unimproved => None,
                             refine::Alignment::Mismatch => None,
                         }
                     })

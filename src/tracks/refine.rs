@@ -11,10 +11,11 @@
 //! A started from the SIFT scales and orientations. An observation whose aligned patch
 //! correlates worse than `min_ncc` does not look like the reference: a wrong match, dropped
 //! from the track. One the alignment cannot improve (a flat or clipped patch, no convergence, a
-//! move beyond `max_shift_px`) keeps its SIFT position: the later geometric checks (the
-//! epipolar filter, the bundle adjustments' outlier removal) judge it, instead of the track
-//! losing a view it may well see (on other labs' sequences 30 to 50% of the observations
-//! were dropped this way).
+//! move beyond `max_shift_px`) is dropped too by default; with `keep_unimproved` it keeps its
+//! SIFT position for the later geometric checks to judge. Measured: kept, tabb1's hold-out
+//! median rose from 1.569 to 1.600 px and the sample's tracks within 1 px of the truth fell
+//! from 99.4% to 98.5%, while kuka_1 and CS_synthetic_1 calibrated within their standard
+//! deviations either way; so the default drops them.
 
 use nalgebra::{SMatrix, SVector};
 use serde::{Deserialize, Serialize};
@@ -38,6 +39,9 @@ pub struct RefineOptions {
     pub iterations: usize,
     pub min_ncc: f64,
     pub max_shift_px: f64,
+    /// Keep an observation the alignment cannot improve at its SIFT position (instead of
+    /// dropping it).
+    pub keep_unimproved: bool,
 }
 
 impl Default for RefineOptions {
@@ -50,6 +54,7 @@ impl Default for RefineOptions {
             iterations: 30,
             min_ncc: 0.85,
             max_shift_px: 6.0,
+            keep_unimproved: false,
         }
     }
 }
