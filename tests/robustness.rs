@@ -310,3 +310,28 @@ fn a_reversed_pose_direction_and_a_featureless_sequence_are_diagnosed() {
         stderr(&o)
     );
 }
+
+/// A metric fit that ends with the camera further from the hand than a camera on a robot's
+/// hand can be is refused (exit 1) with the figure and the option, not returned with exit 0.
+#[test]
+fn an_implausible_hand_eye_offset_is_refused() {
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = common::sample_subset(d.path(), 8);
+    let cfg = d.path().join("c.toml");
+    // The sample's camera sits 101 mm from the flange: a 50 mm limit must refuse it.
+    std::fs::write(&cfg, "[calibrate]\nmax_hand_eye_mm = 50.0\n").unwrap();
+    let work = d.path().join("w");
+    let o = armcal(
+        &["run", s(&images), s(&poses), "--work", s(&work), "--config", s(&cfg), "--until", "calibrate"],
+        &[],
+    );
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let e = stderr(&o);
+    let last = e.lines().last().unwrap();
+    assert!(
+        last.starts_with("error: the metric fit ended with a calibration that cannot be right: the camera sits 10")
+            && last.contains("mm from the hand's origin (limit calibrate.max_hand_eye_mm = 50 mm; raise it if the camera really is mounted that far)"),
+        "{e}"
+    );
+    assert!(!work.join("calibrate/manifest.json").exists());
+}
