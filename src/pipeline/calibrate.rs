@@ -90,6 +90,16 @@ pub enum CalibrateError {
     Implausible { findings: String },
 }
 
+/// Each image's camera pose through its reported robot pose and the calibrated hand-eye
+/// transform: cam_from_base_i = X hand_i_from_base.
+pub fn cam_from_base(cal: &CalibrationArtifact, poses: &PosesArtifact) -> Vec<Rigid> {
+    poses
+        .frames
+        .iter()
+        .map(|f| cal.hand_eye.cam_from_hand * f.base_from_hand.inverse())
+        .collect()
+}
+
 /// The metric fit's problem as the upgrade leaves it: the model started from the upgrade's
 /// intrinsics, hand-eye and base-frame points, the projective stage's radial distortion
 /// converted to OpenCV's model, every track observation of those points, and the robot poses.

@@ -76,12 +76,7 @@ impl Stage for ExportStage {
         let points = &fitted.points;
         let n = points.len();
         let tracks = load_tracks(ctx.ws)?;
-        let cam_from_hand = cal.hand_eye.cam_from_hand;
-        let cam_from_base: Vec<Rigid> = poses
-            .frames
-            .iter()
-            .map(|f| cam_from_hand * f.base_from_hand.inverse())
-            .collect();
+        let cam_from_base = super::calibrate::cam_from_base(cal, &poses);
         let obs = fitted.observations(
             &tracks,
             &cam_from_base,

@@ -143,16 +143,18 @@ impl Stage for UpgradeStage {
         }
         let counts: Vec<usize> = ids.iter().map(|&i| seen[i]).collect();
         let weights = observation_weights(&counts);
-        let robust = solve_robust(
-            &n,
-            &b,
-            &weights,
-            0,
-            size.0.round() as u32,
-            size.1.round() as u32,
-            &ctx.config.upgrade,
-        )
-        .ok_or(UpgradeError::NoSolution { starts: 24 })?;
+        let solve_with = |b: &[Rigid]| {
+            solve_robust(
+                &n,
+                b,
+                &weights,
+                0,
+                size.0.round() as u32,
+                size.1.round() as u32,
+                &ctx.config.upgrade,
+            )
+        };
+        let robust = solve_with(&b).ok_or(UpgradeError::NoSolution { starts: 24 })?;
         let sol = &robust.solution;
         tracing::debug!(target: "armcal::upgrade", view_rms = ?sol.view_rms, outliers = ?robust.outliers, "eq. 6 residual per view");
         let outlier_views: Vec<OutlierView> = robust
@@ -171,16 +173,8 @@ impl Stage for UpgradeStage {
                 .iter()
                 .map(|&i| poses.frames[i].base_from_hand * inv_ref)
                 .collect();
-            solve_robust(
-                &n,
-                &b_alt,
-                &weights,
-                0,
-                size.0.round() as u32,
-                size.1.round() as u32,
-                &ctx.config.upgrade,
-            )
-            .filter(|a| a.solution.starts.iter().any(|s| s.plausible))
+            solve_with(&b_alt)
+                .filter(|a| a.solution.starts.iter().any(|s| s.plausible))
             .map(|a| a.solution.rms)
         };
         let other_direction = match ctx.config.poses.direction {

@@ -20,7 +20,7 @@ use std::time::Instant;
 
 use anyhow::{anyhow, Context};
 use armcal::classical::is_held_out;
-use armcal::geometry::{Camera, Rigid};
+use armcal::geometry::Camera;
 use armcal::pipeline::calibrate::CalibrationArtifact;
 use armcal::pipeline::chessboard::CornersArtifact;
 use armcal::pipeline::classical::ClassicalArtifact;
@@ -151,12 +151,7 @@ fn armcal_corner_holdout(
         intrinsics: cal.intrinsics,
         distortion: cal.distortion,
     };
-    let cam_from_hand = cal.hand_eye.cam_from_hand;
-    let cam_from_base: Vec<Rigid> = poses
-        .frames
-        .iter()
-        .map(|f| cam_from_hand * f.base_from_hand.inverse())
-        .collect();
+    let cam_from_base = armcal::pipeline::calibrate::cam_from_base(cal, poses);
     let n_corners = corners.first()?.1.len();
     let mut errors = Vec::new();
     for k in 0..n_corners {
