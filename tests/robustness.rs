@@ -335,3 +335,25 @@ fn an_implausible_hand_eye_offset_is_refused() {
     );
     assert!(!work.join("calibrate/manifest.json").exists());
 }
+
+/// An image name with a space cannot go into COLMAP's text model (its reader splits on white
+/// space): the calibration and the other exports are written, the COLMAP model is not, and a
+/// warning says why.
+#[test]
+fn image_names_with_spaces_skip_the_colmap_model_with_a_warning() {
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = common::sample_subset(d.path(), 8);
+    // The last image, so that the name still sorts in the poses' order.
+    std::fs::rename(images.join("image07.png"), images.join("image07 copy.png")).unwrap();
+    let work = d.path().join("w");
+    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&work), "--until", "export"], &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("[export] warning: the COLMAP model is not written: COLMAP's text reader splits on white space, and 1 image names hold some (`image07 copy.png`); rename the images to export it"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!work.join("export/colmap/images.txt").exists());
+    assert!(work.join("export/hand_eye.urdf.xml").is_file());
+    assert!(work.join("calibrate/calibration.json").is_file());
+}

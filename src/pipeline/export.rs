@@ -184,9 +184,14 @@ impl Stage for ExportStage {
             ));
             ply.push_str(&format!("{:.4} {:.4} {:.4} {v} {v} {v}\n", p.x, p.y, p.z));
         }
-        ctx.write("colmap/cameras.txt", cameras.as_bytes())?;
-        ctx.write("colmap/images.txt", images.as_bytes())?;
-        ctx.write("colmap/points3D.txt", points3d.as_bytes())?;
+        // COLMAP's text reader splits images.txt on white space: a name with a space would be
+        // read as another field, so the model is not written (the warning says why).
+        let colmap = spaced_names(&poses).is_empty();
+        if colmap {
+            ctx.write("colmap/cameras.txt", cameras.as_bytes())?;
+            ctx.write("colmap/images.txt", images.as_bytes())?;
+            ctx.write("colmap/points3D.txt", points3d.as_bytes())?;
+        }
         ctx.write("points.ply", ply.as_bytes())?;
         // The hand-eye transform for robot software.
         let h = cal.hand_eye.hand_from_cam;
@@ -208,9 +213,32 @@ impl Stage for ExportStage {
         );
         ctx.write("static_transform_publisher.txt", tf.as_bytes())?;
         Ok(serde_json::json!({
-            "colmap_images": registered,
-            "colmap_points": kept.len(),
+            "colmap_images": if colmap { registered } else { 0 },
+            "colmap_points": if colmap { kept.len() } else { 0 },
             "observations": obs.len(),
         }))
     }
+    fn verify(&self, ws: &crate::runner::Workspace) -> Result<Vec<String>, Error> {
+        let poses: PosesArtifact = ws.read_json("poses", POSES_FILE)?;
+        let spaced = spaced_names(&poses);
+        Ok(if spaced.is_empty() {
+            Vec::new()
+        } else {
+            vec![format!(
+                "warning: the COLMAP model is not written: COLMAP's text reader splits on white space, and {} image names hold some ({}); rename the images to export it",
+                spaced.len(),
+                spaced.join(", ")
+            )]
+        })
+    }
+}
+
+/// Image names COLMAP's text format cannot hold (white space inside).
+fn spaced_names(poses: &PosesArtifact) -> Vec<String> {
+    poses
+        .frames
+        .iter()
+        .filter(|f| f.image.chars().any(char::is_whitespace))
+        .map(|f| format!("`{}`", f.image))
+        .collect()
 }
