@@ -146,7 +146,11 @@ mod tests {
         );
         let mut c = Config::default();
         c.calibrate.max_hand_eye_mm = -1.0;
-        assert!(c.validate().unwrap_err().to_string().contains("calibrate.max_hand_eye_mm"));
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("calibrate.max_hand_eye_mm"));
     }
 
     #[test]

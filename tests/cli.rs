@@ -292,13 +292,29 @@ fn a_rerun_keeps_the_work_directorys_options() {
     let work = d.path().join("w");
     let cfg = d.path().join("c.toml");
     std::fs::write(&cfg, "[features]\ncontrast_threshold = 0.02\n").unwrap();
-    let base = ["run", s(&images), s(&poses), "--work", s(&work), "--until", "poses"];
-    let o = armcal(&[&base[..], &["--config", s(&cfg), "--pose-direction", "hand_from_base"]].concat());
+    let base = [
+        "run",
+        s(&images),
+        s(&poses),
+        "--work",
+        s(&work),
+        "--until",
+        "poses",
+    ];
+    let o = armcal(
+        &[
+            &base[..],
+            &["--config", s(&cfg), "--pose-direction", "hand_from_base"],
+        ]
+        .concat(),
+    );
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let o = armcal(&[&base[..], &["--focal-guess", "900"]].concat());
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     assert!(
-        stderr(&o).contains("option upgrade.focal_guess_px changed (0.0 -> 900.0) from the work directory's"),
+        stderr(&o).contains(
+            "option upgrade.focal_guess_px changed (0.0 -> 900.0) from the work directory's"
+        ),
         "{}",
         stderr(&o)
     );
@@ -326,17 +342,32 @@ fn a_failed_run_does_not_overwrite_the_work_directorys_options() {
         &armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..3]),
     );
     let work = d.path().join("w");
-    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&work), "--until", "poses"]);
+    let o = armcal(&[
+        "run",
+        s(&images),
+        s(&poses),
+        "--work",
+        s(&work),
+        "--until",
+        "poses",
+    ]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let before = std::fs::read(work.join("config.toml")).unwrap();
     let typo = d.path().join("typo");
     let o = armcal(&["run", s(&typo), s(&poses), "--work", s(&work)]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("cannot read the images folder"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("cannot read the images folder"),
+        "{}",
+        stderr(&o)
+    );
     let o = armcal(&["run", s(&images), s(&typo), "--work", s(&work)]);
     assert_eq!(o.status.code(), Some(2));
     assert!(
-        stderr(&o).contains(&format!("cannot read the pose file {}: no such file or folder", typo.display())),
+        stderr(&o).contains(&format!(
+            "cannot read the pose file {}: no such file or folder",
+            typo.display()
+        )),
         "{}",
         stderr(&o)
     );
@@ -355,7 +386,15 @@ fn a_wrong_length_unit_is_refused_in_both_directions() {
         &armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..4]),
     );
     // Millimetres read as metres.
-    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&d.path().join("w1")), "--length-unit", "m"]);
+    let o = armcal(&[
+        "run",
+        s(&images),
+        s(&poses),
+        "--work",
+        s(&d.path().join("w1")),
+        "--length-unit",
+        "m",
+    ]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     let e = stderr(&o);
     assert!(e.contains("error: the hand positions spread over "), "{e}");
@@ -374,6 +413,9 @@ fn a_wrong_length_unit_is_refused_in_both_directions() {
     let o = armcal(&["run", s(&images), s(&pm), "--work", s(&d.path().join("w2"))]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     let e = stderr(&o);
-    assert!(e.contains("error: the hand positions spread over only "), "{e}");
+    assert!(
+        e.contains("error: the hand positions spread over only "),
+        "{e}"
+    );
     assert!(e.ends_with("the pose file's lengths are most likely metres read as millimetres; pass --length-unit m\n"), "{e}");
 }

@@ -199,12 +199,16 @@ fn bad_images_give_clear_errors_and_keep_the_other_images_features() {
     image::GrayImage::from_pixel(8000, 6000, image::Luma([128u8]))
         .save(images.join("image03.png"))
         .unwrap();
-    let before: usize = std::fs::read_dir(work.join("features")).map(|d| d.count()).unwrap_or(0);
+    let before: usize = std::fs::read_dir(work.join("features"))
+        .map(|d| d.count())
+        .unwrap_or(0);
     assert_eq!(
         features_error(&images, &poses, &work),
         "image03.png is 8000x6000 but image00.png is 640x480; all images must come from one camera at one resolution"
     );
-    let after: usize = std::fs::read_dir(work.join("features")).map(|d| d.count()).unwrap_or(0);
+    let after: usize = std::fs::read_dir(work.join("features"))
+        .map(|d| d.count())
+        .unwrap_or(0);
     assert_eq!(before, after, "no image's features were computed");
 
     // A blank image: a named warning, not a failure.

@@ -32,7 +32,11 @@ fn config() -> Config {
     c
 }
 
-fn calibrate(images: &Path, poses: &Path, work: &Path) -> (CalibrationArtifact, ProjectiveArtifact) {
+fn calibrate(
+    images: &Path,
+    poses: &Path,
+    work: &Path,
+) -> (CalibrationArtifact, ProjectiveArtifact) {
     let (ws, _) = common::run_pipeline(images, poses, work, config(), Some("calibrate"))
         .unwrap_or_else(|e| panic!("{}: {e}", images.display()));
     (
@@ -46,7 +50,12 @@ fn reference(dir: &Path) -> serde_json::Value {
 }
 
 fn rotvec(v: &serde_json::Value) -> nalgebra::Rotation3<f64> {
-    let a: Vec<f64> = v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    let a: Vec<f64> = v
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
     nalgebra::Rotation3::from_scaled_axis(nalgebra::Vector3::new(a[0], a[1], a[2]))
 }
 
@@ -94,8 +103,10 @@ fn variant(src: &Path, dir: &Path, order: &[usize], colour: bool) -> (PathBuf, P
 /// first image, and from colour copies of its images.
 #[test]
 fn kuka_1_calibrates_with_the_defaults_and_stays_stable() {
-    let Some(dir) = data_set("kuka_1", "kuka_1_calibrates_with_the_defaults_and_stays_stable")
-    else {
+    let Some(dir) = data_set(
+        "kuka_1",
+        "kuka_1_calibrates_with_the_defaults_and_stays_stable",
+    ) else {
         return;
     };
     let r = reference(&dir);
@@ -103,12 +114,22 @@ fn kuka_1_calibrates_with_the_defaults_and_stays_stable() {
     let (cal, proj) = calibrate(&dir, &dir.join("poses.txt"), &work.path().join("set"));
     let c = &cal.intrinsics;
     let au = r["chessboard"]["alpha_u"].as_f64().unwrap();
-    let (u0, v0) = (r["chessboard"]["u0"].as_f64().unwrap(), r["chessboard"]["v0"].as_f64().unwrap());
+    let (u0, v0) = (
+        r["chessboard"]["u0"].as_f64().unwrap(),
+        r["chessboard"]["v0"].as_f64().unwrap(),
+    );
     let joint = &r["joint_fit"];
     let rot = rotvec(&joint["hand_from_cam_rotvec_rad"]);
-    let t: Vec<f64> = joint["hand_from_cam_t_mm"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    let t: Vec<f64> = joint["hand_from_cam_t_mm"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
     let h = cal.hand_eye.hand_from_cam;
-    let rot_err = (rot.inverse() * h.rotation.to_rotation_matrix()).angle().to_degrees();
+    let rot_err = (rot.inverse() * h.rotation.to_rotation_matrix())
+        .angle()
+        .to_degrees();
     let t_err = (h.translation.vector - nalgebra::Vector3::new(t[0], t[1], t[2])).norm();
     eprintln!(
         "kuka_1: alpha_u {:.1} ({:+.3}%), pp ({:.1}, {:.1}) {:.2} px off, hand-eye {:.3} deg / {:.2} mm from the joint fit",
@@ -123,7 +144,11 @@ fn kuka_1_calibrates_with_the_defaults_and_stays_stable() {
     assert!((c.alpha_u - au).abs() / au < 0.005, "alpha_u {}", c.alpha_u);
     assert!((c.u0 - u0).hypot(c.v0 - v0) < 10.0);
     assert!(rot_err < 0.5 && t_err < 10.0, "{rot_err} deg, {t_err} mm");
-    assert!(proj.registered.iter().all(|b| *b), "{:?}", proj.unregistered);
+    assert!(
+        proj.registered.iter().all(|b| *b),
+        "{:?}",
+        proj.unregistered
+    );
     assert!(cal.fit.rms_per_view_px.iter().all(|v| v.is_some()));
 
     let n = proj.images.len();
@@ -145,12 +170,20 @@ fn kuka_1_calibrates_with_the_defaults_and_stays_stable() {
             ("v0", c.v0, o.v0),
         ] {
             // Both estimates carry their own error: 3 sigma of the difference.
-            let s = (sd(name).powi(2) + other.std_dev.get(name).copied().unwrap_or(0.0).powi(2)).sqrt();
-            eprintln!("kuka_1 {what}: {name} {b:.2} against {a:.2} (3 sd of the difference {:.2})", 3.0 * s);
-            assert!((a - b).abs() <= 3.0 * s, "{what}: {name} {b} against {a} (sd {s})");
+            let s =
+                (sd(name).powi(2) + other.std_dev.get(name).copied().unwrap_or(0.0).powi(2)).sqrt();
+            eprintln!(
+                "kuka_1 {what}: {name} {b:.2} against {a:.2} (3 sd of the difference {:.2})",
+                3.0 * s
+            );
+            assert!(
+                (a - b).abs() <= 3.0 * s,
+                "{what}: {name} {b} against {a} (sd {s})"
+            );
         }
         let d = cal.hand_eye.hand_from_cam.inverse() * other.hand_eye.hand_from_cam;
-        let rs = (cal.hand_eye_rotation_std_deg.powi(2) + other.hand_eye_rotation_std_deg.powi(2)).sqrt();
+        let rs = (cal.hand_eye_rotation_std_deg.powi(2) + other.hand_eye_rotation_std_deg.powi(2))
+            .sqrt();
         let ts = ["t_x", "t_y", "t_z"]
             .iter()
             .map(|k| sd(k).powi(2) + other.std_dev.get(*k).copied().unwrap_or(0.0).powi(2))
@@ -163,8 +196,14 @@ fn kuka_1_calibrates_with_the_defaults_and_stays_stable() {
             d.translation.vector.norm(),
             3.0 * ts
         );
-        assert!(d.rotation.angle().to_degrees() <= 3.0 * rs, "{what}: rotation");
-        assert!(d.translation.vector.norm() <= 3.0 * ts, "{what}: translation");
+        assert!(
+            d.rotation.angle().to_degrees() <= 3.0 * rs,
+            "{what}: rotation"
+        );
+        assert!(
+            d.translation.vector.norm() <= 3.0 * ts,
+            "{what}: translation"
+        );
     }
 }
 
@@ -173,7 +212,10 @@ fn kuka_1_calibrates_with_the_defaults_and_stays_stable() {
 /// mm of the truth.
 #[test]
 fn cs_synthetic_1_calibrates_with_the_defaults() {
-    let Some(dir) = data_set("CS_synthetic_1", "cs_synthetic_1_calibrates_with_the_defaults") else {
+    let Some(dir) = data_set(
+        "CS_synthetic_1",
+        "cs_synthetic_1_calibrates_with_the_defaults",
+    ) else {
         return;
     };
     let r = reference(&dir);
@@ -181,13 +223,18 @@ fn cs_synthetic_1_calibrates_with_the_defaults() {
     let (cal, proj) = calibrate(&dir, &dir.join("poses.txt"), &work.path().join("w"));
     let c = &cal.intrinsics;
     let au = r["chessboard"]["alpha_u"].as_f64().unwrap();
-    let (u0, v0) = (r["chessboard"]["u0"].as_f64().unwrap(), r["chessboard"]["v0"].as_f64().unwrap());
+    let (u0, v0) = (
+        r["chessboard"]["u0"].as_f64().unwrap(),
+        r["chessboard"]["v0"].as_f64().unwrap(),
+    );
     let h = cal.hand_eye.hand_from_cam;
     // Truth: hand_from_cam = diag(1, -1, -1), zero translation.
     let truth = nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_diagonal(
         &nalgebra::Vector3::new(1.0, -1.0, -1.0),
     ));
-    let rot_err = (truth.inverse() * h.rotation.to_rotation_matrix()).angle().to_degrees();
+    let rot_err = (truth.inverse() * h.rotation.to_rotation_matrix())
+        .angle()
+        .to_degrees();
     let t_err = h.translation.vector.norm();
     eprintln!(
         "CS_synthetic_1: alpha_u {:.1} ({:+.3}%), pp {:.2} px off, hand-eye {:.3} deg / {:.2} mm from the truth; {} of {} views registered, {} used",

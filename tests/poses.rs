@@ -386,10 +386,7 @@ fn bad_rotations_and_numbers_give_their_exact_errors() {
         )
     );
     // In a file of four lines a pose, the NaN's own line.
-    let f = p(
-        "nan4.txt",
-        "1 0 0 5\n0 1 0 6\n0 0 1 nan\n0 0 0 1\n",
-    );
+    let f = p("nan4.txt", "1 0 0 5\n0 1 0 6\n0 0 1 nan\n0 0 0 1\n");
     assert_eq!(
         err(&f, PoseFormat::Matrix),
         format!(

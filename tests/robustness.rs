@@ -322,7 +322,17 @@ fn an_implausible_hand_eye_offset_is_refused() {
     std::fs::write(&cfg, "[calibrate]\nmax_hand_eye_mm = 50.0\n").unwrap();
     let work = d.path().join("w");
     let o = armcal(
-        &["run", s(&images), s(&poses), "--work", s(&work), "--config", s(&cfg), "--until", "calibrate"],
+        &[
+            "run",
+            s(&images),
+            s(&poses),
+            "--work",
+            s(&work),
+            "--config",
+            s(&cfg),
+            "--until",
+            "calibrate",
+        ],
         &[],
     );
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
@@ -346,7 +356,18 @@ fn image_names_with_spaces_skip_the_colmap_model_with_a_warning() {
     // The last image, so that the name still sorts in the poses' order.
     std::fs::rename(images.join("image07.png"), images.join("image07 copy.png")).unwrap();
     let work = d.path().join("w");
-    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&work), "--until", "export"], &[]);
+    let o = armcal(
+        &[
+            "run",
+            s(&images),
+            s(&poses),
+            "--work",
+            s(&work),
+            "--until",
+            "export",
+        ],
+        &[],
+    );
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     assert!(
         stderr(&o).contains("[export] warning: the COLMAP model is not written: COLMAP's text reader splits on white space, and 1 image names hold some (`image07 copy.png`); rename the images to export it"),

@@ -152,13 +152,20 @@ impl Default for CalibrateOptions {
 impl CalibrateOptions {
     pub fn validate(&self) -> Result<(), String> {
         if !(self.max_reprojection_px > 0.0) || !(self.image_sigma_px > 0.0) {
-            return Err("calibrate.max_reprojection_px and calibrate.image_sigma_px must be positive".into());
+            return Err(
+                "calibrate.max_reprojection_px and calibrate.image_sigma_px must be positive"
+                    .into(),
+            );
         }
         if !(self.max_hand_eye_mm > 0.0) {
             return Err("calibrate.max_hand_eye_mm must be positive".into());
         }
-        if self.pose_prior_deg.is_some_and(|v| v < 0.0) || self.pose_prior_mm.is_some_and(|v| v < 0.0) {
-            return Err("calibrate.pose_prior_deg and calibrate.pose_prior_mm must not be negative".into());
+        if self.pose_prior_deg.is_some_and(|v| v < 0.0)
+            || self.pose_prior_mm.is_some_and(|v| v < 0.0)
+        {
+            return Err(
+                "calibrate.pose_prior_deg and calibrate.pose_prior_mm must not be negative".into(),
+            );
         }
         Ok(())
     }
@@ -602,12 +609,17 @@ pub fn fit(
     let all = obs.clone();
     let before = all.len();
     let errors = |model: &MetricModel| -> Vec<Option<f64>> {
-        all.par_iter().map(|ob| residual(model, ob).map(f64::sqrt)).collect()
+        all.par_iter()
+            .map(|ob| residual(model, ob).map(f64::sqrt))
+            .collect()
     };
     let mut scale = {
         let mut e: Vec<f64> = errors(model).into_iter().flatten().collect();
         e.sort_by(|a, b| a.total_cmp(b));
-        e.get(e.len() / 2).copied().unwrap_or(0.0).max(o.max_reprojection_px)
+        e.get(e.len() / 2)
+            .copied()
+            .unwrap_or(0.0)
+            .max(o.max_reprojection_px)
     };
     let mut it1 = 0;
     for _ in 0..MAX_ROBUST_ROUNDS {
@@ -623,7 +635,16 @@ pub fn fit(
             })
             .unzip();
         tracing::debug!(target: "armcal::calibrate", scale_px = scale, observations = round.len(), "robust round");
-        it1 += solve_lm(model, &round, hand_from_base, &free, o, &ow, ROBUST_ROUND_ITERATIONS).0;
+        it1 += solve_lm(
+            model,
+            &round,
+            hand_from_base,
+            &free,
+            o,
+            &ow,
+            ROBUST_ROUND_ITERATIONS,
+        )
+        .0;
         if scale <= o.max_reprojection_px {
             break;
         }
@@ -635,7 +656,15 @@ pub fn fit(
     obs.retain(|ob| residual(model, ob).is_some_and(|e| e <= t2));
     let removed = before - obs.len();
     let ones = vec![1.0; obs.len()];
-    let (it2, s) = solve_lm(model, obs, hand_from_base, &free, o, &ones, o.max_iterations);
+    let (it2, s) = solve_lm(
+        model,
+        obs,
+        hand_from_base,
+        &free,
+        o,
+        &ones,
+        o.max_iterations,
+    );
     let (sq, n, pr) = cost(model, obs, hand_from_base, prior, &ones);
     let w = if prior.is_some() {
         1.0 / o.image_sigma_px.max(1e-9)

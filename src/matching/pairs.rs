@@ -178,18 +178,35 @@ mod tests {
     #[test]
     fn densify_adds_pairs_only_around_thin_views() {
         let poses: Vec<Rigid> = (0..6)
-            .map(|i| rigid(Rotation3::identity(), Vector3::new(100.0 * i as f64, 0.0, 0.0)))
+            .map(|i| {
+                rigid(
+                    Rotation3::identity(),
+                    Vector3::new(100.0 * i as f64, 0.0, 0.0),
+                )
+            })
             .collect();
-        let tried: BTreeSet<(usize, usize)> = [(0, 1), (1, 2), (1, 3), (2, 3), (2, 4), (3, 4), (3, 5), (4, 5), (2, 5)]
-            .into_iter()
-            .collect();
+        let tried: BTreeSet<(usize, usize)> = [
+            (0, 1),
+            (1, 2),
+            (1, 3),
+            (2, 3),
+            (2, 4),
+            (3, 4),
+            (3, 5),
+            (4, 5),
+            (2, 5),
+        ]
+        .into_iter()
+        .collect();
         let verified: Vec<(usize, usize)> = tried.iter().copied().collect();
         // View 0 has one verified neighbour (1): its two nearest untried views are 2 and 3.
         assert_eq!(
             densify(&poses, &tried, &verified, 2, 500.0, 30.0),
             vec![(0, 2), (0, 3)]
         );
-        let all: Vec<(usize, usize)> = (0..6).flat_map(|a| (a + 1..6).map(move |b| (a, b))).collect();
+        let all: Vec<(usize, usize)> = (0..6)
+            .flat_map(|a| (a + 1..6).map(move |b| (a, b)))
+            .collect();
         let tried_all: BTreeSet<(usize, usize)> = all.iter().copied().collect();
         assert!(densify(&poses, &tried_all, &all, 2, 500.0, 30.0).is_empty());
     }

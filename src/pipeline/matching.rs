@@ -78,24 +78,25 @@ impl Stage for MatchStage {
             mutual: o.mutual,
         };
         let bar = ctx.bar("match", "pairs", pairs.len() as u64);
-        let match_pairs = |list: &[(usize, usize)], first: usize| -> Vec<(PairReport, Vec<(u32, u32)>)> {
-            list.par_iter()
-                .enumerate()
-                .map(|(k, &(a, b))| {
-                    let putative = match_brute_force(&descriptors[a], &descriptors[b], test);
-                    bar.inc(1);
-                    verify_pair(
-                        a,
-                        b,
-                        &views[a],
-                        &views[b],
-                        &putative,
-                        o,
-                        mix(o.ransac.seed, (first + k) as u64),
-                    )
-                })
-                .collect()
-        };
+        let match_pairs =
+            |list: &[(usize, usize)], first: usize| -> Vec<(PairReport, Vec<(u32, u32)>)> {
+                list.par_iter()
+                    .enumerate()
+                    .map(|(k, &(a, b))| {
+                        let putative = match_brute_force(&descriptors[a], &descriptors[b], test);
+                        bar.inc(1);
+                        verify_pair(
+                            a,
+                            b,
+                            &views[a],
+                            &views[b],
+                            &putative,
+                            o,
+                            mix(o.ransac.seed, (first + k) as u64),
+                        )
+                    })
+                    .collect()
+            };
         let mut results = match_pairs(&pairs, 0);
         // Views left with too few verified neighbours are matched with their next nearest
         // views (by hand pose), in rounds, until each has enough or none is left to try.
@@ -117,7 +118,10 @@ impl Stage for MatchStage {
             if extra.is_empty() {
                 break;
             }
-            bar.message(format!("{} more pairs around views with few verified neighbours", extra.len()));
+            bar.message(format!(
+                "{} more pairs around views with few verified neighbours",
+                extra.len()
+            ));
             tried.extend(extra.iter().copied());
             let more = match_pairs(&extra, results.len());
             results.extend(more);

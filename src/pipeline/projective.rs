@@ -105,7 +105,6 @@ pub enum ProjectiveError {
 
 pub struct ProjectiveStage;
 
-
 impl Stage for ProjectiveStage {
     fn name(&self) -> &'static str {
         "projective"
@@ -139,7 +138,10 @@ impl Stage for ProjectiveStage {
             (0..n)
                 .filter(|&i| m.cams[i].is_none())
                 .map(|i| {
-                    let why = m.failed[i].as_ref().map(|f| f.0.clone()).unwrap_or_default();
+                    let why = m.failed[i]
+                        .as_ref()
+                        .map(|f| f.0.clone())
+                        .unwrap_or_default();
                     format!("{} ({why})", name(i))
                 })
                 .collect::<Vec<_>>()
@@ -245,7 +247,10 @@ impl Stage for ProjectiveStage {
                 .filter(|&i| st.cams[i].is_none())
                 .map(|i| Unregistered {
                     image: feats.images[i].image.clone(),
-                    reason: st.failed[i].as_ref().map(|f| f.0.clone()).unwrap_or_default(),
+                    reason: st.failed[i]
+                        .as_ref()
+                        .map(|f| f.0.clone())
+                        .unwrap_or_default(),
                 })
                 .collect(),
             fixed_camera: ia,

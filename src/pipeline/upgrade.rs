@@ -175,7 +175,7 @@ impl Stage for UpgradeStage {
                 .collect();
             solve_with(&b_alt)
                 .filter(|a| a.solution.starts.iter().any(|s| s.plausible))
-            .map(|a| a.solution.rms)
+                .map(|a| a.solution.rms)
         };
         let other_direction = match ctx.config.poses.direction {
             crate::poses::Direction::BaseFromHand => "hand_from_base",
@@ -208,8 +208,12 @@ impl Stage for UpgradeStage {
             }
             if alternative_better.is_none() {
                 failed.push(match alternative {
-                    Some(a) => format!("read as {other_direction} the poses do no better (eq. 6 RMS {a:.4})"),
-                    None => format!("read as {other_direction} the poses give no real camera either"),
+                    Some(a) => format!(
+                        "read as {other_direction} the poses do no better (eq. 6 RMS {a:.4})"
+                    ),
+                    None => {
+                        format!("read as {other_direction} the poses give no real camera either")
+                    }
                 });
             }
             return Err(UpgradeError::Inconsistent {

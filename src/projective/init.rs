@@ -47,7 +47,9 @@ impl Default for InitOptions {
 impl InitOptions {
     pub fn validate(&self) -> Result<(), String> {
         if !(self.max_reprojection_px > 0.0) || !(self.ransac.threshold > 0.0) {
-            return Err("init.max_reprojection_px and init.ransac.threshold must be positive".into());
+            return Err(
+                "init.max_reprojection_px and init.ransac.threshold must be positive".into(),
+            );
         }
         if self.min_points < 8 {
             return Err("init.min_points must be at least 8 (the 8-point algorithm)".into());
@@ -106,7 +108,10 @@ pub fn rank_pairs(
     let mut out: Vec<PairCandidate> = pairs
         .iter()
         .map(|p| {
-            let c = common.get(&(p.a.min(p.b), p.a.max(p.b))).copied().unwrap_or(0);
+            let c = common
+                .get(&(p.a.min(p.b), p.a.max(p.b)))
+                .copied()
+                .unwrap_or(0);
             let h = p.h_inliers as f64 / p.f_inliers.max(1) as f64;
             let reach = (0..n_images)
                 .filter(|&k| k != p.a && k != p.b)
@@ -125,7 +130,11 @@ pub fn rank_pairs(
             }
         })
         .collect();
-    out.sort_by(|x, y| y.score.total_cmp(&x.score).then((x.a, x.b).cmp(&(y.a, y.b))));
+    out.sort_by(|x, y| {
+        y.score
+            .total_cmp(&x.score)
+            .then((x.a, x.b).cmp(&(y.a, y.b)))
+    });
     out
 }
 
@@ -151,7 +160,12 @@ pub struct TooFewPoints {
 }
 
 /// The canonical two-view reconstruction of images `a` and `b` from the tracks they share.
-pub fn two_view(tracks: &[Track], a: usize, b: usize, o: &InitOptions) -> Result<TwoView, TooFewPoints> {
+pub fn two_view(
+    tracks: &[Track],
+    a: usize,
+    b: usize,
+    o: &InitOptions,
+) -> Result<TwoView, TooFewPoints> {
     let mut corr = Vec::new();
     let mut ids = Vec::new();
     for (tid, t) in tracks.iter().enumerate() {

@@ -94,7 +94,9 @@ impl ProjectiveOptions {
             return Err("projective.initial_pairs must be at least 1".into());
         }
         if !(self.bundle_growth >= 1.0) || !(self.bundle_trigger_ratio > 1.0) {
-            return Err("projective.bundle_growth must be >= 1 and bundle_trigger_ratio > 1".into());
+            return Err(
+                "projective.bundle_growth must be >= 1 and bundle_trigger_ratio > 1".into(),
+            );
         }
         if !(0.0..=1.0).contains(&self.planar_share) {
             return Err("projective.planar_share must lie in [0, 1]".into());
@@ -125,7 +127,12 @@ pub struct Model {
 
 impl Model {
     /// The model of a two-view reconstruction.
-    pub fn new(tracks: &[Track], n_images: usize, init: &TwoView, distortion: RadialDistortion) -> Model {
+    pub fn new(
+        tracks: &[Track],
+        n_images: usize,
+        init: &TwoView,
+        distortion: RadialDistortion,
+    ) -> Model {
         let mut m = Model {
             cams: vec![None; n_images],
             points: vec![None; tracks.len()],
@@ -483,7 +490,8 @@ mod tests {
             .map(|c| {
                 let a = 0.08 * c as f64 - 0.04 * n as f64;
                 let r = Rotation3::from_scaled_axis(Vector3::new(0.02 * (c % 3) as f64, a, 0.0));
-                let centre = Vector3::new(1500.0 * a.sin(), 30.0 * (c % 2) as f64, -1500.0 * a.cos());
+                let centre =
+                    Vector3::new(1500.0 * a.sin(), 30.0 * (c % 2) as f64, -1500.0 * a.cos());
                 let t = -(r.matrix() * centre);
                 let mut rt = Matrix3x4::zeros();
                 rt.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
@@ -553,7 +561,13 @@ mod tests {
         let t = tracks(
             &cams,
             400,
-            &|j| if j < 150 { vec![4, 5] } else { vec![0, 1, 2, 3] },
+            &|j| {
+                if j < 150 {
+                    vec![4, 5]
+                } else {
+                    vec![0, 1, 2, 3]
+                }
+            },
             7,
         );
         let first = two_view(&t, 4, 5, &InitOptions::default()).unwrap();
@@ -578,12 +592,22 @@ mod tests {
         );
         let m = model.unwrap();
         assert_eq!(attempts.len(), 2);
-        assert_eq!((attempts[0].a, attempts[0].b, attempts[0].registered), (4, 5, 2));
-        assert_eq!((attempts[1].a, attempts[1].b, attempts[1].registered), (0, 2, 4));
+        assert_eq!(
+            (attempts[0].a, attempts[0].b, attempts[0].registered),
+            (4, 5, 2)
+        );
+        assert_eq!(
+            (attempts[1].a, attempts[1].b, attempts[1].registered),
+            (0, 2, 4)
+        );
         assert_eq!(m.initial, (0, 2));
         assert!(m.cams[4].is_none() && m.cams[5].is_none());
         let why = m.failed[4].as_ref().unwrap();
-        assert!(why.0.starts_with("sees 0 reconstructed points"), "{}", why.0);
+        assert!(
+            why.0.starts_with("sees 0 reconstructed points"),
+            "{}",
+            why.0
+        );
     }
 
     /// Filtering removes the observations a wrong position gives, and drops a point left with

@@ -310,7 +310,11 @@ impl Workspace {
         if m.code != CODE {
             return Ok(Status::Stale(format!(
                 "armcal's code changed (build {} -> {CODE})",
-                if m.code.is_empty() { "unknown" } else { &m.code }
+                if m.code.is_empty() {
+                    "unknown"
+                } else {
+                    &m.code
+                }
             )));
         }
         let options = stage.options(config);

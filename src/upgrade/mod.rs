@@ -603,7 +603,16 @@ mod tests {
                 p / p.norm()
             })
             .collect();
-        let sol = solve(&n, &b, &vec![1.0; n.len()], 0, 640, 480, &UpgradeOptions::default()).unwrap();
+        let sol = solve(
+            &n,
+            &b,
+            &vec![1.0; n.len()],
+            0,
+            640,
+            480,
+            &UpgradeOptions::default(),
+        )
+        .unwrap();
         let m = n[0] * sol.y;
         let (c2, r2, t2) = decompose(&m);
         assert!((c2 - c).norm() / c.norm() < 1e-6, "{c2}");

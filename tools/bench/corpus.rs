@@ -92,7 +92,10 @@ fn armcal_binary() -> anyhow::Result<PathBuf> {
     if p.exists() {
         Ok(p)
     } else {
-        Err(anyhow!("no armcal binary beside {}; build it with cargo build --release", me.display()))
+        Err(anyhow!(
+            "no armcal binary beside {}; build it with cargo build --release",
+            me.display()
+        ))
     }
 }
 
@@ -117,7 +120,11 @@ fn reference_hand_eye(r: &Value) -> Option<(Rotation3<f64>, Vector3<f64>, &'stat
     if let Some(m) = r["truth"]["hand_from_cam"].as_array() {
         let rows: Vec<Vec<f64>> = m
             .iter()
-            .map(|row| row.as_array().map(|x| x.iter().filter_map(Value::as_f64).collect()).unwrap_or_default())
+            .map(|row| {
+                row.as_array()
+                    .map(|x| x.iter().filter_map(Value::as_f64).collect())
+                    .unwrap_or_default()
+            })
             .collect();
         if rows.len() == 4 && rows.iter().all(|r| r.len() == 4) {
             let rot = nalgebra::Matrix3::from_fn(|i, j| rows[i][j]);
@@ -278,11 +285,15 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
             .arg(&wd),
         &work.join("armcal.log"),
     )?;
-    let n_images = armcal::imageio::list_images(&images).map(|v| v.len()).unwrap_or(0);
+    let n_images = armcal::imageio::list_images(&images)
+        .map(|v| v.len())
+        .unwrap_or(0);
     let proj: Option<ProjectiveArtifact> = read_json(&wd.join("projective/projective.json")).ok();
     let cal: Option<CalibrationArtifact> = read_json(&wd.join("calibrate/calibration.json")).ok();
     let pos: Option<PosesArtifact> = read_json(&wd.join("poses/poses.json")).ok();
-    let registered = proj.as_ref().map(|p| p.registered.iter().filter(|b| **b).count());
+    let registered = proj
+        .as_ref()
+        .map(|p| p.registered.iter().filter(|b| **b).count());
     let used = cal
         .as_ref()
         .map(|c| c.fit.rms_per_view_px.iter().filter(|v| v.is_some()).count());
@@ -292,9 +303,9 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
         .as_ref()
         .zip(ref_au)
         .map(|(c, au)| 100.0 * (c.intrinsics.alpha_u - au) / au);
-    let pp = cal.as_ref().and_then(|c| {
-        Some((c.intrinsics.u0 - ref_u0?).hypot(c.intrinsics.v0 - ref_v0?))
-    });
+    let pp = cal
+        .as_ref()
+        .and_then(|c| Some((c.intrinsics.u0 - ref_u0?).hypot(c.intrinsics.v0 - ref_v0?)));
     let he_ref = reference_hand_eye(&r);
     let (rot_err, t_err) = match (&cal, &he_ref) {
         (Some(c), Some((rr, tr, _))) => {
@@ -312,7 +323,10 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
     let mut joint_hold = None;
     let mut classical_s = None;
     if !a.no_classical {
-        if let (Some(b), Some(sq)) = (r["board"]["inner_corners"].as_str(), r["board"]["square_mm"].as_f64()) {
+        if let (Some(b), Some(sq)) = (
+            r["board"]["inner_corners"].as_str(),
+            r["board"]["square_mm"].as_f64(),
+        ) {
             eprintln!("[corpus] {name}: armcal classical");
             let tc = run_timed(
                 std::process::Command::new(armcal)
@@ -327,28 +341,46 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
                 &work.join("classical.log"),
             )?;
             classical_s = Some(tc.seconds);
-            let corners: Option<CornersArtifact> = read_json(&wd.join("chessboard/corners.json")).ok();
-            let classical: Option<ClassicalArtifact> = read_json(&wd.join("classical/classical.json")).ok();
+            let corners: Option<CornersArtifact> =
+                read_json(&wd.join("chessboard/corners.json")).ok();
+            let classical: Option<ClassicalArtifact> =
+                read_json(&wd.join("classical/classical.json")).ok();
             if let (Some(co), Some(cl)) = (corners, classical) {
                 let used: Vec<(usize, Vec<[f64; 2]>)> = cl
                     .image_indices
                     .iter()
                     .zip(&cl.images)
                     .filter_map(|(&i, img)| {
-                        let c = co.images.iter().find(|e| &e.image == img)?.corners.clone()?;
-                        let c = if cl.reversed.contains(img) { c.into_iter().rev().collect() } else { c };
+                        let c = co
+                            .images
+                            .iter()
+                            .find(|e| &e.image == img)?
+                            .corners
+                            .clone()?;
+                        let c = if cl.reversed.contains(img) {
+                            c.into_iter().rev().collect()
+                        } else {
+                            c
+                        };
                         Some((i, c))
                     })
                     .collect();
                 if let (Some(c), Some(p)) = (&cal, &pos) {
                     armcal_hold = armcal_corner_holdout(c, p, &used, a.holdout_every);
                 }
-                joint_hold = cl.holdout.as_ref().map(|h| (h.prediction.median_px, h.prediction.rms_px, h.prediction.count));
+                joint_hold = cl.holdout.as_ref().map(|h| {
+                    (
+                        h.prediction.median_px,
+                        h.prediction.rms_px,
+                        h.prediction.count,
+                    )
+                });
             }
         }
     }
     let hold = |h: Option<(f64, f64, usize)>| {
-        h.map(|(m, r, n)| format!("{m:.2} / {r:.2} ({n})")).unwrap_or_else(|| "-".into())
+        h.map(|(m, r, n)| format!("{m:.2} / {r:.2} ({n})"))
+            .unwrap_or_else(|| "-".into())
     };
     let mut rows = vec![Row {
         name: format!("{name} armcal"),
@@ -356,7 +388,12 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
             t.code.to_string(),
             format!("{:.1}", t.seconds),
             format!("{:.0}", t.peak_mb),
-            format!("{} / {} / {}", f(registered.map(|v| v as f64), 0), f(used.map(|v| v as f64), 0), n_images),
+            format!(
+                "{} / {} / {}",
+                f(registered.map(|v| v as f64), 0),
+                f(used.map(|v| v as f64), 0),
+                n_images
+            ),
             f(cal.as_ref().map(|c| c.intrinsics.alpha_u), 1),
             f(focal_pct, 3),
             f(pp, 2),
@@ -381,7 +418,14 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
                     format!("{} / - / {}", f(v["registered"].as_f64(), 0), n_images),
                     f(fpx, 1),
                     f(fpx.zip(ref_au).map(|(x, au)| 100.0 * (x - au) / au), 3),
-                    f(v["cx"].as_f64().zip(v["cy"].as_f64()).zip(ref_u0.zip(ref_v0)).map(|((x, y), (u, w))| (x - u).hypot(y - w)), 2),
+                    f(
+                        v["cx"]
+                            .as_f64()
+                            .zip(v["cy"].as_f64())
+                            .zip(ref_u0.zip(ref_v0))
+                            .map(|((x, y), (u, w))| (x - u).hypot(y - w)),
+                        2,
+                    ),
                     "-".into(),
                     "-".into(),
                     String::new(),
@@ -409,7 +453,10 @@ pub fn corpus(a: &CorpusArgs) -> anyhow::Result<()> {
         a.dirs.clone()
     };
     if dirs.is_empty() {
-        return Err(anyhow!("no data set with a reference.json under {}", a.data.display()));
+        return Err(anyhow!(
+            "no data set with a reference.json under {}",
+            a.data.display()
+        ));
     }
     let mut rows = Vec::new();
     for d in &dirs {
