@@ -283,12 +283,7 @@ fn quiet_json_logs_and_progress_bars_only_on_a_terminal() {
 #[test]
 fn a_rerun_keeps_the_work_directorys_options() {
     let d = tempfile::tempdir().unwrap();
-    let truth = common::sample_truth();
-    let (images, poses) = dataset(
-        d.path(),
-        3,
-        &armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..3]),
-    );
+    let (images, poses) = common::sample_subset(d.path(), 3);
     let work = d.path().join("w");
     let cfg = d.path().join("c.toml");
     std::fs::write(&cfg, "[features]\ncontrast_threshold = 0.02\n").unwrap();
@@ -335,12 +330,7 @@ fn a_rerun_keeps_the_work_directorys_options() {
 #[test]
 fn a_failed_run_does_not_overwrite_the_work_directorys_options() {
     let d = tempfile::tempdir().unwrap();
-    let truth = common::sample_truth();
-    let (images, poses) = dataset(
-        d.path(),
-        3,
-        &armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..3]),
-    );
+    let (images, poses) = common::sample_subset(d.path(), 3);
     let work = d.path().join("w");
     let o = armcal(&[
         "run",
@@ -380,11 +370,7 @@ fn a_failed_run_does_not_overwrite_the_work_directorys_options() {
 fn a_wrong_length_unit_is_refused_in_both_directions() {
     let d = tempfile::tempdir().unwrap();
     let truth = common::sample_truth();
-    let (images, poses) = dataset(
-        d.path(),
-        4,
-        &armcal::poses::format_matrix_file(&truth.base_from_hand_reported[..4]),
-    );
+    let (images, poses) = common::sample_subset(d.path(), 4);
     // Millimetres read as metres.
     let o = armcal(&[
         "run",

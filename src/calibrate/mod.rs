@@ -42,6 +42,29 @@ const MAX_ROBUST_ROUNDS: usize = 8;
 const ROBUST_SHRINK: f64 = 3.0;
 const ROBUST_ROUND_ITERATIONS: usize = 15;
 
+/// A point (in the frame the poses map from) from its pixels in several views: the linear
+/// (DLT) triangulation in normalised coordinates (H&Z 12.2); `views` holds each view's
+/// cam_from_frame and pixel. `None` where a pixel cannot be unprojected or the point lies at
+/// infinity.
+pub fn triangulate_metric(cam: &Camera, views: &[(Rigid, [f64; 2])]) -> Option<Point3<f64>> {
+    let mut a = DMatrix::<f64>::zeros(2 * views.len(), 4);
+    for (k, (pose, x)) in views.iter().enumerate() {
+        let n = cam.unproject(Point2::new(x[0], x[1]))?;
+        let m = pose.to_homogeneous();
+        for c in 0..4 {
+            a[(2 * k, c)] = n.x * m[(2, c)] - m[(0, c)];
+            a[(2 * k + 1, c)] = n.y * m[(2, c)] - m[(1, c)];
+        }
+    }
+    let svd = a.svd(false, true);
+    let k = svd.singular_values.imin();
+    let h = svd.v_t?.row(k).into_owned();
+    if h[3].abs() < 1e-12 {
+        return None;
+    }
+    Some(Point3::new(h[0] / h[3], h[1] / h[3], h[2] / h[3]))
+}
+
 /// Each point whose median reprojection error exceeds `scale` px is triangulated again from
 /// its observations through the current cameras (linear, in normalised coordinates), and the
 /// new position kept where its median error is lower.
@@ -79,22 +102,9 @@ fn retriangulate(model: &mut MetricModel, obs: &[MetricObs], hand_from_base: &[R
             if now <= scale {
                 return None;
             }
-            let mut a = DMatrix::<f64>::zeros(2 * list.len(), 4);
-            for (k, ob) in list.iter().enumerate() {
-                let n = cam.unproject(Point2::new(ob.x[0], ob.x[1]))?;
-                let m = poses[ob.view].to_homogeneous();
-                for c in 0..4 {
-                    a[(2 * k, c)] = n.x * m[(2, c)] - m[(0, c)];
-                    a[(2 * k + 1, c)] = n.y * m[(2, c)] - m[(1, c)];
-                }
-            }
-            let svd = a.svd(false, true);
-            let k = svd.singular_values.imin();
-            let h = svd.v_t?.row(k).into_owned();
-            if h[3].abs() < 1e-12 {
-                return None;
-            }
-            let q = Point3::new(h[0] / h[3], h[1] / h[3], h[2] / h[3]);
+            let views: Vec<(Rigid, [f64; 2])> =
+                list.iter().map(|ob| (poses[ob.view], ob.x)).collect();
+            let q = triangulate_metric(&cam, &views)?;
             (median_error(&q, list) < now).then_some(q)
         })
         .collect();

@@ -26,7 +26,7 @@ use armcal::pipeline::chessboard::CornersArtifact;
 use armcal::pipeline::classical::ClassicalArtifact;
 use armcal::pipeline::poses::PosesArtifact;
 use armcal::pipeline::projective::ProjectiveArtifact;
-use nalgebra::{DMatrix, Point2, Point3, Rotation3, Vector3};
+use nalgebra::{Rotation3, Vector3};
 use serde_json::Value;
 
 #[derive(clap::Args)]
@@ -170,22 +170,11 @@ fn armcal_corner_holdout(
         if train.len() < 2 {
             continue;
         }
-        let mut a = DMatrix::<f64>::zeros(2 * train.len(), 4);
-        for (r, (i, x)) in train.iter().enumerate() {
-            let n = cam.unproject(Point2::new(x[0], x[1]))?;
-            let m = cam_from_base[*i].to_homogeneous();
-            for c in 0..4 {
-                a[(2 * r, c)] = n.x * m[(2, c)] - m[(0, c)];
-                a[(2 * r + 1, c)] = n.y * m[(2, c)] - m[(1, c)];
-            }
-        }
-        let svd = a.svd(false, true);
-        let s = svd.singular_values.imin();
-        let h = svd.v_t?.row(s).into_owned();
-        if h[3].abs() < 1e-12 {
+        let views: Vec<(armcal::geometry::Rigid, [f64; 2])> =
+            train.iter().map(|(i, x)| (cam_from_base[*i], *x)).collect();
+        let Some(q) = armcal::calibrate::triangulate_metric(&cam, &views) else {
             continue;
-        }
-        let q = Point3::new(h[0] / h[3], h[1] / h[3], h[2] / h[3]);
+        };
         for (i, c) in corners.iter().filter(|(i, _)| is_held_out(*i, every)) {
             let e = cam
                 .project(&(cam_from_base[*i] * q))
