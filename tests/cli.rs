@@ -385,6 +385,15 @@ fn a_wrong_length_unit_is_refused_in_both_directions() {
     let e = stderr(&o);
     assert!(e.contains("error: the hand positions spread over "), "{e}");
     assert!(e.ends_with("the pose file's lengths are most likely millimetres read as metres; pass --length-unit mm\n"), "{e}");
+    // status names the stage as failed, with its error.
+    let st = armcal(&["status", "--work", s(&d.path().join("w1"))]);
+    let text = String::from_utf8_lossy(&st.stdout).into_owned();
+    let first = text.lines().next().unwrap_or_default();
+    assert!(
+        first.starts_with("poses      failed: the hand positions spread over ")
+            && first.ends_with("pass --length-unit mm"),
+        "{text}"
+    );
     // Metres read as millimetres.
     let metres: Vec<armcal::geometry::Rigid> = truth.base_from_hand_reported[..4]
         .iter()
@@ -404,4 +413,119 @@ fn a_wrong_length_unit_is_refused_in_both_directions() {
         "{e}"
     );
     assert!(e.ends_with("the pose file's lengths are most likely metres read as millimetres; pass --length-unit m\n"), "{e}");
+}
+
+/// A work directory that is a file is named as such (exit 2), before anything is written.
+#[test]
+fn a_work_directory_that_is_a_file_is_named() {
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = common::sample_subset(d.path(), 3);
+    let file = d.path().join("work.txt");
+    std::fs::write(&file, b"notes").unwrap();
+    let o = armcal(&["run", s(&images), s(&poses), "--work", s(&file)]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).ends_with(&format!(
+            "\nerror: the work directory {} is a file, not a folder; give --work a folder (it is created where missing)\n",
+            file.display()
+        )),
+        "{}",
+        stderr(&o)
+    );
+    assert_eq!(std::fs::read(&file).unwrap(), b"notes");
+}
+
+/// A poses folder without .yaml files says what it looked for and which file to pass.
+#[test]
+fn a_poses_folder_without_yaml_files_names_the_file_to_pass() {
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = common::sample_subset(d.path(), 3);
+    let folder = d.path().join("poses");
+    std::fs::create_dir_all(&folder).unwrap();
+    std::fs::copy(&poses, folder.join("robot.txt")).unwrap();
+    let o = armcal(&[
+        "run",
+        s(&images),
+        s(&folder),
+        "--work",
+        s(&d.path().join("w")),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).ends_with(&format!(
+        "error: the poses folder {} holds no .yaml or .yml files (a folder is read as ViSP's one pose file per image) (it holds robot.txt: pass {}); a pose file can be passed instead of a folder\n",
+        folder.display(),
+        folder.join("robot.txt").display()
+    )), "{}", stderr(&o));
+}
+
+/// Copies of one image (a camera that never moved) are named as such, not as a planar scene.
+#[test]
+fn identical_images_are_said_not_to_move() {
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = common::sample_subset(d.path(), 6);
+    let truth = common::sample_truth();
+    for name in &truth.images[1..6] {
+        std::fs::copy(images.join(&truth.images[0]), images.join(name)).unwrap();
+    }
+    let o = armcal(&[
+        "run",
+        s(&images),
+        s(&poses),
+        "--work",
+        s(&d.path().join("w")),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(
+        e.contains("the images do not move: 15 of 15 matched pairs show the same view (their features moved under 1 px); the camera must move between images"),
+        "{e}"
+    );
+    let error = e
+        .lines()
+        .find(|l| l.starts_with("error: "))
+        .unwrap_or_default();
+    assert!(!error.contains("planar"), "{error}");
+}
+
+/// Files of the images folder that are not read are listed with -v, with the reason.
+#[test]
+fn skipped_files_of_the_images_folder_are_listed_with_verbose() {
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = common::sample_subset(d.path(), 3);
+    std::fs::write(images.join("notes.txt"), b"x").unwrap();
+    #[cfg(unix)]
+    std::os::unix::fs::symlink(d.path().join("gone.png"), images.join("zlink.png")).unwrap();
+    let work = d.path().join("w");
+    let o = armcal(&[
+        "-v",
+        "run",
+        s(&images),
+        s(&poses),
+        "--work",
+        s(&work),
+        "--until",
+        "poses",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(
+        e.contains("skipped notes.txt in the images folder: not an image file name (.png, .jpg, .tif, .bmp, .pgm, .ppm)"),
+        "{e}"
+    );
+    #[cfg(unix)]
+    assert!(
+        e.contains("skipped zlink.png in the images folder: a broken link"),
+        "{e}"
+    );
+    // Without -v they are not listed.
+    let o = armcal(&[
+        "run",
+        s(&images),
+        s(&poses),
+        "--work",
+        s(&d.path().join("w2")),
+        "--until",
+        "poses",
+    ]);
+    assert!(!stderr(&o).contains("skipped"), "{}", stderr(&o));
 }

@@ -263,29 +263,52 @@ fn resumes_after_sigkill_in_the_middle_of_a_stage() {
         );
         std::thread::sleep(Duration::from_millis(20));
     }
+    let status_lines = || -> Vec<String> {
+        let out = Command::new(bin)
+            .args(["status", "--work"])
+            .arg(&work)
+            .output()
+            .unwrap();
+        String::from_utf8(out.stdout)
+            .unwrap()
+            .lines()
+            .map(str::to_string)
+            .collect()
+    };
+    // While the stage pauses, status names it as running, with the running process's id.
+    let running = status_lines();
+    assert_eq!(running[0], "poses      done");
+    assert!(
+        running[1].starts_with(&format!(
+            "motion     running now (pid {}, started ",
+            child.id()
+        )),
+        "{running:?}"
+    );
+    let killed = child.id();
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
     assert!(!work.join("motion/manifest.json").exists());
     assert!(!work.join("motion/motion.json").exists());
 
-    let out = Command::new(bin)
-        .args(["status", "--work"])
-        .arg(&work)
-        .output()
-        .unwrap();
-    let text = String::from_utf8(out.stdout).unwrap();
-    let mut want = String::from(
-        "poses      done\nmotion     missing: an earlier run stopped before it finished\n",
+    let text = status_lines();
+    assert_eq!(text[0], "poses      done");
+    assert!(
+        text[1].starts_with(&format!(
+            "motion     interrupted: the run of pid {killed} (started "
+        )) && text[1].ends_with(" s ago) stopped before it finished; rerun to resume"),
+        "{text:?}"
     );
     let c = Config::default();
     let listed: Vec<&str> = pipeline::stage_names()
         .into_iter()
         .filter(|s| pipeline::in_whole_run(s, &c))
         .collect();
-    for name in &listed[2..] {
-        want += &format!("{name:<10} missing: never run\n");
-    }
-    assert_eq!(text, want);
+    let want: Vec<String> = listed[2..]
+        .iter()
+        .map(|name| format!("{name:<10} missing: never run"))
+        .collect();
+    assert_eq!(text[2..], want[..]);
 
     let out = Command::new(bin)
         .args(["run"])
@@ -299,7 +322,9 @@ fn resumes_after_sigkill_in_the_middle_of_a_stage() {
     let log = String::from_utf8(out.stderr).unwrap();
     assert!(log.contains("[poses] up to date, skipped"), "{log}");
     assert!(
-        log.contains("[motion] running (missing: an earlier run stopped before it finished)"),
+        log.contains(&format!(
+            "[motion] running (interrupted: the run of pid {killed} (started "
+        )),
         "{log}"
     );
     let (got, want) = (artifacts(&work), artifacts(&reference));

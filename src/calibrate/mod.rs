@@ -42,6 +42,24 @@ const MAX_ROBUST_ROUNDS: usize = 8;
 const ROBUST_SHRINK: f64 = 3.0;
 const ROBUST_ROUND_ITERATIONS: usize = 15;
 
+/// Bounds of the estimated robot pose noise, deg and mm per axis. Below the lower bounds the
+/// corrections are numerically nil (far under any arm's repeatability, about 0.01 mm), and the
+/// bound keeps the normal matrix conditioned; above the upper ones a "correction" is no longer a
+/// kinematic error but another pose, and the poses would carry no information.
+pub const POSE_NOISE_DEG: (f64, f64) = (1e-4, 1.0);
+pub const POSE_NOISE_MM: (f64, f64) = (1e-3, 10.0);
+/// Bounds of the estimated image noise, px.
+const IMAGE_NOISE_PX: (f64, f64) = (0.01, 10.0);
+/// Rounds of variance component estimation, and the factor within which an estimate counts as
+/// converged.
+const NOISE_ROUNDS: usize = 4;
+/// LM iterations of each re-weighted fit (a warm start; a last full solve follows if capped).
+const NOISE_ROUND_ITERATIONS: usize = 8;
+const NOISE_TOLERANCE: f64 = 0.05;
+/// A noise group (pose rotations, pose translations) whose share of redundancy falls below this
+/// is no longer re-estimated.
+const MIN_REDUNDANCY_SHARE: f64 = 0.2;
+
 /// A point (in the frame the poses map from) from its pixels in several views: the linear
 /// (DLT) triangulation in normalised coordinates (H&Z 12.2); `views` holds each view's
 /// cam_from_frame and pixel. `None` where a pixel cannot be unprojected or the point lies at
@@ -141,6 +159,13 @@ pub struct CalibrateOptions {
     /// A hand-eye translation longer than this is refused as implausible, mm (a camera on a
     /// robot's hand sits within its tool's reach; the sets measured here: 0 to 280 mm).
     pub max_hand_eye_mm: f64,
+    /// Estimate the robot's pose noise and the image noise from the fit itself (variance
+    /// component estimation): `pose_prior_deg`, `pose_prior_mm` and `image_sigma_px` are then
+    /// only the starting values. Off: they are used as given.
+    pub estimate_noise: bool,
+    /// The self-check: fit again without every k-th view and predict those views from their
+    /// robot poses alone (0 or 1: no check).
+    pub holdout_every: usize,
 }
 
 impl Default for CalibrateOptions {
@@ -155,6 +180,8 @@ impl Default for CalibrateOptions {
             pose_prior_mm: Some(0.1),
             image_sigma_px: 0.3,
             max_hand_eye_mm: 1500.0,
+            estimate_noise: true,
+            holdout_every: 4,
         }
     }
 }
@@ -215,6 +242,22 @@ pub struct FitReport {
     pub sigma_scale: f64,
     /// Per view: the pose correction's rotation (deg) and translation (mm), if estimated.
     pub pose_corrections_deg_mm: Vec<[f64; 2]>,
+    /// The noise levels the final fit weighed with (estimated where `estimate_noise`): image
+    /// px, and the robot poses' deg and mm per axis (`None` where the poses were held).
+    #[serde(default)]
+    pub noise: Option<NoiseLevels>,
+}
+
+/// Standard deviations of the two kinds of measurement, and how they were found.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct NoiseLevels {
+    pub image_px: f64,
+    pub pose_deg: f64,
+    pub pose_mm: f64,
+    /// Re-weighted fits of the variance component estimation (0: the options' values).
+    pub rounds: usize,
+    /// Whether an estimate reached a bound of [`POSE_NOISE_DEG`] or [`POSE_NOISE_MM`].
+    pub at_bound: bool,
 }
 
 fn apply(model: &MetricModel, g: &[f64; GLOBALS]) -> (Camera, Rigid) {
@@ -310,23 +353,51 @@ fn linearise(
 ) -> Vec<Option<Lin>> {
     let (cam, x) = apply(model, &[0.0; GLOBALS]);
     let g = free.len();
+    // The perturbed cameras and poses are the same for every observation: built once.
+    let globals: Vec<[(Camera, Rigid); 2]> = free
+        .iter()
+        .map(|&k| {
+            let mut d = [0.0; GLOBALS];
+            d[k] = STEPS[k];
+            let plus = apply(model, &d);
+            d[k] = -STEPS[k];
+            [plus, apply(model, &d)]
+        })
+        .collect();
+    let views: Vec<(Rigid, Vec<[Rigid; 2]>)> = hand_from_base
+        .iter()
+        .zip(&model.pose_corrections)
+        .map(|(hb, c)| {
+            let h = corrected(hb, c, &[0.0; 6]);
+            let steps = if poses {
+                (0..6)
+                    .map(|k| {
+                        let mut d = [0.0; 6];
+                        d[k] = POSE_STEPS[k];
+                        let h1 = corrected(hb, c, &d);
+                        d[k] = -POSE_STEPS[k];
+                        [h1, corrected(hb, c, &d)]
+                    })
+                    .collect()
+            } else {
+                Vec::new()
+            };
+            (h, steps)
+        })
+        .collect();
     obs.par_iter()
         .zip(ow.par_iter())
         .map(|(o, f)| {
             let w = w_image * f;
             let q = model.points[o.point];
-            let c = &model.pose_corrections[o.view];
-            let h = corrected(&hand_from_base[o.view], c, &[0.0; 6]);
+            let (h, pose_steps) = &views[o.view];
+            let h = *h;
             let p = predict(&cam, &x, &h, &q)?;
             let r = [(p[0] - o.x[0]) * w, (p[1] - o.x[1]) * w];
             let mut j = Vec::with_capacity(g + 6);
             for (a, &k) in free.iter().enumerate() {
-                let mut d = [0.0; GLOBALS];
-                d[k] = STEPS[k];
-                let (c1, x1) = apply(model, &d);
-                d[k] = -STEPS[k];
-                let (c2, x2) = apply(model, &d);
-                let (u, v) = (predict(&c1, &x1, &h, &q)?, predict(&c2, &x2, &h, &q)?);
+                let [(c1, x1), (c2, x2)] = &globals[a];
+                let (u, v) = (predict(c1, x1, &h, &q)?, predict(c2, x2, &h, &q)?);
                 j.push((
                     a,
                     [
@@ -336,13 +407,8 @@ fn linearise(
                 ));
             }
             if poses {
-                for k in 0..6 {
-                    let mut d = [0.0; 6];
-                    d[k] = POSE_STEPS[k];
-                    let h1 = corrected(&hand_from_base[o.view], c, &d);
-                    d[k] = -POSE_STEPS[k];
-                    let h2 = corrected(&hand_from_base[o.view], c, &d);
-                    let (u, v) = (predict(&cam, &x, &h1, &q)?, predict(&cam, &x, &h2, &q)?);
+                for (k, [h1, h2]) in pose_steps.iter().enumerate() {
+                    let (u, v) = (predict(&cam, &x, h1, &q)?, predict(&cam, &x, h2, &q)?);
                     j.push((
                         g + 6 * o.view + k,
                         [
@@ -443,9 +509,11 @@ fn solve_lm(
     }
     let mut c = total(cost(model, obs, hand_from_base, prior, ow), w);
     let mut lambda = 1e-3;
-    let mut last_s = DMatrix::<f64>::zeros(np, np);
+    // The last linearisation's normal matrix and point blocks: the covariance's.
+    let mut last: Option<(DMatrix<f64>, Vec<Option<PointBlock>>)> = None;
+    let mut converged = false;
     let mut it = 0;
-    while it < max_iterations {
+    while it < max_iterations && !converged {
         it += 1;
         let lin = linearise(model, obs, hand_from_base, free, prior.is_some(), w, ow);
         let mut u = DMatrix::<f64>::zeros(np, np);
@@ -468,12 +536,7 @@ fn solve_lm(
             }
         }
         // Per point: V_j, the sparse W_j (parameter -> 1x3 row), g_j.
-        type Block = (
-            Matrix3<f64>,
-            Vec<(usize, nalgebra::RowVector3<f64>)>,
-            Vector3<f64>,
-        );
-        let blocks: Vec<Option<Block>> = (0..npt)
+        let blocks: Vec<Option<PointBlock>> = (0..npt)
             .into_par_iter()
             .map(|j| {
                 let mut v = Matrix3::zeros();
@@ -498,40 +561,13 @@ fn solve_lm(
             .collect();
         let mut improved = false;
         for _ in 0..12 {
+            let (reduction, rhs_add, vinvs) = reduce_points(&blocks, np, Some(lambda));
             let mut s = u.clone();
             for a in 0..np {
                 s[(a, a)] += lambda * u[(a, a)].max(1e-12);
             }
-            let mut rhs = -gg.clone();
-            let mut undamped = u.clone();
-            let mut vinvs = vec![None; npt];
-            for (j, b) in blocks.iter().enumerate() {
-                let Some((v, wrows, gp)) = b else { continue };
-                let mut vd = *v;
-                for d in 0..3 {
-                    vd[(d, d)] += lambda * v[(d, d)].max(1e-12);
-                }
-                // The covariance's V_j carries a relative ridge of 1e-6: a point seen with little
-                // parallax has a nearly singular V_j, whose exact inverse would swamp the
-                // Schur complement with rounding errors.
-                let v0 = v + Matrix3::identity() * (1e-6 * v.trace() / 3.0);
-                let (Some(vi), Some(vi0)) = (vd.try_inverse(), v0.try_inverse()) else {
-                    continue;
-                };
-                for (a, wa) in wrows {
-                    let e = wa * vi;
-                    let e0 = wa * vi0;
-                    rhs[*a] += (e * gp)[0];
-                    for (b2, wb) in wrows {
-                        s[(*a, *b2)] -= (e * wb.transpose())[0];
-                        undamped[(*a, *b2)] -= (e0 * wb.transpose())[0];
-                    }
-                }
-                vinvs[j] = Some(vi);
-            }
-            // The undamped matrix does not depend on lambda: it is the covariance's, at this
-            // linearisation (the final one when the fit stops).
-            last_s = undamped;
+            s -= reduction;
+            let rhs = rhs_add - &gg;
             let Some(dg) = s.clone().cholesky().map(|ch| ch.solve(&rhs)) else {
                 lambda *= 10.0;
                 continue;
@@ -570,18 +606,94 @@ fn solve_lm(
                 c = cn;
                 lambda = (lambda / 3.0).max(1e-12);
                 improved = true;
-                if rel < 1e-10 {
-                    return (it, last_s);
-                }
+                converged = rel < 1e-10;
                 break;
             }
             lambda *= 4.0;
         }
+        last = Some((u, blocks));
         if !improved {
             break;
         }
     }
-    (it, last_s)
+    let undamped = match last {
+        Some((u, blocks)) => {
+            let (reduction, _, _) = reduce_points(&blocks, np, None);
+            u - reduction
+        }
+        None => DMatrix::<f64>::zeros(np, np),
+    };
+    (it, undamped)
+}
+
+/// Per point j of the metric fit: V_j = J_j^T J_j (3x3), the sparse W_j (parameter index ->
+/// the 1x3 row of J_params^T J_j) and g_j = J_j^T r.
+type PointBlock = (
+    Matrix3<f64>,
+    Vec<(usize, nalgebra::RowVector3<f64>)>,
+    Vector3<f64>,
+);
+
+/// Points summed in one chunk of [`reduce_points`]: a fixed split, so the sums (and the run)
+/// are the same bit for bit whatever the thread count.
+const REDUCE_CHUNKS: usize = 8;
+
+/// The points' part of the Schur complement (H&Z A6.3): sum_j W_j V_j'^-1 W_j^T, the reduced
+/// right-hand side sum_j W_j V_j'^-1 g_j and each V_j'^-1, with V_j' damped by `lambda`
+/// (V_j + lambda diag V_j) or, for the covariance (`None`), with a relative ridge of 1e-6 (a
+/// point seen with little parallax has a nearly singular V_j, whose exact inverse would swamp
+/// the complement with rounding errors).
+fn reduce_points(
+    blocks: &[Option<PointBlock>],
+    np: usize,
+    lambda: Option<f64>,
+) -> (DMatrix<f64>, DVector<f64>, Vec<Option<Matrix3<f64>>>) {
+    let vinvs: Vec<Option<Matrix3<f64>>> = blocks
+        .par_iter()
+        .map(|b| {
+            let (v, _, _) = b.as_ref()?;
+            let damped = match lambda {
+                Some(l) => {
+                    let mut vd = *v;
+                    for d in 0..3 {
+                        vd[(d, d)] += l * v[(d, d)].max(1e-12);
+                    }
+                    vd
+                }
+                None => v + Matrix3::identity() * (1e-6 * v.trace() / 3.0),
+            };
+            damped.try_inverse()
+        })
+        .collect();
+    let chunk = blocks.len().div_ceil(REDUCE_CHUNKS).max(1);
+    let parts: Vec<(DMatrix<f64>, DVector<f64>)> = blocks
+        .par_chunks(chunk)
+        .zip(vinvs.par_chunks(chunk))
+        .map(|(bs, vis)| {
+            let mut m = DMatrix::<f64>::zeros(np, np);
+            let mut r = DVector::<f64>::zeros(np);
+            for (b, vi) in bs.iter().zip(vis) {
+                let (Some((_, wrows, gp)), Some(vi)) = (b, vi) else {
+                    continue;
+                };
+                for (a, wa) in wrows {
+                    let e = wa * vi;
+                    r[*a] += (e * gp)[0];
+                    for (b2, wb) in wrows {
+                        m[(*a, *b2)] += e.dot(wb);
+                    }
+                }
+            }
+            (m, r)
+        })
+        .collect();
+    let mut m = DMatrix::<f64>::zeros(np, np);
+    let mut r = DVector::<f64>::zeros(np);
+    for (pm, pr) in parts {
+        m += pm;
+        r += pr;
+    }
+    (m, r, vinvs)
 }
 
 /// Fits the model; removes observations worse than `max_reprojection_px` after a first fit
@@ -666,7 +778,7 @@ pub fn fit(
     obs.retain(|ob| residual(model, ob).is_some_and(|e| e <= t2));
     let removed = before - obs.len();
     let ones = vec![1.0; obs.len()];
-    let (it2, s) = solve_lm(
+    let (mut it2, mut s) = solve_lm(
         model,
         obs,
         hand_from_base,
@@ -675,12 +787,6 @@ pub fn fit(
         &ones,
         o.max_iterations,
     );
-    let (sq, n, pr) = cost(model, obs, hand_from_base, prior, &ones);
-    let w = if prior.is_some() {
-        1.0 / o.image_sigma_px.max(1e-9)
-    } else {
-        1.0
-    };
     // Degrees of freedom: 2 per observation (and 6 prior terms a view), less the parameters.
     let seen = {
         let mut v = vec![false; model.points.len()];
@@ -688,6 +794,81 @@ pub fn fit(
             v[ob.point] = true;
         }
         v.iter().filter(|b| **b).count()
+    };
+    let mut o = o.clone();
+    let mut rounds = 0;
+    let mut at_bound = false;
+    if o.estimate_noise && prior.is_some() {
+        // A group whose redundancy share falls under MIN_REDUNDANCY_SHARE is barely checked by
+        // the rest (its prior decides its corrections): its variance cannot be told, so it is
+        // kept from then on. The image group always has redundancy to spare.
+        let mut frozen = [false; 3];
+        let mut capped = false;
+        while rounds < NOISE_ROUNDS {
+            let Some(v) = variance_factors(model, obs, hand_from_base, free.len(), seen, &o, &s)
+            else {
+                break;
+            };
+            let mut f = v.factor;
+            for k in 1..3 {
+                frozen[k] |= v.redundancy_share[k] < MIN_REDUNDANCY_SHARE;
+                if frozen[k] {
+                    f[k] = 1.0;
+                }
+            }
+            tracing::debug!(target: "armcal::calibrate", factors = ?v.factor, redundancy_share = ?v.redundancy_share, ?frozen, "variance components");
+            if f.iter().all(|f| (f.sqrt() - 1.0).abs() <= NOISE_TOLERANCE) {
+                break;
+            }
+            let clamp = |v: f64, (lo, hi): (f64, f64), hit: &mut bool| {
+                *hit |= v <= lo || v >= hi;
+                v.clamp(lo, hi)
+            };
+            let mut hit = false;
+            o.image_sigma_px = clamp(o.image_sigma_px * f[0].sqrt(), IMAGE_NOISE_PX, &mut hit);
+            o.pose_prior_deg = o
+                .pose_prior_deg
+                .map(|d| clamp(d * f[1].sqrt(), POSE_NOISE_DEG, &mut hit));
+            o.pose_prior_mm = o
+                .pose_prior_mm
+                .map(|m| clamp(m * f[2].sqrt(), POSE_NOISE_MM, &mut hit));
+            at_bound = hit;
+            rounds += 1;
+            tracing::debug!(target: "armcal::calibrate", round = rounds, image_px = o.image_sigma_px, pose_deg = ?o.pose_prior_deg, pose_mm = ?o.pose_prior_mm, "noise levels re-estimated");
+            let (i, s2) = solve_lm(
+                model,
+                obs,
+                hand_from_base,
+                &free,
+                &o,
+                &ones,
+                NOISE_ROUND_ITERATIONS,
+            );
+            it2 += i;
+            s = s2;
+            capped = i >= NOISE_ROUND_ITERATIONS;
+        }
+        if capped {
+            let (i, s2) = solve_lm(
+                model,
+                obs,
+                hand_from_base,
+                &free,
+                &o,
+                &ones,
+                o.max_iterations,
+            );
+            it2 += i;
+            s = s2;
+        }
+    }
+    let o = &o;
+    let prior = priors(o);
+    let (sq, n, pr) = cost(model, obs, hand_from_base, prior, &ones);
+    let w = if prior.is_some() {
+        1.0 / o.image_sigma_px.max(1e-9)
+    } else {
+        1.0
     };
     let extra = if prior.is_some() {
         6 * hand_from_base.len()
@@ -739,5 +920,249 @@ pub fn fit(
                 ]
             })
             .collect(),
+        noise: prior.map(|_| NoiseLevels {
+            image_px: o.image_sigma_px,
+            pose_deg: o.pose_prior_deg.unwrap_or(0.0),
+            pose_mm: o.pose_prior_mm.unwrap_or(0.0),
+            rounds,
+            at_bound,
+        }),
     }
+}
+
+/// Variance component estimation (Foerstner 1979; Koch, Parameter Estimation and Hypothesis
+/// Testing, 3.6): for each group k of measurements (image residuals, pose rotation priors, pose
+/// translation priors) the factor sigma_k^2 by which its assumed variance is off,
+///   sigma_k^2 = (v_k^T P_k v_k) / r_k,   r_k = n_k - tr(N^-1 N_k),
+/// with v_k its weighted residuals, r_k its share of the redundancy and N the normal matrix
+/// (here `s`, reduced over the points, which leaves the trace over the globals and
+/// corrections unchanged). The image group's redundancy is the rest of the total. `None` where
+/// the image group has less than one degree of freedom.
+fn variance_factors(
+    model: &MetricModel,
+    obs: &[MetricObs],
+    hand_from_base: &[Rigid],
+    g: usize,
+    seen: usize,
+    o: &CalibrateOptions,
+    s: &DMatrix<f64>,
+) -> Option<VarianceFactors> {
+    let sd = priors(o)?;
+    let inv = s.clone().try_inverse()?;
+    let nv = model.pose_corrections.len();
+    let (mut tr, mut omega) = ([0.0; 2], [0.0; 2]);
+    for (v, c) in model.pose_corrections.iter().enumerate() {
+        for k in 0..6 {
+            let i = g + 6 * v + k;
+            if i >= inv.nrows() {
+                return None;
+            }
+            tr[k / 3] += inv[(i, i)] / (sd[k] * sd[k]);
+            omega[k / 3] += (c[k] / sd[k]).powi(2);
+        }
+    }
+    let ones = vec![1.0; obs.len()];
+    let (sq, n, _) = cost(model, obs, hand_from_base, Some(sd), &ones);
+    let total = (2 * n) as f64 - (g + 3 * seen) as f64;
+    let r_rot = 3.0 * nv as f64 - tr[0];
+    let r_tr = 3.0 * nv as f64 - tr[1];
+    let r_img = total - r_rot - r_tr;
+    if r_img < 1.0 {
+        return None;
+    }
+    let w2 = 1.0 / (o.image_sigma_px * o.image_sigma_px);
+    let n_prior = 3.0 * nv as f64;
+    Some(VarianceFactors {
+        factor: [
+            sq * w2 / r_img,
+            omega[0] / r_rot.max(1e-12),
+            omega[1] / r_tr.max(1e-12),
+        ],
+        redundancy_share: [r_img / (2 * n) as f64, r_rot / n_prior, r_tr / n_prior],
+    })
+}
+
+/// What [`variance_factors`] finds: per group (image, pose rotation, pose translation) the
+/// factor its variance is off by, and its redundancy as a share of its measurements.
+struct VarianceFactors {
+    factor: [f64; 3],
+    redundancy_share: [f64; 3],
+}
+
+/// Training views the hold-out needs at least (fewer motions do not determine the fit).
+pub const MIN_HOLDOUT_TRAIN_VIEWS: usize = 6;
+
+/// The hold-out check: how well a calibration predicts views it did not see.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Holdout {
+    pub every: usize,
+    pub train_views: usize,
+    pub test_views: usize,
+    pub fit_rms_px: f64,
+    /// Distances between the held-out views' observations and their predictions, px.
+    pub prediction: crate::classical::ErrorSummary,
+}
+
+/// Fits the model from `start` on the observations of every view but each `every`-th (of
+/// points seen in at least two training views), then predicts the held-out views' observations
+/// of those points from the robot poses as reported (no pose correction: a new view has none).
+/// `None` where fewer than [`MIN_HOLDOUT_TRAIN_VIEWS`] training views or no test observation.
+pub fn holdout(
+    start: &MetricModel,
+    obs: &[MetricObs],
+    hand_from_base: &[Rigid],
+    views: usize,
+    every: usize,
+    o: &CalibrateOptions,
+) -> Option<Holdout> {
+    use crate::classical::is_held_out;
+    let test_views = (0..views).filter(|&v| is_held_out(v, every)).count();
+    let train_views = views - test_views;
+    if test_views == 0 || train_views < MIN_HOLDOUT_TRAIN_VIEWS {
+        return None;
+    }
+    let mut train_count = vec![0usize; start.points.len()];
+    for ob in obs {
+        if !is_held_out(ob.view, every) {
+            train_count[ob.point] += 1;
+        }
+    }
+    let mut new_index = vec![usize::MAX; start.points.len()];
+    let mut points = Vec::new();
+    for (k, p) in start.points.iter().enumerate() {
+        if train_count[k] >= 2 {
+            new_index[k] = points.len();
+            points.push(*p);
+        }
+    }
+    let remap = |ob: &MetricObs| MetricObs {
+        view: ob.view,
+        point: new_index[ob.point],
+        x: ob.x,
+    };
+    let (mut train, mut test) = (Vec::new(), Vec::new());
+    for ob in obs.iter().filter(|ob| new_index[ob.point] != usize::MAX) {
+        if is_held_out(ob.view, every) {
+            test.push(remap(ob));
+        } else {
+            train.push(remap(ob));
+        }
+    }
+    if test.is_empty() {
+        return None;
+    }
+    let mut model = MetricModel {
+        points,
+        pose_corrections: Vec::new(),
+        ..start.clone()
+    };
+    let report = fit(&mut model, &mut train, hand_from_base, views, o);
+    let cam = Camera {
+        width: 0,
+        height: 0,
+        intrinsics: model.intrinsics,
+        distortion: model.distortion,
+    };
+    // Only points the fit kept: one whose training observations it removed as outliers keeps
+    // its start position and would be predicted from that.
+    let mut kept = vec![0usize; model.points.len()];
+    for ob in &train {
+        kept[ob.point] += 1;
+    }
+    let errors: Vec<f64> = test
+        .iter()
+        .filter(|ob| kept[ob.point] >= 2)
+        .map(|ob| {
+            cam.project(&(model.cam_from_hand * (hand_from_base[ob.view] * model.points[ob.point])))
+                .map(|p| (p.x - ob.x[0]).hypot(p.y - ob.x[1]))
+                .unwrap_or(f64::INFINITY)
+        })
+        .collect();
+    Some(Holdout {
+        every,
+        train_views,
+        test_views,
+        fit_rms_px: report.rms_px,
+        prediction: crate::classical::ErrorSummary::of(&errors),
+    })
+}
+
+/// A view tied to the fit by fewer observations than this is weak (every view of a sequence
+/// that registered well has hundreds): its other tracks are triangulated from the robot poses.
+pub const WEAK_VIEW_OBSERVATIONS: usize = 100;
+/// Rays of a track triangulated from the robot poses must meet at this angle at least, deg
+/// (below it the depth rests on the noise).
+const MIN_TRIANGULATION_DEG: f64 = 2.0;
+
+/// The robot as a second source: tracks the projective stage could not reconstruct (their
+/// views were not registered, or not enough of them) are triangulated through the calibrated
+/// cameras, cam_from_base_i = X hand_i_from_base (corrected), where they reach a weak view
+/// (fewer than [`WEAK_VIEW_OBSERVATIONS`] observations). A track is added only where its rays
+/// meet at [`MIN_TRIANGULATION_DEG`] or more and every observation reprojects within
+/// `max_reprojection_px`, in front of its camera. Returns the indices of the added
+/// `candidates` (their points are appended to the model, their observations to `obs`).
+pub fn add_weak_view_tracks(
+    model: &mut MetricModel,
+    obs: &mut Vec<MetricObs>,
+    hand_from_base: &[Rigid],
+    candidates: &[Vec<(usize, [f64; 2])>],
+    o: &CalibrateOptions,
+) -> Vec<usize> {
+    let mut per_view = vec![0usize; hand_from_base.len()];
+    for ob in obs.iter() {
+        per_view[ob.view] += 1;
+    }
+    let weak: Vec<bool> = per_view
+        .iter()
+        .map(|&n| n < WEAK_VIEW_OBSERVATIONS)
+        .collect();
+    if !weak.iter().any(|w| *w) {
+        return Vec::new();
+    }
+    let (cam, x) = apply(model, &[0.0; GLOBALS]);
+    let corrections = |v: usize| model.pose_corrections.get(v).copied().unwrap_or([0.0; 6]);
+    let cam_from_base: Vec<Rigid> = (0..hand_from_base.len())
+        .map(|v| x * corrected(&hand_from_base[v], &corrections(v), &[0.0; 6]))
+        .collect();
+    let found: Vec<Option<Point3<f64>>> = candidates
+        .par_iter()
+        .map(|track| {
+            if track.len() < 2 || !track.iter().any(|(v, _)| weak.get(*v) == Some(&true)) {
+                return None;
+            }
+            let views: Vec<(Rigid, [f64; 2])> =
+                track.iter().map(|(v, p)| (cam_from_base[*v], *p)).collect();
+            let q = triangulate_metric(&cam, &views)?;
+            let mut rays = Vec::with_capacity(views.len());
+            for (pose, px) in &views {
+                let in_cam = pose * q;
+                let p = cam.project(&in_cam)?;
+                if in_cam.z <= 0.0 || (p.x - px[0]).hypot(p.y - px[1]) > o.max_reprojection_px {
+                    return None;
+                }
+                // The ray from the camera centre to the point, in the base frame.
+                rays.push((q - pose.inverse() * Point3::origin()).normalize());
+            }
+            let widest = rays
+                .iter()
+                .flat_map(|a| rays.iter().map(move |b| a.angle(b)))
+                .fold(0.0, f64::max);
+            (widest.to_degrees() >= MIN_TRIANGULATION_DEG).then_some(q)
+        })
+        .collect();
+    let mut added = Vec::new();
+    for (k, q) in found.into_iter().enumerate() {
+        let Some(q) = q else { continue };
+        let point = model.points.len();
+        model.points.push(q);
+        for (v, p) in &candidates[k] {
+            obs.push(MetricObs {
+                view: *v,
+                point,
+                x: *p,
+            });
+        }
+        added.push(k);
+    }
+    added
 }

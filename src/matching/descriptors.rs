@@ -1,49 +1,107 @@
 //! Descriptor matching with Lowe's ratio test and a mutual (cross) check.
 //!
-//! RootSIFT descriptors are unit vectors, so |a - b|^2 = 2 - 2 a.b and the nearest neighbours of
-//! every descriptor of image A among those of image B come from one matrix product S = A B^T
-//! (an SGEMM, `matrixmultiply`'s AVX/FMA kernels through nalgebra). The ratio test keeps
-//! d1 < ratio * d2, i.e. 2 - 2 s1 < ratio^2 (2 - 2 s2); the mutual check keeps a match only if
-//! it is also the best of its column. [`KdTreeMatcher`] (kiddo, exact k-d tree search) gives
-//! the same matches and is kept for the benchmark that decided against it in 128-D.
+//! RootSIFT descriptors are unit vectors stored as bytes q = round(512 d'), so the similarity
+//! of two of them is s = (q_a . q_b) / (|q_a| |q_b|) and |a - b|^2 = 2 - 2 s. The ratio test
+//! keeps d1 < ratio * d2, i.e. 2 - 2 s1 < ratio^2 (2 - 2 s2); the mutual check keeps a match
+//! only if it is also the best of its column.
+//!
+//! The dot products q_a . q_b are computed exactly, in integers (at most 128 * 255^2 < 2^24,
+//! so exact in f32 as well), and turned into s by the same two f32 products on every path:
+//! the matches do not depend on the SIMD width or the summation order, so a run gives the same
+//! matches bit for bit on any x86-64 or other CPU. One kernel, written once in plain Rust over
+//! register tiles of MR rows of A x NR rows of B, is compiled for AVX-512 VNNI (`vpdpwssd`:
+//! 32 multiply-adds an instruction), AVX2 (`vpmaddwd`) and the baseline, and chosen at run
+//! time. Each tile's similarities update the running best two of every row and the best of
+//! every column at once, so the full |A| x |B| similarity matrix (144 MB at 6000 x 6000) is
+//! never written. [`KdTreeMatcher`] (kiddo, exact k-d tree search) gives the same matches and
+//! is kept for the benchmark that decided against it in 128-D.
 
 use std::num::NonZero;
 
-use nalgebra::DMatrix;
-
 use crate::features::{ImageFeatures, DESCRIPTOR_LEN};
 
-/// Unit-norm f32 descriptors, row-major, one row per feature.
+/// Rows of A in a register tile.
+const MR: usize = 8;
+/// Rows of B in a register tile (two AVX-512 vectors of i32).
+const NR: usize = 32;
+/// Pairs of descriptor components (the kernel multiplies i16 pairs into i32 lanes).
+const KPAIRS: usize = DESCRIPTOR_LEN / 2;
+
+/// RootSIFT descriptors of one image, laid out for the matching kernel.
 #[derive(Debug, Clone)]
 pub struct Descriptors {
     pub rows: usize,
-    pub data: Vec<f32>,
+    /// The bytes widened to i16, row-major, padded with zero rows to a multiple of MR.
+    values: Vec<i16>,
+    /// The same, packed for the B side of a tile: blocks of NR rows, in each block for every
+    /// component pair k the NR rows' (q[2k], q[2k+1]); padded with zero rows to NR.
+    packed: Vec<i16>,
+    /// 1 / |q| per row, 0 on padding rows.
+    inv_norm: Vec<f32>,
+    /// 0 on real rows, -inf on padding rows (added to a similarity, it can never win).
+    bias: Vec<f32>,
+}
+
+fn padded(n: usize, to: usize) -> usize {
+    n.div_ceil(to).max(1) * to
 }
 
 impl Descriptors {
     pub fn from_features(f: &ImageFeatures) -> Descriptors {
         let rows = f.len();
-        let mut data = Vec::with_capacity(rows * DESCRIPTOR_LEN);
+        let pad = padded(rows, MR).max(padded(rows, NR));
+        let mut values = vec![0i16; pad * DESCRIPTOR_LEN];
+        let mut inv_norm = vec![0.0f32; pad];
+        let mut bias = vec![f32::NEG_INFINITY; pad];
         for i in 0..rows {
             let d = f.descriptor(i);
-            let norm = d
-                .iter()
-                .map(|&v| (v as f32) * (v as f32))
-                .sum::<f32>()
-                .sqrt()
-                .max(f32::MIN_POSITIVE);
-            data.extend(d.iter().map(|&v| v as f32 / norm));
+            let sq: u32 = d.iter().map(|&v| v as u32 * v as u32).sum();
+            inv_norm[i] = 1.0 / (sq as f32).sqrt().max(f32::MIN_POSITIVE);
+            bias[i] = 0.0;
+            for (k, &v) in d.iter().enumerate() {
+                values[i * DESCRIPTOR_LEN + k] = v as i16;
+            }
         }
-        Descriptors { rows, data }
+        let nb = padded(rows, NR);
+        let mut packed = vec![0i16; nb * DESCRIPTOR_LEN];
+        for j in 0..rows {
+            let (block, c) = (j / NR, j % NR);
+            for k in 0..KPAIRS {
+                let at = block * NR * DESCRIPTOR_LEN + k * 2 * NR + 2 * c;
+                packed[at] = values[j * DESCRIPTOR_LEN + 2 * k];
+                packed[at + 1] = values[j * DESCRIPTOR_LEN + 2 * k + 1];
+            }
+        }
+        Descriptors {
+            rows,
+            values,
+            packed,
+            inv_norm,
+            bias,
+        }
     }
 
-    pub fn row(&self, i: usize) -> &[f32] {
-        &self.data[i * DESCRIPTOR_LEN..(i + 1) * DESCRIPTOR_LEN]
+    /// The unit-norm descriptor of row i.
+    pub fn unit_row(&self, i: usize) -> [f32; DESCRIPTOR_LEN] {
+        let mut out = [0.0; DESCRIPTOR_LEN];
+        let q = &self.values[i * DESCRIPTOR_LEN..(i + 1) * DESCRIPTOR_LEN];
+        for (o, &v) in out.iter_mut().zip(q) {
+            *o = v as f32 * self.inv_norm[i];
+        }
+        out
     }
 
-    fn matrix(&self) -> DMatrix<f32> {
-        // Column-major 128 x rows: each column one descriptor, no copy of the layout needed.
-        DMatrix::from_column_slice(DESCRIPTOR_LEN, self.rows, &self.data)
+    /// All unit-norm descriptors, row-major (for the matcher benchmark's peers).
+    pub fn unit_rows(&self) -> Vec<f32> {
+        (0..self.rows).flat_map(|i| self.unit_row(i)).collect()
+    }
+
+    /// The cosine similarity of row i and `other`'s row j, exactly as the kernel computes it.
+    pub fn similarity(&self, i: usize, other: &Descriptors, j: usize) -> f32 {
+        let a = &self.values[i * DESCRIPTOR_LEN..(i + 1) * DESCRIPTOR_LEN];
+        let b = &other.values[j * DESCRIPTOR_LEN..(j + 1) * DESCRIPTOR_LEN];
+        let dot: i32 = a.iter().zip(b).map(|(&x, &y)| x as i32 * y as i32).sum();
+        (dot as f32 * self.inv_norm[i]) * other.inv_norm[j]
     }
 }
 
@@ -67,24 +125,259 @@ fn accept(b: &Best2, ratio2: f32) -> bool {
     d1 < ratio2 * d2
 }
 
-/// Brute-force matching by one SGEMM per pair: the matches (i in A, j in B).
+#[inline(always)]
+fn max(a: f32, b: f32) -> f32 {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+
+#[inline(always)]
+fn min(a: f32, b: f32) -> f32 {
+    if a < b {
+        a
+    } else {
+        b
+    }
+}
+
+/// Running state of a scan: per row of A the lane-wise best two (lane c sees B's rows
+/// j = c mod NR), per row of B the best row of A.
+struct Scan {
+    rows: Vec<Best2>,
+    col_i: Vec<u32>,
+}
+
+/// One register tile: acc[r][c] = A's row r . B's row c, for MR rows of A (row-major, 128
+/// i16 each) and NR rows of B (packed by component pairs). The baseline's plain loops.
+fn tile_baseline(a: &[i16], b: &[i16], acc: &mut [[i32; NR]; MR]) {
+    for k in 0..KPAIRS {
+        let bk = &b[k * 2 * NR..(k + 1) * 2 * NR];
+        for (r, row) in acc.iter_mut().enumerate() {
+            let x0 = a[r * DESCRIPTOR_LEN + 2 * k] as i32;
+            let x1 = a[r * DESCRIPTOR_LEN + 2 * k + 1] as i32;
+            for (c, v) in row.iter_mut().enumerate() {
+                *v += x0 * bk[2 * c] as i32 + x1 * bk[2 * c + 1] as i32;
+            }
+        }
+    }
+}
+
+/// The pair (a[2k], a[2k+1]) of row r as one i32, to broadcast.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn pair(a: &[i16], r: usize, k: usize) -> i32 {
+    let i = r * DESCRIPTOR_LEN + 2 * k;
+    (a[i] as u16 as u32 | ((a[i + 1] as u16 as u32) << 16)) as i32
+}
+
+/// AVX-512 VNNI: `vpdpwssd` multiplies 32 i16 pairs and adds them to 16 i32 lanes; the
+/// 8 x 32 tile is 16 accumulators.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+fn tile_avx512(a: &[i16], b: &[i16], acc: &mut [[i32; NR]; MR]) {
+    use std::arch::x86_64::*;
+    assert!(a.len() >= MR * DESCRIPTOR_LEN && b.len() >= NR * DESCRIPTOR_LEN);
+    let mut v = [[_mm512_setzero_si512(); 2]; MR];
+    for k in 0..KPAIRS {
+        // SAFETY: the assertion above bounds both 64-byte reads of B's pair k.
+        let (b0, b1) = unsafe {
+            let p = b.as_ptr().add(k * 2 * NR);
+            (
+                _mm512_loadu_si512(p.cast()),
+                _mm512_loadu_si512(p.add(32).cast()),
+            )
+        };
+        for (r, vr) in v.iter_mut().enumerate() {
+            let x = _mm512_set1_epi32(pair(a, r, k));
+            vr[0] = _mm512_dpwssd_epi32(vr[0], x, b0);
+            vr[1] = _mm512_dpwssd_epi32(vr[1], x, b1);
+        }
+    }
+    for (row, vr) in acc.iter_mut().zip(&v) {
+        // SAFETY: each row of acc holds 32 i32, two 64-byte stores.
+        unsafe {
+            _mm512_storeu_si512(row.as_mut_ptr().cast(), vr[0]);
+            _mm512_storeu_si512(row.as_mut_ptr().add(16).cast(), vr[1]);
+        }
+    }
+}
+
+/// AVX2: `vpmaddwd` multiplies 16 i16 pairs into 8 i32 lanes; two rows of A at a time keep
+/// the 8 accumulators and B's 4 vectors in the 16 registers.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn tile_avx2(a: &[i16], b: &[i16], acc: &mut [[i32; NR]; MR]) {
+    use std::arch::x86_64::*;
+    assert!(a.len() >= MR * DESCRIPTOR_LEN && b.len() >= NR * DESCRIPTOR_LEN);
+    for r0 in (0..MR).step_by(2) {
+        let mut v = [[_mm256_setzero_si256(); 4]; 2];
+        for k in 0..KPAIRS {
+            // SAFETY: the assertion above bounds the four 32-byte reads of B's pair k.
+            let bv: [__m256i; 4] = unsafe {
+                let p = b.as_ptr().add(k * 2 * NR);
+                std::array::from_fn(|c| _mm256_loadu_si256(p.add(16 * c).cast()))
+            };
+            for (rr, vr) in v.iter_mut().enumerate() {
+                let x = _mm256_set1_epi32(pair(a, r0 + rr, k));
+                for c in 0..4 {
+                    vr[c] = _mm256_add_epi32(vr[c], _mm256_madd_epi16(x, bv[c]));
+                }
+            }
+        }
+        for (rr, vr) in v.iter().enumerate() {
+            for (c, &x) in vr.iter().enumerate() {
+                // SAFETY: acc[r0 + rr] holds 32 i32; c < 4 selects 8 of them.
+                unsafe { _mm256_storeu_si256(acc[r0 + rr].as_mut_ptr().add(8 * c).cast(), x) };
+            }
+        }
+    }
+}
+
+/// The scan over every tile, given the tile kernel.
+#[inline(always)]
+fn scan_impl(
+    a: &Descriptors,
+    b: &Descriptors,
+    tile: impl Fn(&[i16], &[i16], &mut [[i32; NR]; MR]),
+) -> Scan {
+    let nb = padded(b.rows, NR);
+    let mut col_s = vec![f32::NEG_INFINITY; nb];
+    let mut col_i = vec![u32::MAX; nb];
+    let mut rows = Vec::with_capacity(a.rows + MR);
+    for i0 in (0..a.rows).step_by(MR) {
+        let a_tile = &a.values[i0 * DESCRIPTOR_LEN..(i0 + MR) * DESCRIPTOR_LEN];
+        let ia: [f32; MR] = std::array::from_fn(|r| a.inv_norm[i0 + r]);
+        let ba: [f32; MR] = std::array::from_fn(|r| a.bias[i0 + r]);
+        let mut b1 = [[f32::NEG_INFINITY; NR]; MR];
+        let mut b2 = [[f32::NEG_INFINITY; NR]; MR];
+        let mut bj = [[0u32; NR]; MR];
+        for j0 in (0..nb).step_by(NR) {
+            let b_tile = &b.packed[j0 * DESCRIPTOR_LEN..(j0 + NR) * DESCRIPTOR_LEN];
+            let mut acc = [[0i32; NR]; MR];
+            tile(a_tile, b_tile, &mut acc);
+            let ib = &b.inv_norm[j0..j0 + NR];
+            let bb = &b.bias[j0..j0 + NR];
+            let cs = &mut col_s[j0..j0 + NR];
+            let ci = &mut col_i[j0..j0 + NR];
+            for r in 0..MR {
+                for c in 0..NR {
+                    let s = (acc[r][c] as f32 * ia[r]) * ib[c] + (bb[c] + ba[r]);
+                    let better = s > b1[r][c];
+                    b2[r][c] = max(b2[r][c], min(s, b1[r][c]));
+                    bj[r][c] = if better { (j0 + c) as u32 } else { bj[r][c] };
+                    b1[r][c] = max(b1[r][c], s);
+                    // Rows ascend, so a strict > keeps the first best row on ties.
+                    let col_better = s > cs[c];
+                    cs[c] = if col_better { s } else { cs[c] };
+                    ci[c] = if col_better { (i0 + r) as u32 } else { ci[c] };
+                }
+            }
+        }
+        for r in 0..MR.min(a.rows - i0) {
+            // Merge the lanes: the multiset's top two, and the smallest column holding the top.
+            let s1 = b1[r].iter().copied().fold(f32::NEG_INFINITY, max);
+            let mut j = u32::MAX;
+            let mut s2 = f32::NEG_INFINITY;
+            let mut seen_top = false;
+            for c in 0..NR {
+                if b1[r][c] == s1 {
+                    j = j.min(bj[r][c]);
+                    if seen_top {
+                        s2 = s1;
+                    }
+                    seen_top = true;
+                } else {
+                    s2 = max(s2, b1[r][c]);
+                }
+                s2 = max(s2, b2[r][c]);
+            }
+            rows.push(Best2 {
+                s1,
+                s2,
+                j: j as usize,
+            });
+        }
+    }
+    Scan { rows, col_i }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+fn scan_avx512(a: &Descriptors, b: &Descriptors) -> Scan {
+    scan_impl(a, b, |x, y, acc| tile_avx512(x, y, acc))
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn scan_avx2(a: &Descriptors, b: &Descriptors) -> Scan {
+    scan_impl(a, b, |x, y, acc| tile_avx2(x, y, acc))
+}
+
+fn scan_baseline(a: &Descriptors, b: &Descriptors) -> Scan {
+    scan_impl(a, b, tile_baseline)
+}
+
+/// Which compiled copy of the kernel this CPU runs.
+pub fn kernel_name() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if is_x86_feature_detected!("avx512vnni") && is_x86_feature_detected!("avx512bw") {
+            return "avx512-vnni";
+        }
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            return "avx2";
+        }
+    }
+    "baseline"
+}
+
+fn scan(a: &Descriptors, b: &Descriptors) -> Scan {
+    #[cfg(target_arch = "x86_64")]
+    {
+        match kernel_name() {
+            // SAFETY: the CPU was just checked for these features.
+            "avx512-vnni" => return unsafe { scan_avx512(a, b) },
+            // SAFETY: as above.
+            "avx2" => return unsafe { scan_avx2(a, b) },
+            _ => {}
+        }
+    }
+    scan_baseline(a, b)
+}
+
+/// Brute-force matching: the matches (i in A, j in B).
 pub fn match_brute_force(a: &Descriptors, b: &Descriptors, test: RatioTest) -> Vec<(u32, u32)> {
     if a.rows < 2 || b.rows < 2 {
         return Vec::new();
     }
-    // S^T = B^T A: column i holds the similarities of A's descriptor i to all of B.
-    let s = b.matrix().transpose() * a.matrix();
-    let (nb, na) = (b.rows, a.rows);
-    let mut col_best = vec![(f32::NEG_INFINITY, usize::MAX); nb];
-    let mut rows = Vec::with_capacity(na);
-    for i in 0..na {
-        let col = &s.as_slice()[i * nb..(i + 1) * nb];
+    let scan = scan(a, b);
+    let ratio2 = test.ratio * test.ratio;
+    scan.rows
+        .iter()
+        .enumerate()
+        .filter(|(i, r)| accept(r, ratio2) && (!test.mutual || scan.col_i[r.j] as usize == *i))
+        .map(|(i, r)| (i as u32, r.j as u32))
+        .collect()
+}
+
+/// The same matches by a plain scalar scan over every pair (the kernel's reference in tests).
+pub fn match_reference(a: &Descriptors, b: &Descriptors, test: RatioTest) -> Vec<(u32, u32)> {
+    if a.rows < 2 || b.rows < 2 {
+        return Vec::new();
+    }
+    let mut col_best = vec![(f32::NEG_INFINITY, usize::MAX); b.rows];
+    let mut rows = Vec::with_capacity(a.rows);
+    for i in 0..a.rows {
         let mut best = Best2 {
             s1: f32::NEG_INFINITY,
             s2: f32::NEG_INFINITY,
             j: 0,
         };
-        for (j, &v) in col.iter().enumerate() {
+        for (j, cb) in col_best.iter_mut().enumerate() {
+            let v = a.similarity(i, b, j);
             if v > best.s1 {
                 best.s2 = best.s1;
                 best.s1 = v;
@@ -92,16 +385,12 @@ pub fn match_brute_force(a: &Descriptors, b: &Descriptors, test: RatioTest) -> V
             } else if v > best.s2 {
                 best.s2 = v;
             }
-            if v > col_best[j].0 {
-                col_best[j] = (v, i);
+            if v > cb.0 {
+                *cb = (v, i);
             }
         }
         rows.push(best);
     }
-    collect(&rows, &col_best, test)
-}
-
-fn collect(rows: &[Best2], col_best: &[(f32, usize)], test: RatioTest) -> Vec<(u32, u32)> {
     let ratio2 = test.ratio * test.ratio;
     rows.iter()
         .enumerate()
@@ -117,13 +406,7 @@ pub struct KdTreeMatcher {
 
 impl KdTreeMatcher {
     pub fn new(b: &Descriptors) -> Self {
-        let points: Vec<[f32; DESCRIPTOR_LEN]> = (0..b.rows)
-            .map(|j| {
-                let mut p = [0.0; DESCRIPTOR_LEN];
-                p.copy_from_slice(b.row(j));
-                p
-            })
-            .collect();
+        let points: Vec<[f32; DESCRIPTOR_LEN]> = (0..b.rows).map(|j| b.unit_row(j)).collect();
         KdTreeMatcher {
             tree: kiddo::ImmutableKdTree::new_from_slice(&points),
         }
@@ -141,16 +424,14 @@ impl KdTreeMatcher {
         let ratio2 = test.ratio * test.ratio;
         let mut out = Vec::new();
         for i in 0..a.rows {
-            let mut q = [0.0; DESCRIPTOR_LEN];
-            q.copy_from_slice(a.row(i));
+            let q = a.unit_row(i);
             let nn = self.tree.nearest_n::<kiddo::SquaredEuclidean>(&q, two);
             if nn.len() < 2 || nn[0].distance >= ratio2 * nn[1].distance {
                 continue;
             }
             let j = nn[0].item as usize;
             if test.mutual {
-                let mut p = [0.0; DESCRIPTOR_LEN];
-                p.copy_from_slice(b.row(j));
+                let p = b.unit_row(j);
                 let back_nn = back.tree.nearest_one::<kiddo::SquaredEuclidean>(&p);
                 if back_nn.item as usize != i {
                     continue;
@@ -182,6 +463,71 @@ mod tests {
         ImageFeatures {
             keypoints: vec![k; n],
             descriptors,
+        }
+    }
+
+    const TEST: RatioTest = RatioTest {
+        ratio: 0.8,
+        mutual: true,
+    };
+
+    #[test]
+    fn every_compiled_kernel_gives_the_reference_matches() {
+        // Sizes off the tile multiples, few distinct byte values (ties on purpose) and planted
+        // near-copies, so that rows, columns, padding and tie-breaking are all exercised.
+        for &(na, nb, seed) in &[(2, 2, 3u64), (37, 61, 4), (300, 401, 5), (129, 33, 6)] {
+            let fa = random_features(na, seed);
+            let mut fb = random_features(nb, seed + 100);
+            for i in 0..na.min(nb) / 3 {
+                let j = (5 * i + 1) % nb;
+                let src: Vec<u8> = fa.descriptor(i).to_vec();
+                fb.descriptors[j * DESCRIPTOR_LEN..(j + 1) * DESCRIPTOR_LEN].copy_from_slice(&src);
+                if i % 4 == 0 {
+                    // An exact tie, NR rows apart (another lane): no match may survive it.
+                    let j2 = (j + NR) % nb;
+                    fb.descriptors[j2 * DESCRIPTOR_LEN..(j2 + 1) * DESCRIPTOR_LEN]
+                        .copy_from_slice(&src);
+                }
+            }
+            let (a, b) = (
+                Descriptors::from_features(&fa),
+                Descriptors::from_features(&fb),
+            );
+            for test in [
+                TEST,
+                RatioTest {
+                    ratio: 0.95,
+                    mutual: false,
+                },
+            ] {
+                let reference = match_reference(&a, &b, test);
+                assert!(na < 30 || !reference.is_empty());
+                let run = |s: &Scan| -> Vec<(u32, u32)> {
+                    let ratio2 = test.ratio * test.ratio;
+                    s.rows
+                        .iter()
+                        .enumerate()
+                        .filter(|(i, r)| {
+                            accept(r, ratio2) && (!test.mutual || s.col_i[r.j] as usize == *i)
+                        })
+                        .map(|(i, r)| (i as u32, r.j as u32))
+                        .collect()
+                };
+                assert_eq!(run(&scan_baseline(&a, &b)), reference, "baseline {na}x{nb}");
+                assert_eq!(
+                    match_brute_force(&a, &b, test),
+                    reference,
+                    "dispatched {na}x{nb}"
+                );
+                #[cfg(target_arch = "x86_64")]
+                {
+                    if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                        // SAFETY: checked just above.
+                        let s = unsafe { scan_avx2(&a, &b) };
+                        assert_eq!(run(&s), reference, "avx2 {na}x{nb}");
+                    }
+                }
+            }
         }
     }
 

@@ -42,7 +42,16 @@ pub struct PairReport {
     pub fundamental: [[f64; 3]; 3],
     /// Verified matches / putative matches.
     pub inlier_ratio: f64,
+    /// Median image distance between the two ends of the putative matches, px.
+    #[serde(default)]
+    pub median_shift_px: f64,
 }
+
+/// Pairs whose putative matches moved less than this (median, px) show the same view: below a
+/// pixel of motion no epipolar geometry can be told from another at the inlier threshold.
+pub const STILL_PAIR_PX: f64 = 1.0;
+/// The start of the reason given to such a pair.
+pub const STILL_PAIR_REASON: &str = "the two images show the same view";
 
 /// A 2-D index of one image's keypoints for guided matching.
 pub struct KeypointIndex {
@@ -116,12 +125,29 @@ pub fn verify_pair(
         reason: None,
         fundamental: [[0.0; 3]; 3],
         inlier_ratio: 0.0,
+        median_shift_px: 0.0,
     };
+    let mut shifts: Vec<f64> = putative
+        .iter()
+        .map(|&(i, j)| {
+            let (p, q) = (&va.keypoints[i as usize], &vb.keypoints[j as usize]);
+            ((p.x - q.x) as f64).hypot((p.y - q.y) as f64)
+        })
+        .collect();
+    shifts.sort_by(|x, y| x.total_cmp(y));
+    report.median_shift_px = shifts.get(shifts.len() / 2).copied().unwrap_or(0.0);
     if putative.len() < o.min_inliers {
         report.reason = Some(format!(
             "{} putative matches, fewer than {}",
             putative.len(),
             o.min_inliers
+        ));
+        return (report, Vec::new());
+    }
+    if report.median_shift_px < STILL_PAIR_PX {
+        report.reason = Some(format!(
+            "{STILL_PAIR_REASON}: the median feature moved {:.2} px (under {STILL_PAIR_PX} px, the camera did not move)",
+            report.median_shift_px
         ));
         return (report, Vec::new());
     }
@@ -230,14 +256,9 @@ fn guided(
         if candidates.is_empty() {
             continue;
         }
-        let da = va.descriptors.row(i);
         let (mut d1, mut d2, mut best) = (f32::INFINITY, f32::INFINITY, 0usize);
         for &j in &candidates {
-            let s: f32 = da
-                .iter()
-                .zip(vb.descriptors.row(j))
-                .map(|(x, y)| x * y)
-                .sum();
+            let s = va.descriptors.similarity(i, vb.descriptors, j);
             let d = (2.0 - 2.0 * s).max(0.0);
             if d < d1 {
                 d2 = d1;

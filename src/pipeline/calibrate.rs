@@ -60,7 +60,26 @@ pub struct CalibrationArtifact {
     /// predicts with exp([w, t]) hand_i_from_base (all zero when the poses are held fixed).
     #[serde(default)]
     pub pose_corrections: Vec<[f64; 6]>,
+    /// The self-check: every `holdout_every`-th view predicted from its robot pose by a fit
+    /// without it (`None` where switched off or too few views).
+    #[serde(default)]
+    pub holdout: Option<crate::calibrate::Holdout>,
+    /// The verdict: what the checks found, worst first (empty: calibrated, no warning).
+    #[serde(default)]
+    pub warnings: Vec<String>,
 }
+
+/// The hold-out's median prediction error, as a share of the image diagonal, above which the
+/// calibration is refused: predictions of new views that far off make it of no use for any
+/// task (at a working distance of 0.5 m, 5% of a 60 deg field of view is some 3 cm).
+pub const HOLDOUT_REFUSE_SHARE: f64 = 0.05;
+/// ... and above which it is calibrated with a warning.
+pub const HOLDOUT_WARN_SHARE: f64 = 0.01;
+/// A fit that ends this far from the upgrade's start (relative focal length change, principal
+/// point shift as a share of the diagonal) is reported: the start was poor, or the fit found
+/// another solution.
+const FAR_FROM_START_FOCAL: f64 = 0.25;
+const FAR_FROM_START_PP_SHARE: f64 = 0.1;
 
 /// Where the fit started (the upgrade's values), to see what the bundle adjustment changed.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -88,6 +107,15 @@ pub enum CalibrateError {
     },
     #[error("the metric fit ended with a calibration that cannot be right: {findings}. Check the pose file (--pose-direction, --length-unit) and the order of images and poses")]
     Implausible { findings: String },
+    #[error("the calibration does not predict views it did not see: fitted without every {every}th view ({test} views), it predicts those views' points {median:.1} px off (median; limit {limit:.1} px, {share:.0}% of the image diagonal), while it fits its own views to {fit:.2} px RMS. The robot poses and the images disagree: check the pose file (--pose-direction, --length-unit), the order of images and poses, and that the camera is rigidly fixed to the hand")]
+    PoorPrediction {
+        every: usize,
+        test: usize,
+        median: f64,
+        limit: f64,
+        share: f64,
+        fit: f64,
+    },
 }
 
 /// Each image's camera pose through its reported robot pose and the calibrated hand-eye
@@ -110,6 +138,8 @@ pub struct MetricProblem {
     pub hand_from_base: Vec<Rigid>,
     /// The track id of each model point.
     pub track_of_point: Vec<usize>,
+    /// The tracks without a model point: (track id, its observations as (view, pixel)).
+    pub other_tracks: Vec<(usize, Vec<(usize, [f64; 2])>)>,
 }
 
 pub fn metric_problem(
@@ -146,6 +176,23 @@ pub fn metric_problem(
         .iter()
         .map(|f| f.base_from_hand.inverse())
         .collect();
+    let mut in_model = vec![false; tracks.len()];
+    for &t in &track_of_point {
+        if let Some(f) = in_model.get_mut(t) {
+            *f = true;
+        }
+    }
+    let other_tracks = tracks
+        .iter()
+        .enumerate()
+        .filter(|(t, track)| !in_model[*t] && track.len() >= 2)
+        .map(|(t, track)| {
+            (
+                t,
+                track.iter().map(|o| (o.0 as usize, [o.2, o.3])).collect(),
+            )
+        })
+        .collect();
     Ok(MetricProblem {
         model: MetricModel {
             intrinsics: up.intrinsics,
@@ -159,6 +206,7 @@ pub fn metric_problem(
         obs,
         hand_from_base,
         track_of_point,
+        other_tracks,
     })
 }
 
@@ -214,20 +262,60 @@ impl Stage for CalibrateStage {
             mut model,
             mut obs,
             hand_from_base,
-            track_of_point,
+            mut track_of_point,
+            other_tracks,
         } = metric_problem(ctx.ws, &poses, &up)?;
         if !ctx.config.calibrate.skew {
             model.intrinsics.skew = 0.0;
         }
         let total = obs.len();
         let start = model.intrinsics;
-        let report = fit(
+        let all_obs = obs.clone();
+        // Views the projective stage left weak (or out) get their other tracks through the
+        // robot poses after a first fit, and the fit runs again from where it stopped; the
+        // noise levels are estimated in the last fit only.
+        let mut per_view = vec![0usize; poses.frames.len()];
+        for ob in &obs {
+            per_view[ob.view] += 1;
+        }
+        let weak_views = per_view
+            .iter()
+            .any(|&n| n < crate::calibrate::WEAK_VIEW_OBSERVATIONS);
+        let first_options = crate::calibrate::CalibrateOptions {
+            estimate_noise: ctx.config.calibrate.estimate_noise && !weak_views,
+            ..ctx.config.calibrate.clone()
+        };
+        let mut report = fit(
             &mut model,
             &mut obs,
             &hand_from_base,
             poses.frames.len(),
+            &first_options,
+        );
+        let candidates: Vec<Vec<(usize, [f64; 2])>> =
+            other_tracks.iter().map(|(_, o)| o.clone()).collect();
+        let added = crate::calibrate::add_weak_view_tracks(
+            &mut model,
+            &mut obs,
+            &hand_from_base,
+            &candidates,
             &ctx.config.calibrate,
         );
+        let mut all_obs = all_obs;
+        if !added.is_empty() {
+            let first = all_obs.len();
+            all_obs.extend(obs.iter().filter(|ob| ob.point >= track_of_point.len()));
+            track_of_point.extend(added.iter().map(|&k| other_tracks[k].0));
+            tracing::debug!(target: "armcal::calibrate", tracks = added.len(), observations = all_obs.len() - first, "tracks of weak views added through the robot poses");
+            obs = all_obs.clone();
+            report = fit(
+                &mut model,
+                &mut obs,
+                &hand_from_base,
+                poses.frames.len(),
+                &ctx.config.calibrate,
+            );
+        }
         if report.observations < MIN_OBSERVATIONS_PER_PARAMETER * crate::calibrate::GLOBALS {
             return Err(CalibrateError::LostObservations {
                 kept: report.observations,
@@ -276,6 +364,72 @@ impl Stage for CalibrateStage {
             }
             .into());
         }
+        let diagonal = (feats.width as f64).hypot(feats.height as f64);
+        let mut warnings = Vec::new();
+        let focal_change = ((c_fit.alpha_u / start.alpha_u - 1.0).abs())
+            .max((c_fit.alpha_v / start.alpha_v - 1.0).abs());
+        let pp_shift = (c_fit.u0 - start.u0).hypot(c_fit.v0 - start.v0);
+        if focal_change > FAR_FROM_START_FOCAL || pp_shift > FAR_FROM_START_PP_SHARE * diagonal {
+            warnings.push(format!(
+                "the fit moved far from the upgrade's start (focal length by {:.0}%, principal point by {:.0} px): check the hold-out below",
+                100.0 * focal_change,
+                pp_shift
+            ));
+        }
+        let every = ctx.config.calibrate.holdout_every;
+        let holdout = if every >= 2 {
+            let mut warm = model.clone();
+            warm.pose_corrections = Vec::new();
+            // The noise levels are the robot's and the camera's: the hold-out's fit weighs with
+            // the ones the full fit estimated.
+            let mut held = ctx.config.calibrate.clone();
+            if let Some(n) = report.noise {
+                held.estimate_noise = false;
+                held.image_sigma_px = n.image_px;
+                held.pose_prior_deg = Some(n.pose_deg);
+                held.pose_prior_mm = Some(n.pose_mm);
+            }
+            crate::calibrate::holdout(
+                &warm,
+                &all_obs,
+                &hand_from_base,
+                poses.frames.len(),
+                every,
+                &held,
+            )
+        } else {
+            None
+        };
+        if let Some(h) = &holdout {
+            let median = h.prediction.median_px;
+            if !(median <= HOLDOUT_REFUSE_SHARE * diagonal) {
+                return Err(CalibrateError::PoorPrediction {
+                    every,
+                    test: h.test_views,
+                    median,
+                    limit: HOLDOUT_REFUSE_SHARE * diagonal,
+                    share: 100.0 * HOLDOUT_REFUSE_SHARE,
+                    fit: h.fit_rms_px,
+                }
+                .into());
+            }
+            if median > HOLDOUT_WARN_SHARE * diagonal {
+                warnings.insert(0, format!(
+                    "views left out of the fit are predicted {median:.1} px off (median; more than {:.0}% of the image diagonal, {:.1} px): the robot poses and the images agree only roughly",
+                    100.0 * HOLDOUT_WARN_SHARE,
+                    HOLDOUT_WARN_SHARE * diagonal
+                ));
+            }
+        }
+        if let Some(n) = report.noise.filter(|n| n.at_bound) {
+            warnings.push(format!(
+                "the robot pose noise estimate reached a bound ({:.4} deg, {:.3} mm per axis; bounds {:?} deg, {:?} mm)",
+                n.pose_deg,
+                n.pose_mm,
+                crate::calibrate::POSE_NOISE_DEG,
+                crate::calibrate::POSE_NOISE_MM
+            ));
+        }
         let std_dev: std::collections::BTreeMap<String, f64> = PARAM_NAMES
             .iter()
             .zip(&report.std_dev)
@@ -305,6 +459,8 @@ impl Stage for CalibrateStage {
             },
             motion_check: motion,
             pose_corrections: model.pose_corrections.clone(),
+            holdout,
+            warnings,
         };
         ctx.write_json(CALIBRATION_FILE, &art)?;
         ctx.write("points.ply", ply(&model.points).as_bytes())?;
@@ -327,6 +483,8 @@ impl Stage for CalibrateStage {
             "k1": art.distortion.k1,
             "hand_from_cam_translation_mm": art.hand_eye.hand_from_cam_translation_mm,
             "observations": art.fit.observations,
+            "holdout_median_px": art.holdout.as_ref().map(|h| h.prediction.median_px),
+            "warnings": art.warnings.len(),
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
@@ -340,7 +498,22 @@ impl Stage for CalibrateStage {
             .rotation
             .scaled_axis()
             .map(f64::to_degrees);
-        Ok(vec![
+        let mut lines = vec![match a.warnings.len() {
+            0 => "verdict: calibrated".to_string(),
+            n => format!(
+                "verdict: calibrated, with {n} warning{}",
+                if n == 1 { "" } else { "s" }
+            ),
+        }];
+        lines.extend(a.warnings.iter().map(|w| format!("warning: {w}")));
+        lines.push(match &a.holdout {
+            Some(h) => format!(
+                "self-check: fitted without every {}th view, the {} views left out are predicted from their robot poses {:.2} px off (median; 90% within {:.2} px, over {} observations)",
+                h.every, h.test_views, h.prediction.median_px, h.prediction.p90_px, h.prediction.count
+            ),
+            None => "self-check: none (calibrate.holdout_every is off, or too few views to leave some out)".to_string(),
+        });
+        lines.extend(vec![
             "| alpha_u | alpha_v | alpha_u/alpha_v | r | u0 | v0 |".into(),
             format!(
                 "| {:.2} +- {:.2} | {:.2} +- {:.2} | {:.4} | {:.2} +- {:.2} | {:.2} +- {:.2} | {:.2} +- {:.2} |",
@@ -360,7 +533,21 @@ impl Stage for CalibrateStage {
                     _ => "robot poses held fixed".to_string(),
                 }
             ),
-        ])
+            match &a.fit.noise {
+                Some(n) if n.rounds > 0 => format!(
+                    "noise estimated from the fit ({} rounds{}): image {:.3} px, robot poses {:.4} deg and {:.3} mm per axis",
+                    n.rounds,
+                    if n.at_bound { ", at a bound" } else { "" },
+                    n.image_px, n.pose_deg, n.pose_mm
+                ),
+                Some(n) => format!(
+                    "noise as set: image {:.3} px, robot poses {:.4} deg and {:.3} mm per axis",
+                    n.image_px, n.pose_deg, n.pose_mm
+                ),
+                None => "noise: image residuals unweighted (poses held)".to_string(),
+            },
+        ]);
+        Ok(lines)
     }
 }
 

@@ -21,9 +21,8 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
-use crate::calibrate::{fit, MetricModel, MetricObs};
 use crate::classical::corners::reversed;
-use crate::classical::{is_held_out, pnp, ErrorSummary};
+use crate::classical::{pnp, ErrorSummary};
 use crate::geometry::rotation::angle_between_deg;
 use crate::geometry::{Camera, Distortion, Intrinsics, Rigid, RigidMatrix};
 use crate::options::Config;
@@ -185,95 +184,36 @@ fn truth_error(
     }
 }
 
-/// armcal's hold-out: the metric fit on the training images' observations (points seen in at
-/// least two of them), then the held-out images' observations of those points predicted from
-/// the robot poses as reported.
+/// armcal's hold-out (crate::calibrate::holdout) from the upgrade's start.
 fn armcal_holdout(
     problem: &MetricProblem,
     config: &Config,
     every: usize,
     views: usize,
 ) -> Option<HoldoutResult> {
-    let mut train_count = vec![0usize; problem.model.points.len()];
-    for o in &problem.obs {
-        if !is_held_out(o.view, every) {
-            train_count[o.point] += 1;
-        }
-    }
-    let mut new_index = vec![usize::MAX; problem.model.points.len()];
-    let mut points = Vec::new();
-    for (k, p) in problem.model.points.iter().enumerate() {
-        if train_count[k] >= 2 {
-            new_index[k] = points.len();
-            points.push(*p);
-        }
-    }
-    let remap = |o: &MetricObs| MetricObs {
-        view: o.view,
-        point: new_index[o.point],
-        x: o.x,
-    };
-    let mut train: Vec<MetricObs> = problem
-        .obs
-        .iter()
-        .filter(|o| new_index[o.point] != usize::MAX && !is_held_out(o.view, every))
-        .map(remap)
-        .collect();
-    let test: Vec<MetricObs> = problem
-        .obs
-        .iter()
-        .filter(|o| new_index[o.point] != usize::MAX && is_held_out(o.view, every))
-        .map(remap)
-        .collect();
-    let test_views = (0..views).filter(|&v| is_held_out(v, every)).count();
-    if test.is_empty() || test_views == 0 {
-        return None;
-    }
-    let mut model = MetricModel {
-        points,
-        pose_corrections: Vec::new(),
-        ..problem.model.clone()
-    };
+    let mut start = problem.model.clone();
     if !config.calibrate.skew {
-        model.intrinsics.skew = 0.0;
+        start.intrinsics.skew = 0.0;
     }
-    let report = fit(
-        &mut model,
-        &mut train,
+    let h = crate::calibrate::holdout(
+        &start,
+        &problem.obs,
         &problem.hand_from_base,
         views,
+        every,
         &config.calibrate,
-    );
-    let cam = Camera {
-        width: 0,
-        height: 0,
-        intrinsics: model.intrinsics,
-        distortion: model.distortion,
-    };
-    // Only points the fit kept: one whose training observations it removed as outliers keeps
-    // its start position and would be predicted from that.
-    let mut kept = vec![0usize; model.points.len()];
-    for o in &train {
-        kept[o.point] += 1;
-    }
-    let errors: Vec<f64> = test
-        .iter()
-        .filter(|o| kept[o.point] >= 2)
-        .map(|o| {
-            cam.project(
-                &(model.cam_from_hand * (problem.hand_from_base[o.view] * model.points[o.point])),
-            )
-            .map(|p| (p.x - o.x[0]).hypot(p.y - o.x[1]))
-            .unwrap_or(f64::INFINITY)
-        })
-        .collect();
-    Some(HoldoutResult {
+    )?;
+    Some(holdout_row(&h))
+}
+
+fn holdout_row(h: &crate::calibrate::Holdout) -> HoldoutResult {
+    HoldoutResult {
         method: "armcal (pattern-free)".into(),
-        train_views: views - test_views,
-        test_views,
-        fit_rms_px: report.rms_px,
-        prediction: ErrorSummary::of(&errors),
-    })
+        train_views: h.train_views,
+        test_views: h.test_views,
+        fit_rms_px: h.fit_rms_px,
+        prediction: h.prediction.clone(),
+    }
 }
 
 fn classical_rows(c: &ClassicalArtifact) -> Vec<Row> {
@@ -636,9 +576,16 @@ pub fn compare(ws: &Workspace, config: &Config) -> Result<CompareArtifact, Error
     let every = config.compare.holdout_every;
     let mut holdout = Vec::new();
     if every >= 2 {
-        let problem = metric_problem(ws, &poses, &up)?;
-        if let Some(h) = armcal_holdout(&problem, config, every, poses.frames.len()) {
-            holdout.push(h);
+        // The calibrate stage's own check where it held out the same views; otherwise the
+        // same check from the upgrade's start.
+        match calib.holdout.as_ref().filter(|h| h.every == every) {
+            Some(h) => holdout.push(holdout_row(h)),
+            None => {
+                let problem = metric_problem(ws, &poses, &up)?;
+                if let Some(h) = armcal_holdout(&problem, config, every, poses.frames.len()) {
+                    holdout.push(h);
+                }
+            }
         }
         if let Some(h) = classical.as_ref().and_then(|c| c.holdout.as_ref()) {
             holdout.push(HoldoutResult {

@@ -124,7 +124,29 @@ impl Stage for InitStage {
             ctx.config.projective.min_resection_inliers,
         );
         let cause = || -> Result<String, Error> {
-            // Featureless images are the first thing to rule out.
+            // Images that do not move are the first thing to rule out (copies of one image, or
+            // a robot that did not move while the camera took them).
+            let matched: Vec<&crate::matching::verify::PairReport> = pairs
+                .pairs
+                .iter()
+                .filter(|p| p.putative >= ctx.config.matching.min_inliers)
+                .collect();
+            let still = matched
+                .iter()
+                .filter(|p| {
+                    p.reason
+                        .as_deref()
+                        .is_some_and(|r| r.starts_with(crate::matching::verify::STILL_PAIR_REASON))
+                })
+                .count();
+            if still > 0 && 2 * still >= matched.len() {
+                return Ok(format!(
+                    "the images do not move: {still} of {} matched pairs show the same view (their features moved under {} px); the camera must move between images: check that the images are not copies of one, and that the robot moved while they were taken",
+                    matched.len(),
+                    crate::matching::verify::STILL_PAIR_PX
+                ));
+            }
+            // Featureless images are the next thing to rule out.
             let feats: super::features::FeaturesArtifact = ctx
                 .ws
                 .read_json("features", super::features::FEATURES_FILE)?;

@@ -34,7 +34,11 @@ pub struct PosesArtifact {
 
 /// Reads and pairs the images and the poses: the pure part of the `poses` stage.
 pub fn load_frames(config: &Config) -> Result<PosesArtifact, Error> {
-    let images = list_images(&config.inputs.images)?;
+    let folder = crate::imageio::scan_images(&config.inputs.images)?;
+    for (name, why) in &folder.skipped {
+        tracing::debug!(target: "armcal::poses", "skipped {name} in the images folder: {why}");
+    }
+    let images = folder.names;
     let format = match config.poses.format {
         PoseFormat::Auto => poses::detect_format(&config.inputs.poses)?,
         f => f,

@@ -252,6 +252,8 @@ pub enum PoseError {
     UnknownFormat { path: PathBuf, reason: String },
     #[error("{path} holds no poses")]
     Empty { path: PathBuf },
+    #[error("the poses folder {path} holds no .yaml or .yml files (a folder is read as ViSP's one pose file per image){candidates}; a pose file can be passed instead of a folder")]
+    NoPoseFiles { path: PathBuf, candidates: String },
 }
 
 /// Reads a pose file (or, for ViSP, a folder of pose files) into `base_from_hand` poses in mm.

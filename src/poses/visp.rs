@@ -44,11 +44,45 @@ pub(crate) fn read(path: &Path, units: &Units) -> Result<Vec<PoseRecord>, PoseEr
             })
             .collect();
         files.sort_by(|a, b| natural_cmp(&a.to_string_lossy(), &b.to_string_lossy()));
+        if files.is_empty() {
+            return Err(PoseError::NoPoseFiles {
+                path: path.to_path_buf(),
+                candidates: pose_file_candidates(path),
+            });
+        }
         files
     } else {
         vec![path.to_path_buf()]
     };
     files.iter().map(|f| read_one(f, units)).collect()
+}
+
+/// Files of a folder that could be a pose file (text, CSV, JSON), for the error that suggests
+/// passing one of them.
+fn pose_file_candidates(dir: &Path) -> String {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .map(|d| {
+            d.flatten()
+                .filter(|e| e.path().is_file())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| {
+                    let l = n.to_ascii_lowercase();
+                    [".txt", ".csv", ".json", ".dat"]
+                        .iter()
+                        .any(|x| l.ends_with(x))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    names.sort_by(|a, b| natural_cmp(a, b));
+    match names.as_slice() {
+        [] => String::new(),
+        [one] => format!(" (it holds {one}: pass {})", dir.join(one).display()),
+        many => format!(
+            " (it holds {}: pass the one with the poses)",
+            many.iter().take(5).cloned().collect::<Vec<_>>().join(", ")
+        ),
+    }
 }
 
 fn read_one(path: &Path, units: &Units) -> Result<PoseRecord, PoseError> {

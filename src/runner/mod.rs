@@ -53,10 +53,36 @@ pub enum RunnerError {
     UnknownStage(String),
     #[error("the work directory {dir} is in use by another armcal process ({holder}); wait for it to finish, or give another --work")]
     Locked { dir: PathBuf, holder: String },
+    #[error("the work directory {dir} is a file, not a folder; give --work a folder (it is created where missing)")]
+    WorkIsFile { dir: PathBuf },
+    #[error(
+        "cannot create the work directory {dir}: {source}; give --work a folder you can write to"
+    )]
+    WorkCreate {
+        dir: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
 }
 
 /// The lock file that keeps two armcal processes from writing into one work directory.
 pub const LOCK_FILE: &str = ".armcal.lock";
+/// A stage's run record inside its folder: written when the stage starts ("running", with the
+/// process id), rewritten when it fails ("failed", with the error), removed once its manifest is
+/// written. `status` reads it to tell a running stage from an interrupted or a failed one.
+pub const RUN_RECORD: &str = "run.json";
+
+/// What [`RUN_RECORD`] holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunRecord {
+    /// "running" or "failed".
+    pub state: String,
+    pub pid: u32,
+    /// Seconds since the Unix epoch when the stage started.
+    pub started_unix_s: u64,
+    #[serde(default)]
+    pub error: Option<String>,
+}
 
 /// Held while a process works in a work directory (an advisory lock on [`LOCK_FILE`], which
 /// the operating system releases when the process ends, even when it is killed).
@@ -133,6 +159,12 @@ pub enum Status {
     Done,
     Stale(String),
     Missing(String),
+    /// Its last run ended in this error.
+    Failed(String),
+    /// Its last run was stopped (killed, or the machine went down) before it finished.
+    Interrupted(String),
+    /// Another process (or this one) is running it now.
+    Running(String),
 }
 
 impl Status {
@@ -141,8 +173,18 @@ impl Status {
             Status::Done => "done".into(),
             Status::Stale(r) => format!("stale: {r}"),
             Status::Missing(r) => format!("missing: {r}"),
+            Status::Failed(e) => format!("failed: {e}"),
+            Status::Interrupted(r) => format!("interrupted: {r}"),
+            Status::Running(r) => format!("running now ({r})"),
         }
     }
+}
+
+fn unix_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0)
 }
 
 /// The work directory.
@@ -166,7 +208,15 @@ impl Workspace {
                 source,
             })
         };
-        std::fs::create_dir_all(&self.root).map_err(werr)?;
+        if self.root.exists() && !self.root.is_dir() {
+            return Err(RunnerError::WorkIsFile {
+                dir: self.root.clone(),
+            });
+        }
+        std::fs::create_dir_all(&self.root).map_err(|source| RunnerError::WorkCreate {
+            dir: self.root.clone(),
+            source,
+        })?;
         let mut file = std::fs::OpenOptions::new()
             .read(true)
             .write(true)
@@ -194,6 +244,38 @@ impl Workspace {
             }
             Err(std::fs::TryLockError::Error(e)) => Err(werr(e)),
         }
+    }
+
+    /// The process id holding the work directory's lock now, if any (this process included).
+    pub fn lock_holder(&self) -> Option<u32> {
+        use std::io::Read;
+        let mut file = std::fs::File::open(self.root.join(LOCK_FILE)).ok()?;
+        match file.try_lock() {
+            Ok(()) => {
+                let _ = file.unlock();
+                None
+            }
+            Err(_) => {
+                let mut text = String::new();
+                file.read_to_string(&mut text).ok()?;
+                text.trim().strip_prefix("pid ")?.parse().ok()
+            }
+        }
+    }
+
+    /// The run record of a stage, if one is there.
+    pub fn run_record(&self, stage: &str) -> Option<RunRecord> {
+        let bytes = std::fs::read(self.artifact_path(stage, RUN_RECORD)).ok()?;
+        serde_json::from_slice(&bytes).ok()
+    }
+
+    fn write_run_record(&self, stage: &str, record: &RunRecord) -> Result<(), RunnerError> {
+        let path = self.artifact_path(stage, RUN_RECORD);
+        let bytes = serde_json::to_vec_pretty(record).map_err(|e| RunnerError::Parse {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        write_atomic(&path, &bytes).map_err(RunnerError::from)
     }
 
     pub fn stage_dir(&self, stage: &str) -> PathBuf {
@@ -292,6 +374,19 @@ impl Workspace {
     pub fn status(&self, stage: &dyn Stage, config: &Config) -> Result<Status, crate::Error> {
         let dir = self.stage_dir(stage.name());
         let Some(m) = self.manifest(stage.name()) else {
+            if let Some(r) = self.run_record(stage.name()) {
+                let ago = unix_now().saturating_sub(r.started_unix_s);
+                return Ok(match r.state.as_str() {
+                    "failed" => Status::Failed(r.error.unwrap_or_else(|| "no error recorded".into())),
+                    _ if self.lock_holder() == Some(r.pid) => {
+                        Status::Running(format!("pid {}, started {ago} s ago", r.pid))
+                    }
+                    _ => Status::Interrupted(format!(
+                        "the run of pid {} (started {ago} s ago) stopped before it finished; rerun to resume",
+                        r.pid
+                    )),
+                });
+            }
             let partial = std::fs::read_dir(&dir)
                 .map(|mut d| d.next().is_some())
                 .unwrap_or(false);
@@ -431,7 +526,32 @@ impl Workspace {
             progress,
         };
         tracing::debug!(stage = name, inputs = ?inputs, "running");
-        let counts = stage.run(&mut ctx)?;
+        let mut record = RunRecord {
+            state: "running".into(),
+            pid: std::process::id(),
+            started_unix_s: unix_now(),
+            error: None,
+        };
+        std::fs::create_dir_all(&dir).map_err(|source| {
+            RunnerError::Fs(FsError::Write {
+                path: dir.clone(),
+                source,
+            })
+        })?;
+        self.write_run_record(name, &record)?;
+        let counts = match stage.run(&mut ctx) {
+            Ok(c) => c,
+            Err(e) => {
+                record.state = "failed".into();
+                record.error = Some(e.to_string());
+                // The stage's own error is the one to report; a record that cannot be written
+                // leaves the "running" one, which status reads as interrupted.
+                if let Err(w) = self.write_run_record(name, &record) {
+                    tracing::warn!(stage = name, error = %w, "cannot record the failure");
+                }
+                return Err(e);
+            }
+        };
         let notes = ctx.notes.into_inner().unwrap_or_else(|e| e.into_inner());
         let outputs = ctx.outputs.into_inner().unwrap_or_else(|e| e.into_inner());
         remove_leftovers(&dir, &outputs);
@@ -448,8 +568,22 @@ impl Workspace {
             notes,
             counts,
         };
-        let bytes = serde_json::to_vec_pretty(&manifest).unwrap_or_default();
+        let bytes = serde_json::to_vec_pretty(&manifest).map_err(|e| RunnerError::Parse {
+            path: manifest_path.clone(),
+            message: e.to_string(),
+        })?;
         write_atomic(&manifest_path, &bytes).map_err(RunnerError::from)?;
+        let record_path = dir.join(RUN_RECORD);
+        match std::fs::remove_file(&record_path) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(RunnerError::Fs(FsError::Write {
+                    path: record_path,
+                    source: e,
+                })
+                .into())
+            }
+            _ => {}
+        }
         tracing::debug!(stage = name, outputs = ?manifest.outputs, fingerprint = %manifest.fingerprint, "done");
         Ok(manifest)
     }
@@ -461,7 +595,11 @@ fn remove_leftovers(dir: &Path, outputs: &BTreeMap<String, String>) {
     if let Ok(entries) = std::fs::read_dir(dir) {
         for e in entries.flatten() {
             let name = e.file_name().to_string_lossy().into_owned();
-            if e.path().is_file() && name != MANIFEST && !outputs.contains_key(&name) {
+            if e.path().is_file()
+                && name != MANIFEST
+                && name != RUN_RECORD
+                && !outputs.contains_key(&name)
+            {
                 let _ = std::fs::remove_file(e.path());
             }
         }

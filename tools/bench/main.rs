@@ -228,7 +228,8 @@ fn frontend(d: &Data) -> anyhow::Result<()> {
 }
 
 fn to_mat(d: &Descriptors) -> anyhow::Result<Mat> {
-    let m = Mat::from_slice(&d.data)?;
+    let rows = d.unit_rows();
+    let m = Mat::from_slice(&rows)?;
     Ok(m.reshape(1, d.rows as i32)?.try_clone()?)
 }
 
