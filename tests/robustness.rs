@@ -138,8 +138,13 @@ fn a_full_or_read_only_disk_fails_cleanly_and_loses_nothing() {
         );
         let st = armcal(&["status", "--work", s(&work)], &[]);
         let st = String::from_utf8_lossy(&st.stdout).into_owned();
+        // The failure itself cannot be recorded on a disk that takes no writes: the stage
+        // reads as interrupted (or failed, where the record could still be written).
         assert!(
-            st.starts_with("poses      done\nmotion     done\nfeatures   missing"),
+            st.starts_with("poses      done\nmotion     done\nfeatures   interrupted: ")
+                || st.starts_with(
+                    "poses      done\nmotion     done\nfeatures   failed: cannot write "
+                ),
             "{st}"
         );
     }

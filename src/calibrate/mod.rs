@@ -13,8 +13,17 @@
 //! Robot kinematics are not exact. Optionally each reported pose gets a small correction
 //! hand_i_from_base <- exp([w_i, t_i]) hand_i_from_base, 6 parameters a view, under a Gaussian
 //! prior of `pose_prior_deg` and `pose_prior_mm`; the image residuals then count with weight
-//! 1 / `image_sigma_px`^2, and the corrections are reported per pose in deg and mm. The
+//! 1 / `image_sigma_px`^2, and the corrections are reported per pose in deg and mm. With
+//! `estimate_noise` the three noise levels (image px, pose deg, pose mm) are not taken as given
+//! but estimated from the fit by variance component estimation (Foerstner 1979): each group's
+//! weighted residual square sum over its share of the redundancy, re-weighted and refitted until
+//! they agree; so the weights and the covariance follow the robot and camera at hand. The
 //! covariance is scaled by the reduced chi-square of the fit.
+//!
+//! Views the projective stage left weak (few observations) are tied in through the robot:
+//! their other tracks are triangulated from cam_from_base_i = X hand_i_from_base
+//! ([`add_weak_view_tracks`]). [`holdout`] is the self-check: a fit without every k-th view
+//! predicts those views from their robot poses alone.
 
 use nalgebra::{DMatrix, DVector, Matrix3, Point2, Point3, Rotation3, SMatrix, Vector3};
 use rayon::prelude::*;

@@ -255,3 +255,153 @@ pub fn accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+#[derive(clap::Args)]
+pub struct SigmasArgs {
+    /// Seeds of the rendered sequences.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "1,2,3,4,5,6,7,8,9,10,11,12,13,14,15,16,17,18,19,20"
+    )]
+    seeds: Vec<u64>,
+    /// Sensor noise, grey levels.
+    #[arg(long, default_value_t = 1.0)]
+    sensor_noise: f64,
+    /// Robot noise levels as deg:mm.
+    #[arg(long, value_delimiter = ',', default_value = "0.02:0.05,0.1:0.3")]
+    robot_noise: Vec<String>,
+    /// Images per sequence.
+    #[arg(long, default_value_t = 16)]
+    count: usize,
+}
+
+/// The parameters whose standard deviations are checked: the intrinsics, and the hand-eye
+/// (cam_from_hand) rotation about the camera axes and translation, as calibration.json states
+/// their standard deviations.
+const SIGMA_NAMES: [&str; 11] = [
+    "alpha_u", "alpha_v", "skew", "u0", "v0", "rot_x", "rot_y", "rot_z", "t_x", "t_y", "t_z",
+];
+
+/// Errors of one calibration against the truth in units of its own standard deviations.
+fn z_scores(
+    cal: &armcal::pipeline::calibrate::CalibrationArtifact,
+    truth: &armcal::render::GroundTruth,
+) -> Vec<f64> {
+    let (i, t) = (&cal.intrinsics, &truth.camera.intrinsics);
+    let s = |k: &str| cal.std_dev.get(k).copied().unwrap_or(f64::NAN);
+    // cam_from_hand's rotation error as the left perturbation the fit's covariance is about:
+    // R_est = exp([d]) R_true.
+    let r_est = cal.hand_eye.cam_from_hand.rotation;
+    let r_true = truth.cam_from_hand.rotation;
+    let d = (r_est * r_true.inverse()).scaled_axis();
+    let te = cal.hand_eye.cam_from_hand.translation.vector - truth.cam_from_hand.translation.vector;
+    vec![
+        (i.alpha_u - t.alpha_u) / s("alpha_u"),
+        (i.alpha_v - t.alpha_v) / s("alpha_v"),
+        (i.skew - t.skew) / s("skew"),
+        (i.u0 - t.u0) / s("u0"),
+        (i.v0 - t.v0) / s("v0"),
+        d.x / s("rot_x"),
+        d.y / s("rot_y"),
+        d.z / s("rot_z"),
+        te.x / s("t_x"),
+        te.y / s("t_y"),
+        te.z / s("t_z"),
+    ]
+}
+
+/// `armcal-bench sigmas`: are the reported standard deviations the errors' size? Over rendered
+/// sequences (the lab scene, known truth), per parameter the RMS of error / sigma (1 when the
+/// sigmas are right) and the share of errors within 3 sigma (99.7% for a normal error).
+pub fn sigmas(a: &SigmasArgs) -> anyhow::Result<()> {
+    let names = SIGMA_NAMES;
+    println!(
+        "armcal with its defaults on rendered lab sequences ({} images, sensor noise {} grey), errors against the truth in units of the reported standard deviations",
+        a.count, a.sensor_noise
+    );
+    for r in &a.robot_noise {
+        let (d, m) = r.split_once(':').context("robot noise as deg:mm")?;
+        let (d, m): (f64, f64) = (d.parse()?, m.parse()?);
+        let mut all: Vec<Vec<f64>> = Vec::new();
+        let mut noise = Vec::new();
+        let mut failed = 0;
+        for &seed in &a.seeds {
+            match sigma_run(seed, a.sensor_noise, d, m, a.count) {
+                Ok((z, n)) => {
+                    all.push(z);
+                    noise.push(n);
+                }
+                Err(e) => {
+                    failed += 1;
+                    eprintln!("seed {seed}, robot noise {d} / {m}: failed: {e}");
+                }
+            }
+        }
+        println!(
+            "\nrobot noise {d} deg / {m} mm: {} sequences ({failed} failed); estimated robot noise, mean: {:.4} deg, {:.3} mm per axis",
+            all.len(),
+            noise.iter().map(|n: &[f64; 2]| n[0]).sum::<f64>() / noise.len().max(1) as f64,
+            noise.iter().map(|n| n[1]).sum::<f64>() / noise.len().max(1) as f64
+        );
+        println!("| parameter | RMS of error / sigma | within 3 sigma (%) | largest abs(error / sigma) |");
+        println!("| --- | ---: | ---: | ---: |");
+        for (k, name) in names.iter().enumerate() {
+            let z: Vec<f64> = all.iter().map(|v| v[k]).filter(|z| z.is_finite()).collect();
+            if z.is_empty() {
+                println!("| {name} | - | - | - |");
+                continue;
+            }
+            let rms = (z.iter().map(|z| z * z).sum::<f64>() / z.len() as f64).sqrt();
+            let within =
+                100.0 * z.iter().filter(|z| z.abs() <= 3.0).count() as f64 / z.len() as f64;
+            let worst = z.iter().fold(0.0f64, |w, z| w.max(z.abs()));
+            println!("| {name} | {rms:.2} | {within:.0} | {worst:.1} |");
+        }
+    }
+    Ok(())
+}
+
+fn sigma_run(
+    seed: u64,
+    sensor: f64,
+    robot_deg: f64,
+    robot_mm: f64,
+    count: usize,
+) -> anyhow::Result<(Vec<f64>, [f64; 2])> {
+    let mut scene = SceneSpec::from_toml(DEFAULT_SCENE).map_err(anyhow::Error::msg)?;
+    let board = ChessboardSpec::lab_table();
+    let c = board.centre();
+    scene.chessboard = Some(board);
+    let mut o = RenderOptions {
+        seed,
+        images: count,
+        noise_sigma: sensor,
+        robot_noise_deg: robot_deg,
+        robot_noise_mm: robot_mm,
+        ..Default::default()
+    };
+    o.trajectory.target = [c[0], c[1], 0.0];
+    o.trajectory.target_jitter_mm = LAB_BOARD_JITTER_MM;
+    let seq = render_sequence(&scene, &o).map_err(anyhow::Error::msg)?;
+    let (dir, images, poses) = write_sequence(&seq)?;
+    let mut cfg = Config::default();
+    cfg.inputs.images = images;
+    cfg.inputs.poses = poses;
+    // The self-check refits without some views; it does not change the calibration.
+    cfg.calibrate.holdout_every = 0;
+    let ws = Workspace::new(dir.path().join("w"));
+    let req = RunRequest {
+        target: Some("calibrate".into()),
+        ..Default::default()
+    };
+    pipeline::run(&ws, &cfg, &req, &mut |_| {})?;
+    let cal: armcal::pipeline::calibrate::CalibrationArtifact =
+        ws.read_json("calibrate", armcal::pipeline::calibrate::CALIBRATION_FILE)?;
+    let n = cal
+        .fit
+        .noise
+        .map(|n| [n.pose_deg, n.pose_mm])
+        .unwrap_or([f64::NAN; 2]);
+    Ok((z_scores(&cal, &seq.truth), n))
+}

@@ -66,6 +66,8 @@ enum Command {
     /// armcal beside the classical chessboard calibration: rendered sequences against the
     /// truth over seeds and noise, and a real dataset's comparison table and hold-out.
     Accuracy(accuracy::AccuracyArgs),
+    /// Whether the reported standard deviations are the errors' size (rendered sequences).
+    Sigmas(accuracy::SigmasArgs),
     /// Dense against block-sparse Cholesky over camera-graph densities (the crossover).
     Cholesky(CholeskyArgs),
     /// armcal with its defaults on every data set of a corpus, one table against the
@@ -812,6 +814,7 @@ fn main() -> anyhow::Result<()> {
         Command::Bundle(b) => bundle(&b),
         Command::Sweep(a) => sweep(&a),
         Command::Accuracy(a) => accuracy::accuracy(&a),
+        Command::Sigmas(a) => accuracy::sigmas(&a),
         Command::Cholesky(a) => cholesky(&a),
         Command::Corpus(a) => corpus::corpus(&a),
     }
