@@ -8,7 +8,7 @@ const W: f64 = 560.0;
 const H: f64 = 300.0;
 const MARGIN: f64 = 48.0;
 
-fn esc(s: &str) -> String {
+pub fn esc(s: &str) -> String {
     s.replace('&', "&amp;")
         .replace('<', "&lt;")
         .replace('>', "&gt;")

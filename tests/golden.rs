@@ -12,7 +12,7 @@ use armcal::pipeline::RunRequest;
 fn sample_run_matches_the_golden_file() {
     let root = common::root();
     let work = tempfile::tempdir().unwrap();
-    let (ws, _) = common::run_pipeline(
+    let (ws, log) = common::run_pipeline(
         &root.join("images"),
         &root.join("poses/poses.txt"),
         &work.path().join("w"),
@@ -20,6 +20,22 @@ fn sample_run_matches_the_golden_file() {
         None,
     )
     .unwrap();
+    // The calibrate stage states its verdict and its self-check (the figures are golden below).
+    assert!(
+        log.iter().any(|l| l == "[calibrate] verdict: calibrated"),
+        "{log:?}"
+    );
+    assert!(
+        log.iter().any(|l| l.starts_with(
+            "[calibrate] self-check: fitted without every 4th view, the 4 views left out are predicted from their robot poses 0.45 px off (median; "
+        )),
+        "{log:?}"
+    );
+    assert!(
+        log.iter()
+            .any(|l| l.starts_with("[calibrate] noise estimated from the fit (")),
+        "{log:?}"
+    );
     let mut c = armcal::options::Config::default();
     c.inputs.images = root.join("images");
     c.inputs.poses = root.join("poses/poses.txt");
@@ -54,6 +70,9 @@ fn sample_run_matches_the_golden_file() {
                     "/std_dev",
                     "/fit/rms_per_view_px",
                     "/fit/removed_observations",
+                    "/fit/noise",
+                    "/holdout",
+                    "/warnings",
                 ],
             ),
             ("compare", "compare.json", &["/rows", "/holdout"]),

@@ -18,7 +18,7 @@ fn data_set(name: &str, test: &str) -> Option<PathBuf> {
     if p.join("reference.json").is_file() {
         Some(p)
     } else {
-        eprintln!("SKIPPED {test}: ../shared/data/{name} is absent (CI has it)");
+        common::skip(test, &format!("../shared/data/{name}"));
         None
     }
 }

@@ -1,6 +1,8 @@
 //! Every pose format reads a known pose back to 1e-9; direction and unit options; each kind of
 //! bad input gives its exact error.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use armcal::geometry::rigid::rigid;
@@ -491,7 +493,10 @@ fn pairing_errors_are_exact() {
 fn tabb1_reads_as_hand_from_base_matrices() {
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/tabb1/robot_cali.txt");
     if !p.is_file() {
-        eprintln!("SKIPPED tabb1_reads_as_hand_from_base_matrices: ../shared/data/tabb1 is absent (CI has it)");
+        common::skip(
+            "tabb1_reads_as_hand_from_base_matrices",
+            "../shared/data/tabb1",
+        );
         return;
     }
     let o = PoseOptions {
@@ -514,7 +519,10 @@ fn tabb1_direction_gives_the_commanded_round_positions() {
     // direction (hand_from_base in the file, inverted) shows them.
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/tabb1/robot_cali.txt");
     if !p.is_file() {
-        eprintln!("SKIPPED tabb1_direction_gives_the_commanded_round_positions: ../shared/data/tabb1 is absent (CI has it)");
+        common::skip(
+            "tabb1_direction_gives_the_commanded_round_positions",
+            "../shared/data/tabb1",
+        );
         return;
     }
     let round_share = |direction: Direction| {

@@ -36,6 +36,13 @@ fn report_is_self_contained_and_renders_in_a_headless_browser() {
         assert!(!html.contains(remote), "the report fetches {remote}");
     }
     assert_eq!(html.matches("<svg").count(), 6, "six plots");
+    // The verdict comes first, before the numbers, with the self-check and the noise levels.
+    let verdict = html
+        .find("<h2 id=\"verdict\">Verdict</h2><p><b>calibrated")
+        .expect("a verdict");
+    assert!(verdict < html.find("<h2>Result</h2>").unwrap());
+    assert!(html.contains("<p>Self-check: none (switched off, or too few images).</p>"));
+    assert!(html.contains("<p>Noise levels the fit weighed with (estimated from the fit): image "));
 
     let chromium = ["chromium", "chromium-browser"].into_iter().find(|c| {
         std::process::Command::new(c)

@@ -162,6 +162,43 @@ impl Stage for ReportStage {
                 format!(" {}", esc(&motion.reasons.join(" ")))
             }
         );
+        // The verdict first: what the checks found, and how well views left out are predicted.
+        let mut verdict = format!(
+            "<h2 id=\"verdict\">Verdict</h2><p><b>{}</b></p>",
+            match cal.warnings.len() {
+                0 => "calibrated".to_string(),
+                k => format!(
+                    "calibrated, with {k} warning{}",
+                    if k == 1 { "" } else { "s" }
+                ),
+            }
+        );
+        if !cal.warnings.is_empty() {
+            verdict.push_str("<ul>");
+            for w in &cal.warnings {
+                let _ = write!(verdict, "<li>{}</li>", crate::report::esc(w));
+            }
+            verdict.push_str("</ul>");
+        }
+        match &cal.holdout {
+            Some(h) => {
+                let _ = write!(
+                    verdict,
+                    "<p>Self-check: fitted without every {}th image, the {} images left out are predicted from their robot poses {:.2} px off (median; 90% within {:.2} px, over {} observations); the fit reprojects its own images to {:.2} px RMS.</p>",
+                    h.every, h.test_views, h.prediction.median_px, h.prediction.p90_px, h.prediction.count, h.fit_rms_px
+                );
+            }
+            None => verdict.push_str("<p>Self-check: none (switched off, or too few images).</p>"),
+        }
+        if let Some(nl) = &cal.fit.noise {
+            let _ = write!(
+                verdict,
+                "<p>Noise levels the fit weighed with{}: image {:.3} px, robot poses {:.4} deg and {:.3} mm per axis.</p>",
+                if nl.rounds > 0 { " (estimated from the fit)" } else { "" },
+                nl.image_px, nl.pose_deg, nl.pose_mm
+            );
+        }
+        html = html.replacen("<h2>Result</h2>", &(verdict + "<h2>Result</h2>"), 1);
         html.push_str("<h2>Reprojection</h2><div class=\"plots\">");
         html.push_str(&histogram(
             "Reprojection residuals",

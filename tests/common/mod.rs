@@ -10,13 +10,25 @@ pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
+/// Where this variable is set (CI sets it), a test whose data set is absent fails instead of
+/// skipping: a CI without ../shared must not pass as if it had run them.
+pub const REQUIRE_DATA_ENV: &str = "ARMCAL_REQUIRE_DATA";
+
+/// Says that `test` skips for want of `what`, or fails where [`REQUIRE_DATA_ENV`] is set.
+pub fn skip(test: &str, what: &str) {
+    if std::env::var_os(REQUIRE_DATA_ENV).is_some() {
+        panic!("{test}: {what} is absent, and {REQUIRE_DATA_ENV} says the data must be there");
+    }
+    eprintln!("SKIPPED {test}: {what} is absent (CI has it)");
+}
+
 /// ../shared/data/tabb1, or `None` (with a message saying the test is skipped) where absent.
 pub fn tabb1(test: &str) -> Option<PathBuf> {
     let p = root().join("../shared/data/tabb1");
     if p.join("robot_cali.txt").is_file() {
         Some(p)
     } else {
-        eprintln!("SKIPPED {test}: ../shared/data/tabb1 is absent (CI has it)");
+        skip(test, "../shared/data/tabb1");
         None
     }
 }

@@ -117,9 +117,7 @@ fn one(
     cfg.inputs.poses = poses;
     cfg.classical.board = Some(format!("{}x{}", board.cols, board.rows));
     cfg.classical.square_mm = Some(board.square_mm);
-    // The prior follows the robot noise, as a user who knows their robot would set it.
-    cfg.calibrate.pose_prior_deg = Some(robot_deg.max(0.005));
-    cfg.calibrate.pose_prior_mm = Some(robot_mm.max(0.01));
+    // armcal's defaults: the robot noise is estimated from the fit, not told.
     let ws = Workspace::new(dir.path().join("w"));
     // The pattern-free pipeline, then the classical baseline on its own, so that either
     // failing leaves the other's figures (a failure is reported as NaN).

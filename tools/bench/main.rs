@@ -335,7 +335,11 @@ fn matchers(d: &Data) -> anyhow::Result<()> {
         ));
         Ok(())
     };
-    bench("armcal SGEMM brute force", &mut |a, b| {
+    let kernel = format!(
+        "armcal exact integer kernel ({})",
+        armcal::matching::descriptors::kernel_name()
+    );
+    bench(&kernel, &mut |a, b| {
         Ok(match_brute_force(&descs[a], &descs[b], t))
     })?;
     bench("kiddo k-d tree (exact, 128-D)", &mut |a, b| {
