@@ -49,14 +49,16 @@ pub struct CorpusArgs {
     holdout_every: usize,
 }
 
-/// A child process's exit code, wall time (s) and peak resident memory (MB).
-struct Timed {
-    code: i32,
-    seconds: f64,
-    peak_mb: f64,
+/// A child process's exit code, wall time (s), CPU time (user + system, s) and peak resident
+/// memory (MB).
+pub(crate) struct Timed {
+    pub(crate) code: i32,
+    pub(crate) seconds: f64,
+    pub(crate) cpu_seconds: f64,
+    pub(crate) peak_mb: f64,
 }
 
-fn run_timed(cmd: &mut std::process::Command, log: &Path) -> anyhow::Result<Timed> {
+pub(crate) fn run_timed(cmd: &mut std::process::Command, log: &Path) -> anyhow::Result<Timed> {
     let out = std::fs::File::create(log)?;
     let err = out.try_clone()?;
     let start = Instant::now();
@@ -82,11 +84,13 @@ fn run_timed(cmd: &mut std::process::Command, log: &Path) -> anyhow::Result<Time
     Ok(Timed {
         code,
         seconds: start.elapsed().as_secs_f64(),
+        cpu_seconds: (usage.ru_utime.tv_sec + usage.ru_stime.tv_sec) as f64
+            + (usage.ru_utime.tv_usec + usage.ru_stime.tv_usec) as f64 * 1e-6,
         peak_mb: usage.ru_maxrss as f64 / 1024.0,
     })
 }
 
-fn armcal_binary() -> anyhow::Result<PathBuf> {
+pub(crate) fn armcal_binary() -> anyhow::Result<PathBuf> {
     let me = std::env::current_exe()?;
     let p = me.with_file_name("armcal");
     if p.exists() {

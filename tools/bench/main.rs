@@ -16,6 +16,7 @@
 
 mod accuracy;
 mod corpus;
+mod speed;
 
 use std::collections::HashSet;
 use std::path::PathBuf;
@@ -68,6 +69,8 @@ enum Command {
     Accuracy(accuracy::AccuracyArgs),
     /// Whether the reported standard deviations are the errors' size (rendered sequences).
     Sigmas(accuracy::SigmasArgs),
+    /// Per stage wall time, CPU time and peak memory beside the bare-SIFT floor.
+    Speed(speed::SpeedArgs),
     /// Dense against block-sparse Cholesky over camera-graph densities (the crossover).
     Cholesky(CholeskyArgs),
     /// armcal with its defaults on every data set of a corpus, one table against the
@@ -819,6 +822,7 @@ fn main() -> anyhow::Result<()> {
         Command::Sweep(a) => sweep(&a),
         Command::Accuracy(a) => accuracy::accuracy(&a),
         Command::Sigmas(a) => accuracy::sigmas(&a),
+        Command::Speed(a) => speed::speed(&a),
         Command::Cholesky(a) => cholesky(&a),
         Command::Corpus(a) => corpus::corpus(&a),
     }
