@@ -1175,3 +1175,152 @@ pub fn add_weak_view_tracks(
     }
     added
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+
+    /// A synthetic eye-in-hand sequence: 16 cameras about 1 m from a 400 mm cloud of points,
+    /// the reported robot poses off by `pose_noise` (deg, mm per axis), the pixels by
+    /// `pixel_noise`. Returns the true model, the observations and the reported poses.
+    fn sequence(
+        seed: u64,
+        pose_noise: (f64, f64),
+        pixel_noise: f64,
+    ) -> (MetricModel, Vec<MetricObs>, Vec<Rigid>) {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let unit = Normal::new(0.0, 1.0).unwrap_or_else(|_| unreachable!());
+        let intrinsics = Intrinsics {
+            alpha_u: 800.0,
+            alpha_v: 795.0,
+            skew: 0.0,
+            u0: 322.0,
+            v0: 241.0,
+        };
+        let cam = Camera {
+            width: 640,
+            height: 480,
+            intrinsics,
+            distortion: Distortion::default(),
+        };
+        let cam_from_hand = rigid(
+            Rotation3::from_scaled_axis(Vector3::new(0.1, -0.2, 0.3)),
+            Vector3::new(40.0, -20.0, 60.0),
+        );
+        let points: Vec<Point3<f64>> = (0..400)
+            .map(|_| {
+                Point3::new(
+                    200.0 * (2.0 * rand::Rng::gen::<f64>(&mut rng) - 1.0),
+                    200.0 * (2.0 * rand::Rng::gen::<f64>(&mut rng) - 1.0),
+                    200.0 * (2.0 * rand::Rng::gen::<f64>(&mut rng) - 1.0),
+                )
+            })
+            .collect();
+        let mut reported = Vec::new();
+        let mut obs = Vec::new();
+        for v in 0..16 {
+            let a = v as f64 * 0.4;
+            let eye = Vector3::new(
+                900.0 * a.cos() * 0.5,
+                900.0 * a.sin() * 0.5,
+                -900.0 + 60.0 * (v % 3) as f64,
+            );
+            let z = (-eye).normalize();
+            let x = z.cross(&Vector3::new(0.3 * a.sin(), 1.0, 0.2)).normalize();
+            let y = z.cross(&x);
+            let r = Rotation3::from_matrix_unchecked(Matrix3::from_rows(&[
+                x.transpose(),
+                y.transpose(),
+                z.transpose(),
+            ]));
+            let cam_from_base = rigid(r, -(r * eye));
+            let hand_from_base = cam_from_hand.inverse() * cam_from_base;
+            let (d, m) = pose_noise;
+            let noise: [f64; 6] = std::array::from_fn(|k| {
+                unit.sample(&mut rng) * if k < 3 { d.to_radians() } else { m }
+            });
+            reported.push(corrected(&hand_from_base, &noise, &[0.0; 6]));
+            for (j, q) in points.iter().enumerate() {
+                if let Some(p) = cam.project(&(cam_from_base * q)) {
+                    if p.x >= 0.0 && p.y >= 0.0 && p.x < 640.0 && p.y < 480.0 {
+                        obs.push(MetricObs {
+                            view: v,
+                            point: j,
+                            x: [
+                                p.x + pixel_noise * unit.sample(&mut rng),
+                                p.y + pixel_noise * unit.sample(&mut rng),
+                            ],
+                        });
+                    }
+                }
+            }
+        }
+        let model = MetricModel {
+            intrinsics,
+            distortion: Distortion::default(),
+            cam_from_hand,
+            points,
+            pose_corrections: Vec::new(),
+        };
+        (model, obs, reported)
+    }
+
+    #[test]
+    fn the_noise_levels_are_estimated_from_the_fit() {
+        let truth = (0.1, 0.3, 0.25);
+        let (model, mut obs, reported) = sequence(7, (truth.0, truth.1), truth.2);
+        let mut start = model.clone();
+        start.intrinsics.alpha_u += 3.0;
+        start.intrinsics.u0 -= 2.0;
+        let o = CalibrateOptions::default();
+        let report = fit(&mut start, &mut obs, &reported, 16, &o);
+        let n = report.noise.expect("noise levels");
+        assert!(n.rounds > 0, "{n:?}");
+        // Each level within 25% of the truth (16 views: the pose groups' redundancy is about
+        // 40 each, so their estimates scatter by some 20%).
+        assert!((n.image_px / truth.2 - 1.0).abs() < 0.1, "{n:?}");
+        assert!((n.pose_deg / truth.0 - 1.0).abs() < 0.25, "{n:?}");
+        assert!((n.pose_mm / truth.1 - 1.0).abs() < 0.25, "{n:?}");
+        // And the calibration is the true one within 3 of its standard deviations.
+        let i = start.intrinsics;
+        assert!(
+            (i.alpha_u - 800.0).abs() < 3.0 * report.std_dev[0],
+            "{i:?} {:?}",
+            report.std_dev
+        );
+        assert!(
+            (i.u0 - 322.0).abs() < 3.0 * report.std_dev[3],
+            "{i:?} {:?}",
+            report.std_dev
+        );
+        // Held as given (estimate_noise off), the levels are the options'.
+        let mut again = model.clone();
+        let (_, mut obs2, _) = sequence(7, (truth.0, truth.1), truth.2);
+        let fixed = CalibrateOptions {
+            estimate_noise: false,
+            ..CalibrateOptions::default()
+        };
+        let n2 = fit(&mut again, &mut obs2, &reported, 16, &fixed)
+            .noise
+            .expect("noise levels");
+        assert_eq!((n2.rounds, n2.pose_deg, n2.pose_mm), (0, 0.05, 0.1));
+    }
+
+    #[test]
+    fn the_holdout_predicts_left_out_views_within_the_robot_noise() {
+        let (model, obs, reported) = sequence(3, (0.02, 0.05), 0.2);
+        let o = CalibrateOptions::default();
+        let h = holdout(&model, &obs, &reported, 16, 4, &o).expect("a hold-out");
+        assert_eq!((h.train_views, h.test_views), (12, 4));
+        // 0.02 deg of pose noise at 1 m is 0.3 px at this focal length: the median prediction
+        // error lies within a pixel, and the fit's own RMS between the pixel noise (0.2) less
+        // the parameters' share and the pixel noise plus the poses' part (0.3).
+        assert!(h.prediction.median_px < 1.0, "{h:?}");
+        assert!(h.fit_rms_px > 0.15 && h.fit_rms_px < 0.4, "{h:?}");
+        // Too few views to leave some out (6 views: 5 to train on): no hold-out.
+        let few: Vec<MetricObs> = obs.iter().filter(|ob| ob.view < 6).copied().collect();
+        assert!(holdout(&model, &few, &reported[..6], 6, 4, &o).is_none());
+    }
+}

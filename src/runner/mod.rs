@@ -572,7 +572,9 @@ impl Workspace {
             path: manifest_path.clone(),
             message: e.to_string(),
         })?;
-        write_atomic(&manifest_path, &bytes).map_err(RunnerError::from)?;
+        // The run record goes before the manifest comes: a process killed in between leaves a
+        // stage without either (rerun as stopped before it finished), never a done stage with a
+        // stale record beside its artifacts.
         let record_path = dir.join(RUN_RECORD);
         match std::fs::remove_file(&record_path) {
             Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
@@ -584,6 +586,7 @@ impl Workspace {
             }
             _ => {}
         }
+        write_atomic(&manifest_path, &bytes).map_err(RunnerError::from)?;
         tracing::debug!(stage = name, outputs = ?manifest.outputs, fingerprint = %manifest.fingerprint, "done");
         Ok(manifest)
     }
