@@ -43,6 +43,17 @@ fn report_is_self_contained_and_renders_in_a_headless_browser() {
     assert!(verdict < html.find("<h2>Result</h2>").unwrap());
     assert!(html.contains("<p>Self-check: none (switched off, or too few images).</p>"));
     assert!(html.contains("<p>Noise levels the fit weighed with (estimated from the fit): image "));
+    // Per image by name, the output files with their purpose, and the options of the run.
+    let truth = common::sample_truth();
+    for name in &truth.images[..6] {
+        assert!(
+            html.contains(&format!("<tr><td>{name}</td>")),
+            "{name} not in the per-image table"
+        );
+    }
+    assert!(html.contains("<li><code>calibrate/calibration.json</code>: everything"));
+    assert!(html.contains("<pre id=\"options\">[inputs]"));
+    assert!(html.contains("[calibrate]\nskew = true"));
 
     let chromium = ["chromium", "chromium-browser"].into_iter().find(|c| {
         std::process::Command::new(c)

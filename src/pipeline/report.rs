@@ -22,6 +22,18 @@ use super::poses::{PosesArtifact, POSES_FILE};
 use super::tracks::{load_tracks, TrackStats, TRACK_STATS_FILE};
 
 pub const REPORT_FILE: &str = "report.html";
+/// The files a run writes for its user, and what each is for.
+const OUTPUT_FILES: &str = "<h2>Output files</h2><ul id=\"outputs\">\
+<li><code>calibrate/calibration.json</code>: everything, with standard deviations, the noise levels, the self-check and the warnings</li>\
+<li><code>calibrate/camera.yaml</code>: the intrinsics and distortion as OpenCV FileStorage (cv::FileStorage, calibrateCamera's layout)</li>\
+<li><code>calibrate/camera_info.yaml</code>: the same as a ROS sensor_msgs/CameraInfo</li>\
+<li><code>export/hand_from_cam.txt</code>: the hand-eye transform as a 4x4 matrix (mm)</li>\
+<li><code>export/hand_eye.urdf.xml</code>: a fixed URDF joint from the flange to the camera</li>\
+<li><code>export/static_transform_publisher.txt</code>: the arguments of ROS 1 and 2 static_transform_publisher (m, quaternion x y z w)</li>\
+<li><code>export/colmap/</code>: a COLMAP text model (cameras, images, points) to inspect in COLMAP</li>\
+<li><code>export/points.ply</code>, <code>calibrate/points.ply</code>: the metric scene in the robot-base frame (mm)</li>\
+<li><code>compare/compare.md</code>: the comparison table (with <code>armcal compare</code>)</li>\
+<li><code>report/report.html</code>: this page</li></ul>";
 /// At most this many residual arrows and map points are drawn (a subsample in a fixed order).
 const MAX_ARROWS: usize = 3000;
 const MAX_MAP_POINTS: usize = 6000;
@@ -258,6 +270,43 @@ impl Stage for ReportStage {
             html.push_str("<h2>Comparison</h2>");
             html.push_str(&markdown_to_html(&String::from_utf8_lossy(&md)));
         }
+        // Per image, by name: what the fit made of it.
+        let mut per_image = vec![0usize; poses.frames.len()];
+        for o in &obs {
+            if let Some(c) = per_image.get_mut(o.image) {
+                *c += 1;
+            }
+        }
+        let every = cal.holdout.as_ref().map(|h| h.every).unwrap_or(0);
+        html.push_str("<h2>Per image</h2><table id=\"images\"><tr><th>image</th><th>observations</th><th>RMS (px)</th><th>robot pose correction (deg)</th><th>(mm)</th><th>left out by the self-check</th></tr>");
+        for (v, f) in poses.frames.iter().enumerate() {
+            let rms = cal
+                .fit
+                .rms_per_view_px
+                .get(v)
+                .copied()
+                .flatten()
+                .map(|r| format!("{r:.3}"))
+                .unwrap_or_else(|| "-".into());
+            let corr = cal.fit.pose_corrections_deg_mm.get(v);
+            let _ =
+                write!(
+                html,
+                "<tr><td>{}</td><td>{}</td><td>{rms}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+                crate::report::esc(&f.image),
+                per_image[v],
+                corr.map(|c| format!("{:.4}", c[0])).unwrap_or_else(|| "-".into()),
+                corr.map(|c| format!("{:.3}", c[1])).unwrap_or_else(|| "-".into()),
+                if crate::classical::is_held_out(v, every) { "yes" } else { "" }
+            );
+        }
+        html.push_str("</table>");
+        html.push_str(OUTPUT_FILES);
+        let _ = write!(
+            html,
+            "<h2>Options of this run</h2><pre id=\"options\">{}</pre>",
+            crate::report::esc(&ctx.config.to_toml())
+        );
         html.push_str("<h2>Stage timings</h2><table id=\"timings\"><tr><th>stage</th><th>wall time (s)</th></tr>");
         let mut total = 0.0;
         for s in super::stage_names() {
