@@ -251,6 +251,10 @@ pub struct FitReport {
     pub sigma_scale: f64,
     /// Per view: the pose correction's rotation (deg) and translation (mm), if estimated.
     pub pose_corrections_deg_mm: Vec<[f64; 2]>,
+    /// The covariance of cam_from_hand's rotation (rad, left perturbation) and translation
+    /// (mm), 6x6 in that order.
+    #[serde(default)]
+    pub hand_eye_covariance: Option<Vec<Vec<f64>>>,
     /// The noise levels the final fit weighed with (estimated where `estimate_noise`): image
     /// px, and the robot poses' deg and mm per axis (`None` where the poses were held).
     #[serde(default)]
@@ -890,9 +894,22 @@ pub fn fit(
     let chi2 = sq * w * w + pr;
     let scale2 = chi2 / dof as f64;
     let mut std_dev = vec![0.0; GLOBALS];
+    let mut hand_eye_covariance = None;
     if let Some(inv) = s.clone().try_inverse() {
         for (a, &k) in free.iter().enumerate() {
             std_dev[k] = (inv[(a, a)].max(0.0) * scale2).sqrt();
+        }
+        // The hand-eye block (rotation, translation of cam_from_hand), where all six are free.
+        let at: Vec<Option<usize>> = (10..16)
+            .map(|k| free.iter().position(|&f| f == k))
+            .collect();
+        if at.iter().all(Option::is_some) {
+            let at: Vec<usize> = at.into_iter().flatten().collect();
+            hand_eye_covariance = Some(
+                (0..6)
+                    .map(|r| (0..6).map(|c| inv[(at[r], at[c])] * scale2).collect())
+                    .collect(),
+            );
         }
     }
     let (cam, x) = apply(model, &[0.0; GLOBALS]);
@@ -929,6 +946,7 @@ pub fn fit(
                 ]
             })
             .collect(),
+        hand_eye_covariance,
         noise: prior.map(|_| NoiseLevels {
             image_px: o.image_sigma_px,
             pose_deg: o.pose_prior_deg.unwrap_or(0.0),
@@ -1309,6 +1327,44 @@ mod tests {
     }
 
     #[test]
+    fn hand_from_cam_translation_std_propagates_the_covariance() {
+        let x = rigid(
+            Rotation3::from_scaled_axis(Vector3::new(0.3, -0.5, 1.1)),
+            Vector3::new(40.0, -70.0, 120.0),
+        );
+        // A covariance with rotation-translation coupling: A A^T.
+        let a = SMatrix::<f64, 6, 6>::from_fn(|r, c| {
+            ((r * 7 + c * 3) % 5) as f64 * 0.01 + if r == c { 0.02 } else { 0.0 }
+        });
+        let cov = a * a.transpose();
+        let rows: Vec<Vec<f64>> = (0..6)
+            .map(|r| (0..6).map(|c| cov[(r, c)]).collect())
+            .collect();
+        let got = hand_from_cam_translation_std(&x, &rows).expect("a 6x6 covariance");
+        // Against the Jacobian of -R(d)^T (t + e) by central differences.
+        let f = |p: &[f64; 6]| -> Vector3<f64> {
+            let r = Rotation3::from_scaled_axis(Vector3::new(p[0], p[1], p[2]))
+                * x.rotation.to_rotation_matrix();
+            -(r.transpose() * (x.translation.vector + Vector3::new(p[3], p[4], p[5])))
+        };
+        let mut j = SMatrix::<f64, 3, 6>::zeros();
+        for k in 0..6 {
+            let (mut p, mut q) = ([0.0; 6], [0.0; 6]);
+            p[k] = 1e-6;
+            q[k] = -1e-6;
+            j.set_column(k, &((f(&p) - f(&q)) / 2e-6));
+        }
+        let want = j * cov * j.transpose();
+        for k in 0..3 {
+            assert!(
+                (got[k] - want[(k, k)].sqrt()).abs() < 1e-6 * (1.0 + got[k]),
+                "{got:?}"
+            );
+        }
+        assert!(hand_from_cam_translation_std(&x, &rows[..5]).is_none());
+    }
+
+    #[test]
     fn the_holdout_predicts_left_out_views_within_the_robot_noise() {
         let (model, obs, reported) = sequence(3, (0.02, 0.05), 0.2);
         let o = CalibrateOptions::default();
@@ -1323,4 +1379,29 @@ mod tests {
         let few: Vec<MetricObs> = obs.iter().filter(|ob| ob.view < 6).copied().collect();
         assert!(holdout(&model, &few, &reported[..6], 6, 4, &o).is_none());
     }
+}
+
+/// The standard deviations of hand_from_cam's translation (mm) from the covariance of
+/// cam_from_hand = (R, t) over (rotation left perturbation d, translation e): hand_from_cam's
+/// translation is -R^T t, and to first order it moves by -R^T [t]x d - R^T e.
+pub fn hand_from_cam_translation_std(
+    cam_from_hand: &Rigid,
+    covariance: &[Vec<f64>],
+) -> Option<[f64; 3]> {
+    if covariance.len() != 6 || covariance.iter().any(|r| r.len() != 6) {
+        return None;
+    }
+    let rt = cam_from_hand
+        .rotation
+        .to_rotation_matrix()
+        .matrix()
+        .transpose();
+    let t = cam_from_hand.translation.vector;
+    let jd = -rt * t.cross_matrix();
+    let mut j = SMatrix::<f64, 3, 6>::zeros();
+    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&jd);
+    j.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-rt));
+    let c = SMatrix::<f64, 6, 6>::from_fn(|r, k| covariance[r][k]);
+    let cov = j * c * j.transpose();
+    Some(std::array::from_fn(|k| cov[(k, k)].max(0.0).sqrt()))
 }

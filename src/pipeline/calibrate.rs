@@ -67,6 +67,10 @@ pub struct CalibrationArtifact {
     /// The verdict: what the checks found, worst first (empty: calibrated, no warning).
     #[serde(default)]
     pub warnings: Vec<String>,
+    /// Standard deviations of hand_from_cam's translation, mm (`std_dev`'s t_x.. are
+    /// cam_from_hand's).
+    #[serde(default)]
+    pub hand_from_cam_translation_std_mm: Option<[f64; 3]>,
 }
 
 /// The hold-out's median prediction error, as a share of the image diagonal, above which the
@@ -439,6 +443,10 @@ impl Stage for CalibrateStage {
             (report.std_dev[10].powi(2) + report.std_dev[11].powi(2) + report.std_dev[12].powi(2))
                 .sqrt()
                 .to_degrees();
+        let hand_from_cam_translation_std_mm = report
+            .hand_eye_covariance
+            .as_ref()
+            .and_then(|c| crate::calibrate::hand_from_cam_translation_std(&model.cam_from_hand, c));
         let art = CalibrationArtifact {
             image_width: feats.width,
             image_height: feats.height,
@@ -461,6 +469,7 @@ impl Stage for CalibrateStage {
             pose_corrections: model.pose_corrections.clone(),
             holdout,
             warnings,
+            hand_from_cam_translation_std_mm,
         };
         ctx.write_json(CALIBRATION_FILE, &art)?;
         ctx.write("points.ply", ply(&model.points).as_bytes())?;
@@ -521,8 +530,12 @@ impl Stage for CalibrateStage {
             ),
             format!("distortion k1 {:.5} k2 {:.5} p1 {:.6} p2 {:.6} k3 {:.5}", a.distortion.k1, a.distortion.k2, a.distortion.p1, a.distortion.p2, a.distortion.k3),
             format!(
-                "hand_from_cam: rotation vector ({:.3}, {:.3}, {:.3}) deg (+- {:.3} deg), translation ({:.2}, {:.2}, {:.2}) mm (cam_from_hand translation std +- {:.2}, {:.2}, {:.2} mm)",
-                r.x, r.y, r.z, a.hand_eye_rotation_std_deg, t[0], t[1], t[2], s("t_x"), s("t_y"), s("t_z")
+                "hand_from_cam: rotation vector ({:.3}, {:.3}, {:.3}) deg (+- {:.3} deg), translation ({:.2}, {:.2}, {:.2}) mm (+- {})",
+                r.x, r.y, r.z, a.hand_eye_rotation_std_deg, t[0], t[1], t[2],
+                match a.hand_from_cam_translation_std_mm {
+                    Some(d) => format!("{:.2}, {:.2}, {:.2} mm", d[0], d[1], d[2]),
+                    None => format!("cam_from_hand's: {:.2}, {:.2}, {:.2} mm", s("t_x"), s("t_y"), s("t_z")),
+                }
             ),
             format!(
                 "reprojection RMS {:.3} px over {} observations, {}",

@@ -110,6 +110,9 @@ impl Stage for ReportStage {
             .scaled_axis()
             .map(f64::to_degrees);
         let d = &cal.distortion;
+        let he_std =
+            cal.hand_from_cam_translation_std_mm
+                .unwrap_or([sd("t_x"), sd("t_y"), sd("t_z")]);
         let mut html = String::new();
         let _ = write!(
             html,
@@ -123,7 +126,7 @@ impl Stage for ReportStage {
 <table id="result"><tr><th>alpha_u</th><th>alpha_v</th><th>alpha_u/alpha_v</th><th>r</th><th>u0</th><th>v0</th><th>RMS (px)</th></tr>
 <tr><td>{:.2} &plusmn; {:.2}</td><td>{:.2} &plusmn; {:.2}</td><td>{:.4}</td><td>{:.2} &plusmn; {:.2}</td><td>{:.2} &plusmn; {:.2}</td><td>{:.2} &plusmn; {:.2}</td><td>{:.3}</td></tr></table>
 <p>Distortion (OpenCV): k1 {:.5} &plusmn; {:.5}, k2 {:.5} &plusmn; {:.5}, p1 {:.6}, p2 {:.6}, k3 {:.5}.</p>
-<p>hand_from_cam: rotation vector ({:.3}, {:.3}, {:.3}) deg (&plusmn; {:.3} deg), translation ({:.2}, {:.2}, {:.2}) mm (cam_from_hand translation &plusmn; {:.2}, {:.2}, {:.2} mm).</p>
+<p>hand_from_cam: rotation vector ({:.3}, {:.3}, {:.3}) deg (&plusmn; {:.3} deg), translation ({:.2}, {:.2}, {:.2}) mm ({} &plusmn; {:.2}, {:.2}, {:.2} mm).</p>
 <h2>Motion check (section 4.1)</h2>
 <p>Verdict: <b>{:?}</b> over {} motions ({} rotating); largest angle between rotation axes {:.2} deg; largest |t.n|/|t| {:.3}; singular values of the stacked axes {:.3} {:.3} {:.3}.{}</p>
 "#,
@@ -157,9 +160,14 @@ impl Stage for ReportStage {
             t[0],
             t[1],
             t[2],
-            sd("t_x"),
-            sd("t_y"),
-            sd("t_z"),
+            if cal.hand_from_cam_translation_std_mm.is_some() {
+                "hand_from_cam translation"
+            } else {
+                "cam_from_hand translation"
+            },
+            he_std[0],
+            he_std[1],
+            he_std[2],
             motion.verdict,
             motion.motions.len(),
             motion.rotating_motions,
