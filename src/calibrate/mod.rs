@@ -791,15 +791,11 @@ pub fn fit(
     obs.retain(|ob| residual(model, ob).is_some_and(|e| e <= t2));
     let removed = before - obs.len();
     let ones = vec![1.0; obs.len()];
-    let (mut it2, mut s) = solve_lm(
-        model,
-        obs,
-        hand_from_base,
-        &free,
-        o,
-        &ones,
-        o.max_iterations,
-    );
+    // The final fit over the kept observations, unweighted by the robust start.
+    let refit = |model: &mut MetricModel, o: &CalibrateOptions, iterations: usize| {
+        solve_lm(model, obs, hand_from_base, &free, o, &ones, iterations)
+    };
+    let (mut it2, mut s) = refit(model, o, o.max_iterations);
     // Degrees of freedom: 2 per observation (and 6 prior terms a view), less the parameters.
     let seen = {
         let mut v = vec![false; model.points.len()];
@@ -848,29 +844,13 @@ pub fn fit(
             at_bound = hit;
             rounds += 1;
             tracing::debug!(target: "armcal::calibrate", round = rounds, image_px = o.image_sigma_px, pose_deg = ?o.pose_prior_deg, pose_mm = ?o.pose_prior_mm, "noise levels re-estimated");
-            let (i, s2) = solve_lm(
-                model,
-                obs,
-                hand_from_base,
-                &free,
-                &o,
-                &ones,
-                NOISE_ROUND_ITERATIONS,
-            );
+            let (i, s2) = refit(model, &o, NOISE_ROUND_ITERATIONS);
             it2 += i;
             s = s2;
             capped = i >= NOISE_ROUND_ITERATIONS;
         }
         if capped {
-            let (i, s2) = solve_lm(
-                model,
-                obs,
-                hand_from_base,
-                &free,
-                &o,
-                &ones,
-                o.max_iterations,
-            );
+            let (i, s2) = refit(model, &o, o.max_iterations);
             it2 += i;
             s = s2;
         }
@@ -1289,6 +1269,7 @@ mod tests {
     fn the_noise_levels_are_estimated_from_the_fit() {
         let truth = (0.1, 0.3, 0.25);
         let (model, mut obs, reported) = sequence(7, (truth.0, truth.1), truth.2);
+        let mut obs2 = obs.clone();
         let mut start = model.clone();
         start.intrinsics.alpha_u += 3.0;
         start.intrinsics.u0 -= 2.0;
@@ -1315,7 +1296,6 @@ mod tests {
         );
         // Held as given (estimate_noise off), the levels are the options'.
         let mut again = model.clone();
-        let (_, mut obs2, _) = sequence(7, (truth.0, truth.1), truth.2);
         let fixed = CalibrateOptions {
             estimate_noise: false,
             ..CalibrateOptions::default()

@@ -89,13 +89,15 @@ fn errors(cmp: &CompareArtifact, label: &str, holdout: &str) -> Errors {
     ]
 }
 
-fn one(
+/// The lab scene with the board on its table, rendered with the cameras aimed at the board:
+/// the sequence and the board.
+fn lab_sequence(
     seed: u64,
     sensor: f64,
     robot_deg: f64,
     robot_mm: f64,
     count: usize,
-) -> anyhow::Result<(Errors, Errors, usize)> {
+) -> anyhow::Result<(armcal::render::Sequence, ChessboardSpec)> {
     let mut scene = SceneSpec::from_toml(DEFAULT_SCENE).map_err(anyhow::Error::msg)?;
     let board = ChessboardSpec::lab_table();
     let c = board.centre();
@@ -111,6 +113,17 @@ fn one(
     o.trajectory.target = [c[0], c[1], 0.0];
     o.trajectory.target_jitter_mm = LAB_BOARD_JITTER_MM;
     let seq = render_sequence(&scene, &o).map_err(anyhow::Error::msg)?;
+    Ok((seq, board))
+}
+
+fn one(
+    seed: u64,
+    sensor: f64,
+    robot_deg: f64,
+    robot_mm: f64,
+    count: usize,
+) -> anyhow::Result<(Errors, Errors, usize)> {
+    let (seq, board) = lab_sequence(seed, sensor, robot_deg, robot_mm, count)?;
     let (dir, images, poses) = write_sequence(&seq)?;
     let mut cfg = Config::default();
     cfg.inputs.images = images;
@@ -367,21 +380,7 @@ fn sigma_run(
     robot_mm: f64,
     count: usize,
 ) -> anyhow::Result<(Vec<f64>, [f64; 2])> {
-    let mut scene = SceneSpec::from_toml(DEFAULT_SCENE).map_err(anyhow::Error::msg)?;
-    let board = ChessboardSpec::lab_table();
-    let c = board.centre();
-    scene.chessboard = Some(board);
-    let mut o = RenderOptions {
-        seed,
-        images: count,
-        noise_sigma: sensor,
-        robot_noise_deg: robot_deg,
-        robot_noise_mm: robot_mm,
-        ..Default::default()
-    };
-    o.trajectory.target = [c[0], c[1], 0.0];
-    o.trajectory.target_jitter_mm = LAB_BOARD_JITTER_MM;
-    let seq = render_sequence(&scene, &o).map_err(anyhow::Error::msg)?;
+    let (seq, _) = lab_sequence(seed, sensor, robot_deg, robot_mm, count)?;
     let (dir, images, poses) = write_sequence(&seq)?;
     let mut cfg = Config::default();
     cfg.inputs.images = images;

@@ -154,23 +154,7 @@ fn opencv_sift(c: &Config, o: &FeatureOptions, images: &[String]) -> anyhow::Res
     let start = Instant::now();
     let mut total = 0;
     for name in images {
-        let path = c.inputs.images.join(name);
-        let img = opencv::imgcodecs::imread(
-            path.to_str().context("path")?,
-            opencv::imgcodecs::IMREAD_GRAYSCALE,
-        )?;
-        let budget = o.budget((img.cols() * img.rows()) as usize) as i32;
-        let mut sift = opencv::features2d::SIFT::create(
-            budget,
-            o.octave_layers,
-            o.contrast_threshold,
-            o.edge_threshold,
-            o.sigma,
-        )?;
-        let mut kp = Vector::new();
-        let mut desc = Mat::default();
-        sift.detect_and_compute(&img, &Mat::default(), &mut kp, &mut desc, false)?;
-        total += kp.len();
+        total += speed::sift_one(&c.inputs.images.join(name), o)?;
     }
     Ok((start.elapsed().as_secs_f64(), total))
 }

@@ -9,6 +9,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
+use armcal::features::FeatureOptions;
 use armcal::options::Config;
 use opencv::core::{Mat, Vector};
 use opencv::prelude::*;
@@ -28,12 +29,13 @@ pub struct SpeedArgs {
     work: PathBuf,
 }
 
-fn sift_one(path: &std::path::Path, c: &Config) -> anyhow::Result<usize> {
+/// Bare OpenCV SIFT on one image (imread + detectAndCompute with armcal's parameters): the
+/// keypoints found.
+pub(crate) fn sift_one(path: &std::path::Path, o: &FeatureOptions) -> anyhow::Result<usize> {
     let img = opencv::imgcodecs::imread(
         path.to_str().context("path")?,
         opencv::imgcodecs::IMREAD_GRAYSCALE,
     )?;
-    let o = &c.features;
     let budget = o.budget((img.cols() * img.rows()) as usize) as i32;
     let mut sift = opencv::features2d::SIFT::create(
         budget,
@@ -57,14 +59,14 @@ fn sift_floor(dir: &std::path::Path, c: &Config) -> anyhow::Result<(f64, f64)> {
     let _ = opencv::core::set_num_threads(threads);
     let start = Instant::now();
     for p in &paths {
-        sift_one(p, c)?;
+        sift_one(p, &c.features)?;
     }
     let opencv_threads = start.elapsed().as_secs_f64();
     let _ = opencv::core::set_num_threads(1);
     let start = Instant::now();
     paths
         .par_iter()
-        .map(|p| sift_one(p, c))
+        .map(|p| sift_one(p, &c.features))
         .collect::<anyhow::Result<Vec<_>>>()?;
     let per_image = start.elapsed().as_secs_f64();
     Ok((opencv_threads, per_image))
@@ -95,17 +97,21 @@ pub fn speed(a: &SpeedArgs) -> anyhow::Result<()> {
     );
     println!("| stage | wall (s) | CPU (s) | CPU / wall | peak memory (MB) |");
     println!("| --- | ---: | ---: | ---: | ---: |");
-    let mut sum = 0.0;
-    for stage in &stages {
+    let run = |work: &PathBuf| {
         let mut cmd = std::process::Command::new(&armcal);
         cmd.arg("--quiet")
             .arg("run")
             .arg(&images)
             .arg(&poses)
             .arg("--work")
-            .arg(&staged)
-            .args(["--until", stage])
+            .arg(work)
             .args(&a.run_flags);
+        cmd
+    };
+    let mut sum = 0.0;
+    for stage in &stages {
+        let mut cmd = run(&staged);
+        cmd.args(["--until", stage]);
         let t = run_timed(&mut cmd, &a.work.join(format!("{stage}.log")))?;
         if t.code != 0 {
             anyhow::bail!(
@@ -123,15 +129,7 @@ pub fn speed(a: &SpeedArgs) -> anyhow::Result<()> {
             t.peak_mb
         );
     }
-    let mut cmd = std::process::Command::new(&armcal);
-    cmd.arg("--quiet")
-        .arg("run")
-        .arg(&images)
-        .arg(&poses)
-        .arg("--work")
-        .arg(&whole)
-        .args(&a.run_flags);
-    let t = run_timed(&mut cmd, &a.work.join("whole.log"))?;
+    let t = run_timed(&mut run(&whole), &a.work.join("whole.log"))?;
     // The floor last: a child forked from a process that holds the images would count the
     // parent's pages in its peak memory.
     let (cv_threads, cv_per_image) = sift_floor(&images, &c)?;
