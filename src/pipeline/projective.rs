@@ -53,8 +53,16 @@ pub struct ProjectiveArtifact {
     pub homography_share: f64,
     /// The final bundle adjustment's report (iteration log).
     pub bundle: BundleReport,
-    /// RMS of every bundle adjustment run, in order.
+    /// (views, RMS before, RMS after) of every global bundle adjustment, in order.
     pub bundle_history: Vec<(usize, f64, f64)>,
+    /// Iterations of the global adjustments in all (the final ones included).
+    #[serde(default)]
+    pub global_iterations: usize,
+    /// Local adjustments (one after each new view) and their iterations in all.
+    #[serde(default)]
+    pub local_adjustments: usize,
+    #[serde(default)]
+    pub local_iterations: usize,
     /// The initial pairs tried, in order (the model kept is the largest).
     #[serde(default)]
     pub initial_pairs: Vec<Attempt>,
@@ -270,6 +278,9 @@ impl Stage for ProjectiveStage {
             homography_share,
             bundle: report,
             bundle_history: history,
+            global_iterations: st.global_iterations,
+            local_adjustments: st.local_adjustments,
+            local_iterations: st.local_iterations,
             initial_pairs: attempts.clone(),
             initial_pair: [name(ia), name(ib)],
         };
@@ -282,6 +293,10 @@ impl Stage for ProjectiveStage {
             "rms_px": artifact.rms_px,
             "distortion_max_correction_px": artifact.distortion_max_correction_px,
             "bundle_iterations": artifact.bundle.iterations.len(),
+            "global_adjustments": artifact.bundle_history.len(),
+            "global_iterations": artifact.global_iterations,
+            "local_adjustments": artifact.local_adjustments,
+            "local_iterations": artifact.local_iterations,
             "initial_pairs_tried": artifact.initial_pairs.len(),
         }))
     }

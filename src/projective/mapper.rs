@@ -4,11 +4,14 @@
 //! - Next view ([`Model::next_view`]): the unregistered view that sees the most reconstructed
 //!   points, its camera by the DLT inside the generic RANSAC ([`ResectionEstimator`]).
 //! - Triangulation ([`Model::triangulate_new`]): every track seen by two registered views.
-//! - Adjustment: the projective bundle adjustment whenever the model has grown by
-//!   `bundle_growth` (at least `bundle_every` views), and at once when a newly registered view
-//!   reprojects worse than `bundle_trigger_ratio` times the last adjustment's RMS (several
-//!   poorly resected views between adjustments can drive the model into a wrong minimum that
-//!   still fits the images); the shared radial distortion from the fourth view on.
+//! - Adjustment, as fast incremental SfM schedules it: after each new view a local adjustment
+//!   ([`Model::bundle_local`]: the new view and its most connected neighbours move, the rest
+//!   holds), so its cost does not grow with the model; a global one
+//!   ([`Model::bundle`], with the shared radial distortion from the fourth view on) whenever the
+//!   model has grown by `bundle_growth` (at least `bundle_every` views), and at once when a new
+//!   view still reprojects worse than `bundle_trigger_ratio` times the last global RMS after its
+//!   local adjustment (several poorly resected views can drive the model into a wrong minimum
+//!   that still fits the images).
 //! - Filtering ([`Model::filter`]): observations reprojecting worse than a bound are removed,
 //!   points left with fewer than two dropped.
 //! - Views that could not be resected are tried again whenever they see more reconstructed
@@ -47,8 +50,13 @@ pub struct ProjectiveOptions {
     /// (RMS) worse than this many times the last adjustment's RMS, whatever `bundle_every`
     /// says.
     pub bundle_trigger_ratio: f64,
-    /// Iteration cap of the intermediate adjustments (the final one uses `bundle`'s).
+    /// Iteration cap of the intermediate adjustments, local and global (the final one uses
+    /// `bundle`'s).
     pub intermediate_iterations: usize,
+    /// Views the local adjustment after each new view moves: the new one and its most
+    /// connected registered neighbours (by shared points). 0: no local adjustment, every
+    /// intermediate adjustment global.
+    pub local_bundle_views: usize,
     /// The reconstruction is refused as planar when, distortion removed, a homography explains
     /// more than this share of the initial pair's matches (within 1 px). Lens distortion hides
     /// a plane from the match stage's homography test; here it is undone.
@@ -72,6 +80,7 @@ impl Default for ProjectiveOptions {
             distortion: true,
             bundle_trigger_ratio: 3.0,
             intermediate_iterations: 10,
+            local_bundle_views: 6,
             planar_share: 0.9,
             initial_pairs: 5,
             bundle: BundleOptions::default(),
@@ -121,8 +130,13 @@ pub struct Model {
     pub initial: (usize, usize),
     /// Why each view is not (yet) in the model, and how many reconstructed points it saw then.
     pub failed: Vec<Option<(String, usize)>>,
-    /// (views, RMS before, RMS after) of every adjustment.
+    /// (views, RMS before, RMS after) of every global adjustment.
     pub history: Vec<(usize, f64, f64)>,
+    /// Iterations of the global adjustments in all.
+    pub global_iterations: usize,
+    /// Local adjustments run, and their iterations in all.
+    pub local_adjustments: usize,
+    pub local_iterations: usize,
 }
 
 impl Model {
@@ -144,6 +158,9 @@ impl Model {
             initial: (init.a, init.b),
             failed: vec![None; n_images],
             history: Vec::new(),
+            global_iterations: 0,
+            local_adjustments: 0,
+            local_iterations: 0,
         };
         m.cams[init.a] = Some(init.cameras[0]);
         m.cams[init.b] = Some(init.cameras[1]);
@@ -299,34 +316,106 @@ impl Model {
 
     /// The projective bundle adjustment of every registered view and reconstructed point.
     pub fn bundle(&mut self, distortion: bool, o: &BundleOptions, bar: &dyn Bar) -> BundleReport {
-        let fixed = self.initial.0;
+        let free: Vec<bool> = self.cams.iter().map(|c| c.is_some()).collect();
+        let pts: Vec<usize> = (0..self.points.len())
+            .filter(|&t| self.points[t].is_some())
+            .collect();
+        let report = self.adjust(&free, &pts, distortion, o, bar);
+        self.global_iterations += report.iterations.len();
+        self.history
+            .push((self.registered(), report.initial_rms_px, report.final_rms_px));
+        report
+    }
+
+    /// The registered views sharing the most reconstructed points with view `v` (at most `k`,
+    /// most shared first, ties by index).
+    pub fn neighbours(&self, v: usize, k: usize) -> Vec<usize> {
+        let mut shared = vec![0usize; self.cams.len()];
+        for (t, p) in self.points.iter().enumerate() {
+            if p.is_none() || !self.obs[t].iter().any(|o| o.0 == v) {
+                continue;
+            }
+            for o in &self.obs[t] {
+                if o.0 != v && self.cams[o.0].is_some() {
+                    shared[o.0] += 1;
+                }
+            }
+        }
+        let mut order: Vec<usize> = (0..self.cams.len()).filter(|&c| shared[c] > 0).collect();
+        order.sort_by_key(|&c| (std::cmp::Reverse(shared[c]), c));
+        order.truncate(k);
+        order
+    }
+
+    /// The local adjustment after view `v` joined: `v` and its `neighbours` most connected
+    /// views move, with every point they see; the other views that see those points hold
+    /// still (they fix the gauge, with the initial camera) and so does the distortion. A new
+    /// view's DLT camera is refined at once, at a cost that does not grow with the model (as
+    /// COLMAP's local bundle adjustment after each registration).
+    pub fn bundle_local(
+        &mut self,
+        v: usize,
+        neighbours: usize,
+        o: &BundleOptions,
+        bar: &dyn Bar,
+    ) -> BundleReport {
+        let mut free = vec![false; self.cams.len()];
+        free[v] = true;
+        for c in self.neighbours(v, neighbours) {
+            free[c] = true;
+        }
+        let pts: Vec<usize> = (0..self.points.len())
+            .filter(|&t| self.points[t].is_some() && self.obs[t].iter().any(|o| free[o.0]))
+            .collect();
+        let report = self.adjust(&free, &pts, false, o, bar);
+        self.local_adjustments += 1;
+        self.local_iterations += report.iterations.len();
+        report
+    }
+
+    /// Adjusts the `free` views and the points `pts` against every observation of those points
+    /// by a registered view; the other views (and the initial pair's first) hold still.
+    fn adjust(
+        &mut self,
+        free: &[bool],
+        pts: &[usize],
+        distortion: bool,
+        o: &BundleOptions,
+        bar: &dyn Bar,
+    ) -> BundleReport {
+        let gauge = self.initial.0;
+        let mut used = vec![false; self.cams.len()];
+        for &t in pts {
+            for ob in &self.obs[t] {
+                if self.cams[ob.0].is_some() {
+                    used[ob.0] = true;
+                }
+            }
+        }
         let cam_ids: Vec<usize> = (0..self.cams.len())
-            .filter(|&c| self.cams[c].is_some())
+            .filter(|&c| self.cams[c].is_some() && (used[c] || free[c]))
             .collect();
         let mut cam_slot = vec![usize::MAX; self.cams.len()];
         for (k, &c) in cam_ids.iter().enumerate() {
             cam_slot[c] = k;
         }
-        let pt_ids: Vec<usize> = (0..self.points.len())
-            .filter(|&t| self.points[t].is_some())
-            .collect();
         let mut obs = Vec::new();
-        for (k, &t) in pt_ids.iter().enumerate() {
-            for o in &self.obs[t] {
-                if cam_slot[o.0] != usize::MAX {
+        for (k, &t) in pts.iter().enumerate() {
+            for ob in &self.obs[t] {
+                if cam_slot[ob.0] != usize::MAX {
                     obs.push(Obs {
-                        cam: cam_slot[o.0],
+                        cam: cam_slot[ob.0],
                         point: k,
-                        x: o.1,
+                        x: ob.1,
                     });
                 }
             }
         }
         let mut problem = Problem {
             cams: cam_ids.iter().filter_map(|&c| self.cams[c]).collect(),
-            points: pt_ids.iter().filter_map(|&t| self.points[t]).collect(),
+            points: pts.iter().filter_map(|&t| self.points[t]).collect(),
             obs,
-            fixed: cam_ids.iter().map(|&c| c == fixed).collect(),
+            fixed: cam_ids.iter().map(|&c| c == gauge || !free[c]).collect(),
             distortion: self.distortion,
             estimate_distortion: distortion,
         };
@@ -337,14 +426,14 @@ impl Model {
             ))
         });
         for (k, &c) in cam_ids.iter().enumerate() {
-            self.cams[c] = Some(problem.cams[k]);
+            if free[c] {
+                self.cams[c] = Some(problem.cams[k]);
+            }
         }
-        for (k, &t) in pt_ids.iter().enumerate() {
+        for (k, &t) in pts.iter().enumerate() {
             self.points[t] = Some(problem.points[k]);
         }
         self.distortion = problem.distortion;
-        self.history
-            .push((cam_ids.len(), report.initial_rms_px, report.final_rms_px));
         report
     }
 
@@ -373,11 +462,15 @@ impl Model {
         removed
     }
 
-    /// Grows the model one view at a time until no view can be added, with the intermediate
-    /// adjustments of the module's schedule.
+    /// Grows the model one view at a time until no view can be added, with the adjustments of
+    /// the module's schedule: local after each new view, global by growth or by the trigger.
     pub fn grow(&mut self, init_rms_px: f64, o: &ProjectiveOptions, bar: &dyn Bar) {
         let mut last_bundle = self.registered();
         let mut last_rms = init_rms_px.max(MIN_TRIGGER_RMS_PX);
+        let quick = BundleOptions {
+            max_iterations: o.intermediate_iterations,
+            ..o.bundle.clone()
+        };
         while let Some(v) = self.next_view() {
             if !self.register(v, o) {
                 continue;
@@ -385,15 +478,17 @@ impl Model {
             bar.inc(1);
             let registered = self.registered();
             self.triangulate_new(o.max_reprojection_px * 2.0);
-            let new_view_rms = self.view_rms(v);
-            if (registered >= last_bundle + o.bundle_every
-                && registered as f64 >= last_bundle as f64 * o.bundle_growth)
-                || new_view_rms > o.bundle_trigger_ratio * last_rms
-            {
-                let quick = BundleOptions {
-                    max_iterations: o.intermediate_iterations,
-                    ..o.bundle.clone()
-                };
+            let grown = registered >= last_bundle + o.bundle_every
+                && registered as f64 >= last_bundle as f64 * o.bundle_growth;
+            if !grown && o.local_bundle_views > 0 {
+                self.bundle_local(v, o.local_bundle_views - 1, &quick, bar);
+                self.filter(o.max_reprojection_px * 2.0);
+                self.triangulate_new(o.max_reprojection_px * 2.0);
+            }
+            // The trigger judges the view as the local adjustment left it: one that still
+            // reprojects badly has pulled its neighbours with it, and only a global
+            // adjustment can tell which side is wrong.
+            if grown || self.view_rms(v) > o.bundle_trigger_ratio * last_rms {
                 let rep = self.bundle(o.distortion && registered >= 4, &quick, bar);
                 self.filter(o.max_reprojection_px * 2.0);
                 // Points the adjusted cameras now agree on; views that failed see them.
@@ -608,6 +703,41 @@ mod tests {
             "{}",
             why.0
         );
+    }
+
+    /// The local adjustment refines a disturbed new view against its neighbours and leaves
+    /// every other view exactly where it was.
+    #[test]
+    fn the_local_adjustment_moves_only_the_new_view_and_its_neighbours() {
+        let cams = cameras(8);
+        // Consecutive views share points: view v sees the points of the windows around it.
+        let t = tracks(&cams, 600, &|j| {
+            let c = j % 8;
+            (c.saturating_sub(1)..(c + 2).min(8)).collect()
+        }, 11);
+        let tv = two_view(&t, 3, 4, &InitOptions::default()).unwrap();
+        let bar = Silent.bar("t", "views", 0);
+        let mut m = Model::new(&t, 8, &tv, RadialDistortion::none(640, 480));
+        m.grow(tv.rms_px, &options(), bar.as_ref());
+        assert_eq!(m.registered(), 8);
+        let nb = m.neighbours(6, 2);
+        assert_eq!(nb.len(), 2);
+        assert!(nb.contains(&5) && nb.contains(&7), "{nb:?}");
+        let before = m.cams.clone();
+        let (locals, globals) = (m.local_adjustments, m.history.len());
+        let mut p = m.cams[6].unwrap();
+        p[(0, 3)] += 0.01 * p[(0, 3)].abs().max(1.0);
+        p[(1, 0)] *= 1.002;
+        m.cams[6] = Some(p);
+        let disturbed = m.view_rms(6);
+        assert!(disturbed > 0.5, "{disturbed}");
+        let rep = m.bundle_local(6, 2, &BundleOptions::default(), bar.as_ref());
+        assert!(m.view_rms(6) < 1e-3, "{} (from {disturbed})", m.view_rms(6));
+        assert!(rep.final_rms_px < 1e-3);
+        for v in [0, 1, 2, 3, 4] {
+            assert_eq!(m.cams[v], before[v], "view {v} moved");
+        }
+        assert_eq!((m.local_adjustments, m.history.len()), (locals + 1, globals));
     }
 
     /// Filtering removes the observations a wrong position gives, and drops a point left with

@@ -47,6 +47,13 @@ pub struct CorpusArgs {
     /// Every k-th view is held out.
     #[arg(long, default_value_t = 4)]
     holdout_every: usize,
+    /// Keep the work directories of an earlier run: armcal then reruns only the stages whose
+    /// inputs or options changed (the wall times then count only those).
+    #[arg(long)]
+    resume: bool,
+    /// Further arguments for `armcal run` (after `--`), e.g. `-- --config variant.toml`.
+    #[arg(last = true)]
+    run_args: Vec<String>,
 }
 
 /// A child process's exit code, wall time (s), CPU time (user + system, s) and peak resident
@@ -263,7 +270,9 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
         }
     }
     let work = a.work.join(&name);
-    let _ = std::fs::remove_dir_all(&work);
+    if !a.resume {
+        let _ = std::fs::remove_dir_all(&work);
+    }
     std::fs::create_dir_all(&work)?;
     let wd = work.join("armcal");
     eprintln!("[corpus] {name}: armcal run");
@@ -274,6 +283,7 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
             .arg(&images)
             .arg(&poses)
             .args(&opts)
+            .args(&a.run_args)
             .arg("--work")
             .arg(&wd),
         &work.join("armcal.log"),
