@@ -30,6 +30,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::rigid::rigid;
+use crate::geometry::rotation::{skew, so3_right_jacobian};
 use crate::geometry::{Camera, Distortion, Intrinsics, Rigid};
 
 /// Global parameters: alpha_u, alpha_v, skew, u0, v0, k1, k2, p1, p2, k3, rotation update
@@ -38,9 +39,6 @@ pub const GLOBALS: usize = 16;
 pub const PARAM_NAMES: [&str; GLOBALS] = [
     "alpha_u", "alpha_v", "skew", "u0", "v0", "k1", "k2", "p1", "p2", "k3", "rot_x", "rot_y",
     "rot_z", "t_x", "t_y", "t_z",
-];
-const STEPS: [f64; GLOBALS] = [
-    1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-6, 1e-6, 1e-7, 1e-7, 1e-6, 1e-7, 1e-7, 1e-7, 1e-4, 1e-4, 1e-4,
 ];
 /// Observations further off than this many times `max_reprojection_px` at the start are
 /// removed before the first solve.
@@ -141,8 +139,6 @@ fn retriangulate(model: &mut MetricModel, obs: &[MetricObs], hand_from_base: &[R
         }
     }
 }
-const POSE_STEPS: [f64; 6] = [1e-7, 1e-7, 1e-7, 1e-4, 1e-4, 1e-4];
-const POINT_STEP_MM: f64 = 1e-4;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -355,6 +351,12 @@ struct Lin {
     jp: SMatrix<f64, 2, 3>,
 }
 
+/// The weighted residuals and their Jacobians at the current model, one per observation
+/// (None behind a camera). Analytic, by the chain rule through
+///   p = R_x (Exp(c_w) (hand_i_from_base Q) + c_t) + t_x,   n = (p_x, p_y) / p_z,
+///   x = C dist(n):
+/// the cam_from_hand update is a left perturbation (d p / d w_x = -[p - t_x]x), a pose
+/// correction's rotation goes through SO(3)'s right Jacobian (Exp(c + d) = Exp(c) Exp(J_r d)).
 fn linearise(
     model: &MetricModel,
     obs: &[MetricObs],
@@ -366,81 +368,100 @@ fn linearise(
 ) -> Vec<Option<Lin>> {
     let (cam, x) = apply(model, &[0.0; GLOBALS]);
     let g = free.len();
-    // The perturbed cameras and poses are the same for every observation: built once.
-    let globals: Vec<[(Camera, Rigid); 2]> = free
-        .iter()
-        .map(|&k| {
-            let mut d = [0.0; GLOBALS];
-            d[k] = STEPS[k];
-            let plus = apply(model, &d);
-            d[k] = -STEPS[k];
-            [plus, apply(model, &d)]
-        })
-        .collect();
-    let views: Vec<(Rigid, Vec<[Rigid; 2]>)> = hand_from_base
+    let rx = x.rotation.to_rotation_matrix().into_inner();
+    let tx = x.translation.vector;
+    // Per view: hand_i_from_base as corrected, Exp(c_w), and d (hand point) / d (c_w) up to
+    // the point-dependent [z]x factor: -Exp(c_w) [z]x J_r(c_w).
+    let views: Vec<(Rigid, Matrix3<f64>, Matrix3<f64>)> = hand_from_base
         .iter()
         .zip(&model.pose_corrections)
         .map(|(hb, c)| {
-            let h = corrected(hb, c, &[0.0; 6]);
-            let steps = if poses {
-                (0..6)
-                    .map(|k| {
-                        let mut d = [0.0; 6];
-                        d[k] = POSE_STEPS[k];
-                        let h1 = corrected(hb, c, &d);
-                        d[k] = -POSE_STEPS[k];
-                        [h1, corrected(hb, c, &d)]
-                    })
-                    .collect()
-            } else {
-                Vec::new()
-            };
-            (h, steps)
+            let w = Vector3::new(c[0], c[1], c[2]);
+            let e = Rotation3::from_scaled_axis(w).into_inner();
+            (corrected(hb, c, &[0.0; 6]), e, so3_right_jacobian(&w))
         })
         .collect();
+    let i = &cam.intrinsics;
+    let d = &cam.distortion;
     obs.par_iter()
         .zip(ow.par_iter())
         .map(|(o, f)| {
             let w = w_image * f;
             let q = model.points[o.point];
-            let (h, pose_steps) = &views[o.view];
-            let h = *h;
-            let p = predict(&cam, &x, &h, &q)?;
-            let r = [(p[0] - o.x[0]) * w, (p[1] - o.x[1]) * w];
-            let mut j = Vec::with_capacity(g + 6);
+            let (h, e, jr) = &views[o.view];
+            let y = h * q;
+            let p = rx * y.coords + tx;
+            if p.z <= 0.0 {
+                return None;
+            }
+            let n = nalgebra::Vector2::new(p.x / p.z, p.y / p.z);
+            let dn = d.distort(n);
+            let px = i.to_pixel(dn);
+            let r = [(px.x - o.x[0]) * w, (px.y - o.x[1]) * w];
+            // d pixel / d p = K (d dist / d n) (d n / d p), weighted.
+            let kd = nalgebra::Matrix2::new(i.alpha_u, i.skew, 0.0, i.alpha_v) * d.jacobian(n);
+            let dn_dp = SMatrix::<f64, 2, 3>::new(
+                1.0 / p.z,
+                0.0,
+                -p.x / (p.z * p.z),
+                0.0,
+                1.0 / p.z,
+                -p.y / (p.z * p.z),
+            );
+            let dpx_dp = kd * dn_dp * w;
+            let (xn, yn) = (n.x, n.y);
+            let r2 = xn * xn + yn * yn;
+            let mut j = Vec::with_capacity(g + if poses { 6 } else { 0 });
             for (a, &k) in free.iter().enumerate() {
-                let [(c1, x1), (c2, x2)] = &globals[a];
-                let (u, v) = (predict(c1, x1, &h, &q)?, predict(c2, x2, &h, &q)?);
-                j.push((
-                    a,
-                    [
-                        w * (u[0] - v[0]) / (2.0 * STEPS[k]),
-                        w * (u[1] - v[1]) / (2.0 * STEPS[k]),
-                    ],
-                ));
+                let col: [f64; 2] = match k {
+                    0 => [dn.x, 0.0],
+                    1 => [0.0, dn.y],
+                    2 => [dn.y, 0.0],
+                    3 => [1.0, 0.0],
+                    4 => [0.0, 1.0],
+                    5..=9 => {
+                        // d dist / d coefficient, then through C.
+                        let (ddx, ddy) = match k {
+                            5 => (xn * r2, yn * r2),
+                            6 => (xn * r2 * r2, yn * r2 * r2),
+                            7 => (2.0 * xn * yn, r2 + 2.0 * yn * yn),
+                            8 => (r2 + 2.0 * xn * xn, 2.0 * xn * yn),
+                            _ => (xn * r2 * r2 * r2, yn * r2 * r2 * r2),
+                        };
+                        [i.alpha_u * ddx + i.skew * ddy, i.alpha_v * ddy]
+                    }
+                    10..=12 => {
+                        // d p / d w_x = -[R_x y]x e_k = e_k x (R_x y).
+                        let mut ek = Vector3::zeros();
+                        ek[k - 10] = 1.0;
+                        let dp = ek.cross(&(rx * y.coords));
+                        let c = dpx_dp * dp;
+                        j.push((a, [c[0], c[1]]));
+                        continue;
+                    }
+                    _ => {
+                        let c = dpx_dp.column(k - 13);
+                        j.push((a, [c[0], c[1]]));
+                        continue;
+                    }
+                };
+                j.push((a, [col[0] * w, col[1] * w]));
             }
             if poses {
-                for (k, [h1, h2]) in pose_steps.iter().enumerate() {
-                    let (u, v) = (predict(&cam, &x, h1, &q)?, predict(&cam, &x, h2, &q)?);
-                    j.push((
-                        g + 6 * o.view + k,
-                        [
-                            w * (u[0] - v[0]) / (2.0 * POSE_STEPS[k]),
-                            w * (u[1] - v[1]) / (2.0 * POSE_STEPS[k]),
-                        ],
-                    ));
+                // y = Exp(c_w) z + c_t with z = hand_i_from_base Q.
+                let z = hand_from_base[o.view] * q;
+                let dp_dw = rx * (-(e * skew(&z.coords)) * jr);
+                let a = dpx_dp * dp_dw;
+                let b = dpx_dp * rx;
+                for k in 0..3 {
+                    j.push((g + 6 * o.view + k, [a[(0, k)], a[(1, k)]]));
+                }
+                for k in 0..3 {
+                    j.push((g + 6 * o.view + 3 + k, [b[(0, k)], b[(1, k)]]));
                 }
             }
-            let mut jp = SMatrix::<f64, 2, 3>::zeros();
-            for a in 0..3 {
-                let mut q1 = q;
-                q1[a] += POINT_STEP_MM;
-                let mut q2 = q;
-                q2[a] -= POINT_STEP_MM;
-                let (u, v) = (predict(&cam, &x, &h, &q1)?, predict(&cam, &x, &h, &q2)?);
-                jp[(0, a)] = w * (u[0] - v[0]) / (2.0 * POINT_STEP_MM);
-                jp[(1, a)] = w * (u[1] - v[1]) / (2.0 * POINT_STEP_MM);
-            }
+            let rq = rx * h.rotation.to_rotation_matrix().into_inner();
+            let jp = dpx_dp * rq;
             Some(Lin { r, j, jp })
         })
         .collect()
@@ -495,8 +516,20 @@ fn total(c: (f64, usize, f64), w: f64) -> f64 {
     c.0 * w * w + c.2
 }
 
-/// One LM solve; returns (iterations, the undamped reduced normal matrix over the globals and
-/// pose corrections).
+/// LM's first damping (relative to the normal matrix's diagonal, Marquardt's scaling).
+const INITIAL_LAMBDA: f64 = 1e-3;
+
+/// The damping a solve starts from: the one handed on, but not below 1e-6 (a step too long
+/// for the new weights is then caught after a few trials rather than a dozen).
+fn lambda_start(handed_on: f64) -> f64 {
+    handed_on.clamp(1e-6, INITIAL_LAMBDA)
+}
+
+/// One LM solve from the damping `lambda` (updated to the last accepted step's); returns
+/// (iterations, the undamped reduced normal matrix over the globals and pose corrections).
+/// Consecutive solves of one fit (robust rounds, noise rounds) pass the damping on: each
+/// starts near the last one's minimum, where a fresh start's heavy damping would spend
+/// iterations on steps the model no longer needs.
 fn solve_lm(
     model: &mut MetricModel,
     obs: &[MetricObs],
@@ -505,6 +538,7 @@ fn solve_lm(
     o: &CalibrateOptions,
     ow: &[f64],
     max_iterations: usize,
+    damping: &mut f64,
 ) -> (usize, DMatrix<f64>) {
     let prior = priors(o);
     let w = if prior.is_some() {
@@ -521,7 +555,7 @@ fn solve_lm(
         by_point[ob.point].push(k);
     }
     let mut c = total(cost(model, obs, hand_from_base, prior, ow), w);
-    let mut lambda = 1e-3;
+    let mut lambda = lambda_start(*damping);
     // The last linearisation's normal matrix and point blocks: the covariance's.
     let mut last: Option<(DMatrix<f64>, Vec<Option<PointBlock>>)> = None;
     let mut converged = false;
@@ -629,6 +663,7 @@ fn solve_lm(
             break;
         }
     }
+    *damping = lambda;
     let undamped = match last {
         Some((u, blocks)) => {
             let (reduction, _, _) = reduce_points(&blocks, np, None);
@@ -757,6 +792,7 @@ pub fn fit(
             .max(o.max_reprojection_px)
     };
     let mut it1 = 0;
+    let mut lambda = INITIAL_LAMBDA;
     for _ in 0..MAX_ROBUST_ROUNDS {
         retriangulate(model, &all, hand_from_base, scale);
         let e = errors(model);
@@ -778,6 +814,7 @@ pub fn fit(
             o,
             &ow,
             ROBUST_ROUND_ITERATIONS,
+            &mut lambda,
         )
         .0;
         if scale <= o.max_reprojection_px {
@@ -792,8 +829,8 @@ pub fn fit(
     let removed = before - obs.len();
     let ones = vec![1.0; obs.len()];
     // The final fit over the kept observations, unweighted by the robust start.
-    let refit = |model: &mut MetricModel, o: &CalibrateOptions, iterations: usize| {
-        solve_lm(model, obs, hand_from_base, &free, o, &ones, iterations)
+    let mut refit = |model: &mut MetricModel, o: &CalibrateOptions, iterations: usize| {
+        solve_lm(model, obs, hand_from_base, &free, o, &ones, iterations, &mut lambda)
     };
     let (mut it2, mut s) = refit(model, o, o.max_iterations);
     // Degrees of freedom: 2 per observation (and 6 prior terms a view), less the parameters.
@@ -1263,6 +1300,154 @@ mod tests {
             pose_corrections: Vec::new(),
         };
         (model, obs, reported)
+    }
+
+    /// Steps of the central differences: globals, pose corrections (rad, mm), points (mm).
+    const STEPS: [f64; GLOBALS] = [
+        1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-6, 1e-6, 1e-7, 1e-7, 1e-6, 1e-7, 1e-7, 1e-7, 1e-4, 1e-4, 1e-4,
+    ];
+    const POSE_STEPS: [f64; 6] = [1e-7, 1e-7, 1e-7, 1e-4, 1e-4, 1e-4];
+    const POINT_STEP_MM: f64 = 1e-4;
+
+    /// The central differences the analytic Jacobians are checked against.
+    fn linearise_by_differences(
+        model: &MetricModel,
+        obs: &[MetricObs],
+        hand_from_base: &[Rigid],
+        free: &[usize],
+        poses: bool,
+        w_image: f64,
+        ow: &[f64],
+    ) -> Vec<Option<Lin>> {
+        let (cam, x) = apply(model, &[0.0; GLOBALS]);
+        let g = free.len();
+        // The perturbed cameras and poses are the same for every observation: built once.
+        let globals: Vec<[(Camera, Rigid); 2]> = free
+            .iter()
+            .map(|&k| {
+                let mut d = [0.0; GLOBALS];
+                d[k] = STEPS[k];
+                let plus = apply(model, &d);
+                d[k] = -STEPS[k];
+                [plus, apply(model, &d)]
+            })
+            .collect();
+        let views: Vec<(Rigid, Vec<[Rigid; 2]>)> = hand_from_base
+            .iter()
+            .zip(&model.pose_corrections)
+            .map(|(hb, c)| {
+                let h = corrected(hb, c, &[0.0; 6]);
+                let steps = if poses {
+                    (0..6)
+                        .map(|k| {
+                            let mut d = [0.0; 6];
+                            d[k] = POSE_STEPS[k];
+                            let h1 = corrected(hb, c, &d);
+                            d[k] = -POSE_STEPS[k];
+                            [h1, corrected(hb, c, &d)]
+                        })
+                        .collect()
+                } else {
+                    Vec::new()
+                };
+                (h, steps)
+            })
+            .collect();
+        obs.par_iter()
+            .zip(ow.par_iter())
+            .map(|(o, f)| {
+                let w = w_image * f;
+                let q = model.points[o.point];
+                let (h, pose_steps) = &views[o.view];
+                let h = *h;
+                let p = predict(&cam, &x, &h, &q)?;
+                let r = [(p[0] - o.x[0]) * w, (p[1] - o.x[1]) * w];
+                let mut j = Vec::with_capacity(g + 6);
+                for (a, &k) in free.iter().enumerate() {
+                    let [(c1, x1), (c2, x2)] = &globals[a];
+                    let (u, v) = (predict(c1, x1, &h, &q)?, predict(c2, x2, &h, &q)?);
+                    j.push((
+                        a,
+                        [
+                            w * (u[0] - v[0]) / (2.0 * STEPS[k]),
+                            w * (u[1] - v[1]) / (2.0 * STEPS[k]),
+                        ],
+                    ));
+                }
+                if poses {
+                    for (k, [h1, h2]) in pose_steps.iter().enumerate() {
+                        let (u, v) = (predict(&cam, &x, h1, &q)?, predict(&cam, &x, h2, &q)?);
+                        j.push((
+                            g + 6 * o.view + k,
+                            [
+                                w * (u[0] - v[0]) / (2.0 * POSE_STEPS[k]),
+                                w * (u[1] - v[1]) / (2.0 * POSE_STEPS[k]),
+                            ],
+                        ));
+                    }
+                }
+                let mut jp = SMatrix::<f64, 2, 3>::zeros();
+                for a in 0..3 {
+                    let mut q1 = q;
+                    q1[a] += POINT_STEP_MM;
+                    let mut q2 = q;
+                    q2[a] -= POINT_STEP_MM;
+                    let (u, v) = (predict(&cam, &x, &h, &q1)?, predict(&cam, &x, &h, &q2)?);
+                    jp[(0, a)] = w * (u[0] - v[0]) / (2.0 * POINT_STEP_MM);
+                    jp[(1, a)] = w * (u[1] - v[1]) / (2.0 * POINT_STEP_MM);
+                }
+                Some(Lin { r, j, jp })
+            })
+            .collect()
+    }
+
+    /// The analytic Jacobians of [`linearise`] equal central differences (every global
+    /// parameter, pose corrections and points), on a sequence with distortion, skew and pose
+    /// corrections that are not zero.
+    #[test]
+    fn the_analytic_jacobians_equal_central_differences() {
+        let (mut model, obs, hand_from_base) = sequence(5, (0.02, 0.05), 0.3);
+        model.intrinsics.skew = 0.7;
+        model.distortion = Distortion {
+            k1: -0.12,
+            k2: 0.05,
+            p1: 0.0008,
+            p2: -0.0005,
+            k3: 0.01,
+        };
+        model.pose_corrections = (0..hand_from_base.len())
+            .map(|v| {
+                let s = v as f64;
+                [1e-3 * (s - 3.0), 5e-4 * s, -8e-4, 0.2 * s - 1.0, -0.3, 0.1 * s]
+            })
+            .collect();
+        let free: Vec<usize> = (0..GLOBALS).collect();
+        let ow = vec![1.0; obs.len()];
+        let a = linearise(&model, &obs, &hand_from_base, &free, true, 2.0, &ow);
+        let b = linearise_by_differences(&model, &obs, &hand_from_base, &free, true, 2.0, &ow);
+        let mut worst = 0.0f64;
+        for (la, lb) in a.iter().zip(&b) {
+            let (Some(la), Some(lb)) = (la, lb) else {
+                assert!(la.is_none() && lb.is_none());
+                continue;
+            };
+            for c in 0..2 {
+                assert!((la.r[c] - lb.r[c]).abs() < 1e-9, "{:?} {:?}", la.r, lb.r);
+            }
+            assert_eq!(la.j.len(), lb.j.len());
+            for ((ia, ja), (ib, jb)) in la.j.iter().zip(&lb.j) {
+                assert_eq!(ia, ib);
+                for c in 0..2 {
+                    let scale = jb[c].abs().max(1.0);
+                    worst = worst.max((ja[c] - jb[c]).abs() / scale);
+                }
+            }
+            for k in 0..6 {
+                let scale = lb.jp[k].abs().max(1e-3);
+                worst = worst.max((la.jp[k] - lb.jp[k]).abs() / scale);
+            }
+        }
+        assert!(worst < 1e-4, "largest relative difference {worst:e}");
     }
 
     #[test]

@@ -4,14 +4,15 @@
 //! - Next view ([`Model::next_view`]): the unregistered view that sees the most reconstructed
 //!   points, its camera by the DLT inside the generic RANSAC ([`ResectionEstimator`]).
 //! - Triangulation ([`Model::triangulate_new`]): every track seen by two registered views.
-//! - Adjustment, as fast incremental SfM schedules it: after each new view a local adjustment
-//!   ([`Model::bundle_local`]: the new view and its most connected neighbours move, the rest
-//!   holds), so its cost does not grow with the model; a global one
-//!   ([`Model::bundle`], with the shared radial distortion from the fourth view on) whenever the
-//!   model has grown by `bundle_growth` (at least `bundle_every` views), and at once when a new
-//!   view still reprojects worse than `bundle_trigger_ratio` times the last global RMS after its
-//!   local adjustment (several poorly resected views can drive the model into a wrong minimum
-//!   that still fits the images).
+//! - Adjustment: a global one ([`Model::bundle`], with the shared radial distortion from the
+//!   fourth view on) whenever the model has grown by `bundle_growth` (at least `bundle_every`
+//!   views), and at once when a new view reprojects worse than `bundle_trigger_ratio` times the
+//!   last global RMS (several poorly placed views can drive the model into a wrong minimum that
+//!   still fits the images). Optionally (`local_bundle_views`), as fast incremental SfM
+//!   schedules it: the new view's camera refined alone ([`super::refine_camera`]), then a local
+//!   adjustment ([`Model::bundle_local`]: the new view and its most connected neighbours move,
+//!   the rest holds, Cauchy's loss as the view's mismatches are not filtered yet), whose cost
+//!   does not grow with the model; the trigger then judges the view after it.
 //! - Filtering ([`Model::filter`]): observations reprojecting worse than a bound are removed,
 //!   points left with fewer than two dropped.
 //! - Views that could not be resected are tried again whenever they see more reconstructed
@@ -26,10 +27,12 @@ use serde::{Deserialize, Serialize};
 use crate::estimators::ransac::{ransac, RansacOptions};
 use crate::util::progress::Bar;
 
-use super::bundle::{adjust_with, BundleOptions, BundleReport, Obs, Problem};
+use super::bundle::{adjust_with, BundleOptions, BundleReport, Loss, Obs, Problem};
 use super::distortion::RadialDistortion;
 use super::init::{two_view, InitOptions, PairCandidate, TwoView};
-use super::{reprojection_errors, triangulate, Observation2d3d, ResectionEstimator, Track};
+use super::{
+    refine_camera, reprojection_errors, triangulate, Observation2d3d, ResectionEstimator, Track,
+};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -54,8 +57,12 @@ pub struct ProjectiveOptions {
     /// `bundle`'s).
     pub intermediate_iterations: usize,
     /// Views the local adjustment after each new view moves: the new one and its most
-    /// connected registered neighbours (by shared points). 0: no local adjustment, every
-    /// intermediate adjustment global.
+    /// connected registered neighbours (by shared points), 6 as COLMAP's. 0 (the default): no
+    /// local adjustment, every intermediate adjustment global. The local schedule is several
+    /// times faster on sequences of many views (tabb1's stage from 22 to 5-12 s) but on a
+    /// wide-baseline sequence (CS_synthetic_1) it registers views in a projective model that
+    /// the upgrade then cannot make consistent with the robot (eq. 6 RMS 0.018 against
+    /// 0.0007): not the default until that is understood.
     pub local_bundle_views: usize,
     /// The reconstruction is refused as planar when, distortion removed, a homography explains
     /// more than this share of the initial pair's matches (within 1 px). Lens distortion hides
@@ -80,7 +87,7 @@ impl Default for ProjectiveOptions {
             distortion: true,
             bundle_trigger_ratio: 3.0,
             intermediate_iterations: 10,
-            local_bundle_views: 6,
+            local_bundle_views: 0,
             planar_share: 0.9,
             initial_pairs: 5,
             bundle: BundleOptions::default(),
@@ -471,6 +478,13 @@ impl Model {
             max_iterations: o.intermediate_iterations,
             ..o.bundle.clone()
         };
+        // The local adjustment meets a new view's observations before any filter has: its
+        // mismatches, tens of pixels off, count by Cauchy's loss at the filter's scale.
+        let local = BundleOptions {
+            loss: Loss::Cauchy,
+            loss_scale: o.max_reprojection_px,
+            ..quick.clone()
+        };
         while let Some(v) = self.next_view() {
             if !self.register(v, o) {
                 continue;
@@ -480,15 +494,25 @@ impl Model {
             self.triangulate_new(o.max_reprojection_px * 2.0);
             let grown = registered >= last_bundle + o.bundle_every
                 && registered as f64 >= last_bundle as f64 * o.bundle_growth;
-            if !grown && o.local_bundle_views > 0 {
-                self.bundle_local(v, o.local_bundle_views - 1, &quick, bar);
-                self.filter(o.max_reprojection_px * 2.0);
-                self.triangulate_new(o.max_reprojection_px * 2.0);
+            let local_schedule = o.local_bundle_views > 0;
+            if local_schedule {
+                // The DLT minimises an algebraic error: the camera refined alone first.
+                if let Some(p) = self.cams[v] {
+                    let data = self.correspondences(v);
+                    self.cams[v] = Some(refine_camera(&p, &data, o.resection.threshold));
+                }
+                if !grown {
+                    self.bundle_local(v, o.local_bundle_views - 1, &local, bar);
+                    self.filter(o.max_reprojection_px * 2.0);
+                    self.triangulate_new(o.max_reprojection_px * 2.0);
+                }
             }
-            // The trigger judges the view as the local adjustment left it: one that still
-            // reprojects badly has pulled its neighbours with it, and only a global
-            // adjustment can tell which side is wrong.
-            if grown || self.view_rms(v) > o.bundle_trigger_ratio * last_rms {
+            // Without local adjustments the trigger judges the view as resected; with them,
+            // once its local adjustment (robust: its mismatches cannot pull it) and the filter
+            // are done. Either way a view that reprojects badly sits in a model only a global
+            // adjustment can put right.
+            let triggered = self.view_rms(v) > o.bundle_trigger_ratio * last_rms;
+            if grown || triggered {
                 let rep = self.bundle(o.distortion && registered >= 4, &quick, bar);
                 self.filter(o.max_reprojection_px * 2.0);
                 // Points the adjusted cameras now agree on; views that failed see them.

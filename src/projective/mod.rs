@@ -38,10 +38,7 @@ pub fn project(p: &Matrix3x4<f64>, s: &Vector4<f64>) -> Option<[f64; 2]> {
     (x.z.abs() > 1e-300).then(|| [x.x / x.z, x.y / x.z])
 }
 
-/// The skew matrix [v]x with [v]x w = v x w.
-pub fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
-    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
-}
+pub use crate::geometry::rotation::skew;
 
 /// Canonical cameras of a fundamental matrix F (x2^T F x1 = 0): P1 = [I | 0],
 /// P2 = [[e']x F | e'] with F^T e' = 0 (H&Z result 9.14).
@@ -161,6 +158,90 @@ pub fn triangulate(cams: &[&Matrix3x4<f64>], obs: &[[f64; 2]]) -> Option<Vector4
 pub struct Observation2d3d {
     pub x: [f64; 2],
     pub s: Vector4<f64>,
+}
+
+/// LM iterations of [`refine_camera`].
+pub const CAMERA_REFINE_ITERATIONS: usize = 10;
+
+/// A resected camera refined alone (motion-only adjustment, the points held): Levenberg-
+/// Marquardt on the reprojection error over the 12 entries of P (its scale, the one direction
+/// the error does not see, is held by the damping), using the correspondences within `gate_px`
+/// of the start (the resection's inliers). The DLT minimises an algebraic error; judging a new
+/// view by it would call a well-placed view poorly resected. Returns the start where there are
+/// too few correspondences or no step improves.
+pub fn refine_camera(p: &Matrix3x4<f64>, data: &[Observation2d3d], gate_px: f64) -> Matrix3x4<f64> {
+    let g2 = gate_px * gate_px;
+    let used: Vec<&Observation2d3d> = data
+        .iter()
+        .filter(|o| reprojection_errors(&[p], &[o.x], &o.s)[0] <= g2)
+        .collect();
+    if used.len() < 6 {
+        return *p;
+    }
+    let cost = |p: &Matrix3x4<f64>| -> f64 {
+        used.iter()
+            .map(|o| reprojection_errors(&[p], &[o.x], &o.s)[0].min(1e12))
+            .sum()
+    };
+    let mut best = *p / p.norm();
+    let mut c = cost(&best);
+    let mut lambda = 1e-3;
+    for _ in 0..CAMERA_REFINE_ITERATIONS {
+        let mut h = nalgebra::SMatrix::<f64, 12, 12>::zeros();
+        let mut g = nalgebra::SVector::<f64, 12>::zeros();
+        for o in &used {
+            let q = best * o.s;
+            if q.z.abs() < 1e-300 {
+                continue;
+            }
+            let (u, v) = (q.x / q.z, q.y / q.z);
+            let (ru, rv) = (u - o.x[0], v - o.x[1]);
+            // Rows of d(u, v) / d(P) over P's rows (0, 1, 2), entries row-major.
+            let mut ju = nalgebra::SVector::<f64, 12>::zeros();
+            let mut jv = nalgebra::SVector::<f64, 12>::zeros();
+            for k in 0..4 {
+                ju[k] = o.s[k] / q.z;
+                jv[4 + k] = o.s[k] / q.z;
+                ju[8 + k] = -u * o.s[k] / q.z;
+                jv[8 + k] = -v * o.s[k] / q.z;
+            }
+            h += ju * ju.transpose() + jv * jv.transpose();
+            g += ju * ru + jv * rv;
+        }
+        let mut improved = false;
+        for _ in 0..8 {
+            let mut a = h;
+            for k in 0..12 {
+                a[(k, k)] += lambda * h[(k, k)].max(1e-12);
+            }
+            let Some(step) = a.cholesky().map(|ch| ch.solve(&(-g))) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let mut trial = best;
+            for r in 0..3 {
+                for k in 0..4 {
+                    trial[(r, k)] += step[4 * r + k];
+                }
+            }
+            trial /= trial.norm();
+            let cn = cost(&trial);
+            if cn < c {
+                let done = c - cn < 1e-10 * c;
+                best = trial;
+                c = cn;
+                lambda = (lambda / 3.0).max(1e-12);
+                improved = !done;
+                break;
+            }
+            lambda *= 4.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    // The caller's scale: entries comparable with the other cameras'.
+    best * p.norm()
 }
 
 /// Camera resection by the normalised DLT (H&Z alg. 7.1): 2-D points conditioned by Hartley's
@@ -299,6 +380,41 @@ pub(crate) mod tests {
     ) -> f64 {
         let (a, b) = (a / a.norm(), b / b.norm());
         (a - b).norm().min((a + b).norm())
+    }
+
+    /// The refinement brings a disturbed camera back to the one the points were made with,
+    /// and ignores a correspondence beyond its gate.
+    #[test]
+    fn refine_camera_recovers_a_disturbed_camera() {
+        let p = Matrix3x4::new(
+            800.0, 0.0, 320.0, 100.0, 0.0, 790.0, 240.0, -50.0, 0.0, 0.0, 1.0, 1000.0,
+        );
+        let mut data: Vec<Observation2d3d> = (0..60)
+            .map(|k| {
+                let s = Vector4::new(
+                    rnd(k, 1) * 400.0 - 200.0,
+                    rnd(k, 2) * 300.0 - 150.0,
+                    rnd(k, 3) * 300.0,
+                    1.0,
+                );
+                let x = project(&p, &s).unwrap();
+                Observation2d3d { x, s }
+            })
+            .collect();
+        data[7].x[0] += 40.0;
+        let mut start = p;
+        start[(0, 3)] += 2000.0;
+        start[(1, 1)] *= 1.01;
+        let e = |c: &Matrix3x4<f64>| -> f64 {
+            data.iter()
+                .skip(8)
+                .map(|o| reprojection_errors(&[c], &[o.x], &o.s)[0])
+                .fold(0.0, f64::max)
+                .sqrt()
+        };
+        assert!(e(&start) > 0.5, "{}", e(&start));
+        let r = refine_camera(&start, &data, 4.0);
+        assert!(e(&r) < 1e-6, "{}", e(&r));
     }
 
     #[test]

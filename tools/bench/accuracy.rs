@@ -36,6 +36,10 @@ pub struct AccuracyArgs {
     board: String,
     #[arg(long, default_value_t = 28.5)]
     square: f64,
+    /// Keep each rendered sequence with its work directory (the folder is printed), to rerun a
+    /// stage on it.
+    #[arg(long)]
+    keep: bool,
 }
 
 /// Writes a rendered sequence into a temporary folder: `images/`, `poses.txt` (the reported
@@ -122,9 +126,28 @@ fn one(
     robot_deg: f64,
     robot_mm: f64,
     count: usize,
+    keep: bool,
 ) -> anyhow::Result<(Errors, Errors, usize)> {
     let (seq, board) = lab_sequence(seed, sensor, robot_deg, robot_mm, count)?;
     let (dir, images, poses) = write_sequence(&seq)?;
+    let result = one_in(&seq, &board, &dir, images, poses);
+    if keep {
+        let kept = dir.keep();
+        eprintln!(
+            "[accuracy] seed {seed}, sensor noise {sensor}, robot noise {robot_deg} / {robot_mm}: kept {} (work directory w/)",
+            kept.display()
+        );
+    }
+    result
+}
+
+fn one_in(
+    seq: &armcal::render::Sequence,
+    board: &ChessboardSpec,
+    dir: &tempfile::TempDir,
+    images: PathBuf,
+    poses: PathBuf,
+) -> anyhow::Result<(Errors, Errors, usize)> {
     let mut cfg = Config::default();
     cfg.inputs.images = images;
     cfg.inputs.poses = poses;
@@ -142,6 +165,9 @@ fn one(
     let classical_ok = pipeline::run(&ws, &cfg, &target("classical"), &mut |_| {});
     if let (Err(a), Err(c)) = (&armcal_ok, &classical_ok) {
         anyhow::bail!("armcal: {a}; classical: {c}");
+    }
+    if let Err(e) = &armcal_ok {
+        eprintln!("[accuracy] seed {}: armcal failed: {e}", seq.truth.options.seed);
     }
     if armcal_ok.is_err() {
         // The comparison needs armcal's calibration: the classical figures from its artifact.
@@ -206,7 +232,7 @@ pub fn accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
         let mut sums = [[0.0; 5]; 2];
         let mut ok = [0usize; 2];
         for &seed in &a.seeds {
-            let (ours, theirs) = match one(seed, s, d, m, a.count) {
+            let (ours, theirs) = match one(seed, s, d, m, a.count, a.keep) {
                 Ok((ours, theirs, views)) => {
                     println!(
                         "| {seed} | {s} | {d} / {m} | {views} | {} | {} |",
