@@ -63,6 +63,9 @@ const NOISE_ROUNDS: usize = 4;
 /// LM iterations of each re-weighted fit (a warm start; a last full solve follows if capped).
 const NOISE_ROUND_ITERATIONS: usize = 8;
 const NOISE_TOLERANCE: f64 = 0.05;
+/// Largest contraction ratio the extrapolation of the noise rounds trusts (a step at most 4
+/// times the plain re-weighting's).
+const MAX_NOISE_CONTRACTION: f64 = 0.75;
 /// A noise group (pose rotations, pose translations) whose share of redundancy falls below this
 /// is no longer re-estimated.
 const MIN_REDUNDANCY_SHARE: f64 = 0.2;
@@ -850,6 +853,7 @@ pub fn fit(
         // kept from then on. The image group always has redundancy to spare.
         let mut frozen = [false; 3];
         let mut capped = false;
+        let mut last_log_factor: [Option<f64>; 3] = [None; 3];
         while rounds < NOISE_ROUNDS {
             let Some(v) = variance_factors(model, obs, hand_from_base, free.len(), seen, &o, &s)
             else {
@@ -865,6 +869,22 @@ pub fn fit(
             tracing::debug!(target: "armcal::calibrate", factors = ?v.factor, redundancy_share = ?v.redundancy_share, ?frozen, "variance components");
             if f.iter().all(|f| (f.sqrt() - 1.0).abs() <= NOISE_TOLERANCE) {
                 break;
+            }
+            // The re-weighting converges linearly: where a group's factor shrinks by a steady
+            // ratio rho (in log variance), its fixed point lies l / (1 - rho) away rather than
+            // l (Aitken's extrapolation), rho capped so that a step is at most
+            // 1 / (1 - MAX_NOISE_CONTRACTION) times the plain one.
+            for k in 0..3 {
+                let l = f[k].ln();
+                let mut step = l;
+                if let Some(p) = last_log_factor[k] {
+                    let rho = l / p;
+                    if rho > 0.0 && p.abs() > 0.0 {
+                        step = l / (1.0 - rho.min(MAX_NOISE_CONTRACTION));
+                    }
+                }
+                last_log_factor[k] = Some(l);
+                f[k] = step.exp();
             }
             let clamp = |v: f64, (lo, hi): (f64, f64), hit: &mut bool| {
                 *hit |= v <= lo || v >= hi;
