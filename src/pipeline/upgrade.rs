@@ -19,7 +19,7 @@ use crate::Error;
 
 use super::motion::MOTION_FILE;
 use super::poses::{PosesArtifact, POSES_FILE};
-use super::projective::{load_reconstruction, ProjectiveArtifact, PROJECTIVE_FILE};
+use super::projective::{load_reconstruction, ProjectiveArtifact, PROJECTIVE_FILE, RESIDUALS_FILE};
 use super::tracks::load_tracks;
 
 pub const UPGRADE_FILE: &str = "upgrade.json";
@@ -131,14 +131,15 @@ impl Stage for UpgradeStage {
             proj.distortion.center[0] * 2.0 + 1.0,
             proj.distortion.center[1] * 2.0 + 1.0,
         );
-        // Observations of reconstructed points per view: how well each camera is known.
+        // Observations each view kept in the projective model (its residuals): how well each
+        // camera is known. A track's other observations, filtered out as disagreeing with the
+        // model, say nothing of the camera.
         let tracks = load_tracks(ctx.ws)?;
+        let (res, nres) = ctx.ws.read_npy::<f64>("projective", RESIDUALS_FILE, 6)?;
         let mut seen = vec![0usize; cams.len()];
-        for (track, _) in &points {
-            for o in tracks.get(*track).into_iter().flatten() {
-                if let Some(c) = seen.get_mut(o.0 as usize) {
-                    *c += 1;
-                }
+        for r in 0..nres {
+            if let Some(c) = seen.get_mut(res[6 * r + 1] as usize) {
+                *c += 1;
             }
         }
         let counts: Vec<usize> = ids.iter().map(|&i| seen[i]).collect();
