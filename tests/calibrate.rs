@@ -199,7 +199,9 @@ fn sample_calibration_matches_the_ground_truth_within_its_uncertainty() {
         .collect();
     let r = nalgebra::Rotation3::from_euler_angles(rpy[0], rpy[1], rpy[2]);
     // Entry by entry: angle_to's acos cannot resolve angles under about 1e-8 rad.
-    let d = (r.matrix() - hfc.rotation.to_rotation_matrix().matrix()).abs().max();
+    let d = (r.matrix() - hfc.rotation.to_rotation_matrix().matrix())
+        .abs()
+        .max();
     assert!(d < 1e-9, "{d:e}");
     let tf = std::fs::read_to_string(ws.artifact_path("export", "static_transform_publisher.txt"))
         .unwrap();

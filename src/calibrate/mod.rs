@@ -415,13 +415,15 @@ fn linearise(
             let (xn, yn) = (n.x, n.y);
             let r2 = xn * xn + yn * yn;
             let mut j = Vec::with_capacity(g + if poses { 6 } else { 0 });
+            let ry = rx * y.coords;
             for (a, &k) in free.iter().enumerate() {
-                let col: [f64; 2] = match k {
-                    0 => [dn.x, 0.0],
-                    1 => [0.0, dn.y],
-                    2 => [dn.y, 0.0],
-                    3 => [1.0, 0.0],
-                    4 => [0.0, 1.0],
+                // d pixel / d parameter k, weighted.
+                let col: nalgebra::Vector2<f64> = match k {
+                    0 => nalgebra::Vector2::new(dn.x, 0.0) * w,
+                    1 => nalgebra::Vector2::new(0.0, dn.y) * w,
+                    2 => nalgebra::Vector2::new(dn.y, 0.0) * w,
+                    3 => nalgebra::Vector2::new(1.0, 0.0) * w,
+                    4 => nalgebra::Vector2::new(0.0, 1.0) * w,
                     5..=9 => {
                         // d dist / d coefficient, then through C.
                         let (ddx, ddy) = match k {
@@ -431,24 +433,13 @@ fn linearise(
                             8 => (r2 + 2.0 * xn * xn, 2.0 * xn * yn),
                             _ => (xn * r2 * r2 * r2, yn * r2 * r2 * r2),
                         };
-                        [i.alpha_u * ddx + i.skew * ddy, i.alpha_v * ddy]
+                        nalgebra::Vector2::new(i.alpha_u * ddx + i.skew * ddy, i.alpha_v * ddy) * w
                     }
-                    10..=12 => {
-                        // d p / d w_x = -[R_x y]x e_k = e_k x (R_x y).
-                        let mut ek = Vector3::zeros();
-                        ek[k - 10] = 1.0;
-                        let dp = ek.cross(&(rx * y.coords));
-                        let c = dpx_dp * dp;
-                        j.push((a, [c[0], c[1]]));
-                        continue;
-                    }
-                    _ => {
-                        let c = dpx_dp.column(k - 13);
-                        j.push((a, [c[0], c[1]]));
-                        continue;
-                    }
+                    // d p / d w_x = -[R_x y]x e_k = e_k x (R_x y).
+                    10..=12 => dpx_dp * Vector3::ith(k - 10, 1.0).cross(&ry),
+                    _ => dpx_dp.column(k - 13).into_owned(),
                 };
-                j.push((a, [col[0] * w, col[1] * w]));
+                j.push((a, [col[0], col[1]]));
             }
             if poses {
                 // y = Exp(c_w) z + c_t with z = hand_i_from_base Q.
@@ -833,7 +824,16 @@ pub fn fit(
     let ones = vec![1.0; obs.len()];
     // The final fit over the kept observations, unweighted by the robust start.
     let mut refit = |model: &mut MetricModel, o: &CalibrateOptions, iterations: usize| {
-        solve_lm(model, obs, hand_from_base, &free, o, &ones, iterations, &mut lambda)
+        solve_lm(
+            model,
+            obs,
+            hand_from_base,
+            &free,
+            o,
+            &ones,
+            iterations,
+            &mut lambda,
+        )
     };
     let (mut it2, mut s) = refit(model, o, o.max_iterations);
     // Degrees of freedom: 2 per observation (and 6 prior terms a view), less the parameters.
@@ -1324,7 +1324,8 @@ mod tests {
 
     /// Steps of the central differences: globals, pose corrections (rad, mm), points (mm).
     const STEPS: [f64; GLOBALS] = [
-        1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-6, 1e-6, 1e-7, 1e-7, 1e-6, 1e-7, 1e-7, 1e-7, 1e-4, 1e-4, 1e-4,
+        1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-6, 1e-6, 1e-7, 1e-7, 1e-6, 1e-7, 1e-7, 1e-7, 1e-4, 1e-4,
+        1e-4,
     ];
     const POSE_STEPS: [f64; 6] = [1e-7, 1e-7, 1e-7, 1e-4, 1e-4, 1e-4];
     const POINT_STEP_MM: f64 = 1e-4;
@@ -1438,7 +1439,14 @@ mod tests {
         model.pose_corrections = (0..hand_from_base.len())
             .map(|v| {
                 let s = v as f64;
-                [1e-3 * (s - 3.0), 5e-4 * s, -8e-4, 0.2 * s - 1.0, -0.3, 0.1 * s]
+                [
+                    1e-3 * (s - 3.0),
+                    5e-4 * s,
+                    -8e-4,
+                    0.2 * s - 1.0,
+                    -0.3,
+                    0.1 * s,
+                ]
             })
             .collect();
         let free: Vec<usize> = (0..GLOBALS).collect();

@@ -66,6 +66,28 @@ pub fn angle_between_deg(a: &Rotation3<f64>, b: &Rotation3<f64>) -> f64 {
     (2.0 * q.imag().norm().atan2(q.w.abs())).to_degrees()
 }
 
+/// The skew matrix [v]x with [v]x w = v x w.
+pub fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
+}
+
+/// The right Jacobian of SO(3)'s exponential: Exp(w + d) = Exp(w) Exp(J_r(w) d) to first order
+/// (Chirikjian; Sola et al., "A micro Lie theory", eq. 143). Its series below 1e-4 rad.
+pub fn so3_right_jacobian(w: &Vector3<f64>) -> Matrix3<f64> {
+    let theta2 = w.norm_squared();
+    let k = skew(w);
+    let (a, b) = if theta2 < 1e-8 {
+        (0.5 - theta2 / 24.0, 1.0 / 6.0 - theta2 / 120.0)
+    } else {
+        let theta = theta2.sqrt();
+        (
+            (1.0 - theta.cos()) / theta2,
+            (theta - theta.sin()) / (theta2 * theta),
+        )
+    };
+    Matrix3::identity() - k * a + k * k * b
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -99,26 +121,4 @@ mod tests {
         assert!(orthonormality_error(fixed.matrix()) < 1e-12);
         assert!(angle_between_deg(&fixed, &r) < 0.01);
     }
-}
-
-/// The skew matrix [v]x with [v]x w = v x w.
-pub fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
-    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
-}
-
-/// The right Jacobian of SO(3)'s exponential: Exp(w + d) = Exp(w) Exp(J_r(w) d) to first order
-/// (Chirikjian; Sola et al., "A micro Lie theory", eq. 143). Its series below 1e-4 rad.
-pub fn so3_right_jacobian(w: &Vector3<f64>) -> Matrix3<f64> {
-    let theta2 = w.norm_squared();
-    let k = skew(w);
-    let (a, b) = if theta2 < 1e-8 {
-        (0.5 - theta2 / 24.0, 1.0 / 6.0 - theta2 / 120.0)
-    } else {
-        let theta = theta2.sqrt();
-        (
-            (1.0 - theta.cos()) / theta2,
-            (theta - theta.sin()) / (theta2 * theta),
-        )
-    };
-    Matrix3::identity() - k * a + k * k * b
 }

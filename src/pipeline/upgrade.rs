@@ -134,7 +134,6 @@ impl Stage for UpgradeStage {
         // Observations each view kept in the projective model (its residuals): how well each
         // camera is known. A track's other observations, filtered out as disagreeing with the
         // model, say nothing of the camera.
-        let tracks = load_tracks(ctx.ws)?;
         let (res, nres) = ctx.ws.read_npy::<f64>("projective", RESIDUALS_FILE, 6)?;
         let mut seen = vec![0usize; cams.len()];
         for r in 0..nres {
@@ -237,6 +236,7 @@ impl Stage for UpgradeStage {
         let yinv: Matrix4<f64> = sol.y.try_inverse().ok_or(UpgradeError::NoSolution {
             starts: sol.starts.len(),
         })?;
+        let tracks = load_tracks(ctx.ws)?;
         let mut rows = Vec::new();
         let (mut sq, mut count) = (0.0, 0usize);
         let mut errors = Vec::new();

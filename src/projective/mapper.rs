@@ -58,11 +58,9 @@ pub struct ProjectiveOptions {
     pub intermediate_iterations: usize,
     /// Views the local adjustment after each new view moves: the new one and its most
     /// connected registered neighbours (by shared points), 6 as COLMAP's. 0 (the default): no
-    /// local adjustment, every intermediate adjustment global. The local schedule is several
-    /// times faster on sequences of many views (tabb1's stage from 22 to 5-12 s) but on a
-    /// wide-baseline sequence (CS_synthetic_1) it registers views in a projective model that
-    /// the upgrade then cannot make consistent with the robot (eq. 6 RMS 0.018 against
-    /// 0.0007): not the default until that is understood.
+    /// local adjustment, every intermediate adjustment global. Not the default: on a
+    /// wide-baseline sequence the local schedule can end in a projective model the robot
+    /// motions do not fit (README, "Benchmarks", for the measurements).
     pub local_bundle_views: usize,
     /// The reconstruction is refused as planar when, distortion removed, a homography explains
     /// more than this share of the initial pair's matches (within 1 px). Lens distortion hides
@@ -329,8 +327,11 @@ impl Model {
             .collect();
         let report = self.adjust(&free, &pts, distortion, o, bar);
         self.global_iterations += report.iterations.len();
-        self.history
-            .push((self.registered(), report.initial_rms_px, report.final_rms_px));
+        self.history.push((
+            self.registered(),
+            report.initial_rms_px,
+            report.final_rms_px,
+        ));
         report
     }
 
@@ -470,7 +471,8 @@ impl Model {
     }
 
     /// Grows the model one view at a time until no view can be added, with the adjustments of
-    /// the module's schedule: local after each new view, global by growth or by the trigger.
+    /// the module's schedule: global by growth or by the trigger, and local after each new
+    /// view where `local_bundle_views` asks for them.
     pub fn grow(&mut self, init_rms_px: f64, o: &ProjectiveOptions, bar: &dyn Bar) {
         let mut last_bundle = self.registered();
         let mut last_rms = init_rms_px.max(MIN_TRIGGER_RMS_PX);
@@ -735,10 +737,15 @@ mod tests {
     fn the_local_adjustment_moves_only_the_new_view_and_its_neighbours() {
         let cams = cameras(8);
         // Consecutive views share points: view v sees the points of the windows around it.
-        let t = tracks(&cams, 600, &|j| {
-            let c = j % 8;
-            (c.saturating_sub(1)..(c + 2).min(8)).collect()
-        }, 11);
+        let t = tracks(
+            &cams,
+            600,
+            &|j| {
+                let c = j % 8;
+                (c.saturating_sub(1)..(c + 2).min(8)).collect()
+            },
+            11,
+        );
         let tv = two_view(&t, 3, 4, &InitOptions::default()).unwrap();
         let bar = Silent.bar("t", "views", 0);
         let mut m = Model::new(&t, 8, &tv, RadialDistortion::none(640, 480));
@@ -761,7 +768,10 @@ mod tests {
         for v in [0, 1, 2, 3, 4] {
             assert_eq!(m.cams[v], before[v], "view {v} moved");
         }
-        assert_eq!((m.local_adjustments, m.history.len()), (locals + 1, globals));
+        assert_eq!(
+            (m.local_adjustments, m.history.len()),
+            (locals + 1, globals)
+        );
     }
 
     /// Filtering removes the observations a wrong position gives, and drops a point left with

@@ -160,6 +160,15 @@ pub struct Observation2d3d {
     pub s: Vector4<f64>,
 }
 
+/// The squared reprojection error of a 2-D / 3-D correspondence under camera `p`, px^2
+/// (infinite at the camera's plane): the resection's residual.
+pub fn resection_residual(p: &Matrix3x4<f64>, d: &Observation2d3d) -> f64 {
+    match project(p, &d.s) {
+        Some(q) => (q[0] - d.x[0]).powi(2) + (q[1] - d.x[1]).powi(2),
+        None => f64::INFINITY,
+    }
+}
+
 /// LM iterations of [`refine_camera`].
 pub const CAMERA_REFINE_ITERATIONS: usize = 10;
 
@@ -173,14 +182,14 @@ pub fn refine_camera(p: &Matrix3x4<f64>, data: &[Observation2d3d], gate_px: f64)
     let g2 = gate_px * gate_px;
     let used: Vec<&Observation2d3d> = data
         .iter()
-        .filter(|o| reprojection_errors(&[p], &[o.x], &o.s)[0] <= g2)
+        .filter(|o| resection_residual(p, o) <= g2)
         .collect();
     if used.len() < 6 {
         return *p;
     }
     let cost = |p: &Matrix3x4<f64>| -> f64 {
         used.iter()
-            .map(|o| reprojection_errors(&[p], &[o.x], &o.s)[0].min(1e12))
+            .map(|o| resection_residual(p, o).min(1e12))
             .sum()
     };
     let mut best = *p / p.norm();
@@ -326,10 +335,7 @@ impl Estimator for ResectionEstimator {
 
     fn residuals(&self, p: &Matrix3x4<f64>, data: &[Observation2d3d], out: &mut Vec<f64>) {
         out.clear();
-        out.extend(data.iter().map(|d| match project(p, &d.s) {
-            Some(q) => (q[0] - d.x[0]).powi(2) + (q[1] - d.x[1]).powi(2),
-            None => f64::INFINITY,
-        }));
+        out.extend(data.iter().map(|d| resection_residual(p, d)));
     }
 }
 
@@ -408,7 +414,7 @@ pub(crate) mod tests {
         let e = |c: &Matrix3x4<f64>| -> f64 {
             data.iter()
                 .skip(8)
-                .map(|o| reprojection_errors(&[c], &[o.x], &o.s)[0])
+                .map(|o| resection_residual(c, o))
                 .fold(0.0, f64::max)
                 .sqrt()
         };

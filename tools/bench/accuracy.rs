@@ -167,7 +167,10 @@ fn one_in(
         anyhow::bail!("armcal: {a}; classical: {c}");
     }
     if let Err(e) = &armcal_ok {
-        eprintln!("[accuracy] seed {}: armcal failed: {e}", seq.truth.options.seed);
+        eprintln!(
+            "[accuracy] seed {}: armcal failed: {e}",
+            seq.truth.options.seed
+        );
     }
     if armcal_ok.is_err() {
         // The comparison needs armcal's calibration: the classical figures from its artifact.
