@@ -432,7 +432,17 @@ fn real_main(cli: Cli, ui: &Ui) -> anyhow::Result<()> {
                 until: a.until,
                 force: a.force,
             };
-            pipeline::run_with(&ws, &lock, &config, &request, &mut print_line, ui)?;
+            let whole = request.until.is_none();
+            if let Err(e) = pipeline::run_with(&ws, &lock, &config, &request, &mut print_line, ui) {
+                // A refused run still leaves its user a page: what the stages found.
+                if whole {
+                    match pipeline::report::write_partial(&ws, &config, &e.to_string()) {
+                        Ok(p) => tracing::info!("[report] wrote a partial report: {}", p.display()),
+                        Err(w) => tracing::warn!("cannot write the partial report: {w}"),
+                    }
+                }
+                return Err(e.into());
+            }
         }
         Command::Classical(a) => {
             // A work directory of a pipeline run keeps its options; new inputs replace them.
@@ -471,7 +481,48 @@ fn real_main(cli: Cli, ui: &Ui) -> anyhow::Result<()> {
             tracing::info!("[export] wrote {}", ws.stage_dir("export").display());
         }
         Command::Report(a) => {
-            let ws = run_stage("report", a, ui)?;
+            // After a refused run, the page of what it reached, instead of running the failed
+            // stage again (unless options change or --force asks for it).
+            let kept = load_work_config(&a.work)?;
+            let config = a.options.apply(kept.clone())?;
+            let ws = Workspace::new(&a.work);
+            let same = serde_json::to_value(&kept)? == serde_json::to_value(&config)?;
+            let failed = ws
+                .statuses(&pipeline::stages(), &config)?
+                .into_iter()
+                .find_map(|(name, status)| match status {
+                    armcal::runner::Status::Failed(e)
+                        if name != "report" && pipeline::in_whole_run(&name, &config) =>
+                    {
+                        Some(format!("stage `{name}` failed: {e}"))
+                    }
+                    _ => None,
+                });
+            if let (Some(error), true, false) = (failed, same, a.force) {
+                let _lock = ws.lock()?;
+                let p = pipeline::report::write_partial(&ws, &config, &error)?;
+                tracing::info!(
+                    "[report] {error}\n[report] wrote a partial report (nothing rerun): {}; `armcal report --force` runs the failed stage again",
+                    p.display()
+                );
+                return Ok(());
+            }
+            let work = a.work.clone();
+            let ws = match run_stage("report", a, ui) {
+                Ok(ws) => ws,
+                Err(e) => {
+                    let ws = Workspace::new(&work);
+                    if let Ok(_lock) = ws.lock() {
+                        match pipeline::report::write_partial(&ws, &config, &e.to_string()) {
+                            Ok(p) => {
+                                tracing::info!("[report] wrote a partial report: {}", p.display())
+                            }
+                            Err(w) => tracing::warn!("cannot write the partial report: {w}"),
+                        }
+                    }
+                    return Err(e);
+                }
+            };
             tracing::info!(
                 "[report] wrote {}",
                 ws.artifact_path("report", armcal::pipeline::report::REPORT_FILE)

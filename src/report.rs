@@ -82,6 +82,18 @@ impl Axes {
         }
     }
     fn frame(&self, out: &mut String, title: &str, xlabel: &str, ylabel: &str, down: bool) {
+        self.frame_with(out, title, xlabel, ylabel, down, true);
+    }
+    /// The frame, with numbered x ticks or without (where the caller labels the x axis).
+    fn frame_with(
+        &self,
+        out: &mut String,
+        title: &str,
+        xlabel: &str,
+        ylabel: &str,
+        down: bool,
+        x_ticks: bool,
+    ) {
         let _ = write!(
             out,
             r##"<rect x="{m}" y="{m}" width="{w}" height="{h}" fill="none" stroke="#888"/>"##,
@@ -91,7 +103,7 @@ impl Axes {
         );
         let xs = tick_step(self.x1 - self.x0);
         let mut t = (self.x0 / xs).ceil() * xs;
-        while t <= self.x1 + 1e-9 {
+        while x_ticks && t <= self.x1 + 1e-9 {
             let px = self.x(t);
             let _ = write!(
                 out,
@@ -138,6 +150,8 @@ fn fmt_tick(v: f64, step: f64) -> String {
     } else {
         (-step.log10()).ceil() as usize
     };
+    // A tick at zero reached by adding steps can be -1e-17: printed "-0".
+    let v = if v.abs() < 1e-9 * step { 0.0 } else { v };
     format!("{v:.digits$}")
 }
 
@@ -190,8 +204,14 @@ pub fn histogram(
     s
 }
 
-/// Bars, one per label (thinned labels when many).
-pub fn bars(title: &str, ylabel: &str, values: &[Option<f64>]) -> String {
+/// Image names under bars are drawn for at most this many bars (every k-th beyond it); each
+/// bar also carries its name and value as a tooltip.
+const MAX_BAR_LABELS: usize = 30;
+
+/// Bars, one per label (`labels[k]` names bar k; every k-th name shown when many, each bar's
+/// name and value in its tooltip). A missing value leaves its slot empty, its name marked
+/// with "(-)".
+pub fn bars(title: &str, ylabel: &str, labels: &[String], values: &[Option<f64>]) -> String {
     let n = values.len().max(1);
     let top = values
         .iter()
@@ -201,26 +221,51 @@ pub fn bars(title: &str, ylabel: &str, values: &[Option<f64>]) -> String {
         .max(1e-9);
     let ax = Axes::new(0.0, n as f64, 0.0, top * 1.1, false);
     let mut s = open();
+    let label = |k: usize| labels.get(k).cloned().unwrap_or_else(|| k.to_string());
     for (k, v) in values.iter().enumerate() {
         let Some(v) = v else { continue };
         let (xa, xb) = (ax.x(k as f64 + 0.1), ax.x(k as f64 + 0.9));
         let (ya, yb) = (ax.y(*v, false), ax.y(0.0, false));
         let _ = write!(
             s,
-            r##"<rect x="{xa:.1}" y="{ya:.1}" width="{:.1}" height="{:.1}" fill="#d08c3a"/>"##,
+            r##"<rect x="{xa:.1}" y="{ya:.1}" width="{:.1}" height="{:.1}" fill="#d08c3a"><title>{}: {v:.3}</title></rect>"##,
             xb - xa,
-            yb - ya
+            yb - ya,
+            esc(&label(k))
         );
     }
-    ax.frame(&mut s, title, "image index", ylabel, false);
+    // The names replace the index ticks: rotated under the bars, every k-th when many.
+    let step = values.len().div_ceil(MAX_BAR_LABELS).max(1);
+    let mut names = String::new();
+    for k in (0..values.len()).step_by(step) {
+        let (x, y) = (ax.x(k as f64 + 0.5), H - MARGIN + 4.0);
+        let mark = if values[k].is_none() { " (-)" } else { "" };
+        let _ = write!(
+            names,
+            r##"<text x="{x:.1}" y="{y:.1}" font-size="8" text-anchor="end" transform="rotate(-60 {x:.1} {y:.1})">{}{mark}</text>"##,
+            esc(&label(k))
+        );
+    }
+    ax.frame_with(&mut s, title, "", ylabel, false, false);
+    s.push_str(&names);
     s.push_str("</svg>");
     s
 }
 
-/// Residual vectors at their image positions, scaled by `scale`, in an image of size w x h.
+/// Residual vectors at their image positions, scaled by `scale`, in an image of size w x h:
+/// the plot is the image (its border drawn, v downwards, one pixel as long on both axes), and
+/// an arrow that would leave it is cut at its border.
 pub fn quiver(title: &str, w: f64, h: f64, arrows: &[([f64; 2], [f64; 2])], scale: f64) -> String {
     let ax = Axes::new(0.0, w, 0.0, h, true);
     let mut s = open();
+    let _ = write!(
+        s,
+        r##"<clipPath id="image-area"><rect x="{x:.1}" y="{y:.1}" width="{cw:.1}" height="{ch:.1}"/></clipPath><rect x="{x:.1}" y="{y:.1}" width="{cw:.1}" height="{ch:.1}" fill="#f6f6f6" stroke="#333"/><g clip-path="url(#image-area)">"##,
+        x = ax.x(0.0),
+        y = ax.y(0.0, true),
+        cw = ax.x(w) - ax.x(0.0),
+        ch = ax.y(h, true) - ax.y(0.0, true)
+    );
     for (p, r) in arrows {
         let (x0, y0) = (ax.x(p[0]), ax.y(p[1], true));
         let (x1, y1) = (ax.x(p[0] + scale * r[0]), ax.y(p[1] + scale * r[1], true));
@@ -229,7 +274,14 @@ pub fn quiver(title: &str, w: f64, h: f64, arrows: &[([f64; 2], [f64; 2])], scal
             r##"<line x1="{x0:.1}" y1="{y0:.1}" x2="{x1:.1}" y2="{y1:.1}" stroke="#b03030" stroke-width="0.7"/>"##
         );
     }
-    ax.frame(&mut s, title, "u (px)", "v (px)", true);
+    s.push_str("</g>");
+    ax.frame(
+        &mut s,
+        title,
+        &format!("u (px), image {w:.0} x {h:.0}"),
+        "v (px)",
+        true,
+    );
     s.push_str("</svg>");
     s
 }
@@ -288,6 +340,18 @@ pub fn map(
         );
     }
     ax.frame(&mut s, title, xlabel, ylabel, false);
+    let (lx, ly) = (W - MARGIN - 150.0, MARGIN + 12.0);
+    let _ = write!(
+        s,
+        r##"<g font-size="10"><rect x="{bx:.1}" y="{by:.1}" width="148" height="32" fill="white" fill-opacity="0.85" stroke="#bbb"/><circle cx="{lx:.1}" cy="{ly:.1}" r="2" fill="#777"/><text x="{tx:.1}" y="{t1:.1}">scene points</text><circle cx="{lx:.1}" cy="{l2:.1}" r="2.5" fill="#2a8a2a"/><line x1="{lx:.1}" y1="{l2:.1}" x2="{ex:.1}" y2="{l2:.1}" stroke="#2a8a2a"/><text x="{tx:.1}" y="{t2:.1}">camera, optical axis</text></g>"##,
+        bx = lx - 8.0,
+        by = ly - 10.0,
+        tx = lx + 18.0,
+        t1 = ly + 3.0,
+        l2 = ly + 14.0,
+        t2 = ly + 17.0,
+        ex = lx + 12.0
+    );
     s.push_str("</svg>");
     s
 }
@@ -354,7 +418,23 @@ mod tests {
             t,
             "<h3>A</h3><table><tr><th>a</th><th>b</th></tr><tr><td>1</td><td>2</td></tr></table><p>text</p>"
         );
+        let names: Vec<String> = ["a.png", "b<1>.png", "c.png"].map(String::from).to_vec();
+        let b = bars("t", "y", &names, &[Some(1.0), None, Some(2.0)]);
+        assert!(b.starts_with("<svg") && b.ends_with("</svg>"));
+        assert!(b.contains("<title>a.png: 1.000</title>") && b.contains("b&lt;1&gt;.png (-)"));
+        assert_eq!(b.matches("<rect").count(), 3); // 2 bars + the frame
+        let q = quiver("t", 640.0, 480.0, &[([10.0, 10.0], [1.0, 0.0])], 20.0);
+        assert!(q.contains("clip-path") && q.contains("image 640 x 480"));
+        let m = map(
+            "t",
+            "x",
+            "y",
+            &[[0.0, 0.0], [1.0, 1.0]],
+            &[([0.5, 0.5], [0.0, 1.0])],
+        );
+        assert!(m.contains("scene points") && m.contains("camera, optical axis"));
         assert_eq!(tick_step(10.0), 2.0);
         assert_eq!(tick_step(0.7), 0.1);
+        assert_eq!(fmt_tick(-1e-17, 200.0), "0");
     }
 }

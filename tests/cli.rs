@@ -17,6 +17,10 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
 fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
@@ -97,6 +101,31 @@ fn degenerate_motions_exit_1_and_keep_the_report() {
         stderr(&o)
     );
     assert!(work.join("motion/motion.json").exists());
+    // The refused run leaves the page of what it reached, and status says why there is no
+    // full report.
+    let page = std::fs::read_to_string(work.join("report/report.html")).unwrap();
+    assert!(
+        page.contains("<b>refused</b>: the robot motions cannot determine the calibration"),
+        "{page:.600}"
+    );
+    assert!(page.contains("<li>Motion check: Fail over 2 motions (0 rotating)"));
+    assert!(page.contains("<tr><td>motion</td><td>done</td></tr>"));
+    let o = armcal(&["status", "--work", s(&work)]);
+    assert!(
+        stdout(&o).contains("report     failed: not written: the run was refused"),
+        "{}",
+        stdout(&o)
+    );
+    // `armcal report` gives the same verdict and the same page.
+    std::fs::remove_file(work.join("report/report.html")).unwrap();
+    let o = armcal(&["report", "--work", s(&work)]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("[report] wrote a partial report"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(work.join("report/report.html").exists());
     // Asking again gives the same verdict without rerunning.
     let o = armcal(&["motion", "--work", s(&work)]);
     assert_eq!(o.status.code(), Some(1));

@@ -145,6 +145,7 @@ fn vouched(ws: &armcal::runner::Workspace, stage: &str, files: &[(&str, &[u8])])
         outputs,
         fingerprint: String::new(),
         wall_time_s: 0.0,
+        finished_unix_s: 0,
         notes: Vec::new(),
         counts: serde_json::Value::Null,
     };

@@ -54,6 +54,18 @@ fn report_is_self_contained_and_renders_in_a_headless_browser() {
     assert!(html.contains("<li><code>calibrate/calibration.json</code>: everything"));
     assert!(html.contains("<pre id=\"options\">[inputs]"));
     assert!(html.contains("[calibrate]\nskew = true"));
+    // The date of the calibration, the image names on the per-view plot (with tooltips), the
+    // residual plot framed to the image, the maps' legends.
+    let date = armcal::util::time::utc_string(ws.manifest("calibrate").unwrap().finished_unix_s);
+    assert!(html.contains(&format!("on {date}.</p>")), "no date {date}");
+    for name in &truth.images[..6] {
+        assert!(
+            html.contains(&format!("<title>{name}: ")),
+            "{name} has no bar"
+        );
+    }
+    assert!(html.contains(&format!("image {} x {}", cal.image_width, cal.image_height)));
+    assert_eq!(html.matches("camera, optical axis").count(), 2);
 
     let chromium = ["chromium", "chromium-browser"].into_iter().find(|c| {
         std::process::Command::new(c)

@@ -25,7 +25,7 @@
 //! ([`add_weak_view_tracks`]). [`holdout`] is the self-check: a fit without every k-th view
 //! predicts those views from their robot poses alone.
 
-use nalgebra::{DMatrix, DVector, Matrix3, Point2, Point3, Rotation3, SMatrix, Vector3};
+use nalgebra::{DMatrix, DVector, Matrix3, Point2, Point3, Rotation3, SMatrix, Vector2, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -91,6 +91,40 @@ pub fn triangulate_metric(cam: &Camera, views: &[(Rigid, [f64; 2])]) -> Option<P
         return None;
     }
     Some(Point3::new(h[0] / h[3], h[1] / h[3], h[2] / h[3]))
+}
+
+/// Gauss-Newton steps of [`triangulate_optimal`] at most; it stops earlier once a step moves
+/// the point by less than [`TRIANGULATION_TOLERANCE`] of its distance from the origin.
+const TRIANGULATION_ITERATIONS: usize = 20;
+const TRIANGULATION_TOLERANCE: f64 = 1e-10;
+
+/// The point that minimises the sum of squared pixel reprojection errors over `views` (the
+/// gold standard of H&Z 12.5 for known cameras), by Gauss-Newton from the linear
+/// [`triangulate_metric`]. The linear solution weighs each view by its algebraic error, which
+/// depends on depth and on the distortion; this one weighs every pixel alike. `None` where the
+/// linear one is, or where the point ends behind a camera.
+pub fn triangulate_optimal(cam: &Camera, views: &[(Rigid, [f64; 2])]) -> Option<Point3<f64>> {
+    let mut q = triangulate_metric(cam, views)?;
+    for _ in 0..TRIANGULATION_ITERATIONS {
+        let mut h = Matrix3::<f64>::zeros();
+        let mut g = Vector3::<f64>::zeros();
+        for (cam_from_frame, x) in views {
+            let (p, dp) = cam.project_with_jacobian(&(cam_from_frame * q))?;
+            let r = Vector2::new(p.x - x[0], p.y - x[1]);
+            let j = dp * cam_from_frame.rotation.to_rotation_matrix().matrix();
+            h += j.transpose() * j;
+            g += j.transpose() * r;
+        }
+        let step = h.cholesky()?.solve(&g);
+        q -= step;
+        if step.norm() <= TRIANGULATION_TOLERANCE * (1.0 + q.coords.norm()) {
+            break;
+        }
+    }
+    views
+        .iter()
+        .all(|(pose, _)| (pose * q).z > 0.0)
+        .then_some(q)
 }
 
 /// Each point whose median reprojection error exceeds `scale` px is triangulated again from
@@ -399,19 +433,10 @@ fn linearise(
             }
             let n = nalgebra::Vector2::new(p.x / p.z, p.y / p.z);
             let dn = d.distort(n);
-            let px = i.to_pixel(dn);
+            let (px, dpx) = cam.project_with_jacobian(&Point3::from(p))?;
             let r = [(px.x - o.x[0]) * w, (px.y - o.x[1]) * w];
-            // d pixel / d p = K (d dist / d n) (d n / d p), weighted.
-            let kd = nalgebra::Matrix2::new(i.alpha_u, i.skew, 0.0, i.alpha_v) * d.jacobian(n);
-            let dn_dp = SMatrix::<f64, 2, 3>::new(
-                1.0 / p.z,
-                0.0,
-                -p.x / (p.z * p.z),
-                0.0,
-                1.0 / p.z,
-                -p.y / (p.z * p.z),
-            );
-            let dpx_dp = kd * dn_dp * w;
+            // d pixel / d p, weighted.
+            let dpx_dp = dpx * w;
             let (xn, yn) = (n.x, n.y);
             let r2 = xn * xn + yn * yn;
             let mut j = Vec::with_capacity(g + if poses { 6 } else { 0 });
@@ -1065,6 +1090,19 @@ pub struct Holdout {
     pub fit_rms_px: f64,
     /// Distances between the held-out views' observations and their predictions, px.
     pub prediction: crate::classical::ErrorSummary,
+    /// The calibration the training views alone give: what a prediction of other points in
+    /// the held-out views (a board's corners, say) must use to stay a hold-out.
+    #[serde(default)]
+    pub fitted: Option<HoldoutCalibration>,
+}
+
+/// The camera and hand-eye transform of a hold-out fit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HoldoutCalibration {
+    pub intrinsics: Intrinsics,
+    pub distortion: Distortion,
+    #[serde(with = "crate::geometry::rigid::serde_rigid")]
+    pub cam_from_hand: Rigid,
 }
 
 /// Fits the model from `start` on the observations of every view but each `every`-th (of
@@ -1148,6 +1186,11 @@ pub fn holdout(
         test_views,
         fit_rms_px: report.rms_px,
         prediction: crate::classical::ErrorSummary::of(&errors),
+        fitted: Some(HoldoutCalibration {
+            intrinsics: model.intrinsics,
+            distortion: model.distortion,
+            cam_from_hand: model.cam_from_hand,
+        }),
     })
 }
 
@@ -1236,6 +1279,86 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
     use rand_distr::{Distribution, Normal};
+
+    /// The optimal triangulation returns the point from exact pixels, through distortion and
+    /// skew, and from noisy ones a point that reprojects no worse than the linear one.
+    #[test]
+    fn the_optimal_triangulation_minimises_the_pixel_error() {
+        let cam = Camera {
+            width: 640,
+            height: 480,
+            intrinsics: Intrinsics {
+                alpha_u: 800.0,
+                alpha_v: 790.0,
+                skew: 2.0,
+                u0: 320.0,
+                v0: 240.0,
+            },
+            distortion: Distortion {
+                k1: -0.25,
+                k2: 0.1,
+                p1: 0.001,
+                p2: -0.0005,
+                k3: 0.0,
+            },
+        };
+        let truth = Point3::new(120.0, -80.0, 40.0);
+        let poses: Vec<Rigid> = (0..5)
+            .map(|k| {
+                let a = 0.15 * k as f64;
+                rigid(
+                    Rotation3::from_scaled_axis(Vector3::new(0.05 * a, -a, 0.02)),
+                    Vector3::new(-100.0 + 60.0 * k as f64, 30.0, 900.0 + 40.0 * k as f64),
+                )
+            })
+            .collect();
+        let pixels: Vec<[f64; 2]> = poses
+            .iter()
+            .map(|p| {
+                let q = cam.project(&(p * truth)).unwrap_or_else(|| unreachable!());
+                [q.x, q.y]
+            })
+            .collect();
+        let exact: Vec<(Rigid, [f64; 2])> =
+            poses.iter().copied().zip(pixels.iter().copied()).collect();
+        let q = triangulate_optimal(&cam, &exact).unwrap_or_else(|| unreachable!());
+        assert!((q - truth).norm() < 1e-6, "{q} against {truth}");
+        let noisy: Vec<(Rigid, [f64; 2])> = exact
+            .iter()
+            .enumerate()
+            .map(|(k, (p, x))| {
+                (
+                    *p,
+                    [
+                        x[0] + [0.9, -1.2, 0.4, 1.5, -0.7][k],
+                        x[1] - [0.3, 1.1, -1.4, 0.2, 0.8][k],
+                    ],
+                )
+            })
+            .collect();
+        let sq = |q: &Point3<f64>| -> f64 {
+            noisy
+                .iter()
+                .map(|(p, x)| {
+                    let r = cam.project(&(p * q)).unwrap_or_else(|| unreachable!());
+                    (r.x - x[0]).powi(2) + (r.y - x[1]).powi(2)
+                })
+                .sum()
+        };
+        let linear = triangulate_metric(&cam, &noisy).unwrap_or_else(|| unreachable!());
+        let optimal = triangulate_optimal(&cam, &noisy).unwrap_or_else(|| unreachable!());
+        assert!(
+            sq(&optimal) <= sq(&linear),
+            "{} against {}",
+            sq(&optimal),
+            sq(&linear)
+        );
+        // At the minimum, a small move in any direction costs more.
+        for d in [Vector3::x(), Vector3::y(), Vector3::z()] {
+            assert!(sq(&(optimal + 0.05 * d)) > sq(&optimal));
+            assert!(sq(&(optimal - 0.05 * d)) > sq(&optimal));
+        }
+    }
 
     /// A synthetic eye-in-hand sequence: 16 cameras about 1 m from a 400 mm cloud of points,
     /// the reported robot poses off by `pose_noise` (deg, mm per axis), the pixels by

@@ -44,6 +44,11 @@ pub struct FeatureOptions {
     pub mask: Option<std::path::PathBuf>,
     /// Fewer features than this in an image gives a named warning.
     pub warn_below: usize,
+    /// Detect on a copy of each image resized by this factor (area averaging), in (0, 1]:
+    /// SIFT's cost falls with the pixel count, and the keypoints are mapped back to the full
+    /// image, where the tracks' sub-pixel refinement aligns them. 1: the image as it is. The
+    /// README measures the trade on 2.3 MP images.
+    pub detect_scale: f64,
 }
 
 impl Default for FeatureOptions {
@@ -56,6 +61,7 @@ impl Default for FeatureOptions {
             sigma: 1.6,
             mask: None,
             warn_below: 200,
+            detect_scale: 1.0,
         }
     }
 }
@@ -64,6 +70,12 @@ impl FeatureOptions {
     pub fn validate(&self) -> Result<(), String> {
         if !(self.contrast_threshold > 0.0 && self.contrast_threshold < 1.0) {
             return Err("features.contrast_threshold must lie in (0, 1)".into());
+        }
+        if !(self.detect_scale > 0.0 && self.detect_scale <= 1.0) {
+            return Err(format!(
+                "features.detect_scale must lie in (0, 1], not {}",
+                self.detect_scale
+            ));
         }
         if !(1..=10).contains(&self.octave_layers)
             || self.sigma <= 0.0
@@ -249,16 +261,48 @@ pub fn detect(
     let mut kps = Vector::new();
     let mut desc = Mat::default();
     let no_mask = Mat::default();
-    sift.detect_and_compute(gray, mask.unwrap_or(&no_mask), &mut kps, &mut desc, false)
+    let s = options.detect_scale;
+    if s < 1.0 {
+        let small = |m: &Mat, interpolation| -> Result<Mat, FeatureError> {
+            let mut out = Mat::default();
+            opencv::imgproc::resize(
+                m,
+                &mut out,
+                opencv::core::Size::default(),
+                s,
+                s,
+                interpolation,
+            )
+            .map_err(&err)?;
+            Ok(out)
+        };
+        let g = small(gray, opencv::imgproc::INTER_AREA)?;
+        let m = mask
+            .map(|m| small(m, opencv::imgproc::INTER_NEAREST))
+            .transpose()?;
+        sift.detect_and_compute(
+            &g,
+            m.as_ref().unwrap_or(&no_mask),
+            &mut kps,
+            &mut desc,
+            false,
+        )
         .map_err(&err)?;
+    } else {
+        sift.detect_and_compute(gray, mask.unwrap_or(&no_mask), &mut kps, &mut desc, false)
+            .map_err(&err)?;
+    }
+    // Back to the full image: pixel centres at integers in both (OpenCV's convention), so
+    // x_full = (x_small + 1/2) / s - 1/2.
+    let to_full = |v: f32| ((f64::from(v) + 0.5) / s - 0.5) as f32;
     let n = kps.len();
     let mut keypoints = Vec::with_capacity(n);
     for k in kps.iter() {
         let p = k.pt();
         keypoints.push(Keypoint {
-            x: p.x,
-            y: p.y,
-            size: k.size(),
+            x: to_full(p.x),
+            y: to_full(p.y),
+            size: (f64::from(k.size()) / s) as f32,
             angle: k.angle(),
             response: k.response(),
         });

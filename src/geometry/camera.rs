@@ -7,7 +7,7 @@
 //!   u = alpha_u x_d + r y_d + u0,   v = alpha_v y_d + v0.
 //! OpenCV has no skew; with skew = 0 this is exactly its model (cv::projectPoints).
 
-use nalgebra::{Matrix2, Matrix3, Point2, Point3, Vector2};
+use nalgebra::{Matrix2, Matrix2x3, Matrix3, Point2, Point3, Vector2};
 use serde::{Deserialize, Serialize};
 
 /// Newton iterations of [`Distortion::undistort`]; it converges in a handful for real lenses.
@@ -132,6 +132,26 @@ impl Camera {
         }
         let n = Vector2::new(p_cam.x / p_cam.z, p_cam.y / p_cam.z);
         Some(self.intrinsics.to_pixel(self.distortion.distort(n)))
+    }
+
+    /// [`Self::project`] with its Jacobian with respect to the camera-frame point:
+    /// d pixel / d p = K (2x2) . d distort / d n . d n / d p, with n = (x/z, y/z).
+    pub fn project_with_jacobian(
+        &self,
+        p_cam: &Point3<f64>,
+    ) -> Option<(Point2<f64>, Matrix2x3<f64>)> {
+        if p_cam.z <= 0.0 {
+            return None;
+        }
+        let k = &self.intrinsics;
+        let n = Vector2::new(p_cam.x / p_cam.z, p_cam.y / p_cam.z);
+        let (iz, iz2) = (1.0 / p_cam.z, 1.0 / (p_cam.z * p_cam.z));
+        let dn_dp = Matrix2x3::new(iz, 0.0, -p_cam.x * iz2, 0.0, iz, -p_cam.y * iz2);
+        let kk = Matrix2::new(k.alpha_u, k.skew, 0.0, k.alpha_v);
+        Some((
+            k.to_pixel(self.distortion.distort(n)),
+            kk * self.distortion.jacobian(n) * dn_dp,
+        ))
     }
 
     /// The ideal normalised coordinates (x, y) with ray (x, y, 1) seen at pixel `p`.

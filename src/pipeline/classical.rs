@@ -53,6 +53,9 @@ pub struct Holdout {
     pub prediction: ErrorSummary,
     /// Per held-out image: the RMS prediction error of its corners, px.
     pub per_image_rms_px: Vec<(String, f64)>,
+    /// The joint fit on the training views alone.
+    #[serde(default)]
+    pub model: Option<JointModel>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -386,6 +389,7 @@ impl Stage for ClassicalStage {
                 fit_rms_px: f.rms_px,
                 prediction: ErrorSummary::of(&errors),
                 per_image_rms_px: per_image,
+                model: Some(f.model.clone()),
             })
         } else {
             None

@@ -19,7 +19,9 @@ use crate::Error;
 use super::calibrate::load_fitted;
 use super::motion::MOTION_FILE;
 use super::poses::{PosesArtifact, POSES_FILE};
+use super::projective::{ProjectiveArtifact, PROJECTIVE_FILE};
 use super::tracks::{load_tracks, TrackStats, TRACK_STATS_FILE};
+use super::upgrade::{UpgradeArtifact, UPGRADE_FILE};
 
 pub const REPORT_FILE: &str = "report.html";
 /// The files a run writes for its user, and what each is for.
@@ -54,12 +56,60 @@ fn thin<T: Clone>(v: &[T], max: usize) -> Vec<T> {
     v.iter().step_by(k).cloned().collect()
 }
 
+/// When the calibration was made: the calibrate stage's finishing time (its manifest's).
+fn calibrated_on(ws: &crate::runner::Workspace) -> String {
+    match ws.manifest("calibrate").map(|m| m.finished_unix_s) {
+        Some(t) if t > 0 => crate::util::time::utc_string(t),
+        _ => "an unrecorded date".into(),
+    }
+}
+
+/// Per image (by name): where it was left out and why, empty where it was used throughout.
+fn view_notes(
+    poses: &PosesArtifact,
+    proj: &ProjectiveArtifact,
+    up: &UpgradeArtifact,
+    cal: &super::calibrate::CalibrationArtifact,
+) -> Vec<(String, String)> {
+    poses
+        .frames
+        .iter()
+        .enumerate()
+        .map(|(v, f)| {
+            let mut parts = Vec::new();
+            if let Some(u) = proj.unregistered.iter().find(|u| u.image == f.image) {
+                parts.push(format!(
+                    "not in the projective reconstruction ({})",
+                    u.reason
+                ));
+            }
+            if let Some(o) = up.outlier_views.iter().find(|o| o.image == f.image) {
+                parts.push(format!(
+                    "left out of the upgrade (eq. 6 residual {:.4})",
+                    o.equation_rms
+                ));
+            }
+            if cal.fit.rms_per_view_px.get(v).copied().flatten().is_none() {
+                parts.push("not in the metric fit (no observation of a fitted point)".into());
+            }
+            (f.image.clone(), parts.join("; "))
+        })
+        .collect()
+}
+
 impl Stage for ReportStage {
     fn name(&self) -> &'static str {
         "report"
     }
     fn upstream(&self) -> &'static [&'static str] {
-        &["poses", "motion", "tracks", "calibrate"]
+        &[
+            "poses",
+            "motion",
+            "tracks",
+            "projective",
+            "upgrade",
+            "calibrate",
+        ]
     }
     fn optional_upstream(&self) -> &'static [&'static str] {
         &["compare"]
@@ -72,6 +122,8 @@ impl Stage for ReportStage {
         let poses: PosesArtifact = ws.read_json("poses", POSES_FILE)?;
         let motion: MotionReport = ws.read_json("motion", MOTION_FILE)?;
         let stats: TrackStats = ws.read_json("tracks", TRACK_STATS_FILE)?;
+        let proj: ProjectiveArtifact = ws.read_json("projective", PROJECTIVE_FILE)?;
+        let up: UpgradeArtifact = ws.read_json("upgrade", UPGRADE_FILE)?;
         let fitted = load_fitted(ws)?;
         let cal = &fitted.calibration;
         let n = fitted.points.len();
@@ -121,7 +173,7 @@ impl Stage for ReportStage {
 <style>body{{font-family:sans-serif;max-width:1180px;margin:1em auto;color:#222}}table{{border-collapse:collapse;margin:0.5em 0}}td,th{{border:1px solid #bbb;padding:3px 8px;text-align:right}}th{{background:#eee}}.plots{{display:flex;flex-wrap:wrap;gap:8px}}h2{{border-bottom:1px solid #ccc}}</style>
 </head><body>
 <h1>armcal calibration report</h1>
-<p>{} images from <code>{}</code>, poses from <code>{}</code>; armcal {}.</p>
+<p>{} images from <code>{}</code>, poses from <code>{}</code>; calibrated by armcal {} on {}.</p>
 <h2>Result</h2>
 <table id="result"><tr><th>alpha_u</th><th>alpha_v</th><th>alpha_u/alpha_v</th><th>r</th><th>u0</th><th>v0</th><th>RMS (px)</th></tr>
 <tr><td>{:.2} &plusmn; {:.2}</td><td>{:.2} &plusmn; {:.2}</td><td>{:.4}</td><td>{:.2} &plusmn; {:.2}</td><td>{:.2} &plusmn; {:.2}</td><td>{:.2} &plusmn; {:.2}</td><td>{:.3}</td></tr></table>
@@ -134,6 +186,7 @@ impl Stage for ReportStage {
             esc(&poses.images_dir.display().to_string()),
             esc(&poses.pose_source.display().to_string()),
             crate::runner::VERSION,
+            calibrated_on(ws),
             c.alpha_u,
             sd("alpha_u"),
             c.alpha_v,
@@ -227,7 +280,13 @@ impl Stage for ReportStage {
             40,
             Some(limit.min(2.0)),
         ));
-        html.push_str(&bars("RMS per view", "RMS (px)", &cal.fit.rms_per_view_px));
+        let names: Vec<String> = poses.frames.iter().map(|f| f.image.clone()).collect();
+        html.push_str(&bars(
+            "RMS per view",
+            "RMS (px)",
+            &names,
+            &cal.fit.rms_per_view_px,
+        ));
         html.push_str(&quiver(
             &format!("Residual vectors (x{ARROW_SCALE})"),
             cal.image_width as f64,
@@ -286,7 +345,17 @@ impl Stage for ReportStage {
             }
         }
         let every = cal.holdout.as_ref().map(|h| h.every).unwrap_or(0);
-        html.push_str("<h2>Per image</h2><table id=\"images\"><tr><th>image</th><th>observations</th><th>RMS (px)</th><th>robot pose correction (deg)</th><th>(mm)</th><th>left out by the self-check</th></tr>");
+        let notes = view_notes(&poses, &proj, &up, cal);
+        let left_out: Vec<&(String, String)> =
+            notes.iter().filter(|(_, n)| !n.is_empty()).collect();
+        if !left_out.is_empty() {
+            html.push_str("<h2>Images not used everywhere</h2><ul id=\"left-out\">");
+            for (image, note) in &left_out {
+                let _ = write!(html, "<li><code>{}</code>: {}</li>", esc(image), esc(note));
+            }
+            html.push_str("</ul>");
+        }
+        html.push_str("<h2>Per image</h2><table id=\"images\"><tr><th>image</th><th>observations</th><th>RMS (px)</th><th>robot pose correction (deg)</th><th>(mm)</th><th>left out by the self-check</th><th>note</th></tr>");
         for (v, f) in poses.frames.iter().enumerate() {
             let rms = cal
                 .fit
@@ -300,12 +369,13 @@ impl Stage for ReportStage {
             let _ =
                 write!(
                 html,
-                "<tr><td>{}</td><td>{}</td><td>{rms}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+                "<tr><td>{}</td><td>{}</td><td>{rms}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
                 crate::report::esc(&f.image),
                 per_image[v],
                 corr.map(|c| format!("{:.4}", c[0])).unwrap_or_else(|| "-".into()),
                 corr.map(|c| format!("{:.3}", c[1])).unwrap_or_else(|| "-".into()),
-                if crate::classical::is_held_out(v, every) { "yes" } else { "" }
+                if crate::classical::is_held_out(v, every) { "yes" } else { "" },
+                esc(notes.get(v).map(|n| n.1.as_str()).unwrap_or(""))
             );
         }
         html.push_str("</table>");
@@ -333,4 +403,123 @@ impl Stage for ReportStage {
         ctx.write(REPORT_FILE, html.as_bytes())?;
         Ok(serde_json::json!({ "residuals": residuals.len(), "points": n }))
     }
+}
+
+/// The report's page when the run stopped before the calibration: the verdict (refused, with
+/// the error, which says what to change), every stage's state, what the stages that did run
+/// found (the images and poses, the motion check, the tracks, the projective registration and
+/// the views it left out, the upgrade), and the options. Written to `report/report.html` in
+/// place of a full report (the report stage is marked as not run, with the reason), without
+/// rerunning anything. Returns the page's path.
+pub fn write_partial(
+    ws: &crate::runner::Workspace,
+    config: &Config,
+    error: &str,
+) -> Result<std::path::PathBuf, Error> {
+    let mut html = String::from(
+        r#"<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>armcal report (refused)</title>
+<style>body{font-family:sans-serif;max-width:1180px;margin:1em auto;color:#222}table{border-collapse:collapse;margin:0.5em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:left}th{background:#eee}h2{border-bottom:1px solid #ccc}.refused{color:#a01818}</style>
+</head><body>
+<h1>armcal calibration report</h1>
+"#,
+    );
+    let _ = write!(
+        html,
+        "<p>Images from <code>{}</code>, poses from <code>{}</code>; armcal {}, {}.</p>\n<h2 id=\"verdict\">Verdict</h2><p class=\"refused\"><b>refused</b>: {}</p>\n<p>This page shows what the run reached; no calibration was written. Change what the message says and run <code>armcal run</code> again: the stages that are done are kept.</p>\n",
+        esc(&config.inputs.images.display().to_string()),
+        esc(&config.inputs.poses.display().to_string()),
+        crate::runner::VERSION,
+        crate::util::time::utc_string(crate::util::time::unix_now()),
+        esc(error)
+    );
+    html.push_str("<h2>Stages</h2><table id=\"stages\"><tr><th>stage</th><th>state</th></tr>");
+    for (name, status) in ws.statuses(&super::stages(), config)? {
+        if !super::in_whole_run(&name, config) && ws.manifest(&name).is_none() {
+            continue;
+        }
+        let _ = write!(
+            html,
+            "<tr><td>{name}</td><td>{}</td></tr>",
+            esc(&status.label())
+        );
+    }
+    html.push_str("</table><h2>What the stages found</h2><ul id=\"found\">");
+    if let Ok(poses) = ws.read_json::<PosesArtifact>("poses", POSES_FILE) {
+        let _ = write!(
+            html,
+            "<li>{} images paired with their poses (read as {:?}).</li>",
+            poses.frames.len(),
+            poses.format
+        );
+    }
+    if let Ok(m) = ws.read_json::<MotionReport>("motion", MOTION_FILE) {
+        let _ = write!(
+            html,
+            "<li>Motion check: {:?} over {} motions ({} rotating), largest angle between rotation axes {:.2} deg.{}</li>",
+            m.verdict,
+            m.motions.len(),
+            m.rotating_motions,
+            m.max_axis_angle_deg,
+            if m.reasons.is_empty() {
+                String::new()
+            } else {
+                format!(" {}", esc(&m.reasons.join(" ")))
+            }
+        );
+    }
+    if let Ok(t) = ws.read_json::<TrackStats>("tracks", TRACK_STATS_FILE) {
+        let _ = write!(
+            html,
+            "<li>{} tracks ({} of 3 images or more), {} observations.{}</li>",
+            t.tracks,
+            t.tracks_3_or_longer,
+            t.observations,
+            if t.weak_images.is_empty() {
+                String::new()
+            } else {
+                format!(" Weakly tracked: {}.", esc(&t.weak_images.join(", ")))
+            }
+        );
+    }
+    if let Ok(p) = ws.read_json::<ProjectiveArtifact>("projective", PROJECTIVE_FILE) {
+        let registered = p.registered.iter().filter(|r| **r).count();
+        let _ = write!(
+            html,
+            "<li>Projective reconstruction: {registered} of {} images registered, {} points, RMS {:.3} px.</li>",
+            p.images.len(),
+            p.points,
+            p.rms_px
+        );
+        for u in &p.unregistered {
+            let _ = write!(
+                html,
+                "<li><code>{}</code> not registered: {}</li>",
+                esc(&u.image),
+                esc(&u.reason)
+            );
+        }
+    }
+    if let Ok(u) = ws.read_json::<UpgradeArtifact>("upgrade", UPGRADE_FILE) {
+        let _ = write!(
+            html,
+            "<li>Upgrade: eq. 6 RMS {:.5} over {} views; alpha_u {:.1}, alpha_v {:.1}, (u0, v0) ({:.1}, {:.1}).</li>",
+            u.equation_rms, u.views, u.intrinsics.alpha_u, u.intrinsics.alpha_v, u.intrinsics.u0, u.intrinsics.v0
+        );
+        for w in &u.warnings {
+            let _ = write!(html, "<li>Upgrade warning: {}</li>", esc(w));
+        }
+    }
+    html.push_str("</ul>");
+    let _ = write!(
+        html,
+        "<h2>Options of this run</h2><pre id=\"options\">{}</pre>\n</body></html>\n",
+        esc(&config.to_toml())
+    );
+    Ok(ws.record_not_run(
+        "report",
+        "not written: the run was refused (the failed stage above says why); report.html shows what it reached",
+        REPORT_FILE,
+        html.as_bytes(),
+    )?)
 }

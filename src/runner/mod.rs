@@ -109,6 +109,9 @@ pub struct Manifest {
     /// run differs from an uninterrupted one only here): the wall time, and notes such as
     /// files reused from an interrupted run.
     pub wall_time_s: f64,
+    /// When the stage finished, seconds since the Unix epoch (0 in manifests of older builds).
+    #[serde(default)]
+    pub finished_unix_s: u64,
     #[serde(default)]
     pub notes: Vec<String>,
     pub counts: serde_json::Value,
@@ -180,12 +183,7 @@ impl Status {
     }
 }
 
-fn unix_now() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0)
-}
+use crate::util::time::unix_now;
 
 /// The work directory.
 #[derive(Debug, Clone)]
@@ -276,6 +274,46 @@ impl Workspace {
             message: e.to_string(),
         })?;
         write_atomic(&path, &bytes).map_err(RunnerError::from)
+    }
+
+    /// Marks a stage as not done, with the reason as its failure (what `status` shows), and
+    /// writes `file` into its folder: for a stage that could not run because an upstream one
+    /// failed, and leaves a file in its place (the report's partial page).
+    pub fn record_not_run(
+        &self,
+        stage: &str,
+        reason: &str,
+        file: &str,
+        bytes: &[u8],
+    ) -> Result<PathBuf, RunnerError> {
+        let dir = self.stage_dir(stage);
+        std::fs::create_dir_all(&dir).map_err(|source| FsError::Write {
+            path: dir.clone(),
+            source,
+        })?;
+        match std::fs::remove_file(dir.join(MANIFEST)) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(source) => {
+                return Err(FsError::Write {
+                    path: dir.join(MANIFEST),
+                    source,
+                }
+                .into())
+            }
+        }
+        let path = dir.join(file);
+        write_atomic(&path, bytes)?;
+        self.write_run_record(
+            stage,
+            &RunRecord {
+                state: "failed".into(),
+                pid: std::process::id(),
+                started_unix_s: unix_now(),
+                error: Some(reason.into()),
+            },
+        )?;
+        Ok(path)
     }
 
     pub fn stage_dir(&self, stage: &str) -> PathBuf {
@@ -565,6 +603,7 @@ impl Workspace {
             inputs,
             outputs,
             wall_time_s: start.elapsed().as_secs_f64(),
+            finished_unix_s: unix_now(),
             notes,
             counts,
         };

@@ -1,4 +1,5 @@
-//! Small shared helpers: content hashes, atomic writes, natural ordering of file names.
+//! Small shared helpers: content hashes, atomic writes, natural ordering of file names, UTC
+//! dates.
 
 pub mod cholesky;
 pub mod fsio;
@@ -8,6 +9,7 @@ pub mod npy;
 pub mod opencv;
 pub mod progress;
 pub mod sparse_cholesky;
+pub mod time;
 
 pub use fsio::{write_atomic, FsError};
 pub use hash::{hash_bytes, hash_file};

@@ -8,11 +8,14 @@
 //! used by the metric fit, alpha_u against the chessboard calibration (%), the principal
 //! point's distance from it (px), the hand-eye rotation (deg) and translation (mm) against the
 //! published truth where there is one, else against the classical joint fit, and the
-//! hold-out prediction of the board corners for both methods on the same corners: every 4th
-//! view is held out; armcal triangulates each corner from the training views with its own
-//! cameras (robot poses as reported, hand-eye, intrinsics, distortion) and predicts it in the
-//! held-out views from their robot poses alone; the joint fit is refitted on the training
-//! views and predicts the same corners. Where `pycolmap` is importable (tools/setup.sh
+//! hold-out prediction of the board corners for both methods by one procedure: every 4th
+//! view is held out (calibrate.holdout_every and compare.holdout_every), each method's fit on
+//! the training views alone (armcal's self-check, the joint fit's hold-out) triangulates each
+//! corner from its training detections through that fit's cameras (robot poses as reported,
+//! hand-eye, intrinsics, distortion; minimising the pixel error) and predicts it in the
+//! held-out views from their robot poses alone. The joint fit's own prediction through its
+//! board model (the square size and the board's planarity, which armcal does not know) is
+//! printed beside them. Where `pycolmap` is importable (tools/setup.sh
 //! --bench), COLMAP's figures on the same images are printed beside armcal's.
 
 use std::path::{Path, PathBuf};
@@ -20,7 +23,7 @@ use std::time::Instant;
 
 use anyhow::{anyhow, Context};
 use armcal::classical::is_held_out;
-use armcal::geometry::Camera;
+use armcal::geometry::{Camera, Rigid};
 use armcal::pipeline::calibrate::CalibrationArtifact;
 use armcal::pipeline::chessboard::CornersArtifact;
 use armcal::pipeline::classical::ClassicalArtifact;
@@ -44,9 +47,6 @@ pub struct CorpusArgs {
     /// Skip COLMAP even where pycolmap is installed.
     #[arg(long)]
     no_colmap: bool,
-    /// Every k-th view is held out.
-    #[arg(long, default_value_t = 4)]
-    holdout_every: usize,
     /// Keep the work directories of an earlier run: armcal then reruns only the stages whose
     /// inputs or options changed (the wall times then count only those).
     #[arg(long)]
@@ -154,36 +154,37 @@ fn reference_hand_eye(r: &Value) -> Option<(Rotation3<f64>, Vector3<f64>, &'stat
     ))
 }
 
-/// armcal's corner hold-out: every corner triangulated (base frame) from the training views'
-/// detections through armcal's cameras, then predicted in the held-out views from their robot
-/// poses. Returns (median, RMS, count) of the prediction errors, px.
-fn armcal_corner_holdout(
-    cal: &CalibrationArtifact,
+/// The corner hold-out of one hold-out calibration (a camera and cam_from_hand fitted on the
+/// training views alone): every corner triangulated (base frame, minimising its pixel error,
+/// H&Z 12.5) from its detections in the training views through the cameras that calibration
+/// and the robot poses as reported give, then predicted in the held-out views from their
+/// robot poses alone. Both methods are judged by this one procedure on the same corners: it
+/// asks of the joint fit no more than of armcal, which knows nothing of the board's geometry.
+/// Returns (median, RMS, count) of the prediction errors, px.
+fn corner_holdout(
+    cam: &Camera,
+    cam_from_hand: &Rigid,
     poses: &PosesArtifact,
     corners: &[(usize, Vec<[f64; 2]>)],
     every: usize,
 ) -> Option<(f64, f64, usize)> {
-    let cam = Camera {
-        width: cal.image_width,
-        height: cal.image_height,
-        intrinsics: cal.intrinsics,
-        distortion: cal.distortion,
-    };
-    let cam_from_base = armcal::pipeline::calibrate::cam_from_base(cal, poses);
+    let cam_from_base: Vec<Rigid> = poses
+        .frames
+        .iter()
+        .map(|f| cam_from_hand * f.base_from_hand.inverse())
+        .collect();
     let n_corners = corners.first()?.1.len();
     let mut errors = Vec::new();
     for k in 0..n_corners {
-        let train: Vec<(usize, [f64; 2])> = corners
+        let views: Vec<(Rigid, [f64; 2])> = corners
             .iter()
             .filter(|(i, _)| !is_held_out(*i, every))
-            .map(|(i, c)| (*i, c[k]))
+            .map(|(i, c)| (cam_from_base[*i], c[k]))
             .collect();
-        if train.len() < 2 {
+        if views.len() < 2 {
             continue;
         }
-        let views: Vec<(armcal::geometry::Rigid, [f64; 2])> =
-            train.iter().map(|(i, x)| (cam_from_base[*i], *x)).collect();
-        let Some(q) = armcal::calibrate::triangulate_metric(&cam, &views) else {
+        let Some(q) = armcal::calibrate::triangulate_optimal(cam, &views) else {
             continue;
         };
         for (i, c) in corners.iter().filter(|(i, _)| is_held_out(*i, every)) {
@@ -324,6 +325,7 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
     // Classical stages for the corners and the joint fit's hold-out.
     let mut armcal_hold = None;
     let mut joint_hold = None;
+    let mut joint_triangulated = None;
     let mut classical_s = None;
     if !a.no_classical {
         if let (Some(b), Some(sq)) = (
@@ -368,8 +370,44 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
                         Some((i, c))
                     })
                     .collect();
-                if let (Some(c), Some(p)) = (&cal, &pos) {
-                    armcal_hold = armcal_corner_holdout(c, p, &used, a.holdout_every);
+                let camera = |intrinsics, distortion| Camera {
+                    width: cl.image_width,
+                    height: cl.image_height,
+                    intrinsics,
+                    distortion,
+                };
+                // The views the joint fit's hold-out left out (compare.holdout_every); armcal's
+                // own hold-out fit (calibrate.holdout_every) counts only where it left out the
+                // same ones.
+                let every = cl.holdout.as_ref().map(|h| h.every).unwrap_or(0);
+                if let (Some(p), true) = (&pos, every >= 2) {
+                    let fitted = cal
+                        .as_ref()
+                        .and_then(|c| c.holdout.as_ref())
+                        .filter(|h| h.every == every)
+                        .and_then(|h| h.fitted.as_ref());
+                    armcal_hold = fitted.and_then(|h| {
+                        corner_holdout(
+                            &camera(h.intrinsics, h.distortion),
+                            &h.cam_from_hand,
+                            p,
+                            &used,
+                            every,
+                        )
+                    });
+                    joint_triangulated = cl
+                        .holdout
+                        .as_ref()
+                        .and_then(|h| h.model.as_ref())
+                        .and_then(|m| {
+                            corner_holdout(
+                                &camera(m.intrinsics, m.distortion),
+                                &m.cam_from_hand,
+                                p,
+                                &used,
+                                every,
+                            )
+                        });
                 }
                 joint_hold = cl.holdout.as_ref().map(|h| {
                     (
@@ -404,6 +442,7 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
             f(t_err, 2),
             he_ref.map(|h| h.2.to_string()).unwrap_or_default(),
             hold(armcal_hold),
+            hold(joint_triangulated),
             hold(joint_hold),
             f(classical_s, 1),
         ],
@@ -432,6 +471,7 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
                     "-".into(),
                     "-".into(),
                     String::new(),
+                    "-".into(),
                     "-".into(),
                     "-".into(),
                     "-".into(),
@@ -469,9 +509,9 @@ pub fn corpus(a: &CorpusArgs) -> anyhow::Result<()> {
         }
     }
     println!(
-        "| set | exit | wall (s) | peak (MB) | views registered / used / all | alpha_u (px) | alpha_u vs chessboard (%) | principal point vs chessboard (px) | hand-eye rot (deg) | hand-eye trans (mm) | against | corner hold-out armcal median / RMS (n) | joint fit median / RMS (n) | classical stages (s) |"
+        "| set | exit | wall (s) | peak (MB) | views registered / used / all | alpha_u (px) | alpha_u vs chessboard (%) | principal point vs chessboard (px) | hand-eye rot (deg) | hand-eye trans (mm) | against | corner hold-out, triangulated: armcal median / RMS (n) | joint fit median / RMS (n) | joint fit through its board model | classical stages (s) |"
     );
-    println!("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: | ---: | ---: |");
+    println!("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: | ---: | ---: | ---: |");
     for r in rows {
         println!("| {} | {} |", r.name, r.cells.join(" | "));
     }
