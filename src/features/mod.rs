@@ -20,6 +20,9 @@ pub const DESCRIPTOR_LEN: usize = 128;
 pub const ROOTSIFT_SCALE: f32 = 512.0;
 /// Floats stored per keypoint: x, y, size, angle, response.
 pub const KEYPOINT_COLUMNS: usize = 5;
+/// How far OpenCV's SIFT places a keypoint from its position in the input image's pixel
+/// convention, px of that image (it detects on a copy upsampled 2x and halves the positions).
+const SIFT_OFFSET_PX: f64 = 0.25;
 /// Pixels per feature of the automatic feature budget (3072 features at 640x480).
 const PIXELS_PER_FEATURE: usize = 100;
 /// Bounds of the automatic feature budget. The upper one is COLMAP's default: matching costs
@@ -292,9 +295,15 @@ pub fn detect(
         sift.detect_and_compute(gray, mask.unwrap_or(&no_mask), &mut kps, &mut desc, false)
             .map_err(&err)?;
     }
-    // Back to the full image: pixel centres at integers in both (OpenCV's convention), so
-    // x_full = (x_small + 1/2) / s - 1/2.
-    let to_full = |v: f32| ((f64::from(v) + 0.5) / s - 0.5) as f32;
+    // Back to the full image. With pixel centres at integers in both images, the copy's x is
+    // the full image's (x + 1/2) / s - 1/2; but OpenCV's SIFT reports positions a quarter of a
+    // pixel of its input too far (it detects on a 2x upsampled copy and halves the positions
+    // without the half-pixel term: measured on the sample, a half-size copy mapped by the
+    // formula alone lands 0.245 px off in x and y). The full image's features carry that
+    // quarter pixel too, so it is taken off at the copy's scale and put back at the full
+    // image's: the option does not move the principal point.
+    let to_full =
+        |v: f32| ((f64::from(v) - SIFT_OFFSET_PX + 0.5) / s - 0.5 + SIFT_OFFSET_PX) as f32;
     let n = kps.len();
     let mut keypoints = Vec::with_capacity(n);
     for k in kps.iter() {
@@ -346,4 +355,79 @@ pub fn read_mask(path: &std::path::Path, width: i32, height: i32) -> Result<Mat,
         });
     }
     Ok(m)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Features detected on a half-size copy land where the full image's features are: the
+    /// same scene points, once mapped back, within a fraction of a full-resolution pixel (a
+    /// mapping off by half a pixel of the copy would put them 0.5 px off), their sizes doubled.
+    #[test]
+    fn features_of_a_downscaled_copy_map_back_to_the_full_image() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("images/image00.png");
+        let bytes = std::fs::read(&path).unwrap_or_default();
+        let gray = decode_gray("image00.png", &bytes).unwrap_or_else(|e| panic!("{e}"));
+        let full = detect("image00.png", &gray, None, &FeatureOptions::default())
+            .unwrap_or_else(|e| panic!("{e}"));
+        let half_options = FeatureOptions {
+            detect_scale: 0.5,
+            ..FeatureOptions::default()
+        };
+        let half =
+            detect("image00.png", &gray, None, &half_options).unwrap_or_else(|e| panic!("{e}"));
+        assert!(
+            half.len() > 200 && half.len() < full.len(),
+            "{} of {}",
+            half.len(),
+            full.len()
+        );
+        // For each half-scale feature, the full-scale one of similar size and orientation
+        // nearest to it.
+        let mut offsets: Vec<(f64, f64)> = Vec::new();
+        for h in &half.keypoints {
+            let best = full
+                .keypoints
+                .iter()
+                .filter(|f| (f.size / h.size - 1.0).abs() < 0.25)
+                .filter(|f| {
+                    let d = (f.angle - h.angle).rem_euclid(360.0);
+                    d.min(360.0 - d) < 10.0
+                })
+                .map(|f| (f64::from(f.x - h.x), f64::from(f.y - h.y)))
+                .min_by(|a, b| a.0.hypot(a.1).total_cmp(&b.0.hypot(b.1)));
+            if let Some(o) = best.filter(|o| o.0.hypot(o.1) < 2.0) {
+                offsets.push(o);
+            }
+        }
+        assert!(
+            offsets.len() > half.len() / 3,
+            "{} of {} found again",
+            offsets.len(),
+            half.len()
+        );
+        let mean = |k: usize| {
+            offsets
+                .iter()
+                .map(|o| if k == 0 { o.0 } else { o.1 })
+                .sum::<f64>()
+                / offsets.len() as f64
+        };
+        // No systematic shift: the mapping's half-pixel terms are right.
+        assert!(
+            mean(0).abs() < 0.01 && mean(1).abs() < 0.01,
+            "mean offset ({}, {})",
+            mean(0),
+            mean(1)
+        );
+        assert_eq!(
+            FeatureOptions {
+                detect_scale: 0.0,
+                ..FeatureOptions::default()
+            }
+            .validate(),
+            Err("features.detect_scale must lie in (0, 1], not 0".to_string())
+        );
+    }
 }

@@ -384,19 +384,22 @@ pub fn sigmas(a: &SigmasArgs) -> anyhow::Result<()> {
             noise.iter().map(|n: &[f64; 2]| n[0]).sum::<f64>() / noise.len().max(1) as f64,
             noise.iter().map(|n| n[1]).sum::<f64>() / noise.len().max(1) as f64
         );
-        println!("| parameter | RMS of error / sigma | within 3 sigma (%) | largest abs(error / sigma) |");
-        println!("| --- | ---: | ---: | ---: |");
+        println!("| parameter | RMS of error / sigma | mean of error / sigma | within 3 sigma (%) | largest abs(error / sigma) |");
+        println!("| --- | ---: | ---: | ---: | ---: |");
         for (k, name) in names.iter().enumerate() {
             let z: Vec<f64> = all.iter().map(|v| v[k]).filter(|z| z.is_finite()).collect();
             if z.is_empty() {
-                println!("| {name} | - | - | - |");
+                println!("| {name} | - | - | - | - |");
                 continue;
             }
             let rms = (z.iter().map(|z| z * z).sum::<f64>() / z.len() as f64).sqrt();
             let within =
                 100.0 * z.iter().filter(|z| z.abs() <= 3.0).count() as f64 / z.len() as f64;
             let worst = z.iter().fold(0.0f64, |w, z| w.max(z.abs()));
-            println!("| {name} | {rms:.2} | {within:.0} | {worst:.1} |");
+            // A mean far from 0 (beyond about 2 / sqrt(n)) is a bias, which no sigma scale
+            // can make calibrated.
+            let mean = z.iter().sum::<f64>() / z.len() as f64;
+            println!("| {name} | {rms:.2} | {mean:+.2} | {within:.0} | {worst:.1} |");
         }
     }
     Ok(())
