@@ -157,6 +157,7 @@ fn a_full_or_read_only_disk_fails_cleanly_and_loses_nothing() {
                 if p.file_name().unwrap() == "manifest.json" {
                     let mut m: serde_json::Value = serde_json::from_slice(&b).unwrap();
                     m["wall_time_s"] = serde_json::Value::Null;
+                    m["finished_unix_s"] = serde_json::Value::Null;
                     m["notes"] = serde_json::Value::Null;
                     (p, m.to_string().into_bytes())
                 } else {

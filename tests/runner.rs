@@ -212,10 +212,11 @@ fn artifacts(work: &Path) -> Vec<(String, Vec<u8>)> {
                 .to_string_lossy()
                 .into_owned();
             if name == "manifest.json" {
-                // Everything but the wall time must agree.
+                // Everything but the wall time and the time of day must agree.
                 let mut m: serde_json::Value =
                     serde_json::from_slice(&std::fs::read(&f).unwrap()).unwrap();
                 m["wall_time_s"] = serde_json::Value::Null;
+                m["finished_unix_s"] = serde_json::Value::Null;
                 m["notes"] = serde_json::Value::Null;
                 out.push((format!("{stage}/{name}"), m.to_string().into_bytes()));
             } else {
