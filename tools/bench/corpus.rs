@@ -283,6 +283,10 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
             .arg("run")
             .arg(&images)
             .arg(&poses)
+            // The defaults, not the options a kept work directory holds (under --resume its
+            // config names the board of the classical run below, which would make `run`
+            // rerun the classical stages and count them).
+            .arg("--defaults")
             .args(&opts)
             .args(&a.run_args)
             .arg("--work")
