@@ -3,7 +3,7 @@
 //! skew, u0, v0), OpenCV's lens distortion (k1, k2 and optionally p1, p2, k3), the hand-eye
 //! transform X = cam_from_hand and the metric points Q_j (robot-base frame), with the image of
 //! point j in view i predicted by
-//!   x_ij = C dist( X hand_i_from_base Q_j )      (conventions.md, "the metric model"),
+//!   x_ij = C dist( X hand_i_from_base Q_j )      (docs/conventions.md, "the paper's symbols"),
 //! the robot poses held as given. The points are eliminated by the Schur complement, leaving a
 //! small dense system over the camera parameters; the covariance of those parameters is
 //! sigma^2 (J^T J)^-1 reduced over the points (the Schur complement at the solution), with

@@ -5,7 +5,7 @@
 //! AX = ZB form, calibrateRobotWorldHandEye by Shah and Li), and the joint refinement the best
 //! classical tools end with (`joint`).
 //!
-//! Conventions (conventions.md): `cam_from_target` is the board pose OpenCV's calibrateCamera
+//! Conventions (docs/conventions.md): `cam_from_target` is the board pose OpenCV's calibrateCamera
 //! returns (its rvec, tvec: "target2cam"), `base_from_hand` the robot's reported pose
 //! ("gripper2base"), and calibrateHandEye's output "cam2gripper" is `hand_from_cam`.
 //! The board's inner corner (c, r) is at (c s, r s, 0) in the target frame, row-major with

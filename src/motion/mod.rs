@@ -3,7 +3,7 @@
 //! The paper (section 4.1) shows eq. 6, N1 Y1 B1i = lambda_i Ni Y1, has a unique solution for Y1
 //! when (a) at least two motions B1i have non-parallel rotation axes and (b) at least one motion
 //! has a translation that is not orthogonal to its rotation axis. With
-//! `B1i = hand_i_from_hand_1 = (base_from_hand_i)^-1 base_from_hand_1` (conventions.md), each
+//! `B1i = hand_i_from_hand_1 = (base_from_hand_i)^-1 base_from_hand_1` (docs/conventions.md), each
 //! motion is a rotation by theta_i about the unit axis n_i plus a translation t_i; we measure:
 //! - theta_i, and the angle between every two axes (as lines: 0..90 deg);
 //! - |t_i . n_i| / |t_i|, how much of the translation runs along the axis;

@@ -4,7 +4,7 @@
 //! so that M = N_1 Y_1 = C X (eq. 4), P_j = Y_1^-1 S_j (metric points in the hand_1 frame),
 //! and the RQ decomposition of M gives the intrinsics C and X = cam_from_hand (eq. 17).
 //!
-//! - Linear step (section 4.2, conventions.md): from an approximation M_0 = C_0 X_0, each view
+//! - Linear step (section 4.2, docs/conventions.md): from an approximation M_0 = C_0 X_0, each view
 //!   gives N_i Y_1 = mu_i M_0 B_1i, 12 equations linear and homogeneous in the 16 entries of Y_1
 //!   and mu_i; all views are stacked and solved by SVD. Image coordinates are normalised
 //!   (Hartley) and translations divided by their mean length L (hand coordinates in units of L:
