@@ -436,10 +436,7 @@ fn real_main(cli: Cli, ui: &Ui) -> anyhow::Result<()> {
             if let Err(e) = pipeline::run_with(&ws, &lock, &config, &request, &mut print_line, ui) {
                 // A refused run still leaves its user a page: what the stages found.
                 if whole {
-                    match pipeline::report::write_partial(&ws, &config, &e.to_string()) {
-                        Ok(p) => tracing::info!("[report] wrote a partial report: {}", p.display()),
-                        Err(w) => tracing::warn!("cannot write the partial report: {w}"),
-                    }
+                    leave_partial_report(&ws, &config, &e.to_string());
                 }
                 return Err(e.into());
             }
@@ -513,12 +510,7 @@ fn real_main(cli: Cli, ui: &Ui) -> anyhow::Result<()> {
                 Err(e) => {
                     let ws = Workspace::new(&work);
                     if let Ok(_lock) = ws.lock() {
-                        match pipeline::report::write_partial(&ws, &config, &e.to_string()) {
-                            Ok(p) => {
-                                tracing::info!("[report] wrote a partial report: {}", p.display())
-                            }
-                            Err(w) => tracing::warn!("cannot write the partial report: {w}"),
-                        }
+                        leave_partial_report(&ws, &config, &e.to_string());
                     }
                     return Err(e);
                 }
@@ -619,6 +611,15 @@ fn real_main(cli: Cli, ui: &Ui) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// Writes the page of what a refused run reached (the caller holds the lock); a page that
+/// cannot be written is a warning, as the refusal is the error to report.
+fn leave_partial_report(ws: &Workspace, config: &armcal::options::Config, error: &str) {
+    match pipeline::report::write_partial(ws, config, error) {
+        Ok(p) => tracing::info!("[report] wrote a partial report: {}", p.display()),
+        Err(w) => tracing::warn!("cannot write the partial report: {w}"),
+    }
 }
 
 fn run_stage(stage: &str, a: StageArgs, ui: &Ui) -> anyhow::Result<Workspace> {

@@ -8,71 +8,22 @@ use std::path::Path;
 use armcal::geometry::{Camera, Rigid};
 use armcal::options::Config;
 use armcal::pipeline::tracks::{load_tracks, TrackStats, TRACK_STATS_FILE};
-use nalgebra::{Matrix4, Point2, Point3, Vector4};
+use nalgebra::Point2;
 
-/// Linear triangulation (H&Z 12.2) on undistorted normalised coordinates, then Gauss-Newton on
-/// the pixel reprojection error; returns the point and its largest reprojection error.
-fn triangulate(
-    obs: &[(usize, Point2<f64>)],
-    cams: &[Rigid],
-    camera: &Camera,
-) -> (Point3<f64>, f64) {
-    let mut a = nalgebra::DMatrix::zeros(2 * obs.len(), 4);
-    for (k, (i, p)) in obs.iter().enumerate() {
-        let n = camera.unproject(*p).unwrap();
-        let m: Matrix4<f64> = cams[*i].to_homogeneous();
-        for c in 0..4 {
-            a[(2 * k, c)] = n.x * m[(2, c)] - m[(0, c)];
-            a[(2 * k + 1, c)] = n.y * m[(2, c)] - m[(1, c)];
-        }
-    }
-    let svd = a.svd(false, true);
-    let v_t = svd.v_t.unwrap();
-    let (mut best, mut idx) = (f64::INFINITY, 0);
-    for (k, s) in svd.singular_values.iter().enumerate() {
-        if *s < best {
-            best = *s;
-            idx = k;
-        }
-    }
-    let h = Vector4::new(v_t[(idx, 0)], v_t[(idx, 1)], v_t[(idx, 2)], v_t[(idx, 3)]);
-    let mut x = Point3::from(h.xyz() / h.w);
-    let reproj = |x: &Point3<f64>| -> Vec<f64> {
-        obs.iter()
-            .flat_map(|(i, p)| {
-                let q = camera
-                    .project(&(cams[*i] * x))
-                    .unwrap_or(Point2::new(1e6, 1e6));
-                [q.x - p.x, q.y - p.y]
-            })
-            .collect()
+/// The track's point through the true cameras (armcal's optimal triangulation, H&Z 12.5) and
+/// its largest reprojection error (infinite where it cannot be triangulated in front of them).
+fn worst_reprojection(obs: &[(usize, Point2<f64>)], cams: &[Rigid], camera: &Camera) -> f64 {
+    let views: Vec<(Rigid, [f64; 2])> = obs.iter().map(|(i, p)| (cams[*i], [p.x, p.y])).collect();
+    let Some(x) = armcal::calibrate::triangulate_optimal(camera, &views) else {
+        return f64::INFINITY;
     };
-    for _ in 0..5 {
-        let r0 = reproj(&x);
-        let mut j = nalgebra::DMatrix::zeros(r0.len(), 3);
-        for c in 0..3 {
-            let mut xe = x;
-            xe[c] += 1e-4;
-            let r1 = reproj(&xe);
-            for k in 0..r0.len() {
-                j[(k, c)] = (r1[k] - r0[k]) / 1e-4;
-            }
-        }
-        let r = nalgebra::DVector::from_vec(r0);
-        let Some(step) = (j.transpose() * &j)
-            .try_inverse()
-            .map(|inv| inv * j.transpose() * r)
-        else {
-            break;
-        };
-        x -= step;
-    }
-    let r = reproj(&x);
-    let worst = r
-        .chunks(2)
-        .map(|e| (e[0] * e[0] + e[1] * e[1]).sqrt())
-        .fold(0.0, f64::max);
-    (x, worst)
+    obs.iter()
+        .map(|(i, p)| {
+            camera
+                .project(&(cams[*i] * x))
+                .map_or(f64::INFINITY, |q| (q.x - p.x).hypot(q.y - p.y))
+        })
+        .fold(0.0, f64::max)
 }
 
 #[test]
@@ -97,7 +48,7 @@ fn sample_tracks_agree_with_the_ground_truth_cameras() {
             .iter()
             .map(|o| (o.0 as usize, Point2::new(o.2, o.3)))
             .collect();
-        let (_, worst) = triangulate(&obs, &cams, &truth.camera);
+        let worst = worst_reprojection(&obs, &cams, &truth.camera);
         if worst < 1.0 {
             good += 1;
         }

@@ -109,9 +109,9 @@ pub fn triangulate_optimal(cam: &Camera, views: &[(Rigid, [f64; 2])]) -> Option<
         let mut h = Matrix3::<f64>::zeros();
         let mut g = Vector3::<f64>::zeros();
         for (cam_from_frame, x) in views {
-            let (p, dp) = cam.project_with_jacobian(&(cam_from_frame * q))?;
-            let r = Vector2::new(p.x - x[0], p.y - x[1]);
-            let j = dp * cam_from_frame.rotation.to_rotation_matrix().matrix();
+            let pr = cam.project_with_jacobian(&(cam_from_frame * q))?;
+            let r = Vector2::new(pr.pixel.x - x[0], pr.pixel.y - x[1]);
+            let j = pr.d_pixel_d_point * cam_from_frame.rotation.to_rotation_matrix().matrix();
             h += j.transpose() * j;
             g += j.transpose() * r;
         }
@@ -419,7 +419,6 @@ fn linearise(
         })
         .collect();
     let i = &cam.intrinsics;
-    let d = &cam.distortion;
     obs.par_iter()
         .zip(ow.par_iter())
         .map(|(o, f)| {
@@ -428,15 +427,11 @@ fn linearise(
             let (h, e, jr) = &views[o.view];
             let y = h * q;
             let p = rx * y.coords + tx;
-            if p.z <= 0.0 {
-                return None;
-            }
-            let n = nalgebra::Vector2::new(p.x / p.z, p.y / p.z);
-            let dn = d.distort(n);
-            let (px, dpx) = cam.project_with_jacobian(&Point3::from(p))?;
+            let pr = cam.project_with_jacobian(&Point3::from(p))?;
+            let (n, dn, px) = (pr.normalised, pr.distorted, pr.pixel);
             let r = [(px.x - o.x[0]) * w, (px.y - o.x[1]) * w];
             // d pixel / d p, weighted.
-            let dpx_dp = dpx * w;
+            let dpx_dp = pr.d_pixel_d_point * w;
             let (xn, yn) = (n.x, n.y);
             let r2 = xn * xn + yn * yn;
             let mut j = Vec::with_capacity(g + if poses { 6 } else { 0 });

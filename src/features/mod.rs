@@ -265,36 +265,31 @@ pub fn detect(
     let mut desc = Mat::default();
     let no_mask = Mat::default();
     let s = options.detect_scale;
-    if s < 1.0 {
-        let small = |m: &Mat, interpolation| -> Result<Mat, FeatureError> {
-            let mut out = Mat::default();
-            opencv::imgproc::resize(
-                m,
-                &mut out,
-                opencv::core::Size::default(),
-                s,
-                s,
-                interpolation,
-            )
-            .map_err(&err)?;
-            Ok(out)
-        };
-        let g = small(gray, opencv::imgproc::INTER_AREA)?;
-        let m = mask
-            .map(|m| small(m, opencv::imgproc::INTER_NEAREST))
-            .transpose()?;
-        sift.detect_and_compute(
-            &g,
-            m.as_ref().unwrap_or(&no_mask),
-            &mut kps,
-            &mut desc,
-            false,
+    let resized = |m: &Mat, interpolation| -> Result<Mat, FeatureError> {
+        let mut out = Mat::default();
+        opencv::imgproc::resize(
+            m,
+            &mut out,
+            opencv::core::Size::default(),
+            s,
+            s,
+            interpolation,
         )
         .map_err(&err)?;
+        Ok(out)
+    };
+    let (small_gray, small_mask);
+    let (image, mask) = if s < 1.0 {
+        small_gray = resized(gray, opencv::imgproc::INTER_AREA)?;
+        small_mask = mask
+            .map(|m| resized(m, opencv::imgproc::INTER_NEAREST))
+            .transpose()?;
+        (&small_gray, small_mask.as_ref())
     } else {
-        sift.detect_and_compute(gray, mask.unwrap_or(&no_mask), &mut kps, &mut desc, false)
-            .map_err(&err)?;
-    }
+        (gray, mask)
+    };
+    sift.detect_and_compute(image, mask.unwrap_or(&no_mask), &mut kps, &mut desc, false)
+        .map_err(&err)?;
     // Back to the full image. With pixel centres at integers in both images, the copy's x is
     // the full image's (x + 1/2) / s - 1/2; but OpenCV's SIFT reports positions a quarter of a
     // pixel of its input too far (it detects on a 2x upsampled copy and halves the positions

@@ -114,6 +114,18 @@ impl Distortion {
     }
 }
 
+/// A point's projection with its intermediate values (for Jacobians with respect to the
+/// intrinsics and distortion, which need them) and its Jacobian with respect to the point.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Projection {
+    /// n = (x/z, y/z), undistorted.
+    pub normalised: Vector2<f64>,
+    /// dist(n).
+    pub distorted: Vector2<f64>,
+    pub pixel: Point2<f64>,
+    pub d_pixel_d_point: Matrix2x3<f64>,
+}
+
 /// A complete camera: intrinsics, distortion and the image size in pixels.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Camera {
@@ -135,23 +147,24 @@ impl Camera {
     }
 
     /// [`Self::project`] with its Jacobian with respect to the camera-frame point:
-    /// d pixel / d p = K (2x2) . d distort / d n . d n / d p, with n = (x/z, y/z).
-    pub fn project_with_jacobian(
-        &self,
-        p_cam: &Point3<f64>,
-    ) -> Option<(Point2<f64>, Matrix2x3<f64>)> {
+    /// d pixel / d p = K (2x2) . d distort / d n . d n / d p, with n = (x/z, y/z); `None`
+    /// behind the camera.
+    pub fn project_with_jacobian(&self, p_cam: &Point3<f64>) -> Option<Projection> {
         if p_cam.z <= 0.0 {
             return None;
         }
         let k = &self.intrinsics;
         let n = Vector2::new(p_cam.x / p_cam.z, p_cam.y / p_cam.z);
+        let distorted = self.distortion.distort(n);
         let (iz, iz2) = (1.0 / p_cam.z, 1.0 / (p_cam.z * p_cam.z));
         let dn_dp = Matrix2x3::new(iz, 0.0, -p_cam.x * iz2, 0.0, iz, -p_cam.y * iz2);
         let kk = Matrix2::new(k.alpha_u, k.skew, 0.0, k.alpha_v);
-        Some((
-            k.to_pixel(self.distortion.distort(n)),
-            kk * self.distortion.jacobian(n) * dn_dp,
-        ))
+        Some(Projection {
+            normalised: n,
+            distorted,
+            pixel: k.to_pixel(distorted),
+            d_pixel_d_point: kk * self.distortion.jacobian(n) * dn_dp,
+        })
     }
 
     /// The ideal normalised coordinates (x, y) with ray (x, y, 1) seen at pixel `p`.

@@ -122,13 +122,13 @@ pub enum CalibrateError {
     },
 }
 
-/// Each image's camera pose through its reported robot pose and the calibrated hand-eye
-/// transform: cam_from_base_i = X hand_i_from_base.
-pub fn cam_from_base(cal: &CalibrationArtifact, poses: &PosesArtifact) -> Vec<Rigid> {
+/// Each image's camera pose through its reported robot pose and a hand-eye transform (the
+/// calibration's, or a hold-out fit's): cam_from_base_i = X hand_i_from_base.
+pub fn cam_from_base(cam_from_hand: &Rigid, poses: &PosesArtifact) -> Vec<Rigid> {
     poses
         .frames
         .iter()
-        .map(|f| cal.hand_eye.cam_from_hand * f.base_from_hand.inverse())
+        .map(|f| cam_from_hand * f.base_from_hand.inverse())
         .collect()
 }
 

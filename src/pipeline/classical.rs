@@ -389,7 +389,7 @@ impl Stage for ClassicalStage {
                 fit_rms_px: f.rms_px,
                 prediction: ErrorSummary::of(&errors),
                 per_image_rms_px: per_image,
-                model: Some(f.model.clone()),
+                model: Some(f.model),
             })
         } else {
             None

@@ -76,7 +76,7 @@ impl Stage for ExportStage {
         let points = &fitted.points;
         let n = points.len();
         let tracks = load_tracks(ctx.ws)?;
-        let cam_from_base = super::calibrate::cam_from_base(cal, &poses);
+        let cam_from_base = super::calibrate::cam_from_base(&cal.hand_eye.cam_from_hand, &poses);
         let obs = fitted.observations(
             &tracks,
             &cam_from_base,

@@ -12,7 +12,7 @@ use crate::calibrate::corrected_pose;
 use crate::geometry::Rigid;
 use crate::motion::MotionReport;
 use crate::options::Config;
-use crate::report::{bars, histogram, map, markdown_to_html, quiver};
+use crate::report::{bars, esc, histogram, map, markdown_to_html, quiver};
 use crate::runner::{Stage, StageContext};
 use crate::Error;
 
@@ -44,10 +44,13 @@ const ARROW_SCALE: f64 = 20.0;
 
 pub struct ReportStage;
 
-fn esc(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
+/// The motion check's reasons as a sentence to append (empty where there are none).
+fn motion_reasons(m: &MotionReport) -> String {
+    if m.reasons.is_empty() {
+        String::new()
+    } else {
+        format!(" {}", esc(&m.reasons.join(" ")))
+    }
 }
 
 /// Every k-th element so that at most `max` remain (deterministic).
@@ -229,11 +232,7 @@ impl Stage for ReportStage {
             motion.axis_singular_values[0],
             motion.axis_singular_values[1],
             motion.axis_singular_values[2],
-            if motion.reasons.is_empty() {
-                String::new()
-            } else {
-                format!(" {}", esc(&motion.reasons.join(" ")))
-            }
+            motion_reasons(&motion)
         );
         // The verdict first: what the checks found, and how well views left out are predicted.
         let mut verdict = format!(
@@ -249,7 +248,7 @@ impl Stage for ReportStage {
         if !cal.warnings.is_empty() {
             verdict.push_str("<ul>");
             for w in &cal.warnings {
-                let _ = write!(verdict, "<li>{}</li>", crate::report::esc(w));
+                let _ = write!(verdict, "<li>{}</li>", esc(w));
             }
             verdict.push_str("</ul>");
         }
@@ -370,7 +369,7 @@ impl Stage for ReportStage {
                 write!(
                 html,
                 "<tr><td>{}</td><td>{}</td><td>{rms}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
-                crate::report::esc(&f.image),
+                esc(&f.image),
                 per_image[v],
                 corr.map(|c| format!("{:.4}", c[0])).unwrap_or_else(|| "-".into()),
                 corr.map(|c| format!("{:.3}", c[1])).unwrap_or_else(|| "-".into()),
@@ -383,7 +382,7 @@ impl Stage for ReportStage {
         let _ = write!(
             html,
             "<h2>Options of this run</h2><pre id=\"options\">{}</pre>",
-            crate::report::esc(&ctx.config.to_toml())
+            esc(&ctx.config.to_toml())
         );
         html.push_str("<h2>Stage timings</h2><table id=\"timings\"><tr><th>stage</th><th>wall time (s)</th></tr>");
         let mut total = 0.0;
@@ -461,11 +460,7 @@ pub fn write_partial(
             m.motions.len(),
             m.rotating_motions,
             m.max_axis_angle_deg,
-            if m.reasons.is_empty() {
-                String::new()
-            } else {
-                format!(" {}", esc(&m.reasons.join(" ")))
-            }
+            motion_reasons(&m)
         );
     }
     if let Ok(t) = ws.read_json::<TrackStats>("tracks", TRACK_STATS_FILE) {

@@ -20,6 +20,7 @@ use std::time::{Duration, Instant};
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
 use crate::options::Config;
+use crate::util::time::unix_now;
 use crate::util::{hash_bytes, hash_file, write_atomic, FsError};
 
 /// armcal's version, recorded in every manifest.
@@ -182,8 +183,6 @@ impl Status {
         }
     }
 }
-
-use crate::util::time::unix_now;
 
 /// The work directory.
 #[derive(Debug, Clone)]

@@ -168,11 +168,7 @@ fn corner_holdout(
     corners: &[(usize, Vec<[f64; 2]>)],
     every: usize,
 ) -> Option<(f64, f64, usize)> {
-    let cam_from_base: Vec<Rigid> = poses
-        .frames
-        .iter()
-        .map(|f| cam_from_hand * f.base_from_hand.inverse())
-        .collect();
+    let cam_from_base = armcal::pipeline::calibrate::cam_from_base(cam_from_hand, poses);
     let n_corners = corners.first()?.1.len();
     let mut errors = Vec::new();
     for k in 0..n_corners {
