@@ -314,6 +314,10 @@ pub struct SigmasArgs {
     /// Images per sequence.
     #[arg(long, default_value_t = 16)]
     count: usize,
+    /// Options (TOML, as `armcal run --config`) over the defaults, to check the sigmas of
+    /// other settings.
+    #[arg(long)]
+    config: Option<std::path::PathBuf>,
 }
 
 /// The parameters whose standard deviations are checked: the intrinsics, and the hand-eye
@@ -356,9 +360,17 @@ fn z_scores(
 /// sigmas are right) and the share of errors within 3 sigma (99.7% for a normal error).
 pub fn sigmas(a: &SigmasArgs) -> anyhow::Result<()> {
     let names = SIGMA_NAMES;
+    let base = match &a.config {
+        Some(p) => Config::merged_with_file(&Config::default(), p)?,
+        None => Config::default(),
+    };
     println!(
-        "armcal with its defaults on rendered lab sequences ({} images, sensor noise {} grey), errors against the truth in units of the reported standard deviations",
-        a.count, a.sensor_noise
+        "armcal with {} on rendered lab sequences ({} images, sensor noise {} grey), errors against the truth in units of the reported standard deviations",
+        a.config
+            .as_ref()
+            .map_or("its defaults".to_string(), |p| format!("the options of {}", p.display())),
+        a.count,
+        a.sensor_noise
     );
     for r in &a.robot_noise {
         let (d, m) = r.split_once(':').context("robot noise as deg:mm")?;
@@ -367,7 +379,7 @@ pub fn sigmas(a: &SigmasArgs) -> anyhow::Result<()> {
         let mut noise = Vec::new();
         let mut failed = 0;
         for &seed in &a.seeds {
-            match sigma_run(seed, a.sensor_noise, d, m, a.count) {
+            match sigma_run(seed, a.sensor_noise, d, m, a.count, &base) {
                 Ok((z, n)) => {
                     all.push(z);
                     noise.push(n);
@@ -411,10 +423,11 @@ fn sigma_run(
     robot_deg: f64,
     robot_mm: f64,
     count: usize,
+    base: &Config,
 ) -> anyhow::Result<(Vec<f64>, [f64; 2])> {
     let (seq, _) = lab_sequence(seed, sensor, robot_deg, robot_mm, count)?;
     let (dir, images, poses) = write_sequence(&seq)?;
-    let mut cfg = Config::default();
+    let mut cfg = base.clone();
     cfg.inputs.images = images;
     cfg.inputs.poses = poses;
     // The self-check refits without some views; it does not change the calibration.
