@@ -5,15 +5,27 @@
 //! one with the hand motions the robot reports, solving N1 Y1 B1i = lambda_i Ni Y1 (eq. 6) for the
 //! 4x4 Y1; M = N1 Y1 = C X (eq. 4) then yields the intrinsics C and the hand-eye transform X.
 //!
-//! Modules are layered like the pipeline reads; each imports only the ones above it:
-//! - [`util`]: hashing, atomic file writes, natural ordering of names.
-//! - [`geometry`]: rotations, rigid transforms named by direction, the camera model.
-//! - [`poses`]: reading the robot's hand poses in the formats robots and their tools write.
-//! - [`motion`]: the motion check of the paper's section 4.1 (is the solution unique?).
-//! - [`render`]: the synthetic eye-in-hand sequences with ground truth (tools/render).
-//! - [`options`]: the typed, validated options of every stage, read from TOML or flags.
-//! - [`runner`]: the work directory, manifests, staleness and resume logic.
-//! - [`pipeline`]: the stages themselves, wiring pure stage functions to the runner.
+//! Modules are layered; each imports only modules of the lines above it (the conventions
+//! they share, frames, units and pixel centres, are in docs/conventions.md):
+//! - [`util`], [`geometry`]: hashing, atomic writes, names, time; rotations, rigid transforms
+//!   named by direction, the camera model with its distortion.
+//! - [`estimators`] (the fundamental matrix, homography, DLT resection, and a RANSAC generic
+//!   over them), [`imageio`] (reading and checking images).
+//! - [`poses`] (the robot's hand poses in the formats robots write), [`motion`] (section 4.1:
+//!   do the motions determine the solution?), [`features`] (SIFT through OpenCV).
+//! - [`matching`] (pairs, descriptor matching, epipolar verification), [`tracks`] (tracks
+//!   across the sequence and their sub-pixel refinement).
+//! - [`projective`] (two-view initialisation, the incremental mapper, projective bundle
+//!   adjustment), [`upgrade`] (eq. 6 for Y1, linear then nonlinear; the RQ decomposition of
+//!   eq. 17), [`classical`] (the chessboard baselines: intrinsics, hand-eye, the joint fit,
+//!   the hold-out), [`calibrate`] (the metric bundle adjustment against the robot poses, with
+//!   the sigmas).
+//! - [`render`] (synthetic sequences with ground truth), [`draw`] and [`report`] (pictures
+//!   and the HTML report's plots).
+//! - [`options`]: every module's options in one validated [`options::Config`].
+//! - [`runner`]: the work directory, manifests, staleness and resume.
+//! - [`pipeline`]: the stages, each wiring the functions above to the runner; [`error`], the
+//!   crate's error, which wraps each module's.
 
 pub mod calibrate;
 pub mod classical;

@@ -360,7 +360,7 @@ fn load_work_config(work: &Path) -> anyhow::Result<Config> {
 }
 
 fn save_work_config(work: &Path, config: &Config) -> anyhow::Result<()> {
-    armcal::util::write_atomic(&work.join(WORK_CONFIG), config.to_toml().as_bytes())?;
+    armcal::util::write_atomic(&work.join(WORK_CONFIG), config.to_toml()?.as_bytes())?;
     Ok(())
 }
 
@@ -447,7 +447,12 @@ fn real_main(cli: Cli, ui: &Ui) -> anyhow::Result<()> {
                 Some(w) => w.clone(),
                 None => default_work_dir(&absolute(&a.images)?),
             };
-            let base = load_work_config(&work).unwrap_or_default();
+            // A new work directory starts from the defaults; an existing one's options must read.
+            let base = if work.join(WORK_CONFIG).exists() {
+                load_work_config(&work)?
+            } else {
+                Config::default()
+            };
             let mut config = a.options.apply(base)?;
             config.inputs.images = absolute(&a.images)?;
             config.inputs.poses = absolute(&a.poses)?;

@@ -8,14 +8,13 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::calibrate::CalibrateOptions;
-use crate::classical::ClassicalOptions;
+use crate::classical::{ClassicalOptions, CompareOptions};
 use crate::features::FeatureOptions;
 use crate::matching::MatchOptions;
 use crate::motion::MotionOptions;
-use crate::pipeline::compare::CompareOptions;
-use crate::pipeline::init::InitOptions;
-use crate::pipeline::projective::ProjectiveOptions;
 use crate::poses::PoseOptions;
+use crate::projective::init::InitOptions;
+use crate::projective::mapper::ProjectiveOptions;
 use crate::tracks::TrackOptions;
 use crate::upgrade::UpgradeOptions;
 
@@ -60,6 +59,19 @@ pub enum OptionsError {
     Parse { path: PathBuf, message: String },
     #[error("invalid option: {0}")]
     Invalid(String),
+    #[error("cannot store the options ({what}): {message}")]
+    Store { what: &'static str, message: String },
+}
+
+/// `value` as JSON, for a manifest's options; `what` names it in the error.
+pub fn to_json<T: Serialize>(
+    what: &'static str,
+    value: &T,
+) -> Result<serde_json::Value, OptionsError> {
+    serde_json::to_value(value).map_err(|e| OptionsError::Store {
+        what,
+        message: e.to_string(),
+    })
 }
 
 impl Config {
@@ -110,9 +122,11 @@ impl Config {
             .map_err(|e: toml::de::Error| invalid(e.to_string()))
     }
 
-    pub fn to_toml(&self) -> String {
-        // Serialising plain structs of numbers, strings and enums cannot fail.
-        toml::to_string_pretty(self).unwrap_or_default()
+    pub fn to_toml(&self) -> Result<String, OptionsError> {
+        toml::to_string_pretty(self).map_err(|e| OptionsError::Store {
+            what: "config.toml",
+            message: e.to_string(),
+        })
     }
 
     pub fn validate(&self) -> Result<(), OptionsError> {
@@ -120,6 +134,8 @@ impl Config {
         self.motion.validate().map_err(OptionsError::Invalid)?;
         self.features.validate().map_err(OptionsError::Invalid)?;
         self.matching.validate().map_err(OptionsError::Invalid)?;
+        self.tracks.validate().map_err(OptionsError::Invalid)?;
+        self.upgrade.validate().map_err(OptionsError::Invalid)?;
         self.classical.validate().map_err(OptionsError::Invalid)?;
         self.init.validate().map_err(OptionsError::Invalid)?;
         self.projective.validate().map_err(OptionsError::Invalid)?;
@@ -154,6 +170,53 @@ mod tests {
     }
 
     #[test]
+    fn every_section_is_validated_with_its_key() {
+        let cases: Vec<(Box<dyn Fn(&mut Config)>, &str)> = vec![
+            (
+                Box::new(|c| c.tracks.refine.min_ncc = 2.0),
+                "tracks.refine.min_ncc must lie in [-1, 1] (a correlation)",
+            ),
+            (
+                Box::new(|c| c.tracks.min_length = 1),
+                "tracks.min_length must be at least 2 (a point needs two views)",
+            ),
+            (
+                Box::new(|c| c.upgrade.focal_guess_px = -5.0),
+                "upgrade.focal_guess_px must be a number >= 0 (0: the larger image side)",
+            ),
+            (
+                Box::new(|c| c.upgrade.max_iterations = 0),
+                "upgrade.max_iterations must be at least 1",
+            ),
+            (
+                Box::new(|c| c.projective.bundle.loss_scale = 0.0),
+                "projective.bundle.loss_scale must be a positive number (px)",
+            ),
+            (
+                Box::new(|c| c.projective.resection.max_trials = 0),
+                "projective.resection.max_trials must be at least 1 and at least projective.resection.min_trials",
+            ),
+            (
+                Box::new(|c| c.matching.ransac.confidence = 1.0),
+                "match.ransac.confidence must lie in (0, 1)",
+            ),
+            (
+                Box::new(|c| c.init.ransac.confidence = 0.0),
+                "init.ransac.confidence must lie in (0, 1)",
+            ),
+        ];
+        assert!(Config::default().validate().is_ok());
+        for (set, message) in cases {
+            let mut c = Config::default();
+            set(&mut c);
+            assert_eq!(
+                c.validate().unwrap_err().to_string(),
+                format!("invalid option: {message}")
+            );
+        }
+    }
+
+    #[test]
     fn a_config_file_changes_only_the_keys_it_sets() {
         let mut base = Config::default();
         base.poses.direction = crate::poses::Direction::HandFromBase;
@@ -178,7 +241,7 @@ mod tests {
     fn toml_round_trip_and_unknown_keys() {
         let mut c = Config::default();
         c.motion.weak_axis_angle_deg = 12.5;
-        let back: Config = toml::from_str(&c.to_toml()).unwrap();
+        let back: Config = toml::from_str(&c.to_toml().unwrap()).unwrap();
         assert_eq!(back, c);
         let d = tempfile::tempdir().unwrap();
         let p = d.path().join("c.toml");

@@ -46,7 +46,7 @@ fn sample_tracks_agree_with_the_ground_truth_cameras() {
     for t in &tracks {
         let obs: Vec<(usize, Point2<f64>)> = t
             .iter()
-            .map(|o| (o.0 as usize, Point2::new(o.2, o.3)))
+            .map(|o| (o.image, Point2::new(o.x[0], o.x[1])))
             .collect();
         let worst = worst_reprojection(&obs, &cams, &truth.camera);
         if worst < 1.0 {

@@ -73,7 +73,7 @@ fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
     for (t, s) in &points {
         let obs: Vec<(usize, Point2<f64>)> = tracks[*t]
             .iter()
-            .map(|o| (o.0 as usize, Point2::new(o.2, o.3)))
+            .map(|o| (o.image, Point2::new(o.x[0], o.x[1])))
             .collect();
         let mats: Vec<Matrix3x4<f64>> = obs
             .iter()
@@ -114,11 +114,8 @@ fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
         let y = Point3::from(y.xyz() / y.w);
         dist.push((y - gt[j]).norm());
         for o in &tracks[*t] {
-            let q = truth
-                .camera
-                .project(&(cam_from_base[o.0 as usize] * y))
-                .unwrap();
-            sq += (q - Point2::new(o.2, o.3)).norm_squared();
+            let q = truth.camera.project(&(cam_from_base[o.image] * y)).unwrap();
+            sq += (q - Point2::new(o.x[0], o.x[1])).norm_squared();
         }
     }
     dist.sort_by(f64::total_cmp);

@@ -616,6 +616,21 @@ impl ErrorSummary {
     }
 }
 
+/// Options of the comparison of the methods by their hold-out (`[compare]` in the config).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CompareOptions {
+    /// Every n-th image (the last of each group of n) is held out of the hold-out fits and
+    /// predicted from its robot pose; 0 or 1: no hold-out check.
+    pub holdout_every: usize,
+}
+
+impl Default for CompareOptions {
+    fn default() -> Self {
+        CompareOptions { holdout_every: 4 }
+    }
+}
+
 /// The views a hold-out check predicts rather than fits: every `every`-th image (by index,
 /// the last of each group), the same for every method so they are compared on equal terms.
 pub fn is_held_out(image_index: usize, every: usize) -> bool {

@@ -43,6 +43,25 @@ impl Default for RansacOptions {
     }
 }
 
+impl RansacOptions {
+    /// Checks the options; `key` is where they sit in the config (`match.ransac`), which the
+    /// message names.
+    pub fn validate(&self, key: &str) -> Result<(), String> {
+        if !(self.threshold > 0.0 && self.threshold.is_finite()) {
+            return Err(format!("{key}.threshold must be a positive number"));
+        }
+        if !(self.confidence > 0.0 && self.confidence < 1.0) {
+            return Err(format!("{key}.confidence must lie in (0, 1)"));
+        }
+        if self.max_trials == 0 || self.min_trials > self.max_trials {
+            return Err(format!(
+                "{key}.max_trials must be at least 1 and at least {key}.min_trials"
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// What RANSAC found.
 #[derive(Debug, Clone)]
 pub struct RansacReport<M> {

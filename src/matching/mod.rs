@@ -84,8 +84,9 @@ impl MatchOptions {
         if self.min_inliers < 8 {
             return Err("match.min_inliers must be at least 8".into());
         }
-        if !(0.0..=1.0).contains(&self.ransac.confidence) {
-            return Err("match.ransac.confidence must lie in [0, 1]".into());
+        self.ransac.validate("match.ransac")?;
+        if !(self.guided_max_distance > 0.0) {
+            return Err("match.guided_max_distance must be positive".into());
         }
         Ok(())
     }

@@ -169,9 +169,9 @@ pub fn metric_problem(
         track_of_point.push(t);
         for o in &tracks[t] {
             obs.push(MetricObs {
-                view: o.0 as usize,
+                view: o.image,
                 point: k,
-                x: [o.2, o.3],
+                x: o.x,
             });
         }
     }
@@ -190,12 +190,7 @@ pub fn metric_problem(
         .iter()
         .enumerate()
         .filter(|(t, track)| !in_model[*t] && track.len() >= 2)
-        .map(|(t, track)| {
-            (
-                t,
-                track.iter().map(|o| (o.0 as usize, [o.2, o.3])).collect(),
-            )
-        })
+        .map(|(t, track)| (t, track.iter().map(|o| (o.image, o.x)).collect()))
         .collect();
     Ok(MetricProblem {
         model: MetricModel {
@@ -254,8 +249,8 @@ impl Stage for CalibrateStage {
             "upgrade",
         ]
     }
-    fn options(&self, config: &Config) -> serde_json::Value {
-        serde_json::to_value(&config.calibrate).unwrap_or_default()
+    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+        crate::options::to_json("calibrate", &config.calibrate)
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
@@ -608,26 +603,26 @@ impl Fitted {
     /// `limit_px` through `cam_from_base` (one pose per image), point by point.
     pub fn observations(
         &self,
-        tracks: &[Vec<(u32, u32, f64, f64)>],
+        tracks: &[crate::tracks::Track],
         cam_from_base: &[Rigid],
         limit_px: f64,
     ) -> Vec<FittedObs> {
         let mut out = Vec::new();
         for (k, (p, &t)) in self.points.iter().zip(&self.track_of_point).enumerate() {
             for o in tracks.get(t).map(Vec::as_slice).unwrap_or(&[]) {
-                let image = o.0 as usize;
+                let image = o.image;
                 let Some(pose) = cam_from_base.get(image) else {
                     continue;
                 };
                 let Some(q) = self.camera.project(&(pose * p)) else {
                     continue;
                 };
-                let residual = [q.x - o.2, q.y - o.3];
+                let residual = [q.x - o.x[0], q.y - o.x[1]];
                 if residual[0].hypot(residual[1]) <= limit_px {
                     out.push(FittedObs {
                         image,
                         point: k,
-                        x: [o.2, o.3],
+                        x: o.x,
                         residual,
                     });
                 }

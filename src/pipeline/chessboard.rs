@@ -41,11 +41,11 @@ impl Stage for ChessboardStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["poses"]
     }
-    fn options(&self, config: &Config) -> serde_json::Value {
-        serde_json::json!({
+    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+        Ok(serde_json::json!({
             "board": config.classical.board,
             "square_mm": config.classical.square_mm,
-        })
+        }))
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let board = ctx.config.classical.board()?;

@@ -177,13 +177,13 @@ impl Stage for ClassicalStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "chessboard"]
     }
-    fn options(&self, config: &Config) -> serde_json::Value {
-        serde_json::json!({
-            "classical": config.classical,
+    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+        Ok(serde_json::json!({
+            "classical": crate::options::to_json("classical", &config.classical)?,
             "tangential": config.calibrate.tangential,
             "k3": config.calibrate.k3,
             "holdout_every": config.compare.holdout_every,
-        })
+        }))
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let o = &ctx.config.classical;

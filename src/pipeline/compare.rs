@@ -42,20 +42,7 @@ pub const COMPARE_MARKDOWN: &str = "compare.md";
 /// The ground truth the renderer writes, looked for beside the pose file.
 pub const GROUND_TRUTH_FILE: &str = "ground_truth.json";
 
-/// Options of the comparison (`[compare]` in the config).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct CompareOptions {
-    /// Every n-th image (the last of each group of n) is held out of the hold-out fits and
-    /// predicted from its robot pose; 0 or 1: no hold-out check.
-    pub holdout_every: usize,
-}
-
-impl Default for CompareOptions {
-    fn default() -> Self {
-        CompareOptions { holdout_every: 4 }
-    }
-}
+pub use crate::classical::CompareOptions;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -620,8 +607,11 @@ impl Stage for CompareStage {
             "calibrate",
         ]
     }
-    fn options(&self, config: &Config) -> serde_json::Value {
-        serde_json::json!({ "compare": config.compare, "calibrate": config.calibrate })
+    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+        Ok(serde_json::json!({
+            "compare": crate::options::to_json("compare", &config.compare)?,
+            "calibrate": crate::options::to_json("calibrate", &config.calibrate)?,
+        }))
     }
     fn optional_upstream(&self) -> &'static [&'static str] {
         &["chessboard", "classical"]

@@ -161,10 +161,10 @@ pub fn draw_tracks(ws: &Workspace) -> Result<Vec<PathBuf>, Error> {
     for (i, (g, w, h)) in grays.iter().enumerate() {
         let mut img = to_rgb(g, *w, *h);
         for t in &tracks {
-            for o in t.iter().filter(|o| o.0 as usize == i) {
+            for o in t.iter().filter(|o| o.image == i) {
                 cross(
                     &mut img,
-                    (o.2, o.3),
+                    (o.x[0], o.x[1]),
                     2,
                     if t.len() > 2 { GREEN } else { CYAN },
                 );
@@ -182,10 +182,10 @@ pub fn draw_tracks(ws: &Workspace) -> Result<Vec<PathBuf>, Error> {
     let mut mosaic = RgbImage::new(cols * side, rows.max(1) * side);
     for (r, &t) in order.iter().take(MOSAIC_TRACKS).enumerate() {
         for (c, o) in tracks[t].iter().enumerate() {
-            let (g, w, h) = &grays[o.0 as usize];
+            let (g, w, h) = &grays[o.image];
             for dy in -PATCH_HALF..=PATCH_HALF {
                 for dx in -PATCH_HALF..=PATCH_HALF {
-                    let (x, y) = (o.2.round() as i64 + dx, o.3.round() as i64 + dy);
+                    let (x, y) = (o.x[0].round() as i64 + dx, o.x[1].round() as i64 + dy);
                     let v = if x >= 0 && y >= 0 && x < *w as i64 && y < *h as i64 {
                         g[(y as u32 * w + x as u32) as usize]
                     } else {
@@ -199,8 +199,8 @@ pub fn draw_tracks(ws: &Workspace) -> Result<Vec<PathBuf>, Error> {
                 }
             }
             let centre = (
-                c as f64 * side as f64 + PATCH_HALF as f64 + (o.2 - o.2.round()),
-                r as f64 * side as f64 + PATCH_HALF as f64 + (o.3 - o.3.round()),
+                c as f64 * side as f64 + PATCH_HALF as f64 + (o.x[0] - o.x[0].round()),
+                r as f64 * side as f64 + PATCH_HALF as f64 + (o.x[1] - o.x[1].round()),
             );
             cross(&mut mosaic, centre, 3, RED);
         }

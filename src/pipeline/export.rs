@@ -66,8 +66,8 @@ impl Stage for ExportStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "tracks", "calibrate"]
     }
-    fn options(&self, config: &Config) -> serde_json::Value {
-        serde_json::json!({ "max_reprojection_px": config.calibrate.max_reprojection_px })
+    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+        Ok(serde_json::json!({ "max_reprojection_px": config.calibrate.max_reprojection_px }))
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;

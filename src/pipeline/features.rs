@@ -75,15 +75,18 @@ impl Stage for FeaturesStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["poses"]
     }
-    fn options(&self, config: &Config) -> serde_json::Value {
-        serde_json::to_value(&config.features).unwrap_or_default()
+    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+        crate::options::to_json("features", &config.features)
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
         let options = &ctx.config.features;
         let options_key = hash_bytes(
             serde_json::to_string(options)
-                .unwrap_or_default()
+                .map_err(|e| crate::options::OptionsError::Store {
+                    what: "features",
+                    message: e.to_string(),
+                })?
                 .as_bytes(),
         );
         // Every image's size from its header first (PNG), so that a mismatched or oversized

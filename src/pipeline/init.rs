@@ -12,7 +12,7 @@ use crate::util::npy::to_npy;
 use crate::Error;
 
 use super::matching::{PairsArtifact, PAIRS_FILE};
-use super::tracks::load_track_set;
+use super::tracks::load_tracks;
 
 pub const INIT_FILE: &str = "init.json";
 pub const INIT_POINTS_FILE: &str = "init_points.npy";
@@ -98,13 +98,13 @@ impl Stage for InitStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["match", "tracks"]
     }
-    fn options(&self, config: &Config) -> serde_json::Value {
-        serde_json::to_value(&config.init).unwrap_or_default()
+    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+        crate::options::to_json("init", &config.init)
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let o = &ctx.config.init;
         let pairs: PairsArtifact = ctx.ws.read_json("match", PAIRS_FILE)?;
-        let tracks = load_track_set(ctx.ws)?;
+        let tracks = load_tracks(ctx.ws)?;
         let n = pairs.images.len();
         let verified: Vec<VerifiedPair> = pairs
             .pairs

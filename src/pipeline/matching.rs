@@ -38,8 +38,8 @@ impl Stage for MatchStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "features"]
     }
-    fn options(&self, config: &Config) -> serde_json::Value {
-        serde_json::to_value(&config.matching).unwrap_or_default()
+    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+        crate::options::to_json("matching", &config.matching)
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let o = &ctx.config.matching;

@@ -1,11 +1,23 @@
-//! The pipeline: its stages in order, each a pure function of typed inputs and options wrapped
-//! for the [`runner`](crate::runner), and the driver behind `armcal run` and `armcal STAGE`.
+//! The pipeline: its stages in order, each a function of typed inputs and options wrapped for
+//! the [`runner`](crate::runner), and the driver behind `armcal run` and `armcal STAGE`.
 //!
-//! Stages built so far:
-//! - `poses`: lists the images, reads the pose file, pairs them, writes `poses.json`
-//!   (`base_from_hand` per image, mm).
-//! - `motion`: the motion check of section 4.1 on the relative motions B_1i: `motion.json`,
-//!   `motion.csv`.
+//! The stages and what each writes in its folder of the work directory (README, "Stages"):
+//! - `poses`: the images paired with the robot's poses (`poses.json`, base_from_hand, mm).
+//! - `motion`: the motion check of section 4.1 (`motion.json`, `motion.csv`).
+//! - `features`: SIFT per image (`features.json`; keypoints and descriptors per image as `.npy`).
+//! - `match`: verified pairs (`pairs.json`, `matches.npy`).
+//! - `tracks`: tracks with refined positions (`tracks.npy`, `positions.npy`, `tracks.json`).
+//! - `init`: the initial pair, F and the canonical cameras (`init.json`, `init_points.npy`).
+//! - `projective`: every view's camera and the points in one projective frame, adjusted
+//!   (`projective.json`, `cameras.npy`, `points.npy`, `residuals.npy`).
+//! - `upgrade`: Y1 by eq. 6 and the first metric camera (`upgrade.json`, `points_base.npy`).
+//! - `calibrate`: the metric bundle adjustment with sigmas and the self-check hold-out
+//!   (`calibration.json`, `points.npy`).
+//! - `export`: the result for other tools (COLMAP text model, PLY points, the hand-eye
+//!   transform as a matrix and as ROS expects it).
+//! - `report`: `report.html`.
+//! - `chessboard`, `classical`, `compare`: the chessboard baselines and the comparison
+//!   table, where a board is given.
 
 pub mod calibrate;
 pub mod chessboard;

@@ -20,8 +20,8 @@ impl Stage for MotionStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["poses"]
     }
-    fn options(&self, config: &Config) -> serde_json::Value {
-        serde_json::to_value(&config.motion).unwrap_or_default()
+    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+        crate::options::to_json("motion", &config.motion)
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;

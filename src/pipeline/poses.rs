@@ -108,8 +108,11 @@ impl Stage for PosesStage {
     fn upstream(&self) -> &'static [&'static str] {
         &[]
     }
-    fn options(&self, config: &Config) -> serde_json::Value {
-        serde_json::json!({ "inputs": config.inputs, "poses": config.poses })
+    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+        Ok(serde_json::json!({
+            "inputs": crate::options::to_json("inputs", &config.inputs)?,
+            "poses": crate::options::to_json("poses", &config.poses)?,
+        }))
     }
     fn external_inputs(&self, config: &Config) -> Result<BTreeMap<String, String>, Error> {
         let dir = &config.inputs.images;

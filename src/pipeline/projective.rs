@@ -20,7 +20,7 @@ pub use crate::projective::mapper::ProjectiveOptions;
 
 use super::features::{FeaturesArtifact, FEATURES_FILE};
 use super::init::load_two_view;
-use super::tracks::load_track_set;
+use super::tracks::load_tracks;
 
 pub const PROJECTIVE_FILE: &str = "projective.json";
 pub const CAMERAS_FILE: &str = "cameras.npy";
@@ -120,15 +120,18 @@ impl Stage for ProjectiveStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["features", "tracks", "init"]
     }
-    fn options(&self, config: &Config) -> serde_json::Value {
+    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
         // The runners-up are initialised with the init stage's options.
-        serde_json::json!({ "projective": &config.projective, "init": &config.init })
+        Ok(serde_json::json!({
+            "projective": crate::options::to_json("projective", &config.projective)?,
+            "init": crate::options::to_json("init", &config.init)?,
+        }))
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let o = &ctx.config.projective;
         let feats: FeaturesArtifact = ctx.ws.read_json("features", FEATURES_FILE)?;
         let (init, first) = load_two_view(ctx.ws)?;
-        let tracks = load_track_set(ctx.ws)?;
+        let tracks = load_tracks(ctx.ws)?;
         let n = feats.images.len();
         let bar = ctx.bar("projective", "views", n.saturating_sub(2) as u64);
         let (model, attempts) = reconstruct(
@@ -146,10 +149,7 @@ impl Stage for ProjectiveStage {
             (0..n)
                 .filter(|&i| m.cams[i].is_none())
                 .map(|i| {
-                    let why = m.failed[i]
-                        .as_ref()
-                        .map(|f| f.0.clone())
-                        .unwrap_or_default();
+                    let why = unregistered_reason(m, i);
                     format!("{} ({why})", name(i))
                 })
                 .collect::<Vec<_>>()
@@ -255,10 +255,7 @@ impl Stage for ProjectiveStage {
                 .filter(|&i| st.cams[i].is_none())
                 .map(|i| Unregistered {
                     image: feats.images[i].image.clone(),
-                    reason: st.failed[i]
-                        .as_ref()
-                        .map(|f| f.0.clone())
-                        .unwrap_or_default(),
+                    reason: unregistered_reason(&st, i),
                 })
                 .collect(),
             fixed_camera: ia,
@@ -312,4 +309,12 @@ impl Stage for ProjectiveStage {
             })
             .collect())
     }
+}
+
+/// Why view `i` is not in the model: the resection's failure, or that it was never tried.
+fn unregistered_reason(m: &Model, i: usize) -> String {
+    m.failed[i]
+        .as_ref()
+        .map(|f| f.0.clone())
+        .unwrap_or_else(|| "not tried: the registration stopped before reaching it".into())
 }

@@ -117,8 +117,8 @@ impl Stage for ReportStage {
     fn optional_upstream(&self) -> &'static [&'static str] {
         &["compare"]
     }
-    fn options(&self, _config: &Config) -> serde_json::Value {
-        serde_json::json!({})
+    fn options(&self, _config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+        Ok(serde_json::json!({}))
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let ws = ctx.ws;
@@ -382,7 +382,7 @@ impl Stage for ReportStage {
         let _ = write!(
             html,
             "<h2>Options of this run</h2><pre id=\"options\">{}</pre>",
-            esc(&ctx.config.to_toml())
+            esc(&ctx.config.to_toml()?)
         );
         html.push_str("<h2>Stage timings</h2><table id=\"timings\"><tr><th>stage</th><th>wall time (s)</th></tr>");
         let mut total = 0.0;
@@ -509,7 +509,7 @@ pub fn write_partial(
     let _ = write!(
         html,
         "<h2>Options of this run</h2><pre id=\"options\">{}</pre>\n</body></html>\n",
-        esc(&config.to_toml())
+        esc(&config.to_toml()?)
     );
     Ok(ws.record_not_run(
         "report",

@@ -8,7 +8,7 @@ use crate::features::decode_gray;
 use crate::options::Config;
 use crate::runner::{Stage, StageContext, Workspace};
 use crate::tracks::refine::Image;
-use crate::tracks::{build_tracks, epipolar_filter, refine_tracks, Match};
+use crate::tracks::{build_tracks, epipolar_filter, refine_tracks, Match, Track, TrackObs};
 use crate::util::npy::to_npy;
 use crate::Error;
 use opencv::prelude::*;
@@ -49,24 +49,8 @@ pub struct TrackStats {
     pub refine_max_shift_px: f64,
 }
 
-/// Tracks loaded from the artifacts as named observations.
-pub fn load_track_set(ws: &Workspace) -> Result<Vec<crate::projective::Track>, Error> {
-    Ok(load_tracks(ws)?
-        .into_iter()
-        .map(|t| {
-            t.into_iter()
-                .map(|o| crate::projective::TrackObs {
-                    image: o.0 as usize,
-                    feature: o.1,
-                    x: [o.2, o.3],
-                })
-                .collect()
-        })
-        .collect())
-}
-
-/// Tracks loaded from the artifacts: per track, (image, feature, x, y).
-pub fn load_tracks(ws: &Workspace) -> Result<Vec<Vec<(u32, u32, f64, f64)>>, Error> {
+/// Tracks loaded from the artifacts.
+pub fn load_tracks(ws: &Workspace) -> Result<Vec<Track>, Error> {
     let (ids, rows) = ws.read_npy::<u32>("tracks", TRACKS_FILE, 3)?;
     let (pos, prows) = ws.read_npy::<f64>("tracks", POSITIONS_FILE, 2)?;
     let bad = |message: String| -> Error {
@@ -87,13 +71,17 @@ pub fn load_tracks(ws: &Workspace) -> Result<Vec<Vec<(u32, u32, f64, f64)>>, Err
             "track id {t} out of range for {rows} observations"
         )));
     }
-    let mut out: Vec<Vec<(u32, u32, f64, f64)>> = Vec::new();
+    let mut out: Vec<Track> = Vec::new();
     for r in 0..rows {
         let t = ids[3 * r] as usize;
         if t >= out.len() {
             out.resize(t + 1, Vec::new());
         }
-        out[t].push((ids[3 * r + 1], ids[3 * r + 2], pos[2 * r], pos[2 * r + 1]));
+        out[t].push(TrackObs {
+            image: ids[3 * r + 1] as usize,
+            feature: ids[3 * r + 2],
+            x: [pos[2 * r], pos[2 * r + 1]],
+        });
     }
     Ok(out)
 }
@@ -107,8 +95,8 @@ impl Stage for TracksStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "features", "match"]
     }
-    fn options(&self, config: &Config) -> serde_json::Value {
-        serde_json::to_value(&config.tracks).unwrap_or_default()
+    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+        crate::options::to_json("tracks", &config.tracks)
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let feats: FeaturesArtifact = ctx.ws.read_json("features", FEATURES_FILE)?;
@@ -158,16 +146,19 @@ impl Stage for TracksStage {
         } else {
             Vec::new()
         };
-        let (mut refined, refine_dropped, refine_unimproved) =
-            refine_tracks(&set.tracks, &keypoints, &images, &ctx.config.tracks);
+        let crate::tracks::RefinedTracks {
+            tracks: mut refined,
+            dropped: refine_dropped,
+            unimproved: refine_unimproved,
+        } = refine_tracks(&set.tracks, &keypoints, &images, &ctx.config.tracks);
         drop(images);
-        let f_of: std::collections::HashMap<(u32, u32), nalgebra::Matrix3<f64>> = pairs
+        let f_of: std::collections::HashMap<(usize, usize), nalgebra::Matrix3<f64>> = pairs
             .pairs
             .iter()
             .filter(|p| p.verified)
             .map(|p| {
                 (
-                    (p.a as u32, p.b as u32),
+                    (p.a, p.b),
                     nalgebra::Matrix3::from_fn(|r, c| p.fundamental[r][c]),
                 )
             })
@@ -187,14 +178,15 @@ impl Stage for TracksStage {
                 hist.resize(track.len() + 1, 0);
             }
             hist[track.len()] += 1;
-            for &(img, f, p) in track {
-                ids.extend_from_slice(&[t as u32, img, f]);
-                let k = &keypoints[img as usize][f as usize];
+            for o in track {
+                ids.extend_from_slice(&[t as u32, o.image as u32, o.feature]);
+                let k = &keypoints[o.image][o.feature as usize];
+                let p = o.x;
                 let shift = ((p[0] - k.x as f64).powi(2) + (p[1] - k.y as f64).powi(2)).sqrt();
                 shift_sum += shift;
                 shift_max = shift_max.max(shift);
                 pos.extend_from_slice(&p);
-                per_image[img as usize] += 1;
+                per_image[o.image] += 1;
             }
         }
         let m = ids.len() / 3;

@@ -106,8 +106,8 @@ impl Stage for UpgradeStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "motion", "projective"]
     }
-    fn options(&self, config: &Config) -> serde_json::Value {
-        serde_json::to_value(&config.upgrade).unwrap_or_default()
+    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+        crate::options::to_json("upgrade", &config.upgrade)
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let motion: MotionReport = ctx.ws.read_json("motion", MOTION_FILE)?;
@@ -223,7 +223,9 @@ impl Stage for UpgradeStage {
         }
         let m = n[0] * sol.y;
         let ids: Vec<usize> = robust.kept.iter().map(|&k| ids[k]).collect();
-        let (c, r, t) = decompose(&m);
+        let (c, r, t) = decompose(&m).ok_or(UpgradeError::NoSolution {
+            starts: sol.starts.len(),
+        })?;
         let cam_from_hand = rigid(nearest_rotation(&r), t);
         let intrinsics = Intrinsics {
             alpha_u: c[(0, 0)],
@@ -249,7 +251,7 @@ impl Stage for UpgradeStage {
             let pb = base_from_ref * ph;
             rows.extend_from_slice(&[*track as f64, pb.x, pb.y, pb.z]);
             for o in &tracks[*track] {
-                let i = o.0 as usize;
+                let i = o.image;
                 if cams[i].is_none() {
                     continue;
                 }
@@ -258,7 +260,7 @@ impl Stage for UpgradeStage {
                     continue;
                 }
                 let q = c * pc.coords;
-                let u = proj.distortion.undistort([o.2, o.3]);
+                let u = proj.distortion.undistort([o.x[0], o.x[1]]);
                 let e2 = (q.x / q.z - u[0]).powi(2) + (q.y / q.z - u[1]).powi(2);
                 sq += e2;
                 errors.push(e2.sqrt());

@@ -134,6 +134,32 @@ impl Default for BundleOptions {
     }
 }
 
+impl BundleOptions {
+    /// Checks the options; `key` is where they sit in the config (`projective.bundle`).
+    pub fn validate(&self, key: &str) -> Result<(), String> {
+        if self.max_iterations == 0 {
+            return Err(format!("{key}.max_iterations must be at least 1"));
+        }
+        let non_negative = |v: f64| v >= 0.0 && v.is_finite();
+        if !non_negative(self.function_tolerance) || !non_negative(self.step_tolerance) {
+            return Err(format!(
+                "{key}.function_tolerance and {key}.step_tolerance must be numbers >= 0"
+            ));
+        }
+        if !(self.min_lambda > 0.0 && self.initial_lambda >= self.min_lambda)
+            || !self.initial_lambda.is_finite()
+        {
+            return Err(format!(
+                "{key}.min_lambda must be positive and {key}.initial_lambda at least min_lambda"
+            ));
+        }
+        if !(self.loss_scale > 0.0 && self.loss_scale.is_finite()) {
+            return Err(format!("{key}.loss_scale must be a positive number (px)"));
+        }
+        Ok(())
+    }
+}
+
 /// One observation: camera, point, measured (distorted) position in px.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Obs {

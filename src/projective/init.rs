@@ -54,7 +54,7 @@ impl InitOptions {
         if self.min_points < 8 {
             return Err("init.min_points must be at least 8 (the 8-point algorithm)".into());
         }
-        Ok(())
+        self.ransac.validate("init.ransac")
     }
 }
 

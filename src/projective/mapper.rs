@@ -115,7 +115,14 @@ impl ProjectiveOptions {
         if !(0.0..=1.0).contains(&self.planar_share) {
             return Err("projective.planar_share must lie in [0, 1]".into());
         }
-        Ok(())
+        if self.bundle_every == 0 || self.intermediate_iterations == 0 {
+            return Err(
+                "projective.bundle_every and projective.intermediate_iterations must be at least 1"
+                    .into(),
+            );
+        }
+        self.resection.validate("projective.resection")?;
+        self.bundle.validate("projective.bundle")
     }
 }
 

@@ -20,17 +20,7 @@ use nalgebra::{DMatrix, Matrix3, Matrix3x4, Matrix4, Vector3, Vector4};
 use crate::estimators::normalize::{apply, hartley};
 use crate::estimators::Estimator;
 
-/// One observation of a track: the feature `feature` of image `image`, at `x` (px, distorted,
-/// refined).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TrackObs {
-    pub image: usize,
-    pub feature: u32,
-    pub x: [f64; 2],
-}
-
-/// A track: the observations of one scene point, at most one per image, sorted by image.
-pub type Track = Vec<TrackObs>;
+pub use crate::tracks::{Track, TrackObs};
 
 /// Projects a homogeneous point; `None` at infinity in the image.
 pub fn project(p: &Matrix3x4<f64>, s: &Vector4<f64>) -> Option<[f64; 2]> {

@@ -143,7 +143,7 @@ pub trait Stage {
         &[]
     }
     /// The options this stage depends on, as stored in its manifest.
-    fn options(&self, config: &Config) -> serde_json::Value;
+    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError>;
     /// Hashes of the external files this stage reads (not produced by a stage).
     fn external_inputs(&self, _config: &Config) -> Result<BTreeMap<String, String>, crate::Error> {
         Ok(BTreeMap::new())
@@ -449,7 +449,7 @@ impl Workspace {
                 }
             )));
         }
-        let options = stage.options(config);
+        let options = stage.options(config)?;
         if m.options != options {
             return Ok(Status::Stale(describe_option_change(
                 stage.name(),
@@ -530,7 +530,8 @@ impl Workspace {
                     .iter()
                     .find(|u| self.manifest(u).is_none())
                     .map(|u| u.to_string())
-                    .unwrap_or_default();
+                    // Every upstream has a manifest, yet the inputs could not be gathered.
+                    .unwrap_or_else(|| stage.upstream().join(", "));
                 return Err(RunnerError::UpstreamNotDone {
                     stage: name.into(),
                     upstream,
@@ -592,7 +593,7 @@ impl Workspace {
         let notes = ctx.notes.into_inner().unwrap_or_else(|e| e.into_inner());
         let outputs = ctx.outputs.into_inner().unwrap_or_else(|e| e.into_inner());
         remove_leftovers(&dir, &outputs);
-        let options = stage.options(config);
+        let options = stage.options(config)?;
         let manifest = Manifest {
             armcal_version: VERSION.into(),
             code: CODE.into(),

@@ -17,6 +17,30 @@ use serde::{Deserialize, Serialize};
 
 pub use refine::RefineOptions;
 
+/// One observation of a track: the feature `feature` of image `image`, at `x` (px, distorted,
+/// refined).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackObs {
+    pub image: usize,
+    pub feature: u32,
+    pub x: [f64; 2],
+}
+
+/// A track: the observations of one scene point, at most one per image, sorted by image.
+pub type Track = Vec<TrackObs>;
+
+/// What the sub-pixel refinement of every track gave ([`refine_tracks`]).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct RefinedTracks {
+    /// The tracks with their kept observations, at least `min_length` long.
+    pub tracks: Vec<Track>,
+    /// Observations dropped (mismatches, and those the alignment could not improve unless
+    /// kept).
+    pub dropped: usize,
+    /// Observations kept unimproved at their SIFT position.
+    pub unimproved: usize,
+}
+
 /// Rounds of conflict splitting before conflicting tracks are dropped.
 pub const MAX_SPLIT_ROUNDS: usize = 4;
 
@@ -43,6 +67,18 @@ impl Default for TrackOptions {
             refine: RefineOptions::default(),
             max_epipolar_px: 1.0,
         }
+    }
+}
+
+impl TrackOptions {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.min_length < 2 {
+            return Err("tracks.min_length must be at least 2 (a point needs two views)".into());
+        }
+        if !(self.max_epipolar_px >= 0.0 && self.max_epipolar_px.is_finite()) {
+            return Err("tracks.max_epipolar_px must be a number >= 0 (0: no check)".into());
+        }
+        self.refine.validate()
     }
 }
 
@@ -257,14 +293,14 @@ mod tests {
 
 /// Refines the positions of every track (see [`refine`]): `keypoints[i]` are image i's
 /// keypoints, `images[i]` the image. Returns, per track, the kept observations with their
-/// refined positions (the SIFT position where the alignment could not improve it), the number
-/// of observations dropped as mismatches, and the number kept unimproved.
+/// refined positions (the SIFT position where the alignment could not improve it), with the
+/// number of observations dropped and the number kept unimproved.
 pub fn refine_tracks(
     tracks: &[Vec<(u32, u32)>],
     keypoints: &[Vec<crate::features::Keypoint>],
     images: &[refine::Image],
     options: &TrackOptions,
-) -> (Vec<Vec<(u32, u32, [f64; 2])>>, usize, usize) {
+) -> RefinedTracks {
     use rayon::prelude::*;
     // The orientations of all keypoints at each position, per image.
     let orientations: Vec<std::collections::HashMap<(u32, u32), Vec<f32>>> = keypoints
@@ -288,13 +324,18 @@ pub fn refine_tracks(
             .unwrap_or_else(|| vec![k.angle])
     };
     let unimproved = std::sync::atomic::AtomicUsize::new(0);
-    let refined: Vec<Vec<(u32, u32, [f64; 2])>> = tracks
+    let obs = |o: &(u32, u32), x: [f64; 2]| TrackObs {
+        image: o.0 as usize,
+        feature: o.1,
+        x,
+    };
+    let refined: Vec<Track> = tracks
         .par_iter()
         .map(|t| {
             let kp = |o: &(u32, u32)| &keypoints[o.0 as usize][o.1 as usize];
             let position = |o: &(u32, u32)| [kp(o).x as f64, kp(o).y as f64];
             if !options.refine.enabled {
-                return t.iter().map(|o| (o.0, o.1, position(o))).collect();
+                return t.iter().map(|o| obs(o, position(o))).collect();
             }
             // The finest-scale observation is the reference; ties go to the lowest image.
             let Some(r) = t
@@ -305,11 +346,11 @@ pub fn refine_tracks(
             };
             let reference = kp(r);
             let ref_angles = angles(r);
-            let mut out: Vec<(u32, u32, [f64; 2])> =
+            let mut out: Track =
                 t.iter()
                     .filter_map(|o| {
                         if o == r {
-                            return Some((o.0, o.1, position(o)));
+                            return Some(obs(o, position(o)));
                         }
                         let mut rotations: Vec<f32> = Vec::new();
                         for a in angles(o) {
@@ -330,10 +371,10 @@ pub fn refine_tracks(
                             &rotations,
                             &options.refine,
                         ) {
-                            refine::Alignment::Refined(p) => Some((o.0, o.1, p)),
+                            refine::Alignment::Refined(p) => Some(obs(o, p)),
                             refine::Alignment::Unimproved if options.refine.keep_unimproved => {
                                 unimproved.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                                Some((o.0, o.1, position(o)))
+                                Some(obs(o, position(o)))
                             }
                             refine::Alignment::Unimproved => None,
                             refine::Alignment::Mismatch => None,
@@ -348,19 +389,19 @@ pub fn refine_tracks(
         .collect();
     let kept: usize = refined.iter().map(|t| t.len()).sum();
     let total: usize = tracks.iter().map(|t| t.len()).sum();
-    (
-        refined.into_iter().filter(|t| !t.is_empty()).collect(),
-        total - kept,
-        unimproved.into_inner(),
-    )
+    RefinedTracks {
+        tracks: refined.into_iter().filter(|t| !t.is_empty()).collect(),
+        dropped: total - kept,
+        unimproved: unimproved.into_inner(),
+    }
 }
 
 /// Removes observations that break the epipolar geometry of verified pairs (see
 /// [`TrackOptions::max_epipolar_px`]); `fundamental(a, b)` is F with x_b^T F x_a = 0 for a
 /// verified pair a < b. Returns the number of observations removed.
 pub fn epipolar_filter(
-    tracks: &mut Vec<Vec<(u32, u32, [f64; 2])>>,
-    fundamental: &(dyn Fn(u32, u32) -> Option<nalgebra::Matrix3<f64>> + Sync),
+    tracks: &mut Vec<Track>,
+    fundamental: &(dyn Fn(usize, usize) -> Option<nalgebra::Matrix3<f64>> + Sync),
     options: &TrackOptions,
 ) -> usize {
     use rayon::prelude::*;
@@ -377,9 +418,9 @@ pub fn epipolar_filter(
                 for i in 0..t.len() {
                     for j in i + 1..t.len() {
                         let (a, b) = (&t[i], &t[j]);
-                        let (lo, hi) = if a.0 < b.0 { (a, b) } else { (b, a) };
-                        if let Some(f) = fundamental(lo.0, hi.0) {
-                            let c = crate::estimators::Correspondence { x1: lo.2, x2: hi.2 };
+                        let (lo, hi) = if a.image < b.image { (a, b) } else { (b, a) };
+                        if let Some(f) = fundamental(lo.image, hi.image) {
+                            let c = crate::estimators::Correspondence { x1: lo.x, x2: hi.x };
                             if crate::estimators::fundamental::sampson(&f, &c) > t2 {
                                 violations[i] += 1;
                                 violations[j] += 1;

@@ -12,10 +12,8 @@
 //! correlates worse than `min_ncc` does not look like the reference: a wrong match, dropped
 //! from the track. One the alignment cannot improve (a flat or clipped patch, no convergence, a
 //! move beyond `max_shift_px`) is dropped too by default; with `keep_unimproved` it keeps its
-//! SIFT position for the later geometric checks to judge. Measured: kept, tabb1's hold-out
-//! median rose from 1.569 to 1.600 px and the sample's tracks within 1 px of the truth fell
-//! from 99.4% to 98.5%, while kuka_1 and CS_synthetic_1 calibrated within their standard
-//! deviations either way; so the default drops them.
+//! SIFT position for the later geometric checks to judge (README, "Sequences from other labs",
+//! for why the default drops them).
 
 use nalgebra::{SMatrix, SVector};
 use serde::{Deserialize, Serialize};
@@ -56,6 +54,32 @@ impl Default for RefineOptions {
             max_shift_px: 6.0,
             keep_unimproved: false,
         }
+    }
+}
+
+impl RefineOptions {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.patch_scale > 0.0 && self.patch_scale.is_finite()) {
+            return Err("tracks.refine.patch_scale must be a positive number".into());
+        }
+        if !(self.min_half_px >= 1.0 && self.max_half_px >= self.min_half_px)
+            || !self.max_half_px.is_finite()
+        {
+            return Err(
+                "tracks.refine.min_half_px must be at least 1 and max_half_px at least min_half_px"
+                    .into(),
+            );
+        }
+        if self.iterations == 0 {
+            return Err("tracks.refine.iterations must be at least 1".into());
+        }
+        if !(-1.0..=1.0).contains(&self.min_ncc) {
+            return Err("tracks.refine.min_ncc must lie in [-1, 1] (a correlation)".into());
+        }
+        if !(self.max_shift_px > 0.0) {
+            return Err("tracks.refine.max_shift_px must be positive".into());
+        }
+        Ok(())
     }
 }
 

@@ -44,6 +44,33 @@ impl Default for UpgradeOptions {
     }
 }
 
+impl UpgradeOptions {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.focal_guess_px >= 0.0 && self.focal_guess_px.is_finite()) {
+            return Err(
+                "upgrade.focal_guess_px must be a number >= 0 (0: the larger image side)".into(),
+            );
+        }
+        if self
+            .hand_eye_rotation_guess_deg
+            .is_some_and(|r| r.iter().any(|v| !v.is_finite()))
+        {
+            return Err("upgrade.hand_eye_rotation_guess_deg must be finite".into());
+        }
+        if self
+            .hand_eye_translation_guess_mm
+            .iter()
+            .any(|v| !v.is_finite())
+        {
+            return Err("upgrade.hand_eye_translation_guess_mm must be finite".into());
+        }
+        if self.max_iterations == 0 {
+            return Err("upgrade.max_iterations must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
 /// The outcome of one start.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Start {
@@ -367,10 +394,12 @@ pub fn solve(
             .map(f64::to_degrees);
             let finite = |v: f64| v.is_finite().then_some(v);
             // The camera this start implies, in pixels: C = T^-1 C~ (T is upper triangular).
-            let (cn, _, _) = decompose(&(nn[reference] * y));
-            let c_px = t.try_inverse().map(|ti| ti * cn).unwrap_or(cn);
-            let c_px = c_px / c_px[(2, 2)];
-            let real = plausible(&c_px, width, height);
+            // A singular camera matrix is no camera: the start is not plausible.
+            let c_px = decompose(&(nn[reference] * y))
+                .map(|(cn, _, _)| t.try_inverse().map(|ti| ti * cn).unwrap_or(cn))
+                .map(|c| c / c[(2, 2)]);
+            let real = c_px.is_some_and(|c| plausible(&c, width, height));
+            let c_px = c_px.unwrap_or_else(Matrix3::zeros);
             tracing::debug!(target: "armcal::upgrade", camera = ?[c_px[(0,0)], c_px[(1,1)], c_px[(0,1)], c_px[(0,2)], c_px[(1,2)]], focal_px = f, rotation_deg = ?[rv.x, rv.y, rv.z], linear_cost, final_cost = c, condition = cond, plausible = real, "start");
             starts.push(Start {
                 focal_px: f,
@@ -499,7 +528,10 @@ pub fn solve_robust(
 
 /// RQ decomposition of M = (C R | C t) (eq. 17): C upper triangular with positive diagonal and
 /// C[2][2] = 1, R a rotation (det +1; M is negated first if needed), t = C^-1 (last column).
-pub fn decompose(m: &Matrix3x4<f64>) -> (Matrix3<f64>, Matrix3<f64>, nalgebra::Vector3<f64>) {
+/// `None` where M's left 3x3 block is singular: no camera has that matrix.
+pub fn decompose(
+    m: &Matrix3x4<f64>,
+) -> Option<(Matrix3<f64>, Matrix3<f64>, nalgebra::Vector3<f64>)> {
     let rq = |a: &Matrix3<f64>| {
         // With J the exchange matrix: (J A)^T = Q U gives A = (J U^T J)(J Q^T).
         let j = Matrix3::new(0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0);
@@ -521,9 +553,12 @@ pub fn decompose(m: &Matrix3x4<f64>) -> (Matrix3<f64>, Matrix3<f64>, nalgebra::V
         (c, r) = rq(&a);
     }
     let k = c[(2, 2)];
+    if !(k.abs() > 0.0) {
+        return None;
+    }
     c /= k;
-    let t = c.try_inverse().map(|ci| ci * (b / k)).unwrap_or_default();
-    (c, r, t)
+    let t = c.try_inverse()? * (b / k);
+    Some((c, r, t))
 }
 
 #[cfg(test)]
@@ -550,7 +585,7 @@ mod tests {
         m.fixed_view_mut::<3, 3>(0, 0).copy_from(&(c * r));
         m.set_column(3, &(c * t));
         for scale in [2.5, -0.01] {
-            let (c2, r2, t2) = decompose(&(m * scale));
+            let (c2, r2, t2) = decompose(&(m * scale)).unwrap();
             assert!(
                 (c2 - c).norm() < 1e-9 && (r2 - r).norm() < 1e-12 && (t2 - t).norm() < 1e-9,
                 "{scale}"
@@ -614,7 +649,7 @@ mod tests {
         )
         .unwrap();
         let m = n[0] * sol.y;
-        let (c2, r2, t2) = decompose(&m);
+        let (c2, r2, t2) = decompose(&m).unwrap();
         assert!((c2 - c).norm() / c.norm() < 1e-6, "{c2}");
         assert!((r2 - cam_from_hand.rotation.to_rotation_matrix().into_inner()).norm() < 1e-6);
         assert!(
