@@ -1,5 +1,8 @@
-//! The `armcal` command line: parsed arguments become a validated [`Config`] and a
-//! [`RunRequest`]; everything else happens in the library.
+//! The `armcal` command line: parsed arguments ([`flags`]) become a validated [`Config`] and a
+//! [`RunRequest`]; the library runs them and [`ui`] shows the run.
+
+mod flags;
+mod ui;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -7,328 +10,14 @@ use std::process::ExitCode;
 use anyhow::Context;
 use armcal::options::Config;
 use armcal::pipeline::{self, RunRequest};
-use armcal::poses::{AngleUnit, Direction, LengthUnit, PoseFormat};
 use armcal::runner::Workspace;
-use clap::{Args, Parser, Subcommand};
+use clap::Parser;
+
+use flags::{Cli, Command, StageArgs};
+use ui::{print_line, stdout_line, Ui};
 
 /// Name of the effective configuration a work directory keeps.
 const WORK_CONFIG: &str = "config.toml";
-
-#[derive(Parser)]
-#[command(
-    name = "armcal",
-    version,
-    about = "Calibrate a camera on a robot arm from images and hand poses, without a calibration pattern"
-)]
-struct Cli {
-    #[command(subcommand)]
-    command: Command,
-    /// Print only warnings and errors (no progress bars).
-    #[arg(long, short, global = true)]
-    quiet: bool,
-    /// Detailed logs (-v: each stage's inputs and outputs, every solver iteration; -vv: more).
-    #[arg(long, short, action = clap::ArgAction::Count, global = true)]
-    verbose: u8,
-    /// Logs as JSON lines on stderr, for machines (no progress bars).
-    #[arg(long, global = true)]
-    log_json: bool,
-}
-
-/// How the run is shown: progress bars (on a terminal only) and log lines that do not tear
-/// them.
-struct Ui {
-    multi: indicatif::MultiProgress,
-    bars: bool,
-}
-
-/// Writes log lines above the bars.
-struct AboveBars(indicatif::MultiProgress);
-
-impl std::io::Write for AboveBars {
-    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        self.0.suspend(|| std::io::stderr().write_all(buf))?;
-        Ok(buf.len())
-    }
-    fn flush(&mut self) -> std::io::Result<()> {
-        std::io::stderr().flush()
-    }
-}
-
-struct IndicatifBar(indicatif::ProgressBar);
-
-impl armcal::util::progress::Bar for IndicatifBar {
-    fn inc(&self, n: u64) {
-        self.0.inc(n);
-    }
-    fn message(&self, text: String) {
-        self.0.set_message(text);
-    }
-    fn finish(&self) {
-        self.0.finish_and_clear();
-    }
-}
-
-impl Drop for IndicatifBar {
-    fn drop(&mut self) {
-        self.0.finish_and_clear();
-    }
-}
-
-impl armcal::util::progress::Progress for Ui {
-    fn bar(&self, stage: &str, what: &str, total: u64) -> Box<dyn armcal::util::progress::Bar> {
-        if !self.bars {
-            return armcal::util::progress::Silent.bar(stage, what, total);
-        }
-        let pb = self.multi.add(indicatif::ProgressBar::new(total));
-        let style = indicatif::ProgressStyle::with_template(
-            "[{prefix}] {bar:30} {pos}/{len} {wide_msg} {per_sec} eta {eta}",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
-        pb.set_style(style);
-        pb.set_prefix(stage.to_string());
-        pb.set_message(what.to_string());
-        Box::new(IndicatifBar(pb))
-    }
-}
-
-impl Ui {
-    /// Sets up logging (tracing) and the bars from the global flags.
-    fn new(cli: &Cli) -> Ui {
-        use std::io::IsTerminal;
-        let terminal = std::io::stderr().is_terminal();
-        let bars = terminal && !cli.quiet && !cli.log_json;
-        let multi = if bars {
-            indicatif::MultiProgress::new()
-        } else {
-            indicatif::MultiProgress::with_draw_target(indicatif::ProgressDrawTarget::hidden())
-        };
-        let level = match (cli.quiet, cli.verbose) {
-            (true, _) => tracing::Level::WARN,
-            (false, 0) => tracing::Level::INFO,
-            (false, 1) => tracing::Level::DEBUG,
-            _ => tracing::Level::TRACE,
-        };
-        let writer = {
-            let m = multi.clone();
-            move || AboveBars(m.clone())
-        };
-        let builder = tracing_subscriber::fmt()
-            .with_max_level(level)
-            .with_writer(writer)
-            .with_ansi(terminal);
-        // Plain lines by default (what the stages say), timestamps and sources with -v.
-        let _ = if cli.log_json {
-            builder.json().try_init()
-        } else if cli.verbose > 0 {
-            builder.try_init()
-        } else {
-            builder
-                .without_time()
-                .with_level(false)
-                .with_target(false)
-                .try_init()
-        };
-        Ui { multi, bars }
-    }
-}
-
-#[derive(Subcommand)]
-enum Command {
-    /// Run the whole pipeline (as far as it is built) on a folder of images and a pose file.
-    Run(RunArgs),
-    /// Print each stage of a work directory as done, stale (and why) or missing.
-    Status(WorkArgs),
-    /// Stage `poses`: pair the images with the pose file's hand poses.
-    Poses(StageArgs),
-    /// Stage `motion`: check that the hand motions determine the calibration (section 4.1).
-    Motion(StageArgs),
-    /// Stage `features`: SIFT keypoints and RootSIFT descriptors per image.
-    Features(FeaturesArgs),
-    /// Stage `match`: pairs, descriptor matches, geometric verification (F, H), guided matching.
-    Match(MatchArgs),
-    /// Stage `tracks`: verified matches joined into tracks across the sequence.
-    Tracks(FeaturesArgs),
-    /// Stage `init`: the initial pair, F, canonical projective cameras, first points.
-    Init(StageArgs),
-    /// Stage `projective`: all views (DLT resection) and the projective bundle adjustment.
-    Projective(StageArgs),
-    /// Stage `upgrade`: the metric upgrade by the robot motions (eq. 6), intrinsics and hand-eye.
-    Upgrade(StageArgs),
-    /// Stage `calibrate`: the metric bundle adjustment, calibration.json and the exports.
-    Calibrate(StageArgs),
-    /// Stage `export`: COLMAP text model, coloured PLY, hand-eye as a matrix, URDF joint and
-    /// ROS static transform arguments.
-    Export(StageArgs),
-    /// The classical baseline on a visible chessboard: corners, calibrateCamera (all views and
-    /// disjoint subsets), the OpenCV hand-eye methods, the joint refinement, the hold-out check.
-    Classical(ClassicalArgs),
-    /// The HTML report of a work directory (also written at the end of `run`).
-    Report(StageArgs),
-    /// Stage `chessboard` alone: the board's corners in every image.
-    Chessboard(StageArgs),
-    /// The paper's Table 1 for a work directory: classical rows, armcal's, the ground truth
-    /// where known, and the hold-out prediction error (compare.json, compare.md).
-    Compare(StageArgs),
-}
-
-#[derive(Args)]
-struct ClassicalArgs {
-    /// Folder of images.
-    images: PathBuf,
-    /// Pose file (or folder of ViSP pose files), one hand pose per image.
-    poses: PathBuf,
-    /// Inner corners of the board, COLSxROWS (e.g. 8x6).
-    #[arg(long)]
-    board: String,
-    /// Square size, mm.
-    #[arg(long)]
-    square: f64,
-    /// Work directory [default: a folder beside the images, IMAGES-armcal].
-    #[arg(long)]
-    work: Option<PathBuf>,
-    /// Rerun the classical stages even if up to date.
-    #[arg(long)]
-    force: bool,
-    #[command(flatten)]
-    options: OptionFlags,
-}
-
-#[derive(Args)]
-struct RunArgs {
-    /// Folder of images.
-    images: PathBuf,
-    /// Pose file (or folder of ViSP pose files), one hand pose per image.
-    poses: PathBuf,
-    /// Work directory [default: a folder beside the images, IMAGES-armcal].
-    #[arg(long)]
-    work: Option<PathBuf>,
-    /// Rerun from this stage on.
-    #[arg(long)]
-    from: Option<String>,
-    /// Stop after this stage.
-    #[arg(long)]
-    until: Option<String>,
-    /// Rerun this stage even if up to date (repeatable).
-    #[arg(long)]
-    force: Vec<String>,
-    /// Also run the classical chessboard baseline: inner corners COLSxROWS (e.g. 8x6).
-    #[arg(long, requires = "square")]
-    board: Option<String>,
-    /// The chessboard's square size, mm.
-    #[arg(long, requires = "board")]
-    square: Option<f64>,
-    /// Start from the default options instead of the ones the work directory keeps.
-    #[arg(long)]
-    defaults: bool,
-    #[command(flatten)]
-    options: OptionFlags,
-}
-
-#[derive(Args)]
-struct WorkArgs {
-    /// Work directory.
-    #[arg(long)]
-    work: PathBuf,
-}
-
-#[derive(Args)]
-struct StageArgs {
-    /// Work directory made by `armcal run` (it keeps the inputs and options in config.toml).
-    #[arg(long)]
-    work: PathBuf,
-    /// Rerun this stage even if up to date.
-    #[arg(long)]
-    force: bool,
-    #[command(flatten)]
-    options: OptionFlags,
-}
-
-#[derive(Args)]
-struct FeaturesArgs {
-    #[command(flatten)]
-    stage: StageArgs,
-    /// Also write PNG overlays into WORK/<stage>/draw/.
-    #[arg(long)]
-    draw: bool,
-}
-
-#[derive(Args)]
-struct MatchArgs {
-    #[command(flatten)]
-    stage: StageArgs,
-    /// Also draw the matches of one pair (image names or indices) into WORK/match/draw/.
-    #[arg(long, num_args = 2, value_names = ["A", "B"])]
-    draw: Option<Vec<String>>,
-}
-
-/// Options that override the config file.
-#[derive(Args, Default)]
-struct OptionFlags {
-    /// TOML file of options (see README.md); flags override it.
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// Pose file format.
-    #[arg(long, value_enum)]
-    pose_format: Option<PoseFormat>,
-    /// Which way the pose file's transforms go.
-    #[arg(long, value_enum)]
-    pose_direction: Option<Direction>,
-    /// Translation unit of the pose file [default: the format's].
-    #[arg(long, value_enum)]
-    length_unit: Option<LengthUnit>,
-    /// Angle unit of the pose file [default: the format's].
-    #[arg(long, value_enum)]
-    angle_unit: Option<AngleUnit>,
-    /// Largest accepted |R^T R - I| entry of a pose's rotation.
-    #[arg(long)]
-    rotation_tolerance: Option<f64>,
-    /// Motion check: smallest rotation (deg) whose axis counts.
-    #[arg(long)]
-    min_rotation_deg: Option<f64>,
-    /// Motion check: fail below this largest angle between axes (deg).
-    #[arg(long)]
-    fail_axis_angle_deg: Option<f64>,
-    /// Motion check: warn below this largest angle between axes (deg).
-    #[arg(long)]
-    weak_axis_angle_deg: Option<f64>,
-    /// Upgrade: a focal length guess, px (default: the larger image side).
-    #[arg(long)]
-    focal_guess: Option<f64>,
-}
-
-impl OptionFlags {
-    /// Applies the config file, then the flags, on top of `base`.
-    fn apply(&self, base: Config) -> anyhow::Result<Config> {
-        // A config file changes the keys it sets, on top of `base` (the work directory's
-        // options, or the defaults for a new run).
-        let mut c = match &self.config {
-            Some(p) => Config::merged_with_file(&base, p)?,
-            None => base,
-        };
-        macro_rules! set {
-            ($flag:expr, $field:expr) => {
-                if let Some(v) = $flag.clone() {
-                    $field = v;
-                }
-            };
-        }
-        set!(self.pose_format, c.poses.format);
-        set!(self.pose_direction, c.poses.direction);
-        if self.length_unit.is_some() {
-            c.poses.length_unit = self.length_unit;
-        }
-        if self.angle_unit.is_some() {
-            c.poses.angle_unit = self.angle_unit;
-        }
-        set!(self.rotation_tolerance, c.poses.rotation_tolerance);
-        set!(self.min_rotation_deg, c.motion.min_rotation_deg);
-        set!(self.fail_axis_angle_deg, c.motion.fail_axis_angle_deg);
-        set!(self.weak_axis_angle_deg, c.motion.weak_axis_angle_deg);
-        set!(self.focal_guess, c.upgrade.focal_guess_px);
-        c.validate()?;
-        Ok(c)
-    }
-}
 
 fn absolute(p: &Path) -> anyhow::Result<PathBuf> {
     std::fs::canonicalize(p)
@@ -362,21 +51,6 @@ fn load_work_config(work: &Path) -> anyhow::Result<Config> {
 fn save_work_config(work: &Path, config: &Config) -> anyhow::Result<()> {
     armcal::util::write_atomic(&work.join(WORK_CONFIG), config.to_toml()?.as_bytes())?;
     Ok(())
-}
-
-/// A line of results on stdout; a closed pipe (`| head`) is not an error.
-fn stdout_line(line: &str) {
-    use std::io::Write;
-    let _ = writeln!(std::io::stdout(), "{line}");
-}
-
-/// A line from the pipeline: warnings at warn level, the rest at info.
-fn print_line(line: &str) {
-    if line.contains("] warning:") || line.starts_with("warning:") {
-        tracing::warn!("{line}");
-    } else {
-        tracing::info!("{line}");
-    }
 }
 
 fn real_main(cli: Cli, ui: &Ui) -> anyhow::Result<()> {
@@ -647,7 +321,7 @@ fn run_stage(stage: &str, a: StageArgs, ui: &Ui) -> anyhow::Result<Workspace> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let ui = Ui::new(&cli);
+    let ui = Ui::new(cli.quiet, cli.verbose, cli.log_json);
     let json = cli.log_json;
     match real_main(cli, &ui) {
         Ok(()) => ExitCode::SUCCESS,
