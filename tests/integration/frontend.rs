@@ -1,7 +1,7 @@
 //! The front end (features, match, tracks) against ground truth on the bundled sample, the
 //! acceptance figures on tabb1, and bad images.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 
@@ -28,16 +28,7 @@ fn worst_reprojection(obs: &[(usize, Point2<f64>)], cams: &[Rigid], camera: &Cam
 
 #[test]
 fn sample_tracks_agree_with_the_ground_truth_cameras() {
-    let d = tempfile::tempdir().unwrap();
-    let root = common::root();
-    let (ws, _) = common::run_pipeline(
-        &root.join("images"),
-        &root.join("poses/poses.txt"),
-        &d.path().join("w"),
-        Config::default(),
-        Some("tracks"),
-    )
-    .unwrap();
+    let ws = &common::sample_run().ws;
     let truth = common::sample_truth();
     let cams = common::true_cam_from_base(&truth);
     let tracks = load_tracks(&ws).unwrap();
@@ -75,12 +66,10 @@ fn sample_tracks_agree_with_the_ground_truth_cameras() {
 
 #[test]
 fn tabb1_front_end_meets_its_acceptance_figures() {
-    let Some((_work, ws)) = common::run_tabb1(
-        "tabb1_front_end_meets_its_acceptance_figures",
-        Some("tracks"),
-    ) else {
+    let Some(run) = common::tabb1_run("tabb1_front_end_meets_its_acceptance_figures") else {
         return;
     };
+    let ws = &run.ws;
     let stats: TrackStats = ws.read_json("tracks", TRACK_STATS_FILE).unwrap();
     let min = *stats.tracks_per_image.iter().min().unwrap();
     eprintln!(

@@ -1,25 +1,14 @@
 //! The self-calibration upgrade and the metric calibration against the sample's ground truth,
 //! the exports, and tabb1 from raw images to calibration.json with no user guess.
 
-mod common;
+use crate::common;
 
-use armcal::options::Config;
 use armcal::pipeline::calibrate::{CalibrationArtifact, CALIBRATION_FILE};
 use armcal::pipeline::upgrade::{UpgradeArtifact, UPGRADE_FILE};
 
 #[test]
 fn sample_calibration_matches_the_ground_truth_within_its_uncertainty() {
-    let d = tempfile::tempdir().unwrap();
-    let root = common::root();
-    let ws = common::run_pipeline(
-        &root.join("images"),
-        &root.join("poses/poses.txt"),
-        &d.path().join("w"),
-        Config::default(),
-        None,
-    )
-    .unwrap()
-    .0;
+    let ws = &common::sample_run().ws;
     let truth = common::sample_truth();
     let t = truth.camera.intrinsics;
     let a: CalibrationArtifact = ws.read_json("calibrate", CALIBRATION_FILE).unwrap();
@@ -227,11 +216,10 @@ fn sample_calibration_matches_the_ground_truth_within_its_uncertainty() {
 
 #[test]
 fn tabb1_completes_from_raw_images_with_no_user_guess() {
-    let Some((_work, ws)) =
-        common::run_tabb1("tabb1_completes_from_raw_images_with_no_user_guess", None)
-    else {
+    let Some(run) = common::tabb1_run("tabb1_completes_from_raw_images_with_no_user_guess") else {
         return;
     };
+    let ws = &run.ws;
     let a: CalibrationArtifact = ws.read_json("calibrate", CALIBRATION_FILE).unwrap();
     let i = a.intrinsics;
     eprintln!(

@@ -1,6 +1,6 @@
 //! The motion check (section 4.1) on crafted motions and on tabb1.
 
-mod common;
+use crate::common;
 
 use armcal::geometry::rigid::rigid;
 use armcal::geometry::Rigid;

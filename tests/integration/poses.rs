@@ -1,7 +1,7 @@
 //! Every pose format reads a known pose back to 1e-9; direction and unit options; each kind of
 //! bad input gives its exact error.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

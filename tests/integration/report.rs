@@ -2,7 +2,7 @@
 //! numbers, and rendered by a real headless browser (Debian's chromium; tools/test.sh
 //! installs it, the test skips with a message where it is absent).
 
-mod common;
+use crate::common;
 
 use armcal::pipeline::calibrate::{CalibrationArtifact, CALIBRATION_FILE};
 use armcal::pipeline::report::REPORT_FILE;

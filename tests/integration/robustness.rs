@@ -2,7 +2,7 @@
 //! naming the file and the problem, the documented exit code (1 data, 2 usage, input or
 //! environment), and no artifact lost or half-written.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};

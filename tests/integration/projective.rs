@@ -1,7 +1,7 @@
 //! Projective reconstruction against ground truth (the bundled sample), the acceptance figures
 //! on tabb1, and the planar scene that must stop the pipeline with exit code 1.
 
-mod common;
+use crate::common;
 
 use armcal::options::Config;
 use armcal::pipeline::projective::{load_reconstruction, ProjectiveArtifact, PROJECTIVE_FILE};
@@ -50,16 +50,7 @@ fn fit_homography(s: &[Vector4<f64>], x: &[Point3<f64>]) -> Matrix4<f64> {
 
 #[test]
 fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
-    let d = tempfile::tempdir().unwrap();
-    let root = common::root();
-    let (ws, _) = common::run_pipeline(
-        &root.join("images"),
-        &root.join("poses/poses.txt"),
-        &d.path().join("w"),
-        Config::default(),
-        Some("projective"),
-    )
-    .unwrap();
+    let ws = &common::sample_run().ws;
     let truth = common::sample_truth();
     let cam_from_base = common::true_cam_from_base(&truth);
     let art: ProjectiveArtifact = ws.read_json("projective", PROJECTIVE_FILE).unwrap();
@@ -153,12 +144,10 @@ fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
 
 #[test]
 fn tabb1_reconstructs_all_views_below_half_a_pixel() {
-    let Some((_work, ws)) = common::run_tabb1(
-        "tabb1_reconstructs_all_views_below_half_a_pixel",
-        Some("projective"),
-    ) else {
+    let Some(run) = common::tabb1_run("tabb1_reconstructs_all_views_below_half_a_pixel") else {
         return;
     };
+    let ws = &run.ws;
     let art: ProjectiveArtifact = ws.read_json("projective", PROJECTIVE_FILE).unwrap();
     eprintln!(
         "tabb1: {} views, {} points, RMS {:.3} px, distortion corrects up to {:.1} px",

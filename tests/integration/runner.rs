@@ -2,7 +2,7 @@
 //! recover from a truncated artifact, and resume after a SIGKILL in the middle of a stage with
 //! the same artifacts as an uninterrupted run.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Command;

@@ -3,7 +3,7 @@
 //! manifest, the JSON artifacts). Inputs are random mutations of valid files and random text;
 //! every outcome must be a value or an error, never a panic. Fixed seeds: a failure reproduces.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 

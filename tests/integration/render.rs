@@ -1,7 +1,7 @@
 //! The renderer: geometry against the camera model, determinism, the written poses, the
 //! trajectories' motion check, and SIFT's yield on the bundled sample.
 
-mod common;
+use crate::common;
 
 use armcal::geometry::{Distortion, Rigid};
 use armcal::motion::{check, MotionOptions, Verdict};

@@ -1,7 +1,7 @@
 //! The command line: exit codes (0 success, 1 a failure of the data, 2 bad usage or input),
 //! exact messages, nothing written on bad input, the default work directory, one-stage runs.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};

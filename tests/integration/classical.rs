@@ -1,7 +1,7 @@
 //! The classical baseline and the comparison: on a rendered sequence with a chessboard
 //! (ground truth known) through the command line, and its bad input.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::{Command, Output};

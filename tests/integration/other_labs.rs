@@ -4,7 +4,7 @@
 //! first image, and colour copies of its images must agree within 3 standard deviations).
 //! Skipped, saying so, where ../shared/data is absent.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

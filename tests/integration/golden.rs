@@ -1,25 +1,17 @@
 //! Golden-file regression test of a full run on the bundled sample (images/, poses/): every
 //! stage's statistics and the final calibration, hand-eye, standard deviations, the
 //! comparison with the ground truth and the hold-out check, against tests/golden/sample.json
-//! (tolerances in tests/common/golden.rs). The tabb1 golden file is checked by the tabb1 test
+//! (tolerances in tests/integration/common/golden.rs). The tabb1 golden file is checked by the tabb1 test
 //! in tests/calibrate.rs, which has the run at hand.
 
-mod common;
+use crate::common;
 
 use armcal::pipeline::RunRequest;
 
 #[test]
 fn sample_run_matches_the_golden_file() {
     let root = common::root();
-    let work = tempfile::tempdir().unwrap();
-    let (ws, log) = common::run_pipeline(
-        &root.join("images"),
-        &root.join("poses/poses.txt"),
-        &work.path().join("w"),
-        armcal::options::Config::default(),
-        None,
-    )
-    .unwrap();
+    let common::SharedRun { ws, log } = common::sample_run();
     // The calibrate stage states its verdict and its self-check (the figures are golden below).
     assert!(
         log.iter().any(|l| l == "[calibrate] verdict: calibrated"),

@@ -88,23 +88,60 @@ pub fn true_cam_from_base(truth: &armcal::render::GroundTruth) -> Vec<armcal::ge
         .collect()
 }
 
-/// Runs the pipeline on tabb1 (hand_from_base poses, defaults otherwise) up to `until` (or all
-/// of it) in a temporary work directory; `None`, with the skip message, where tabb1 is absent.
-pub fn run_tabb1(
-    test: &str,
-    until: Option<&str>,
-) -> Option<(tempfile::TempDir, armcal::runner::Workspace)> {
-    let dir = tabb1(test)?;
-    let work = tempfile::tempdir().unwrap();
+/// A whole run with the default options that several tests read: its work directory (in
+/// cargo's temporary folder for tests, made afresh by the first test that asks) and its log.
+pub struct SharedRun {
+    pub ws: armcal::runner::Workspace,
+    pub log: Vec<String>,
+}
+
+/// A fresh folder for a shared run, `name` in cargo's temporary folder for integration tests.
+fn shared_dir(name: &str) -> PathBuf {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// The whole pipeline on the bundled sample with the default options, run once for every test
+/// that reads it (the first caller runs it, the others wait).
+pub fn sample_run() -> &'static SharedRun {
+    static RUN: std::sync::OnceLock<SharedRun> = std::sync::OnceLock::new();
+    RUN.get_or_init(|| {
+        let root = root();
+        let (ws, log) = run_pipeline(
+            &root.join("images"),
+            &root.join("poses/poses.txt"),
+            &shared_dir("sample").join("w"),
+            armcal::options::Config::default(),
+            None,
+        )
+        .unwrap();
+        SharedRun { ws, log }
+    })
+}
+
+/// The options of the tabb1 runs: hand_from_base poses, defaults otherwise.
+pub fn tabb1_config() -> armcal::options::Config {
     let mut c = armcal::options::Config::default();
     c.poses.direction = armcal::poses::Direction::HandFromBase;
-    let (ws, _) = run_pipeline(
-        &dir,
-        &dir.join("robot_cali.txt"),
-        &work.path().join("w"),
-        c,
-        until,
-    )
-    .unwrap();
-    Some((work, ws))
+    c
+}
+
+/// The whole pipeline on tabb1 ([`tabb1_config`]), run once for every test that reads it;
+/// `None`, with the skip message for `test`, where tabb1 is absent.
+pub fn tabb1_run(test: &str) -> Option<&'static SharedRun> {
+    let dir = tabb1(test)?;
+    static RUN: std::sync::OnceLock<SharedRun> = std::sync::OnceLock::new();
+    Some(RUN.get_or_init(|| {
+        let (ws, log) = run_pipeline(
+            &dir,
+            &dir.join("robot_cali.txt"),
+            &shared_dir("tabb1").join("w"),
+            tabb1_config(),
+            None,
+        )
+        .unwrap();
+        SharedRun { ws, log }
+    }))
 }
