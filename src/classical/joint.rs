@@ -182,6 +182,72 @@ fn jacobian(
     j
 }
 
+/// Corner observations of board views `(image, corners)`, those whose image `keep` accepts.
+pub fn observations(
+    views: &[(usize, Vec<[f64; 2]>)],
+    keep: impl Fn(usize) -> bool,
+) -> Vec<CornerObs> {
+    let mut obs = Vec::new();
+    for (i, c) in views {
+        if !keep(*i) {
+            continue;
+        }
+        for (k, x) in c.iter().enumerate() {
+            obs.push(CornerObs {
+                view: *i,
+                corner: k,
+                x: *x,
+            });
+        }
+    }
+    obs
+}
+
+/// What the joint fit's hold-out gave ([`holdout`]).
+#[derive(Debug, Clone)]
+pub struct Holdout {
+    /// The fit on the training views.
+    pub fit: JointFit,
+    /// Every held-out corner's prediction error, px (infinite where it projects behind).
+    pub errors: Vec<f64>,
+    /// Each held-out view's RMS prediction error, px, by image index.
+    pub per_view_rms_px: Vec<(usize, f64)>,
+}
+
+/// The hold-out check of the joint fit: fitted from `start` on the views `(image, corners)`
+/// that [`crate::classical::is_held_out`] keeps for training (every `every`-th image held
+/// out), then each held-out view's corners predicted from its robot pose alone.
+pub fn holdout(
+    start: JointModel,
+    object: &[Point3<f64>],
+    views: &[(usize, Vec<[f64; 2]>)],
+    hand_from_base: &[Rigid],
+    model: DistortionModel,
+    every: usize,
+) -> Holdout {
+    use crate::classical::is_held_out;
+    let train = observations(views, |i| !is_held_out(i, every));
+    let fit = fit(start, object, &train, hand_from_base, model, false);
+    let mut errors = Vec::new();
+    let mut per_view_rms_px = Vec::new();
+    for (i, c) in views.iter().filter(|(i, _)| is_held_out(*i, every)) {
+        let mut s = 0.0;
+        for (k, x) in c.iter().enumerate() {
+            let e = predict(&fit.model, &hand_from_base[*i], &object[k])
+                .map(|p| ((p[0] - x[0]).powi(2) + (p[1] - x[1]).powi(2)).sqrt())
+                .unwrap_or(f64::INFINITY);
+            s += e * e;
+            errors.push(e);
+        }
+        per_view_rms_px.push((*i, (s / c.len().max(1) as f64).sqrt()));
+    }
+    Holdout {
+        fit,
+        errors,
+        per_view_rms_px,
+    }
+}
+
 /// Fits the model from `start`. `hand_from_base[i]` is (base_from_hand_i)^-1 as reported.
 pub fn fit(
     start: JointModel,
@@ -291,8 +357,9 @@ mod tests {
     use rand::SeedableRng;
     use rand_distr::{Distribution, Normal};
 
-    #[test]
-    fn recovers_the_truth_from_a_perturbed_start() {
+    /// A board seen from 12 hand poses with 0.1 px noise: the truth, the board's points, the
+    /// hand_from_base poses and the corners.
+    fn scene() -> (JointModel, Vec<Point3<f64>>, Vec<Rigid>, Vec<CornerObs>) {
         let board = crate::classical::Board::parse("8x6", 28.5).unwrap();
         let truth = JointModel {
             intrinsics: Intrinsics {
@@ -344,6 +411,12 @@ mod tests {
             }
             hand_from_base.push(h);
         }
+        (truth, object, hand_from_base, obs)
+    }
+
+    #[test]
+    fn recovers_the_truth_from_a_perturbed_start() {
+        let (truth, object, hand_from_base, obs) = scene();
         let mut start = truth.clone();
         start.intrinsics.alpha_u *= 1.03;
         start.intrinsics.alpha_v *= 0.98;
@@ -377,5 +450,36 @@ mod tests {
         // The residual RMS estimates the injected noise (0.1 px per coordinate).
         let per_coord = f.rms_px / 2f64.sqrt();
         assert!((per_coord - 0.1).abs() < 0.01, "{}", f.rms_px);
+    }
+
+    #[test]
+    fn the_holdout_fits_the_training_views_and_predicts_every_fourth() {
+        let (truth, object, hand_from_base, obs) = scene();
+        let mut views: Vec<(usize, Vec<[f64; 2]>)> = Vec::new();
+        for o in &obs {
+            if views.last().is_none_or(|v| v.0 != o.view) {
+                views.push((o.view, Vec::new()));
+            }
+            if let Some(v) = views.last_mut() {
+                v.1.push(o.x);
+            }
+        }
+        let h = holdout(
+            truth,
+            &object,
+            &views,
+            &hand_from_base,
+            DistortionModel::default(),
+            4,
+        );
+        let held: Vec<usize> = h.per_view_rms_px.iter().map(|p| p.0).collect();
+        assert_eq!(held, vec![3, 7, 11]);
+        assert_eq!(h.fit.observations, 9 * object.len());
+        assert_eq!(h.errors.len(), 3 * object.len());
+        // 0.1 px of noise per coordinate: a prediction error of about 0.14 px per corner, plus
+        // what the fit's own errors add.
+        for (i, rms) in &h.per_view_rms_px {
+            assert!(*rms > 0.05 && *rms < 0.3, "view {i}: {rms}");
+        }
     }
 }

@@ -176,6 +176,68 @@ fn translation_mat(t: &Vector3<f64>) -> Result<Mat, ClassicalError> {
     Mat::from_slice_2d(&[[t.x], [t.y], [t.z]]).map_err(cv("building a translation"))
 }
 
+/// calibrateCamera RMS above which the views are checked one by one, px: clean detections
+/// give about 0.1 px (0.108 on tabb1, 0.08 on the rendered sample), a wrong one (corners out
+/// of their grid on a partly hidden board) several times that.
+pub const SUSPECT_RMS_PX: f64 = 0.3;
+/// A view is dropped when leaving it out multiplies the RMS by less than this.
+pub const LEAVE_ONE_OUT_GAIN: f64 = 0.7;
+
+/// A view [`drop_inconsistent_views`] removed: its image index and calibrateCamera's RMS with
+/// and without it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InconsistentView {
+    pub image: usize,
+    pub rms_with_px: f64,
+    pub rms_without_px: f64,
+}
+
+/// Leave-one-out on the board views `(image, corners)`: while calibrateCamera's RMS is above
+/// [`SUSPECT_RMS_PX`] and more than `min_views` remain, the view whose removal lowers the RMS
+/// most is removed if that divides the RMS by more than 1 / [`LEAVE_ONE_OUT_GAIN`]. Returns
+/// the calibration of the views kept and the views removed, in order.
+pub fn drop_inconsistent_views(
+    board: &Board,
+    size: (u32, u32),
+    views: &mut Vec<(usize, Vec<[f64; 2]>)>,
+    model: DistortionModel,
+    min_views: usize,
+) -> Result<(IntrinsicCalibration, Vec<InconsistentView>), ClassicalError> {
+    let mut removed = Vec::new();
+    loop {
+        let v: Vec<(usize, &[[f64; 2]])> = views.iter().map(|(i, c)| (*i, c.as_slice())).collect();
+        let all = calibrate_camera(board, size, &v, model)?;
+        if all.rms_px <= SUSPECT_RMS_PX || views.len() <= min_views {
+            return Ok((all, removed));
+        }
+        let mut best: Option<(usize, f64)> = None;
+        for k in 0..v.len() {
+            let rest: Vec<(usize, &[[f64; 2]])> = v
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| *j != k)
+                .map(|(_, x)| *x)
+                .collect();
+            if let Ok(c) = calibrate_camera(board, size, &rest, model) {
+                if best.is_none_or(|b| c.rms_px < b.1) {
+                    best = Some((k, c.rms_px));
+                }
+            }
+        }
+        match best {
+            Some((k, rms)) if rms < LEAVE_ONE_OUT_GAIN * all.rms_px => {
+                let (image, _) = views.remove(k);
+                removed.push(InconsistentView {
+                    image,
+                    rms_with_px: all.rms_px,
+                    rms_without_px: rms,
+                });
+            }
+            _ => return Ok((all, removed)),
+        }
+    }
+}
+
 /// cv::calibrateCamera on the given views (image index, corners in the board's order): the
 /// intrinsics (skew 0, as OpenCV's model has none), the distortion and every board pose.
 pub fn calibrate_camera(
@@ -635,4 +697,70 @@ impl Default for CompareOptions {
 /// the last of each group), the same for every method so they are compared on equal terms.
 pub fn is_held_out(image_index: usize, every: usize) -> bool {
     every >= 2 && image_index % every == every - 1
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::camera::Camera;
+
+    /// Eight views of an 8x6 board by a 640x480 camera with radial distortion.
+    fn views() -> (Board, Vec<(usize, Vec<[f64; 2]>)>) {
+        let board = Board::parse("8x6", 28.5).unwrap_or_else(|e| panic!("{e}"));
+        let camera = Camera {
+            width: 640,
+            height: 480,
+            intrinsics: Intrinsics {
+                alpha_u: 800.0,
+                alpha_v: 800.0,
+                skew: 0.0,
+                u0: 320.0,
+                v0: 240.0,
+            },
+            distortion: Distortion {
+                k1: -0.1,
+                k2: 0.05,
+                ..Default::default()
+            },
+        };
+        let poses: Vec<Rigid> = (0..8)
+            .map(|k| {
+                let a = k as f64 * std::f64::consts::PI / 4.0;
+                rigid(
+                    Rotation3::from_euler_angles(0.35 * a.cos(), 0.35 * a.sin(), 0.1 * a),
+                    Vector3::new(-100.0, -70.0, 500.0 + 15.0 * k as f64),
+                )
+            })
+            .collect();
+        let images = pnp::project_views(&camera, &board.object_points(), &poses);
+        (board, images.into_iter().enumerate().collect())
+    }
+
+    #[test]
+    fn leave_one_out_drops_the_view_whose_corners_are_out_of_their_grid() {
+        let model = DistortionModel {
+            tangential: false,
+            k3: false,
+        };
+        // Clean views: nothing to drop.
+        let (board, mut clean) = views();
+        let (all, removed) = drop_inconsistent_views(&board, (640, 480), &mut clean, model, 4)
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert!(removed.is_empty() && clean.len() == 8);
+        assert!(all.rms_px < 0.01, "{}", all.rms_px);
+        // View 5's first row is detected one square to the side (a corner grid found shifted):
+        // it goes, and only it.
+        let (board, mut bad) = views();
+        for k in 0..7 {
+            bad[5].1[k] = bad[5].1[k + 1];
+        }
+        let (all, removed) = drop_inconsistent_views(&board, (640, 480), &mut bad, model, 4)
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(removed.len(), 1, "{removed:?}");
+        assert_eq!(removed[0].image, 5);
+        assert!(removed[0].rms_with_px > SUSPECT_RMS_PX);
+        assert!(removed[0].rms_without_px < LEAVE_ONE_OUT_GAIN * removed[0].rms_with_px);
+        assert!(all.rms_px < 0.01, "{}", all.rms_px);
+        assert_eq!(bad.len(), 7);
+    }
 }

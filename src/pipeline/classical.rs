@@ -10,9 +10,9 @@ use crate::classical::bowed::{self, BowedCalibration};
 use crate::classical::corners::{check_order, reversed};
 use crate::classical::joint::{self, CornerObs, JointFit, JointModel};
 use crate::classical::{
-    calibrate_camera, calibrate_camera_released, hand_eye, is_held_out, mean_base_from_target,
-    Board, ClassicalError, DistortionModel, ErrorSummary, HandEyeEstimate, HandEyeMethod,
-    IntrinsicCalibration, ReleasedCalibration, MIN_SUBSET_VIEWS,
+    calibrate_camera, calibrate_camera_released, drop_inconsistent_views, hand_eye, is_held_out,
+    mean_base_from_target, Board, ClassicalError, DistortionModel, ErrorSummary, HandEyeEstimate,
+    HandEyeMethod, IntrinsicCalibration, ReleasedCalibration, MIN_SUBSET_VIEWS,
 };
 use crate::geometry::Rigid;
 use crate::options::Config;
@@ -26,11 +26,6 @@ pub const CLASSICAL_FILE: &str = "classical.json";
 
 /// Views the baseline needs at least (calibrateCamera and hand-eye).
 const MIN_VIEWS: usize = 4;
-/// calibrateCamera RMS above which the views are checked one by one, px (clean detections
-/// give about 0.1 px: 0.108 on tabb1, 0.08 on the rendered sample).
-const SUSPECT_RMS_PX: f64 = 0.3;
-/// A view is dropped when leaving it out multiplies the RMS by less than this.
-const LEAVE_ONE_OUT_GAIN: f64 = 0.7;
 /// Hand-eye starts of the joint fit closer than this to an earlier start are skipped.
 const DUPLICATE_START_DEG: f64 = 0.5;
 const DUPLICATE_START_MM: f64 = 5.0;
@@ -153,23 +148,6 @@ fn best_joint(
         .min_by(|a, b| a.0.rms_px.total_cmp(&b.0.rms_px))
 }
 
-fn observations(views: &[(usize, Vec<[f64; 2]>)], keep: impl Fn(usize) -> bool) -> Vec<CornerObs> {
-    let mut obs = Vec::new();
-    for (i, c) in views {
-        if !keep(*i) {
-            continue;
-        }
-        for (k, x) in c.iter().enumerate() {
-            obs.push(CornerObs {
-                view: *i,
-                corner: k,
-                x: *x,
-            });
-        }
-    }
-    obs
-}
-
 impl Stage for ClassicalStage {
     fn name(&self) -> &'static str {
         "classical"
@@ -221,43 +199,16 @@ impl Stage for ClassicalStage {
             .into());
         }
         // The order check needs board poses: calibrateCamera does not mind the order. A wrong
-        // detection (corners found out of their grid on a partly hidden board) spoils it for
-        // every view: such views go first, one at a time, by leave-one-out.
-        let first = loop {
-            let v: Vec<(usize, &[[f64; 2]])> =
-                views.iter().map(|(i, c)| (*i, c.as_slice())).collect();
-            let all = calibrate_camera(&board, size, &v, model)?;
-            if all.rms_px <= SUSPECT_RMS_PX || views.len() <= MIN_VIEWS {
-                break all;
-            }
-            let mut best: Option<(usize, f64)> = None;
-            for k in 0..v.len() {
-                let rest: Vec<(usize, &[[f64; 2]])> = v
-                    .iter()
-                    .enumerate()
-                    .filter(|(j, _)| *j != k)
-                    .map(|(_, x)| *x)
-                    .collect();
-                if let Ok(c) = calibrate_camera(&board, size, &rest, model) {
-                    if best.is_none_or(|b| c.rms_px < b.1) {
-                        best = Some((k, c.rms_px));
-                    }
-                }
-            }
-            match best {
-                Some((k, rms)) if rms < LEAVE_ONE_OUT_GAIN * all.rms_px => {
-                    let (i, _) = views.remove(k);
-                    dropped.push(Dropped {
-                        image: poses.frames[i].image.clone(),
-                        reason: format!(
-                            "corners inconsistent with the other views (calibrateCamera RMS {:.3} px with it, {rms:.3} px without)",
-                            all.rms_px
-                        ),
-                    });
-                }
-                _ => break all,
-            }
-        };
+        // detection spoils it for every view, so such views go first.
+        let (first, inconsistent) =
+            drop_inconsistent_views(&board, size, &mut views, model, MIN_VIEWS)?;
+        dropped.extend(inconsistent.iter().map(|d| Dropped {
+            image: poses.frames[d.image].image.clone(),
+            reason: format!(
+                "corners inconsistent with the other views (calibrateCamera RMS {:.3} px with it, {:.3} px without)",
+                d.rms_with_px, d.rms_without_px
+            ),
+        }));
         let used_poses: Vec<Rigid> = views.iter().map(|(i, _)| base_from_hand[*i]).collect();
         let check = check_order(&board, &used_poses, &first.cam_from_target);
         let mut reversed_images = Vec::new();
@@ -336,7 +287,7 @@ impl Stage for ClassicalStage {
             .iter()
             .map(|&m| hand_eye(m, &poses_used, &all.cam_from_target))
             .collect::<Result<_, _>>()?;
-        let obs = observations(&views, |_| true);
+        let obs = joint::observations(&views, |_| true);
         let (joint_fit, joint_start) =
             best_joint(&board, &all, &estimates, &base_from_hand, &obs, &hfb, model).ok_or(
                 ClassicalError::TooFewViews {
@@ -352,32 +303,22 @@ impl Stage for ClassicalStage {
             .filter(|(i, _)| !is_held_out(*i, every))
             .count();
         let holdout = if every >= 2 && train_views >= MIN_VIEWS && train_views < views.len() {
-            let train = observations(&views, |i| !is_held_out(i, every));
-            let f = joint::fit(
+            let joint::Holdout {
+                fit: f,
+                errors,
+                per_view_rms_px,
+            } = joint::holdout(
                 joint_fit.model.clone(),
                 &board.object_points(),
-                &train,
+                &views,
                 &hfb,
                 model,
-                false,
+                every,
             );
-            let object = board.object_points();
-            let mut errors = Vec::new();
-            let mut per_image = Vec::new();
-            for (i, c) in views.iter().filter(|(i, _)| is_held_out(*i, every)) {
-                let mut s = 0.0;
-                for (k, x) in c.iter().enumerate() {
-                    let e = joint::predict(&f.model, &hfb[*i], &object[k])
-                        .map(|p| ((p[0] - x[0]).powi(2) + (p[1] - x[1]).powi(2)).sqrt())
-                        .unwrap_or(f64::INFINITY);
-                    s += e * e;
-                    errors.push(e);
-                }
-                per_image.push((
-                    poses.frames[*i].image.clone(),
-                    (s / c.len().max(1) as f64).sqrt(),
-                ));
-            }
+            let per_image: Vec<(String, f64)> = per_view_rms_px
+                .into_iter()
+                .map(|(i, r)| (poses.frames[i].image.clone(), r))
+                .collect();
             Some(Holdout {
                 every,
                 train_images: views
