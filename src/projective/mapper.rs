@@ -14,7 +14,8 @@
 //!   the rest holds, Cauchy's loss as the view's mismatches are not filtered yet), whose cost
 //!   does not grow with the model; the trigger then judges the view after it.
 //! - Filtering ([`Model::filter`]): observations reprojecting worse than a bound are removed,
-//!   points left with fewer than two dropped.
+//!   points left with fewer than two dropped; after each adjustment, and optionally
+//!   (`filter_new_view`) for each new view as soon as it is registered.
 //! - Views that could not be resected are tried again whenever they see more reconstructed
 //!   points than when they failed (after an adjustment has triangulated more of the scene).
 //! - [`reconstruct`]: when a model stalls before it holds every view, further initial pairs are
@@ -62,6 +63,12 @@ pub struct ProjectiveOptions {
     /// wide-baseline sequence the local schedule can end in a projective model the robot
     /// motions do not fit (README, "Benchmarks", for the measurements).
     pub local_bundle_views: usize,
+    /// Filter a new view's observations (as the adjustments' filter does) as soon as it is
+    /// registered, so that its mismatches neither enter an adjustment nor set off the trigger.
+    /// Not the default: it lets views into the model that the unfiltered schedule leaves out,
+    /// and on a wide-baseline sequence those can spoil the model for the upgrade (README,
+    /// "Benchmarks", for the measurements).
+    pub filter_new_view: bool,
     /// The reconstruction is refused as planar when, distortion removed, a homography explains
     /// more than this share of the initial pair's matches (within 1 px). Lens distortion hides
     /// a plane from the match stage's homography test; here it is undone.
@@ -86,6 +93,7 @@ impl Default for ProjectiveOptions {
             bundle_trigger_ratio: 3.0,
             intermediate_iterations: 10,
             local_bundle_views: 0,
+            filter_new_view: false,
             planar_share: 0.9,
             initial_pairs: 5,
             bundle: BundleOptions::default(),
@@ -454,6 +462,11 @@ impl Model {
 
     /// Removes observations worse than `max_px`, and points left with fewer than two.
     pub fn filter(&mut self, max_px: f64) -> usize {
+        self.filter_views(max_px, |_| true)
+    }
+
+    /// [`Self::filter`] on the observations of the views `judge` accepts only.
+    pub fn filter_views(&mut self, max_px: f64, judge: impl Fn(usize) -> bool) -> usize {
         let t2 = max_px * max_px;
         let mut removed = 0;
         for t in 0..self.obs.len() {
@@ -461,8 +474,10 @@ impl Model {
             let before = self.obs[t].len();
             let (cams, d) = (&self.cams, &self.distortion);
             self.obs[t].retain(|o| match &cams[o.0] {
-                Some(p) => reprojection_errors(&[p], &[d.undistort(o.1)], &s)[0] <= t2,
-                None => true,
+                Some(p) if judge(o.0) => {
+                    reprojection_errors(&[p], &[d.undistort(o.1)], &s)[0] <= t2
+                }
+                _ => true,
             });
             removed += before - self.obs[t].len();
             if self.obs[t]
@@ -501,6 +516,11 @@ impl Model {
             bar.inc(1);
             let registered = self.registered();
             self.triangulate_new(o.max_reprojection_px * 2.0);
+            if o.filter_new_view {
+                // The resection's RANSAC kept the view's mismatches with points not yet in it
+                // and its threshold's stragglers: out before any adjustment meets them.
+                self.filter_views(o.max_reprojection_px * 2.0, |c| c == v);
+            }
             let grown = registered >= last_bundle + o.bundle_every
                 && registered as f64 >= last_bundle as f64 * o.bundle_growth;
             let local_schedule = o.local_bundle_views > 0;
@@ -801,7 +821,10 @@ mod tests {
         for k in 1..4 {
             m.obs[12][k].1[0] += 20.0;
         }
-        assert_eq!(m.filter(2.0), 6);
+        // A new view's filter judges that view's observations only: tracks 11 and 12 in
+        // view 2.
+        assert_eq!(m.filter_views(2.0, |c| c == 2), 2);
+        assert_eq!(m.filter(2.0), 4);
         assert!(m.obs[10].iter().all(|o| o.0 != 3) && m.obs[10].len() == 3);
         assert!(m.points[11].is_some() && m.obs[11].len() == 2);
         assert!(m.points[12].is_none());
