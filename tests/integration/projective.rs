@@ -190,17 +190,7 @@ fn a_planar_scene_stops_with_a_data_error_and_keeps_upstream() {
         ..Default::default()
     };
     let seq = render_sequence(&scene, &o).unwrap();
-    let images = d.path().join("images");
-    std::fs::create_dir_all(&images).unwrap();
-    for (img, name) in seq.images.iter().zip(&seq.truth.images) {
-        img.save(images.join(name)).unwrap();
-    }
-    let poses = d.path().join("poses.txt");
-    std::fs::write(
-        &poses,
-        armcal::poses::format_matrix_file(&seq.truth.base_from_hand_reported),
-    )
-    .unwrap();
+    let (images, poses) = common::write_sequence(&seq, d.path());
     let work = d.path().join("w");
     let err = common::run_pipeline(
         &images,
@@ -229,4 +219,55 @@ fn a_planar_scene_stops_with_a_data_error_and_keeps_upstream() {
     assert!(work.join("tracks/manifest.json").exists());
     assert!(work.join("init/manifest.json").exists());
     assert!(!work.join("projective/manifest.json").exists());
+}
+
+/// The accuracy bench's lab sequence of seed 3 (16 images, sensor noise 1 grey, robot noise
+/// 0.02 deg / 0.05 mm) with `config`: the calibration, or the error.
+fn lab_seed_3(config: Config) -> Result<armcal::pipeline::calibrate::CalibrationArtifact, String> {
+    use armcal::render::scene::{ChessboardSpec, SceneSpec, DEFAULT_SCENE, LAB_BOARD_JITTER_MM};
+    let mut scene = SceneSpec::from_toml(DEFAULT_SCENE).unwrap();
+    let board = ChessboardSpec::lab_table();
+    let c = board.centre();
+    scene.chessboard = Some(board);
+    let mut o = armcal::render::RenderOptions {
+        seed: 3,
+        images: 16,
+        noise_sigma: 1.0,
+        robot_noise_deg: 0.02,
+        robot_noise_mm: 0.05,
+        ..Default::default()
+    };
+    o.trajectory.target = [c[0], c[1], 0.0];
+    o.trajectory.target_jitter_mm = LAB_BOARD_JITTER_MM;
+    let seq = armcal::render::render_sequence(&scene, &o).unwrap();
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = common::write_sequence(&seq, d.path());
+    let mut config = config;
+    config.calibrate.holdout_every = 0;
+    let (ws, _) = common::run_pipeline(
+        &images,
+        &poses,
+        &d.path().join("w"),
+        config,
+        Some("calibrate"),
+    )
+    .map_err(|e| e.to_string())?;
+    let cal: armcal::pipeline::calibrate::CalibrationArtifact = ws
+        .read_json("calibrate", armcal::pipeline::calibrate::CALIBRATION_FILE)
+        .unwrap();
+    let t = seq.truth.camera.intrinsics;
+    let focal_pct = 100.0 * (cal.intrinsics.alpha_u / t.alpha_u - 1.0);
+    let pp_px = (cal.intrinsics.u0 - t.u0).hypot(cal.intrinsics.v0 - t.v0);
+    eprintln!("lab seed 3: alpha_u {focal_pct:+.3} %, principal point {pp_px:.2} px off the truth");
+    assert!(focal_pct.abs() < 0.1 && pp_px < 1.0, "{focal_pct} {pp_px}");
+    Ok(cal)
+}
+
+/// Two poorly resected views of the nearly planar table, registered between the intermediate
+/// adjustments, once led this sequence's projective model into a wrong minimum that the
+/// upgrade then refused; the trigger (an adjustment at once when a new view reprojects worse
+/// than `bundle_trigger_ratio` times the last one) keeps it right.
+#[test]
+fn the_trigger_keeps_a_badly_resected_view_from_spoiling_the_model() {
+    lab_seed_3(Config::default()).unwrap();
 }
