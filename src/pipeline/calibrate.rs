@@ -15,12 +15,11 @@ use crate::options::Config;
 use crate::runner::{Stage, StageContext, Workspace};
 use crate::Error;
 
-use super::features::{FeaturesArtifact, FEATURES_FILE};
-use super::motion::MOTION_FILE;
-use super::poses::{PosesArtifact, POSES_FILE};
-use super::projective::{ProjectiveArtifact, PROJECTIVE_FILE};
+use super::features::FeaturesArtifact;
+use super::poses::PosesArtifact;
+use super::projective::ProjectiveArtifact;
 use super::tracks::load_tracks;
-use super::upgrade::{UpgradeArtifact, POINTS_BASE_FILE, UPGRADE_FILE};
+use super::upgrade::{UpgradeArtifact, POINTS_BASE_FILE};
 
 pub const CALIBRATION_FILE: &str = "calibration.json";
 /// The fitted metric points: (track, x, y, z) in the robot-base frame, mm.
@@ -152,8 +151,8 @@ pub fn metric_problem(
     up: &UpgradeArtifact,
 ) -> Result<MetricProblem, Error> {
     let tracks = load_tracks(ws)?;
-    let proj: ProjectiveArtifact = ws.read_json("projective", PROJECTIVE_FILE)?;
-    let feats: FeaturesArtifact = ws.read_json("features", FEATURES_FILE)?;
+    let proj: ProjectiveArtifact = ws.read(&super::artifacts::PROJECTIVE)?;
+    let feats: FeaturesArtifact = ws.read(&super::artifacts::FEATURES)?;
     let (rows, n) = ws.read_npy::<f64>("upgrade", POINTS_BASE_FILE, 4)?;
     let mut points = Vec::with_capacity(n);
     let mut track_of_point = Vec::with_capacity(n);
@@ -253,10 +252,10 @@ impl Stage for CalibrateStage {
         crate::options::to_json("calibrate", &config.calibrate)
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
-        let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
-        let feats: FeaturesArtifact = ctx.ws.read_json("features", FEATURES_FILE)?;
-        let up: UpgradeArtifact = ctx.ws.read_json("upgrade", UPGRADE_FILE)?;
-        let motion: MotionReport = ctx.ws.read_json("motion", MOTION_FILE)?;
+        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
+        let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
+        let up: UpgradeArtifact = ctx.ws.read(&super::artifacts::UPGRADE)?;
+        let motion: MotionReport = ctx.ws.read(&super::artifacts::MOTION)?;
         let MetricProblem {
             mut model,
             mut obs,
@@ -492,7 +491,7 @@ impl Stage for CalibrateStage {
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let a: CalibrationArtifact = ws.read_json("calibrate", CALIBRATION_FILE)?;
+        let a: CalibrationArtifact = ws.read(&super::artifacts::CALIBRATION)?;
         let c = &a.intrinsics;
         let s = |k: &str| a.std_dev.get(k).copied().unwrap_or(0.0);
         let t = a.hand_eye.hand_from_cam_translation_mm;
@@ -580,7 +579,7 @@ pub struct FittedObs {
 }
 
 pub fn load_fitted(ws: &Workspace) -> Result<Fitted, Error> {
-    let calibration: CalibrationArtifact = ws.read_json("calibrate", CALIBRATION_FILE)?;
+    let calibration: CalibrationArtifact = ws.read(&super::artifacts::CALIBRATION)?;
     let (rows, n) = ws.read_npy::<f64>("calibrate", POINTS_FILE, 4)?;
     let camera = crate::geometry::Camera {
         width: calibration.image_width,

@@ -12,7 +12,7 @@ use crate::options::Config;
 use crate::runner::{Stage, StageContext, Workspace};
 use crate::Error;
 
-use super::poses::{PosesArtifact, POSES_FILE};
+use super::poses::PosesArtifact;
 
 pub const CORNERS_FILE: &str = "corners.json";
 
@@ -49,7 +49,7 @@ impl Stage for ChessboardStage {
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let board = ctx.config.classical.board()?;
-        let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
+        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let bar = ctx.bar("chessboard", "images", poses.frames.len() as u64);
         let results: Vec<Result<(ImageCorners, (u32, u32)), Error>> = poses
             .frames
@@ -93,7 +93,7 @@ impl Stage for ChessboardStage {
         Ok(serde_json::json!({ "images": art.images.len(), "found": found }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let a: CornersArtifact = ws.read_json("chessboard", CORNERS_FILE)?;
+        let a: CornersArtifact = ws.read(&super::artifacts::CORNERS)?;
         let missing: Vec<&str> = a
             .images
             .iter()

@@ -19,8 +19,8 @@ use crate::options::Config;
 use crate::runner::{Stage, StageContext, Workspace};
 use crate::Error;
 
-use super::chessboard::{CornersArtifact, CORNERS_FILE};
-use super::poses::{PosesArtifact, POSES_FILE};
+use super::chessboard::CornersArtifact;
+use super::poses::PosesArtifact;
 
 pub const CLASSICAL_FILE: &str = "classical.json";
 
@@ -165,8 +165,8 @@ impl Stage for ClassicalStage {
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let o = &ctx.config.classical;
-        let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
-        let found: CornersArtifact = ctx.ws.read_json("chessboard", CORNERS_FILE)?;
+        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
+        let found: CornersArtifact = ctx.ws.read(&super::artifacts::CORNERS)?;
         let board = found.board;
         let model = DistortionModel {
             tangential: ctx.config.calibrate.tangential,
@@ -367,7 +367,7 @@ impl Stage for ClassicalStage {
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let a: ClassicalArtifact = ws.read_json("classical", CLASSICAL_FILE)?;
+        let a: ClassicalArtifact = ws.read(&super::artifacts::CLASSICAL)?;
         let c = &a.all_views.intrinsics;
         let j = &a.joint.model.intrinsics;
         let mut lines = vec![

@@ -31,11 +31,11 @@ use crate::runner::{Stage, StageContext, Workspace};
 use crate::util::hash_file;
 use crate::Error;
 
-use super::calibrate::{metric_problem, CalibrationArtifact, MetricProblem, CALIBRATION_FILE};
-use super::chessboard::{CornersArtifact, CORNERS_FILE};
-use super::classical::{ClassicalArtifact, CLASSICAL_FILE};
-use super::poses::{PosesArtifact, POSES_FILE};
-use super::upgrade::{UpgradeArtifact, UPGRADE_FILE};
+use super::calibrate::{metric_problem, CalibrationArtifact, MetricProblem};
+use super::chessboard::CornersArtifact;
+use super::classical::ClassicalArtifact;
+use super::poses::PosesArtifact;
+use super::upgrade::UpgradeArtifact;
 
 pub const COMPARE_FILE: &str = "compare.json";
 pub const COMPARE_MARKDOWN: &str = "compare.md";
@@ -307,7 +307,7 @@ fn with_std(v: Option<f64>, s: Option<f64>, digits: usize) -> String {
 /// used (in the order it settled on), from calibrateCamera's board poses.
 fn board_checks(ws: &Workspace, c: &ClassicalArtifact, rows: &mut [Row]) -> Result<(), Error> {
     use rayon::prelude::*;
-    let found: CornersArtifact = ws.read_json("chessboard", CORNERS_FILE)?;
+    let found: CornersArtifact = ws.read(&super::artifacts::CORNERS)?;
     let object = c.board.object_points();
     let corners: Vec<Vec<[f64; 2]>> = c
         .all_views
@@ -467,12 +467,12 @@ pub fn markdown(a: &CompareArtifact) -> String {
 
 /// The comparison from what the stages wrote: a pure function of the artifacts.
 pub fn compare(ws: &Workspace, config: &Config) -> Result<CompareArtifact, Error> {
-    let poses: PosesArtifact = ws.read_json("poses", POSES_FILE)?;
-    let calib: CalibrationArtifact = ws.read_json("calibrate", CALIBRATION_FILE)?;
-    let up: UpgradeArtifact = ws.read_json("upgrade", UPGRADE_FILE)?;
+    let poses: PosesArtifact = ws.read(&super::artifacts::POSES)?;
+    let calib: CalibrationArtifact = ws.read(&super::artifacts::CALIBRATION)?;
+    let up: UpgradeArtifact = ws.read(&super::artifacts::UPGRADE)?;
     let classical: Option<ClassicalArtifact> = ws
         .manifest("classical")
-        .map(|_| ws.read_json("classical", CLASSICAL_FILE))
+        .map(|_| ws.read(&super::artifacts::CLASSICAL))
         .transpose()?;
     let gt_path = ground_truth_path(config);
     let truth: Option<GroundTruth> = match &gt_path {
@@ -639,7 +639,7 @@ impl Stage for CompareStage {
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let a: CompareArtifact = ws.read_json("compare", COMPARE_FILE)?;
+        let a: CompareArtifact = ws.read(&super::artifacts::COMPARE)?;
         let mut lines = vec![format!(
             "{} rows{}",
             a.rows.len(),

@@ -13,9 +13,9 @@ use crate::matching::descriptors::{match_brute_force, Descriptors, RatioTest};
 use crate::runner::{RunnerError, Workspace};
 use crate::Error;
 
-use super::features::{FeaturesArtifact, FEATURES_FILE};
-use super::matching::{PairsArtifact, MATCHES_FILE, PAIRS_FILE};
-use super::poses::{PosesArtifact, POSES_FILE};
+use super::features::FeaturesArtifact;
+use super::matching::{PairsArtifact, MATCHES_FILE};
+use super::poses::PosesArtifact;
 use super::tracks::load_tracks;
 
 /// Longest tracks drawn as patch mosaics.
@@ -73,8 +73,8 @@ fn image_index(poses: &PosesArtifact, key: &str) -> Result<usize, Error> {
 
 /// Keypoints (circle of their scale, line of their orientation) on every image.
 pub fn draw_features(ws: &Workspace) -> Result<Vec<PathBuf>, Error> {
-    let poses: PosesArtifact = ws.read_json("poses", POSES_FILE)?;
-    let feats: FeaturesArtifact = ws.read_json("features", FEATURES_FILE)?;
+    let poses: PosesArtifact = ws.read(&super::artifacts::POSES)?;
+    let feats: FeaturesArtifact = ws.read(&super::artifacts::FEATURES)?;
     let mut out = Vec::new();
     for (i, e) in feats.images.iter().enumerate() {
         let f = feats.load(ws, i)?;
@@ -99,9 +99,9 @@ pub fn draw_features(ws: &Workspace) -> Result<Vec<PathBuf>, Error> {
 /// One pair side by side: verified matches in green, the putative ones that failed
 /// verification in red.
 pub fn draw_match(ws: &Workspace, a: &str, b: &str, ratio: RatioTest) -> Result<PathBuf, Error> {
-    let poses: PosesArtifact = ws.read_json("poses", POSES_FILE)?;
-    let feats: FeaturesArtifact = ws.read_json("features", FEATURES_FILE)?;
-    let pairs: PairsArtifact = ws.read_json("match", PAIRS_FILE)?;
+    let poses: PosesArtifact = ws.read(&super::artifacts::POSES)?;
+    let feats: FeaturesArtifact = ws.read(&super::artifacts::FEATURES)?;
+    let pairs: PairsArtifact = ws.read(&super::artifacts::PAIRS)?;
     let (mut ia, mut ib) = (image_index(&poses, a)?, image_index(&poses, b)?);
     if ia > ib {
         std::mem::swap(&mut ia, &mut ib);
@@ -151,7 +151,7 @@ pub fn draw_match(ws: &Workspace, a: &str, b: &str, ratio: RatioTest) -> Result<
 /// Every image with its tracked points (cyan: length 2, green: longer), and mosaics of the
 /// patches around the longest tracks' positions, one row per track, one patch per image.
 pub fn draw_tracks(ws: &Workspace) -> Result<Vec<PathBuf>, Error> {
-    let poses: PosesArtifact = ws.read_json("poses", POSES_FILE)?;
+    let poses: PosesArtifact = ws.read(&super::artifacts::POSES)?;
     let tracks = load_tracks(ws)?;
     let grays: Vec<(Vec<u8>, u32, u32)> = (0..poses.frames.len())
         .map(|i| gray_image(&poses, i))

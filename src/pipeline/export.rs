@@ -21,7 +21,7 @@ use crate::runner::{Stage, StageContext};
 use crate::Error;
 
 use super::calibrate::{load_fitted, FittedObs};
-use super::poses::{PosesArtifact, POSES_FILE};
+use super::poses::PosesArtifact;
 use super::tracks::load_tracks;
 
 /// Frame names written into the URDF and ROS snippets (rename to your robot's).
@@ -70,7 +70,7 @@ impl Stage for ExportStage {
         Ok(serde_json::json!({ "max_reprojection_px": config.calibrate.max_reprojection_px }))
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
-        let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
+        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let fitted = load_fitted(ctx.ws)?;
         let cal = &fitted.calibration;
         let points = &fitted.points;
@@ -219,7 +219,7 @@ impl Stage for ExportStage {
         }))
     }
     fn verify(&self, ws: &crate::runner::Workspace) -> Result<Vec<String>, Error> {
-        let poses: PosesArtifact = ws.read_json("poses", POSES_FILE)?;
+        let poses: PosesArtifact = ws.read(&super::artifacts::POSES)?;
         let spaced = spaced_names(&poses);
         Ok(if spaced.is_empty() {
             Vec::new()

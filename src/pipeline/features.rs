@@ -15,7 +15,7 @@ use crate::util::hash_bytes;
 use crate::Error;
 use opencv::prelude::*;
 
-use super::poses::{PosesArtifact, POSES_FILE};
+use super::poses::PosesArtifact;
 
 pub const FEATURES_FILE: &str = "features.json";
 
@@ -79,7 +79,7 @@ impl Stage for FeaturesStage {
         crate::options::to_json("features", &config.features)
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
-        let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
+        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let options = &ctx.config.features;
         let options_key = hash_bytes(
             serde_json::to_string(options)
@@ -240,7 +240,7 @@ impl Stage for FeaturesStage {
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let a: FeaturesArtifact = ws.read_json("features", FEATURES_FILE)?;
+        let a: FeaturesArtifact = ws.read(&super::artifacts::FEATURES)?;
         Ok(a.warnings.iter().map(|w| format!("warning: {w}")).collect())
     }
 }

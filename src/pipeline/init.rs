@@ -11,7 +11,7 @@ use crate::runner::{Stage, StageContext, Workspace};
 use crate::util::npy::to_npy;
 use crate::Error;
 
-use super::matching::{PairsArtifact, PAIRS_FILE};
+use super::matching::PairsArtifact;
 use super::tracks::load_tracks;
 
 pub const INIT_FILE: &str = "init.json";
@@ -57,7 +57,7 @@ pub enum InitError {
 
 /// The stage's two-view reconstruction, as the mapper takes it.
 pub fn load_two_view(ws: &Workspace) -> Result<(InitArtifact, TwoView), Error> {
-    let init: InitArtifact = ws.read_json("init", INIT_FILE)?;
+    let init: InitArtifact = ws.read(&super::artifacts::INIT)?;
     let f = &init.fundamental;
     let tv = TwoView {
         a: init.a,
@@ -103,7 +103,7 @@ impl Stage for InitStage {
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let o = &ctx.config.init;
-        let pairs: PairsArtifact = ctx.ws.read_json("match", PAIRS_FILE)?;
+        let pairs: PairsArtifact = ctx.ws.read(&super::artifacts::PAIRS)?;
         let tracks = load_tracks(ctx.ws)?;
         let n = pairs.images.len();
         let verified: Vec<VerifiedPair> = pairs
@@ -147,9 +147,8 @@ impl Stage for InitStage {
                 ));
             }
             // Featureless images are the next thing to rule out.
-            let feats: super::features::FeaturesArtifact = ctx
-                .ws
-                .read_json("features", super::features::FEATURES_FILE)?;
+            let feats: super::features::FeaturesArtifact =
+                ctx.ws.read(&super::artifacts::FEATURES)?;
             let poor: Vec<&str> = feats
                 .images
                 .iter()

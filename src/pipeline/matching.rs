@@ -14,8 +14,8 @@ use crate::util::hash::mix;
 use crate::util::npy::to_npy;
 use crate::Error;
 
-use super::features::{FeaturesArtifact, FEATURES_FILE};
-use super::poses::{PosesArtifact, POSES_FILE};
+use super::features::FeaturesArtifact;
+use super::poses::PosesArtifact;
 
 pub const PAIRS_FILE: &str = "pairs.json";
 pub const MATCHES_FILE: &str = "matches.npy";
@@ -43,8 +43,8 @@ impl Stage for MatchStage {
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let o = &ctx.config.matching;
-        let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
-        let feats: FeaturesArtifact = ctx.ws.read_json("features", FEATURES_FILE)?;
+        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
+        let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
         let loaded: Vec<_> = (0..feats.images.len())
             .into_par_iter()
             .map(|i| feats.load(ctx.ws, i))

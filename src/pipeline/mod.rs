@@ -19,6 +19,7 @@
 //! - `chessboard`, `classical`, `compare`: the chessboard baselines and the comparison
 //!   table, where a board is given.
 
+pub mod artifacts;
 pub mod calibrate;
 pub mod chessboard;
 pub mod classical;

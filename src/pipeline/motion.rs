@@ -6,7 +6,7 @@ use crate::options::Config;
 use crate::runner::{Stage, StageContext, Workspace};
 use crate::Error;
 
-use super::poses::{PosesArtifact, POSES_FILE};
+use super::poses::PosesArtifact;
 
 pub const MOTION_FILE: &str = "motion.json";
 pub const MOTION_CSV: &str = "motion.csv";
@@ -24,7 +24,7 @@ impl Stage for MotionStage {
         crate::options::to_json("motion", &config.motion)
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
-        let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
+        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let hand: Vec<Rigid> = poses.frames.iter().map(|f| f.base_from_hand).collect();
         let report = motion::check(&hand, &ctx.config.motion);
         ctx.write(MOTION_CSV, report.to_csv().as_bytes())?;
@@ -37,7 +37,7 @@ impl Stage for MotionStage {
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let report: MotionReport = ws.read_json("motion", MOTION_FILE)?;
+        let report: MotionReport = ws.read(&super::artifacts::MOTION)?;
         match report.verdict {
             Verdict::Fail => Err(Error::DegenerateMotion {
                 summary: report.summary(),

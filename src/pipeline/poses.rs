@@ -160,7 +160,7 @@ impl Stage for PosesStage {
         }))
     }
     fn verify(&self, ws: &crate::runner::Workspace) -> Result<Vec<String>, Error> {
-        let a: PosesArtifact = ws.read_json("poses", POSES_FILE)?;
+        let a: PosesArtifact = ws.read(&super::artifacts::POSES)?;
         let spread = hand_spread_mm(&a.frames);
         Ok(if spread > WARN_HAND_SPREAD_MM {
             vec![format!("warning: the hand positions spread over {:.1} m, more than an arm's usual reach; check the pose file's length unit (--length-unit)", spread / 1000.0)]

@@ -18,7 +18,7 @@ use crate::Error;
 
 pub use crate::projective::mapper::ProjectiveOptions;
 
-use super::features::{FeaturesArtifact, FEATURES_FILE};
+use super::features::FeaturesArtifact;
 use super::init::load_two_view;
 use super::tracks::load_tracks;
 
@@ -129,7 +129,7 @@ impl Stage for ProjectiveStage {
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let o = &ctx.config.projective;
-        let feats: FeaturesArtifact = ctx.ws.read_json("features", FEATURES_FILE)?;
+        let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
         let (init, first) = load_two_view(ctx.ws)?;
         let tracks = load_tracks(ctx.ws)?;
         let n = feats.images.len();
@@ -298,7 +298,7 @@ impl Stage for ProjectiveStage {
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let a: ProjectiveArtifact = ws.read_json("projective", PROJECTIVE_FILE)?;
+        let a: ProjectiveArtifact = ws.read(&super::artifacts::PROJECTIVE)?;
         Ok(a.unregistered
             .iter()
             .map(|u| {

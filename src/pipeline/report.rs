@@ -122,11 +122,11 @@ impl Stage for ReportStage {
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let ws = ctx.ws;
-        let poses: PosesArtifact = ws.read_json("poses", POSES_FILE)?;
-        let motion: MotionReport = ws.read_json("motion", MOTION_FILE)?;
-        let stats: TrackStats = ws.read_json("tracks", TRACK_STATS_FILE)?;
-        let proj: ProjectiveArtifact = ws.read_json("projective", PROJECTIVE_FILE)?;
-        let up: UpgradeArtifact = ws.read_json("upgrade", UPGRADE_FILE)?;
+        let poses: PosesArtifact = ws.read(&super::artifacts::POSES)?;
+        let motion: MotionReport = ws.read(&super::artifacts::MOTION)?;
+        let stats: TrackStats = ws.read(&super::artifacts::TRACK_STATS)?;
+        let proj: ProjectiveArtifact = ws.read(&super::artifacts::PROJECTIVE)?;
+        let up: UpgradeArtifact = ws.read(&super::artifacts::UPGRADE)?;
         let fitted = load_fitted(ws)?;
         let cal = &fitted.calibration;
         let n = fitted.points.len();

@@ -14,9 +14,9 @@ use crate::Error;
 use opencv::prelude::*;
 use rayon::prelude::*;
 
-use super::features::{FeaturesArtifact, FEATURES_FILE};
-use super::matching::{PairsArtifact, MATCHES_FILE, PAIRS_FILE};
-use super::poses::{PosesArtifact, POSES_FILE};
+use super::features::FeaturesArtifact;
+use super::matching::{PairsArtifact, MATCHES_FILE};
+use super::poses::PosesArtifact;
 
 pub const TRACKS_FILE: &str = "tracks.npy";
 pub const POSITIONS_FILE: &str = "positions.npy";
@@ -99,8 +99,8 @@ impl Stage for TracksStage {
         crate::options::to_json("tracks", &config.tracks)
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
-        let feats: FeaturesArtifact = ctx.ws.read_json("features", FEATURES_FILE)?;
-        let pairs: PairsArtifact = ctx.ws.read_json("match", PAIRS_FILE)?;
+        let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
+        let pairs: PairsArtifact = ctx.ws.read(&super::artifacts::PAIRS)?;
         let (rows, n) = ctx.ws.read_npy::<u32>("match", MATCHES_FILE, 3)?;
         let matches: Vec<Match> = (0..n)
             .map(|k| {
@@ -122,7 +122,7 @@ impl Stage for TracksStage {
             .collect();
         let set = build_tracks(&positions, &matches, &ctx.config.tracks);
         let images: Vec<Image> = if ctx.config.tracks.refine.enabled {
-            let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
+            let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
             poses
                 .frames
                 .par_iter()
@@ -231,7 +231,7 @@ impl Stage for TracksStage {
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let s: TrackStats = ws.read_json("tracks", TRACK_STATS_FILE)?;
+        let s: TrackStats = ws.read(&super::artifacts::TRACK_STATS)?;
         Ok(s.weak_images
             .iter()
             .map(|n| {

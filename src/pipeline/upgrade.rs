@@ -17,9 +17,8 @@ use crate::upgrade::{decompose, observation_weights, solve_robust, Start};
 use crate::util::npy::to_npy;
 use crate::Error;
 
-use super::motion::MOTION_FILE;
-use super::poses::{PosesArtifact, POSES_FILE};
-use super::projective::{load_reconstruction, ProjectiveArtifact, PROJECTIVE_FILE, RESIDUALS_FILE};
+use super::poses::PosesArtifact;
+use super::projective::{load_reconstruction, ProjectiveArtifact, RESIDUALS_FILE};
 use super::tracks::load_tracks;
 
 pub const UPGRADE_FILE: &str = "upgrade.json";
@@ -110,14 +109,14 @@ impl Stage for UpgradeStage {
         crate::options::to_json("upgrade", &config.upgrade)
     }
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
-        let motion: MotionReport = ctx.ws.read_json("motion", MOTION_FILE)?;
+        let motion: MotionReport = ctx.ws.read(&super::artifacts::MOTION)?;
         if motion.verdict == Verdict::Fail {
             return Err(Error::DegenerateMotion {
                 summary: motion.summary(),
             });
         }
-        let poses: PosesArtifact = ctx.ws.read_json("poses", POSES_FILE)?;
-        let proj: ProjectiveArtifact = ctx.ws.read_json("projective", PROJECTIVE_FILE)?;
+        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
+        let proj: ProjectiveArtifact = ctx.ws.read(&super::artifacts::PROJECTIVE)?;
         let (cams, points) = load_reconstruction(ctx.ws)?;
         let ids: Vec<usize> = (0..cams.len()).filter(|&i| cams[i].is_some()).collect();
         let reference = ids[0];
@@ -335,7 +334,7 @@ impl Stage for UpgradeStage {
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let a: UpgradeArtifact = ws.read_json("upgrade", UPGRADE_FILE)?;
+        let a: UpgradeArtifact = ws.read(&super::artifacts::UPGRADE)?;
         let c = &a.intrinsics;
         let mut out = vec![format!(
             "alpha_u {:.2}  alpha_v {:.2}  alpha_u/alpha_v {:.4}  r {:.2}  u0 {:.2}  v0 {:.2}  (px); metric reprojection RMS {:.3} px",

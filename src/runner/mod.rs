@@ -348,6 +348,11 @@ impl Workspace {
     }
 
     /// Reads and parses a JSON artifact of a done stage.
+    /// Reads and parses the JSON artifact `artifact` names (see [`JsonArtifact`]).
+    pub fn read<T: DeserializeOwned>(&self, artifact: &JsonArtifact<T>) -> Result<T, RunnerError> {
+        self.read_json(artifact.stage, artifact.file)
+    }
+
     pub fn read_json<T: DeserializeOwned>(
         &self,
         stage: &str,
@@ -644,6 +649,25 @@ fn remove_leftovers(dir: &Path, outputs: &BTreeMap<String, String>) {
             {
                 let _ = std::fs::remove_file(e.path());
             }
+        }
+    }
+}
+
+/// A stage's JSON artifact as a typed handle: the stage that writes it, its file, and the
+/// type it parses to, so that a read names neither by a string of its own nor a type by hand
+/// (the pipeline's table of them: `pipeline::artifacts`).
+pub struct JsonArtifact<T> {
+    pub stage: &'static str,
+    pub file: &'static str,
+    kind: std::marker::PhantomData<fn() -> T>,
+}
+
+impl<T> JsonArtifact<T> {
+    pub const fn new(stage: &'static str, file: &'static str) -> Self {
+        JsonArtifact {
+            stage,
+            file,
+            kind: std::marker::PhantomData,
         }
     }
 }

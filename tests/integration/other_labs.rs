@@ -9,8 +9,8 @@ use crate::common;
 use std::path::{Path, PathBuf};
 
 use armcal::options::Config;
-use armcal::pipeline::calibrate::{CalibrationArtifact, CALIBRATION_FILE};
-use armcal::pipeline::projective::{ProjectiveArtifact, PROJECTIVE_FILE};
+use armcal::pipeline::calibrate::CalibrationArtifact;
+use armcal::pipeline::projective::ProjectiveArtifact;
 use armcal::poses::{Direction, LengthUnit, PoseFormat};
 
 fn data_set(name: &str, test: &str) -> Option<PathBuf> {
@@ -40,8 +40,8 @@ fn calibrate(
     let (ws, _) = common::run_pipeline(images, poses, work, config(), Some("calibrate"))
         .unwrap_or_else(|e| panic!("{}: {e}", images.display()));
     (
-        ws.read_json("calibrate", CALIBRATION_FILE).unwrap(),
-        ws.read_json("projective", PROJECTIVE_FILE).unwrap(),
+        ws.read(&armcal::pipeline::artifacts::CALIBRATION).unwrap(),
+        ws.read(&armcal::pipeline::artifacts::PROJECTIVE).unwrap(),
     )
 }
 

@@ -4,7 +4,7 @@
 use crate::common;
 
 use armcal::options::Config;
-use armcal::pipeline::projective::{load_reconstruction, ProjectiveArtifact, PROJECTIVE_FILE};
+use armcal::pipeline::projective::{load_reconstruction, ProjectiveArtifact};
 use armcal::pipeline::tracks::load_tracks;
 use nalgebra::{DMatrix, Matrix3x4, Matrix4, Point2, Point3, Vector4};
 
@@ -53,7 +53,7 @@ fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
     let ws = &common::sample_run().ws;
     let truth = common::sample_truth();
     let cam_from_base = common::true_cam_from_base(&truth);
-    let art: ProjectiveArtifact = ws.read_json("projective", PROJECTIVE_FILE).unwrap();
+    let art: ProjectiveArtifact = ws.read(&armcal::pipeline::artifacts::PROJECTIVE).unwrap();
     assert!(art.registered.iter().all(|r| *r), "{:?}", art.unregistered);
     let (cams, points) = load_reconstruction(&ws).unwrap();
     let tracks = load_tracks(&ws).unwrap();
@@ -148,7 +148,7 @@ fn tabb1_reconstructs_all_views_below_half_a_pixel() {
         return;
     };
     let ws = &run.ws;
-    let art: ProjectiveArtifact = ws.read_json("projective", PROJECTIVE_FILE).unwrap();
+    let art: ProjectiveArtifact = ws.read(&armcal::pipeline::artifacts::PROJECTIVE).unwrap();
     eprintln!(
         "tabb1: {} views, {} points, RMS {:.3} px, distortion corrects up to {:.1} px",
         art.registered.iter().filter(|r| **r).count(),
@@ -252,9 +252,8 @@ fn lab_seed_3(config: Config) -> Result<armcal::pipeline::calibrate::Calibration
         Some("calibrate"),
     )
     .map_err(|e| e.to_string())?;
-    let cal: armcal::pipeline::calibrate::CalibrationArtifact = ws
-        .read_json("calibrate", armcal::pipeline::calibrate::CALIBRATION_FILE)
-        .unwrap();
+    let cal: armcal::pipeline::calibrate::CalibrationArtifact =
+        ws.read(&armcal::pipeline::artifacts::CALIBRATION).unwrap();
     let t = seq.truth.camera.intrinsics;
     let focal_pct = 100.0 * (cal.intrinsics.alpha_u / t.alpha_u - 1.0);
     let pp_px = (cal.intrinsics.u0 - t.u0).hypot(cal.intrinsics.v0 - t.v0);

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use armcal::options::Config;
-use armcal::pipeline::compare::{markdown, CompareArtifact, Row, COMPARE_FILE};
+use armcal::pipeline::compare::{markdown, CompareArtifact, Row};
 use armcal::pipeline::{self, RunRequest};
 use armcal::poses::Direction;
 use armcal::render::scene::{ChessboardSpec, SceneSpec, DEFAULT_SCENE, LAB_BOARD_JITTER_MM};
@@ -175,7 +175,7 @@ fn one_in(
     if armcal_ok.is_err() {
         // The comparison needs armcal's calibration: the classical figures from its artifact.
         let c: armcal::pipeline::classical::ClassicalArtifact =
-            ws.read_json("classical", armcal::pipeline::classical::CLASSICAL_FILE)?;
+            ws.read(&armcal::pipeline::artifacts::CLASSICAL)?;
         let t = &seq.truth;
         let j = &c.joint.model;
         let focal = 100.0
@@ -197,7 +197,7 @@ fn one_in(
         return Ok(([f64::NAN; 5], [focal, pp, rot, tr, h], c.images.len()));
     }
     pipeline::run(&ws, &cfg, &target("compare"), &mut |_| {})?;
-    let cmp: CompareArtifact = ws.read_json("compare", COMPARE_FILE)?;
+    let cmp: CompareArtifact = ws.read(&armcal::pipeline::artifacts::COMPARE)?;
     let views = cmp
         .rows
         .iter()
@@ -289,7 +289,7 @@ pub fn accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
             ..Default::default()
         };
         pipeline::run(&ws, &cfg, &req, &mut |_| {})?;
-        let cmp: CompareArtifact = ws.read_json("compare", COMPARE_FILE)?;
+        let cmp: CompareArtifact = ws.read(&armcal::pipeline::artifacts::COMPARE)?;
         println!("\n{}: armcal beside the classical rows\n", dir.display());
         println!("{}", markdown(&cmp));
     }
@@ -439,7 +439,7 @@ fn sigma_run(
     };
     pipeline::run(&ws, &cfg, &req, &mut |_| {})?;
     let cal: armcal::pipeline::calibrate::CalibrationArtifact =
-        ws.read_json("calibrate", armcal::pipeline::calibrate::CALIBRATION_FILE)?;
+        ws.read(&armcal::pipeline::artifacts::CALIBRATION)?;
     let n = cal
         .fit
         .noise

@@ -26,8 +26,8 @@ use anyhow::Context;
 use armcal::features::FeatureOptions;
 use armcal::matching::descriptors::{match_brute_force, Descriptors, KdTreeMatcher, RatioTest};
 use armcal::options::Config;
-use armcal::pipeline::features::{FeaturesArtifact, FEATURES_FILE};
-use armcal::pipeline::matching::{PairsArtifact, PAIRS_FILE};
+use armcal::pipeline::features::FeaturesArtifact;
+use armcal::pipeline::matching::PairsArtifact;
 use armcal::pipeline::{self, RunRequest};
 use armcal::poses::Direction;
 use armcal::runner::Workspace;
@@ -191,10 +191,10 @@ fn frontend(d: &Data) -> anyhow::Result<()> {
         best_t = best_t.min(wall(&ws, "tracks"));
     }
     let ws = Workspace::new(dir.path());
-    let feats: FeaturesArtifact = ws.read_json("features", FEATURES_FILE)?;
+    let feats: FeaturesArtifact = ws.read(&armcal::pipeline::artifacts::FEATURES)?;
     let ours: usize = feats.images.iter().map(|e| e.count).sum();
     let stats: armcal::pipeline::tracks::TrackStats =
-        ws.read_json("tracks", armcal::pipeline::tracks::TRACK_STATS_FILE)?;
+        ws.read(&armcal::pipeline::artifacts::TRACK_STATS)?;
     println!(
         "front end on {} ({} images), {threads} threads, best of {}",
         c.inputs.images.display(),
@@ -264,8 +264,8 @@ fn matchers(d: &Data) -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
     let ws = Workspace::new(dir.path());
     run_until(&ws, &c, "match", &[])?;
-    let feats: FeaturesArtifact = ws.read_json("features", FEATURES_FILE)?;
-    let pairs: PairsArtifact = ws.read_json("match", PAIRS_FILE)?;
+    let feats: FeaturesArtifact = ws.read(&armcal::pipeline::artifacts::FEATURES)?;
+    let pairs: PairsArtifact = ws.read(&armcal::pipeline::artifacts::PAIRS)?;
     let chosen: Vec<(usize, usize)> = pairs
         .pairs
         .iter()
@@ -732,7 +732,7 @@ fn cholesky(a: &CholeskyArgs) -> anyhow::Result<()> {
 /// Renders one sequence, runs the whole pipeline, returns the errors against the truth:
 /// (feature RMS px, focal %, pp px, hand-eye deg, hand-eye mm, focal std %, reprojection RMS).
 fn sweep_one(seed: u64, sensor: f64, robot_deg: f64, robot_mm: f64) -> anyhow::Result<[f64; 7]> {
-    use armcal::pipeline::calibrate::{CalibrationArtifact, CALIBRATION_FILE};
+    use armcal::pipeline::calibrate::CalibrationArtifact;
     use armcal::render::scene::{SceneSpec, DEFAULT_SCENE};
     use armcal::render::{render_sequence, RenderOptions};
     let scene = SceneSpec::from_toml(DEFAULT_SCENE).map_err(anyhow::Error::msg)?;
@@ -754,8 +754,8 @@ fn sweep_one(seed: u64, sensor: f64, robot_deg: f64, robot_mm: f64) -> anyhow::R
     let ws = Workspace::new(dir.path().join("w"));
     pipeline::run(&ws, &c, &RunRequest::default(), &mut |_| {})?;
     let proj: armcal::pipeline::projective::ProjectiveArtifact =
-        ws.read_json("projective", armcal::pipeline::projective::PROJECTIVE_FILE)?;
-    let a: CalibrationArtifact = ws.read_json("calibrate", CALIBRATION_FILE)?;
+        ws.read(&armcal::pipeline::artifacts::PROJECTIVE)?;
+    let a: CalibrationArtifact = ws.read(&armcal::pipeline::artifacts::CALIBRATION)?;
     let t = seq.truth.camera.intrinsics;
     let i = a.intrinsics;
     let focal =
