@@ -63,15 +63,22 @@ pub enum OptionsError {
     Store { what: &'static str, message: String },
 }
 
+impl OptionsError {
+    /// The error of storing the options `what`, from a serialiser's error.
+    pub fn store<E: std::fmt::Display>(what: &'static str) -> impl Fn(E) -> OptionsError {
+        move |e| OptionsError::Store {
+            what,
+            message: e.to_string(),
+        }
+    }
+}
+
 /// `value` as JSON, for a manifest's options; `what` names it in the error.
 pub fn to_json<T: Serialize>(
     what: &'static str,
     value: &T,
 ) -> Result<serde_json::Value, OptionsError> {
-    serde_json::to_value(value).map_err(|e| OptionsError::Store {
-        what,
-        message: e.to_string(),
-    })
+    serde_json::to_value(value).map_err(OptionsError::store(what))
 }
 
 impl Config {
@@ -123,10 +130,7 @@ impl Config {
     }
 
     pub fn to_toml(&self) -> Result<String, OptionsError> {
-        toml::to_string_pretty(self).map_err(|e| OptionsError::Store {
-            what: "config.toml",
-            message: e.to_string(),
-        })
+        toml::to_string_pretty(self).map_err(OptionsError::store("config.toml"))
     }
 
     pub fn validate(&self) -> Result<(), OptionsError> {

@@ -83,10 +83,7 @@ impl Stage for FeaturesStage {
         let options = &ctx.config.features;
         let options_key = hash_bytes(
             serde_json::to_string(options)
-                .map_err(|e| crate::options::OptionsError::Store {
-                    what: "features",
-                    message: e.to_string(),
-                })?
+                .map_err(crate::options::OptionsError::store("features"))?
                 .as_bytes(),
         );
         // Every image's size from its header first (PNG), so that a mismatched or oversized

@@ -154,6 +154,32 @@ pub struct Sequence {
     pub truth: GroundTruth,
 }
 
+impl Sequence {
+    /// Writes the sequence into `dir` as the pipeline reads it: `images/` (PNG), `poses.txt`
+    /// (the reported poses, base_from_hand, mm, a matrix file) and `ground_truth.json` beside
+    /// it; returns the images folder and the pose file.
+    pub fn write(
+        &self,
+        dir: &std::path::Path,
+    ) -> std::io::Result<(std::path::PathBuf, std::path::PathBuf)> {
+        let images = dir.join("images");
+        std::fs::create_dir_all(&images)?;
+        for (img, name) in self.images.iter().zip(&self.truth.images) {
+            img.save(images.join(name)).map_err(std::io::Error::other)?;
+        }
+        let poses = dir.join("poses.txt");
+        std::fs::write(
+            &poses,
+            crate::poses::format_matrix_file(&self.truth.base_from_hand_reported),
+        )?;
+        std::fs::write(
+            dir.join("ground_truth.json"),
+            serde_json::to_vec(&self.truth).map_err(std::io::Error::other)?,
+        )?;
+        Ok((images, poses))
+    }
+}
+
 /// Ray directions (x, y, 1) in camera coordinates for every sub-sample of every pixel,
 /// row-major, `n * n` per pixel; NaN where the lens model cannot be inverted.
 pub fn sample_rays(camera: &Camera, n: u32) -> Vec<[f64; 2]> {
@@ -320,6 +346,34 @@ pub fn render_sequence(spec: &SceneSpec, options: &RenderOptions) -> Result<Sequ
             options: options.clone(),
         },
     })
+}
+
+/// The lab scene ([`scene::DEFAULT_SCENE`]) with its chessboard on the table
+/// ([`scene::ChessboardSpec::lab_table`]) and the cameras aimed at the board (jittered by
+/// [`scene::LAB_BOARD_JITTER_MM`]): `images` views of seed `seed`, with sensor noise
+/// `sensor_noise` (grey levels) and robot noise in deg and mm. The accuracy bench's sequences.
+pub fn lab_board_sequence(
+    seed: u64,
+    images: usize,
+    sensor_noise: f64,
+    robot_noise_deg: f64,
+    robot_noise_mm: f64,
+) -> Result<(Sequence, scene::ChessboardSpec), String> {
+    let mut spec = SceneSpec::from_toml(scene::DEFAULT_SCENE)?;
+    let board = scene::ChessboardSpec::lab_table();
+    let c = board.centre();
+    spec.chessboard = Some(board.clone());
+    let mut o = RenderOptions {
+        seed,
+        images,
+        noise_sigma: sensor_noise,
+        robot_noise_deg,
+        robot_noise_mm,
+        ..Default::default()
+    };
+    o.trajectory.target = [c[0], c[1], 0.0];
+    o.trajectory.target_jitter_mm = scene::LAB_BOARD_JITTER_MM;
+    Ok((render_sequence(&spec, &o)?, board))
 }
 
 /// File name of image `i` of a rendered sequence.

@@ -224,22 +224,7 @@ fn a_planar_scene_stops_with_a_data_error_and_keeps_upstream() {
 /// The accuracy bench's lab sequence of seed 3 (16 images, sensor noise 1 grey, robot noise
 /// 0.02 deg / 0.05 mm) with `config`: the calibration, or the error.
 fn lab_seed_3(config: Config) -> Result<armcal::pipeline::calibrate::CalibrationArtifact, String> {
-    use armcal::render::scene::{ChessboardSpec, SceneSpec, DEFAULT_SCENE, LAB_BOARD_JITTER_MM};
-    let mut scene = SceneSpec::from_toml(DEFAULT_SCENE).unwrap();
-    let board = ChessboardSpec::lab_table();
-    let c = board.centre();
-    scene.chessboard = Some(board);
-    let mut o = armcal::render::RenderOptions {
-        seed: 3,
-        images: 16,
-        noise_sigma: 1.0,
-        robot_noise_deg: 0.02,
-        robot_noise_mm: 0.05,
-        ..Default::default()
-    };
-    o.trajectory.target = [c[0], c[1], 0.0];
-    o.trajectory.target_jitter_mm = LAB_BOARD_JITTER_MM;
-    let seq = armcal::render::render_sequence(&scene, &o).unwrap();
+    let (seq, _) = armcal::render::lab_board_sequence(3, 16, 1.0, 0.02, 0.05).unwrap();
     let d = tempfile::tempdir().unwrap();
     let (images, poses) = common::write_sequence(&seq, d.path());
     let mut config = config;

@@ -10,8 +10,7 @@ use armcal::options::Config;
 use armcal::pipeline::compare::{markdown, CompareArtifact, Row};
 use armcal::pipeline::{self, RunRequest};
 use armcal::poses::Direction;
-use armcal::render::scene::{ChessboardSpec, SceneSpec, DEFAULT_SCENE, LAB_BOARD_JITTER_MM};
-use armcal::render::{render_sequence, RenderOptions};
+use armcal::render::scene::ChessboardSpec;
 use armcal::runner::Workspace;
 
 #[derive(clap::Args)]
@@ -48,20 +47,7 @@ pub fn write_sequence(
     seq: &armcal::render::Sequence,
 ) -> anyhow::Result<(tempfile::TempDir, PathBuf, PathBuf)> {
     let dir = tempfile::tempdir()?;
-    let images = dir.path().join("images");
-    std::fs::create_dir_all(&images)?;
-    for (img, name) in seq.images.iter().zip(&seq.truth.images) {
-        img.save(images.join(name))?;
-    }
-    let poses = dir.path().join("poses.txt");
-    std::fs::write(
-        &poses,
-        armcal::poses::format_matrix_file(&seq.truth.base_from_hand_reported),
-    )?;
-    std::fs::write(
-        dir.path().join("ground_truth.json"),
-        serde_json::to_vec(&seq.truth)?,
-    )?;
+    let (images, poses) = seq.write(dir.path())?;
     Ok((dir, images, poses))
 }
 
@@ -93,33 +79,6 @@ fn errors(cmp: &CompareArtifact, label: &str, holdout: &str) -> Errors {
     ]
 }
 
-/// The lab scene with the board on its table, rendered with the cameras aimed at the board:
-/// the sequence and the board.
-fn lab_sequence(
-    seed: u64,
-    sensor: f64,
-    robot_deg: f64,
-    robot_mm: f64,
-    count: usize,
-) -> anyhow::Result<(armcal::render::Sequence, ChessboardSpec)> {
-    let mut scene = SceneSpec::from_toml(DEFAULT_SCENE).map_err(anyhow::Error::msg)?;
-    let board = ChessboardSpec::lab_table();
-    let c = board.centre();
-    scene.chessboard = Some(board.clone());
-    let mut o = RenderOptions {
-        seed,
-        images: count,
-        noise_sigma: sensor,
-        robot_noise_deg: robot_deg,
-        robot_noise_mm: robot_mm,
-        ..Default::default()
-    };
-    o.trajectory.target = [c[0], c[1], 0.0];
-    o.trajectory.target_jitter_mm = LAB_BOARD_JITTER_MM;
-    let seq = render_sequence(&scene, &o).map_err(anyhow::Error::msg)?;
-    Ok((seq, board))
-}
-
 fn one(
     seed: u64,
     sensor: f64,
@@ -128,7 +87,8 @@ fn one(
     count: usize,
     keep: bool,
 ) -> anyhow::Result<(Errors, Errors, usize)> {
-    let (seq, board) = lab_sequence(seed, sensor, robot_deg, robot_mm, count)?;
+    let (seq, board) = armcal::render::lab_board_sequence(seed, count, sensor, robot_deg, robot_mm)
+        .map_err(anyhow::Error::msg)?;
     let (dir, images, poses) = write_sequence(&seq)?;
     let result = one_in(&seq, &board, &dir, images, poses);
     if keep {
@@ -425,7 +385,8 @@ fn sigma_run(
     count: usize,
     base: &Config,
 ) -> anyhow::Result<(Vec<f64>, [f64; 2])> {
-    let (seq, _) = lab_sequence(seed, sensor, robot_deg, robot_mm, count)?;
+    let (seq, _) = armcal::render::lab_board_sequence(seed, count, sensor, robot_deg, robot_mm)
+        .map_err(anyhow::Error::msg)?;
     let (dir, images, poses) = write_sequence(&seq)?;
     let mut cfg = base.clone();
     cfg.inputs.images = images;

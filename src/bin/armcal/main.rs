@@ -48,6 +48,16 @@ fn load_work_config(work: &Path) -> anyhow::Result<Config> {
     Ok(Config::from_toml_file(&path)?)
 }
 
+/// The options a work directory keeps; `None` where it keeps none yet (a new one). Options
+/// that do not read are an error, not the defaults.
+fn kept_work_config(work: &Path) -> anyhow::Result<Option<Config>> {
+    if work.join(WORK_CONFIG).exists() {
+        Ok(Some(load_work_config(work)?))
+    } else {
+        Ok(None)
+    }
+}
+
 fn save_work_config(work: &Path, config: &Config) -> anyhow::Result<()> {
     armcal::util::write_atomic(&work.join(WORK_CONFIG), config.to_toml()?.as_bytes())?;
     Ok(())
@@ -63,10 +73,10 @@ fn real_main(cli: Cli, ui: &Ui) -> anyhow::Result<()> {
             };
             // A work directory keeps its options: flags and a config file change only the
             // keys they set, unless --defaults starts afresh.
-            let kept = if a.defaults || !work.join(WORK_CONFIG).exists() {
+            let kept = if a.defaults {
                 None
             } else {
-                Some(load_work_config(&work)?)
+                kept_work_config(&work)?
             };
             let mut config = a.options.apply(kept.clone().unwrap_or_default())?;
             config.inputs.images = images;
@@ -121,13 +131,10 @@ fn real_main(cli: Cli, ui: &Ui) -> anyhow::Result<()> {
                 Some(w) => w.clone(),
                 None => default_work_dir(&absolute(&a.images)?),
             };
-            // A new work directory starts from the defaults; an existing one's options must read.
-            let base = if work.join(WORK_CONFIG).exists() {
-                load_work_config(&work)?
-            } else {
-                Config::default()
-            };
-            let mut config = a.options.apply(base)?;
+            // A new work directory starts from the defaults.
+            let mut config = a
+                .options
+                .apply(kept_work_config(&work)?.unwrap_or_default())?;
             config.inputs.images = absolute(&a.images)?;
             config.inputs.poses = absolute(&a.poses)?;
             config.classical.board = Some(a.board.clone());

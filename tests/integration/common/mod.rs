@@ -146,19 +146,8 @@ pub fn tabb1_run(test: &str) -> Option<&'static SharedRun> {
     }))
 }
 
-/// Writes a rendered sequence into `dir` (images/ and poses.txt, the reported poses as a
-/// matrix file); returns the two paths.
+/// Writes a rendered sequence into `dir` ([`armcal::render::Sequence::write`]); returns the
+/// images folder and the pose file.
 pub fn write_sequence(seq: &armcal::render::Sequence, dir: &std::path::Path) -> (PathBuf, PathBuf) {
-    let images = dir.join("images");
-    std::fs::create_dir_all(&images).unwrap();
-    for (img, name) in seq.images.iter().zip(&seq.truth.images) {
-        img.save(images.join(name)).unwrap();
-    }
-    let poses = dir.join("poses.txt");
-    std::fs::write(
-        &poses,
-        armcal::poses::format_matrix_file(&seq.truth.base_from_hand_reported),
-    )
-    .unwrap();
-    (images, poses)
+    seq.write(dir).unwrap()
 }
