@@ -191,7 +191,7 @@ impl Stage for UpgradeStage {
             }
             if sol.rms > MAX_EQUATION_RMS {
                 failed.push(format!(
-                    "the self-calibration equations (eq. 6) are left with an RMS residual of {:.4} over {} views (accepted up to {MAX_EQUATION_RMS}; {} views were left out as outliers, at most a third may be)",
+                    "the self-calibration equations (eq. 6) are left with an RMS residual of {:.4} over {} views (accepted up to {MAX_EQUATION_RMS}; {} views were left out as outliers, fewer than half may be)",
                     sol.rms,
                     robust.kept.len(),
                     robust.outliers.len()

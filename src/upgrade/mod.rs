@@ -311,6 +311,44 @@ fn image_normalisation(width: u32, height: u32) -> Matrix3<f64> {
     )
 }
 
+/// Eq. 6 in normalised coordinates: image coordinates by T (Hartley), translations in units of
+/// their mean length l (B~ = D B D^-1, Y = Y~ D, D = diag(1, 1, 1, l)).
+struct Normalised {
+    t: Matrix3<f64>,
+    nn: Vec<Matrix3x4<f64>>,
+    bs: Vec<Matrix4<f64>>,
+    l: f64,
+    d: Matrix4<f64>,
+    dinv: Matrix4<f64>,
+}
+
+impl Normalised {
+    fn new(n: &[Matrix3x4<f64>], hand_from_ref: &[Rigid], width: u32, height: u32) -> Self {
+        let t = image_normalisation(width, height);
+        let nn: Vec<Matrix3x4<f64>> = n.iter().map(|p| normalised(&(t * p))).collect();
+        let l = (hand_from_ref
+            .iter()
+            .map(|b| b.translation.vector.norm())
+            .sum::<f64>()
+            / (hand_from_ref.len().max(2) - 1) as f64)
+            .max(1e-9);
+        let d = Matrix4::from_diagonal(&nalgebra::Vector4::new(1.0, 1.0, 1.0, l));
+        let dinv = Matrix4::from_diagonal(&nalgebra::Vector4::new(1.0, 1.0, 1.0, 1.0 / l));
+        let bs: Vec<Matrix4<f64>> = hand_from_ref
+            .iter()
+            .map(|b| d * b.to_homogeneous() * dinv)
+            .collect();
+        Normalised {
+            t,
+            nn,
+            bs,
+            l,
+            d,
+            dinv,
+        }
+    }
+}
+
 /// Solves eq. 6 for Y_1. `n`: the projective cameras of the views; `hand_from_ref[i]` =
 /// B_1i = hand_i_from_hand_ref (mm); `reference`: the index of position 1; `width, height`:
 /// the image size (for the normalisation and the default focal length); `weights[i]`: the
@@ -330,21 +368,14 @@ pub fn solve(
     o: &UpgradeOptions,
 ) -> Option<Solution> {
     let w = weights;
-    let t = image_normalisation(width, height);
-    let nn: Vec<Matrix3x4<f64>> = n.iter().map(|p| normalised(&(t * p))).collect();
-    // Translations in units of their mean length.
-    let l = (hand_from_ref
-        .iter()
-        .map(|b| b.translation.vector.norm())
-        .sum::<f64>()
-        / (hand_from_ref.len().max(2) - 1) as f64)
-        .max(1e-9);
-    let d = Matrix4::from_diagonal(&nalgebra::Vector4::new(1.0, 1.0, 1.0, l));
-    let dinv = Matrix4::from_diagonal(&nalgebra::Vector4::new(1.0, 1.0, 1.0, 1.0 / l));
-    let bs: Vec<Matrix4<f64>> = hand_from_ref
-        .iter()
-        .map(|b| d * b.to_homogeneous() * dinv)
-        .collect();
+    let Normalised {
+        t,
+        nn,
+        bs,
+        l,
+        d,
+        dinv: _,
+    } = Normalised::new(n, hand_from_ref, width, height);
     let side = width.max(height) as f64;
     let focals: Vec<f64> = if o.focal_guess_px > 0.0 {
         vec![o.focal_guess_px]
@@ -458,9 +489,12 @@ pub const OUTLIER_VIEW_RATIO: f64 = 4.0;
 /// ... provided it also exceeds this floor: below it a view agrees with the robot motion to
 /// the level of image noise (the sample's and tabb1's views: 1e-4 to 1e-3).
 pub const OUTLIER_VIEW_FLOOR: f64 = 2e-3;
-/// At most this share of the views may be left out as outliers; a reconstruction with more is
-/// wrong as a whole, not in a few views.
-pub const MAX_OUTLIER_VIEW_SHARE: f64 = 1.0 / 3.0;
+/// Fewer than half of the views may be left out as outliers ([`max_outlier_views`]): the views
+/// that agree must be a majority, the most least trimmed squares can tell from a chance
+/// agreement (its breakdown point). A reconstruction with fewer that agree is wrong as a whole.
+pub fn max_outlier_views(views: usize) -> usize {
+    views.saturating_sub(1) / 2
+}
 
 /// The solution of eq. 6 on the views that agree with it.
 #[derive(Debug, Clone)]
@@ -472,10 +506,87 @@ pub struct RobustSolution {
     pub outliers: Vec<(usize, f64)>,
 }
 
-/// [`solve`], then the view with the largest residual left out and eq. 6 solved again, while
-/// that residual is an outlier of the residuals' distribution ([`OUTLIER_VIEW_RATIO`] times
-/// the median and above [`OUTLIER_VIEW_FLOOR`]), up to [`MAX_OUTLIER_VIEW_SHARE`] of the
-/// views. The reference view is never left out.
+/// Trimming rounds of [`solve_robust`] from each start (each usually settles in two or three).
+const MAX_TRIM_ROUNDS: usize = 6;
+
+/// The weighted eq. 6 residual of every view (RMS of its 12 normalised residuals, 0 for the
+/// reference) under Y_1 = `y` (pixels and mm), whether or not the view was solved for: the
+/// measure by which [`solve_robust`] compares views, on one normalisation for all of them.
+pub fn view_residuals(
+    y: &Matrix4<f64>,
+    n: &[Matrix3x4<f64>],
+    hand_from_ref: &[Rigid],
+    weights: &[f64],
+    reference: usize,
+    width: u32,
+    height: u32,
+) -> Vec<f64> {
+    let sys = Normalised::new(n, hand_from_ref, width, height);
+    let y = y * sys.dinv;
+    let mut r = Vec::new();
+    residuals(&y, &sys.nn, &sys.bs, weights, reference, &mut r);
+    let mut out = vec![0.0; n.len()];
+    for (k, i) in (0..n.len()).filter(|&i| i != reference).enumerate() {
+        out[i] = (r[12 * k..12 * k + 12].iter().map(|v| v * v).sum::<f64>() / 12.0).sqrt();
+    }
+    out
+}
+
+/// Refines Y_1 (pixels and mm) on the given views from `y` by the nonlinear step alone.
+fn refine_from(
+    y: &Matrix4<f64>,
+    n: &[Matrix3x4<f64>],
+    hand_from_ref: &[Rigid],
+    weights: &[f64],
+    reference: usize,
+    width: u32,
+    height: u32,
+    max_iterations: usize,
+) -> Matrix4<f64> {
+    let sys = Normalised::new(n, hand_from_ref, width, height);
+    let (y_n, _, _) = refine(
+        &(y * sys.dinv),
+        &sys.nn,
+        &sys.bs,
+        weights,
+        reference,
+        max_iterations,
+    );
+    y_n * sys.d
+}
+
+/// The views (indices, the reference among them) whose residual `res` agrees with the rest:
+/// at most [`OUTLIER_VIEW_RATIO`] times the median of the other views' residuals, or below
+/// [`OUTLIER_VIEW_FLOOR`]. Fewer than half of the views can be outliers ([`max_outlier_views`]),
+/// so the median is an inlier's.
+fn agreeing_views(res: &[f64], reference: usize) -> Vec<usize> {
+    let mut others: Vec<f64> = (0..res.len())
+        .filter(|&i| i != reference)
+        .map(|i| res[i])
+        .collect();
+    others.sort_by(|a, b| a.total_cmp(b));
+    let median = others.get(others.len() / 2).copied().unwrap_or(0.0);
+    let bound = (OUTLIER_VIEW_RATIO * median).max(OUTLIER_VIEW_FLOOR);
+    (0..res.len())
+        .filter(|&i| i == reference || res[i] <= bound)
+        .collect()
+}
+
+/// Eq. 6 solved on the views that agree with it. From a start set of views: solve, keep the
+/// views that agree under that solution ([`agreeing_views`]; the majority of smallest
+/// residuals where fewer agree), refine on them, until the set stays (the concentration steps
+/// of least trimmed squares). Two starts: every view, and the best-observed majority (highest
+/// `weights`). The winner has a real camera, a majority of smallest residuals whose motions
+/// determine Y_1 (the motion check's conditions), and the lowest sum of their squares (the
+/// least trimmed squares objective). Several wrongly resected views pull a solution on every
+/// view towards them and so hide one another from a test that leaves out one view at a time;
+/// a start without them cannot be pulled. A majority whose motions leave eq. 6 underdetermined
+/// (pure translations, rotations about one axis) fits itself exactly at the expense of the
+/// rest, so it does not count.
+///
+/// Eq. 6 is then solved again (every start) on the agreeing views; the others, the worst
+/// first and at most [`max_outlier_views`], are the outliers. The reference view is never
+/// left out.
 pub fn solve_robust(
     n: &[Matrix3x4<f64>],
     hand_from_ref: &[Rigid],
@@ -485,45 +596,121 @@ pub fn solve_robust(
     height: u32,
     o: &UpgradeOptions,
 ) -> Option<RobustSolution> {
-    let mut kept: Vec<usize> = (0..n.len()).collect();
-    let mut outliers = Vec::new();
-    let max_out = (MAX_OUTLIER_VIEW_SHARE * n.len() as f64).floor() as usize;
-    loop {
-        let sub_n: Vec<Matrix3x4<f64>> = kept.iter().map(|&i| n[i]).collect();
-        let sub_b: Vec<Rigid> = kept.iter().map(|&i| hand_from_ref[i]).collect();
-        let sub_w: Vec<f64> = kept.iter().map(|&i| weights[i]).collect();
-        let r = kept.iter().position(|&i| i == reference)?;
-        let sol = solve(&sub_n, &sub_b, &sub_w, r, width, height, o)?;
-        let mut others: Vec<f64> = (0..kept.len())
-            .filter(|&k| k != r)
-            .map(|k| sol.view_rms[k])
-            .collect();
-        others.sort_by(|a, b| a.total_cmp(b));
-        let median = others.get(others.len() / 2).copied().unwrap_or(0.0);
-        let worst = (0..kept.len())
-            .filter(|&k| k != r)
-            .max_by(|&a, &b| sol.view_rms[a].total_cmp(&sol.view_rms[b]));
-        let drop = worst.filter(|&k| {
-            let v = sol.view_rms[k];
-            v > OUTLIER_VIEW_RATIO * median
-                && v > OUTLIER_VIEW_FLOOR
-                && outliers.len() < max_out
-                && kept.len() > 4
+    let k = n.len();
+    let max_out = max_outlier_views(k);
+    let subset = |set: &[usize]| {
+        let sub_n: Vec<Matrix3x4<f64>> = set.iter().map(|&i| n[i]).collect();
+        let sub_b: Vec<Rigid> = set.iter().map(|&i| hand_from_ref[i]).collect();
+        let sub_w: Vec<f64> = set.iter().map(|&i| weights[i]).collect();
+        let r = set.iter().position(|&i| i == reference);
+        (sub_n, sub_b, sub_w, r)
+    };
+    let solve_on = |set: &[usize]| {
+        let (sub_n, sub_b, sub_w, r) = subset(set);
+        solve(&sub_n, &sub_b, &sub_w, r?, width, height, o)
+    };
+    let all: Vec<usize> = (0..k).collect();
+    if max_out == 0 || k <= 4 {
+        return Some(RobustSolution {
+            solution: solve_on(&all)?,
+            kept: all,
+            outliers: Vec::new(),
         });
-        match drop {
-            Some(k) => {
-                outliers.push((kept[k], sol.view_rms[k]));
-                kept.remove(k);
+    }
+    let majority = k - max_out;
+    let residuals_under =
+        |y: &Matrix4<f64>| view_residuals(y, n, hand_from_ref, weights, reference, width, height);
+    // The reference and the majority - 1 other views of smallest `score`, in index order.
+    let smallest = |score: &[f64]| {
+        let mut others: Vec<usize> = (0..k).filter(|&i| i != reference).collect();
+        others.sort_by(|&a, &b| score[a].total_cmp(&score[b]).then(a.cmp(&b)));
+        others.truncate(majority - 1);
+        others.push(reference);
+        others.sort_unstable();
+        others
+    };
+    let keep = |res: &[f64]| {
+        let agree = agreeing_views(res, reference);
+        if agree.len() >= majority {
+            agree
+        } else {
+            smallest(res)
+        }
+    };
+    // Whether Y_1 implies a real camera: views that agree with a degenerate solution are no
+    // consensus.
+    let real = |y: &Matrix4<f64>| {
+        decompose(&(n[reference] * y))
+            .is_some_and(|(c, _, _)| plausible(&(c / c[(2, 2)]), width, height))
+    };
+    // Whether the motions of a set of views determine Y_1 (the motion check's conditions at its
+    // default limits): a set of pure translations, or of rotations about one axis, fits any of
+    // a family of solutions, so its small residuals say nothing.
+    let determined = |set: &[usize]| {
+        let base_from_hand: Vec<Rigid> = std::iter::once(reference)
+            .chain(set.iter().copied().filter(|&i| i != reference))
+            .map(|i| hand_from_ref[i].inverse())
+            .collect();
+        crate::motion::check(&base_from_hand, &crate::motion::MotionOptions::default()).verdict
+            != crate::motion::Verdict::Fail
+    };
+    let best_observed = smallest(&weights.iter().map(|w| -w).collect::<Vec<f64>>());
+    let mut best: Option<((bool, bool, f64), Matrix4<f64>)> = None;
+    for start in [all.clone(), best_observed] {
+        let Some(first) = solve_on(&start) else {
+            continue;
+        };
+        let mut y = first.y;
+        let mut set = start;
+        for _ in 0..MAX_TRIM_ROUNDS {
+            let next = keep(&residuals_under(&y));
+            if next == set {
+                break;
             }
-            None => {
-                return Some(RobustSolution {
-                    solution: sol,
-                    kept,
-                    outliers,
-                })
+            let (sub_n, sub_b, sub_w, r) = subset(&next);
+            let y_next = refine_from(
+                &y,
+                &sub_n,
+                &sub_b,
+                &sub_w,
+                r?,
+                width,
+                height,
+                o.max_iterations,
+            );
+            if real(&y) && !real(&y_next) {
+                break;
             }
+            y = y_next;
+            set = next;
+        }
+        let res = residuals_under(&y);
+        let trimmed = smallest(&res);
+        let cost: f64 = trimmed.iter().map(|&i| res[i] * res[i]).sum();
+        let score = (real(&y), determined(&trimmed), -cost);
+        tracing::debug!(target: "armcal::upgrade", majority = ?trimmed, cost, real = score.0, determined = score.1, residuals = ?res, "eq. 6 from a start set");
+        if cost.is_finite() && best.as_ref().is_none_or(|b| score > b.0) {
+            best = Some((score, y));
         }
     }
+    let (_, y) = best?;
+    let res = residuals_under(&y);
+    let agree = agreeing_views(&res, reference);
+    let mut outliers: Vec<(usize, f64)> = (0..k)
+        .filter(|i| !agree.contains(i))
+        .map(|i| (i, res[i]))
+        .collect();
+    outliers.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+    outliers.truncate(max_out);
+    let kept: Vec<usize> = all
+        .into_iter()
+        .filter(|i| !outliers.iter().any(|o| o.0 == *i))
+        .collect();
+    Some(RobustSolution {
+        solution: solve_on(&kept)?,
+        kept,
+        outliers,
+    })
 }
 
 /// RQ decomposition of M = (C R | C t) (eq. 17): C upper triangular with positive diagonal and
@@ -593,15 +780,14 @@ mod tests {
         }
     }
 
-    /// Noise-free projective cameras of a known metric setup, in a random projective frame.
-    #[test]
-    fn noise_free_upgrade_recovers_c_and_x() {
+    /// A metric setup: intrinsics, cam_from_hand, and the hand motions B_1i of `views` poses.
+    fn setup(views: usize) -> (Matrix3<f64>, Rigid, Vec<Rigid>) {
         let c = Matrix3::new(800.0, 0.0, 323.0, 0.0, 795.0, 237.0, 0.0, 0.0, 1.0);
         let cam_from_hand = rigid(
             Rotation3::from_scaled_axis(Vector3::new(0.2, -0.3, 1.4)),
             Vector3::new(40.0, -60.0, 80.0),
         );
-        let base_from_hand: Vec<Rigid> = (0..8)
+        let base_from_hand: Vec<Rigid> = (0..views)
             .map(|i| {
                 let f = i as f64;
                 rigid(
@@ -618,25 +804,114 @@ mod tests {
                 )
             })
             .collect();
-        let b: Vec<Rigid> = base_from_hand
+        let b = base_from_hand
             .iter()
             .map(|p| p.inverse() * base_from_hand[0])
             .collect();
+        (c, cam_from_hand, b)
+    }
+
+    /// The projective camera N_i = M_i H of motion `b` (Y_1 = H^-1), unit norm.
+    fn projective_camera(
+        c: &Matrix3<f64>,
+        cam_from_hand: &Rigid,
+        b: &Rigid,
+        h: &Matrix4<f64>,
+    ) -> Matrix3x4<f64> {
+        let m = c
+            * (cam_from_hand * b)
+                .to_homogeneous()
+                .fixed_view::<3, 4>(0, 0)
+                .into_owned();
+        let p = m * h;
+        p / p.norm()
+    }
+
+    /// Five of twelve views resected into another projective frame (a group of views glued to
+    /// the rest by too few points, so also seen on fewer points): together they pull a solution
+    /// on every view, and more than a third of the views must go. The trimmed solution finds
+    /// the seven that agree.
+    #[test]
+    fn a_large_minority_of_wrong_views_is_left_out() {
+        let (c, cam_from_hand, b) = setup(12);
         let h = Matrix4::new(
             1.0, 0.2, -0.1, 30.0, 0.05, 0.9, 0.3, -20.0, -0.2, 0.1, 1.1, 10.0, 1e-4, -2e-4, 3e-4,
             1.0,
         );
+        let wrong = h * Matrix4::new(
+            1.0, 0.05, 0.0, 15.0, -0.03, 1.0, 0.02, -8.0, 0.01, 0.0, 0.95, 5.0, 2e-4, 1e-4, -1e-4,
+            1.0,
+        );
+        let bad = [3usize, 5, 8, 9, 11];
         let n: Vec<Matrix3x4<f64>> = b
             .iter()
-            .map(|bi| {
-                let mi = c
-                    * (cam_from_hand * bi)
-                        .to_homogeneous()
-                        .fixed_view::<3, 4>(0, 0)
-                        .into_owned();
-                let p = mi * h; // N_i = M_i H, so Y_1 = H^-1
-                p / p.norm()
+            .enumerate()
+            .map(|(i, bi)| {
+                projective_camera(
+                    &c,
+                    &cam_from_hand,
+                    bi,
+                    if bad.contains(&i) { &wrong } else { &h },
+                )
             })
+            .collect();
+        let counts: Vec<usize> = (0..n.len())
+            .map(|i| {
+                if bad.contains(&i) {
+                    60 + 40 * i
+                } else {
+                    900 + 100 * i
+                }
+            })
+            .collect();
+        let weights = observation_weights(&counts);
+        let sol = solve_robust(&n, &b, &weights, 0, 640, 480, &UpgradeOptions::default()).unwrap();
+        let mut out: Vec<usize> = sol.outliers.iter().map(|o| o.0).collect();
+        out.sort_unstable();
+        assert_eq!(out, bad, "{:?}", sol.outliers);
+        let (c2, r2, t2) = decompose(&(n[0] * sol.solution.y)).unwrap();
+        assert!((c2 - c).norm() / c.norm() < 1e-6, "{c2}");
+        assert!((r2 - cam_from_hand.rotation.to_rotation_matrix().into_inner()).norm() < 1e-6);
+        assert!(
+            (t2 - cam_from_hand.translation.vector).norm() < 1e-4,
+            "{t2}"
+        );
+        // Where the views that agree are no majority, no more than the minority is left out.
+        let most_bad = [1usize, 2, 3, 5, 8, 9, 11];
+        let n: Vec<Matrix3x4<f64>> = b
+            .iter()
+            .enumerate()
+            .map(|(i, bi)| {
+                projective_camera(
+                    &c,
+                    &cam_from_hand,
+                    bi,
+                    if most_bad.contains(&i) { &wrong } else { &h },
+                )
+            })
+            .collect();
+        let sol = solve_robust(&n, &b, &weights, 0, 640, 480, &UpgradeOptions::default()).unwrap();
+        assert!(
+            sol.outliers.len() <= max_outlier_views(12),
+            "{:?}",
+            sol.outliers
+        );
+        assert_eq!(max_outlier_views(12), 5);
+        assert_eq!(max_outlier_views(15), 7);
+    }
+
+    /// Noise-free projective cameras of a known metric setup, in a random projective frame.
+    #[test]
+    fn noise_free_upgrade_recovers_c_and_x() {
+        let (c, cam_from_hand, b) = setup(8);
+        let h = Matrix4::new(
+            1.0, 0.2, -0.1, 30.0, 0.05, 0.9, 0.3, -20.0, -0.2, 0.1, 1.1, 10.0, 1e-4, -2e-4, 3e-4,
+            1.0,
+        );
+        // N_i = M_i H, so Y_1 = H^-1.
+        let n: Vec<Matrix3x4<f64>> = b
+            .iter()
+            .map(|bi| projective_camera(&c, &cam_from_hand, bi, &h))
             .collect();
         let sol = solve(
             &n,
