@@ -58,16 +58,15 @@ pub struct ProjectiveOptions {
     /// `bundle`'s).
     pub intermediate_iterations: usize,
     /// Views the local adjustment after each new view moves: the new one and its most
-    /// connected registered neighbours (by shared points), 6 as COLMAP's. 0 (the default): no
-    /// local adjustment, every intermediate adjustment global. Not the default: on a
-    /// wide-baseline sequence the local schedule can end in a projective model the robot
-    /// motions do not fit (README, "Benchmarks", for the measurements).
+    /// connected registered neighbours (by shared points), 6 as COLMAP's. 0: no local
+    /// adjustment, every intermediate adjustment global (a cost that grows with the model at
+    /// every trigger).
     pub local_bundle_views: usize,
     /// Filter a new view's observations (as the adjustments' filter does) as soon as it is
-    /// registered, so that its mismatches neither enter an adjustment nor set off the trigger.
-    /// Not the default: it lets views into the model that the unfiltered schedule leaves out,
-    /// and on a wide-baseline sequence those can spoil the model for the upgrade (README,
-    /// "Benchmarks", for the measurements).
+    /// registered, so that its mismatches neither enter an adjustment nor set off the trigger:
+    /// the trigger then answers a view that is badly placed, not one with a few gross
+    /// mismatches. Views this lets into the model that do not agree with the robot motions
+    /// are the upgrade's outliers ([`crate::upgrade::solve_robust`]).
     pub filter_new_view: bool,
     /// The reconstruction is refused as planar when, distortion removed, a homography explains
     /// more than this share of the initial pair's matches (within 1 px). Lens distortion hides
@@ -92,8 +91,8 @@ impl Default for ProjectiveOptions {
             distortion: true,
             bundle_trigger_ratio: 3.0,
             intermediate_iterations: 10,
-            local_bundle_views: 0,
-            filter_new_view: false,
+            local_bundle_views: 6,
+            filter_new_view: true,
             planar_share: 0.9,
             initial_pairs: 5,
             bundle: BundleOptions::default(),

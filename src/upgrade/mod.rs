@@ -656,11 +656,14 @@ pub fn solve_robust(
     };
     let best_observed = smallest(&weights.iter().map(|w| -w).collect::<Vec<f64>>());
     let mut best: Option<((bool, bool, f64), Matrix4<f64>)> = None;
+    // Each start's full solution, reused where the views kept at the end are a start's.
+    let mut solved: Vec<(Vec<usize>, Solution)> = Vec::new();
     for start in [all.clone(), best_observed] {
         let Some(first) = solve_on(&start) else {
             continue;
         };
         let mut y = first.y;
+        solved.push((start.clone(), first));
         let mut set = start;
         for _ in 0..MAX_TRIM_ROUNDS {
             let next = keep(&residuals_under(&y));
@@ -706,8 +709,12 @@ pub fn solve_robust(
         .into_iter()
         .filter(|i| !outliers.iter().any(|o| o.0 == *i))
         .collect();
+    let solution = match solved.into_iter().find(|(set, _)| *set == kept) {
+        Some((_, sol)) => sol,
+        None => solve_on(&kept)?,
+    };
     Some(RobustSolution {
-        solution: solve_on(&kept)?,
+        solution,
         kept,
         outliers,
     })
