@@ -15,6 +15,7 @@
 //!   A_i = N_1 Y_1 B_1i, C_i = N_i Y_1 (12 residuals a view, independent of lambda_i).
 
 use nalgebra::{DMatrix, DVector, Matrix3, Matrix3x4, Matrix4, SVector};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::Rigid;
@@ -390,28 +391,31 @@ pub fn solve(
         None => axis_aligned_rotations(),
     };
     let tg = nalgebra::Vector3::from(o.hand_eye_translation_guess_mm) / l;
-    let mut best: Option<(Matrix4<f64>, f64, bool)> = None;
-    let mut starts = Vec::new();
-    for &f in &focals {
-        let c0 = t * Matrix3::new(
-            f,
-            0.0,
-            (width as f64 - 1.0) / 2.0,
-            0.0,
-            f,
-            (height as f64 - 1.0) / 2.0,
-            0.0,
-            0.0,
-            1.0,
-        );
-        for r in &rotations {
+    // Every start is independent: they run in parallel, and are judged afterwards in their
+    // fixed order, so the choice does not depend on the threads.
+    let pairs: Vec<(f64, &Matrix3<f64>)> = focals
+        .iter()
+        .flat_map(|&f| rotations.iter().map(move |r| (f, r)))
+        .collect();
+    let outcomes: Vec<Option<(Start, Matrix4<f64>, f64, f64, bool)>> = pairs
+        .par_iter()
+        .map(|&(f, r)| {
+            let c0 = t * Matrix3::new(
+                f,
+                0.0,
+                (width as f64 - 1.0) / 2.0,
+                0.0,
+                f,
+                (height as f64 - 1.0) / 2.0,
+                0.0,
+                0.0,
+                1.0,
+            );
             let mut x0 = Matrix3x4::zeros();
             x0.fixed_view_mut::<3, 3>(0, 0).copy_from(r);
             x0.set_column(3, &tg);
             let m0 = c0 * x0;
-            let Some(y_lin) = linear(&nn, &bs, w, &m0) else {
-                continue;
-            };
+            let y_lin = linear(&nn, &bs, w, &m0)?;
             let linear_cost = cost(&y_lin, &nn, &bs, w, reference);
             let (y, c, iterations) = refine(&y_lin, &nn, &bs, w, reference, o.max_iterations);
             // A (near-)singular Y is a degenerate solution of the homogeneous system, not an
@@ -432,7 +436,7 @@ pub fn solve(
             let real = c_px.is_some_and(|c| plausible(&c, width, height));
             let c_px = c_px.unwrap_or_else(Matrix3::zeros);
             tracing::debug!(target: "armcal::upgrade", camera = ?[c_px[(0,0)], c_px[(1,1)], c_px[(0,1)], c_px[(0,2)], c_px[(1,2)]], focal_px = f, rotation_deg = ?[rv.x, rv.y, rv.z], linear_cost, final_cost = c, condition = cond, plausible = real, "start");
-            starts.push(Start {
+            let start = Start {
                 focal_px: f,
                 rotation_deg: [rv.x, rv.y, rv.z],
                 linear_cost: finite(linear_cost),
@@ -440,16 +444,22 @@ pub fn solve(
                 iterations,
                 condition: finite(cond),
                 plausible: real,
-            });
-            if c.is_finite() && cond < 1e8 {
-                // A real camera beats any degenerate minimum; among equals the lower cost wins.
-                let better = match &best {
-                    None => true,
-                    Some((_, bc, breal)) => (real, -c) > (*breal, -*bc),
-                };
-                if better {
-                    best = Some((y, c, real));
-                }
+            };
+            Some((start, y, c, cond, real))
+        })
+        .collect();
+    let mut best: Option<(Matrix4<f64>, f64, bool)> = None;
+    let mut starts = Vec::new();
+    for (start, y, c, cond, real) in outcomes.into_iter().flatten() {
+        starts.push(start);
+        if c.is_finite() && cond < 1e8 {
+            // A real camera beats any degenerate minimum; among equals the lower cost wins.
+            let better = match &best {
+                None => true,
+                Some((_, bc, breal)) => (real, -c) > (*breal, -*bc),
+            };
+            if better {
+                best = Some((y, c, real));
             }
         }
     }
