@@ -98,6 +98,11 @@ pub fn triangulate_metric(cam: &Camera, views: &[(Rigid, [f64; 2])]) -> Option<P
 const TRIANGULATION_ITERATIONS: usize = 20;
 const TRIANGULATION_TOLERANCE: f64 = 1e-10;
 
+/// The metric fit stops when an accepted step lowers the cost by less than this share, the
+/// projective bundle adjustment's default (and Ceres's): on tabb1 the fit's last iterations
+/// below it moved no figure by more than 0.003 of its standard deviation.
+const FUNCTION_TOLERANCE: f64 = 1e-6;
+
 /// The point that minimises the sum of squared pixel reprojection errors over `views` (the
 /// gold standard of H&Z 12.5 for known cameras), by Gauss-Newton from the linear
 /// [`triangulate_metric`]. The linear solution weighs each view by its algebraic error, which
@@ -667,7 +672,7 @@ fn solve_lm(
                 c = cn;
                 lambda = (lambda / 3.0).max(1e-12);
                 improved = true;
-                converged = rel < 1e-10;
+                converged = rel < FUNCTION_TOLERANCE;
                 break;
             }
             lambda *= 4.0;
