@@ -118,7 +118,8 @@ impl Image {
         if !(x >= 1.0 && y >= 1.0 && x < (self.width - 2) as f64 && y < (self.height - 2) as f64) {
             return None;
         }
-        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        // Both are at least 1 here, so truncation is the floor (and needs no call).
+        let (x0, y0) = (x as usize, y as usize);
         let (fx, fy) = (x - x0 as f64, y - y0 as f64);
         let k = y0 * self.width + x0;
         let (w00, w10, w01, w11) = (
@@ -255,8 +256,18 @@ fn align_with(
                 i,
                 1.0,
             ]);
-            jtj += j * j.transpose();
+            // J^T J is symmetric: its upper triangle, mirrored after the patch.
+            for a in 0..8 {
+                for b in a..8 {
+                    jtj[(a, b)] += j[a] * j[b];
+                }
+            }
             jtr += j * r;
+        }
+        for a in 0..8 {
+            for b in 0..a {
+                jtj[(a, b)] = jtj[(b, a)];
+            }
         }
         for d in 0..8 {
             jtj[(d, d)] *= 1.0 + 1e-6;
