@@ -249,9 +249,12 @@ fn lab_seed_3(config: Config) -> Result<armcal::pipeline::calibrate::Calibration
 
 /// Two poorly resected views of the nearly planar table, registered between the intermediate
 /// adjustments, once led this sequence's projective model into a wrong minimum that the
-/// upgrade then refused; the trigger (an adjustment at once when a new view reprojects worse
-/// than `bundle_trigger_ratio` times the last one) keeps it right.
+/// upgrade then refused. Three safeguards now stand against it, and each alone suffices here
+/// (measured one at a time): the trigger (an adjustment at once when a new view reprojects
+/// worse than `bundle_trigger_ratio` times the last one), the filter of each new view's
+/// observations with the local adjustment, and the upgrade's trimmed view selection, which
+/// leaves such views out. The default pipeline must calibrate the sequence to its tolerance.
 #[test]
-fn the_trigger_keeps_a_badly_resected_view_from_spoiling_the_model() {
+fn a_sequence_with_badly_resected_views_calibrates_to_the_truth() {
     lab_seed_3(Config::default()).unwrap();
 }
