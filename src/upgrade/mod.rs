@@ -516,7 +516,8 @@ pub struct RobustSolution {
     pub outliers: Vec<(usize, f64)>,
 }
 
-/// Trimming rounds of [`solve_robust`] from each start (each usually settles in two or three).
+/// Concentration rounds of [`solve_robust`] from each start, at most (each round refines on
+/// the views kept and keeps those that then agree).
 const MAX_TRIM_ROUNDS: usize = 6;
 
 /// The weighted eq. 6 residual of every view (RMS of its 12 normalised residuals, 0 for the
