@@ -491,6 +491,42 @@ impl Model {
         removed
     }
 
+    /// Unregisters every view but the gauge view that the filters have left with fewer than
+    /// `min` observations of reconstructed points (a camera resected on more may keep too few
+    /// once its mismatches are gone, and 11 degrees of freedom on a handful of points fit them
+    /// exactly whatever the camera); its reason is recorded, so it is retried once it sees more
+    /// points. Points left in fewer than two registered views lose their position. Returns the
+    /// views unregistered.
+    pub fn drop_weak_views(&mut self, min: usize) -> Vec<usize> {
+        let counts = self.visible_counts();
+        let weak: Vec<usize> = (0..self.cams.len())
+            .filter(|&v| self.cams[v].is_some() && v != self.initial.0 && counts[v] < min)
+            .collect();
+        for &v in &weak {
+            tracing::debug!(target: "armcal::projective", view = v, observations = counts[v], "view unregistered: too few observations left");
+            self.cams[v] = None;
+            self.failed[v] = Some((
+                format!(
+                    "kept {} observations after the outlier filter, fewer than {min}",
+                    counts[v]
+                ),
+                counts[v],
+            ));
+        }
+        if !weak.is_empty() {
+            for t in 0..self.obs.len() {
+                let seen = self.obs[t]
+                    .iter()
+                    .filter(|o| self.cams[o.0].is_some())
+                    .count();
+                if seen < 2 {
+                    self.points[t] = None;
+                }
+            }
+        }
+        weak
+    }
+
     /// Grows the model one view at a time until no view can be added, with the adjustments of
     /// the module's schedule: global by growth or by the trigger, and local after each new
     /// view where `local_bundle_views` asks for them.
@@ -532,6 +568,7 @@ impl Model {
                 if !grown {
                     self.bundle_local(v, o.local_bundle_views - 1, &local, bar);
                     self.filter(o.max_reprojection_px * 2.0);
+                    self.drop_weak_views(o.min_resection_inliers);
                     self.triangulate_new(o.max_reprojection_px * 2.0);
                 }
             }
@@ -543,6 +580,7 @@ impl Model {
             if grown || triggered {
                 let rep = self.bundle(o.distortion && registered >= 4, &quick, bar);
                 self.filter(o.max_reprojection_px * 2.0);
+                self.drop_weak_views(o.min_resection_inliers);
                 // Points the adjusted cameras now agree on; views that failed see them.
                 self.triangulate_new(o.max_reprojection_px * 2.0);
                 last_bundle = registered;
@@ -802,6 +840,40 @@ mod tests {
 
     /// Filtering removes the observations a wrong position gives, and drops a point left with
     /// fewer than two.
+    #[test]
+    fn a_view_left_with_too_few_observations_is_unregistered_until_it_sees_more() {
+        let cams = cameras(4);
+        let t = tracks(&cams, 100, &|_| (0..4).collect(), 5);
+        let tv = two_view(&t, 0, 1, &InitOptions::default()).unwrap();
+        let mut m = Model::new(&t, 4, &tv, RadialDistortion::none(640, 480));
+        let bar = Silent.bar("t", "views", 0);
+        m.grow(tv.rms_px, &options(), bar.as_ref());
+        assert_eq!(m.registered(), 4);
+        assert!(m.drop_weak_views(20).is_empty());
+        // As if the filter had removed all but 10 of view 3's observations.
+        let mut kept = 0;
+        for obs in m.obs.iter_mut() {
+            if obs.iter().any(|o| o.0 == 3) {
+                if kept < 10 {
+                    kept += 1;
+                } else {
+                    obs.retain(|o| o.0 != 3);
+                }
+            }
+        }
+        assert_eq!(m.drop_weak_views(20), vec![3]);
+        assert!(m.cams[3].is_none());
+        let (reason, seen) = m.failed[3].clone().unwrap();
+        assert_eq!(
+            reason,
+            "kept 10 observations after the outlier filter, fewer than 20"
+        );
+        assert_eq!(seen, 10);
+        // The gauge view stays whatever its count; view 3 is retried once it sees more.
+        assert!(m.drop_weak_views(1000).iter().all(|&v| v != m.initial.0));
+        assert_eq!(m.next_view(), None);
+    }
+
     #[test]
     fn filtering_removes_bad_observations() {
         let cams = cameras(4);
