@@ -171,8 +171,7 @@ impl Stage for ProjectiveStage {
         }
         let (ia, ib) = st.initial;
         st.bundle(o.distortion, &o.bundle, bar.as_ref());
-        let removed = st.filter(o.max_reprojection_px);
-        st.drop_weak_views(o.min_resection_inliers);
+        let removed = st.prune(o.max_reprojection_px, o.min_resection_inliers);
         st.triangulate_new(o.max_reprojection_px);
         let report = st.bundle(o.distortion, &o.bundle, bar.as_ref());
         let history = st.history.clone();

@@ -479,15 +479,26 @@ impl Model {
                 _ => true,
             });
             removed += before - self.obs[t].len();
-            if self.obs[t]
-                .iter()
-                .filter(|o| self.cams[o.0].is_some())
-                .count()
-                < 2
-            {
+            if self.registered_observers(t) < 2 {
                 self.points[t] = None;
             }
         }
+        removed
+    }
+
+    /// How many registered views observe track `t`.
+    fn registered_observers(&self, t: usize) -> usize {
+        self.obs[t]
+            .iter()
+            .filter(|o| self.cams[o.0].is_some())
+            .count()
+    }
+
+    /// [`Self::filter`] at `max_px`, then [`Self::drop_weak_views`] below `min_observations`:
+    /// what follows every adjustment. Returns the observations removed.
+    pub fn prune(&mut self, max_px: f64, min_observations: usize) -> usize {
+        let removed = self.filter(max_px);
+        self.drop_weak_views(min_observations);
         removed
     }
 
@@ -515,11 +526,7 @@ impl Model {
         }
         if !weak.is_empty() {
             for t in 0..self.obs.len() {
-                let seen = self.obs[t]
-                    .iter()
-                    .filter(|o| self.cams[o.0].is_some())
-                    .count();
-                if seen < 2 {
+                if self.registered_observers(t) < 2 {
                     self.points[t] = None;
                 }
             }
@@ -567,8 +574,7 @@ impl Model {
                 }
                 if !grown {
                     self.bundle_local(v, o.local_bundle_views - 1, &local, bar);
-                    self.filter(o.max_reprojection_px * 2.0);
-                    self.drop_weak_views(o.min_resection_inliers);
+                    self.prune(o.max_reprojection_px * 2.0, o.min_resection_inliers);
                     self.triangulate_new(o.max_reprojection_px * 2.0);
                 }
             }
@@ -579,8 +585,7 @@ impl Model {
             let triggered = self.view_rms(v) > o.bundle_trigger_ratio * last_rms;
             if grown || triggered {
                 let rep = self.bundle(o.distortion && registered >= 4, &quick, bar);
-                self.filter(o.max_reprojection_px * 2.0);
-                self.drop_weak_views(o.min_resection_inliers);
+                self.prune(o.max_reprojection_px * 2.0, o.min_resection_inliers);
                 // Points the adjusted cameras now agree on; views that failed see them.
                 self.triangulate_new(o.max_reprojection_px * 2.0);
                 last_bundle = registered;

@@ -467,11 +467,7 @@ pub fn solve(
     let residual_count = 12 * (n.len() - 1);
     let mut r = Vec::new();
     residuals(&y, &nn, &bs, w, reference, &mut r);
-    let mut view_rms = vec![0.0; n.len()];
-    let others = (0..n.len()).filter(|&i| i != reference);
-    for (k, i) in others.enumerate() {
-        view_rms[i] = (r[12 * k..12 * k + 12].iter().map(|v| v * v).sum::<f64>() / 12.0).sqrt();
-    }
+    let view_rms = rms_per_view(&r, n.len(), reference);
     // Back to pixels and mm: N_i = T^-1 N~_i (up to scale), Y = Y~ D.
     Some(Solution {
         y: y * d,
@@ -520,50 +516,35 @@ pub struct RobustSolution {
 /// the views kept and keeps those that then agree).
 const MAX_TRIM_ROUNDS: usize = 6;
 
-/// The weighted eq. 6 residual of every view (RMS of its 12 normalised residuals, 0 for the
-/// reference) under Y_1 = `y` (pixels and mm), whether or not the view was solved for: the
-/// measure by which [`solve_robust`] compares views, on one normalisation for all of them.
-pub fn view_residuals(
-    y: &Matrix4<f64>,
-    n: &[Matrix3x4<f64>],
-    hand_from_ref: &[Rigid],
-    weights: &[f64],
-    reference: usize,
-    width: u32,
-    height: u32,
-) -> Vec<f64> {
-    let sys = Normalised::new(n, hand_from_ref, width, height);
-    let y = y * sys.dinv;
-    let mut r = Vec::new();
-    residuals(&y, &sys.nn, &sys.bs, weights, reference, &mut r);
-    let mut out = vec![0.0; n.len()];
-    for (k, i) in (0..n.len()).filter(|&i| i != reference).enumerate() {
+/// The RMS of each view's 12 residuals in `r` (as [`residuals`] lays them out: every view but
+/// the reference, in order), 0 for the reference.
+fn rms_per_view(r: &[f64], views: usize, reference: usize) -> Vec<f64> {
+    let mut out = vec![0.0; views];
+    for (k, i) in (0..views).filter(|&i| i != reference).enumerate() {
         out[i] = (r[12 * k..12 * k + 12].iter().map(|v| v * v).sum::<f64>() / 12.0).sqrt();
     }
     out
 }
 
-/// Refines Y_1 (pixels and mm) on the given views from `y` by the nonlinear step alone.
-fn refine_from(
+/// The weighted eq. 6 residual of every view of `sys` (0 for the reference) under Y_1 = `y`
+/// (pixels and mm), whether or not the view was solved for: the measure by which
+/// [`solve_robust`] compares views, on one normalisation for all of them.
+fn view_residuals(
+    sys: &Normalised,
     y: &Matrix4<f64>,
-    n: &[Matrix3x4<f64>],
-    hand_from_ref: &[Rigid],
     weights: &[f64],
     reference: usize,
-    width: u32,
-    height: u32,
-    max_iterations: usize,
-) -> Matrix4<f64> {
-    let sys = Normalised::new(n, hand_from_ref, width, height);
-    let (y_n, _, _) = refine(
+) -> Vec<f64> {
+    let mut r = Vec::new();
+    residuals(
         &(y * sys.dinv),
         &sys.nn,
         &sys.bs,
         weights,
         reference,
-        max_iterations,
+        &mut r,
     );
-    y_n * sys.d
+    rms_per_view(&r, sys.nn.len(), reference)
 }
 
 /// The views (indices, the reference among them) whose residual `res` agrees with the rest:
@@ -629,8 +610,8 @@ pub fn solve_robust(
         });
     }
     let majority = k - max_out;
-    let residuals_under =
-        |y: &Matrix4<f64>| view_residuals(y, n, hand_from_ref, weights, reference, width, height);
+    let every_view = Normalised::new(n, hand_from_ref, width, height);
+    let residuals_under = |y: &Matrix4<f64>| view_residuals(&every_view, y, weights, reference);
     // The reference and the majority - 1 other views of smallest `score`, in index order.
     let smallest = |score: &[f64]| {
         let mut others: Vec<usize> = (0..k).filter(|&i| i != reference).collect();
@@ -666,7 +647,7 @@ pub fn solve_robust(
             != crate::motion::Verdict::Fail
     };
     let best_observed = smallest(&weights.iter().map(|w| -w).collect::<Vec<f64>>());
-    let mut best: Option<((bool, bool, f64), Matrix4<f64>)> = None;
+    let mut best: Option<((bool, bool, f64), Matrix4<f64>, Vec<f64>)> = None;
     // Each start's full solution, reused where the views kept at the end are a start's.
     let mut solved: Vec<(Vec<usize>, Solution)> = Vec::new();
     for start in [all.clone(), best_observed] {
@@ -681,17 +662,18 @@ pub fn solve_robust(
             if next == set {
                 break;
             }
+            // The nonlinear step alone, from the current solution, on the views kept.
             let (sub_n, sub_b, sub_w, r) = subset(&next);
-            let y_next = refine_from(
-                &y,
-                &sub_n,
-                &sub_b,
+            let sys = Normalised::new(&sub_n, &sub_b, width, height);
+            let (y_n, _, _) = refine(
+                &(y * sys.dinv),
+                &sys.nn,
+                &sys.bs,
                 &sub_w,
                 r?,
-                width,
-                height,
                 o.max_iterations,
             );
+            let y_next = y_n * sys.d;
             if real(&y) && !real(&y_next) {
                 break;
             }
@@ -704,11 +686,10 @@ pub fn solve_robust(
         let score = (real(&y), determined(&trimmed), -cost);
         tracing::debug!(target: "armcal::upgrade", majority = ?trimmed, cost, real = score.0, determined = score.1, residuals = ?res, "eq. 6 from a start set");
         if cost.is_finite() && best.as_ref().is_none_or(|b| score > b.0) {
-            best = Some((score, y));
+            best = Some((score, y, res));
         }
     }
-    let (_, y) = best?;
-    let res = residuals_under(&y);
+    let (_, _, res) = best?;
     let agree = agreeing_views(&res, reference);
     let mut outliers: Vec<(usize, f64)> = (0..k)
         .filter(|i| !agree.contains(i))
@@ -860,19 +841,18 @@ mod tests {
             1.0, 0.05, 0.0, 15.0, -0.03, 1.0, 0.02, -8.0, 0.01, 0.0, 0.95, 5.0, 2e-4, 1e-4, -1e-4,
             1.0,
         );
+        // The cameras with the views `off` in the wrong frame.
+        let cameras_with = |off: &[usize]| -> Vec<Matrix3x4<f64>> {
+            b.iter()
+                .enumerate()
+                .map(|(i, bi)| {
+                    let frame = if off.contains(&i) { &wrong } else { &h };
+                    projective_camera(&c, &cam_from_hand, bi, frame)
+                })
+                .collect()
+        };
         let bad = [3usize, 5, 8, 9, 11];
-        let n: Vec<Matrix3x4<f64>> = b
-            .iter()
-            .enumerate()
-            .map(|(i, bi)| {
-                projective_camera(
-                    &c,
-                    &cam_from_hand,
-                    bi,
-                    if bad.contains(&i) { &wrong } else { &h },
-                )
-            })
-            .collect();
+        let n = cameras_with(&bad);
         let counts: Vec<usize> = (0..n.len())
             .map(|i| {
                 if bad.contains(&i) {
@@ -896,18 +876,7 @@ mod tests {
         );
         // Where the views that agree are no majority, no more than the minority is left out.
         let most_bad = [1usize, 2, 3, 5, 8, 9, 11];
-        let n: Vec<Matrix3x4<f64>> = b
-            .iter()
-            .enumerate()
-            .map(|(i, bi)| {
-                projective_camera(
-                    &c,
-                    &cam_from_hand,
-                    bi,
-                    if most_bad.contains(&i) { &wrong } else { &h },
-                )
-            })
-            .collect();
+        let n = cameras_with(&most_bad);
         let sol = solve_robust(&n, &b, &weights, 0, 640, 480, &UpgradeOptions::default()).unwrap();
         assert!(
             sol.outliers.len() <= max_outlier_views(12),
