@@ -537,6 +537,8 @@ fn total(c: (f64, usize, f64), w: f64) -> f64 {
 
 /// LM's first damping (relative to the normal matrix's diagonal, Marquardt's scaling).
 const INITIAL_LAMBDA: f64 = 1e-3;
+/// The damping a fit from a nearby minimum starts at (the floor of [`lambda_start`]).
+const WARM_LAMBDA: f64 = 1e-6;
 
 /// The damping a solve starts from: the one handed on, but not below 1e-6 (a step too long
 /// for the new weights is then caught after a few trials rather than a dozen).
@@ -772,6 +774,21 @@ pub fn fit(
     views: usize,
     o: &CalibrateOptions,
 ) -> FitReport {
+    fit_damped(model, obs, hand_from_base, views, o, INITIAL_LAMBDA)
+}
+
+/// [`fit`] from the damping `initial_lambda`: a start already at a nearby minimum (the
+/// hold-out's, from the full fit) takes [`WARM_LAMBDA`]. Marquardt's damping scales each
+/// point's diagonal, so a large one holds back the poorly conditioned direction of a point
+/// seen at a small baseline (its depth) for many iterations.
+fn fit_damped(
+    model: &mut MetricModel,
+    obs: &mut Vec<MetricObs>,
+    hand_from_base: &[Rigid],
+    views: usize,
+    o: &CalibrateOptions,
+    initial_lambda: f64,
+) -> FitReport {
     let free = mask(o);
     let prior = priors(o);
     if model.pose_corrections.len() != hand_from_base.len() {
@@ -811,7 +828,7 @@ pub fn fit(
             .max(o.max_reprojection_px)
     };
     let mut it1 = 0;
-    let mut lambda = INITIAL_LAMBDA;
+    let mut lambda = initial_lambda;
     for _ in 0..MAX_ROBUST_ROUNDS {
         retriangulate(model, &all, hand_from_base, scale);
         let e = errors(model);
@@ -1153,12 +1170,28 @@ pub fn holdout(
     if test.is_empty() {
         return None;
     }
+    // Started from the full fit, its pose corrections included (the held-out views' set to
+    // none, as they have no observations here): the fit converges to the training set's own
+    // minimum, in a few iterations instead of re-learning every correction from zero.
+    let pose_corrections = (0..views)
+        .map(|v| match start.pose_corrections.get(v) {
+            Some(c) if !is_held_out(v, every) => *c,
+            _ => [0.0; 6],
+        })
+        .collect();
     let mut model = MetricModel {
         points,
-        pose_corrections: Vec::new(),
+        pose_corrections,
         ..start.clone()
     };
-    let report = fit(&mut model, &mut train, hand_from_base, views, o);
+    let report = fit_damped(
+        &mut model,
+        &mut train,
+        hand_from_base,
+        views,
+        o,
+        WARM_LAMBDA,
+    );
     let cam = Camera {
         width: 0,
         height: 0,

@@ -3,8 +3,9 @@
 //! Points are normalised first (Hartley, H&Z 11.2): the estimator holds the similarities T1, T2
 //! computed over all correspondences, solves for F^ on normalised points, and returns
 //! F = T2^T F^ T1 in pixels, so residuals and thresholds are in pixels.
-//! - 7 points (H&Z 11.1.2): the 2-D null space F^ = a F1 + (1 - a) F2 of the 7x9 system, and
-//!   the real roots of the cubic det(F^) = 0: one or three solutions.
+//! - 7 points (H&Z 11.1.2): the 2-D null space F^ = a F1 + (1 - a) F2 of the 7x9 system (exact,
+//!   by elimination: [`super::nullspace`]), and the real roots of the cubic det(F^) = 0: one or
+//!   three solutions.
 //! - 8 or more (H&Z alg. 11.1): the least-squares null vector, then the closest rank-2 matrix.
 
 use nalgebra::{DMatrix, Matrix3, Vector3};
@@ -26,28 +27,26 @@ impl FundamentalEstimator {
         }
     }
 
-    fn design(&self, sample: &[&Correspondence]) -> DMatrix<f64> {
-        let rows = sample.len().max(9);
-        let mut a = DMatrix::zeros(rows, 9);
-        for (r, c) in sample.iter().enumerate() {
-            let p = apply(&self.t1, c.x1);
-            let q = apply(&self.t2, c.x2);
-            let row = [
-                q[0] * p[0],
-                q[0] * p[1],
-                q[0],
-                q[1] * p[0],
-                q[1] * p[1],
-                q[1],
-                p[0],
-                p[1],
-                1.0,
-            ];
-            for (k, v) in row.iter().enumerate() {
-                a[(r, k)] = *v;
-            }
-        }
-        a
+    /// The rows of the normalised system A f = 0, one per correspondence.
+    fn rows(&self, sample: &[&Correspondence]) -> Vec<[f64; 9]> {
+        sample
+            .iter()
+            .map(|c| {
+                let p = apply(&self.t1, c.x1);
+                let q = apply(&self.t2, c.x2);
+                [
+                    q[0] * p[0],
+                    q[0] * p[1],
+                    q[0],
+                    q[1] * p[0],
+                    q[1] * p[1],
+                    q[1],
+                    p[0],
+                    p[1],
+                    1.0,
+                ]
+            })
+            .collect()
     }
 
     fn denormalize(&self, f: &Matrix3<f64>) -> Matrix3<f64> {
@@ -63,6 +62,17 @@ impl FundamentalEstimator {
 
 fn to_matrix(v: &[f64]) -> Matrix3<f64> {
     Matrix3::new(v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8])
+}
+
+/// A system's rows as a matrix of at least 9 rows (zero rows added), for the SVD.
+pub(crate) fn design(rows: &[[f64; 9]]) -> DMatrix<f64> {
+    let mut a = DMatrix::zeros(rows.len().max(9), 9);
+    for (r, row) in rows.iter().enumerate() {
+        for (k, v) in row.iter().enumerate() {
+            a[(r, k)] = *v;
+        }
+    }
+    a
 }
 
 /// The right singular vectors of the two smallest singular values of a (rows >= 9) x 9 matrix.
@@ -154,13 +164,18 @@ impl Estimator for FundamentalEstimator {
         if sample.len() < 7 {
             return Vec::new();
         }
-        let a = self.design(sample);
-        let Some((v1, v2)) = null_vectors(&a) else {
-            return Vec::new();
-        };
+        let rows = self.rows(sample);
         if sample.len() > 7 {
+            let Some((v1, _)) = null_vectors(&design(&rows)) else {
+                return Vec::new();
+            };
             return vec![self.denormalize(&enforce_rank2(&to_matrix(&v1)))];
         }
+        // The minimal sample's null space is exact (see [`super::nullspace`]).
+        let Some(basis) = super::nullspace::null_space(&rows, 7) else {
+            return Vec::new();
+        };
+        let (v1, v2) = (basis[0], basis[1]);
         let (f1, f2) = (to_matrix(&v1), to_matrix(&v2));
         // det(l F1 + (1 - l) F2) is a cubic in l: fit it exactly from four values.
         let det = |l: f64| (f1 * l + f2 * (1.0 - l)).determinant();

@@ -1,9 +1,10 @@
 //! The homography x2 ~ H x1 (H&Z ch. 4): normalised DLT from 4 or more correspondences
-//! (H&Z alg. 4.2), residual the symmetric squared transfer error
+//! (H&Z alg. 4.2; from exactly 4 the null vector is exact, by elimination: [`super::nullspace`]),
+//! residual the symmetric squared transfer error
 //! (|x2 - H x1|^2 + |x1 - H^-1 x2|^2) / 2. The matcher uses it to find pairs that a plane or a
 //! pure rotation explains as well as the epipolar geometry does.
 
-use nalgebra::{DMatrix, Matrix3};
+use nalgebra::Matrix3;
 
 use super::normalize::{apply, hartley};
 use super::{Correspondence, Estimator};
@@ -32,12 +33,11 @@ impl Estimator for HomographyEstimator {
         if sample.len() < 4 {
             return Vec::new();
         }
-        let rows = (2 * sample.len()).max(9);
-        let mut a = DMatrix::zeros(rows, 9);
-        for (i, c) in sample.iter().enumerate() {
+        let mut rows: Vec<[f64; 9]> = Vec::with_capacity(2 * sample.len());
+        for c in sample {
             let p = apply(&self.t1, c.x1);
             let q = apply(&self.t2, c.x2);
-            let r0 = [
+            rows.push([
                 0.0,
                 0.0,
                 0.0,
@@ -47,8 +47,8 @@ impl Estimator for HomographyEstimator {
                 q[1] * p[0],
                 q[1] * p[1],
                 q[1],
-            ];
-            let r1 = [
+            ]);
+            rows.push([
                 p[0],
                 p[1],
                 1.0,
@@ -58,14 +58,20 @@ impl Estimator for HomographyEstimator {
                 -q[0] * p[0],
                 -q[0] * p[1],
                 -q[0],
-            ];
-            for k in 0..9 {
-                a[(2 * i, k)] = r0[k];
-                a[(2 * i + 1, k)] = r1[k];
-            }
+            ]);
         }
-        let Some((h, _)) = super::fundamental::null_vectors(&a) else {
-            return Vec::new();
+        let h = if sample.len() == Self::MIN_SAMPLES {
+            // Exact for a minimal sample (see [`super::nullspace`]).
+            let Some(basis) = super::nullspace::null_space(&rows, 8) else {
+                return Vec::new();
+            };
+            basis[0]
+        } else {
+            let a = super::fundamental::design(&rows);
+            let Some((h, _)) = super::fundamental::null_vectors(&a) else {
+                return Vec::new();
+            };
+            h
         };
         let hn = Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], h[8]);
         let Some(t2inv) = self.t2.try_inverse() else {

@@ -8,11 +8,14 @@
 //!   squared Sampson distance (H&Z eq. 11.9).
 //! - [`homography`]: H from 4 or more points (normalised DLT, H&Z alg. 4.2); residual:
 //!   symmetric squared transfer error.
+//! - [`nullspace`]: the exact null space of a minimal sample's system (Gauss-Jordan), which
+//!   spares RANSAC an SVD per sample.
 //! - [`ransac`]: LO-RANSAC with an MSAC score, adaptive stopping and a seeded sampler.
 
 pub mod fundamental;
 pub mod homography;
 pub mod normalize;
+pub mod nullspace;
 pub mod ransac;
 
 /// A model fitted from samples of data.

@@ -376,8 +376,7 @@ impl Stage for CalibrateStage {
         }
         let every = ctx.config.calibrate.holdout_every;
         let holdout = if every >= 2 {
-            let mut warm = model.clone();
-            warm.pose_corrections = Vec::new();
+            let warm = model.clone();
             // The noise levels are the robot's and the camera's: the hold-out's fit weighs with
             // the ones the full fit estimated.
             let mut held = ctx.config.calibrate.clone();

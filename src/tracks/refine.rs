@@ -83,41 +83,44 @@ impl RefineOptions {
     }
 }
 
-/// A grey image as floats in [0, 1], with its central-difference gradients.
+/// A grey image as floats in [0, 1], with its central-difference gradients, interleaved
+/// (value, d/dx, d/dy) so that a bilinear sample reads neighbouring memory, not three arrays.
 pub struct Image {
     pub width: usize,
     pub height: usize,
-    data: Vec<f32>,
-    gx: Vec<f32>,
-    gy: Vec<f32>,
+    px: Vec<[f32; 3]>,
 }
 
 impl Image {
     pub fn from_gray(width: usize, height: usize, bytes: &[u8]) -> Image {
         let data: Vec<f32> = bytes.iter().map(|&b| b as f32 / 255.0).collect();
-        let mut gx = vec![0.0; data.len()];
-        let mut gy = vec![0.0; data.len()];
+        let mut px: Vec<[f32; 3]> = data.iter().map(|&v| [v, 0.0, 0.0]).collect();
         for y in 1..height.saturating_sub(1) {
             for x in 1..width.saturating_sub(1) {
                 let k = y * width + x;
-                gx[k] = 0.5 * (data[k + 1] - data[k - 1]);
-                gy[k] = 0.5 * (data[k + width] - data[k - width]);
+                px[k][1] = 0.5 * (data[k + 1] - data[k - 1]);
+                px[k][2] = 0.5 * (data[k + width] - data[k - width]);
             }
         }
-        Image {
-            width,
-            height,
-            data,
-            gx,
-            gy,
-        }
+        Image { width, height, px }
+    }
+
+    /// Whether [`Self::sample`] is defined at (x, y).
+    fn inside(&self, x: f64, y: f64) -> bool {
+        x >= 1.0 && y >= 1.0 && x < (self.width - 2) as f64 && y < (self.height - 2) as f64
     }
 
     /// Bilinear sample of the image and its gradient; `None` outside the image.
     fn sample(&self, x: f64, y: f64) -> Option<(f64, f64, f64)> {
-        if !(x >= 1.0 && y >= 1.0 && x < (self.width - 2) as f64 && y < (self.height - 2) as f64) {
+        if !self.inside(x, y) {
             return None;
         }
+        Some(self.sample_inside(x, y))
+    }
+
+    /// [`Self::sample`] where (x, y) is known to be inside.
+    #[inline(always)]
+    fn sample_inside(&self, x: f64, y: f64) -> (f64, f64, f64) {
         // Both are at least 1 here, so truncation is the floor (and needs no call).
         let (x0, y0) = (x as usize, y as usize);
         let (fx, fy) = (x - x0 as f64, y - y0 as f64);
@@ -128,13 +131,33 @@ impl Image {
             (1.0 - fx) * fy,
             fx * fy,
         );
-        let bil = |a: &[f32]| {
-            w00 * a[k] as f64
-                + w10 * a[k + 1] as f64
-                + w01 * a[k + self.width] as f64
-                + w11 * a[k + self.width + 1] as f64
+        let (a, b, c, d) = (
+            self.px[k],
+            self.px[k + 1],
+            self.px[k + self.width],
+            self.px[k + self.width + 1],
+        );
+        let bil = |i: usize| {
+            w00 * a[i] as f64 + w10 * b[i] as f64 + w01 * c[i] as f64 + w11 * d[i] as f64
         };
-        Some((bil(&self.data), bil(&self.gx), bil(&self.gy)))
+        (bil(0), bil(1), bil(2))
+    }
+
+    /// Whether the affine image of the square patch of half size `half` about `centre`,
+    /// (x, y) = centre + A (ox, oy), lies inside with a margin: a parallelogram is inside
+    /// when its corners are, and the margin covers the rounding of the points between.
+    fn patch_inside(&self, centre: (f64, f64), a: [f64; 4], half: f64) -> bool {
+        const MARGIN: f64 = 1e-6;
+        [(-half, -half), (half, -half), (-half, half), (half, half)]
+            .iter()
+            .all(|&(ox, oy)| {
+                let x = centre.0 + a[0] * ox + a[1] * oy;
+                let y = centre.1 + a[2] * ox + a[3] * oy;
+                x >= 1.0 + MARGIN
+                    && y >= 1.0 + MARGIN
+                    && x < (self.width - 2) as f64 - MARGIN
+                    && y < (self.height - 2) as f64 - MARGIN
+            })
     }
 }
 
@@ -238,37 +261,42 @@ fn align_with(
     let mut converged = false;
     let mut last_step = f64::INFINITY;
     for _ in 0..o.iterations {
-        let mut jtj = SMatrix::<f64, 8, 8>::zeros();
-        let mut jtr = SVector::<f64, 8>::zeros();
+        // J^T J's upper triangle, packed row by row, and J^T r, as plain arrays (the loops
+        // unroll into vector code), mirrored into the matrix after the patch.
+        let mut upper = [0.0f64; 36];
+        let mut jtr_acc = [0.0f64; 8];
+        // One bounds check for the whole patch where it is well inside (the same samples).
+        let inside = tgt_img.patch_inside((p[0], p[1]), [p[2], p[3], p[4], p[5]], half as f64);
         for (k, &(ox, oy)) in offsets.iter().enumerate() {
             let wx = p[0] + p[2] * ox + p[3] * oy;
             let wy = p[1] + p[4] * ox + p[5] * oy;
-            let (i, gx, gy) = tgt_img.sample(wx, wy)?;
+            let (i, gx, gy) = if inside {
+                tgt_img.sample_inside(wx, wy)
+            } else {
+                tgt_img.sample(wx, wy)?
+            };
             let r = p[6] * i + p[7] - template[k];
             let (ax, ay) = (p[6] * gx, p[6] * gy);
-            let j = SVector::<f64, 8>::from_row_slice(&[
-                ax,
-                ay,
-                ax * ox,
-                ax * oy,
-                ay * ox,
-                ay * oy,
-                i,
-                1.0,
-            ]);
-            // J^T J is symmetric: its upper triangle, mirrored after the patch.
+            let j = [ax, ay, ax * ox, ax * oy, ay * ox, ay * oy, i, 1.0];
+            let mut at = 0;
             for a in 0..8 {
                 for b in a..8 {
-                    jtj[(a, b)] += j[a] * j[b];
+                    upper[at] += j[a] * j[b];
+                    at += 1;
                 }
+                jtr_acc[a] += j[a] * r;
             }
-            jtr += j * r;
         }
+        let mut jtj = SMatrix::<f64, 8, 8>::zeros();
+        let mut at = 0;
         for a in 0..8 {
-            for b in 0..a {
-                jtj[(a, b)] = jtj[(b, a)];
+            for b in a..8 {
+                jtj[(a, b)] = upper[at];
+                jtj[(b, a)] = upper[at];
+                at += 1;
             }
         }
+        let jtr = SVector::<f64, 8>::from_row_slice(&jtr_acc);
         for d in 0..8 {
             jtj[(d, d)] *= 1.0 + 1e-6;
         }
