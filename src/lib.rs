@@ -10,7 +10,8 @@
 //! - [`util`], [`geometry`]: hashing, atomic writes, names, time; rotations, rigid transforms
 //!   named by direction, the camera model with its distortion.
 //! - [`estimators`] (the fundamental matrix, homography, DLT resection, and a RANSAC generic
-//!   over them), [`imageio`] (reading and checking images).
+//!   over them), [`optim`] (the one Levenberg-Marquardt driver and its problem trait),
+//!   [`imageio`] (reading and checking images).
 //! - [`poses`] (the robot's hand poses in the formats robots write), [`motion`] (section 4.1:
 //!   do the motions determine the solution?), [`features`] (SIFT through OpenCV).
 //! - [`matching`] (pairs, descriptor matching, epipolar verification), [`tracks`] (tracks
@@ -37,6 +38,7 @@ pub mod geometry;
 pub mod imageio;
 pub mod matching;
 pub mod motion;
+pub mod optim;
 pub mod options;
 pub mod pipeline;
 pub mod poses;

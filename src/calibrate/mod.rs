@@ -570,20 +570,100 @@ fn solve_lm(
     let g = free.len();
     let nv = model.pose_corrections.len();
     let np = g + if prior.is_some() { 6 * nv } else { 0 };
-    let npt = model.points.len();
-    let mut by_point: Vec<Vec<usize>> = vec![Vec::new(); npt];
+    let mut by_point: Vec<Vec<usize>> = vec![Vec::new(); model.points.len()];
     for (k, ob) in obs.iter().enumerate() {
         by_point[ob.point].push(k);
     }
-    let mut c = total(cost(model, obs, hand_from_base, prior, ow), w);
-    let mut lambda = lambda_start(*damping);
-    // The last linearisation's normal matrix and point blocks: the covariance's.
-    let mut last: Option<(DMatrix<f64>, Vec<Option<PointBlock>>)> = None;
-    let mut converged = false;
-    let mut it = 0;
-    while it < max_iterations && !converged {
-        it += 1;
-        let lin = linearise(model, obs, hand_from_base, free, prior.is_some(), w, ow);
+    let problem = MetricProblem {
+        obs,
+        hand_from_base,
+        free,
+        prior,
+        w,
+        ow,
+        by_point,
+        np,
+    };
+    let options = crate::optim::Options {
+        max_iterations,
+        function_tolerance: FUNCTION_TOLERANCE,
+        initial_lambda: lambda_start(*damping),
+        ..Default::default()
+    };
+    let (fitted, report, last) = crate::optim::minimise(
+        &problem,
+        model.clone(),
+        &options,
+        &mut |it, cost, lambda| {
+            tracing::debug!(target: "armcal::calibrate", iteration = it, cost, lambda, "metric fit step");
+        },
+    );
+    *model = fitted;
+    *damping = report.lambda;
+    let undamped = match last {
+        Some(MetricNormal { u, blocks, .. }) => {
+            let (reduction, _, _) = reduce_points(&blocks, np, None);
+            u - reduction
+        }
+        None => DMatrix::<f64>::zeros(np, np),
+    };
+    (report.iterations, undamped)
+}
+
+/// The metric fit's least squares ([`solve_lm`]): the free globals, the pose corrections under
+/// their prior, and the points, which the damped solve eliminates first (Schur complement, a
+/// 3x3 block each).
+struct MetricProblem<'a> {
+    obs: &'a [MetricObs],
+    hand_from_base: &'a [Rigid],
+    free: &'a [usize],
+    prior: Option<[f64; 6]>,
+    /// The image residuals' weight, 1 / sigma (1 without a prior).
+    w: f64,
+    /// The robust start's weight per observation.
+    ow: &'a [f64],
+    by_point: Vec<Vec<usize>>,
+    /// Globals and pose corrections.
+    np: usize,
+}
+
+/// [`MetricProblem`]'s linearisation: U and g over the globals and pose corrections, and the
+/// points' blocks.
+struct MetricNormal {
+    u: DMatrix<f64>,
+    gg: DVector<f64>,
+    blocks: Vec<Option<PointBlock>>,
+}
+
+/// A step of [`MetricProblem`]: globals and pose corrections, and each point's move.
+struct MetricStep {
+    dg: DVector<f64>,
+    points: Vec<Option<Vector3<f64>>>,
+}
+
+impl crate::optim::Problem for MetricProblem<'_> {
+    type State = MetricModel;
+    type Normal = MetricNormal;
+    type Step = MetricStep;
+
+    fn cost(&self, model: &MetricModel) -> f64 {
+        total(
+            cost(model, self.obs, self.hand_from_base, self.prior, self.ow),
+            self.w,
+        )
+    }
+
+    fn linearise(&self, model: &MetricModel) -> MetricNormal {
+        let (np, g) = (self.np, self.free.len());
+        let lin = linearise(
+            model,
+            self.obs,
+            self.hand_from_base,
+            self.free,
+            self.prior.is_some(),
+            self.w,
+            self.ow,
+        );
         let mut u = DMatrix::<f64>::zeros(np, np);
         let mut gg = DVector::<f64>::zeros(np);
         for l in lin.iter().flatten() {
@@ -594,7 +674,7 @@ fn solve_lm(
                 }
             }
         }
-        if let Some(sd) = prior {
+        if let Some(sd) = self.prior {
             for (v, corr) in model.pose_corrections.iter().enumerate() {
                 for k in 0..6 {
                     let i = g + 6 * v + k;
@@ -604,14 +684,14 @@ fn solve_lm(
             }
         }
         // Per point: V_j, the sparse W_j (parameter -> 1x3 row), g_j.
-        let blocks: Vec<Option<PointBlock>> = (0..npt)
+        let blocks: Vec<Option<PointBlock>> = (0..model.points.len())
             .into_par_iter()
             .map(|j| {
                 let mut v = Matrix3::zeros();
                 let mut wmap: std::collections::BTreeMap<usize, nalgebra::RowVector3<f64>> =
                     std::collections::BTreeMap::new();
                 let mut gp = Vector3::zeros();
-                for &k in &by_point[j] {
+                for &k in &self.by_point[j] {
                     let Some(l) = &lin[k] else { continue };
                     v += l.jp.transpose() * l.jp;
                     gp += l.jp.transpose() * nalgebra::Vector2::new(l.r[0], l.r[1]);
@@ -627,72 +707,61 @@ fn solve_lm(
                 (v.trace() > 0.0).then(|| (v, wmap.into_iter().collect(), gp))
             })
             .collect();
-        let mut improved = false;
-        for _ in 0..12 {
-            let (reduction, rhs_add, vinvs) = reduce_points(&blocks, np, Some(lambda));
-            let mut s = u.clone();
-            for a in 0..np {
-                s[(a, a)] += lambda * u[(a, a)].max(1e-12);
-            }
-            s -= reduction;
-            let rhs = rhs_add - &gg;
-            let Some(dg) = s.clone().cholesky().map(|ch| ch.solve(&rhs)) else {
-                lambda *= 10.0;
-                continue;
-            };
-            let mut trial = model.clone();
-            let mut step = [0.0; GLOBALS];
-            for (a, &k) in free.iter().enumerate() {
-                step[k] = dg[a];
-            }
-            let (cam, x) = apply(model, &step);
-            trial.intrinsics = cam.intrinsics;
-            trial.distortion = cam.distortion;
-            trial.cam_from_hand = x;
-            if prior.is_some() {
-                for (v, corr) in trial.pose_corrections.iter_mut().enumerate() {
-                    for k in 0..6 {
-                        corr[k] += dg[g + 6 * v + k];
-                    }
-                }
-            }
-            for (j, b) in blocks.iter().enumerate() {
-                let (Some((_, wrows, gp)), Some(vi)) = (b, vinvs[j]) else {
-                    continue;
+        MetricNormal { u, gg, blocks }
+    }
+
+    fn solve(&self, n: &MetricNormal, lambda: f64) -> Option<MetricStep> {
+        let (reduction, rhs_add, vinvs) = reduce_points(&n.blocks, self.np, Some(lambda));
+        let mut s = n.u.clone();
+        for a in 0..self.np {
+            s[(a, a)] += lambda * n.u[(a, a)].max(crate::optim::DIAGONAL_FLOOR);
+        }
+        s -= reduction;
+        let rhs = rhs_add - &n.gg;
+        let dg = s.cholesky()?.solve(&rhs);
+        let points = n
+            .blocks
+            .iter()
+            .zip(&vinvs)
+            .map(|(b, vi)| {
+                let (Some((_, wrows, gp)), Some(vi)) = (b, vi) else {
+                    return None;
                 };
                 let mut acc = *gp;
                 for (a, wa) in wrows {
                     acc += wa.transpose() * dg[*a];
                 }
-                trial.points[j] -= vi * acc;
-            }
-            let cn = total(cost(&trial, obs, hand_from_base, prior, ow), w);
-            if cn < c {
-                let rel = (c - cn) / c.max(1e-300);
-                tracing::debug!(target: "armcal::calibrate", iteration = it, cost = cn, lambda, "metric fit step");
-                *model = trial;
-                c = cn;
-                lambda = (lambda / 3.0).max(1e-12);
-                improved = true;
-                converged = rel < FUNCTION_TOLERANCE;
-                break;
-            }
-            lambda *= 4.0;
-        }
-        last = Some((u, blocks));
-        if !improved {
-            break;
-        }
+                Some(-(vi * acc))
+            })
+            .collect();
+        Some(MetricStep { dg, points })
     }
-    *damping = lambda;
-    let undamped = match last {
-        Some((u, blocks)) => {
-            let (reduction, _, _) = reduce_points(&blocks, np, None);
-            u - reduction
+
+    fn apply(&self, model: &MetricModel, step: &MetricStep) -> MetricModel {
+        let g = self.free.len();
+        let mut trial = model.clone();
+        let mut globals = [0.0; GLOBALS];
+        for (a, &k) in self.free.iter().enumerate() {
+            globals[k] = step.dg[a];
         }
-        None => DMatrix::<f64>::zeros(np, np),
-    };
-    (it, undamped)
+        let (cam, x) = apply(model, &globals);
+        trial.intrinsics = cam.intrinsics;
+        trial.distortion = cam.distortion;
+        trial.cam_from_hand = x;
+        if self.prior.is_some() {
+            for (v, corr) in trial.pose_corrections.iter_mut().enumerate() {
+                for k in 0..6 {
+                    corr[k] += step.dg[g + 6 * v + k];
+                }
+            }
+        }
+        for (p, d) in trial.points.iter_mut().zip(&step.points) {
+            if let Some(d) = d {
+                *p += d;
+            }
+        }
+        trial
+    }
 }
 
 /// Per point j of the metric fit: V_j = J_j^T J_j (3x3), the sparse W_j (parameter index ->

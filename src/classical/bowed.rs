@@ -50,6 +50,7 @@ pub struct BowedCalibration {
     pub iterations: usize,
 }
 
+#[derive(Clone)]
 struct Shared {
     g: [f64; SHARED],
 }
@@ -211,6 +212,91 @@ fn linearise(
     }
 }
 
+/// [`fit`]'s least squares: the shared parameters and every view's pose, the poses
+/// eliminated first (Schur complement: a 6x6 block each).
+struct BowedProblem<'a> {
+    free: &'a [usize],
+    flat: &'a [Point3<f64>],
+    centre: (f64, f64),
+    images: &'a [&'a [[f64; 2]]],
+}
+
+/// A step of [`BowedProblem`]: the shared parameters' and each pose's.
+struct BowedStep {
+    shared: DVector<f64>,
+    poses: Vec<Vector6<f64>>,
+}
+
+impl crate::optim::Problem for BowedProblem<'_> {
+    type State = (Shared, Vec<Rigid>);
+    type Normal = Linearisation;
+    type Step = BowedStep;
+
+    fn cost(&self, (shared, poses): &(Shared, Vec<Rigid>)) -> f64 {
+        total_cost(shared, poses, self.flat, self.centre, self.images)
+    }
+
+    fn linearise(&self, (shared, poses): &(Shared, Vec<Rigid>)) -> Linearisation {
+        linearise(
+            shared,
+            poses,
+            self.free,
+            self.flat,
+            self.centre,
+            self.images,
+        )
+    }
+
+    fn solve(&self, l: &Linearisation, lambda: f64) -> Option<BowedStep> {
+        let damp = |d: f64| lambda * d.max(crate::optim::DIAGONAL_FLOOR);
+        let mut s = l.shared.clone();
+        let mut rhs = -l.rhs.clone();
+        for k in 0..s.nrows() {
+            s[(k, k)] += damp(l.shared[(k, k)]);
+        }
+        let mut inverses = Vec::with_capacity(l.blocks.len());
+        for (p, w, gp) in &l.blocks {
+            let mut pd = *p;
+            for k in 0..6 {
+                pd[(k, k)] += damp(p[(k, k)]);
+            }
+            let pinv = pd.try_inverse()?;
+            let wp = w * pinv;
+            s -= &wp * w.transpose();
+            rhs += &wp * gp;
+            inverses.push(pinv);
+        }
+        let dg = s.cholesky()?.solve(&rhs);
+        let poses = l
+            .blocks
+            .iter()
+            .zip(&inverses)
+            .map(|((_, w, gp), pinv)| {
+                let wt = w.transpose() * &dg;
+                pinv * -(gp + Vector6::from_iterator(wt.iter().copied()))
+            })
+            .collect();
+        Some(BowedStep { shared: dg, poses })
+    }
+
+    fn apply(
+        &self,
+        (shared, poses): &(Shared, Vec<Rigid>),
+        step: &BowedStep,
+    ) -> (Shared, Vec<Rigid>) {
+        let mut candidate = Shared { g: shared.g };
+        for (col, &k) in self.free.iter().enumerate() {
+            candidate.g[k] += step.shared[col];
+        }
+        let moved = poses
+            .iter()
+            .zip(&step.poses)
+            .map(|(pose, d)| perturbed(pose, d))
+            .collect();
+        (candidate, moved)
+    }
+}
+
 /// Fits the bowed board from calibrateCamera's solution `start` (its views and poses).
 pub fn fit(
     board: &Board,
@@ -225,87 +311,28 @@ pub fn fit(
     );
     let i = &start.intrinsics;
     let d = &start.distortion;
-    let mut shared = Shared {
+    let shared = Shared {
         g: [
             i.alpha_u, i.alpha_v, i.u0, i.v0, d.k1, d.k2, d.p1, d.p2, d.k3, 0.0, 0.0, 0.0,
         ],
     };
     let free = free_shared(model);
     let nf = free.len();
-    let mut poses: Vec<Rigid> = start.cam_from_target.clone();
-    let mut cost = total_cost(&shared, &poses, &flat, centre, images);
-    let mut lambda = 1e-3;
-    let mut iterations = 0;
     let n_res: usize = images.iter().map(|i| 2 * i.len()).sum();
-    for _ in 0..MAX_ITERATIONS {
-        iterations += 1;
-        let Linearisation {
-            shared: g_mat,
-            rhs: g_rhs,
-            blocks,
-        } = linearise(&shared, &poses, &free, &flat, centre, images);
-        // Damped steps until one lowers the cost.
-        let mut accepted = false;
-        let mut decrease = 0.0;
-        while lambda < 1e12 {
-            let mut s = g_mat.clone();
-            let mut rhs = -g_rhs.clone();
-            for k in 0..nf {
-                s[(k, k)] *= 1.0 + lambda;
-            }
-            let mut inverses = Vec::with_capacity(blocks.len());
-            let mut ok = true;
-            for (p, w, gp) in &blocks {
-                let mut pd = *p;
-                for k in 0..6 {
-                    pd[(k, k)] *= 1.0 + lambda;
-                }
-                let Some(pinv) = pd.try_inverse() else {
-                    ok = false;
-                    break;
-                };
-                let wp = w * pinv;
-                s -= &wp * w.transpose();
-                rhs += &wp * gp;
-                inverses.push(pinv);
-            }
-            if !ok {
-                lambda *= 10.0;
-                continue;
-            }
-            let Some(dg) = s.clone().cholesky().map(|c| c.solve(&rhs)) else {
-                lambda *= 10.0;
-                continue;
-            };
-            let mut candidate = Shared { g: shared.g };
-            for (col, &k) in free.iter().enumerate() {
-                candidate.g[k] += dg[col];
-            }
-            let candidate_poses: Vec<Rigid> = poses
-                .iter()
-                .zip(blocks.iter().zip(&inverses))
-                .map(|(pose, ((_, w, gp), pinv))| {
-                    let wt = w.transpose() * &dg;
-                    let rhs_p = -(gp + Vector6::from_iterator(wt.iter().copied()));
-                    perturbed(pose, &(pinv * rhs_p))
-                })
-                .collect();
-            let c = total_cost(&candidate, &candidate_poses, &flat, centre, images);
-            if c.is_finite() && c < cost {
-                decrease = (cost - c) / cost.max(f64::MIN_POSITIVE);
-                shared = candidate;
-                poses = candidate_poses;
-                cost = c;
-                lambda = (lambda / 10.0).max(1e-12);
-                accepted = true;
-                break;
-            }
-            lambda *= 10.0;
-        }
-        if !accepted || decrease < RELATIVE_DECREASE {
-            break;
-        }
-    }
+    let problem = BowedProblem {
+        free: &free,
+        flat: &flat,
+        centre,
+        images,
+    };
+    let options = crate::optim::Options::new(MAX_ITERATIONS, RELATIVE_DECREASE);
+    let ((shared, poses), report, _) = crate::optim::minimise(
+        &problem,
+        (shared, start.cam_from_target.clone()),
+        &options,
+        &mut |_, _, _| {},
+    );
+    let (cost, iterations) = (report.cost, report.iterations);
     let dof = n_res.saturating_sub(nf + 6 * poses.len()).max(1);
     let sigma2 = cost / dof as f64;
     // The undamped reduced system at the solution.

@@ -182,6 +182,57 @@ fn jacobian(
     j
 }
 
+/// [`fit`]'s least squares over the free parameters (see [`free_params`]).
+struct JointProblem<'a> {
+    free: &'a [usize],
+    obs: &'a [CornerObs],
+    hand_from_base: &'a [Rigid],
+    object: &'a [Point3<f64>],
+}
+
+impl crate::optim::Problem for JointProblem<'_> {
+    type State = JointModel;
+    type Normal = crate::optim::DenseNormal;
+    type Step = DVector<f64>;
+
+    fn cost(&self, m: &JointModel) -> f64 {
+        residuals(
+            m,
+            &[0.0; PARAMS],
+            self.obs,
+            self.hand_from_base,
+            self.object,
+        )
+        .norm_squared()
+    }
+
+    fn linearise(&self, m: &JointModel) -> crate::optim::DenseNormal {
+        let r = residuals(
+            m,
+            &[0.0; PARAMS],
+            self.obs,
+            self.hand_from_base,
+            self.object,
+        );
+        let j = jacobian(m, self.free, self.obs, self.hand_from_base, self.object);
+        crate::optim::DenseNormal::from_jacobian(&j, &r)
+    }
+
+    fn solve(&self, n: &crate::optim::DenseNormal, lambda: f64) -> Option<DVector<f64>> {
+        crate::optim::solve_dense(n, lambda)
+    }
+
+    fn apply(&self, m: &JointModel, step: &DVector<f64>) -> JointModel {
+        let mut g = [0.0; PARAMS];
+        for (c, &k) in self.free.iter().enumerate() {
+            g[k] = step[c];
+        }
+        let mut out = m.clone();
+        absorb(&mut out, &g);
+        out
+    }
+}
+
 /// Corner observations of board views `(image, corners)`, those whose image `keep` accepts.
 pub fn observations(
     views: &[(usize, Vec<[f64; 2]>)],
@@ -269,47 +320,16 @@ pub fn fit(
     if !model.k3 {
         m.distortion.k3 = 0.0;
     }
-    let zero = [0.0; PARAMS];
-    let mut r = residuals(&m, &zero, obs, hand_from_base, &object);
-    let mut cost = r.norm_squared();
-    let mut lambda = 1e-3;
-    let mut iterations = 0;
-    while iterations < MAX_ITERATIONS {
-        iterations += 1;
-        let j = jacobian(&m, &free, obs, hand_from_base, &object);
-        let jtj = j.transpose() * &j;
-        let jtr = j.transpose() * &r;
-        let mut improved = false;
-        while lambda < 1e12 {
-            let mut a = jtj.clone();
-            for d in 0..free.len() {
-                a[(d, d)] += lambda * a[(d, d)].max(1e-12);
-            }
-            let Some(step) = a.cholesky().map(|ch| ch.solve(&(-&jtr))) else {
-                lambda *= 10.0;
-                continue;
-            };
-            let mut g = [0.0; PARAMS];
-            for (c, &k) in free.iter().enumerate() {
-                g[k] = step[c];
-            }
-            let rn = residuals(&m, &g, obs, hand_from_base, &object);
-            let cn = rn.norm_squared();
-            if cn < cost {
-                absorb(&mut m, &g);
-                let decrease = (cost - cn) / cost.max(1e-300);
-                r = rn;
-                cost = cn;
-                lambda = (lambda / 10.0).max(1e-12);
-                improved = decrease > RELATIVE_DECREASE;
-                break;
-            }
-            lambda *= 10.0;
-        }
-        if !improved {
-            break;
-        }
-    }
+    let problem = JointProblem {
+        free: &free,
+        obs,
+        hand_from_base,
+        object: &object,
+    };
+    let options = crate::optim::Options::new(MAX_ITERATIONS, RELATIVE_DECREASE);
+    let (m, report, _) = crate::optim::minimise(&problem, m, &options, &mut |_, _, _| {});
+    let (cost, iterations) = (report.cost, report.iterations);
+    let r = residuals(&m, &[0.0; PARAMS], obs, hand_from_base, &object);
     // Covariance at the solution.
     let j = jacobian(&m, &free, obs, hand_from_base, &object);
     let jtj = j.transpose() * &j;

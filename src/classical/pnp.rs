@@ -10,7 +10,7 @@
 //! Our own projection (skew included, which OpenCV's solvePnP ignores), central differences
 //! (six parameters, 48 corners a view).
 
-use nalgebra::{Matrix6, Point3, Rotation3, Vector3, Vector6};
+use nalgebra::{DMatrix, DVector, Point3, Rotation3, Vector3, Vector6};
 use serde::{Deserialize, Serialize};
 
 use super::ErrorSummary;
@@ -64,8 +64,54 @@ pub(crate) fn residuals(
     r
 }
 
-fn cost(r: &[f64]) -> f64 {
-    r.iter().map(|v| v * v).sum()
+/// [`refine_pose`]'s least squares over the pose (a left rotation vector and a translation).
+struct PoseRefinement<'a> {
+    camera: &'a Camera,
+    object: &'a [Point3<f64>],
+    image: &'a [[f64; 2]],
+}
+
+impl crate::optim::Problem for PoseRefinement<'_> {
+    type State = Rigid;
+    type Normal = crate::optim::DenseNormal;
+    type Step = DVector<f64>;
+
+    fn cost(&self, pose: &Rigid) -> f64 {
+        residuals(self.camera, pose, self.object, self.image)
+            .iter()
+            .map(|v| v * v)
+            .sum()
+    }
+
+    fn linearise(&self, pose: &Rigid) -> crate::optim::DenseNormal {
+        let r = residuals(self.camera, pose, self.object, self.image);
+        // Central differences, 2n x 6.
+        let mut jac = DMatrix::<f64>::zeros(r.len(), 6);
+        for k in 0..6 {
+            let h = if k < 3 {
+                STEP_ROTATION
+            } else {
+                STEP_TRANSLATION_MM
+            };
+            let mut g = Vector6::zeros();
+            g[k] = h;
+            let plus = residuals(self.camera, &perturbed(pose, &g), self.object, self.image);
+            g[k] = -h;
+            let minus = residuals(self.camera, &perturbed(pose, &g), self.object, self.image);
+            for (row, (a, b)) in plus.iter().zip(&minus).enumerate() {
+                jac[(row, k)] = (a - b) / (2.0 * h);
+            }
+        }
+        crate::optim::DenseNormal::from_jacobian(&jac, &DVector::from_vec(r))
+    }
+
+    fn solve(&self, n: &crate::optim::DenseNormal, lambda: f64) -> Option<DVector<f64>> {
+        crate::optim::solve_dense(n, lambda)
+    }
+
+    fn apply(&self, pose: &Rigid, step: &DVector<f64>) -> Rigid {
+        perturbed(pose, &Vector6::from_column_slice(step.as_slice()))
+    }
 }
 
 /// The maximum-likelihood pose of one view under `camera`, from `start`.
@@ -75,63 +121,13 @@ pub fn refine_pose(
     object: &[Point3<f64>],
     image: &[[f64; 2]],
 ) -> Rigid {
-    let mut pose = *start;
-    let mut r = residuals(camera, &pose, object, image);
-    let mut c = cost(&r);
-    let mut lambda = 1e-3;
-    for _ in 0..MAX_ITERATIONS {
-        // Central-difference Jacobian, 2n x 6.
-        let mut jac: Vec<Vector6<f64>> = vec![Vector6::zeros(); r.len()];
-        for k in 0..6 {
-            let h = if k < 3 {
-                STEP_ROTATION
-            } else {
-                STEP_TRANSLATION_MM
-            };
-            let mut g = Vector6::zeros();
-            g[k] = h;
-            let plus = residuals(camera, &perturbed(&pose, &g), object, image);
-            g[k] = -h;
-            let minus = residuals(camera, &perturbed(&pose, &g), object, image);
-            for (row, (a, b)) in jac.iter_mut().zip(plus.iter().zip(&minus)) {
-                row[k] = (a - b) / (2.0 * h);
-            }
-        }
-        let mut jtj = Matrix6::zeros();
-        let mut jtr = Vector6::zeros();
-        for (row, v) in jac.iter().zip(&r) {
-            jtj += row * row.transpose();
-            jtr += row * *v;
-        }
-        let mut improved = false;
-        while lambda < 1e12 {
-            let mut a = jtj;
-            for k in 0..6 {
-                a[(k, k)] *= 1.0 + lambda;
-            }
-            let Some(step) = a.cholesky().map(|ch| ch.solve(&(-jtr))) else {
-                lambda *= 10.0;
-                continue;
-            };
-            let candidate = perturbed(&pose, &step);
-            let rc = residuals(camera, &candidate, object, image);
-            let cc = cost(&rc);
-            if cc < c {
-                let decrease = (c - cc) / c.max(f64::MIN_POSITIVE);
-                pose = candidate;
-                r = rc;
-                c = cc;
-                lambda = (lambda / 10.0).max(1e-12);
-                improved = decrease > RELATIVE_DECREASE;
-                break;
-            }
-            lambda *= 10.0;
-        }
-        if !improved {
-            break;
-        }
-    }
-    pose
+    let problem = PoseRefinement {
+        camera,
+        object,
+        image,
+    };
+    let options = crate::optim::Options::new(MAX_ITERATIONS, RELATIVE_DECREASE);
+    crate::optim::minimise(&problem, *start, &options, &mut |_, _, _| {}).0
 }
 
 /// Every view's pose refitted under `camera` (starts: one per view, e.g. calibrateCamera's),

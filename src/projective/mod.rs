@@ -159,6 +159,67 @@ pub fn resection_residual(p: &Matrix3x4<f64>, d: &Observation2d3d) -> f64 {
     }
 }
 
+/// [`refine_camera`]'s least squares: the reprojection error of the used correspondences over
+/// the 12 entries of P, kept at unit norm.
+struct CameraRefinement<'a> {
+    used: Vec<&'a Observation2d3d>,
+}
+
+impl crate::optim::Problem for CameraRefinement<'_> {
+    type State = Matrix3x4<f64>;
+    type Normal = crate::optim::DenseNormal;
+    type Step = nalgebra::DVector<f64>;
+
+    fn cost(&self, p: &Matrix3x4<f64>) -> f64 {
+        self.used
+            .iter()
+            .map(|o| resection_residual(p, o).min(1e12))
+            .sum()
+    }
+
+    fn linearise(&self, p: &Matrix3x4<f64>) -> crate::optim::DenseNormal {
+        let mut h = nalgebra::SMatrix::<f64, 12, 12>::zeros();
+        let mut g = nalgebra::SVector::<f64, 12>::zeros();
+        for o in &self.used {
+            let q = p * o.s;
+            if q.z.abs() < 1e-300 {
+                continue;
+            }
+            let (u, v) = (q.x / q.z, q.y / q.z);
+            let (ru, rv) = (u - o.x[0], v - o.x[1]);
+            // Rows of d(u, v) / d(P) over P's rows (0, 1, 2), entries row-major.
+            let mut ju = nalgebra::SVector::<f64, 12>::zeros();
+            let mut jv = nalgebra::SVector::<f64, 12>::zeros();
+            for k in 0..4 {
+                ju[k] = o.s[k] / q.z;
+                jv[4 + k] = o.s[k] / q.z;
+                ju[8 + k] = -u * o.s[k] / q.z;
+                jv[8 + k] = -v * o.s[k] / q.z;
+            }
+            h += ju * ju.transpose() + jv * jv.transpose();
+            g += ju * ru + jv * rv;
+        }
+        crate::optim::DenseNormal {
+            jtj: nalgebra::DMatrix::from_column_slice(12, 12, h.as_slice()),
+            jtr: nalgebra::DVector::from_column_slice(g.as_slice()),
+        }
+    }
+
+    fn solve(&self, n: &crate::optim::DenseNormal, lambda: f64) -> Option<nalgebra::DVector<f64>> {
+        crate::optim::solve_dense(n, lambda)
+    }
+
+    fn apply(&self, p: &Matrix3x4<f64>, step: &nalgebra::DVector<f64>) -> Matrix3x4<f64> {
+        let mut trial = *p;
+        for r in 0..3 {
+            for k in 0..4 {
+                trial[(r, k)] += step[4 * r + k];
+            }
+        }
+        trial / trial.norm()
+    }
+}
+
 /// LM iterations of [`refine_camera`].
 pub const CAMERA_REFINE_ITERATIONS: usize = 10;
 
@@ -177,68 +238,9 @@ pub fn refine_camera(p: &Matrix3x4<f64>, data: &[Observation2d3d], gate_px: f64)
     if used.len() < 6 {
         return *p;
     }
-    let cost = |p: &Matrix3x4<f64>| -> f64 {
-        used.iter()
-            .map(|o| resection_residual(p, o).min(1e12))
-            .sum()
-    };
-    let mut best = *p / p.norm();
-    let mut c = cost(&best);
-    let mut lambda = 1e-3;
-    for _ in 0..CAMERA_REFINE_ITERATIONS {
-        let mut h = nalgebra::SMatrix::<f64, 12, 12>::zeros();
-        let mut g = nalgebra::SVector::<f64, 12>::zeros();
-        for o in &used {
-            let q = best * o.s;
-            if q.z.abs() < 1e-300 {
-                continue;
-            }
-            let (u, v) = (q.x / q.z, q.y / q.z);
-            let (ru, rv) = (u - o.x[0], v - o.x[1]);
-            // Rows of d(u, v) / d(P) over P's rows (0, 1, 2), entries row-major.
-            let mut ju = nalgebra::SVector::<f64, 12>::zeros();
-            let mut jv = nalgebra::SVector::<f64, 12>::zeros();
-            for k in 0..4 {
-                ju[k] = o.s[k] / q.z;
-                jv[4 + k] = o.s[k] / q.z;
-                ju[8 + k] = -u * o.s[k] / q.z;
-                jv[8 + k] = -v * o.s[k] / q.z;
-            }
-            h += ju * ju.transpose() + jv * jv.transpose();
-            g += ju * ru + jv * rv;
-        }
-        let mut improved = false;
-        for _ in 0..8 {
-            let mut a = h;
-            for k in 0..12 {
-                a[(k, k)] += lambda * h[(k, k)].max(1e-12);
-            }
-            let Some(step) = a.cholesky().map(|ch| ch.solve(&(-g))) else {
-                lambda *= 10.0;
-                continue;
-            };
-            let mut trial = best;
-            for r in 0..3 {
-                for k in 0..4 {
-                    trial[(r, k)] += step[4 * r + k];
-                }
-            }
-            trial /= trial.norm();
-            let cn = cost(&trial);
-            if cn < c {
-                let done = c - cn < 1e-10 * c;
-                best = trial;
-                c = cn;
-                lambda = (lambda / 3.0).max(1e-12);
-                improved = !done;
-                break;
-            }
-            lambda *= 4.0;
-        }
-        if !improved {
-            break;
-        }
-    }
+    let problem = CameraRefinement { used };
+    let options = crate::optim::Options::new(CAMERA_REFINE_ITERATIONS, 1e-10);
+    let (best, _, _) = crate::optim::minimise(&problem, *p / p.norm(), &options, &mut |_, _, _| {});
     // The caller's scale: entries comparable with the other cameras'.
     best * p.norm()
 }

@@ -224,7 +224,62 @@ pub fn linear(
     Some(y / y.norm())
 }
 
-/// Levenberg-Marquardt on Y (unit norm), numerical Jacobian in the tangent space.
+/// [`refine`]'s least squares: eq. 6's residuals over Y at unit norm, in the tangent space of
+/// the unit sphere of 4x4 matrices (15 parameters).
+struct YRefinement<'a> {
+    n: &'a [Matrix3x4<f64>],
+    b: &'a [Matrix4<f64>],
+    w: &'a [f64],
+    reference: usize,
+}
+
+fn as_vector(y: &Matrix4<f64>) -> SVector<f64, 16> {
+    SVector::<f64, 16>::from_iterator(y.transpose().iter().copied())
+}
+
+impl crate::optim::Problem for YRefinement<'_> {
+    type State = Matrix4<f64>;
+    type Normal = crate::optim::DenseNormal;
+    type Step = DVector<f64>;
+
+    fn cost(&self, y: &Matrix4<f64>) -> f64 {
+        cost(y, self.n, self.b, self.w, self.reference)
+    }
+
+    fn linearise(&self, y: &Matrix4<f64>) -> crate::optim::DenseNormal {
+        let v = as_vector(y);
+        let basis: nalgebra::SMatrix<f64, 16, 15> = crate::projective::tangent_basis(&v);
+        let (mut r0, mut r1) = (Vec::new(), Vec::new());
+        residuals(y, self.n, self.b, self.w, self.reference, &mut r0);
+        let m = r0.len();
+        // Forward differences.
+        let mut jac = DMatrix::<f64>::zeros(m, 15);
+        let h = 1e-7;
+        for d in 0..15 {
+            let vp = v + basis.column(d) * h;
+            let yp = Matrix4::from_row_slice(vp.as_slice());
+            residuals(&yp, self.n, self.b, self.w, self.reference, &mut r1);
+            for k in 0..m {
+                jac[(k, d)] = (r1[k] - r0[k]) / h;
+            }
+        }
+        crate::optim::DenseNormal::from_jacobian(&jac, &DVector::from_vec(r0))
+    }
+
+    fn solve(&self, n: &crate::optim::DenseNormal, lambda: f64) -> Option<DVector<f64>> {
+        crate::optim::solve_dense(n, lambda)
+    }
+
+    fn apply(&self, y: &Matrix4<f64>, step: &DVector<f64>) -> Matrix4<f64> {
+        let v = as_vector(y);
+        let basis: nalgebra::SMatrix<f64, 16, 15> = crate::projective::tangent_basis(&v);
+        let vn = v + basis * step;
+        Matrix4::from_row_slice((vn / vn.norm()).as_slice())
+    }
+}
+
+/// Levenberg-Marquardt on Y (unit norm), numerical Jacobian in the tangent space; returns Y,
+/// its cost and the iterations run.
 pub fn refine(
     y0: &Matrix4<f64>,
     n: &[Matrix3x4<f64>],
@@ -233,61 +288,11 @@ pub fn refine(
     reference: usize,
     max_iterations: usize,
 ) -> (Matrix4<f64>, f64, usize) {
-    let mut y = *y0 / y0.norm();
-    let mut c = cost(&y, n, b, w, reference);
-    let mut lambda = 1e-3;
-    let mut it = 0;
-    let mut r0 = Vec::new();
-    let mut r1 = Vec::new();
-    while it < max_iterations {
-        it += 1;
-        let v = SVector::<f64, 16>::from_iterator(y.transpose().iter().copied());
-        let basis: nalgebra::SMatrix<f64, 16, 15> = crate::projective::tangent_basis(&v);
-        residuals(&y, n, b, w, reference, &mut r0);
-        let m = r0.len();
-        let mut jac = DMatrix::<f64>::zeros(m, 15);
-        let h = 1e-7;
-        for d in 0..15 {
-            let vp = v + basis.column(d) * h;
-            let yp = Matrix4::from_row_slice(vp.as_slice());
-            residuals(&yp, n, b, w, reference, &mut r1);
-            for k in 0..m {
-                jac[(k, d)] = (r1[k] - r0[k]) / h;
-            }
-        }
-        let jtj = jac.transpose() * &jac;
-        let jtr = jac.transpose() * DVector::from_vec(r0.clone());
-        let mut improved = false;
-        for _ in 0..10 {
-            let mut damped = jtj.clone();
-            for d in 0..15 {
-                damped[(d, d)] += lambda * jtj[(d, d)].max(1e-12);
-            }
-            let Some(step) = damped.cholesky().map(|ch| ch.solve(&jtr)) else {
-                lambda *= 10.0;
-                continue;
-            };
-            let vn = v - basis * step;
-            let yn = Matrix4::from_row_slice((vn / vn.norm()).as_slice());
-            let cn = cost(&yn, n, b, w, reference);
-            if cn < c {
-                let rel = (c - cn) / c.max(1e-300);
-                y = yn;
-                c = cn;
-                lambda = (lambda / 3.0).max(1e-12);
-                improved = true;
-                if rel < 1e-12 {
-                    return (y, c, it);
-                }
-                break;
-            }
-            lambda *= 4.0;
-        }
-        if !improved {
-            break;
-        }
-    }
-    (y, c, it)
+    let problem = YRefinement { n, b, w, reference };
+    let options = crate::optim::Options::new(max_iterations, 1e-12);
+    let (y, report, _) =
+        crate::optim::minimise(&problem, *y0 / y0.norm(), &options, &mut |_, _, _| {});
+    (y, report.cost, report.iterations)
 }
 
 /// Focal length guesses of the default search, as multiples of the larger image side: lenses
