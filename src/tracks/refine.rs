@@ -93,13 +93,13 @@ pub struct Image {
 
 impl Image {
     pub fn from_gray(width: usize, height: usize, bytes: &[u8]) -> Image {
-        let data: Vec<f32> = bytes.iter().map(|&b| b as f32 / 255.0).collect();
-        let mut px: Vec<[f32; 3]> = data.iter().map(|&v| [v, 0.0, 0.0]).collect();
+        let value = |k: usize| bytes[k] as f32 / 255.0;
+        let mut px: Vec<[f32; 3]> = (0..bytes.len()).map(|k| [value(k), 0.0, 0.0]).collect();
         for y in 1..height.saturating_sub(1) {
             for x in 1..width.saturating_sub(1) {
                 let k = y * width + x;
-                px[k][1] = 0.5 * (data[k + 1] - data[k - 1]);
-                px[k][2] = 0.5 * (data[k + width] - data[k - width]);
+                px[k][1] = 0.5 * (value(k + 1) - value(k - 1));
+                px[k][2] = 0.5 * (value(k + width) - value(k - width));
             }
         }
         Image { width, height, px }
