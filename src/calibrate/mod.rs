@@ -808,7 +808,9 @@ fn reduce_points(
         .par_chunks(chunk)
         .zip(vinvs.par_chunks(chunk))
         .map(|(bs, vis)| {
-            let mut m = DMatrix::<f64>::zeros(np, np);
+            // Accumulated transposed (column a holds row a's sums), so the inner loop walks
+            // down one column of the column-major matrix; transposed back once per chunk.
+            let mut mt = DMatrix::<f64>::zeros(np, np);
             let mut r = DVector::<f64>::zeros(np);
             for (b, vi) in bs.iter().zip(vis) {
                 let (Some((_, wrows, gp)), Some(vi)) = (b, vi) else {
@@ -817,12 +819,13 @@ fn reduce_points(
                 for (a, wa) in wrows {
                     let e = wa * vi;
                     r[*a] += (e * gp)[0];
+                    let mut column = mt.column_mut(*a);
                     for (b2, wb) in wrows {
-                        m[(*a, *b2)] += e.dot(wb);
+                        column[*b2] += e.dot(wb);
                     }
                 }
             }
-            (m, r)
+            (mt.transpose(), r)
         })
         .collect();
     let mut m = DMatrix::<f64>::zeros(np, np);
