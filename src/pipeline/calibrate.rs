@@ -19,7 +19,7 @@ use super::features::FeaturesArtifact;
 use super::poses::PosesArtifact;
 use super::projective::ProjectiveArtifact;
 use super::tracks::load_tracks;
-use super::upgrade::{UpgradeArtifact, POINTS_BASE_FILE};
+use super::upgrade::UpgradeArtifact;
 
 pub const CALIBRATION_FILE: &str = "calibration.json";
 /// The fitted metric points: (track, x, y, z) in the robot-base frame, mm.
@@ -153,7 +153,7 @@ pub fn metric_problem(
     let tracks = load_tracks(ws)?;
     let proj: ProjectiveArtifact = ws.read(&super::artifacts::PROJECTIVE)?;
     let feats: FeaturesArtifact = ws.read(&super::artifacts::FEATURES)?;
-    let (rows, n) = ws.read_npy::<f64>("upgrade", POINTS_BASE_FILE, 4)?;
+    let (rows, n) = ws.read_rows(&super::artifacts::UPGRADE_POINTS)?;
     let mut points = Vec::with_capacity(n);
     let mut track_of_point = Vec::with_capacity(n);
     let mut obs = Vec::new();
@@ -472,9 +472,10 @@ impl Stage for CalibrateStage {
             .zip(&track_of_point)
             .flat_map(|(p, t)| [*t as f64, p.x, p.y, p.z])
             .collect();
-        ctx.write(
-            POINTS_FILE,
-            &crate::util::npy::to_npy(&rows, model.points.len(), 4),
+        ctx.write_rows(
+            &super::artifacts::CALIBRATED_POINTS,
+            &rows,
+            model.points.len(),
         )?;
         ctx.write("camera.yaml", opencv_yaml(&art).as_bytes())?;
         ctx.write("camera_info.yaml", ros_yaml(&art).as_bytes())?;
@@ -579,7 +580,7 @@ pub struct FittedObs {
 
 pub fn load_fitted(ws: &Workspace) -> Result<Fitted, Error> {
     let calibration: CalibrationArtifact = ws.read(&super::artifacts::CALIBRATION)?;
-    let (rows, n) = ws.read_npy::<f64>("calibrate", POINTS_FILE, 4)?;
+    let (rows, n) = ws.read_rows(&super::artifacts::CALIBRATED_POINTS)?;
     let camera = crate::geometry::Camera {
         width: calibration.image_width,
         height: calibration.image_height,

@@ -14,7 +14,7 @@ use crate::runner::{RunnerError, Workspace};
 use crate::Error;
 
 use super::features::FeaturesArtifact;
-use super::matching::{PairsArtifact, MATCHES_FILE};
+use super::matching::PairsArtifact;
 use super::poses::PosesArtifact;
 use super::tracks::load_tracks;
 
@@ -107,7 +107,7 @@ pub fn draw_match(ws: &Workspace, a: &str, b: &str, ratio: RatioTest) -> Result<
         std::mem::swap(&mut ia, &mut ib);
     }
     let (fa, fb) = (feats.load(ws, ia)?, feats.load(ws, ib)?);
-    let (rows, n) = ws.read_npy::<u32>("match", MATCHES_FILE, 3)?;
+    let (rows, n) = ws.read_rows(&super::artifacts::MATCHES)?;
     let pair = pairs.pairs.iter().position(|p| p.a == ia && p.b == ib);
     let verified: std::collections::HashSet<(u32, u32)> = (0..n)
         .filter(|&k| Some(rows[3 * k] as usize) == pair)

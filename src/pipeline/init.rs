@@ -8,7 +8,6 @@ use serde::{Deserialize, Serialize};
 use crate::options::Config;
 use crate::projective::init::{rank_pairs, two_view, TwoView, VerifiedPair};
 use crate::runner::{Stage, StageContext, Workspace};
-use crate::util::npy::to_npy;
 use crate::Error;
 
 use super::matching::PairsArtifact;
@@ -78,7 +77,7 @@ pub fn load_two_view(ws: &Workspace) -> Result<(InitArtifact, TwoView), Error> {
 
 /// Initial points: (track, homogeneous 4-vector).
 pub fn load_init_points(ws: &Workspace) -> Result<Vec<(usize, nalgebra::Vector4<f64>)>, Error> {
-    let (v, rows) = ws.read_npy::<f64>("init", INIT_POINTS_FILE, 5)?;
+    let (v, rows) = ws.read_rows(&super::artifacts::INIT_POINTS)?;
     Ok((0..rows)
         .map(|r| {
             (
@@ -197,7 +196,7 @@ impl Stage for InitStage {
             .flat_map(|(t, s)| [*t as f64, s[0], s[1], s[2], s[3]])
             .collect();
         let (f, p1, p2) = (tv.fundamental, tv.cameras[0], tv.cameras[1]);
-        ctx.write(INIT_POINTS_FILE, &to_npy(&rows, points, 5))?;
+        ctx.write_rows(&super::artifacts::INIT_POINTS, &rows, points)?;
         let flat = |p: &nalgebra::Matrix3x4<f64>| {
             let mut v = [0.0; 12];
             for r in 0..3 {

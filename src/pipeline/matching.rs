@@ -11,7 +11,6 @@ use crate::matching::verify::{verify_pair, KeypointIndex, PairReport, View};
 use crate::options::Config;
 use crate::runner::{Stage, StageContext};
 use crate::util::hash::mix;
-use crate::util::npy::to_npy;
 use crate::Error;
 
 use super::features::FeaturesArtifact;
@@ -134,7 +133,7 @@ impl Stage for MatchStage {
             }
         }
         let n_matches = rows.len() / 3;
-        ctx.write(MATCHES_FILE, &to_npy(&rows, n_matches, 3))?;
+        ctx.write_rows(&super::artifacts::MATCHES, &rows, n_matches)?;
         let reports: Vec<PairReport> = results.into_iter().map(|(r, _)| r).collect();
         let verified = reports.iter().filter(|r| r.verified).count();
         let planar = reports

@@ -13,7 +13,6 @@ use crate::projective::bundle::BundleReport;
 use crate::projective::distortion::RadialDistortion;
 use crate::projective::mapper::{reconstruct, Attempt, Model};
 use crate::runner::{Stage, StageContext, Workspace};
-use crate::util::npy::to_npy;
 use crate::Error;
 
 pub use crate::projective::mapper::ProjectiveOptions;
@@ -75,12 +74,12 @@ pub struct ProjectiveArtifact {
 pub fn load_reconstruction(
     ws: &Workspace,
 ) -> Result<(Vec<Option<Matrix3x4<f64>>>, Vec<(usize, Vector4<f64>)>), Error> {
-    let (c, nc) = ws.read_npy::<f64>("projective", CAMERAS_FILE, 12)?;
+    let (c, nc) = ws.read_rows(&super::artifacts::PROJECTIVE_CAMERAS)?;
     let cams = (0..nc).map(|i| {
         let row = &c[12 * i..12 * i + 12];
         (!row[0].is_nan()).then(|| Matrix3x4::from_row_slice(row))
     });
-    let (p, np) = ws.read_npy::<f64>("projective", POINTS_FILE, 5)?;
+    let (p, np) = ws.read_rows(&super::artifacts::PROJECTIVE_POINTS)?;
     let pts = (0..np)
         .map(|j| {
             (
@@ -245,9 +244,13 @@ impl Stage for ProjectiveStage {
         }
         let points = pt_rows.len() / 5;
         let observations = res_rows.len() / 6;
-        ctx.write(CAMERAS_FILE, &to_npy(&cam_rows, n, 12))?;
-        ctx.write(POINTS_FILE, &to_npy(&pt_rows, points, 5))?;
-        ctx.write(RESIDUALS_FILE, &to_npy(&res_rows, observations, 6))?;
+        ctx.write_rows(&super::artifacts::PROJECTIVE_CAMERAS, &cam_rows, n)?;
+        ctx.write_rows(&super::artifacts::PROJECTIVE_POINTS, &pt_rows, points)?;
+        ctx.write_rows(
+            &super::artifacts::PROJECTIVE_RESIDUALS,
+            &res_rows,
+            observations,
+        )?;
         let artifact = ProjectiveArtifact {
             images: feats.images.iter().map(|e| e.image.clone()).collect(),
             registered: st.cams.iter().map(|c| c.is_some()).collect(),

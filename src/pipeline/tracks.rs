@@ -9,13 +9,12 @@ use crate::options::Config;
 use crate::runner::{Stage, StageContext, Workspace};
 use crate::tracks::refine::Image;
 use crate::tracks::{build_tracks, epipolar_filter, refine_tracks, Match, Track, TrackObs};
-use crate::util::npy::to_npy;
 use crate::Error;
 use opencv::prelude::*;
 use rayon::prelude::*;
 
 use super::features::FeaturesArtifact;
-use super::matching::{PairsArtifact, MATCHES_FILE};
+use super::matching::PairsArtifact;
 use super::poses::PosesArtifact;
 
 pub const TRACKS_FILE: &str = "tracks.npy";
@@ -51,8 +50,8 @@ pub struct TrackStats {
 
 /// Tracks loaded from the artifacts.
 pub fn load_tracks(ws: &Workspace) -> Result<Vec<Track>, Error> {
-    let (ids, rows) = ws.read_npy::<u32>("tracks", TRACKS_FILE, 3)?;
-    let (pos, prows) = ws.read_npy::<f64>("tracks", POSITIONS_FILE, 2)?;
+    let (ids, rows) = ws.read_rows(&super::artifacts::TRACK_IDS)?;
+    let (pos, prows) = ws.read_rows(&super::artifacts::TRACK_POSITIONS)?;
     let bad = |message: String| -> Error {
         crate::runner::RunnerError::Parse {
             path: ws.artifact_path("tracks", TRACKS_FILE),
@@ -101,7 +100,7 @@ impl Stage for TracksStage {
     fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
         let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
         let pairs: PairsArtifact = ctx.ws.read(&super::artifacts::PAIRS)?;
-        let (rows, n) = ctx.ws.read_npy::<u32>("match", MATCHES_FILE, 3)?;
+        let (rows, n) = ctx.ws.read_rows(&super::artifacts::MATCHES)?;
         let matches: Vec<Match> = (0..n)
             .map(|k| {
                 let p = &pairs.pairs[rows[3 * k] as usize];
@@ -190,8 +189,8 @@ impl Stage for TracksStage {
             }
         }
         let m = ids.len() / 3;
-        ctx.write(TRACKS_FILE, &to_npy(&ids, m, 3))?;
-        ctx.write(POSITIONS_FILE, &to_npy(&pos, m, 2))?;
+        ctx.write_rows(&super::artifacts::TRACK_IDS, &ids, m)?;
+        ctx.write_rows(&super::artifacts::TRACK_POSITIONS, &pos, m)?;
         let images: Vec<String> = feats.images.iter().map(|e| e.image.clone()).collect();
         let weak_images = images
             .iter()

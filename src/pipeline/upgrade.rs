@@ -14,11 +14,10 @@ use crate::motion::{MotionReport, Verdict};
 use crate::options::Config;
 use crate::runner::{Stage, StageContext, Workspace};
 use crate::upgrade::{decompose, observation_weights, solve_robust, Start};
-use crate::util::npy::to_npy;
 use crate::Error;
 
 use super::poses::PosesArtifact;
-use super::projective::{load_reconstruction, ProjectiveArtifact, RESIDUALS_FILE};
+use super::projective::{load_reconstruction, ProjectiveArtifact};
 use super::tracks::load_tracks;
 
 pub const UPGRADE_FILE: &str = "upgrade.json";
@@ -133,7 +132,7 @@ impl Stage for UpgradeStage {
         // Observations each view kept in the projective model (its residuals): how well each
         // camera is known. A track's other observations, filtered out as disagreeing with the
         // model, say nothing of the camera.
-        let (res, nres) = ctx.ws.read_npy::<f64>("projective", RESIDUALS_FILE, 6)?;
+        let (res, nres) = ctx.ws.read_rows(&super::artifacts::PROJECTIVE_RESIDUALS)?;
         let mut seen = vec![0usize; cams.len()];
         for r in 0..nres {
             if let Some(c) = seen.get_mut(res[6 * r + 1] as usize) {
@@ -285,7 +284,7 @@ impl Stage for UpgradeStage {
             .into());
         }
         let npts = rows.len() / 4;
-        ctx.write(POINTS_BASE_FILE, &to_npy(&rows, npts, 4))?;
+        ctx.write_rows(&super::artifacts::UPGRADE_POINTS, &rows, npts)?;
         let mut warnings = Vec::new();
         for v in &outlier_views {
             warnings.push(format!(

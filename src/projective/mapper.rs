@@ -136,12 +136,6 @@ impl ProjectiveOptions {
 /// Floor of the RMS the trigger of intermediate adjustments compares with, px.
 const MIN_TRIGGER_RMS_PX: f64 = 0.2;
 
-/// A local adjustment stops once an iteration lowers the cost by less than this share. It is
-/// provisional: the global adjustments and the final one move every view and point again, to
-/// the bundle's own tolerance, and 1e-4 of the cost is 0.005 % of the RMS, far below what the
-/// trigger and the filter (factors of the RMS) can tell apart.
-const LOCAL_FUNCTION_TOLERANCE: f64 = 1e-4;
-
 /// A growing projective model.
 #[derive(Debug, Clone)]
 pub struct Model {
@@ -555,7 +549,6 @@ impl Model {
         let local = BundleOptions {
             loss: Loss::Cauchy,
             loss_scale: o.max_reprojection_px,
-            function_tolerance: o.bundle.function_tolerance.max(LOCAL_FUNCTION_TOLERANCE),
             ..quick.clone()
         };
         while let Some(v) = self.next_view() {

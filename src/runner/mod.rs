@@ -365,9 +365,17 @@ impl Workspace {
         })
     }
 
+    /// Reads the .npy artifact `artifact` names (see [`NpyArtifact`]): (data, rows).
+    pub fn read_rows<T: crate::util::npy::NpyElement>(
+        &self,
+        artifact: &NpyArtifact<T>,
+    ) -> Result<(Vec<T>, usize), RunnerError> {
+        self.read_npy(artifact.stage, artifact.file, artifact.cols)
+    }
+
     /// Reads and parses a 2-D .npy artifact of a done stage with `cols` columns: (data, rows).
     /// A file of another shape is a parse error (readers index rows by the column count).
-    pub fn read_npy<T: crate::util::npy::NpyElement>(
+    fn read_npy<T: crate::util::npy::NpyElement>(
         &self,
         stage: &str,
         file: &str,
@@ -672,6 +680,26 @@ impl<T> JsonArtifact<T> {
     }
 }
 
+/// A stage's 2-D .npy artifact as a typed handle: the stage that writes it, its file, its
+/// element type and its column count (a file of another shape is a parse error).
+pub struct NpyArtifact<T> {
+    pub stage: &'static str,
+    pub file: &'static str,
+    pub cols: usize,
+    kind: std::marker::PhantomData<fn() -> T>,
+}
+
+impl<T> NpyArtifact<T> {
+    pub const fn new(stage: &'static str, file: &'static str, cols: usize) -> Self {
+        NpyArtifact {
+            stage,
+            file,
+            cols,
+            kind: std::marker::PhantomData,
+        }
+    }
+}
+
 /// What a running stage sees: the config, the upstream artifacts, and a writer for its own.
 /// Writing takes `&self`, so workers of a parallel stage write their artifacts as they finish
 /// them (an interrupted run keeps what was done).
@@ -703,6 +731,20 @@ impl StageContext<'_> {
         if let Ok(mut n) = self.notes.lock() {
             n.push(line);
         }
+    }
+
+    /// Writes the rows of the .npy artifact `artifact` names (`data` row-major, `rows` of
+    /// `artifact.cols` each).
+    pub fn write_rows<T: crate::util::npy::NpyElement>(
+        &self,
+        artifact: &NpyArtifact<T>,
+        data: &[T],
+        rows: usize,
+    ) -> Result<(), RunnerError> {
+        self.write(
+            artifact.file,
+            &crate::util::npy::to_npy(data, rows, artifact.cols),
+        )
     }
 
     pub fn write(&self, file: &str, bytes: &[u8]) -> Result<(), RunnerError> {
