@@ -540,10 +540,10 @@ const INITIAL_LAMBDA: f64 = 1e-3;
 /// The damping a fit from a nearby minimum starts at (the floor of [`lambda_start`]).
 const WARM_LAMBDA: f64 = 1e-6;
 
-/// The damping a solve starts from: the one handed on, but not below 1e-6 (a step too long
-/// for the new weights is then caught after a few trials rather than a dozen).
+/// The damping a solve starts from: the one handed on, but not below [`WARM_LAMBDA`] (a step
+/// too long for the new weights is then caught after a few trials rather than a dozen).
 fn lambda_start(handed_on: f64) -> f64 {
-    handed_on.clamp(1e-6, INITIAL_LAMBDA)
+    handed_on.clamp(WARM_LAMBDA, INITIAL_LAMBDA)
 }
 
 /// One LM solve from the damping `lambda` (updated to the last accepted step's); returns

@@ -376,7 +376,6 @@ impl Stage for CalibrateStage {
         }
         let every = ctx.config.calibrate.holdout_every;
         let holdout = if every >= 2 {
-            let warm = model.clone();
             // The noise levels are the robot's and the camera's: the hold-out's fit weighs with
             // the ones the full fit estimated.
             let mut held = ctx.config.calibrate.clone();
@@ -387,7 +386,7 @@ impl Stage for CalibrateStage {
                 held.pose_prior_mm = Some(n.pose_mm);
             }
             crate::calibrate::holdout(
-                &warm,
+                &model,
                 &all_obs,
                 &hand_from_base,
                 poses.frames.len(),
@@ -472,11 +471,7 @@ impl Stage for CalibrateStage {
             .zip(&track_of_point)
             .flat_map(|(p, t)| [*t as f64, p.x, p.y, p.z])
             .collect();
-        ctx.write_rows(
-            &super::artifacts::CALIBRATED_POINTS,
-            &rows,
-            model.points.len(),
-        )?;
+        ctx.write_rows(&super::artifacts::CALIBRATED_POINTS, &rows)?;
         ctx.write("camera.yaml", opencv_yaml(&art).as_bytes())?;
         ctx.write("camera_info.yaml", ros_yaml(&art).as_bytes())?;
         Ok(serde_json::json!({

@@ -196,7 +196,7 @@ impl Stage for InitStage {
             .flat_map(|(t, s)| [*t as f64, s[0], s[1], s[2], s[3]])
             .collect();
         let (f, p1, p2) = (tv.fundamental, tv.cameras[0], tv.cameras[1]);
-        ctx.write_rows(&super::artifacts::INIT_POINTS, &rows, points)?;
+        ctx.write_rows(&super::artifacts::INIT_POINTS, &rows)?;
         let flat = |p: &nalgebra::Matrix3x4<f64>| {
             let mut v = [0.0; 12];
             for r in 0..3 {

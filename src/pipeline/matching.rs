@@ -133,7 +133,7 @@ impl Stage for MatchStage {
             }
         }
         let n_matches = rows.len() / 3;
-        ctx.write_rows(&super::artifacts::MATCHES, &rows, n_matches)?;
+        ctx.write_rows(&super::artifacts::MATCHES, &rows)?;
         let reports: Vec<PairReport> = results.into_iter().map(|(r, _)| r).collect();
         let verified = reports.iter().filter(|r| r.verified).count();
         let planar = reports

@@ -244,13 +244,9 @@ impl Stage for ProjectiveStage {
         }
         let points = pt_rows.len() / 5;
         let observations = res_rows.len() / 6;
-        ctx.write_rows(&super::artifacts::PROJECTIVE_CAMERAS, &cam_rows, n)?;
-        ctx.write_rows(&super::artifacts::PROJECTIVE_POINTS, &pt_rows, points)?;
-        ctx.write_rows(
-            &super::artifacts::PROJECTIVE_RESIDUALS,
-            &res_rows,
-            observations,
-        )?;
+        ctx.write_rows(&super::artifacts::PROJECTIVE_CAMERAS, &cam_rows)?;
+        ctx.write_rows(&super::artifacts::PROJECTIVE_POINTS, &pt_rows)?;
+        ctx.write_rows(&super::artifacts::PROJECTIVE_RESIDUALS, &res_rows)?;
         let artifact = ProjectiveArtifact {
             images: feats.images.iter().map(|e| e.image.clone()).collect(),
             registered: st.cams.iter().map(|c| c.is_some()).collect(),

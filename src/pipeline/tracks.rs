@@ -189,8 +189,8 @@ impl Stage for TracksStage {
             }
         }
         let m = ids.len() / 3;
-        ctx.write_rows(&super::artifacts::TRACK_IDS, &ids, m)?;
-        ctx.write_rows(&super::artifacts::TRACK_POSITIONS, &pos, m)?;
+        ctx.write_rows(&super::artifacts::TRACK_IDS, &ids)?;
+        ctx.write_rows(&super::artifacts::TRACK_POSITIONS, &pos)?;
         let images: Vec<String> = feats.images.iter().map(|e| e.image.clone()).collect();
         let weak_images = images
             .iter()

@@ -284,7 +284,7 @@ impl Stage for UpgradeStage {
             .into());
         }
         let npts = rows.len() / 4;
-        ctx.write_rows(&super::artifacts::UPGRADE_POINTS, &rows, npts)?;
+        ctx.write_rows(&super::artifacts::UPGRADE_POINTS, &rows)?;
         let mut warnings = Vec::new();
         for v in &outlier_views {
             warnings.push(format!(

@@ -843,17 +843,24 @@ mod tests {
         );
     }
 
-    /// Filtering removes the observations a wrong position gives, and drops a point left with
-    /// fewer than two.
-    #[test]
-    fn a_view_left_with_too_few_observations_is_unregistered_until_it_sees_more() {
+    /// Four views that see all of 100 points (noise seed `seed`), grown from views 0 and 1:
+    /// every view registered.
+    fn four_views_grown(seed: u64) -> Model {
         let cams = cameras(4);
-        let t = tracks(&cams, 100, &|_| (0..4).collect(), 5);
+        let t = tracks(&cams, 100, &|_| (0..4).collect(), seed);
         let tv = two_view(&t, 0, 1, &InitOptions::default()).unwrap();
         let mut m = Model::new(&t, 4, &tv, RadialDistortion::none(640, 480));
         let bar = Silent.bar("t", "views", 0);
         m.grow(tv.rms_px, &options(), bar.as_ref());
         assert_eq!(m.registered(), 4);
+        m
+    }
+
+    /// A view the filter leaves with fewer observations than a resection needs is unregistered,
+    /// with the reason, and tried again once it sees more (the gauge view excepted).
+    #[test]
+    fn a_view_left_with_too_few_observations_is_unregistered_until_it_sees_more() {
+        let mut m = four_views_grown(5);
         assert!(m.drop_weak_views(20).is_empty());
         // As if the filter had removed all but 10 of view 3's observations.
         let mut kept = 0;
@@ -879,15 +886,11 @@ mod tests {
         assert_eq!(m.next_view(), None);
     }
 
+    /// Filtering removes the observations a wrong position gives, and drops a point left with
+    /// fewer than two.
     #[test]
     fn filtering_removes_bad_observations() {
-        let cams = cameras(4);
-        let t = tracks(&cams, 100, &|_| (0..4).collect(), 3);
-        let tv = two_view(&t, 0, 1, &InitOptions::default()).unwrap();
-        let mut m = Model::new(&t, 4, &tv, RadialDistortion::none(640, 480));
-        let bar = Silent.bar("t", "views", 0);
-        m.grow(tv.rms_px, &options(), bar.as_ref());
-        assert_eq!(m.registered(), 4);
+        let mut m = four_views_grown(3);
         assert_eq!(m.filter(2.0), 0);
         // Track 10: its observation in view 3 moved by 20 px; track 11: two of four; track 12:
         // three of four.

@@ -733,14 +733,14 @@ impl StageContext<'_> {
         }
     }
 
-    /// Writes the rows of the .npy artifact `artifact` names (`data` row-major, `rows` of
-    /// `artifact.cols` each).
+    /// Writes the .npy artifact `artifact` names: `data` row-major, `artifact.cols` a row.
     pub fn write_rows<T: crate::util::npy::NpyElement>(
         &self,
         artifact: &NpyArtifact<T>,
         data: &[T],
-        rows: usize,
     ) -> Result<(), RunnerError> {
+        debug_assert_eq!(data.len() % artifact.cols, 0);
+        let rows = data.len() / artifact.cols;
         self.write(
             artifact.file,
             &crate::util::npy::to_npy(data, rows, artifact.cols),

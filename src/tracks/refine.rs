@@ -153,10 +153,7 @@ impl Image {
             .all(|&(ox, oy)| {
                 let x = centre.0 + a[0] * ox + a[1] * oy;
                 let y = centre.1 + a[2] * ox + a[3] * oy;
-                x >= 1.0 + MARGIN
-                    && y >= 1.0 + MARGIN
-                    && x < (self.width - 2) as f64 - MARGIN
-                    && y < (self.height - 2) as f64 - MARGIN
+                self.inside(x - MARGIN, y - MARGIN) && self.inside(x + MARGIN, y + MARGIN)
             })
     }
 }

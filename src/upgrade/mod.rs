@@ -237,16 +237,24 @@ fn as_vector(y: &Matrix4<f64>) -> SVector<f64, 16> {
     SVector::<f64, 16>::from_iterator(y.transpose().iter().copied())
 }
 
+/// [`YRefinement`]'s linearisation: the normal equations over the tangent space and its
+/// basis at the linearisation point (a step is taken in that basis).
+struct YNormal {
+    dense: crate::optim::DenseNormal,
+    basis: nalgebra::SMatrix<f64, 16, 15>,
+}
+
 impl crate::optim::Problem for YRefinement<'_> {
     type State = Matrix4<f64>;
-    type Normal = crate::optim::DenseNormal;
-    type Step = DVector<f64>;
+    type Normal = YNormal;
+    /// The move of Y's 16 entries (row-major).
+    type Step = SVector<f64, 16>;
 
     fn cost(&self, y: &Matrix4<f64>) -> f64 {
         cost(y, self.n, self.b, self.w, self.reference)
     }
 
-    fn linearise(&self, y: &Matrix4<f64>) -> crate::optim::DenseNormal {
+    fn linearise(&self, y: &Matrix4<f64>) -> YNormal {
         let v = as_vector(y);
         let basis: nalgebra::SMatrix<f64, 16, 15> = crate::projective::tangent_basis(&v);
         let (mut r0, mut r1) = (Vec::new(), Vec::new());
@@ -263,17 +271,18 @@ impl crate::optim::Problem for YRefinement<'_> {
                 jac[(k, d)] = (r1[k] - r0[k]) / h;
             }
         }
-        crate::optim::DenseNormal::from_jacobian(&jac, &DVector::from_vec(r0))
+        YNormal {
+            dense: crate::optim::DenseNormal::from_jacobian(&jac, &DVector::from_vec(r0)),
+            basis,
+        }
     }
 
-    fn solve(&self, n: &crate::optim::DenseNormal, lambda: f64) -> Option<DVector<f64>> {
-        crate::optim::solve_dense(n, lambda)
+    fn solve(&self, n: &YNormal, lambda: f64) -> Option<SVector<f64, 16>> {
+        crate::optim::solve_dense(&n.dense, lambda).map(|step| n.basis * step)
     }
 
-    fn apply(&self, y: &Matrix4<f64>, step: &DVector<f64>) -> Matrix4<f64> {
-        let v = as_vector(y);
-        let basis: nalgebra::SMatrix<f64, 16, 15> = crate::projective::tangent_basis(&v);
-        let vn = v + basis * step;
+    fn apply(&self, y: &Matrix4<f64>, step: &SVector<f64, 16>) -> Matrix4<f64> {
+        let vn = as_vector(y) + step;
         Matrix4::from_row_slice((vn / vn.norm()).as_slice())
     }
 }
