@@ -594,8 +594,10 @@ fn solve_lm(
         &problem,
         model.clone(),
         &options,
-        &mut |it, cost, lambda| {
-            tracing::debug!(target: "armcal::calibrate", iteration = it, cost, lambda, "metric fit step");
+        &mut |t| {
+            if t.outcome == crate::optim::Outcome::Accepted {
+                tracing::debug!(target: "armcal::calibrate", iteration = t.iteration, cost = t.cost, lambda = t.lambda, "metric fit step");
+            }
         },
     );
     *model = fitted;

@@ -330,7 +330,7 @@ pub fn fit(
         &problem,
         (shared, start.cam_from_target.clone()),
         &options,
-        &mut |_, _, _| {},
+        &mut |_| {},
     );
     let (cost, iterations) = (report.cost, report.iterations);
     let dof = n_res.saturating_sub(nf + 6 * poses.len()).max(1);

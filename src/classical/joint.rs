@@ -327,7 +327,7 @@ pub fn fit(
         object: &object,
     };
     let options = crate::optim::Options::new(MAX_ITERATIONS, RELATIVE_DECREASE);
-    let (m, report, _) = crate::optim::minimise(&problem, m, &options, &mut |_, _, _| {});
+    let (m, report, _) = crate::optim::minimise(&problem, m, &options, &mut |_| {});
     let (cost, iterations) = (report.cost, report.iterations);
     let r = residuals(&m, &[0.0; PARAMS], obs, hand_from_base, &object);
     // Covariance at the solution.

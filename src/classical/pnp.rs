@@ -127,7 +127,7 @@ pub fn refine_pose(
         image,
     };
     let options = crate::optim::Options::new(MAX_ITERATIONS, RELATIVE_DECREASE);
-    crate::optim::minimise(&problem, *start, &options, &mut |_, _, _| {}).0
+    crate::optim::minimise(&problem, *start, &options, &mut |_| {}).0
 }
 
 /// Every view's pose refitted under `camera` (starts: one per view, e.g. calibrateCamera's),

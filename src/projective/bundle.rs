@@ -16,15 +16,20 @@
 //! projective reconstruction is defined up to a 4x4 homography (15 dof); one camera is fixed (11),
 //! and the remaining 4 (the plane at infinity, which images alone do not fix) are kept out of
 //! the steps by the Marquardt damping, which never falls below `min_lambda`. An optional robust
-//! loss (Huber, Cauchy) reweights the residuals (IRLS). It stops on a small relative decrease of
-//! the cost, a small step, or the iteration cap, and logs every iteration.
+//! loss (Huber, Cauchy) reweights the residuals (IRLS). The adjustment is a problem of the
+//! crate's one Levenberg-Marquardt driver ([`crate::optim`]), which counts each refused step as
+//! an iteration here (a trial costs a Schur complement and a factorisation, as much as a
+//! linearisation); it stops on a small relative decrease of the cost, a small step, no decrease
+//! at the largest damping, or the iteration cap, and every tried step is in the report.
 
+use std::cell::Cell;
 use std::time::Instant;
 
 use nalgebra::{DMatrix, DVector, Matrix3, Matrix3x4, SMatrix, SVector, Vector4};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::optim::{Outcome, Termination};
 use crate::util::sparse_cholesky::{CholeskyError, SparseCholesky, Symbolic};
 
 use super::distortion::RadialDistortion;
@@ -235,30 +240,34 @@ fn weight(loss: Loss, scale: f64, r2: f64) -> (f64, f64) {
     }
 }
 
+/// Half the (robustified) sum of squared residuals of `obs` under `cams`, `points` and
+/// `distortion`, and the plain RMS in px.
+fn cost_of(
+    obs: &[Obs],
+    (cams, points, distortion): (&[Matrix3x4<f64>], &[Vector4<f64>], &RadialDistortion),
+    o: &BundleOptions,
+) -> (f64, f64) {
+    // Collected, then summed in order: deterministic whatever the scheduling.
+    let terms: Vec<(f64, f64)> = obs
+        .par_iter()
+        .map(
+            |ob| match residual(&cams[ob.cam], &points[ob.point], distortion, ob.x) {
+                Some(r) => {
+                    let r2 = r[0] * r[0] + r[1] * r[1];
+                    (weight(o.loss, o.loss_scale, r2).0, r2)
+                }
+                None => (1e12, 1e12),
+            },
+        )
+        .collect();
+    let (c, s2) = terms.iter().fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+    (0.5 * c, (s2 / obs.len().max(1) as f64).sqrt())
+}
+
 impl Problem {
     /// Half the (robustified) sum of squared residuals, and the plain RMS in px.
     pub fn cost(&self, o: &BundleOptions) -> (f64, f64) {
-        // Collected, then summed in order: deterministic whatever the scheduling.
-        let terms: Vec<(f64, f64)> = self
-            .obs
-            .par_iter()
-            .map(|ob| {
-                match residual(
-                    &self.cams[ob.cam],
-                    &self.points[ob.point],
-                    &self.distortion,
-                    ob.x,
-                ) {
-                    Some(r) => {
-                        let r2 = r[0] * r[0] + r[1] * r[1];
-                        (weight(o.loss, o.loss_scale, r2).0, r2)
-                    }
-                    None => (1e12, 1e12),
-                }
-            })
-            .collect();
-        let (c, s2) = terms.iter().fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
-        (0.5 * c, (s2 / self.obs.len().max(1) as f64).sqrt())
+        cost_of(&self.obs, (&self.cams, &self.points, &self.distortion), o)
     }
 
     /// Per-observation reprojection errors, px.
@@ -402,96 +411,321 @@ pub fn adjust_with(
     on_step: &dyn Fn(&Iteration),
 ) -> BundleReport {
     let start = Instant::now();
-    let mut profile = BundleProfile::default();
-    let ncam = problem.cams.len();
-    let npt = problem.points.len();
-    let mut slot = vec![usize::MAX; ncam];
-    let mut free = 0;
-    for c in 0..ncam {
-        if !problem.fixed[c] {
-            slot[c] = free;
-            free += 1;
+    let state = State {
+        cams: std::mem::take(&mut problem.cams),
+        points: std::mem::take(&mut problem.points),
+        distortion: problem.distortion,
+    };
+    let adjustment = Adjustment {
+        plan: Plan::new(problem, state.points.len(), o),
+        profile: Cell::new(BundleProfile::default()),
+        first_rms: Cell::new(0.0),
+        last_rms: Cell::new(0.0),
+        evaluated: Cell::new(false),
+    };
+    let options = crate::optim::Options {
+        max_iterations: o.max_iterations,
+        function_tolerance: o.function_tolerance,
+        step_tolerance: o.step_tolerance,
+        initial_lambda: o.initial_lambda,
+        min_lambda: o.min_lambda,
+        max_lambda: MAX_LAMBDA,
+        // Each trial costs a Schur complement and a factorisation, as much as a
+        // linearisation: the cap bounds them all.
+        max_trials: usize::MAX,
+        count_refused: true,
+    };
+    let mut iterations = Vec::new();
+    let mut initial_rms = None;
+    let mut final_rms = 0.0;
+    let (state, result, _) = crate::optim::minimise(&adjustment, state, &options, &mut |t| {
+        let initial = *initial_rms.get_or_insert(adjustment.first_rms.get());
+        if iterations.is_empty() {
+            final_rms = initial;
+        }
+        let accepted = t.outcome == Outcome::Accepted;
+        if accepted {
+            final_rms = adjustment.last_rms.get();
+            tracing::debug!(target: "armcal::bundle", cost = t.cost, rms_px = final_rms, lambda = t.lambda, "projective bundle adjustment step");
+        }
+        iterations.push(Iteration {
+            cost: t.cost,
+            rms_px: final_rms,
+            lambda: t.lambda,
+            accepted,
+        });
+        if let (true, Some(last)) = (accepted, iterations.last()) {
+            on_step(last);
+        }
+    });
+    let initial_rms_px = adjustment.first_rms.get();
+    let report = BundleReport {
+        initial_rms_px,
+        final_rms_px: if iterations.is_empty() {
+            initial_rms_px
+        } else {
+            final_rms
+        },
+        iterations,
+        termination: match result.termination {
+            Termination::Converged => "relative cost decrease below tolerance",
+            Termination::SmallStep => "step below tolerance",
+            Termination::NoDecrease => "no decrease at the largest damping (converged)",
+            Termination::Singular => "the reduced system is singular",
+            Termination::IterationCap => "iteration cap",
+        }
+        .into(),
+        solver: adjustment.plan.choice.clone(),
+        seconds: start.elapsed().as_secs_f64(),
+        profile: adjustment.profile.get(),
+    };
+    problem.cams = state.cams;
+    problem.points = state.points;
+    problem.distortion = state.distortion;
+    report
+}
+
+/// The damping at which no step of use is left: a step refused there ends the adjustment.
+const MAX_LAMBDA: f64 = 1e10;
+
+/// What the adjustment moves: the cameras, the points and the distortion.
+#[derive(Clone)]
+struct State {
+    cams: Vec<Matrix3x4<f64>>,
+    points: Vec<Vector4<f64>>,
+    distortion: RadialDistortion,
+}
+
+/// The camera terms of the normal equations, summed over a camera's observations: U_c, g_c and
+/// the distortion's coupling J_k^T J_c.
+#[derive(Clone)]
+struct CamTerms {
+    u: Mat11,
+    g: SVector<f64, 11>,
+    uk: SMatrix<f64, 2, 11>,
+}
+
+impl CamTerms {
+    fn zero() -> CamTerms {
+        CamTerms {
+            u: Mat11::zeros(),
+            g: SVector::zeros(),
+            uk: SMatrix::zeros(),
         }
     }
-    let nk = if problem.estimate_distortion { 2 } else { 0 };
-    let n = 11 * free + nk;
-    // Observations grouped by point.
-    let mut by_point: Vec<Vec<usize>> = vec![Vec::new(); npt];
-    for (k, ob) in problem.obs.iter().enumerate() {
-        by_point[ob.point].push(k);
-    }
-    // The pairs of free cameras (a <= c) that share a point, and every (a, a): the non-zero
-    // blocks of the Schur complement, numbered in sorted order, with a dense lookup table.
-    let mut pair_set: std::collections::BTreeSet<(usize, usize)> =
-        (0..free).map(|f| (f, f)).collect();
-    for obs_of in &by_point {
-        let cams: Vec<usize> = obs_of
-            .iter()
-            .map(|&k| slot[problem.obs[k].cam])
-            .filter(|&s| s != usize::MAX)
-            .collect();
-        for &a in &cams {
-            for &c in &cams {
-                if a < c {
-                    pair_set.insert((a, c));
+}
+
+/// One linearisation: the tangent bases it was taken in, the point and camera terms, and the
+/// distortion's block and gradient.
+struct Linearisation {
+    cam_bases: Vec<SMatrix<f64, 12, 11>>,
+    pt_bases: Vec<SMatrix<f64, 4, 3>>,
+    terms: Vec<PointTerms>,
+    cam_terms: Vec<CamTerms>,
+    ug: SMatrix<f64, 2, 2>,
+    gg: SVector<f64, 2>,
+}
+
+/// One step, in the ambient coordinates: each camera's change (zero for a fixed one), each
+/// point's change (`None`: its block could not be inverted; it is only renormalised), the
+/// distortion's, and the norm of the tangent step.
+struct Step {
+    cams: Vec<Matrix3x4<f64>>,
+    points: Vec<Option<Vector4<f64>>>,
+    dk: SVector<f64, 2>,
+    norm: f64,
+}
+
+/// What stays fixed through one adjustment: the observations, their grouping by point, the
+/// pattern of the reduced camera system and its factorisation.
+struct Plan<'a> {
+    obs: &'a [Obs],
+    o: &'a BundleOptions,
+    by_point: Vec<Vec<usize>>,
+    /// Each camera's index among the free ones (`usize::MAX`: fixed).
+    slot: Vec<usize>,
+    free: usize,
+    /// Distortion parameters estimated (0 or 2).
+    nk: usize,
+    /// Order of the reduced camera system.
+    n: usize,
+    /// The camera pairs (a <= c) sharing a point, and every (a, a): the non-zero blocks of
+    /// the Schur complement, in sorted order, with a dense lookup table.
+    pairs: Vec<(usize, usize)>,
+    pair_at: Vec<u32>,
+    symbolic: Symbolic,
+    choice: SolverChoice,
+}
+
+/// The bundle adjustment as a least-squares problem of [`crate::optim`]: its plan, and what
+/// the evaluations leave for the report (the phases' wall time, the first and latest RMS, px).
+struct Adjustment<'a> {
+    plan: Plan<'a>,
+    profile: Cell<BundleProfile>,
+    first_rms: Cell<f64>,
+    last_rms: Cell<f64>,
+    evaluated: Cell<bool>,
+}
+
+impl<'a> Plan<'a> {
+    fn new(problem: &'a Problem, npt: usize, o: &'a BundleOptions) -> Plan<'a> {
+        let ncam = problem.fixed.len();
+        let mut slot = vec![usize::MAX; ncam];
+        let mut free = 0;
+        for c in 0..ncam {
+            if !problem.fixed[c] {
+                slot[c] = free;
+                free += 1;
+            }
+        }
+        let nk = if problem.estimate_distortion { 2 } else { 0 };
+        let n = 11 * free + nk;
+        let mut by_point: Vec<Vec<usize>> = vec![Vec::new(); npt];
+        for (k, ob) in problem.obs.iter().enumerate() {
+            by_point[ob.point].push(k);
+        }
+        let mut pair_set: std::collections::BTreeSet<(usize, usize)> =
+            (0..free).map(|f| (f, f)).collect();
+        for obs_of in &by_point {
+            let cams: Vec<usize> = obs_of
+                .iter()
+                .map(|&k| slot[problem.obs[k].cam])
+                .filter(|&s| s != usize::MAX)
+                .collect();
+            for &a in &cams {
+                for &c in &cams {
+                    if a < c {
+                        pair_set.insert((a, c));
+                    }
                 }
             }
         }
-    }
-    let pairs: Vec<(usize, usize)> = pair_set.into_iter().collect();
-    let mut pair_at = vec![u32::MAX; free * free];
-    for (k, &(a, c)) in pairs.iter().enumerate() {
-        pair_at[a * free + c] = k as u32;
-    }
-    // Dense or sparse Cholesky, by the work of each (see SPARSE_FLOP_COST).
-    let mut sizes = vec![11; free];
-    let mut pattern: Vec<(usize, usize)> = pairs
-        .iter()
-        .filter(|(a, c)| a != c)
-        .map(|&(a, c)| (c, a))
-        .collect();
-    if nk > 0 {
-        sizes.push(2);
-        pattern.extend((0..free).map(|f| (free, f)));
-    }
-    let symbolic = Symbolic::new(&sizes, &pattern, None);
-    let (sparse_flops, dense_flops) = symbolic.flops();
-    let solver = match o.rcs_solver {
-        SolverRule::Auto => {
-            if n >= SPARSE_MIN_DIM && sparse_flops * SPARSE_FLOP_COST < dense_flops {
-                RcsSolver::Sparse
-            } else {
-                RcsSolver::Dense
-            }
+        let pairs: Vec<(usize, usize)> = pair_set.into_iter().collect();
+        let mut pair_at = vec![u32::MAX; free * free];
+        for (k, &(a, c)) in pairs.iter().enumerate() {
+            pair_at[a * free + c] = k as u32;
         }
-        SolverRule::Dense => RcsSolver::Dense,
-        SolverRule::Sparse => RcsSolver::Sparse,
-    };
-    let solver_choice = SolverChoice {
-        solver,
-        dim: n,
-        fill: symbolic.nnz() as f64 / (n * (n + 1) / 2).max(1) as f64,
-        sparse_flops,
-        dense_flops,
-    };
-    let t = Instant::now();
-    let (mut cost, rms0) = problem.cost(o);
-    profile.cost += t.elapsed().as_secs_f64();
-    let mut report = BundleReport {
-        initial_rms_px: rms0,
-        final_rms_px: rms0,
-        iterations: Vec::new(),
-        termination: "iteration cap".into(),
-        solver: solver_choice,
-        seconds: 0.0,
-        profile,
-    };
-    let mut lambda = o.initial_lambda;
-    let mut iter = 0;
-    'outer: while iter < o.max_iterations {
-        iter += 1;
+        // Dense or sparse Cholesky, by the work of each (see SPARSE_FLOP_COST).
+        let mut sizes = vec![11; free];
+        let mut pattern: Vec<(usize, usize)> = pairs
+            .iter()
+            .filter(|(a, c)| a != c)
+            .map(|&(a, c)| (c, a))
+            .collect();
+        if nk > 0 {
+            sizes.push(2);
+            pattern.extend((0..free).map(|f| (free, f)));
+        }
+        let symbolic = Symbolic::new(&sizes, &pattern, None);
+        let (sparse_flops, dense_flops) = symbolic.flops();
+        let solver = match o.rcs_solver {
+            SolverRule::Auto => {
+                if n >= SPARSE_MIN_DIM && sparse_flops * SPARSE_FLOP_COST < dense_flops {
+                    RcsSolver::Sparse
+                } else {
+                    RcsSolver::Dense
+                }
+            }
+            SolverRule::Dense => RcsSolver::Dense,
+            SolverRule::Sparse => RcsSolver::Sparse,
+        };
+        let choice = SolverChoice {
+            solver,
+            dim: n,
+            fill: symbolic.nnz() as f64 / (n * (n + 1) / 2).max(1) as f64,
+            sparse_flops,
+            dense_flops,
+        };
+        Plan {
+            obs: &problem.obs,
+            o,
+            by_point,
+            slot,
+            free,
+            nk,
+            n,
+            pairs,
+            pair_at,
+            symbolic,
+            choice,
+        }
+    }
+
+    /// The Jacobians of observation `k` at `state`; not stored (at 50k points they would be
+    /// ~100 MB a linearisation), but folded into the point and camera terms as they come.
+    fn lin_of(
+        &self,
+        state: &State,
+        bases: (&[SMatrix<f64, 12, 11>], &[SMatrix<f64, 4, 3>]),
+        k: usize,
+    ) -> Option<Lin> {
+        let ob = &self.obs[k];
+        let (p, s) = (&state.cams[ob.cam], &state.points[ob.point]);
+        let h = p * s;
+        if h.z.abs() < 1e-300 {
+            return None;
+        }
+        let (u, v) = (h.x / h.z, h.y / h.z);
+        let xu = state.distortion.undistort(ob.x);
+        let r = [u - xu[0], v - xu[1]];
+        let (_, w) = weight(self.o.loss, self.o.loss_scale, r[0] * r[0] + r[1] * r[1]);
+        // d(u, v) / d(P entries, row-major).
+        let mut jfull = SMatrix::<f64, 2, 12>::zeros();
+        for c in 0..4 {
+            jfull[(0, c)] = s[c] / h.z;
+            jfull[(0, 8 + c)] = -u * s[c] / h.z;
+            jfull[(1, 4 + c)] = s[c] / h.z;
+            jfull[(1, 8 + c)] = -v * s[c] / h.z;
+        }
+        let jc = jfull * bases.0[ob.cam];
+        let mut js = SMatrix::<f64, 2, 4>::zeros();
+        for c in 0..4 {
+            js[(0, c)] = (p[(0, c)] - u * p[(2, c)]) / h.z;
+            js[(1, c)] = (p[(1, c)] - v * p[(2, c)]) / h.z;
+        }
+        let jp = js * bases.1[ob.point];
+        let dk = state.distortion.jacobian(ob.x);
+        let jk = SMatrix::<f64, 2, 2>::new(-dk[0][0], -dk[0][1], -dk[1][0], -dk[1][1]);
+        Some(Lin { r, w, jc, jp, jk })
+    }
+}
+
+impl Adjustment<'_> {
+    /// Adds the time since `since` to one phase of the profile.
+    fn time(&self, phase: fn(&mut BundleProfile) -> &mut f64, since: Instant) {
+        let mut p = self.profile.get();
+        *phase(&mut p) += since.elapsed().as_secs_f64();
+        self.profile.set(p);
+    }
+}
+
+impl crate::optim::Problem for Adjustment<'_> {
+    type State = State;
+    type Normal = Linearisation;
+    type Step = Step;
+
+    /// Half the (robustified) sum of squared residuals; the plain RMS is kept aside.
+    fn cost(&self, state: &State) -> f64 {
         let t = Instant::now();
-        let cam_bases: Vec<SMatrix<f64, 12, 11>> = problem
+        let plan = &self.plan;
+        let (cost, rms) = cost_of(
+            plan.obs,
+            (&state.cams, &state.points, &state.distortion),
+            plan.o,
+        );
+        if !self.evaluated.replace(true) {
+            self.first_rms.set(rms);
+        }
+        self.last_rms.set(rms);
+        self.time(|p| &mut p.cost, t);
+        cost
+    }
+
+    fn linearise(&self, state: &State) -> Linearisation {
+        let plan = &self.plan;
+        let t = Instant::now();
+        let (ncam, npt, nk) = (state.cams.len(), state.points.len(), plan.nk);
+        let cam_bases: Vec<SMatrix<f64, 12, 11>> = state
             .cams
             .iter()
             .map(|p| {
@@ -500,57 +734,14 @@ pub fn adjust_with(
                 ))
             })
             .collect();
-        let pt_bases: Vec<SMatrix<f64, 4, 3>> = problem
+        let pt_bases: Vec<SMatrix<f64, 4, 3>> = state
             .points
             .par_iter()
             .map(|s| tangent_basis::<4, 3>(s))
             .collect();
-        // The Jacobians of one observation; not stored (at 50k points they would be ~100 MB
-        // a linearisation), but folded into the point and camera terms as they come.
-        let lin_of = |k: usize| -> Option<Lin> {
-            let ob = &problem.obs[k];
-            let (p, s) = (&problem.cams[ob.cam], &problem.points[ob.point]);
-            let h = p * s;
-            if h.z.abs() < 1e-300 {
-                return None;
-            }
-            let (u, v) = (h.x / h.z, h.y / h.z);
-            let xu = problem.distortion.undistort(ob.x);
-            let r = [u - xu[0], v - xu[1]];
-            let (_, w) = weight(o.loss, o.loss_scale, r[0] * r[0] + r[1] * r[1]);
-            // d(u, v) / d(P entries, row-major).
-            let mut jfull = SMatrix::<f64, 2, 12>::zeros();
-            for c in 0..4 {
-                jfull[(0, c)] = s[c] / h.z;
-                jfull[(0, 8 + c)] = -u * s[c] / h.z;
-                jfull[(1, 4 + c)] = s[c] / h.z;
-                jfull[(1, 8 + c)] = -v * s[c] / h.z;
-            }
-            let jc = jfull * cam_bases[ob.cam];
-            let mut js = SMatrix::<f64, 2, 4>::zeros();
-            for c in 0..4 {
-                js[(0, c)] = (p[(0, c)] - u * p[(2, c)]) / h.z;
-                js[(1, c)] = (p[(1, c)] - v * p[(2, c)]) / h.z;
-            }
-            let jp = js * pt_bases[ob.point];
-            let dk = problem.distortion.jacobian(ob.x);
-            let jk = SMatrix::<f64, 2, 2>::new(-dk[0][0], -dk[0][1], -dk[1][0], -dk[1][1]);
-            Some(Lin { r, w, jc, jp, jk })
-        };
         // One pass over the points, in a fixed number of chunks (parallel): each point's
-        // terms, and the camera terms (U_c, g_c, the distortion coupling and block) summed per
-        // chunk, then over the chunks in order: deterministic whatever the thread count.
-        #[derive(Clone)]
-        struct CamTerms {
-            u: Mat11,
-            g: SVector<f64, 11>,
-            uk: SMatrix<f64, 2, 11>,
-        }
-        let zero_cam = CamTerms {
-            u: Mat11::zeros(),
-            g: SVector::zeros(),
-            uk: SMatrix::zeros(),
-        };
+        // terms, and the camera terms summed per chunk, then over the chunks in order:
+        // deterministic whatever the thread count.
         let chunk = npt.div_ceil(LIN_CHUNKS).max(1);
         type ChunkTerms = (
             Vec<PointTerms>,
@@ -562,26 +753,28 @@ pub fn adjust_with(
             .into_par_iter()
             .map(|ci| {
                 let (lo, hi) = ((ci * chunk).min(npt), ((ci + 1) * chunk).min(npt));
-                let mut cams = vec![zero_cam.clone(); ncam];
+                let mut cams = vec![CamTerms::zero(); ncam];
                 let (mut kk, mut gk) = (SMatrix::<f64, 2, 2>::zeros(), SVector::<f64, 2>::zeros());
                 let mut pts = Vec::with_capacity(hi - lo);
                 for j in lo..hi {
                     let mut t = PointTerms {
                         v: Matrix3::zeros(),
                         g: SVector::zeros(),
-                        rows: Vec::with_capacity(by_point[j].len()),
+                        rows: Vec::with_capacity(plan.by_point[j].len()),
                         wg: Mat2x3::zeros(),
                     };
-                    for &k in &by_point[j] {
-                        let Some(l) = lin_of(k) else { continue };
+                    for &k in &plan.by_point[j] {
+                        let Some(l) = plan.lin_of(state, (&cam_bases, &pt_bases), k) else {
+                            continue;
+                        };
                         let r = SVector::<f64, 2>::new(l.r[0], l.r[1]);
                         let jpw = l.jp.transpose() * l.w;
                         t.v += jpw * l.jp;
                         t.g += jpw * r;
-                        let c = problem.obs[k].cam;
+                        let c = plan.obs[k].cam;
                         let jcw = l.jc.transpose() * l.w;
-                        if slot[c] != usize::MAX {
-                            t.rows.push((slot[c], jcw * l.jp));
+                        if plan.slot[c] != usize::MAX {
+                            t.rows.push((plan.slot[c], jcw * l.jp));
                         }
                         let ct = &mut cams[c];
                         ct.u += jcw * l.jc;
@@ -599,248 +792,245 @@ pub fn adjust_with(
                 (pts, cams, kk, gk)
             })
             .collect();
-        let mut terms: Vec<PointTerms> = Vec::with_capacity(npt);
-        let mut cam_terms = vec![zero_cam.clone(); ncam];
-        let mut ug = SMatrix::<f64, 2, 2>::zeros();
-        let mut gg = SVector::<f64, 2>::zeros();
+        let mut lin = Linearisation {
+            cam_bases,
+            pt_bases,
+            terms: Vec::with_capacity(npt),
+            cam_terms: vec![CamTerms::zero(); ncam],
+            ug: SMatrix::zeros(),
+            gg: SVector::zeros(),
+        };
         for (pts, cams, kk, gk) in parts {
-            terms.extend(pts);
-            for (acc, c) in cam_terms.iter_mut().zip(&cams) {
+            lin.terms.extend(pts);
+            for (acc, c) in lin.cam_terms.iter_mut().zip(&cams) {
                 acc.u += c.u;
                 acc.g += c.g;
                 acc.uk += c.uk;
             }
-            ug += kk;
-            gg += gk;
+            lin.ug += kk;
+            lin.gg += gk;
         }
-        profile.linearise += t.elapsed().as_secs_f64();
-        loop {
-            let t = Instant::now();
-            // Eliminate the points: each point's damped block is inverted, and its contribution
-            // W_j V_j^-1 W_j^T to the reduced system accumulated over the camera pairs that
-            // share it, in a fixed number of chunks summed in order: the result depends neither
-            // on the scheduling nor on the thread count (bit-for-bit reproducible runs).
-            struct Partial {
-                pairs: Vec<Mat11>,
-                cam_global: Vec<SMatrix<f64, 11, 2>>,
-                global: SMatrix<f64, 2, 2>,
-                rhs: DVector<f64>,
-                vinv: Vec<Option<Matrix3<f64>>>,
+        self.time(|p| &mut p.linearise, t);
+        lin
+    }
+
+    fn solve(&self, lin: &Linearisation, lambda: f64) -> Option<Step> {
+        let plan = &self.plan;
+        let t = Instant::now();
+        let (free, nk, n) = (plan.free, plan.nk, plan.n);
+        let g0 = 11 * free;
+        let (reduced, vinv) = plan.reduce(lin, lambda);
+        let (blocks, cam_global, global, rhs) = reduced;
+        let mut rcs = match plan.choice.solver {
+            RcsSolver::Dense => Rcs::Dense(DMatrix::zeros(n, n)),
+            RcsSolver::Sparse => Rcs::Sparse(plan.symbolic.zeros()),
+        };
+        let mut filled: Result<(), CholeskyError> = Ok(());
+        for (&(a, c), b) in plan.pairs.iter().zip(&blocks) {
+            filled = filled.and_then(|_| rcs.add(a, c, b));
+        }
+        if nk > 0 {
+            for (f, b) in cam_global.iter().enumerate() {
+                filled = filled.and_then(|_| rcs.add(f, free, b));
             }
-            let g0 = 11 * free;
-            let chunk = npt.div_ceil(SCHUR_CHUNKS).max(1);
-            let partial: Vec<Partial> = terms
-                .par_chunks(chunk)
-                .map(|part| {
-                    let mut acc = Partial {
-                        pairs: vec![Mat11::zeros(); pairs.len()],
-                        cam_global: vec![
-                            SMatrix::<f64, 11, 2>::zeros();
-                            if nk > 0 { free } else { 0 }
-                        ],
-                        global: SMatrix::<f64, 2, 2>::zeros(),
-                        rhs: DVector::<f64>::zeros(n),
-                        vinv: Vec::with_capacity(part.len()),
-                    };
-                    for b in part {
-                        let mut v = b.v;
-                        for d in 0..3 {
-                            v[(d, d)] += lambda * v[(d, d)].max(1e-12) + 1e-12;
-                        }
-                        let Some(vinv) = v.try_inverse() else {
-                            acc.vinv.push(None);
-                            continue;
-                        };
-                        acc.vinv.push(Some(vinv));
-                        let vig = vinv * b.g;
-                        for (a, wa) in &b.rows {
-                            let e = wa * vinv;
-                            for (c, wc) in &b.rows {
-                                if a <= c {
-                                    let k = pair_at[a * free + c] as usize;
-                                    sub_outer(&mut acc.pairs[k], &e, wc);
-                                }
-                            }
-                            let mut rv = acc.rhs.fixed_rows_mut::<11>(11 * a);
-                            rv += wa * vig;
-                            if nk > 0 {
-                                acc.cam_global[*a] -= e * b.wg.transpose();
-                            }
-                        }
-                        if nk > 0 {
-                            acc.global -= b.wg * vinv * b.wg.transpose();
-                            let mut rv = acc.rhs.fixed_rows_mut::<2>(g0);
-                            rv += b.wg * vig;
-                        }
-                    }
-                    acc
-                })
-                .collect();
-            // Sum of the chunks, in order, with the damped camera blocks.
-            let mut blocks = vec![Mat11::zeros(); pairs.len()];
-            let mut cam_global =
-                vec![SMatrix::<f64, 11, 2>::zeros(); if nk > 0 { free } else { 0 }];
-            let mut global = ug;
-            for d in 0..nk {
-                global[(d, d)] += lambda * global[(d, d)].max(1e-12) + 1e-12;
-            }
-            let mut rhs = DVector::<f64>::zeros(n);
-            for c in 0..ncam {
-                if slot[c] == usize::MAX {
-                    continue;
+            filled = filled.and_then(|_| rcs.add(free, free, &global));
+        }
+        self.time(|p| &mut p.schur, t);
+        let t = Instant::now();
+        let solved = filled.and_then(|_| rcs.solve(&rhs));
+        self.time(|p| &mut p.factor, t);
+        let dy = solved.ok()?;
+        let t = Instant::now();
+        // Back-substitution.
+        let dcam = |f: usize| -> SVector<f64, 11> { dy.fixed_rows::<11>(11 * f).into_owned() };
+        let dk = if nk > 0 {
+            SVector::<f64, 2>::new(dy[g0], dy[g0 + 1])
+        } else {
+            SVector::zeros()
+        };
+        let points: Vec<Option<Vector4<f64>>> = (0..lin.terms.len())
+            .into_par_iter()
+            .map(|j| {
+                let vinv = vinv[j]?;
+                let b = &lin.terms[j];
+                let mut acc = b.g + b.wg.transpose() * dk;
+                for (f, w) in &b.rows {
+                    acc += w.transpose() * dcam(*f);
                 }
-                let f = slot[c];
-                let mut b = cam_terms[c].u;
-                for d in 0..11 {
-                    b[(d, d)] += lambda * b[(d, d)].max(1e-12) + 1e-12;
-                }
-                blocks[pair_at[f * free + f] as usize] += b;
-                rhs.fixed_rows_mut::<11>(11 * f)
-                    .copy_from(&(-cam_terms[c].g));
-                if nk > 0 {
-                    cam_global[f] += cam_terms[c].uk.transpose();
-                }
-            }
-            if nk > 0 {
-                rhs.fixed_rows_mut::<2>(g0).copy_from(&(-gg));
-            }
-            let mut vinv: Vec<Option<Matrix3<f64>>> = Vec::with_capacity(npt);
-            for acc in partial {
-                for (b, p) in blocks.iter_mut().zip(&acc.pairs) {
-                    *b += p;
-                }
-                for (b, p) in cam_global.iter_mut().zip(&acc.cam_global) {
-                    *b += p;
-                }
-                global += acc.global;
-                rhs += acc.rhs;
-                vinv.extend(acc.vinv);
-            }
-            let mut rcs = match solver {
-                RcsSolver::Dense => Rcs::Dense(DMatrix::zeros(n, n)),
-                RcsSolver::Sparse => Rcs::Sparse(symbolic.zeros()),
-            };
-            let mut filled: Result<(), CholeskyError> = Ok(());
-            for (&(a, c), b) in pairs.iter().zip(&blocks) {
-                filled = filled.and_then(|_| rcs.add(a, c, b));
-            }
-            if nk > 0 {
-                for (f, b) in cam_global.iter().enumerate() {
-                    filled = filled.and_then(|_| rcs.add(f, free, b));
-                }
-                filled = filled.and_then(|_| rcs.add(free, free, &global));
-            }
-            profile.schur += t.elapsed().as_secs_f64();
-            let t = Instant::now();
-            let solved = filled.and_then(|_| rcs.solve(&rhs));
-            profile.factor += t.elapsed().as_secs_f64();
-            let Ok(dy) = solved else {
-                lambda *= 10.0;
-                report.iterations.push(Iteration {
-                    cost,
-                    rms_px: report.final_rms_px,
-                    lambda,
-                    accepted: false,
-                });
-                if lambda > 1e12 {
-                    report.termination = "the reduced system is singular".into();
-                    break 'outer;
-                }
-                continue;
-            };
-            let t = Instant::now();
-            // Back-substitution and the trial update.
-            let dcam = |f: usize| -> SVector<f64, 11> { dy.fixed_rows::<11>(11 * f).into_owned() };
-            let dk = if nk > 0 {
-                SVector::<f64, 2>::new(dy[g0], dy[g0 + 1])
-            } else {
-                SVector::zeros()
-            };
-            let new_points: Vec<Vector4<f64>> = (0..npt)
-                .into_par_iter()
-                .map(|j| {
-                    let Some(vinv) = vinv[j] else {
-                        return problem.points[j] / problem.points[j].norm();
-                    };
-                    let b = &terms[j];
-                    let mut acc = b.g + b.wg.transpose() * dk;
-                    for (f, w) in &b.rows {
-                        acc += w.transpose() * dcam(*f);
-                    }
-                    let dp = -(vinv * acc);
-                    let s = problem.points[j] + pt_bases[j] * dp;
+                let dp = -(vinv * acc);
+                Some(lin.pt_bases[j] * dp)
+            })
+            .collect();
+        let cams: Vec<Matrix3x4<f64>> = (0..plan.slot.len())
+            .map(|c| {
+                let d = if plan.slot[c] == usize::MAX {
+                    SVector::<f64, 12>::zeros()
+                } else {
+                    lin.cam_bases[c] * dcam(plan.slot[c])
+                };
+                Matrix3x4::from_row_slice(d.as_slice())
+            })
+            .collect();
+        self.time(|p| &mut p.back, t);
+        Some(Step {
+            cams,
+            points,
+            dk,
+            norm: dy.norm(),
+        })
+    }
+
+    fn apply(&self, state: &State, step: &Step) -> State {
+        let t = Instant::now();
+        let points = state
+            .points
+            .par_iter()
+            .zip(&step.points)
+            .map(|(s, d)| match d {
+                Some(d) => {
+                    let s = s + d;
                     s / s.norm()
-                })
-                .collect();
-            let new_cams: Vec<Matrix3x4<f64>> = (0..ncam)
-                .map(|c| {
-                    let d = if slot[c] == usize::MAX {
-                        SVector::<f64, 12>::zeros()
-                    } else {
-                        cam_bases[c] * dcam(slot[c])
-                    };
-                    let p = problem.cams[c] + Matrix3x4::from_row_slice(d.as_slice());
-                    p / p.norm()
-                })
-                .collect();
-            let step = dy.norm();
-            let old_cams = std::mem::replace(&mut problem.cams, new_cams);
-            let old_points = std::mem::replace(&mut problem.points, new_points);
-            let old_dist = problem.distortion;
-            problem.distortion.k1 += dk[0];
-            problem.distortion.k2 += dk[1];
-            profile.back += t.elapsed().as_secs_f64();
-            let t = Instant::now();
-            let (new_cost, rms) = problem.cost(o);
-            profile.cost += t.elapsed().as_secs_f64();
-            if new_cost < cost {
-                let decrease = (cost - new_cost) / cost.max(1e-300);
-                cost = new_cost;
-                lambda = (lambda / 3.0).max(o.min_lambda);
-                report.final_rms_px = rms;
-                tracing::debug!(target: "armcal::bundle", cost, rms_px = rms, lambda, "projective bundle adjustment step");
-                report.iterations.push(Iteration {
-                    cost,
-                    rms_px: rms,
-                    lambda,
-                    accepted: true,
-                });
-                if let Some(last) = report.iterations.last() {
-                    on_step(last);
                 }
-                if decrease < o.function_tolerance {
-                    report.termination = "relative cost decrease below tolerance".into();
-                    break 'outer;
-                }
-                if step < o.step_tolerance {
-                    report.termination = "step below tolerance".into();
-                    break 'outer;
-                }
-                break;
-            }
-            problem.cams = old_cams;
-            problem.points = old_points;
-            problem.distortion = old_dist;
-            lambda *= 4.0;
-            report.iterations.push(Iteration {
-                cost,
-                rms_px: report.final_rms_px,
-                lambda,
-                accepted: false,
-            });
-            if lambda > 1e10 {
-                report.termination = "no decrease at the largest damping (converged)".into();
-                break 'outer;
-            }
-            iter += 1;
-            if iter >= o.max_iterations {
-                break 'outer;
-            }
+                None => s / s.norm(),
+            })
+            .collect();
+        let cams = state
+            .cams
+            .iter()
+            .zip(&step.cams)
+            .map(|(p, d)| {
+                let p = p + d;
+                p / p.norm()
+            })
+            .collect();
+        let mut distortion = state.distortion;
+        distortion.k1 += step.dk[0];
+        distortion.k2 += step.dk[1];
+        self.time(|p| &mut p.back, t);
+        State {
+            cams,
+            points,
+            distortion,
         }
     }
-    report.profile = profile;
-    report.seconds = start.elapsed().as_secs_f64();
-    report
+
+    fn step_norm(&self, step: &Step) -> f64 {
+        step.norm
+    }
+}
+
+/// The reduced camera system of one damping: its blocks (in the order of `pairs`), the
+/// cameras' coupling to the distortion, the distortion's block, and the right-hand side.
+type Reduced = (
+    Vec<Mat11>,
+    Vec<SMatrix<f64, 11, 2>>,
+    SMatrix<f64, 2, 2>,
+    DVector<f64>,
+);
+
+impl Plan<'_> {
+    /// Eliminates the points (H&Z A6.3): each point's damped block is inverted, and its
+    /// contribution W_j V_j^-1 W_j^T to the reduced system accumulated over the camera pairs
+    /// that share it, in a fixed number of chunks summed in order: the result depends neither
+    /// on the scheduling nor on the thread count (bit-for-bit reproducible runs). Returns the
+    /// reduced system and the points' inverted blocks (`None`: singular).
+    fn reduce(&self, lin: &Linearisation, lambda: f64) -> (Reduced, Vec<Option<Matrix3<f64>>>) {
+        struct Partial {
+            pairs: Vec<Mat11>,
+            cam_global: Vec<SMatrix<f64, 11, 2>>,
+            global: SMatrix<f64, 2, 2>,
+            rhs: DVector<f64>,
+            vinv: Vec<Option<Matrix3<f64>>>,
+        }
+        let (free, nk, n) = (self.free, self.nk, self.n);
+        let npt = lin.terms.len();
+        let g0 = 11 * free;
+        let chunk = npt.div_ceil(SCHUR_CHUNKS).max(1);
+        let partial: Vec<Partial> = lin
+            .terms
+            .par_chunks(chunk)
+            .map(|part| {
+                let mut acc = Partial {
+                    pairs: vec![Mat11::zeros(); self.pairs.len()],
+                    cam_global: vec![SMatrix::<f64, 11, 2>::zeros(); if nk > 0 { free } else { 0 }],
+                    global: SMatrix::<f64, 2, 2>::zeros(),
+                    rhs: DVector::<f64>::zeros(n),
+                    vinv: Vec::with_capacity(part.len()),
+                };
+                for b in part {
+                    let mut v = b.v;
+                    for d in 0..3 {
+                        v[(d, d)] += lambda * v[(d, d)].max(1e-12) + 1e-12;
+                    }
+                    let Some(vinv) = v.try_inverse() else {
+                        acc.vinv.push(None);
+                        continue;
+                    };
+                    acc.vinv.push(Some(vinv));
+                    let vig = vinv * b.g;
+                    for (a, wa) in &b.rows {
+                        let e = wa * vinv;
+                        for (c, wc) in &b.rows {
+                            if a <= c {
+                                let k = self.pair_at[a * free + c] as usize;
+                                sub_outer(&mut acc.pairs[k], &e, wc);
+                            }
+                        }
+                        let mut rv = acc.rhs.fixed_rows_mut::<11>(11 * a);
+                        rv += wa * vig;
+                        if nk > 0 {
+                            acc.cam_global[*a] -= e * b.wg.transpose();
+                        }
+                    }
+                    if nk > 0 {
+                        acc.global -= b.wg * vinv * b.wg.transpose();
+                        let mut rv = acc.rhs.fixed_rows_mut::<2>(g0);
+                        rv += b.wg * vig;
+                    }
+                }
+                acc
+            })
+            .collect();
+        // Sum of the chunks, in order, with the damped camera blocks.
+        let mut blocks = vec![Mat11::zeros(); self.pairs.len()];
+        let mut cam_global = vec![SMatrix::<f64, 11, 2>::zeros(); if nk > 0 { free } else { 0 }];
+        let mut global = lin.ug;
+        for d in 0..nk {
+            global[(d, d)] += lambda * global[(d, d)].max(1e-12) + 1e-12;
+        }
+        let mut rhs = DVector::<f64>::zeros(n);
+        for (c, terms) in lin.cam_terms.iter().enumerate() {
+            if self.slot[c] == usize::MAX {
+                continue;
+            }
+            let f = self.slot[c];
+            let mut b = terms.u;
+            for d in 0..11 {
+                b[(d, d)] += lambda * b[(d, d)].max(1e-12) + 1e-12;
+            }
+            blocks[self.pair_at[f * free + f] as usize] += b;
+            rhs.fixed_rows_mut::<11>(11 * f).copy_from(&(-terms.g));
+            if nk > 0 {
+                cam_global[f] += terms.uk.transpose();
+            }
+        }
+        if nk > 0 {
+            rhs.fixed_rows_mut::<2>(g0).copy_from(&(-lin.gg));
+        }
+        let mut vinv: Vec<Option<Matrix3<f64>>> = Vec::with_capacity(npt);
+        for acc in partial {
+            for (b, p) in blocks.iter_mut().zip(&acc.pairs) {
+                *b += p;
+            }
+            for (b, p) in cam_global.iter_mut().zip(&acc.cam_global) {
+                *b += p;
+            }
+            global += acc.global;
+            rhs += acc.rhs;
+            vinv.extend(acc.vinv);
+        }
+        ((blocks, cam_global, global, rhs), vinv)
+    }
 }
 
 #[cfg(test)]

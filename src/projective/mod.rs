@@ -240,7 +240,7 @@ pub fn refine_camera(p: &Matrix3x4<f64>, data: &[Observation2d3d], gate_px: f64)
     }
     let problem = CameraRefinement { used };
     let options = crate::optim::Options::new(CAMERA_REFINE_ITERATIONS, 1e-10);
-    let (best, _, _) = crate::optim::minimise(&problem, *p / p.norm(), &options, &mut |_, _, _| {});
+    let (best, _, _) = crate::optim::minimise(&problem, *p / p.norm(), &options, &mut |_| {});
     // The caller's scale: entries comparable with the other cameras'.
     best * p.norm()
 }

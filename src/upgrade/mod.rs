@@ -299,8 +299,7 @@ pub fn refine(
 ) -> (Matrix4<f64>, f64, usize) {
     let problem = YRefinement { n, b, w, reference };
     let options = crate::optim::Options::new(max_iterations, 1e-12);
-    let (y, report, _) =
-        crate::optim::minimise(&problem, *y0 / y0.norm(), &options, &mut |_, _, _| {});
+    let (y, report, _) = crate::optim::minimise(&problem, *y0 / y0.norm(), &options, &mut |_| {});
     (y, report.cost, report.iterations)
 }
 

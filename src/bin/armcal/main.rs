@@ -65,236 +65,253 @@ fn save_work_config(work: &Path, config: &Config) -> anyhow::Result<()> {
 
 fn real_main(cli: Cli, ui: &Ui) -> anyhow::Result<()> {
     match cli.command {
-        Command::Run(a) => {
-            let images = absolute(&a.images)?;
-            let work = match &a.work {
-                Some(w) => w.clone(),
-                None => default_work_dir(&images),
-            };
-            // A work directory keeps its options: flags and a config file change only the
-            // keys they set, unless --defaults starts afresh.
-            let kept = if a.defaults {
-                None
-            } else {
-                kept_work_config(&work)?
-            };
-            let mut config = a.options.apply(kept.clone().unwrap_or_default())?;
-            config.inputs.images = images;
-            config.inputs.poses = absolute(&a.poses)?;
-            if a.board.is_some() {
-                config.classical.board = a.board.clone();
-                config.classical.square_mm = a.square;
-                config.validate()?;
-            }
-            // The inputs must be readable before the work directory's options change.
-            armcal::imageio::list_images(&config.inputs.images)?;
-            if !config.inputs.poses.exists() {
-                anyhow::bail!(
-                    "cannot read the pose file {}: no such file or folder",
-                    config.inputs.poses.display()
-                );
-            }
-            tracing::info!(
-                "armcal {}: work directory {}",
-                armcal::runner::VERSION,
-                work.display()
-            );
-            if let Some(old) = &kept {
-                let (o, n) = (serde_json::to_value(old)?, serde_json::to_value(&config)?);
-                for line in armcal::runner::option_changes(None, &o, &n) {
-                    tracing::info!("{line} from the work directory's");
-                }
-            } else if a.defaults && work.join(WORK_CONFIG).exists() {
-                tracing::info!("starting from the default options (--defaults)");
-            }
-            let ws = Workspace::new(&work);
-            let lock = ws.lock()?;
-            save_work_config(&work, &config)?;
-            let request = RunRequest {
-                target: None,
-                from: a.from,
-                until: a.until,
-                force: a.force,
-            };
-            let whole = request.until.is_none();
-            if let Err(e) = pipeline::run_with(&ws, &lock, &config, &request, &mut print_line, ui) {
-                // A refused run still leaves its user a page: what the stages found.
-                if whole {
-                    leave_partial_report(&ws, &config, &e.to_string());
-                }
-                return Err(e.into());
-            }
-        }
-        Command::Classical(a) => {
-            // A work directory of a pipeline run keeps its options; new inputs replace them.
-            let work = match &a.work {
-                Some(w) => w.clone(),
-                None => default_work_dir(&absolute(&a.images)?),
-            };
-            // A new work directory starts from the defaults.
-            let mut config = a
-                .options
-                .apply(kept_work_config(&work)?.unwrap_or_default())?;
-            config.inputs.images = absolute(&a.images)?;
-            config.inputs.poses = absolute(&a.poses)?;
-            config.classical.board = Some(a.board.clone());
-            config.classical.square_mm = Some(a.square);
-            config.validate()?;
-            tracing::info!(
-                "armcal {}: work directory {}",
-                armcal::runner::VERSION,
-                work.display()
-            );
-            let ws = Workspace::new(&work);
-            let lock = ws.lock()?;
-            save_work_config(&work, &config)?;
-            let request = RunRequest {
-                target: Some("classical".into()),
-                force: if a.force {
-                    vec!["chessboard".into(), "classical".into()]
-                } else {
-                    Vec::new()
-                },
-                ..Default::default()
-            };
-            pipeline::run_with(&ws, &lock, &config, &request, &mut print_line, ui)?;
-        }
+        Command::Run(a) => run(a, ui),
+        Command::Classical(a) => classical(a, ui),
+        Command::Report(a) => report(a, ui),
+        Command::Compare(a) => compare(a, ui),
+        Command::Status(a) => status(a),
         Command::Export(a) => {
             let ws = run_stage("export", a, ui)?;
             tracing::info!("[export] wrote {}", ws.stage_dir("export").display());
+            Ok(())
         }
-        Command::Report(a) => {
-            // After a refused run, the page of what it reached, instead of running the failed
-            // stage again (unless options change or --force asks for it).
-            let kept = load_work_config(&a.work)?;
-            let config = a.options.apply(kept.clone())?;
-            let ws = Workspace::new(&a.work);
-            let same = serde_json::to_value(&kept)? == serde_json::to_value(&config)?;
-            let failed = ws
-                .statuses(&pipeline::stages(), &config)?
-                .into_iter()
-                .find_map(|(name, status)| match status {
-                    armcal::runner::Status::Failed(e)
-                        if name != "report" && pipeline::in_whole_run(&name, &config) =>
-                    {
-                        Some(format!("stage `{name}` failed: {e}"))
-                    }
-                    _ => None,
-                });
-            if let (Some(error), true, false) = (failed, same, a.force) {
-                let _lock = ws.lock()?;
-                let p = pipeline::report::write_partial(&ws, &config, &error)?;
-                tracing::info!(
-                    "[report] {error}\n[report] wrote a partial report (nothing rerun): {}; `armcal report --force` runs the failed stage again",
-                    p.display()
-                );
-                return Ok(());
+        Command::Features(a) => features(a, ui),
+        Command::Match(a) => matching(a, ui),
+        Command::Tracks(a) => tracks(a, ui),
+        Command::Chessboard(a) => run_stage("chessboard", a, ui).map(drop),
+        Command::Init(a) => run_stage("init", a, ui).map(drop),
+        Command::Projective(a) => run_stage("projective", a, ui).map(drop),
+        Command::Upgrade(a) => run_stage("upgrade", a, ui).map(drop),
+        Command::Calibrate(a) => run_stage("calibrate", a, ui).map(drop),
+        Command::Poses(a) => run_stage("poses", a, ui).map(drop),
+        Command::Motion(a) => run_stage("motion", a, ui).map(drop),
+    }
+}
+
+/// `armcal run`: the whole pipeline, the work directory keeping its options.
+fn run(a: flags::RunArgs, ui: &Ui) -> anyhow::Result<()> {
+    let images = absolute(&a.images)?;
+    let work = match &a.work {
+        Some(w) => w.clone(),
+        None => default_work_dir(&images),
+    };
+    // A work directory keeps its options: flags and a config file change only the
+    // keys they set, unless --defaults starts afresh.
+    let kept = if a.defaults {
+        None
+    } else {
+        kept_work_config(&work)?
+    };
+    let mut config = a.options.apply(kept.clone().unwrap_or_default())?;
+    config.inputs.images = images;
+    config.inputs.poses = absolute(&a.poses)?;
+    if a.board.is_some() {
+        config.classical.board = a.board.clone();
+        config.classical.square_mm = a.square;
+        config.validate()?;
+    }
+    // The inputs must be readable before the work directory's options change.
+    armcal::imageio::list_images(&config.inputs.images)?;
+    if !config.inputs.poses.exists() {
+        anyhow::bail!(
+            "cannot read the pose file {}: no such file or folder",
+            config.inputs.poses.display()
+        );
+    }
+    tracing::info!(
+        "armcal {}: work directory {}",
+        armcal::runner::VERSION,
+        work.display()
+    );
+    if let Some(old) = &kept {
+        let (o, n) = (serde_json::to_value(old)?, serde_json::to_value(&config)?);
+        for line in armcal::runner::option_changes(None, &o, &n) {
+            tracing::info!("{line} from the work directory's");
+        }
+    } else if a.defaults && work.join(WORK_CONFIG).exists() {
+        tracing::info!("starting from the default options (--defaults)");
+    }
+    let ws = Workspace::new(&work);
+    let lock = ws.lock()?;
+    save_work_config(&work, &config)?;
+    let request = RunRequest {
+        target: None,
+        from: a.from,
+        until: a.until,
+        force: a.force,
+    };
+    let whole = request.until.is_none();
+    if let Err(e) = pipeline::run_with(&ws, &lock, &config, &request, &mut print_line, ui) {
+        // A refused run still leaves its user a page: what the stages found.
+        if whole {
+            leave_partial_report(&ws, &config, &e.to_string());
+        }
+        return Err(e.into());
+    }
+    Ok(())
+}
+
+/// `armcal classical`: the chessboard baseline.
+fn classical(a: flags::ClassicalArgs, ui: &Ui) -> anyhow::Result<()> {
+    // A work directory of a pipeline run keeps its options; new inputs replace them.
+    let work = match &a.work {
+        Some(w) => w.clone(),
+        None => default_work_dir(&absolute(&a.images)?),
+    };
+    // A new work directory starts from the defaults.
+    let mut config = a
+        .options
+        .apply(kept_work_config(&work)?.unwrap_or_default())?;
+    config.inputs.images = absolute(&a.images)?;
+    config.inputs.poses = absolute(&a.poses)?;
+    config.classical.board = Some(a.board.clone());
+    config.classical.square_mm = Some(a.square);
+    config.validate()?;
+    tracing::info!(
+        "armcal {}: work directory {}",
+        armcal::runner::VERSION,
+        work.display()
+    );
+    let ws = Workspace::new(&work);
+    let lock = ws.lock()?;
+    save_work_config(&work, &config)?;
+    let request = RunRequest {
+        target: Some("classical".into()),
+        force: if a.force {
+            vec!["chessboard".into(), "classical".into()]
+        } else {
+            Vec::new()
+        },
+        ..Default::default()
+    };
+    pipeline::run_with(&ws, &lock, &config, &request, &mut print_line, ui)?;
+    Ok(())
+}
+
+/// `armcal report`: the page, or after a refused run the page of what it reached.
+fn report(a: StageArgs, ui: &Ui) -> anyhow::Result<()> {
+    // After a refused run, the page of what it reached, instead of running the failed
+    // stage again (unless options change or --force asks for it).
+    let kept = load_work_config(&a.work)?;
+    let config = a.options.apply(kept.clone())?;
+    let ws = Workspace::new(&a.work);
+    let same = serde_json::to_value(&kept)? == serde_json::to_value(&config)?;
+    let failed = ws
+        .statuses(&pipeline::stages(), &config)?
+        .into_iter()
+        .find_map(|(name, status)| match status {
+            armcal::runner::Status::Failed(e)
+                if name != "report" && pipeline::in_whole_run(&name, &config) =>
+            {
+                Some(format!("stage `{name}` failed: {e}"))
             }
-            let work = a.work.clone();
-            let ws = match run_stage("report", a, ui) {
-                Ok(ws) => ws,
-                Err(e) => {
-                    let ws = Workspace::new(&work);
-                    if let Ok(_lock) = ws.lock() {
-                        leave_partial_report(&ws, &config, &e.to_string());
-                    }
-                    return Err(e);
-                }
-            };
-            tracing::info!(
-                "[report] wrote {}",
-                ws.artifact_path("report", armcal::pipeline::report::REPORT_FILE)
-                    .display()
-            );
-        }
-        Command::Chessboard(a) => {
-            run_stage("chessboard", a, ui)?;
-        }
-        Command::Compare(a) => {
-            let ws = run_stage("compare", a, ui)?;
-            let table = std::fs::read_to_string(
-                ws.artifact_path("compare", pipeline::compare::COMPARE_MARKDOWN),
-            )?;
-            stdout_line(&table);
-            tracing::info!(
-                "[compare] wrote {} and {}",
-                ws.artifact_path("compare", pipeline::compare::COMPARE_FILE)
-                    .display(),
-                ws.artifact_path("compare", pipeline::compare::COMPARE_MARKDOWN)
-                    .display()
-            );
-            // The report shows the comparison: refresh it.
-            let config = load_work_config(&ws.root)?;
-            let lock = ws.lock()?;
-            let request = RunRequest {
-                target: Some("report".into()),
-                ..Default::default()
-            };
-            pipeline::run_with(&ws, &lock, &config, &request, &mut print_line, ui)?;
-        }
-        Command::Status(a) => {
-            let config = load_work_config(&a.work)?;
-            let ws = Workspace::new(&a.work);
-            for (name, status) in ws.statuses(&pipeline::stages(), &config)? {
-                // The optional stages are listed once they have run or are asked for.
-                if !pipeline::in_whole_run(&name, &config) && ws.manifest(&name).is_none() {
-                    continue;
-                }
-                stdout_line(&format!("{name:<10} {}", status.label()));
+            _ => None,
+        });
+    if let (Some(error), true, false) = (failed, same, a.force) {
+        let _lock = ws.lock()?;
+        let p = pipeline::report::write_partial(&ws, &config, &error)?;
+        tracing::info!(
+            "[report] {error}\n[report] wrote a partial report (nothing rerun): {}; `armcal report --force` runs the failed stage again",
+            p.display()
+        );
+        return Ok(());
+    }
+    let work = a.work.clone();
+    let ws = match run_stage("report", a, ui) {
+        Ok(ws) => ws,
+        Err(e) => {
+            let ws = Workspace::new(&work);
+            if let Ok(_lock) = ws.lock() {
+                leave_partial_report(&ws, &config, &e.to_string());
             }
+            return Err(e);
         }
-        Command::Init(a) => {
-            run_stage("init", a, ui)?;
+    };
+    tracing::info!(
+        "[report] wrote {}",
+        ws.artifact_path("report", armcal::pipeline::report::REPORT_FILE)
+            .display()
+    );
+    Ok(())
+}
+
+/// `armcal compare`: the comparison table, printed, and the report refreshed.
+fn compare(a: StageArgs, ui: &Ui) -> anyhow::Result<()> {
+    let ws = run_stage("compare", a, ui)?;
+    let table =
+        std::fs::read_to_string(ws.artifact_path("compare", pipeline::compare::COMPARE_MARKDOWN))?;
+    stdout_line(&table);
+    tracing::info!(
+        "[compare] wrote {} and {}",
+        ws.artifact_path("compare", pipeline::compare::COMPARE_FILE)
+            .display(),
+        ws.artifact_path("compare", pipeline::compare::COMPARE_MARKDOWN)
+            .display()
+    );
+    // The report shows the comparison: refresh it.
+    let config = load_work_config(&ws.root)?;
+    let lock = ws.lock()?;
+    let request = RunRequest {
+        target: Some("report".into()),
+        ..Default::default()
+    };
+    pipeline::run_with(&ws, &lock, &config, &request, &mut print_line, ui)?;
+    Ok(())
+}
+
+/// `armcal status`: each stage of the whole run, and the optional ones that ran.
+fn status(a: flags::WorkArgs) -> anyhow::Result<()> {
+    let config = load_work_config(&a.work)?;
+    let ws = Workspace::new(&a.work);
+    for (name, status) in ws.statuses(&pipeline::stages(), &config)? {
+        // The optional stages are listed once they have run or are asked for.
+        if !pipeline::in_whole_run(&name, &config) && ws.manifest(&name).is_none() {
+            continue;
         }
-        Command::Projective(a) => {
-            run_stage("projective", a, ui)?;
-        }
-        Command::Upgrade(a) => {
-            run_stage("upgrade", a, ui)?;
-        }
-        Command::Calibrate(a) => {
-            run_stage("calibrate", a, ui)?;
-        }
-        Command::Poses(a) => {
-            run_stage("poses", a, ui)?;
-        }
-        Command::Motion(a) => {
-            run_stage("motion", a, ui)?;
-        }
-        Command::Features(a) => {
-            let ws = run_stage("features", a.stage, ui)?;
-            if a.draw {
-                let files = pipeline::draw::draw_features(&ws)?;
-                tracing::info!(
-                    "[features] drew {} overlays into {}",
-                    files.len(),
-                    ws.stage_dir("features").join("draw").display()
-                );
-            }
-        }
-        Command::Match(a) => {
-            let ws = run_stage("match", a.stage, ui)?;
-            if let Some(pair) = a.draw {
-                let config = load_work_config(&ws.root)?;
-                let ratio = armcal::matching::descriptors::RatioTest {
-                    ratio: config.matching.ratio as f32,
-                    mutual: config.matching.mutual,
-                };
-                let file = pipeline::draw::draw_match(&ws, &pair[0], &pair[1], ratio)?;
-                tracing::info!("[match] drew {}", file.display());
-            }
-        }
-        Command::Tracks(a) => {
-            let ws = run_stage("tracks", a.stage, ui)?;
-            if a.draw {
-                let files = pipeline::draw::draw_tracks(&ws)?;
-                tracing::info!(
-                    "[tracks] drew {} overlays and the longest tracks' patches into {}",
-                    files.len() - 1,
-                    ws.stage_dir("tracks").join("draw").display()
-                );
-            }
-        }
+        stdout_line(&format!("{name:<10} {}", status.label()));
+    }
+    Ok(())
+}
+
+/// `armcal features`, with the overlays where asked.
+fn features(a: flags::FeaturesArgs, ui: &Ui) -> anyhow::Result<()> {
+    let ws = run_stage("features", a.stage, ui)?;
+    if a.draw {
+        let files = pipeline::draw::draw_features(&ws)?;
+        tracing::info!(
+            "[features] drew {} overlays into {}",
+            files.len(),
+            ws.stage_dir("features").join("draw").display()
+        );
+    }
+    Ok(())
+}
+
+/// `armcal match`, with one pair drawn where asked.
+fn matching(a: flags::MatchArgs, ui: &Ui) -> anyhow::Result<()> {
+    let ws = run_stage("match", a.stage, ui)?;
+    if let Some(pair) = a.draw {
+        let config = load_work_config(&ws.root)?;
+        let ratio = armcal::matching::descriptors::RatioTest {
+            ratio: config.matching.ratio as f32,
+            mutual: config.matching.mutual,
+        };
+        let file = pipeline::draw::draw_match(&ws, &pair[0], &pair[1], ratio)?;
+        tracing::info!("[match] drew {}", file.display());
+    }
+    Ok(())
+}
+
+/// `armcal tracks`, with the overlays where asked.
+fn tracks(a: flags::FeaturesArgs, ui: &Ui) -> anyhow::Result<()> {
+    let ws = run_stage("tracks", a.stage, ui)?;
+    if a.draw {
+        let files = pipeline::draw::draw_tracks(&ws)?;
+        tracing::info!(
+            "[tracks] drew {} overlays and the longest tracks' patches into {}",
+            files.len() - 1,
+            ws.stage_dir("tracks").join("draw").display()
+        );
     }
     Ok(())
 }
