@@ -864,33 +864,73 @@ fn fit_damped(
     initial_lambda: f64,
 ) -> FitReport {
     let free = mask(o);
-    let prior = priors(o);
     if model.pose_corrections.len() != hand_from_base.len() {
         model.pose_corrections = vec![[0.0; 6]; hand_from_base.len()];
     }
-    let residual = |model: &MetricModel, ob: &MetricObs| {
-        let (cam, x) = apply(model, &[0.0; GLOBALS]);
-        let h = corrected(
-            &hand_from_base[ob.view],
-            &model.pose_corrections[ob.view],
-            &[0.0; 6],
-        );
-        predict(&cam, &x, &h, &model.points[ob.point])
-            .map(|p| (p[0] - ob.x[0]).powi(2) + (p[1] - ob.x[1]).powi(2))
-    };
-    // A robust start: the upgrade's camera may be some way off (its translation most, where
-    // few motions rotate), and the observations that would correct it are then the ones
-    // furthest off. Rounds of Cauchy-weighted fits (IRLS, w = 1 / (1 + e^2 / s^2)) over every
-    // observation within START_GATE_FACTOR s, the scale s shrinking by ROBUST_SHRINK from the
-    // start's median error to max_reprojection_px, with points whose observations disagree
-    // triangulated again from the current cameras, keep them in play; gross outliers of the
-    // start (a point the upgrade put near a camera's plane reprojects millions of pixels off)
-    // stay out of every round.
     let all = obs.clone();
     let before = all.len();
+    let mut lambda = initial_lambda;
+    let it1 = robust_start(model, &all, hand_from_base, &free, o, &mut lambda);
+    retriangulate(model, &all, hand_from_base, o.max_reprojection_px);
+    let t2 = o.max_reprojection_px * o.max_reprojection_px;
+    *obs = all;
+    obs.retain(|ob| squared_error(model, hand_from_base, ob).is_some_and(|e| e <= t2));
+    let removed = before - obs.len();
+    // The final fit over the kept observations, unweighted by the robust start.
+    let ones = vec![1.0; obs.len()];
+    let fit = FinalFit {
+        obs,
+        hand_from_base,
+        free: &free,
+        ones: &ones,
+    };
+    let (it2, s) = fit.solve(model, o, o.max_iterations, &mut lambda);
+    // Points the kept observations see.
+    let seen = {
+        let mut v = vec![false; model.points.len()];
+        for ob in obs.iter() {
+            v[ob.point] = true;
+        }
+        v.iter().filter(|b| **b).count()
+    };
+    let noise = estimate_noise(&fit, model, o, seen, s, &mut lambda);
+    let mut report = fit_report(&fit, model, views, seen, &noise);
+    report.iterations = it1 + it2 + noise.iterations;
+    report.removed_observations = removed;
+    report
+}
+
+/// The squared reprojection error of `ob` under `model`, px^2 (`None`: behind the camera).
+fn squared_error(model: &MetricModel, hand_from_base: &[Rigid], ob: &MetricObs) -> Option<f64> {
+    let (cam, x) = apply(model, &[0.0; GLOBALS]);
+    let h = corrected(
+        &hand_from_base[ob.view],
+        &model.pose_corrections[ob.view],
+        &[0.0; 6],
+    );
+    predict(&cam, &x, &h, &model.points[ob.point])
+        .map(|p| (p[0] - ob.x[0]).powi(2) + (p[1] - ob.x[1]).powi(2))
+}
+
+/// A robust start: the upgrade's camera may be some way off (its translation most, where
+/// few motions rotate), and the observations that would correct it are then the ones
+/// furthest off. Rounds of Cauchy-weighted fits (IRLS, w = 1 / (1 + e^2 / s^2)) over every
+/// observation within START_GATE_FACTOR s, the scale s shrinking by ROBUST_SHRINK from the
+/// start's median error to max_reprojection_px, with points whose observations disagree
+/// triangulated again from the current cameras, keep them in play; gross outliers of the
+/// start (a point the upgrade put near a camera's plane reprojects millions of pixels off)
+/// stay out of every round. Returns the iterations run.
+fn robust_start(
+    model: &mut MetricModel,
+    all: &[MetricObs],
+    hand_from_base: &[Rigid],
+    free: &[usize],
+    o: &CalibrateOptions,
+    lambda: &mut f64,
+) -> usize {
     let errors = |model: &MetricModel| -> Vec<Option<f64>> {
         all.par_iter()
-            .map(|ob| residual(model, ob).map(f64::sqrt))
+            .map(|ob| squared_error(model, hand_from_base, ob).map(f64::sqrt))
             .collect()
     };
     let mut scale = {
@@ -901,10 +941,9 @@ fn fit_damped(
             .unwrap_or(0.0)
             .max(o.max_reprojection_px)
     };
-    let mut it1 = 0;
-    let mut lambda = initial_lambda;
+    let mut iterations = 0;
     for _ in 0..MAX_ROBUST_ROUNDS {
-        retriangulate(model, &all, hand_from_base, scale);
+        retriangulate(model, all, hand_from_base, scale);
         let e = errors(model);
         let gate = START_GATE_FACTOR * scale;
         let (round, ow): (Vec<MetricObs>, Vec<f64>) = all
@@ -916,15 +955,15 @@ fn fit_damped(
             })
             .unzip();
         tracing::debug!(target: "armcal::calibrate", scale_px = scale, observations = round.len(), "robust round");
-        it1 += solve_lm(
+        iterations += solve_lm(
             model,
             &round,
             hand_from_base,
-            &free,
+            free,
             o,
             &ow,
             ROBUST_ROUND_ITERATIONS,
-            &mut lambda,
+            lambda,
         )
         .0;
         if scale <= o.max_reprojection_px {
@@ -932,110 +971,169 @@ fn fit_damped(
         }
         scale = (scale / ROBUST_SHRINK).max(o.max_reprojection_px);
     }
-    retriangulate(model, &all, hand_from_base, o.max_reprojection_px);
-    let t2 = o.max_reprojection_px * o.max_reprojection_px;
-    *obs = all;
-    obs.retain(|ob| residual(model, ob).is_some_and(|e| e <= t2));
-    let removed = before - obs.len();
-    let ones = vec![1.0; obs.len()];
-    // The final fit over the kept observations, unweighted by the robust start.
-    let mut refit = |model: &mut MetricModel, o: &CalibrateOptions, iterations: usize| {
+    iterations
+}
+
+/// The final fit's data: the kept observations, unweighted.
+struct FinalFit<'a> {
+    obs: &'a [MetricObs],
+    hand_from_base: &'a [Rigid],
+    free: &'a [usize],
+    ones: &'a [f64],
+}
+
+impl FinalFit<'_> {
+    /// At most `iterations` of the fit under the noise levels of `o`; the iterations run and
+    /// the undamped reduced normal matrix of the globals.
+    fn solve(
+        &self,
+        model: &mut MetricModel,
+        o: &CalibrateOptions,
+        iterations: usize,
+        lambda: &mut f64,
+    ) -> (usize, DMatrix<f64>) {
         solve_lm(
             model,
-            obs,
-            hand_from_base,
-            &free,
+            self.obs,
+            self.hand_from_base,
+            self.free,
             o,
-            &ones,
+            self.ones,
             iterations,
-            &mut lambda,
+            lambda,
         )
-    };
-    let (mut it2, mut s) = refit(model, o, o.max_iterations);
-    // Degrees of freedom: 2 per observation (and 6 prior terms a view), less the parameters.
-    let seen = {
-        let mut v = vec![false; model.points.len()];
-        for ob in obs.iter() {
-            v[ob.point] = true;
-        }
-        v.iter().filter(|b| **b).count()
-    };
-    let mut o = o.clone();
-    let mut rounds = 0;
-    let mut at_bound = false;
-    if o.estimate_noise && prior.is_some() {
-        // A group whose redundancy share falls under MIN_REDUNDANCY_SHARE is barely checked by
-        // the rest (its prior decides its corrections): its variance cannot be told, so it is
-        // kept from then on. The image group always has redundancy to spare.
-        let mut frozen = [false; 3];
-        let mut capped = false;
-        let mut last_log_factor: [Option<f64>; 3] = [None; 3];
-        while rounds < NOISE_ROUNDS {
-            let Some(v) = variance_factors(model, obs, hand_from_base, free.len(), seen, &o, &s)
-            else {
-                break;
-            };
-            let mut f = v.factor;
-            for k in 1..3 {
-                frozen[k] |= v.redundancy_share[k] < MIN_REDUNDANCY_SHARE;
-                if frozen[k] {
-                    f[k] = 1.0;
-                }
-            }
-            tracing::debug!(target: "armcal::calibrate", factors = ?v.factor, redundancy_share = ?v.redundancy_share, ?frozen, "variance components");
-            if f.iter().all(|f| (f.sqrt() - 1.0).abs() <= NOISE_TOLERANCE) {
-                break;
-            }
-            // The re-weighting converges linearly: where a group's factor shrinks by a steady
-            // ratio rho (in log variance), its fixed point lies l / (1 - rho) away rather than
-            // l (Aitken's extrapolation), rho capped so that a step is at most
-            // 1 / (1 - MAX_NOISE_CONTRACTION) times the plain one.
-            for k in 0..3 {
-                let l = f[k].ln();
-                let mut step = l;
-                if let Some(p) = last_log_factor[k] {
-                    let rho = l / p;
-                    if rho > 0.0 && p.abs() > 0.0 {
-                        step = l / (1.0 - rho.min(MAX_NOISE_CONTRACTION));
-                    }
-                }
-                last_log_factor[k] = Some(l);
-                f[k] = step.exp();
-            }
-            let clamp = |v: f64, (lo, hi): (f64, f64), hit: &mut bool| {
-                *hit |= v <= lo || v >= hi;
-                v.clamp(lo, hi)
-            };
-            let mut hit = false;
-            o.image_sigma_px = clamp(o.image_sigma_px * f[0].sqrt(), IMAGE_NOISE_PX, &mut hit);
-            o.pose_prior_deg = o
-                .pose_prior_deg
-                .map(|d| clamp(d * f[1].sqrt(), POSE_NOISE_DEG, &mut hit));
-            o.pose_prior_mm = o
-                .pose_prior_mm
-                .map(|m| clamp(m * f[2].sqrt(), POSE_NOISE_MM, &mut hit));
-            at_bound = hit;
-            rounds += 1;
-            tracing::debug!(target: "armcal::calibrate", round = rounds, image_px = o.image_sigma_px, pose_deg = ?o.pose_prior_deg, pose_mm = ?o.pose_prior_mm, "noise levels re-estimated");
-            let (i, s2) = refit(model, &o, NOISE_ROUND_ITERATIONS);
-            it2 += i;
-            s = s2;
-            capped = i >= NOISE_ROUND_ITERATIONS;
-        }
-        if capped {
-            let (i, s2) = refit(model, &o, o.max_iterations);
-            it2 += i;
-            s = s2;
-        }
     }
-    let o = &o;
+}
+
+/// The noise levels the final fit weighs with, and what estimating them took.
+struct NoiseEstimate {
+    /// The options with the estimated levels.
+    options: CalibrateOptions,
+    /// Re-weighting rounds run, and whether a level reached its bound.
+    rounds: usize,
+    at_bound: bool,
+    /// Iterations of the refits.
+    iterations: usize,
+    /// The undamped reduced normal matrix of the globals at the end.
+    normal: DMatrix<f64>,
+}
+
+/// The noise levels estimated from the fit itself (variance component estimation, see
+/// [`variance_factors`]), each round refitting under the new weights; the levels as given
+/// where `estimate_noise` is off or the poses are held.
+fn estimate_noise(
+    fit: &FinalFit,
+    model: &mut MetricModel,
+    o: &CalibrateOptions,
+    seen: usize,
+    normal: DMatrix<f64>,
+    lambda: &mut f64,
+) -> NoiseEstimate {
+    let mut e = NoiseEstimate {
+        options: o.clone(),
+        rounds: 0,
+        at_bound: false,
+        iterations: 0,
+        normal,
+    };
+    if !(o.estimate_noise && priors(o).is_some()) {
+        return e;
+    }
+    let o = &mut e.options;
+    // A group whose redundancy share falls under MIN_REDUNDANCY_SHARE is barely checked by
+    // the rest (its prior decides its corrections): its variance cannot be told, so it is
+    // kept from then on. The image group always has redundancy to spare.
+    let mut frozen = [false; 3];
+    let mut capped = false;
+    let mut last_log_factor: [Option<f64>; 3] = [None; 3];
+    while e.rounds < NOISE_ROUNDS {
+        let Some(v) = variance_factors(
+            model,
+            fit.obs,
+            fit.hand_from_base,
+            fit.free.len(),
+            seen,
+            o,
+            &e.normal,
+        ) else {
+            break;
+        };
+        let mut f = v.factor;
+        for k in 1..3 {
+            frozen[k] |= v.redundancy_share[k] < MIN_REDUNDANCY_SHARE;
+            if frozen[k] {
+                f[k] = 1.0;
+            }
+        }
+        tracing::debug!(target: "armcal::calibrate", factors = ?v.factor, redundancy_share = ?v.redundancy_share, ?frozen, "variance components");
+        if f.iter().all(|f| (f.sqrt() - 1.0).abs() <= NOISE_TOLERANCE) {
+            break;
+        }
+        // The re-weighting converges linearly: where a group's factor shrinks by a steady
+        // ratio rho (in log variance), its fixed point lies l / (1 - rho) away rather than
+        // l (Aitken's extrapolation), rho capped so that a step is at most
+        // 1 / (1 - MAX_NOISE_CONTRACTION) times the plain one.
+        for k in 0..3 {
+            let l = f[k].ln();
+            let mut step = l;
+            if let Some(p) = last_log_factor[k] {
+                let rho = l / p;
+                if rho > 0.0 && p.abs() > 0.0 {
+                    step = l / (1.0 - rho.min(MAX_NOISE_CONTRACTION));
+                }
+            }
+            last_log_factor[k] = Some(l);
+            f[k] = step.exp();
+        }
+        let clamp = |v: f64, (lo, hi): (f64, f64), hit: &mut bool| {
+            *hit |= v <= lo || v >= hi;
+            v.clamp(lo, hi)
+        };
+        let mut hit = false;
+        o.image_sigma_px = clamp(o.image_sigma_px * f[0].sqrt(), IMAGE_NOISE_PX, &mut hit);
+        o.pose_prior_deg = o
+            .pose_prior_deg
+            .map(|d| clamp(d * f[1].sqrt(), POSE_NOISE_DEG, &mut hit));
+        o.pose_prior_mm = o
+            .pose_prior_mm
+            .map(|m| clamp(m * f[2].sqrt(), POSE_NOISE_MM, &mut hit));
+        e.at_bound = hit;
+        e.rounds += 1;
+        tracing::debug!(target: "armcal::calibrate", round = e.rounds, image_px = o.image_sigma_px, pose_deg = ?o.pose_prior_deg, pose_mm = ?o.pose_prior_mm, "noise levels re-estimated");
+        let (i, s2) = fit.solve(model, o, NOISE_ROUND_ITERATIONS, lambda);
+        e.iterations += i;
+        e.normal = s2;
+        capped = i >= NOISE_ROUND_ITERATIONS;
+    }
+    if capped {
+        let (i, s2) = fit.solve(model, o, o.max_iterations, lambda);
+        e.iterations += i;
+        e.normal = s2;
+    }
+    e
+}
+
+/// The fit's report: RMS overall and per view, the standard deviations (the inverse of the
+/// reduced normal matrix scaled by the reduced chi-square), the hand-eye covariance, the pose
+/// corrections and the noise levels. The iterations and removed observations are the
+/// caller's to fill in.
+fn fit_report(
+    fit: &FinalFit,
+    model: &MetricModel,
+    views: usize,
+    seen: usize,
+    noise: &NoiseEstimate,
+) -> FitReport {
+    let (obs, hand_from_base, free) = (fit.obs, fit.hand_from_base, fit.free);
+    let o = &noise.options;
     let prior = priors(o);
-    let (sq, n, pr) = cost(model, obs, hand_from_base, prior, &ones);
+    let (sq, n, pr) = cost(model, obs, hand_from_base, prior, fit.ones);
     let w = if prior.is_some() {
         1.0 / o.image_sigma_px.max(1e-9)
     } else {
         1.0
     };
+    // Degrees of freedom: 2 per observation (and 6 prior terms a view), less the parameters.
     let extra = if prior.is_some() {
         6 * hand_from_base.len()
     } else {
@@ -1048,7 +1146,7 @@ fn fit_damped(
     let scale2 = chi2 / dof as f64;
     let mut std_dev = vec![0.0; GLOBALS];
     let mut hand_eye_covariance = None;
-    if let Some(inv) = s.clone().try_inverse() {
+    if let Some(inv) = noise.normal.clone().try_inverse() {
         for (a, &k) in free.iter().enumerate() {
             std_dev[k] = (inv[(a, a)].max(0.0) * scale2).sqrt();
         }
@@ -1084,9 +1182,9 @@ fn fit_damped(
             .iter()
             .map(|(s, c)| (*c > 0).then(|| (s / *c as f64).sqrt()))
             .collect(),
-        iterations: it1 + it2,
+        iterations: 0,
         observations: obs.len(),
-        removed_observations: removed,
+        removed_observations: 0,
         std_dev,
         sigma_scale: scale2.sqrt(),
         pose_corrections_deg_mm: model
@@ -1104,8 +1202,8 @@ fn fit_damped(
             image_px: o.image_sigma_px,
             pose_deg: o.pose_prior_deg.unwrap_or(0.0),
             pose_mm: o.pose_prior_mm.unwrap_or(0.0),
-            rounds,
-            at_bound,
+            rounds: noise.rounds,
+            at_bound: noise.at_bound,
         }),
     }
 }

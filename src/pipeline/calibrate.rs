@@ -234,6 +234,264 @@ fn ply(points: &[Point3<f64>]) -> String {
     s
 }
 
+/// The metric fit of a sequence: its model, the observations it kept and all it was given
+/// (the hold-out refits from those), the report, the upgrade's camera it started from, and
+/// each point's track.
+struct MetricFit {
+    model: MetricModel,
+    all_obs: Vec<MetricObs>,
+    hand_from_base: Vec<Rigid>,
+    report: FitReport,
+    start: Intrinsics,
+    track_of_point: Vec<usize>,
+}
+
+/// Fits the metric model from the upgrade's start. Views the projective stage left weak (or
+/// out) get their other tracks through the robot poses after a first fit, and the fit runs
+/// again from where it stopped; the noise levels are estimated in the last fit only. Refuses
+/// a fit that kept too few observations.
+fn fit_sequence(
+    problem: MetricProblem,
+    views: usize,
+    o: &crate::calibrate::CalibrateOptions,
+) -> Result<MetricFit, CalibrateError> {
+    let MetricProblem {
+        mut model,
+        mut obs,
+        hand_from_base,
+        mut track_of_point,
+        other_tracks,
+    } = problem;
+    if !o.skew {
+        model.intrinsics.skew = 0.0;
+    }
+    let total = obs.len();
+    let start = model.intrinsics;
+    let mut all_obs = obs.clone();
+    let mut per_view = vec![0usize; views];
+    for ob in &obs {
+        per_view[ob.view] += 1;
+    }
+    let weak_views = per_view
+        .iter()
+        .any(|&n| n < crate::calibrate::WEAK_VIEW_OBSERVATIONS);
+    let first_options = crate::calibrate::CalibrateOptions {
+        estimate_noise: o.estimate_noise && !weak_views,
+        ..o.clone()
+    };
+    let mut report = fit(&mut model, &mut obs, &hand_from_base, views, &first_options);
+    let candidates: Vec<Vec<(usize, [f64; 2])>> =
+        other_tracks.iter().map(|(_, o)| o.clone()).collect();
+    let added = crate::calibrate::add_weak_view_tracks(
+        &mut model,
+        &mut obs,
+        &hand_from_base,
+        &candidates,
+        o,
+    );
+    if !added.is_empty() {
+        let first = all_obs.len();
+        all_obs.extend(obs.iter().filter(|ob| ob.point >= track_of_point.len()));
+        track_of_point.extend(added.iter().map(|&k| other_tracks[k].0));
+        tracing::debug!(target: "armcal::calibrate", tracks = added.len(), observations = all_obs.len() - first, "tracks of weak views added through the robot poses");
+        obs = all_obs.clone();
+        report = fit(&mut model, &mut obs, &hand_from_base, views, o);
+    }
+    if report.observations < MIN_OBSERVATIONS_PER_PARAMETER * crate::calibrate::GLOBALS {
+        return Err(CalibrateError::LostObservations {
+            kept: report.observations,
+            total,
+            max_px: o.max_reprojection_px,
+            alpha_u: start.alpha_u,
+            alpha_v: start.alpha_v,
+            skew: start.skew,
+        });
+    }
+    Ok(MetricFit {
+        model,
+        all_obs,
+        hand_from_base,
+        report,
+        start,
+        track_of_point,
+    })
+}
+
+/// What a real camera on a robot's hand must satisfy (a fit that ends elsewhere fits the
+/// images with a camera that is not one): refused where it does not; the warnings where the
+/// fit moved far from the upgrade's start.
+fn check_plausible(
+    fitted: &MetricFit,
+    (width, height): (u32, u32),
+    o: &crate::calibrate::CalibrateOptions,
+) -> Result<Vec<String>, CalibrateError> {
+    let (c_fit, start) = (fitted.model.intrinsics, fitted.start);
+    let t = fitted.model.cam_from_hand.inverse().translation.vector;
+    let c_mat = nalgebra::Matrix3::new(
+        c_fit.alpha_u,
+        c_fit.skew,
+        c_fit.u0,
+        0.0,
+        c_fit.alpha_v,
+        c_fit.v0,
+        0.0,
+        0.0,
+        1.0,
+    );
+    let mut implausible = Vec::new();
+    if !crate::upgrade::plausible(&c_mat, width, height) {
+        implausible.push(format!(
+            "its camera is not a real one (alpha_u {:.1}, alpha_v {:.1}, skew {:.1}, u0 {:.1}, v0 {:.1} px for {}x{} images)",
+            c_fit.alpha_u, c_fit.alpha_v, c_fit.skew, c_fit.u0, c_fit.v0, width, height
+        ));
+    }
+    let max_offset = o.max_hand_eye_mm;
+    if t.norm() > max_offset {
+        implausible.push(format!(
+            "the camera sits {:.0} mm from the hand's origin (limit calibrate.max_hand_eye_mm = {max_offset:.0} mm; raise it if the camera really is mounted that far)",
+            t.norm()
+        ));
+    }
+    if !implausible.is_empty() {
+        return Err(CalibrateError::Implausible {
+            findings: implausible.join("; "),
+        });
+    }
+    let diagonal = (width as f64).hypot(height as f64);
+    let mut warnings = Vec::new();
+    let focal_change = ((c_fit.alpha_u / start.alpha_u - 1.0).abs())
+        .max((c_fit.alpha_v / start.alpha_v - 1.0).abs());
+    let pp_shift = (c_fit.u0 - start.u0).hypot(c_fit.v0 - start.v0);
+    if focal_change > FAR_FROM_START_FOCAL || pp_shift > FAR_FROM_START_PP_SHARE * diagonal {
+        warnings.push(format!(
+            "the fit moved far from the upgrade's start (focal length by {:.0}%, principal point by {:.0} px): check the hold-out below",
+            100.0 * focal_change,
+            pp_shift
+        ));
+    }
+    Ok(warnings)
+}
+
+/// The self-check: the fit again without every k-th view, those views predicted from their
+/// robot poses. Refused where the prediction is off by more than [`HOLDOUT_REFUSE_SHARE`] of
+/// the image diagonal; a warning (first in `warnings`) beyond [`HOLDOUT_WARN_SHARE`], and one
+/// where the robot noise estimate reached a bound.
+fn self_check(
+    fitted: &MetricFit,
+    views: usize,
+    (width, height): (u32, u32),
+    o: &crate::calibrate::CalibrateOptions,
+    warnings: &mut Vec<String>,
+) -> Result<Option<crate::calibrate::Holdout>, CalibrateError> {
+    let diagonal = (width as f64).hypot(height as f64);
+    let report = &fitted.report;
+    let every = o.holdout_every;
+    let holdout = if every >= 2 {
+        // The noise levels are the robot's and the camera's: the hold-out's fit weighs with
+        // the ones the full fit estimated.
+        let mut held = o.clone();
+        if let Some(n) = report.noise {
+            held.estimate_noise = false;
+            held.image_sigma_px = n.image_px;
+            held.pose_prior_deg = Some(n.pose_deg);
+            held.pose_prior_mm = Some(n.pose_mm);
+        }
+        crate::calibrate::holdout(
+            &fitted.model,
+            &fitted.all_obs,
+            &fitted.hand_from_base,
+            views,
+            every,
+            &held,
+        )
+    } else {
+        None
+    };
+    if let Some(h) = &holdout {
+        let median = h.prediction.median_px;
+        if !(median <= HOLDOUT_REFUSE_SHARE * diagonal) {
+            return Err(CalibrateError::PoorPrediction {
+                every,
+                test: h.test_views,
+                median,
+                limit: HOLDOUT_REFUSE_SHARE * diagonal,
+                share: 100.0 * HOLDOUT_REFUSE_SHARE,
+                fit: h.fit_rms_px,
+            });
+        }
+        if median > HOLDOUT_WARN_SHARE * diagonal {
+            warnings.insert(0, format!(
+                "views left out of the fit are predicted {median:.1} px off (median; more than {:.0}% of the image diagonal, {:.1} px): the robot poses and the images agree only roughly",
+                100.0 * HOLDOUT_WARN_SHARE,
+                HOLDOUT_WARN_SHARE * diagonal
+            ));
+        }
+    }
+    if let Some(n) = report.noise.filter(|n| n.at_bound) {
+        warnings.push(format!(
+            "the robot pose noise estimate reached a bound ({:.4} deg, {:.3} mm per axis; bounds {:?} deg, {:?} mm)",
+            n.pose_deg,
+            n.pose_mm,
+            crate::calibrate::POSE_NOISE_DEG,
+            crate::calibrate::POSE_NOISE_MM
+        ));
+    }
+    Ok(holdout)
+}
+
+/// `calibration.json`: the fitted model with its standard deviations, the fit's report, the
+/// upgrade's start, the motion check, the self-check and the warnings.
+fn calibration_artifact(
+    model: &MetricModel,
+    report: FitReport,
+    (width, height): (u32, u32),
+    up: &UpgradeArtifact,
+    motion: MotionReport,
+    holdout: Option<crate::calibrate::Holdout>,
+    warnings: Vec<String>,
+) -> CalibrationArtifact {
+    let hand_from_cam = model.cam_from_hand.inverse();
+    let q = hand_from_cam.rotation;
+    let t = hand_from_cam.translation.vector;
+    let std_dev: std::collections::BTreeMap<String, f64> = PARAM_NAMES
+        .iter()
+        .zip(&report.std_dev)
+        .map(|(k, v)| (k.to_string(), *v))
+        .collect();
+    let rot_std =
+        (report.std_dev[10].powi(2) + report.std_dev[11].powi(2) + report.std_dev[12].powi(2))
+            .sqrt()
+            .to_degrees();
+    let hand_from_cam_translation_std_mm = report
+        .hand_eye_covariance
+        .as_ref()
+        .and_then(|c| crate::calibrate::hand_from_cam_translation_std(&model.cam_from_hand, c));
+    CalibrationArtifact {
+        image_width: width,
+        image_height: height,
+        intrinsics: model.intrinsics,
+        distortion: model.distortion,
+        hand_eye: HandEye {
+            hand_from_cam,
+            hand_from_cam_quaternion_xyzw: [q.i, q.j, q.k, q.w],
+            hand_from_cam_translation_mm: [t.x, t.y, t.z],
+            cam_from_hand: model.cam_from_hand,
+        },
+        std_dev,
+        hand_eye_rotation_std_deg: rot_std,
+        fit: report,
+        upgrade_start: UpgradeStart {
+            intrinsics: up.intrinsics,
+            hand_from_cam: up.hand_from_cam,
+        },
+        motion_check: motion,
+        pose_corrections: model.pose_corrections.clone(),
+        holdout,
+        warnings,
+        hand_from_cam_translation_std_mm,
+    }
+}
+
 impl Stage for CalibrateStage {
     fn name(&self) -> &'static str {
         "calibrate"
@@ -256,213 +514,19 @@ impl Stage for CalibrateStage {
         let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
         let up: UpgradeArtifact = ctx.ws.read(&super::artifacts::UPGRADE)?;
         let motion: MotionReport = ctx.ws.read(&super::artifacts::MOTION)?;
-        let MetricProblem {
-            mut model,
-            mut obs,
-            hand_from_base,
-            mut track_of_point,
-            other_tracks,
-        } = metric_problem(ctx.ws, &poses, &up)?;
-        if !ctx.config.calibrate.skew {
-            model.intrinsics.skew = 0.0;
-        }
-        let total = obs.len();
-        let start = model.intrinsics;
-        let all_obs = obs.clone();
-        // Views the projective stage left weak (or out) get their other tracks through the
-        // robot poses after a first fit, and the fit runs again from where it stopped; the
-        // noise levels are estimated in the last fit only.
-        let mut per_view = vec![0usize; poses.frames.len()];
-        for ob in &obs {
-            per_view[ob.view] += 1;
-        }
-        let weak_views = per_view
-            .iter()
-            .any(|&n| n < crate::calibrate::WEAK_VIEW_OBSERVATIONS);
-        let first_options = crate::calibrate::CalibrateOptions {
-            estimate_noise: ctx.config.calibrate.estimate_noise && !weak_views,
-            ..ctx.config.calibrate.clone()
-        };
-        let mut report = fit(
-            &mut model,
-            &mut obs,
-            &hand_from_base,
-            poses.frames.len(),
-            &first_options,
-        );
-        let candidates: Vec<Vec<(usize, [f64; 2])>> =
-            other_tracks.iter().map(|(_, o)| o.clone()).collect();
-        let added = crate::calibrate::add_weak_view_tracks(
-            &mut model,
-            &mut obs,
-            &hand_from_base,
-            &candidates,
-            &ctx.config.calibrate,
-        );
-        let mut all_obs = all_obs;
-        if !added.is_empty() {
-            let first = all_obs.len();
-            all_obs.extend(obs.iter().filter(|ob| ob.point >= track_of_point.len()));
-            track_of_point.extend(added.iter().map(|&k| other_tracks[k].0));
-            tracing::debug!(target: "armcal::calibrate", tracks = added.len(), observations = all_obs.len() - first, "tracks of weak views added through the robot poses");
-            obs = all_obs.clone();
-            report = fit(
-                &mut model,
-                &mut obs,
-                &hand_from_base,
-                poses.frames.len(),
-                &ctx.config.calibrate,
-            );
-        }
-        if report.observations < MIN_OBSERVATIONS_PER_PARAMETER * crate::calibrate::GLOBALS {
-            return Err(CalibrateError::LostObservations {
-                kept: report.observations,
-                total,
-                max_px: ctx.config.calibrate.max_reprojection_px,
-                alpha_u: start.alpha_u,
-                alpha_v: start.alpha_v,
-                skew: start.skew,
-            }
-            .into());
-        }
-        let hand_from_cam = model.cam_from_hand.inverse();
-        let q = hand_from_cam.rotation;
-        let t = hand_from_cam.translation.vector;
-        // What a real camera on a robot's hand must satisfy (a fit that ends elsewhere fits the
-        // images with a camera that is not one).
-        let c_fit = model.intrinsics;
-        let c_mat = nalgebra::Matrix3::new(
-            c_fit.alpha_u,
-            c_fit.skew,
-            c_fit.u0,
-            0.0,
-            c_fit.alpha_v,
-            c_fit.v0,
-            0.0,
-            0.0,
-            1.0,
-        );
-        let mut implausible = Vec::new();
-        if !crate::upgrade::plausible(&c_mat, feats.width, feats.height) {
-            implausible.push(format!(
-                "its camera is not a real one (alpha_u {:.1}, alpha_v {:.1}, skew {:.1}, u0 {:.1}, v0 {:.1} px for {}x{} images)",
-                c_fit.alpha_u, c_fit.alpha_v, c_fit.skew, c_fit.u0, c_fit.v0, feats.width, feats.height
-            ));
-        }
-        let max_offset = ctx.config.calibrate.max_hand_eye_mm;
-        if t.norm() > max_offset {
-            implausible.push(format!(
-                "the camera sits {:.0} mm from the hand's origin (limit calibrate.max_hand_eye_mm = {max_offset:.0} mm; raise it if the camera really is mounted that far)",
-                t.norm()
-            ));
-        }
-        if !implausible.is_empty() {
-            return Err(CalibrateError::Implausible {
-                findings: implausible.join("; "),
-            }
-            .into());
-        }
-        let diagonal = (feats.width as f64).hypot(feats.height as f64);
-        let mut warnings = Vec::new();
-        let focal_change = ((c_fit.alpha_u / start.alpha_u - 1.0).abs())
-            .max((c_fit.alpha_v / start.alpha_v - 1.0).abs());
-        let pp_shift = (c_fit.u0 - start.u0).hypot(c_fit.v0 - start.v0);
-        if focal_change > FAR_FROM_START_FOCAL || pp_shift > FAR_FROM_START_PP_SHARE * diagonal {
-            warnings.push(format!(
-                "the fit moved far from the upgrade's start (focal length by {:.0}%, principal point by {:.0} px): check the hold-out below",
-                100.0 * focal_change,
-                pp_shift
-            ));
-        }
-        let every = ctx.config.calibrate.holdout_every;
-        let holdout = if every >= 2 {
-            // The noise levels are the robot's and the camera's: the hold-out's fit weighs with
-            // the ones the full fit estimated.
-            let mut held = ctx.config.calibrate.clone();
-            if let Some(n) = report.noise {
-                held.estimate_noise = false;
-                held.image_sigma_px = n.image_px;
-                held.pose_prior_deg = Some(n.pose_deg);
-                held.pose_prior_mm = Some(n.pose_mm);
-            }
-            crate::calibrate::holdout(
-                &model,
-                &all_obs,
-                &hand_from_base,
-                poses.frames.len(),
-                every,
-                &held,
-            )
-        } else {
-            None
-        };
-        if let Some(h) = &holdout {
-            let median = h.prediction.median_px;
-            if !(median <= HOLDOUT_REFUSE_SHARE * diagonal) {
-                return Err(CalibrateError::PoorPrediction {
-                    every,
-                    test: h.test_views,
-                    median,
-                    limit: HOLDOUT_REFUSE_SHARE * diagonal,
-                    share: 100.0 * HOLDOUT_REFUSE_SHARE,
-                    fit: h.fit_rms_px,
-                }
-                .into());
-            }
-            if median > HOLDOUT_WARN_SHARE * diagonal {
-                warnings.insert(0, format!(
-                    "views left out of the fit are predicted {median:.1} px off (median; more than {:.0}% of the image diagonal, {:.1} px): the robot poses and the images agree only roughly",
-                    100.0 * HOLDOUT_WARN_SHARE,
-                    HOLDOUT_WARN_SHARE * diagonal
-                ));
-            }
-        }
-        if let Some(n) = report.noise.filter(|n| n.at_bound) {
-            warnings.push(format!(
-                "the robot pose noise estimate reached a bound ({:.4} deg, {:.3} mm per axis; bounds {:?} deg, {:?} mm)",
-                n.pose_deg,
-                n.pose_mm,
-                crate::calibrate::POSE_NOISE_DEG,
-                crate::calibrate::POSE_NOISE_MM
-            ));
-        }
-        let std_dev: std::collections::BTreeMap<String, f64> = PARAM_NAMES
-            .iter()
-            .zip(&report.std_dev)
-            .map(|(k, v)| (k.to_string(), *v))
-            .collect();
-        let rot_std =
-            (report.std_dev[10].powi(2) + report.std_dev[11].powi(2) + report.std_dev[12].powi(2))
-                .sqrt()
-                .to_degrees();
-        let hand_from_cam_translation_std_mm = report
-            .hand_eye_covariance
-            .as_ref()
-            .and_then(|c| crate::calibrate::hand_from_cam_translation_std(&model.cam_from_hand, c));
-        let art = CalibrationArtifact {
-            image_width: feats.width,
-            image_height: feats.height,
-            intrinsics: model.intrinsics,
-            distortion: model.distortion,
-            hand_eye: HandEye {
-                hand_from_cam,
-                hand_from_cam_quaternion_xyzw: [q.i, q.j, q.k, q.w],
-                hand_from_cam_translation_mm: [t.x, t.y, t.z],
-                cam_from_hand: model.cam_from_hand,
-            },
-            std_dev,
-            hand_eye_rotation_std_deg: rot_std,
-            fit: report,
-            upgrade_start: UpgradeStart {
-                intrinsics: up.intrinsics,
-                hand_from_cam: up.hand_from_cam,
-            },
-            motion_check: motion,
-            pose_corrections: model.pose_corrections.clone(),
-            holdout,
-            warnings,
-            hand_from_cam_translation_std_mm,
-        };
+        let problem = metric_problem(ctx.ws, &poses, &up)?;
+        let o = &ctx.config.calibrate;
+        let fitted = fit_sequence(problem, poses.frames.len(), o)?;
+        let size = (feats.width, feats.height);
+        let mut warnings = check_plausible(&fitted, size, o)?;
+        let holdout = self_check(&fitted, poses.frames.len(), size, o, &mut warnings)?;
+        let MetricFit {
+            model,
+            report,
+            track_of_point,
+            ..
+        } = fitted;
+        let art = calibration_artifact(&model, report, size, &up, motion, holdout, warnings);
         ctx.write_json(CALIBRATION_FILE, &art)?;
         ctx.write("points.ply", ply(&model.points).as_bytes())?;
         let rows: Vec<f64> = model

@@ -97,6 +97,196 @@ fn median(v: &[f64]) -> f64 {
     s.get(s.len() / 2).copied().unwrap_or(0.0)
 }
 
+/// The upgraded scene in the robot-base frame, and how it reprojects through the robot poses.
+struct MetricPoints {
+    /// track, x, y, z per point (mm).
+    rows: Vec<f64>,
+    metric_rms_px: f64,
+    metric_median_px: f64,
+    /// Observations in front of their cameras.
+    count: usize,
+}
+
+/// Metric points P = Y^-1 S (hand_1 frame, eq. 7), then base_from_hand_1 P, each point's
+/// observations reprojected through C X B_1i (with the projective stage's distortion
+/// correction).
+fn metric_points(
+    points: &[(usize, Vector4<f64>)],
+    tracks: &[crate::tracks::Track],
+    cams: &[Option<Matrix3x4<f64>>],
+    poses: &PosesArtifact,
+    (yinv, base_from_ref): (&Matrix4<f64>, &Rigid),
+    (c, cam_from_hand): (&nalgebra::Matrix3<f64>, &Rigid),
+    distortion: &crate::projective::distortion::RadialDistortion,
+) -> MetricPoints {
+    let (yinv, base_from_ref, c, cam_from_hand) = (*yinv, *base_from_ref, *c, *cam_from_hand);
+    let mut rows = Vec::new();
+    let (mut sq, mut count) = (0.0, 0usize);
+    let mut errors = Vec::new();
+    for (track, s) in points {
+        let p: Vector4<f64> = yinv * s;
+        if p.w.abs() < 1e-12 {
+            continue;
+        }
+        let ph = nalgebra::Point3::from(p.xyz() / p.w);
+        let pb = base_from_ref * ph;
+        rows.extend_from_slice(&[*track as f64, pb.x, pb.y, pb.z]);
+        for o in &tracks[*track] {
+            let i = o.image;
+            if cams[i].is_none() {
+                continue;
+            }
+            let pc = cam_from_hand * (poses.frames[i].base_from_hand.inverse() * pb);
+            if pc.z <= 0.0 {
+                continue;
+            }
+            let q = c * pc.coords;
+            let u = distortion.undistort([o.x[0], o.x[1]]);
+            let e2 = (q.x / q.z - u[0]).powi(2) + (q.y / q.z - u[1]).powi(2);
+            sq += e2;
+            errors.push(e2.sqrt());
+            count += 1;
+        }
+    }
+    let metric_rms_px = (sq / count.max(1) as f64).sqrt();
+    // The median, not the RMS: a few points near a camera's plane reproject millions of
+    // pixels off in a good upgrade too (the metric fit removes them).
+    errors.sort_by(|a, b| a.total_cmp(b));
+    let metric_median_px = errors
+        .get(errors.len() / 2)
+        .copied()
+        .unwrap_or(f64::INFINITY);
+    MetricPoints {
+        rows,
+        metric_rms_px,
+        metric_median_px,
+        count,
+    }
+}
+
+/// The metric camera of M = N_1 Y_1 by RQ decomposition (C, and X as a rigid transform with
+/// the nearest rotation), and Y_1^-1; `NoSolution` where either is singular.
+fn metric_camera(
+    m: &Matrix3x4<f64>,
+    y: &Matrix4<f64>,
+    starts: usize,
+) -> Result<(nalgebra::Matrix3<f64>, Rigid, Intrinsics, Matrix4<f64>), UpgradeError> {
+    let (c, r, t) = decompose(m).ok_or(UpgradeError::NoSolution { starts })?;
+    let cam_from_hand = rigid(nearest_rotation(&r), t);
+    let intrinsics = Intrinsics {
+        alpha_u: c[(0, 0)],
+        alpha_v: c[(1, 1)],
+        skew: c[(0, 1)],
+        u0: c[(0, 2)],
+        v0: c[(1, 2)],
+    };
+    // Metric points: P = Y^-1 S (hand_1 frame), then base_from_hand_1 P.
+    let yinv: Matrix4<f64> = y.try_inverse().ok_or(UpgradeError::NoSolution { starts })?;
+    Ok((c, cam_from_hand, intrinsics, yinv))
+}
+
+/// Observations each of the views `ids` kept in the projective model (its residuals): how
+/// well each camera is known. A track's other observations, filtered out as disagreeing with
+/// the model, say nothing of the camera.
+fn kept_observations(ws: &Workspace, views: usize, ids: &[usize]) -> Result<Vec<usize>, Error> {
+    let (res, nres) = ws.read_rows(&super::artifacts::PROJECTIVE_RESIDUALS)?;
+    let mut seen = vec![0usize; views];
+    for r in 0..nres {
+        if let Some(c) = seen.get_mut(res[6 * r + 1] as usize) {
+            *c += 1;
+        }
+    }
+    Ok(ids.iter().map(|&i| seen[i]).collect())
+}
+
+/// The upgrade's warnings: views left out of eq. 6, weak motions, a large skew.
+fn upgrade_warnings(
+    outlier_views: &[OutlierView],
+    view_rms: &[f64],
+    motion: &MotionReport,
+    intrinsics: &Intrinsics,
+) -> Vec<String> {
+    let mut warnings = Vec::new();
+    for v in outlier_views {
+        warnings.push(format!(
+            "{} disagrees with the robot motion (eq. 6 residual {:.4}, the other views' median {:.4}); left out of the upgrade, kept in the metric fit through its robot pose",
+            v.image,
+            v.equation_rms,
+            median(view_rms)
+        ));
+    }
+    if motion.verdict == Verdict::Weak {
+        warnings.push(format!(
+            "the motions determine the calibration only weakly: {}",
+            motion.summary()
+        ));
+    }
+    if intrinsics.skew.abs() > 0.05 * intrinsics.alpha_u {
+        warnings.push(format!(
+            "the skew r = {:.1} px is large: a sign of a poor solution, not of the camera",
+            intrinsics.skew
+        ));
+    }
+    warnings
+}
+
+/// Whether eq. 6's solution is one to go on from: some start gives a real camera, the
+/// residual is within [`MAX_EQUATION_RMS`], and the other reading of the pose file (its RMS
+/// `alternative`, where it gives a real camera) does not fit [`ALTERNATIVE_RATIO`] times
+/// better. A refusal names every test that failed, with its figures.
+fn judge(
+    robust: &crate::upgrade::RobustSolution,
+    alternative: Option<f64>,
+    direction: crate::poses::Direction,
+) -> Result<(), UpgradeError> {
+    let sol = &robust.solution;
+    let plausible = sol.starts.iter().filter(|s| s.plausible).count();
+    let other_direction = match direction {
+        crate::poses::Direction::BaseFromHand => "hand_from_base",
+        crate::poses::Direction::HandFromBase => "base_from_hand",
+    };
+    let alternative_better = alternative.filter(|a| *a * ALTERNATIVE_RATIO < sol.rms);
+    if plausible == 0 || sol.rms > MAX_EQUATION_RMS || alternative_better.is_some() {
+        let mut failed = Vec::new();
+        if let Some(a) = alternative_better {
+            failed.push(format!(
+                "read as {other_direction} the motions agree better (eq. 6 RMS {a:.4} against {:.4}): pass --pose-direction {other_direction}",
+                sol.rms
+            ));
+        }
+        if sol.rms > MAX_EQUATION_RMS {
+            failed.push(format!(
+                "the self-calibration equations (eq. 6) are left with an RMS residual of {:.4} over {} views (accepted up to {MAX_EQUATION_RMS}; {} views were left out as outliers, fewer than half may be)",
+                sol.rms,
+                robust.kept.len(),
+                robust.outliers.len()
+            ));
+        }
+        if plausible == 0 {
+            failed.push(format!(
+                "none of the {} starts gives a real camera (aspect below {}, skew below {} of the focal length, principal point near the image)",
+                sol.starts.len(),
+                crate::upgrade::MAX_ASPECT,
+                crate::upgrade::MAX_SKEW_RATIO
+            ));
+        }
+        if alternative_better.is_none() {
+            failed.push(match alternative {
+                Some(a) => {
+                    format!("read as {other_direction} the poses do no better (eq. 6 RMS {a:.4})")
+                }
+                None => {
+                    format!("read as {other_direction} the poses give no real camera either")
+                }
+            });
+        }
+        return Err(UpgradeError::Inconsistent {
+            finding: failed.join("; "),
+        });
+    }
+    Ok(())
+}
+
 impl Stage for UpgradeStage {
     fn name(&self) -> &'static str {
         "upgrade"
@@ -129,18 +319,7 @@ impl Stage for UpgradeStage {
             proj.distortion.center[0] * 2.0 + 1.0,
             proj.distortion.center[1] * 2.0 + 1.0,
         );
-        // Observations each view kept in the projective model (its residuals): how well each
-        // camera is known. A track's other observations, filtered out as disagreeing with the
-        // model, say nothing of the camera.
-        let (res, nres) = ctx.ws.read_rows(&super::artifacts::PROJECTIVE_RESIDUALS)?;
-        let mut seen = vec![0usize; cams.len()];
-        for r in 0..nres {
-            if let Some(c) = seen.get_mut(res[6 * r + 1] as usize) {
-                *c += 1;
-            }
-        }
-        let counts: Vec<usize> = ids.iter().map(|&i| seen[i]).collect();
-        let weights = observation_weights(&counts);
+        let weights = observation_weights(&kept_observations(ctx.ws, cams.len(), &ids)?);
         let solve_with = |b: &[Rigid]| {
             solve_robust(
                 &n,
@@ -163,7 +342,6 @@ impl Stage for UpgradeStage {
                 equation_rms: r,
             })
             .collect();
-        let plausible = sol.starts.iter().filter(|s| s.plausible).count();
         // The other reading of the pose file: each transform inverted.
         let alternative = {
             let inv_ref = poses.frames[reference].base_from_hand.inverse();
@@ -175,104 +353,26 @@ impl Stage for UpgradeStage {
                 .filter(|a| a.solution.starts.iter().any(|s| s.plausible))
                 .map(|a| a.solution.rms)
         };
-        let other_direction = match ctx.config.poses.direction {
-            crate::poses::Direction::BaseFromHand => "hand_from_base",
-            crate::poses::Direction::HandFromBase => "base_from_hand",
-        };
-        let alternative_better = alternative.filter(|a| *a * ALTERNATIVE_RATIO < sol.rms);
-        if plausible == 0 || sol.rms > MAX_EQUATION_RMS || alternative_better.is_some() {
-            let mut failed = Vec::new();
-            if let Some(a) = alternative_better {
-                failed.push(format!(
-                    "read as {other_direction} the motions agree better (eq. 6 RMS {a:.4} against {:.4}): pass --pose-direction {other_direction}",
-                    sol.rms
-                ));
-            }
-            if sol.rms > MAX_EQUATION_RMS {
-                failed.push(format!(
-                    "the self-calibration equations (eq. 6) are left with an RMS residual of {:.4} over {} views (accepted up to {MAX_EQUATION_RMS}; {} views were left out as outliers, fewer than half may be)",
-                    sol.rms,
-                    robust.kept.len(),
-                    robust.outliers.len()
-                ));
-            }
-            if plausible == 0 {
-                failed.push(format!(
-                    "none of the {} starts gives a real camera (aspect below {}, skew below {} of the focal length, principal point near the image)",
-                    sol.starts.len(),
-                    crate::upgrade::MAX_ASPECT,
-                    crate::upgrade::MAX_SKEW_RATIO
-                ));
-            }
-            if alternative_better.is_none() {
-                failed.push(match alternative {
-                    Some(a) => format!(
-                        "read as {other_direction} the poses do no better (eq. 6 RMS {a:.4})"
-                    ),
-                    None => {
-                        format!("read as {other_direction} the poses give no real camera either")
-                    }
-                });
-            }
-            return Err(UpgradeError::Inconsistent {
-                finding: failed.join("; "),
-            }
-            .into());
-        }
+        judge(&robust, alternative, ctx.config.poses.direction)?;
         let m = n[0] * sol.y;
         let ids: Vec<usize> = robust.kept.iter().map(|&k| ids[k]).collect();
-        let (c, r, t) = decompose(&m).ok_or(UpgradeError::NoSolution {
-            starts: sol.starts.len(),
-        })?;
-        let cam_from_hand = rigid(nearest_rotation(&r), t);
-        let intrinsics = Intrinsics {
-            alpha_u: c[(0, 0)],
-            alpha_v: c[(1, 1)],
-            skew: c[(0, 1)],
-            u0: c[(0, 2)],
-            v0: c[(1, 2)],
-        };
-        // Metric points: P = Y^-1 S (hand_1 frame), then base_from_hand_1 P.
-        let yinv: Matrix4<f64> = sol.y.try_inverse().ok_or(UpgradeError::NoSolution {
-            starts: sol.starts.len(),
-        })?;
+        let (c, cam_from_hand, intrinsics, yinv) = metric_camera(&m, &sol.y, sol.starts.len())?;
         let tracks = load_tracks(ctx.ws)?;
-        let mut rows = Vec::new();
-        let (mut sq, mut count) = (0.0, 0usize);
-        let mut errors = Vec::new();
-        for (track, s) in &points {
-            let p: Vector4<f64> = yinv * s;
-            if p.w.abs() < 1e-12 {
-                continue;
-            }
-            let ph = nalgebra::Point3::from(p.xyz() / p.w);
-            let pb = base_from_ref * ph;
-            rows.extend_from_slice(&[*track as f64, pb.x, pb.y, pb.z]);
-            for o in &tracks[*track] {
-                let i = o.image;
-                if cams[i].is_none() {
-                    continue;
-                }
-                let pc = cam_from_hand * (poses.frames[i].base_from_hand.inverse() * pb);
-                if pc.z <= 0.0 {
-                    continue;
-                }
-                let q = c * pc.coords;
-                let u = proj.distortion.undistort([o.x[0], o.x[1]]);
-                let e2 = (q.x / q.z - u[0]).powi(2) + (q.y / q.z - u[1]).powi(2);
-                sq += e2;
-                errors.push(e2.sqrt());
-                count += 1;
-            }
-        }
-        let metric_rms_px = (sq / count.max(1) as f64).sqrt();
-        // The median, not the RMS: a few points near a camera's plane reproject millions of
-        // pixels off in a good upgrade too (the metric fit removes them).
-        errors.sort_by(|a, b| a.total_cmp(b));
-        let metric_median_px = errors
-            .get(errors.len() / 2)
-            .copied()
-            .unwrap_or(f64::INFINITY);
+        let metric = metric_points(
+            &points,
+            &tracks,
+            &cams,
+            &poses,
+            (&yinv, &base_from_ref),
+            (&c, &cam_from_hand),
+            &proj.distortion,
+        );
+        let MetricPoints {
+            rows,
+            metric_rms_px,
+            metric_median_px,
+            count,
+        } = metric;
         let max_median_px = MAX_METRIC_MEDIAN_SHARE * size.0.hypot(size.1);
         if metric_median_px > max_median_px {
             return Err(UpgradeError::Inconsistent {
@@ -285,27 +385,7 @@ impl Stage for UpgradeStage {
         }
         let npts = rows.len() / 4;
         ctx.write_rows(&super::artifacts::UPGRADE_POINTS, &rows)?;
-        let mut warnings = Vec::new();
-        for v in &outlier_views {
-            warnings.push(format!(
-                "{} disagrees with the robot motion (eq. 6 residual {:.4}, the other views' median {:.4}); left out of the upgrade, kept in the metric fit through its robot pose",
-                v.image,
-                v.equation_rms,
-                median(&sol.view_rms)
-            ));
-        }
-        if motion.verdict == Verdict::Weak {
-            warnings.push(format!(
-                "the motions determine the calibration only weakly: {}",
-                motion.summary()
-            ));
-        }
-        if intrinsics.skew.abs() > 0.05 * intrinsics.alpha_u {
-            warnings.push(format!(
-                "the skew r = {:.1} px is large: a sign of a poor solution, not of the camera",
-                intrinsics.skew
-            ));
-        }
+        let warnings = upgrade_warnings(&outlier_views, &sol.view_rms, &motion, &intrinsics);
         let art = UpgradeArtifact {
             reference: poses.frames[reference].image.clone(),
             views: ids.len(),
