@@ -6,13 +6,11 @@
 //! from the side in the base frame, the comparison tables where stage `compare` has run, and
 //! the stage timings. Also `armcal report --work DIR`.
 
-use std::fmt::Write;
-
 use crate::calibrate::corrected_pose;
 use crate::geometry::Rigid;
 use crate::motion::MotionReport;
 use crate::options::Config;
-use crate::report::{bars, esc, histogram, map, markdown_to_html, quiver};
+use crate::report::page::{self, Partial, Report};
 use crate::runner::{Stage, StageContext};
 use crate::Error;
 
@@ -24,40 +22,8 @@ use super::tracks::{load_tracks, TrackStats, TRACK_STATS_FILE};
 use super::upgrade::{UpgradeArtifact, UPGRADE_FILE};
 
 pub const REPORT_FILE: &str = "report.html";
-/// The files a run writes for its user, and what each is for.
-const OUTPUT_FILES: &str = "<h2>Output files</h2><ul id=\"outputs\">\
-<li><code>calibrate/calibration.json</code>: everything, with standard deviations, the noise levels, the self-check and the warnings</li>\
-<li><code>calibrate/camera.yaml</code>: the intrinsics and distortion as OpenCV FileStorage (cv::FileStorage, calibrateCamera's layout)</li>\
-<li><code>calibrate/camera_info.yaml</code>: the same as a ROS sensor_msgs/CameraInfo</li>\
-<li><code>export/hand_from_cam.txt</code>: the hand-eye transform as a 4x4 matrix (mm)</li>\
-<li><code>export/hand_eye.urdf.xml</code>: a fixed URDF joint from the flange to the camera</li>\
-<li><code>export/static_transform_publisher.txt</code>: the arguments of ROS 1 and 2 static_transform_publisher (m, quaternion x y z w)</li>\
-<li><code>export/colmap/</code>: a COLMAP text model (cameras, images, points) to inspect in COLMAP</li>\
-<li><code>export/points.ply</code>, <code>calibrate/points.ply</code>: the metric scene in the robot-base frame (mm)</li>\
-<li><code>compare/compare.md</code>: the comparison table (with <code>armcal compare</code>)</li>\
-<li><code>report/report.html</code>: this page</li></ul>";
-/// At most this many residual arrows and map points are drawn (a subsample in a fixed order).
-const MAX_ARROWS: usize = 3000;
-const MAX_MAP_POINTS: usize = 6000;
-/// Residual arrows are drawn this many times longer than they are.
-const ARROW_SCALE: f64 = 20.0;
 
 pub struct ReportStage;
-
-/// The motion check's reasons as a sentence to append (empty where there are none).
-fn motion_reasons(m: &MotionReport) -> String {
-    if m.reasons.is_empty() {
-        String::new()
-    } else {
-        format!(" {}", esc(&m.reasons.join(" ")))
-    }
-}
-
-/// Every k-th element so that at most `max` remain (deterministic).
-fn thin<T: Clone>(v: &[T], max: usize) -> Vec<T> {
-    let k = v.len().div_ceil(max.max(1)).max(1);
-    v.iter().step_by(k).cloned().collect()
-}
 
 /// When the calibration was made: the calibrate stage's finishing time (its manifest's).
 fn calibrated_on(ws: &crate::runner::Workspace) -> String {
@@ -131,277 +97,64 @@ impl Stage for ReportStage {
         let cal = &fitted.calibration;
         let n = fitted.points.len();
         let tracks = load_tracks(ws)?;
-        let x = cal.hand_eye.cam_from_hand;
-        // The cameras as the fit has them (reported poses with their corrections).
-        let cam_from_base: Vec<Rigid> = poses
-            .frames
-            .iter()
-            .enumerate()
-            .map(|(i, f)| {
-                let h = f.base_from_hand.inverse();
-                let h = cal
-                    .pose_corrections
-                    .get(i)
-                    .map(|c| corrected_pose(&h, c))
-                    .unwrap_or(h);
-                x * h
-            })
-            .collect();
+        let cam_from_base = fitted_cam_from_base(&poses, cal);
         let limit = ctx.config.calibrate.max_reprojection_px;
         let obs = fitted.observations(&tracks, &cam_from_base, limit);
-        let residuals: Vec<f64> = obs
-            .iter()
-            .map(|o| o.residual[0].hypot(o.residual[1]))
-            .collect();
-        let arrows: Vec<([f64; 2], [f64; 2])> = obs.iter().map(|o| (o.x, o.residual)).collect();
-        let pts = &fitted.points;
-        let c = &cal.intrinsics;
-        let sd = |k: &str| cal.std_dev.get(k).copied().unwrap_or(0.0);
-        let t = cal.hand_eye.hand_from_cam_translation_mm;
-        let rv = cal
-            .hand_eye
-            .hand_from_cam
-            .rotation
-            .scaled_axis()
-            .map(f64::to_degrees);
-        let d = &cal.distortion;
-        let he_std =
-            cal.hand_from_cam_translation_std_mm
-                .unwrap_or([sd("t_x"), sd("t_y"), sd("t_z")]);
-        let mut html = String::new();
-        let _ = write!(
-            html,
-            r#"<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>armcal report</title>
-<style>body{{font-family:sans-serif;max-width:1180px;margin:1em auto;color:#222}}table{{border-collapse:collapse;margin:0.5em 0}}td,th{{border:1px solid #bbb;padding:3px 8px;text-align:right}}th{{background:#eee}}.plots{{display:flex;flex-wrap:wrap;gap:8px}}h2{{border-bottom:1px solid #ccc}}</style>
-</head><body>
-<h1>armcal calibration report</h1>
-<p>{} images from <code>{}</code>, poses from <code>{}</code>; calibrated by armcal {} on {}.</p>
-<h2>Result</h2>
-<table id="result"><tr><th>alpha_u</th><th>alpha_v</th><th>alpha_u/alpha_v</th><th>r</th><th>u0</th><th>v0</th><th>RMS (px)</th></tr>
-<tr><td>{:.2} &plusmn; {:.2}</td><td>{:.2} &plusmn; {:.2}</td><td>{:.4}</td><td>{:.2} &plusmn; {:.2}</td><td>{:.2} &plusmn; {:.2}</td><td>{:.2} &plusmn; {:.2}</td><td>{:.3}</td></tr></table>
-<p>Distortion (OpenCV): k1 {:.5} &plusmn; {:.5}, k2 {:.5} &plusmn; {:.5}, p1 {:.6}, p2 {:.6}, k3 {:.5}.</p>
-<p>hand_from_cam: rotation vector ({:.3}, {:.3}, {:.3}) deg (&plusmn; {:.3} deg), translation ({:.2}, {:.2}, {:.2}) mm ({} &plusmn; {:.2}, {:.2}, {:.2} mm).</p>
-<h2>Motion check (section 4.1)</h2>
-<p>Verdict: <b>{:?}</b> over {} motions ({} rotating); largest angle between rotation axes {:.2} deg; largest |t.n|/|t| {:.3}; singular values of the stacked axes {:.3} {:.3} {:.3}.{}</p>
-"#,
-            poses.frames.len(),
-            esc(&poses.images_dir.display().to_string()),
-            esc(&poses.pose_source.display().to_string()),
-            crate::runner::VERSION,
-            calibrated_on(ws),
-            c.alpha_u,
-            sd("alpha_u"),
-            c.alpha_v,
-            sd("alpha_v"),
-            c.alpha_u / c.alpha_v,
-            c.skew,
-            sd("skew"),
-            c.u0,
-            sd("u0"),
-            c.v0,
-            sd("v0"),
-            cal.fit.rms_px,
-            d.k1,
-            sd("k1"),
-            d.k2,
-            sd("k2"),
-            d.p1,
-            d.p2,
-            d.k3,
-            rv.x,
-            rv.y,
-            rv.z,
-            cal.hand_eye_rotation_std_deg,
-            t[0],
-            t[1],
-            t[2],
-            if cal.hand_from_cam_translation_std_mm.is_some() {
-                "hand_from_cam translation"
-            } else {
-                "cam_from_hand translation"
-            },
-            he_std[0],
-            he_std[1],
-            he_std[2],
-            motion.verdict,
-            motion.motions.len(),
-            motion.rotating_motions,
-            motion.max_axis_angle_deg,
-            motion.max_axial_ratio,
-            motion.axis_singular_values[0],
-            motion.axis_singular_values[1],
-            motion.axis_singular_values[2],
-            motion_reasons(&motion)
-        );
-        // The verdict first: what the checks found, and how well views left out are predicted.
-        let mut verdict = format!(
-            "<h2 id=\"verdict\">Verdict</h2><p><b>{}</b></p>",
-            match cal.warnings.len() {
-                0 => "calibrated".to_string(),
-                k => format!(
-                    "calibrated, with {k} warning{}",
-                    if k == 1 { "" } else { "s" }
-                ),
+        let comparison = match ws.manifest("compare") {
+            Some(_) => {
+                let md = ws.read_artifact("compare", super::compare::COMPARE_MARKDOWN)?;
+                Some(String::from_utf8_lossy(&md).into_owned())
             }
-        );
-        if !cal.warnings.is_empty() {
-            verdict.push_str("<ul>");
-            for w in &cal.warnings {
-                let _ = write!(verdict, "<li>{}</li>", esc(w));
-            }
-            verdict.push_str("</ul>");
-        }
-        match &cal.holdout {
-            Some(h) => {
-                let _ = write!(
-                    verdict,
-                    "<p>Self-check: fitted without every {}th image, the {} images left out are predicted from their robot poses {:.2} px off (median; 90% within {:.2} px, over {} observations); the fit reprojects its own images to {:.2} px RMS.</p>",
-                    h.every, h.test_views, h.prediction.median_px, h.prediction.p90_px, h.prediction.count, h.fit_rms_px
-                );
-            }
-            None => verdict.push_str("<p>Self-check: none (switched off, or too few images).</p>"),
-        }
-        if let Some(nl) = &cal.fit.noise {
-            let _ = write!(
-                verdict,
-                "<p>Noise levels the fit weighed with{}: image {:.3} px, robot poses {:.4} deg and {:.3} mm per axis.</p>",
-                if nl.rounds > 0 { " (estimated from the fit)" } else { "" },
-                nl.image_px, nl.pose_deg, nl.pose_mm
-            );
-        }
-        html = html.replacen("<h2>Result</h2>", &(verdict + "<h2>Result</h2>"), 1);
-        html.push_str("<h2>Reprojection</h2><div class=\"plots\">");
-        html.push_str(&histogram(
-            "Reprojection residuals",
-            "residual (px)",
-            &residuals,
-            40,
-            Some(limit.min(2.0)),
-        ));
-        let names: Vec<String> = poses.frames.iter().map(|f| f.image.clone()).collect();
-        html.push_str(&bars(
-            "RMS per view",
-            "RMS (px)",
-            &names,
-            &cal.fit.rms_per_view_px,
-        ));
-        html.push_str(&quiver(
-            &format!("Residual vectors (x{ARROW_SCALE})"),
-            cal.image_width as f64,
-            cal.image_height as f64,
-            &thin(&arrows, MAX_ARROWS),
-            ARROW_SCALE,
-        ));
-        let lengths: Vec<f64> = stats
-            .length_histogram
-            .iter()
-            .enumerate()
-            .flat_map(|(len, &count)| std::iter::repeat_n(len as f64, count))
-            .collect();
-        html.push_str(&histogram(
-            "Track lengths",
-            "images per track",
-            &lengths,
-            stats.length_histogram.len().max(2),
-            Some(stats.length_histogram.len() as f64),
-        ));
-        html.push_str(
-            "</div><h2>Cameras and scene (robot base frame, mm)</h2><div class=\"plots\">",
-        );
-        let base_from_cam: Vec<Rigid> = cam_from_base.iter().map(|c| c.inverse()).collect();
-        let axis = |b: &Rigid| b.rotation * nalgebra::Vector3::z();
-        let pts = thin(pts, MAX_MAP_POINTS);
-        let top: Vec<[f64; 2]> = pts.iter().map(|p| [p.x, p.y]).collect();
-        let side: Vec<[f64; 2]> = pts.iter().map(|p| [p.x, p.z]).collect();
-        let cams_top: Vec<([f64; 2], [f64; 2])> = base_from_cam
-            .iter()
-            .map(|b| {
-                let (o, a) = (b.translation.vector, axis(b));
-                ([o.x, o.y], [a.x, a.y])
-            })
-            .collect();
-        let cams_side: Vec<([f64; 2], [f64; 2])> = base_from_cam
-            .iter()
-            .map(|b| {
-                let (o, a) = (b.translation.vector, axis(b));
-                ([o.x, o.z], [a.x, a.z])
-            })
-            .collect();
-        html.push_str(&map("From above", "x (mm)", "y (mm)", &top, &cams_top));
-        html.push_str(&map("From the side", "x (mm)", "z (mm)", &side, &cams_side));
-        html.push_str("</div>");
-        if ws.manifest("compare").is_some() {
-            let md = ws.read_artifact("compare", super::compare::COMPARE_MARKDOWN)?;
-            html.push_str("<h2>Comparison</h2>");
-            html.push_str(&markdown_to_html(&String::from_utf8_lossy(&md)));
-        }
-        // Per image, by name: what the fit made of it.
-        let mut per_image = vec![0usize; poses.frames.len()];
-        for o in &obs {
-            if let Some(c) = per_image.get_mut(o.image) {
-                *c += 1;
-            }
-        }
-        let every = cal.holdout.as_ref().map(|h| h.every).unwrap_or(0);
-        let notes = view_notes(&poses, &proj, &up, cal);
-        let left_out: Vec<&(String, String)> =
-            notes.iter().filter(|(_, n)| !n.is_empty()).collect();
-        if !left_out.is_empty() {
-            html.push_str("<h2>Images not used everywhere</h2><ul id=\"left-out\">");
-            for (image, note) in &left_out {
-                let _ = write!(html, "<li><code>{}</code>: {}</li>", esc(image), esc(note));
-            }
-            html.push_str("</ul>");
-        }
-        html.push_str("<h2>Per image</h2><table id=\"images\"><tr><th>image</th><th>observations</th><th>RMS (px)</th><th>robot pose correction (deg)</th><th>(mm)</th><th>left out by the self-check</th><th>note</th></tr>");
-        for (v, f) in poses.frames.iter().enumerate() {
-            let rms = cal
-                .fit
-                .rms_per_view_px
-                .get(v)
-                .copied()
-                .flatten()
-                .map(|r| format!("{r:.3}"))
-                .unwrap_or_else(|| "-".into());
-            let corr = cal.fit.pose_corrections_deg_mm.get(v);
-            let _ =
-                write!(
-                html,
-                "<tr><td>{}</td><td>{}</td><td>{rms}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
-                esc(&f.image),
-                per_image[v],
-                corr.map(|c| format!("{:.4}", c[0])).unwrap_or_else(|| "-".into()),
-                corr.map(|c| format!("{:.3}", c[1])).unwrap_or_else(|| "-".into()),
-                if crate::classical::is_held_out(v, every) { "yes" } else { "" },
-                esc(notes.get(v).map(|n| n.1.as_str()).unwrap_or(""))
-            );
-        }
-        html.push_str("</table>");
-        html.push_str(OUTPUT_FILES);
-        let _ = write!(
-            html,
-            "<h2>Options of this run</h2><pre id=\"options\">{}</pre>",
-            esc(&ctx.config.to_toml()?)
-        );
-        html.push_str("<h2>Stage timings</h2><table id=\"timings\"><tr><th>stage</th><th>wall time (s)</th></tr>");
-        let mut total = 0.0;
-        for s in super::stage_names() {
-            if let Some(m) = ws.manifest(s) {
-                total += m.wall_time_s;
-                let _ = write!(html, "<tr><td>{s}</td><td>{:.2}</td></tr>", m.wall_time_s);
-            }
-        }
-        let _ = write!(
-            html,
-            "<tr><th>total</th><th>{total:.2}</th></tr></table>\n<p>{} residuals within {limit} px, {} points, {} tracks.</p>\n</body></html>\n",
-            residuals.len(),
-            n,
-            stats.tracks
-        );
+            None => None,
+        };
+        let html = page::full(&Report {
+            poses: &poses,
+            motion: &motion,
+            stats: &stats,
+            cal,
+            points: &fitted.points,
+            cam_from_base: &cam_from_base,
+            obs: &obs,
+            limit,
+            notes: view_notes(&poses, &proj, &up, cal),
+            calibrated_on: calibrated_on(ws),
+            comparison,
+            options_toml: ctx.config.to_toml()?,
+            timings: stage_timings(ws),
+        });
         ctx.write(REPORT_FILE, html.as_bytes())?;
-        Ok(serde_json::json!({ "residuals": residuals.len(), "points": n }))
+        Ok(serde_json::json!({ "residuals": obs.len(), "points": n }))
     }
+}
+
+/// The cameras as the fit has them (reported poses with their corrections).
+fn fitted_cam_from_base(
+    poses: &PosesArtifact,
+    cal: &super::calibrate::CalibrationArtifact,
+) -> Vec<Rigid> {
+    let x = cal.hand_eye.cam_from_hand;
+    poses
+        .frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| {
+            let h = f.base_from_hand.inverse();
+            let h = cal
+                .pose_corrections
+                .get(i)
+                .map(|c| corrected_pose(&h, c))
+                .unwrap_or(h);
+            x * h
+        })
+        .collect()
+}
+
+/// The wall time of each stage that has run, in pipeline order (s).
+fn stage_timings(ws: &crate::runner::Workspace) -> Vec<(&'static str, f64)> {
+    super::stage_names()
+        .into_iter()
+        .filter_map(|s| ws.manifest(s).map(|m| (s, m.wall_time_s)))
+        .collect()
 }
 
 /// The report's page when the run stopped before the calibration: the verdict (refused, with
@@ -415,102 +168,27 @@ pub fn write_partial(
     config: &Config,
     error: &str,
 ) -> Result<std::path::PathBuf, Error> {
-    let mut html = String::from(
-        r#"<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>armcal report (refused)</title>
-<style>body{font-family:sans-serif;max-width:1180px;margin:1em auto;color:#222}table{border-collapse:collapse;margin:0.5em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:left}th{background:#eee}h2{border-bottom:1px solid #ccc}.refused{color:#a01818}</style>
-</head><body>
-<h1>armcal calibration report</h1>
-"#,
-    );
-    let _ = write!(
-        html,
-        "<p>Images from <code>{}</code>, poses from <code>{}</code>; armcal {}, {}.</p>\n<h2 id=\"verdict\">Verdict</h2><p class=\"refused\"><b>refused</b>: {}</p>\n<p>This page shows what the run reached; no calibration was written. Change what the message says and run <code>armcal run</code> again: the stages that are done are kept.</p>\n",
-        esc(&config.inputs.images.display().to_string()),
-        esc(&config.inputs.poses.display().to_string()),
-        crate::runner::VERSION,
-        crate::util::time::utc_string(crate::util::time::unix_now()),
-        esc(error)
-    );
-    html.push_str("<h2>Stages</h2><table id=\"stages\"><tr><th>stage</th><th>state</th></tr>");
+    let date = crate::util::time::utc_string(crate::util::time::unix_now());
+    let mut stages = Vec::new();
     for (name, status) in ws.statuses(&super::stages(), config)? {
         if !super::in_whole_run(&name, config) && ws.manifest(&name).is_none() {
             continue;
         }
-        let _ = write!(
-            html,
-            "<tr><td>{name}</td><td>{}</td></tr>",
-            esc(&status.label())
-        );
+        stages.push((name, status.label()));
     }
-    html.push_str("</table><h2>What the stages found</h2><ul id=\"found\">");
-    if let Ok(poses) = ws.read_json::<PosesArtifact>("poses", POSES_FILE) {
-        let _ = write!(
-            html,
-            "<li>{} images paired with their poses (read as {:?}).</li>",
-            poses.frames.len(),
-            poses.format
-        );
-    }
-    if let Ok(m) = ws.read_json::<MotionReport>("motion", MOTION_FILE) {
-        let _ = write!(
-            html,
-            "<li>Motion check: {:?} over {} motions ({} rotating), largest angle between rotation axes {:.2} deg.{}</li>",
-            m.verdict,
-            m.motions.len(),
-            m.rotating_motions,
-            m.max_axis_angle_deg,
-            motion_reasons(&m)
-        );
-    }
-    if let Ok(t) = ws.read_json::<TrackStats>("tracks", TRACK_STATS_FILE) {
-        let _ = write!(
-            html,
-            "<li>{} tracks ({} of 3 images or more), {} observations.{}</li>",
-            t.tracks,
-            t.tracks_3_or_longer,
-            t.observations,
-            if t.weak_images.is_empty() {
-                String::new()
-            } else {
-                format!(" Weakly tracked: {}.", esc(&t.weak_images.join(", ")))
-            }
-        );
-    }
-    if let Ok(p) = ws.read_json::<ProjectiveArtifact>("projective", PROJECTIVE_FILE) {
-        let registered = p.registered.iter().filter(|r| **r).count();
-        let _ = write!(
-            html,
-            "<li>Projective reconstruction: {registered} of {} images registered, {} points, RMS {:.3} px.</li>",
-            p.images.len(),
-            p.points,
-            p.rms_px
-        );
-        for u in &p.unregistered {
-            let _ = write!(
-                html,
-                "<li><code>{}</code> not registered: {}</li>",
-                esc(&u.image),
-                esc(&u.reason)
-            );
-        }
-    }
-    if let Ok(u) = ws.read_json::<UpgradeArtifact>("upgrade", UPGRADE_FILE) {
-        let _ = write!(
-            html,
-            "<li>Upgrade: eq. 6 RMS {:.5} over {} views; alpha_u {:.1}, alpha_v {:.1}, (u0, v0) ({:.1}, {:.1}).</li>",
-            u.equation_rms, u.views, u.intrinsics.alpha_u, u.intrinsics.alpha_v, u.intrinsics.u0, u.intrinsics.v0
-        );
-        for w in &u.warnings {
-            let _ = write!(html, "<li>Upgrade warning: {}</li>", esc(w));
-        }
-    }
-    html.push_str("</ul>");
-    let _ = write!(
-        html,
-        "<h2>Options of this run</h2><pre id=\"options\">{}</pre>\n</body></html>\n",
-        esc(&config.to_toml()?)
-    );
+    let html = page::partial(&Partial {
+        images_dir: &config.inputs.images,
+        poses_path: &config.inputs.poses,
+        date,
+        error,
+        stages,
+        poses: ws.read_json("poses", POSES_FILE).ok(),
+        motion: ws.read_json("motion", MOTION_FILE).ok(),
+        tracks: ws.read_json("tracks", TRACK_STATS_FILE).ok(),
+        projective: ws.read_json("projective", PROJECTIVE_FILE).ok(),
+        upgrade: ws.read_json("upgrade", UPGRADE_FILE).ok(),
+        options_toml: config.to_toml()?,
+    });
     Ok(ws.record_not_run(
         "report",
         "not written: the run was refused (the failed stage above says why); report.html shows what it reached",
