@@ -15,12 +15,14 @@
 //! Only observations that the metric fit kept (within `calibrate.max_reprojection_px`) are
 //! exported.
 
+use nalgebra::Point3;
+
 use crate::geometry::Rigid;
 use crate::options::Config;
 use crate::runner::{Stage, StageContext};
 use crate::Error;
 
-use super::calibrate::{load_fitted, FittedObs};
+use super::calibrate::{load_fitted, CalibrationArtifact, FittedObs};
 use super::poses::PosesArtifact;
 use super::tracks::load_tracks;
 
@@ -59,38 +61,33 @@ pub fn urdf_origin(t: &Rigid) -> ([f64; 3], [f64; 3]) {
     ([v.x, v.y, v.z], [r, p, y])
 }
 
-impl Stage for ExportStage {
-    fn name(&self) -> &'static str {
-        "export"
-    }
-    fn upstream(&self) -> &'static [&'static str] {
-        &["poses", "tracks", "calibrate"]
-    }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
-        Ok(serde_json::json!({ "max_reprojection_px": config.calibrate.max_reprojection_px }))
-    }
-    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
-        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
-        let fitted = load_fitted(ctx.ws)?;
-        let cal = &fitted.calibration;
-        let points = &fitted.points;
-        let n = points.len();
-        let tracks = load_tracks(ctx.ws)?;
-        let cam_from_base = super::calibrate::cam_from_base(&cal.hand_eye.cam_from_hand, &poses);
-        let obs = fitted.observations(
-            &tracks,
-            &cam_from_base,
-            ctx.config.calibrate.max_reprojection_px,
-        );
+/// The points exported and what is known of each from the observations the fit kept.
+struct ExportedPoints<'a> {
+    /// The kept observations, image by image.
+    by_image: Vec<Vec<&'a FittedObs>>,
+    /// Per point: the sum of squared residuals (px^2) and the observation count.
+    err_sum: Vec<(f64, usize)>,
+    /// Per point: the sum of grey levels at its observations and their count.
+    grey: Vec<(u64, u64)>,
+    /// The points seen at least twice, in point order.
+    kept: Vec<usize>,
+    /// Per point: its COLMAP id (0 where not kept).
+    id: Vec<usize>,
+}
+
+impl<'a> ExportedPoints<'a> {
+    /// The per-point sums of `n` points over the observations `obs`, with the images' grey
+    /// levels read from `poses.images_dir`.
+    fn new(poses: &PosesArtifact, n: usize, obs: &'a [FittedObs]) -> ExportedPoints<'a> {
         let mut err_sum = vec![(0.0, 0usize); n];
-        for o in &obs {
+        for o in obs {
             err_sum[o.point].0 += o.residual[0].powi(2) + o.residual[1].powi(2);
             err_sum[o.point].1 += 1;
         }
         // Grey levels at the observations, image by image (one decoded image at a time).
         let mut grey = vec![(0u64, 0u64); n];
         let mut by_image: Vec<Vec<&FittedObs>> = vec![Vec::new(); poses.frames.len()];
-        for o in &obs {
+        for o in obs {
             by_image[o.image].push(o);
         }
         for (i, list) in by_image.iter().enumerate() {
@@ -113,77 +110,174 @@ impl Stage for ExportStage {
         for (j, &k) in kept.iter().enumerate() {
             id[k] = j + 1; // COLMAP ids start at 1
         }
-        let g = |k: usize| {
-            let (s, c) = grey[k];
-            if c == 0 {
-                128
-            } else {
-                (s / c) as u8
-            }
-        };
-        // COLMAP text model.
-        let c = &cal.intrinsics;
-        let d = &cal.distortion;
-        let cameras = format!(
-            "# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n# Number of cameras: 1\n1 OPENCV {} {} {:.10} {:.10} {:.10} {:.10} {:.10} {:.10} {:.10} {:.10}\n",
-            cal.image_width, cal.image_height, c.alpha_u, c.alpha_v, c.u0 + 0.5, c.v0 + 0.5, d.k1, d.k2, d.p1, d.p2
+        ExportedPoints {
+            by_image,
+            err_sum,
+            grey,
+            kept,
+            id,
+        }
+    }
+
+    /// Point `k`'s mean grey level (mid-grey where no image showed it).
+    fn grey_level(&self, k: usize) -> u8 {
+        let (s, c) = self.grey[k];
+        if c == 0 {
+            128
+        } else {
+            (s / c) as u8
+        }
+    }
+}
+
+/// COLMAP's `cameras.txt`: the one OPENCV camera.
+fn colmap_cameras(cal: &CalibrationArtifact) -> String {
+    let c = &cal.intrinsics;
+    let d = &cal.distortion;
+    format!(
+        "# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n# Number of cameras: 1\n1 OPENCV {} {} {:.10} {:.10} {:.10} {:.10} {:.10} {:.10} {:.10} {:.10}\n",
+        cal.image_width, cal.image_height, c.alpha_u, c.alpha_v, c.u0 + 0.5, c.v0 + 0.5, d.k1, d.k2, d.p1, d.p2
+    )
+}
+
+/// COLMAP's `images.txt`, each point's track as (image id, index of the 2-D point), and the
+/// number of images written (those that see a kept point).
+fn colmap_images(
+    poses: &PosesArtifact,
+    cam_from_base: &[Rigid],
+    scene: &ExportedPoints,
+) -> (String, Vec<Vec<(usize, usize)>>, usize) {
+    let id = &scene.id;
+    let mut images = String::from("# Image list with two lines of data per image:\n#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n#   POINTS2D[] as (X, Y, POINT3D_ID)\n");
+    let mut track_of: Vec<Vec<(usize, usize)>> = vec![Vec::new(); id.len()];
+    let mut registered = 0;
+    for (i, f) in poses.frames.iter().enumerate() {
+        let list: Vec<&&FittedObs> = scene.by_image[i]
+            .iter()
+            .filter(|o| id[o.point] > 0)
+            .collect();
+        if list.is_empty() {
+            continue;
+        }
+        registered += 1;
+        let pose = &cam_from_base[i];
+        let q = pose.rotation;
+        let t = pose.translation.vector;
+        images.push_str(&format!(
+            "{} {:.12} {:.12} {:.12} {:.12} {:.6} {:.6} {:.6} 1 {}\n",
+            i + 1,
+            q.w,
+            q.i,
+            q.j,
+            q.k,
+            t.x,
+            t.y,
+            t.z,
+            f.image
+        ));
+        let line: Vec<String> = list
+            .iter()
+            .enumerate()
+            .map(|(idx, o)| {
+                track_of[o.point].push((i + 1, idx));
+                format!("{:.4} {:.4} {}", o.x[0] + 0.5, o.x[1] + 0.5, id[o.point])
+            })
+            .collect();
+        images.push_str(&line.join(" "));
+        images.push('\n');
+    }
+    (images, track_of, registered)
+}
+
+/// COLMAP's `points3D.txt`: the kept points with their grey level, RMS and track.
+fn colmap_points(
+    points: &[Point3<f64>],
+    scene: &ExportedPoints,
+    track_of: &[Vec<(usize, usize)>],
+) -> String {
+    let mut points3d = format!("# 3D point list with one line of data per point:\n#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n# Number of points: {}\n", scene.kept.len());
+    for &k in &scene.kept {
+        let p = points[k];
+        let v = scene.grey_level(k);
+        let rms = (scene.err_sum[k].0 / scene.err_sum[k].1 as f64).sqrt();
+        let tr: Vec<String> = track_of[k]
+            .iter()
+            .map(|(im, idx)| format!("{im} {idx}"))
+            .collect();
+        points3d.push_str(&format!(
+            "{} {:.6} {:.6} {:.6} {v} {v} {v} {:.6} {}\n",
+            scene.id[k],
+            p.x,
+            p.y,
+            p.z,
+            rms,
+            tr.join(" ")
+        ));
+    }
+    points3d
+}
+
+/// `points.ply`: the kept points with their grey level as RGB.
+fn ply_text(points: &[Point3<f64>], scene: &ExportedPoints) -> String {
+    let mut ply = format!("ply\nformat ascii 1.0\ncomment armcal metric scene, robot-base frame, mm; colour = grey level at the observations\nelement vertex {}\nproperty double x\nproperty double y\nproperty double z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n", scene.kept.len());
+    for &k in &scene.kept {
+        let p = points[k];
+        let v = scene.grey_level(k);
+        ply.push_str(&format!("{:.4} {:.4} {:.4} {v} {v} {v}\n", p.x, p.y, p.z));
+    }
+    ply
+}
+
+/// A fixed URDF joint from the flange to the camera's optical frame.
+fn urdf_text(hand_from_cam: &Rigid) -> String {
+    let (xyz, rpy) = urdf_origin(hand_from_cam);
+    format!(
+        "<!-- armcal hand-eye calibration: the camera's optical frame (x right, y down, z forward) on the flange -->\n<joint name=\"{PARENT_FRAME}_to_{CHILD_FRAME}\" type=\"fixed\">\n  <parent link=\"{PARENT_FRAME}\"/>\n  <child link=\"{CHILD_FRAME}\"/>\n  <origin xyz=\"{:.9} {:.9} {:.9}\" rpy=\"{:.12} {:.12} {:.12}\"/>\n</joint>\n",
+        xyz[0], xyz[1], xyz[2], rpy[0], rpy[1], rpy[2]
+    )
+}
+
+/// The arguments of ROS's static transform publisher, ROS 2 and ROS 1 forms.
+fn static_transform_text(hand_from_cam: &Rigid) -> String {
+    let (xyz, _) = urdf_origin(hand_from_cam);
+    let q = hand_from_cam.rotation;
+    let args = format!(
+        "{:.9} {:.9} {:.9} {:.12} {:.12} {:.12} {:.12}",
+        xyz[0], xyz[1], xyz[2], q.i, q.j, q.k, q.w
+    );
+    format!(
+        "# ROS 2: ros2 run tf2_ros static_transform_publisher --x {:.9} --y {:.9} --z {:.9} --qx {:.12} --qy {:.12} --qz {:.12} --qw {:.12} --frame-id {PARENT_FRAME} --child-frame-id {CHILD_FRAME}\n# ROS 1: rosrun tf2_ros static_transform_publisher {args} {PARENT_FRAME} {CHILD_FRAME}\n{args}\n",
+        xyz[0], xyz[1], xyz[2], q.i, q.j, q.k, q.w
+    )
+}
+
+impl Stage for ExportStage {
+    fn name(&self) -> &'static str {
+        "export"
+    }
+    fn upstream(&self) -> &'static [&'static str] {
+        &["poses", "tracks", "calibrate"]
+    }
+    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+        Ok(serde_json::json!({ "max_reprojection_px": config.calibrate.max_reprojection_px }))
+    }
+    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
+        let fitted = load_fitted(ctx.ws)?;
+        let cal = &fitted.calibration;
+        let points = &fitted.points;
+        let tracks = load_tracks(ctx.ws)?;
+        let cam_from_base = super::calibrate::cam_from_base(&cal.hand_eye.cam_from_hand, &poses);
+        let obs = fitted.observations(
+            &tracks,
+            &cam_from_base,
+            ctx.config.calibrate.max_reprojection_px,
         );
-        let mut images = String::from("# Image list with two lines of data per image:\n#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n#   POINTS2D[] as (X, Y, POINT3D_ID)\n");
-        let mut track_of: Vec<Vec<(usize, usize)>> = vec![Vec::new(); n];
-        let mut registered = 0;
-        for (i, f) in poses.frames.iter().enumerate() {
-            let list: Vec<&&FittedObs> = by_image[i].iter().filter(|o| id[o.point] > 0).collect();
-            if list.is_empty() {
-                continue;
-            }
-            registered += 1;
-            let pose = &cam_from_base[i];
-            let q = pose.rotation;
-            let t = pose.translation.vector;
-            images.push_str(&format!(
-                "{} {:.12} {:.12} {:.12} {:.12} {:.6} {:.6} {:.6} 1 {}\n",
-                i + 1,
-                q.w,
-                q.i,
-                q.j,
-                q.k,
-                t.x,
-                t.y,
-                t.z,
-                f.image
-            ));
-            let line: Vec<String> = list
-                .iter()
-                .enumerate()
-                .map(|(idx, o)| {
-                    track_of[o.point].push((i + 1, idx));
-                    format!("{:.4} {:.4} {}", o.x[0] + 0.5, o.x[1] + 0.5, id[o.point])
-                })
-                .collect();
-            images.push_str(&line.join(" "));
-            images.push('\n');
-        }
-        let mut points3d = format!("# 3D point list with one line of data per point:\n#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n# Number of points: {}\n", kept.len());
-        let mut ply = format!("ply\nformat ascii 1.0\ncomment armcal metric scene, robot-base frame, mm; colour = grey level at the observations\nelement vertex {}\nproperty double x\nproperty double y\nproperty double z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n", kept.len());
-        for &k in &kept {
-            let p = points[k];
-            let v = g(k);
-            let rms = (err_sum[k].0 / err_sum[k].1 as f64).sqrt();
-            let tr: Vec<String> = track_of[k]
-                .iter()
-                .map(|(im, idx)| format!("{im} {idx}"))
-                .collect();
-            points3d.push_str(&format!(
-                "{} {:.6} {:.6} {:.6} {v} {v} {v} {:.6} {}\n",
-                id[k],
-                p.x,
-                p.y,
-                p.z,
-                rms,
-                tr.join(" ")
-            ));
-            ply.push_str(&format!("{:.4} {:.4} {:.4} {v} {v} {v}\n", p.x, p.y, p.z));
-        }
+        let scene = ExportedPoints::new(&poses, points.len(), &obs);
+        let cameras = colmap_cameras(cal);
+        let (images, track_of, registered) = colmap_images(&poses, &cam_from_base, &scene);
+        let points3d = colmap_points(points, &scene, &track_of);
+        let ply = ply_text(points, &scene);
         // COLMAP's text reader splits images.txt on white space: a name with a space would be
         // read as another field, so the model is not written (the warning says why).
         let colmap = spaced_names(&poses).is_empty();
@@ -196,25 +290,14 @@ impl Stage for ExportStage {
         // The hand-eye transform for robot software.
         let h = cal.hand_eye.hand_from_cam;
         ctx.write("hand_from_cam.txt", matrix_text(&h).as_bytes())?;
-        let (xyz, rpy) = urdf_origin(&h);
-        let urdf = format!(
-            "<!-- armcal hand-eye calibration: the camera's optical frame (x right, y down, z forward) on the flange -->\n<joint name=\"{PARENT_FRAME}_to_{CHILD_FRAME}\" type=\"fixed\">\n  <parent link=\"{PARENT_FRAME}\"/>\n  <child link=\"{CHILD_FRAME}\"/>\n  <origin xyz=\"{:.9} {:.9} {:.9}\" rpy=\"{:.12} {:.12} {:.12}\"/>\n</joint>\n",
-            xyz[0], xyz[1], xyz[2], rpy[0], rpy[1], rpy[2]
-        );
-        ctx.write("hand_eye.urdf.xml", urdf.as_bytes())?;
-        let q = h.rotation;
-        let args = format!(
-            "{:.9} {:.9} {:.9} {:.12} {:.12} {:.12} {:.12}",
-            xyz[0], xyz[1], xyz[2], q.i, q.j, q.k, q.w
-        );
-        let tf = format!(
-            "# ROS 2: ros2 run tf2_ros static_transform_publisher --x {:.9} --y {:.9} --z {:.9} --qx {:.12} --qy {:.12} --qz {:.12} --qw {:.12} --frame-id {PARENT_FRAME} --child-frame-id {CHILD_FRAME}\n# ROS 1: rosrun tf2_ros static_transform_publisher {args} {PARENT_FRAME} {CHILD_FRAME}\n{args}\n",
-            xyz[0], xyz[1], xyz[2], q.i, q.j, q.k, q.w
-        );
-        ctx.write("static_transform_publisher.txt", tf.as_bytes())?;
+        ctx.write("hand_eye.urdf.xml", urdf_text(&h).as_bytes())?;
+        ctx.write(
+            "static_transform_publisher.txt",
+            static_transform_text(&h).as_bytes(),
+        )?;
         Ok(serde_json::json!({
             "colmap_images": if colmap { registered } else { 0 },
-            "colmap_points": if colmap { kept.len() } else { 0 },
+            "colmap_points": if colmap { scene.kept.len() } else { 0 },
             "observations": obs.len(),
         }))
     }
