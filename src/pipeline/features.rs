@@ -68,6 +68,133 @@ struct Done {
     reused: bool,
 }
 
+/// Refuses, from the images' headers (PNG, so with memory bounded), an image whose size differs
+/// from the first's, or a first image that is too large.
+fn check_headers(poses: &PosesArtifact) -> Result<(), Error> {
+    let headers: Vec<(String, Option<(u32, u32)>)> = poses
+        .frames
+        .par_iter()
+        .map(|f| {
+            let dims = image::image_dimensions(poses.images_dir.join(&f.image)).ok();
+            (f.image.clone(), dims)
+        })
+        .collect();
+    let known: Vec<&(String, Option<(u32, u32)>)> =
+        headers.iter().filter(|h| h.1.is_some()).collect();
+    if let Some((first, Some((w0, h0)))) = known.first().map(|h| (*h).clone()) {
+        for (name, dims) in &known[1..] {
+            let Some((w, h)) = *dims else { continue };
+            if (w, h) != (w0, h0) {
+                return Err(FeatureError::SizeMismatch {
+                    image: name.clone(),
+                    width: w,
+                    height: h,
+                    first: first.clone(),
+                    first_width: w0,
+                    first_height: h0,
+                }
+                .into());
+            }
+        }
+        if (w0 as u64) * (h0 as u64) > MAX_IMAGE_PIXELS {
+            return Err(FeatureError::TooLarge {
+                image: first,
+                width: w0,
+                height: h0,
+                limit_mp: MAX_IMAGE_PIXELS as f64 / 1e6,
+            }
+            .into());
+        }
+    }
+    Ok(())
+}
+
+/// One image's features: read back where an interrupted run left its files, detected and
+/// written otherwise. The files are named after the hash of the image's bytes and of the
+/// options (`options_key`); the mask is read once, at the first image's size.
+fn image_features(
+    ctx: &StageContext,
+    images_dir: &std::path::Path,
+    image: &str,
+    options_key: &str,
+    mask: &std::sync::OnceLock<Result<opencv::core::Mat, FeatureError>>,
+    bar: &dyn crate::util::progress::Bar,
+) -> Result<Done, Error> {
+    let options = &ctx.config.features;
+    let path = images_dir.join(image);
+    let bytes = std::fs::read(&path).map_err(|e| FeatureError::Read {
+        path: path.clone(),
+        message: e.to_string(),
+    })?;
+    let key = &hash_bytes(format!("{options_key}{}", hash_bytes(&bytes)).as_bytes())[..12];
+    let kp_file = format!("{image}.{key}.kp.npy");
+    let desc_file = format!("{image}.{key}.desc.npy");
+    let gray = decode_gray(image, &bytes)?;
+    let size = (gray.cols() as u32, gray.rows() as u32);
+    drop(bytes);
+    bar.inc(1);
+    if let (Some(k), Some(d)) = (ctx.reuse(&kp_file), ctx.reuse(&desc_file)) {
+        if let Ok(f) = ImageFeatures::from_npy(&k, &d) {
+            let entry = FeatureEntry {
+                image: image.to_string(),
+                count: f.len(),
+                keypoints_file: kp_file,
+                descriptors_file: desc_file,
+            };
+            return Ok(Done {
+                entry,
+                size,
+                reused: true,
+            });
+        }
+    }
+    let mask = match &options.mask {
+        Some(p) => Some(
+            mask.get_or_init(|| read_mask(p, size.0 as i32, size.1 as i32))
+                .as_ref()
+                .map_err(|e| FeatureError::Read {
+                    path: p.clone(),
+                    message: e.to_string(),
+                })?,
+        ),
+        None => None,
+    };
+    let f = detect(image, &gray, mask, options)?;
+    drop(gray);
+    ctx.write(&kp_file, &f.keypoints_npy())?;
+    ctx.write(&desc_file, &f.descriptors_npy())?;
+    let entry = FeatureEntry {
+        image: image.to_string(),
+        count: f.len(),
+        keypoints_file: kp_file,
+        descriptors_file: desc_file,
+    };
+    Ok(Done {
+        entry,
+        size,
+        reused: false,
+    })
+}
+
+/// The images' common size, refusing an image whose decoded size differs from the first's.
+fn common_size(done: &[Done]) -> Result<(u32, u32), Error> {
+    let (width, height) = done[0].size;
+    for d in &done[1..] {
+        if d.size != (width, height) {
+            return Err(FeatureError::SizeMismatch {
+                image: d.entry.image.clone(),
+                width: d.size.0,
+                height: d.size.1,
+                first: done[0].entry.image.clone(),
+                first_width: width,
+                first_height: height,
+            }
+            .into());
+        }
+    }
+    Ok((width, height))
+}
+
 impl Stage for FeaturesStage {
     fn name(&self) -> &'static str {
         "features"
@@ -86,43 +213,8 @@ impl Stage for FeaturesStage {
                 .map_err(crate::options::OptionsError::store("features"))?
                 .as_bytes(),
         );
-        // Every image's size from its header first (PNG), so that a mismatched or oversized
-        // image is refused before SIFT has run on the others, with memory bounded.
-        let headers: Vec<(String, Option<(u32, u32)>)> = poses
-            .frames
-            .par_iter()
-            .map(|f| {
-                let dims = image::image_dimensions(poses.images_dir.join(&f.image)).ok();
-                (f.image.clone(), dims)
-            })
-            .collect();
-        let known: Vec<&(String, Option<(u32, u32)>)> =
-            headers.iter().filter(|h| h.1.is_some()).collect();
-        if let Some((first, Some((w0, h0)))) = known.first().map(|h| (*h).clone()) {
-            for (name, dims) in &known[1..] {
-                let Some((w, h)) = *dims else { continue };
-                if (w, h) != (w0, h0) {
-                    return Err(FeatureError::SizeMismatch {
-                        image: name.clone(),
-                        width: w,
-                        height: h,
-                        first: first.clone(),
-                        first_width: w0,
-                        first_height: h0,
-                    }
-                    .into());
-                }
-            }
-            if (w0 as u64) * (h0 as u64) > MAX_IMAGE_PIXELS {
-                return Err(FeatureError::TooLarge {
-                    image: first,
-                    width: w0,
-                    height: h0,
-                    limit_mp: MAX_IMAGE_PIXELS as f64 / 1e6,
-                }
-                .into());
-            }
-        }
+        // Sizes first: a mismatched or oversized image is refused before SIFT runs.
+        check_headers(&poses)?;
         let mask = std::sync::OnceLock::new();
         let bar = ctx.bar("features", "images", poses.frames.len() as u64);
         let ctx_ref = &*ctx;
@@ -130,80 +222,21 @@ impl Stage for FeaturesStage {
             .frames
             .par_iter()
             .map(|frame| -> Result<Done, Error> {
-                let path = poses.images_dir.join(&frame.image);
-                let bytes = std::fs::read(&path).map_err(|e| FeatureError::Read {
-                    path: path.clone(),
-                    message: e.to_string(),
-                })?;
-                let key =
-                    &hash_bytes(format!("{options_key}{}", hash_bytes(&bytes)).as_bytes())[..12];
-                let kp_file = format!("{}.{key}.kp.npy", frame.image);
-                let desc_file = format!("{}.{key}.desc.npy", frame.image);
-                let gray = decode_gray(&frame.image, &bytes)?;
-                let size = (gray.cols() as u32, gray.rows() as u32);
-                drop(bytes);
-                bar.inc(1);
-                if let (Some(k), Some(d)) = (ctx_ref.reuse(&kp_file), ctx_ref.reuse(&desc_file)) {
-                    if let Ok(f) = ImageFeatures::from_npy(&k, &d) {
-                        let entry = FeatureEntry {
-                            image: frame.image.clone(),
-                            count: f.len(),
-                            keypoints_file: kp_file,
-                            descriptors_file: desc_file,
-                        };
-                        return Ok(Done {
-                            entry,
-                            size,
-                            reused: true,
-                        });
-                    }
-                }
-                let mask = match &options.mask {
-                    Some(p) => Some(
-                        mask.get_or_init(|| read_mask(p, size.0 as i32, size.1 as i32))
-                            .as_ref()
-                            .map_err(|e| FeatureError::Read {
-                                path: p.clone(),
-                                message: e.to_string(),
-                            })?,
-                    ),
-                    None => None,
-                };
-                let f = detect(&frame.image, &gray, mask, options)?;
-                drop(gray);
-                ctx_ref.write(&kp_file, &f.keypoints_npy())?;
-                ctx_ref.write(&desc_file, &f.descriptors_npy())?;
-                let entry = FeatureEntry {
-                    image: frame.image.clone(),
-                    count: f.len(),
-                    keypoints_file: kp_file,
-                    descriptors_file: desc_file,
-                };
-                Ok(Done {
-                    entry,
-                    size,
-                    reused: false,
-                })
+                image_features(
+                    ctx_ref,
+                    &poses.images_dir,
+                    &frame.image,
+                    &options_key,
+                    &mask,
+                    &*bar,
+                )
             })
             .collect();
         let mut done = Vec::with_capacity(results.len());
         for r in results {
             done.push(r?);
         }
-        let (width, height) = done[0].size;
-        for d in &done[1..] {
-            if d.size != (width, height) {
-                return Err(FeatureError::SizeMismatch {
-                    image: d.entry.image.clone(),
-                    width: d.size.0,
-                    height: d.size.1,
-                    first: done[0].entry.image.clone(),
-                    first_width: width,
-                    first_height: height,
-                }
-                .into());
-            }
-        }
+        let (width, height) = common_size(&done)?;
         let warnings: Vec<String> = done
             .iter()
             .filter(|d| d.entry.count < options.warn_below)
