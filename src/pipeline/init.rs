@@ -105,72 +105,18 @@ impl Stage for InitStage {
         let pairs: PairsArtifact = ctx.ws.read(&super::artifacts::PAIRS)?;
         let tracks = load_tracks(ctx.ws)?;
         let n = pairs.images.len();
-        let verified: Vec<VerifiedPair> = pairs
-            .pairs
-            .iter()
-            .filter(|p| p.verified)
-            .map(|p| VerifiedPair {
-                a: p.a,
-                b: p.b,
-                f_inliers: p.f_inliers,
-                h_inliers: p.h_inliers,
-            })
-            .collect();
         let candidates = rank_pairs(
-            &verified,
+            &verified_pairs(&pairs),
             &tracks,
             n,
             ctx.config.projective.min_resection_inliers,
         );
-        let cause = || -> Result<String, Error> {
-            // Images that do not move are the first thing to rule out (copies of one image, or
-            // a robot that did not move while the camera took them).
-            let matched: Vec<&crate::matching::verify::PairReport> = pairs
-                .pairs
-                .iter()
-                .filter(|p| p.putative >= ctx.config.matching.min_inliers)
-                .collect();
-            let still = matched
-                .iter()
-                .filter(|p| {
-                    p.reason
-                        .as_deref()
-                        .is_some_and(|r| r.starts_with(crate::matching::verify::STILL_PAIR_REASON))
-                })
-                .count();
-            if still > 0 && 2 * still >= matched.len() {
-                return Ok(format!(
-                    "the images do not move: {still} of {} matched pairs show the same view (their features moved under {} px); the camera must move between images: check that the images are not copies of one, and that the robot moved while they were taken",
-                    matched.len(),
-                    crate::matching::verify::STILL_PAIR_PX
-                ));
-            }
-            // Featureless images are the next thing to rule out.
-            let feats: super::features::FeaturesArtifact =
-                ctx.ws.read(&super::artifacts::FEATURES)?;
-            let poor: Vec<&str> = feats
-                .images
-                .iter()
-                .filter(|e| e.count < ctx.config.features.warn_below)
-                .map(|e| e.image.as_str())
-                .collect();
-            Ok(if poor.is_empty() {
-                "the scene may be planar, the motions too small, or the images too few: add views with parallax".into()
-            } else {
-                format!(
-                    "{} of {} images have almost no features ({}): the images are blank, featureless, blurred or badly exposed",
-                    poor.len(),
-                    feats.images.len(),
-                    poor.join(", ")
-                )
-            })
-        };
         let best_common = candidates.first().map(|c| c.common_tracks).unwrap_or(0);
         if best_common < o.min_points {
             return Err(InitError::NoPair {
                 need: o.min_points,
                 best: best_common,
-                cause: cause()?,
+                cause: no_pair_cause(ctx, &pairs)?,
             }
             .into());
         }
@@ -178,7 +124,7 @@ impl Stage for InitStage {
             return Err(InitError::NoPair {
                 need: o.min_points,
                 best: 0,
-                cause: cause()?,
+                cause: no_pair_cause(ctx, &pairs)?,
             }
             .into());
         };
@@ -189,50 +135,122 @@ impl Stage for InitStage {
             points: e.points,
             need: e.need,
         })?;
-        let points = tv.points.len();
         let rows: Vec<f64> = tv
             .points
             .iter()
             .flat_map(|(t, s)| [*t as f64, s[0], s[1], s[2], s[3]])
             .collect();
-        let (f, p1, p2) = (tv.fundamental, tv.cameras[0], tv.cameras[1]);
         ctx.write_rows(&super::artifacts::INIT_POINTS, &rows)?;
-        let flat = |p: &nalgebra::Matrix3x4<f64>| {
-            let mut v = [0.0; 12];
-            for r in 0..3 {
-                for c in 0..4 {
-                    v[4 * r + c] = p[(r, c)];
-                }
-            }
-            v
-        };
-        let runner_up = candidates
-            .get(1)
-            .map(|c| {
-                format!(
-                    "; runner-up {} / {} (score {:.0})",
-                    pairs.images[c.a], pairs.images[c.b], c.score
-                )
-            })
-            .unwrap_or_default();
-        let artifact = InitArtifact {
-            a,
-            b,
-            images: [pairs.images[a].clone(), pairs.images[b].clone()],
-            reason: format!(
-                "highest score = common tracks x (1 - homography share) x connectivity: {} x (1 - {:.2}) x {:.2} = {:.0}{runner_up}",
-                best.common_tracks, best.homography_share, best.connectivity, best.score
-            ),
-            candidates: candidates.into_iter().take(INIT_CANDIDATES_KEPT).collect(),
-            fundamental: [[f[(0, 0)], f[(0, 1)], f[(0, 2)]], [f[(1, 0)], f[(1, 1)], f[(1, 2)]], [f[(2, 0)], f[(2, 1)], f[(2, 2)]]],
-            cameras: [flat(&p1), flat(&p2)],
-            f_inliers: tv.f_inliers,
-            points,
-            rms_px: tv.rms_px,
-        };
+        let artifact = init_artifact(&pairs, &best, candidates, &tv);
         ctx.write_json(INIT_FILE, &artifact)?;
         Ok(
-            serde_json::json!({ "pair": artifact.images, "points": points, "rms_px": artifact.rms_px }),
+            serde_json::json!({ "pair": artifact.images, "points": artifact.points, "rms_px": artifact.rms_px }),
         )
+    }
+}
+
+/// The pairs the match stage verified, as the ranking takes them.
+fn verified_pairs(pairs: &PairsArtifact) -> Vec<VerifiedPair> {
+    pairs
+        .pairs
+        .iter()
+        .filter(|p| p.verified)
+        .map(|p| VerifiedPair {
+            a: p.a,
+            b: p.b,
+            f_inliers: p.f_inliers,
+            h_inliers: p.h_inliers,
+        })
+        .collect()
+}
+
+/// Why no pair shares enough tracks, as far as the matches and features tell.
+fn no_pair_cause(ctx: &StageContext, pairs: &PairsArtifact) -> Result<String, Error> {
+    // Images that do not move are the first thing to rule out (copies of one image, or
+    // a robot that did not move while the camera took them).
+    let matched: Vec<&crate::matching::verify::PairReport> = pairs
+        .pairs
+        .iter()
+        .filter(|p| p.putative >= ctx.config.matching.min_inliers)
+        .collect();
+    let still = matched
+        .iter()
+        .filter(|p| {
+            p.reason
+                .as_deref()
+                .is_some_and(|r| r.starts_with(crate::matching::verify::STILL_PAIR_REASON))
+        })
+        .count();
+    if still > 0 && 2 * still >= matched.len() {
+        return Ok(format!(
+            "the images do not move: {still} of {} matched pairs show the same view (their features moved under {} px); the camera must move between images: check that the images are not copies of one, and that the robot moved while they were taken",
+            matched.len(),
+            crate::matching::verify::STILL_PAIR_PX
+        ));
+    }
+    // Featureless images are the next thing to rule out.
+    let feats: super::features::FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
+    let poor: Vec<&str> = feats
+        .images
+        .iter()
+        .filter(|e| e.count < ctx.config.features.warn_below)
+        .map(|e| e.image.as_str())
+        .collect();
+    Ok(if poor.is_empty() {
+        "the scene may be planar, the motions too small, or the images too few: add views with parallax".into()
+    } else {
+        format!(
+            "{} of {} images have almost no features ({}): the images are blank, featureless, blurred or badly exposed",
+            poor.len(),
+            feats.images.len(),
+            poor.join(", ")
+        )
+    })
+}
+
+/// A 3x4 matrix's entries, row-major.
+fn row_major(p: &nalgebra::Matrix3x4<f64>) -> [f64; 12] {
+    let mut v = [0.0; 12];
+    for r in 0..3 {
+        for c in 0..4 {
+            v[4 * r + c] = p[(r, c)];
+        }
+    }
+    v
+}
+
+/// The stage's artifact: the chosen pair `best` and why, the ranked `candidates` kept, and its
+/// two-view reconstruction `tv`.
+fn init_artifact(
+    pairs: &PairsArtifact,
+    best: &PairCandidate,
+    candidates: Vec<PairCandidate>,
+    tv: &TwoView,
+) -> InitArtifact {
+    let (a, b) = (best.a, best.b);
+    let (f, p1, p2) = (tv.fundamental, tv.cameras[0], tv.cameras[1]);
+    let runner_up = candidates
+        .get(1)
+        .map(|c| {
+            format!(
+                "; runner-up {} / {} (score {:.0})",
+                pairs.images[c.a], pairs.images[c.b], c.score
+            )
+        })
+        .unwrap_or_default();
+    InitArtifact {
+        a,
+        b,
+        images: [pairs.images[a].clone(), pairs.images[b].clone()],
+        reason: format!(
+            "highest score = common tracks x (1 - homography share) x connectivity: {} x (1 - {:.2}) x {:.2} = {:.0}{runner_up}",
+            best.common_tracks, best.homography_share, best.connectivity, best.score
+        ),
+        candidates: candidates.into_iter().take(INIT_CANDIDATES_KEPT).collect(),
+        fundamental: [[f[(0, 0)], f[(0, 1)], f[(0, 2)]], [f[(1, 0)], f[(1, 1)], f[(1, 2)]], [f[(2, 0)], f[(2, 1)], f[(2, 2)]]],
+        cameras: [row_major(&p1), row_major(&p2)],
+        f_inliers: tv.f_inliers,
+        points: tv.points.len(),
+        rms_px: tv.rms_px,
     }
 }
