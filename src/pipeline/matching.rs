@@ -77,87 +77,114 @@ impl Stage for MatchStage {
             mutual: o.mutual,
         };
         let bar = ctx.bar("match", "pairs", pairs.len() as u64);
-        let match_pairs =
-            |list: &[(usize, usize)], first: usize| -> Vec<(PairReport, Vec<(u32, u32)>)> {
-                list.par_iter()
-                    .enumerate()
-                    .map(|(k, &(a, b))| {
-                        let putative = match_brute_force(&descriptors[a], &descriptors[b], test);
-                        bar.inc(1);
-                        verify_pair(
-                            a,
-                            b,
-                            &views[a],
-                            &views[b],
-                            &putative,
-                            o,
-                            mix(o.ransac.seed, (first + k) as u64),
-                        )
-                    })
-                    .collect()
-            };
+        let match_pairs = |list: &[(usize, usize)], first: usize| -> Vec<PairResult> {
+            list.par_iter()
+                .enumerate()
+                .map(|(k, &(a, b))| {
+                    let putative = match_brute_force(&descriptors[a], &descriptors[b], test);
+                    bar.inc(1);
+                    verify_pair(
+                        a,
+                        b,
+                        &views[a],
+                        &views[b],
+                        &putative,
+                        o,
+                        mix(o.ransac.seed, (first + k) as u64),
+                    )
+                })
+                .collect()
+        };
         let mut results = match_pairs(&pairs, 0);
-        // Views left with too few verified neighbours are matched with their next nearest
-        // views (by hand pose), in rounds, until each has enough or none is left to try.
-        let mut tried: std::collections::BTreeSet<(usize, usize)> = pairs.iter().copied().collect();
-        for _ in 0..DENSIFY_ROUNDS {
-            let verified: Vec<(usize, usize)> = results
-                .iter()
-                .filter(|(r, _)| r.verified)
-                .map(|(r, _)| (r.a, r.b))
-                .collect();
-            let extra = densify(
-                &hand,
-                &tried,
-                &verified,
-                o.neighbors.max(1),
-                o.pose_distance_mm,
-                o.pose_angle_deg,
-            );
-            if extra.is_empty() {
-                break;
-            }
-            bar.message(format!(
-                "{} more pairs around views with few verified neighbours",
-                extra.len()
-            ));
-            tried.extend(extra.iter().copied());
-            let more = match_pairs(&extra, results.len());
-            results.extend(more);
-        }
+        densify_matches(&mut results, &pairs, &hand, o, &*bar, match_pairs);
         let pairs_added = results.len() - pairs.len();
-        let mut rows = Vec::new();
-        for (k, (_, m)) in results.iter().enumerate() {
-            for &(i, j) in m {
-                rows.extend_from_slice(&[k as u32, i, j]);
-            }
-        }
+        let rows = match_rows(&results);
         let n_matches = rows.len() / 3;
         ctx.write_rows(&super::artifacts::MATCHES, &rows)?;
         let reports: Vec<PairReport> = results.into_iter().map(|(r, _)| r).collect();
-        let verified = reports.iter().filter(|r| r.verified).count();
-        let planar = reports
-            .iter()
-            .filter(|r| {
-                r.reason
-                    .as_deref()
-                    .is_some_and(|s| s.contains("homography"))
-            })
-            .count();
-        let guided: usize = reports.iter().map(|r| r.guided_added).sum();
         let artifact = PairsArtifact {
             images: poses.frames.iter().map(|f| f.image.clone()).collect(),
             pairs: reports,
         };
         ctx.write_json(PAIRS_FILE, &artifact)?;
-        Ok(serde_json::json!({
-            "pairs": artifact.pairs.len(),
-            "verified": verified,
-            "rejected_planar_or_rotation": planar,
-            "rejected_too_few": artifact.pairs.len() - verified - planar,
-            "matches": n_matches,
-            "guided_added": guided,
-            "pairs_added_for_thin_views": pairs_added,
-        }))
+        Ok(summary(&artifact.pairs, n_matches, pairs_added))
     }
+}
+
+/// The stage's summary: pairs by verdict, matches, and the pairs added around thin views.
+fn summary(reports: &[PairReport], n_matches: usize, pairs_added: usize) -> serde_json::Value {
+    let verified = reports.iter().filter(|r| r.verified).count();
+    let planar = reports
+        .iter()
+        .filter(|r| {
+            r.reason
+                .as_deref()
+                .is_some_and(|s| s.contains("homography"))
+        })
+        .count();
+    let guided: usize = reports.iter().map(|r| r.guided_added).sum();
+    serde_json::json!({
+        "pairs": reports.len(),
+        "verified": verified,
+        "rejected_planar_or_rotation": planar,
+        "rejected_too_few": reports.len() - verified - planar,
+        "matches": n_matches,
+        "guided_added": guided,
+        "pairs_added_for_thin_views": pairs_added,
+    })
+}
+
+/// One pair's verification report and its verified matches (feature in A, feature in B).
+type PairResult = (PairReport, Vec<(u32, u32)>);
+
+/// Matches views left with too few verified neighbours with their next nearest views (by
+/// hand pose), in rounds, until each has enough or none is left to try; appends to `results`.
+/// `match_pairs` matches a list of pairs, numbering their seeds from its second argument.
+fn densify_matches<F>(
+    results: &mut Vec<PairResult>,
+    pairs: &[(usize, usize)],
+    hand: &[crate::geometry::Rigid],
+    o: &crate::matching::MatchOptions,
+    bar: &dyn crate::util::progress::Bar,
+    match_pairs: F,
+) where
+    F: Fn(&[(usize, usize)], usize) -> Vec<PairResult>,
+{
+    let mut tried: std::collections::BTreeSet<(usize, usize)> = pairs.iter().copied().collect();
+    for _ in 0..DENSIFY_ROUNDS {
+        let verified: Vec<(usize, usize)> = results
+            .iter()
+            .filter(|(r, _)| r.verified)
+            .map(|(r, _)| (r.a, r.b))
+            .collect();
+        let extra = densify(
+            hand,
+            &tried,
+            &verified,
+            o.neighbors.max(1),
+            o.pose_distance_mm,
+            o.pose_angle_deg,
+        );
+        if extra.is_empty() {
+            break;
+        }
+        bar.message(format!(
+            "{} more pairs around views with few verified neighbours",
+            extra.len()
+        ));
+        tried.extend(extra.iter().copied());
+        let more = match_pairs(&extra, results.len());
+        results.extend(more);
+    }
+}
+
+/// The matches as uint32 rows: pair index, feature in A, feature in B.
+fn match_rows(results: &[PairResult]) -> Vec<u32> {
+    let mut rows = Vec::new();
+    for (k, (_, m)) in results.iter().enumerate() {
+        for &(i, j) in m {
+            rows.extend_from_slice(&[k as u32, i, j]);
+        }
+    }
+    rows
 }
