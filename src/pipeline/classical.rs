@@ -148,6 +148,165 @@ fn best_joint(
         .min_by(|a, b| a.0.rms_px.total_cmp(&b.0.rms_px))
 }
 
+/// The views whose corner order agrees with the robot motions (Tsai and Lenz's order check),
+/// each in the order that agrees (those reversed named), with the discrepancy of each; a view
+/// that agrees in neither direction goes to `dropped`.
+#[allow(clippy::type_complexity)]
+fn order_checked(
+    board: &Board,
+    mut views: Vec<(usize, Vec<[f64; 2]>)>,
+    base_from_hand: &[Rigid],
+    cam_from_target: &[Rigid],
+    poses: &PosesArtifact,
+    max_discrepancy_deg: f64,
+    dropped: &mut Vec<Dropped>,
+) -> Result<(Vec<(usize, Vec<[f64; 2]>)>, Vec<String>, Vec<f64>), ClassicalError> {
+    let used_poses: Vec<Rigid> = views.iter().map(|(i, _)| base_from_hand[*i]).collect();
+    let check = check_order(board, &used_poses, cam_from_target);
+    let mut reversed_images = Vec::new();
+    let mut kept = Vec::new();
+    let mut discrepancy = Vec::new();
+    for (k, (i, c)) in views.drain(..).enumerate() {
+        let name = poses.frames[i].image.clone();
+        if check.discrepancy_deg[k] > max_discrepancy_deg {
+            dropped.push(Dropped {
+                image: name,
+                reason: format!(
+                    "corner order agrees with the robot motions in neither direction (median discrepancy {:.2} deg)",
+                    check.discrepancy_deg[k]
+                ),
+            });
+            continue;
+        }
+        let c = if check.flipped[k] {
+            reversed_images.push(name);
+            reversed(&c)
+        } else {
+            c
+        };
+        discrepancy.push(check.discrepancy_deg[k]);
+        kept.push((i, c));
+    }
+    let views = kept;
+    if views.len() < MIN_VIEWS {
+        return Err(ClassicalError::TooFewViews {
+            found: views.len(),
+            needed: MIN_VIEWS,
+            what: "the classical calibration after the order check".into(),
+        });
+    }
+    Ok((views, reversed_images, discrepancy))
+}
+
+/// The hold-out: the joint fit on the training views (all but every `every`-th), from the
+/// full fit's values, predicting the others from their robot poses; `None` where too few
+/// views remain on either side.
+fn joint_holdout(
+    board: &Board,
+    joint_fit: &JointFit,
+    views: &[(usize, Vec<[f64; 2]>)],
+    hfb: &[Rigid],
+    model: DistortionModel,
+    every: usize,
+    poses: &PosesArtifact,
+) -> Option<Holdout> {
+    // Hold-out: the joint fit on the training views, from the full fit's values.
+    let train_views = views
+        .iter()
+        .filter(|(i, _)| !is_held_out(*i, every))
+        .count();
+    if every >= 2 && train_views >= MIN_VIEWS && train_views < views.len() {
+        let joint::Holdout {
+            fit: f,
+            errors,
+            per_view_rms_px,
+        } = joint::holdout(
+            joint_fit.model.clone(),
+            &board.object_points(),
+            &views,
+            &hfb,
+            model,
+            every,
+        );
+        let per_image: Vec<(String, f64)> = per_view_rms_px
+            .into_iter()
+            .map(|(i, r)| (poses.frames[i].image.clone(), r))
+            .collect();
+        Some(Holdout {
+            every,
+            train_images: views
+                .iter()
+                .filter(|(i, _)| !is_held_out(*i, every))
+                .map(|(i, _)| poses.frames[*i].image.clone())
+                .collect(),
+            test_images: per_image.iter().map(|p| p.0.clone()).collect(),
+            fit_rms_px: f.rms_px,
+            prediction: ErrorSummary::of(&errors),
+            per_image_rms_px: per_image,
+            model: Some(f.model),
+        })
+    } else {
+        None
+    }
+}
+
+/// The views whose board was found, as (image, corners), and the others as dropped.
+#[allow(clippy::type_complexity)]
+fn found_views(found: &CornersArtifact) -> (Vec<(usize, Vec<[f64; 2]>)>, Vec<Dropped>) {
+    let views: Vec<(usize, Vec<[f64; 2]>)> = found
+        .images
+        .iter()
+        .enumerate()
+        .filter_map(|(i, c)| c.corners.clone().map(|c| (i, c)))
+        .collect();
+    let dropped: Vec<Dropped> = found
+        .images
+        .iter()
+        .filter(|c| c.corners.is_none())
+        .map(|c| Dropped {
+            image: c.image.clone(),
+            reason: "board not found".into(),
+        })
+        .collect();
+    (views, dropped)
+}
+
+/// The views `keep` selects (by their rank among `views`), as (image, corners).
+fn view_refs<'a>(
+    views: &'a [(usize, Vec<[f64; 2]>)],
+    keep: &dyn Fn(usize) -> bool,
+) -> Vec<(usize, &'a [[f64; 2]])> {
+    views
+        .iter()
+        .enumerate()
+        .filter(|(k, _)| keep(*k))
+        .map(|(_, (i, c))| (*i, c.as_slice()))
+        .collect()
+}
+
+/// calibrateCamera on `n_sub` disjoint subsets of the views (every `n_sub`-th from each
+/// start), for the spread of its figures; none below two subsets.
+fn subset_calibrations(
+    board: &Board,
+    size: (u32, u32),
+    views: &[(usize, Vec<[f64; 2]>)],
+    n_sub: usize,
+    model: DistortionModel,
+) -> Result<Vec<crate::classical::IntrinsicCalibration>, ClassicalError> {
+    let mut subsets = Vec::new();
+    if n_sub >= 2 {
+        for s in 0..n_sub {
+            subsets.push(calibrate_camera(
+                board,
+                size,
+                &view_refs(views, &|k| k % n_sub == s),
+                model,
+            )?);
+        }
+    }
+    Ok(subsets)
+}
+
 impl Stage for ClassicalStage {
     fn name(&self) -> &'static str {
         "classical"
@@ -175,21 +334,7 @@ impl Stage for ClassicalStage {
         let size = (found.width, found.height);
         let base_from_hand: Vec<Rigid> = poses.frames.iter().map(|f| f.base_from_hand).collect();
         let hfb = hand_from_base(&poses);
-        let mut views: Vec<(usize, Vec<[f64; 2]>)> = found
-            .images
-            .iter()
-            .enumerate()
-            .filter_map(|(i, c)| c.corners.clone().map(|c| (i, c)))
-            .collect();
-        let mut dropped: Vec<Dropped> = found
-            .images
-            .iter()
-            .filter(|c| c.corners.is_none())
-            .map(|c| Dropped {
-                image: c.image.clone(),
-                reason: "board not found".into(),
-            })
-            .collect();
+        let (mut views, mut dropped) = found_views(&found);
         if views.len() < MIN_VIEWS {
             return Err(ClassicalError::TooFewViews {
                 found: views.len(),
@@ -209,64 +354,20 @@ impl Stage for ClassicalStage {
                 d.rms_with_px, d.rms_without_px
             ),
         }));
-        let used_poses: Vec<Rigid> = views.iter().map(|(i, _)| base_from_hand[*i]).collect();
-        let check = check_order(&board, &used_poses, &first.cam_from_target);
-        let mut reversed_images = Vec::new();
-        let mut kept = Vec::new();
-        let mut discrepancy = Vec::new();
-        for (k, (i, c)) in views.drain(..).enumerate() {
-            let name = poses.frames[i].image.clone();
-            if check.discrepancy_deg[k] > o.max_order_discrepancy_deg {
-                dropped.push(Dropped {
-                    image: name,
-                    reason: format!(
-                        "corner order agrees with the robot motions in neither direction (median discrepancy {:.2} deg)",
-                        check.discrepancy_deg[k]
-                    ),
-                });
-                continue;
-            }
-            let c = if check.flipped[k] {
-                reversed_images.push(name);
-                reversed(&c)
-            } else {
-                c
-            };
-            discrepancy.push(check.discrepancy_deg[k]);
-            kept.push((i, c));
-        }
-        let views = kept;
-        if views.len() < MIN_VIEWS {
-            return Err(ClassicalError::TooFewViews {
-                found: views.len(),
-                needed: MIN_VIEWS,
-                what: "the classical calibration after the order check".into(),
-            }
-            .into());
-        }
-        let as_refs = |keep: &dyn Fn(usize) -> bool| -> Vec<(usize, &[[f64; 2]])> {
-            views
-                .iter()
-                .enumerate()
-                .filter(|(k, _)| keep(*k))
-                .map(|(_, (i, c))| (*i, c.as_slice()))
-                .collect()
-        };
-        let all = calibrate_camera(&board, size, &as_refs(&|_| true), model)?;
+        let (views, reversed_images, discrepancy) = order_checked(
+            &board,
+            views,
+            &base_from_hand,
+            &first.cam_from_target,
+            &poses,
+            o.max_order_discrepancy_deg,
+            &mut dropped,
+        )?;
+        let all = calibrate_camera(&board, size, &view_refs(&views, &|_| true), model)?;
         let n_sub = o.subsets.min(views.len() / MIN_SUBSET_VIEWS);
-        let mut subsets = Vec::new();
-        if n_sub >= 2 {
-            for s in 0..n_sub {
-                subsets.push(calibrate_camera(
-                    &board,
-                    size,
-                    &as_refs(&|k| k % n_sub == s),
-                    model,
-                )?);
-            }
-        }
+        let subsets = subset_calibrations(&board, size, &views, n_sub, model)?;
         let released = if o.release_board {
-            match calibrate_camera_released(&board, size, &as_refs(&|_| true), model) {
+            match calibrate_camera_released(&board, size, &view_refs(&views, &|_| true), model) {
                 Ok(r) => Some(r),
                 Err(e) => {
                     ctx.note(format!(
@@ -296,45 +397,8 @@ impl Stage for ClassicalStage {
                     what: "a finite joint refinement".into(),
                 },
             )?;
-        // Hold-out: the joint fit on the training views, from the full fit's values.
         let every = ctx.config.compare.holdout_every;
-        let train_views = views
-            .iter()
-            .filter(|(i, _)| !is_held_out(*i, every))
-            .count();
-        let holdout = if every >= 2 && train_views >= MIN_VIEWS && train_views < views.len() {
-            let joint::Holdout {
-                fit: f,
-                errors,
-                per_view_rms_px,
-            } = joint::holdout(
-                joint_fit.model.clone(),
-                &board.object_points(),
-                &views,
-                &hfb,
-                model,
-                every,
-            );
-            let per_image: Vec<(String, f64)> = per_view_rms_px
-                .into_iter()
-                .map(|(i, r)| (poses.frames[i].image.clone(), r))
-                .collect();
-            Some(Holdout {
-                every,
-                train_images: views
-                    .iter()
-                    .filter(|(i, _)| !is_held_out(*i, every))
-                    .map(|(i, _)| poses.frames[*i].image.clone())
-                    .collect(),
-                test_images: per_image.iter().map(|p| p.0.clone()).collect(),
-                fit_rms_px: f.rms_px,
-                prediction: ErrorSummary::of(&errors),
-                per_image_rms_px: per_image,
-                model: Some(f.model),
-            })
-        } else {
-            None
-        };
+        let holdout = joint_holdout(&board, &joint_fit, &views, &hfb, model, every, &poses);
         let art = ClassicalArtifact {
             board,
             image_width: size.0,

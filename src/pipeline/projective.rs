@@ -7,7 +7,7 @@
 use nalgebra::{Matrix3x4, Vector4};
 use serde::{Deserialize, Serialize};
 
-use crate::estimators::ransac::{ransac, RansacOptions};
+use crate::estimators::ransac::RansacOptions;
 use crate::options::Config;
 use crate::projective::bundle::BundleReport;
 use crate::projective::distortion::RadialDistortion;
@@ -112,6 +112,54 @@ pub enum ProjectiveError {
 
 pub struct ProjectiveStage;
 
+/// The model as the stage's arrays: each camera's 12 entries (NaN where unregistered), each
+/// point (track, S), each observation (track, view, x, y, residual), and each view's RMS.
+struct ModelRows {
+    cam_rows: Vec<f64>,
+    pt_rows: Vec<f64>,
+    res_rows: Vec<f64>,
+    rms_per_view_px: Vec<Option<f64>>,
+}
+
+fn model_rows(st: &Model) -> ModelRows {
+    let n = st.cams.len();
+    let mut cam_rows = Vec::with_capacity(12 * n);
+    for c in &st.cams {
+        match c {
+            Some(p) => cam_rows.extend((0..12).map(|k| p[(k / 4, k % 4)])),
+            None => cam_rows.extend([f64::NAN; 12]),
+        }
+    }
+    let mut pt_rows = Vec::new();
+    let mut res_rows = Vec::new();
+    let (mut per_view_sq, mut per_view_n) = (vec![0.0; n], vec![0usize; n]);
+    for (t, p) in st.points.iter().enumerate() {
+        let Some(s) = p else { continue };
+        pt_rows.extend_from_slice(&[t as f64, s[0], s[1], s[2], s[3]]);
+        for ob in &st.obs[t] {
+            if let Some(cam) = &st.cams[ob.0] {
+                let u = st.distortion.undistort(ob.1);
+                if let Some(q) = crate::projective::project(cam, s) {
+                    let (rx, ry) = (q[0] - u[0], q[1] - u[1]);
+                    res_rows.extend_from_slice(&[t as f64, ob.0 as f64, ob.1[0], ob.1[1], rx, ry]);
+                    per_view_sq[ob.0] += rx * rx + ry * ry;
+                    per_view_n[ob.0] += 1;
+                }
+            }
+        }
+    }
+    ModelRows {
+        cam_rows,
+        pt_rows,
+        res_rows,
+        rms_per_view_px: per_view_sq
+            .iter()
+            .zip(&per_view_n)
+            .map(|(s, &c)| (c > 0).then(|| (s / c as f64).sqrt()))
+            .collect(),
+    }
+}
+
 impl Stage for ProjectiveStage {
     fn name(&self) -> &'static str {
         "projective"
@@ -176,72 +224,25 @@ impl Stage for ProjectiveStage {
         let history = st.history.clone();
         // A plane, seen through a distorting lens, passes the match stage's homography test;
         // with the estimated distortion removed it does not.
-        let homography_share = {
-            let corr: Vec<crate::estimators::Correspondence> = st
-                .obs
-                .iter()
-                .filter_map(|t| {
-                    let pa = t.iter().find(|o| o.0 == ia)?;
-                    let pb = t.iter().find(|o| o.0 == ib)?;
-                    Some(crate::estimators::Correspondence {
-                        x1: st.distortion.undistort(pa.1),
-                        x2: st.distortion.undistort(pb.1),
-                    })
-                })
-                .collect();
-            let h = ransac(
-                &crate::estimators::homography::HomographyEstimator::new(&corr),
-                &corr,
-                &RansacOptions {
-                    threshold: 1.0,
-                    ..o.resection.clone()
-                },
-            );
-            let share = h.num_inliers as f64 / corr.len().max(1) as f64;
-            if share > o.planar_share {
-                return Err(ProjectiveError::Planar {
-                    a: name(ia),
-                    b: name(ib),
-                    share: 100.0 * share,
-                    limit: 100.0 * o.planar_share,
-                }
-                .into());
+        let homography_share = st.initial_pair_homography_share(&RansacOptions {
+            threshold: 1.0,
+            ..o.resection.clone()
+        });
+        if homography_share > o.planar_share {
+            return Err(ProjectiveError::Planar {
+                a: name(ia),
+                b: name(ib),
+                share: 100.0 * homography_share,
+                limit: 100.0 * o.planar_share,
             }
-            share
-        };
-        // Artifacts.
-        let mut cam_rows = Vec::with_capacity(12 * n);
-        for c in &st.cams {
-            match c {
-                Some(p) => cam_rows.extend((0..12).map(|k| p[(k / 4, k % 4)])),
-                None => cam_rows.extend([f64::NAN; 12]),
-            }
+            .into());
         }
-        let mut pt_rows = Vec::new();
-        let mut res_rows = Vec::new();
-        let (mut per_view_sq, mut per_view_n) = (vec![0.0; n], vec![0usize; n]);
-        for (t, p) in st.points.iter().enumerate() {
-            let Some(s) = p else { continue };
-            pt_rows.extend_from_slice(&[t as f64, s[0], s[1], s[2], s[3]]);
-            for ob in &st.obs[t] {
-                if let Some(cam) = &st.cams[ob.0] {
-                    let u = st.distortion.undistort(ob.1);
-                    if let Some(q) = crate::projective::project(cam, s) {
-                        let (rx, ry) = (q[0] - u[0], q[1] - u[1]);
-                        res_rows.extend_from_slice(&[
-                            t as f64,
-                            ob.0 as f64,
-                            ob.1[0],
-                            ob.1[1],
-                            rx,
-                            ry,
-                        ]);
-                        per_view_sq[ob.0] += rx * rx + ry * ry;
-                        per_view_n[ob.0] += 1;
-                    }
-                }
-            }
-        }
+        let ModelRows {
+            cam_rows,
+            pt_rows,
+            res_rows,
+            rms_per_view_px,
+        } = model_rows(&st);
         let points = pt_rows.len() / 5;
         let observations = res_rows.len() / 6;
         ctx.write_rows(&super::artifacts::PROJECTIVE_CAMERAS, &cam_rows)?;
@@ -265,11 +266,7 @@ impl Stage for ProjectiveStage {
             points,
             observations,
             rms_px: report.final_rms_px,
-            rms_per_view_px: per_view_sq
-                .iter()
-                .zip(&per_view_n)
-                .map(|(s, &c)| (c > 0).then(|| (s / c as f64).sqrt()))
-                .collect(),
+            rms_per_view_px,
             removed_observations: removed,
             homography_share,
             bundle: report,

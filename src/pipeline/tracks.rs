@@ -87,6 +87,93 @@ pub fn load_tracks(ws: &Workspace) -> Result<Vec<Track>, Error> {
 
 pub struct TracksStage;
 
+/// Every image of the sequence, grey, for the alignment (decoded in parallel).
+fn grey_images(poses: &PosesArtifact) -> Result<Vec<Image>, Error> {
+    poses
+        .frames
+        .par_iter()
+        .map(|f| -> Result<Image, Error> {
+            let path = poses.images_dir.join(&f.image);
+            let bytes = std::fs::read(&path).map_err(|e| crate::features::FeatureError::Read {
+                path: path.clone(),
+                message: e.to_string(),
+            })?;
+            let m = decode_gray(&f.image, &bytes)?;
+            let data = m
+                .data_bytes()
+                .map_err(|e| crate::features::FeatureError::OpenCv {
+                    image: f.image.clone(),
+                    message: e.message,
+                })?;
+            Ok(Image::from_gray(m.cols() as usize, m.rows() as usize, data))
+        })
+        .collect()
+}
+
+/// The fundamental matrix of every verified pair, by (a, b).
+fn verified_fundamentals(
+    pairs: &PairsArtifact,
+) -> std::collections::HashMap<(usize, usize), nalgebra::Matrix3<f64>> {
+    pairs
+        .pairs
+        .iter()
+        .filter(|p| p.verified)
+        .map(|p| {
+            (
+                (p.a, p.b),
+                nalgebra::Matrix3::from_fn(|r, c| p.fundamental[r][c]),
+            )
+        })
+        .collect()
+}
+
+/// The tracks as the stage's arrays (track, image, feature ids; refined positions), with the
+/// counts per image, the length histogram and the refinement's shifts from SIFT's positions.
+struct TrackRows {
+    ids: Vec<u32>,
+    pos: Vec<f64>,
+    per_image: Vec<usize>,
+    hist: Vec<usize>,
+    shift_sum: f64,
+    shift_max: f64,
+}
+
+fn track_rows(
+    refined: &[crate::tracks::Track],
+    keypoints: &[Vec<crate::features::Keypoint>],
+    images: usize,
+) -> TrackRows {
+    let mut ids = Vec::new();
+    let mut pos = Vec::new();
+    let mut per_image = vec![0usize; images];
+    let mut hist = vec![0usize; 3];
+    let (mut shift_sum, mut shift_max) = (0.0f64, 0.0f64);
+    for (t, track) in refined.iter().enumerate() {
+        if track.len() >= hist.len() {
+            hist.resize(track.len() + 1, 0);
+        }
+        hist[track.len()] += 1;
+        for o in track {
+            ids.extend_from_slice(&[t as u32, o.image as u32, o.feature]);
+            let k = &keypoints[o.image][o.feature as usize];
+            let p = o.x;
+            let shift = ((p[0] - k.x as f64).powi(2) + (p[1] - k.y as f64).powi(2)).sqrt();
+            shift_sum += shift;
+            shift_max = shift_max.max(shift);
+            pos.extend_from_slice(&p);
+            per_image[o.image] += 1;
+        }
+    }
+    TrackRows {
+        ids,
+        pos,
+        per_image,
+        hist,
+        shift_sum,
+        shift_max,
+    }
+}
+
 impl Stage for TracksStage {
     fn name(&self) -> &'static str {
         "tracks"
@@ -122,26 +209,7 @@ impl Stage for TracksStage {
         let set = build_tracks(&positions, &matches, &ctx.config.tracks);
         let images: Vec<Image> = if ctx.config.tracks.refine.enabled {
             let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
-            poses
-                .frames
-                .par_iter()
-                .map(|f| -> Result<Image, Error> {
-                    let path = poses.images_dir.join(&f.image);
-                    let bytes =
-                        std::fs::read(&path).map_err(|e| crate::features::FeatureError::Read {
-                            path: path.clone(),
-                            message: e.to_string(),
-                        })?;
-                    let m = decode_gray(&f.image, &bytes)?;
-                    let data =
-                        m.data_bytes()
-                            .map_err(|e| crate::features::FeatureError::OpenCv {
-                                image: f.image.clone(),
-                                message: e.message,
-                            })?;
-                    Ok(Image::from_gray(m.cols() as usize, m.rows() as usize, data))
-                })
-                .collect::<Result<_, _>>()?
+            grey_images(&poses)?
         } else {
             Vec::new()
         };
@@ -151,43 +219,20 @@ impl Stage for TracksStage {
             unimproved: refine_unimproved,
         } = refine_tracks(&set.tracks, &keypoints, &images, &ctx.config.tracks);
         drop(images);
-        let f_of: std::collections::HashMap<(usize, usize), nalgebra::Matrix3<f64>> = pairs
-            .pairs
-            .iter()
-            .filter(|p| p.verified)
-            .map(|p| {
-                (
-                    (p.a, p.b),
-                    nalgebra::Matrix3::from_fn(|r, c| p.fundamental[r][c]),
-                )
-            })
-            .collect();
+        let f_of = verified_fundamentals(&pairs);
         let epipolar_removed = epipolar_filter(
             &mut refined,
             &|a, b| f_of.get(&(a, b)).copied(),
             &ctx.config.tracks,
         );
-        let mut ids = Vec::new();
-        let mut pos = Vec::new();
-        let mut per_image = vec![0usize; feats.images.len()];
-        let mut hist = vec![0usize; 3];
-        let (mut shift_sum, mut shift_max) = (0.0f64, 0.0f64);
-        for (t, track) in refined.iter().enumerate() {
-            if track.len() >= hist.len() {
-                hist.resize(track.len() + 1, 0);
-            }
-            hist[track.len()] += 1;
-            for o in track {
-                ids.extend_from_slice(&[t as u32, o.image as u32, o.feature]);
-                let k = &keypoints[o.image][o.feature as usize];
-                let p = o.x;
-                let shift = ((p[0] - k.x as f64).powi(2) + (p[1] - k.y as f64).powi(2)).sqrt();
-                shift_sum += shift;
-                shift_max = shift_max.max(shift);
-                pos.extend_from_slice(&p);
-                per_image[o.image] += 1;
-            }
-        }
+        let TrackRows {
+            ids,
+            pos,
+            per_image,
+            hist,
+            shift_sum,
+            shift_max,
+        } = track_rows(&refined, &keypoints, feats.images.len());
         let m = ids.len() / 3;
         ctx.write_rows(&super::artifacts::TRACK_IDS, &ids)?;
         ctx.write_rows(&super::artifacts::TRACK_POSITIONS, &pos)?;

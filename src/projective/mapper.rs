@@ -159,6 +159,32 @@ pub struct Model {
 }
 
 impl Model {
+    /// The share of the initial pair's correspondences (distortion removed) that one
+    /// homography explains (RANSAC under `ransac`): a plane, seen through a distorting lens,
+    /// passes the match stage's homography test; with the estimated distortion removed it
+    /// does not.
+    pub fn initial_pair_homography_share(&self, options: &RansacOptions) -> f64 {
+        let (ia, ib) = self.initial;
+        let corr: Vec<crate::estimators::Correspondence> = self
+            .obs
+            .iter()
+            .filter_map(|t| {
+                let pa = t.iter().find(|o| o.0 == ia)?;
+                let pb = t.iter().find(|o| o.0 == ib)?;
+                Some(crate::estimators::Correspondence {
+                    x1: self.distortion.undistort(pa.1),
+                    x2: self.distortion.undistort(pb.1),
+                })
+            })
+            .collect();
+        let h = ransac(
+            &crate::estimators::homography::HomographyEstimator::new(&corr),
+            &corr,
+            options,
+        );
+        h.num_inliers as f64 / corr.len().max(1) as f64
+    }
+
     /// The model of a two-view reconstruction.
     pub fn new(
         tracks: &[Track],

@@ -603,106 +603,45 @@ pub fn solve_robust(
 ) -> Option<RobustSolution> {
     let k = n.len();
     let max_out = max_outlier_views(k);
-    let subset = |set: &[usize]| {
-        let sub_n: Vec<Matrix3x4<f64>> = set.iter().map(|&i| n[i]).collect();
-        let sub_b: Vec<Rigid> = set.iter().map(|&i| hand_from_ref[i]).collect();
-        let sub_w: Vec<f64> = set.iter().map(|&i| weights[i]).collect();
-        let r = set.iter().position(|&i| i == reference);
-        (sub_n, sub_b, sub_w, r)
-    };
-    let solve_on = |set: &[usize]| {
-        let (sub_n, sub_b, sub_w, r) = subset(set);
-        solve(&sub_n, &sub_b, &sub_w, r?, width, height, o)
+    let sel = Selection {
+        n,
+        hand_from_ref,
+        weights,
+        reference,
+        size: (width, height),
+        o,
+        majority: k - max_out.min(k),
+        every_view: Normalised::new(n, hand_from_ref, width, height),
     };
     let all: Vec<usize> = (0..k).collect();
     if max_out == 0 || k <= 4 {
         return Some(RobustSolution {
-            solution: solve_on(&all)?,
+            solution: sel.solve_on(&all)?,
             kept: all,
             outliers: Vec::new(),
         });
     }
-    let majority = k - max_out;
-    let every_view = Normalised::new(n, hand_from_ref, width, height);
-    let residuals_under = |y: &Matrix4<f64>| view_residuals(&every_view, y, weights, reference);
-    // The reference and the majority - 1 other views of smallest `score`, in index order.
-    let smallest = |score: &[f64]| {
-        let mut others: Vec<usize> = (0..k).filter(|&i| i != reference).collect();
-        others.sort_by(|&a, &b| score[a].total_cmp(&score[b]).then(a.cmp(&b)));
-        others.truncate(majority - 1);
-        others.push(reference);
-        others.sort_unstable();
-        others
-    };
-    let keep = |res: &[f64]| {
-        let agree = agreeing_views(res, reference);
-        if agree.len() >= majority {
-            agree
-        } else {
-            smallest(res)
-        }
-    };
-    // Whether Y_1 implies a real camera: views that agree with a degenerate solution are no
-    // consensus.
-    let real = |y: &Matrix4<f64>| {
-        decompose(&(n[reference] * y))
-            .is_some_and(|(c, _, _)| plausible(&(c / c[(2, 2)]), width, height))
-    };
-    // Whether the motions of a set of views determine Y_1 (the motion check's conditions at its
-    // default limits): a set of pure translations, or of rotations about one axis, fits any of
-    // a family of solutions, so its small residuals say nothing.
-    let determined = |set: &[usize]| {
-        let base_from_hand: Vec<Rigid> = std::iter::once(reference)
-            .chain(set.iter().copied().filter(|&i| i != reference))
-            .map(|i| hand_from_ref[i].inverse())
-            .collect();
-        crate::motion::check(&base_from_hand, &crate::motion::MotionOptions::default()).verdict
-            != crate::motion::Verdict::Fail
-    };
-    let best_observed = smallest(&weights.iter().map(|w| -w).collect::<Vec<f64>>());
-    let mut best: Option<((bool, bool, f64), Matrix4<f64>, Vec<f64>)> = None;
+    let best_observed = sel.smallest(&weights.iter().map(|w| -w).collect::<Vec<f64>>());
+    let mut best: Option<((bool, bool, f64), Vec<f64>)> = None;
     // Each start's full solution, reused where the views kept at the end are a start's.
     let mut solved: Vec<(Vec<usize>, Solution)> = Vec::new();
     for start in [all.clone(), best_observed] {
-        let Some(first) = solve_on(&start) else {
+        let Some(first) = sel.solve_on(&start) else {
             continue;
         };
-        let mut y = first.y;
+        let y0 = first.y;
         solved.push((start.clone(), first));
-        let mut set = start;
-        for _ in 0..MAX_TRIM_ROUNDS {
-            let next = keep(&residuals_under(&y));
-            if next == set {
-                break;
-            }
-            // The nonlinear step alone, from the current solution, on the views kept.
-            let (sub_n, sub_b, sub_w, r) = subset(&next);
-            let sys = Normalised::new(&sub_n, &sub_b, width, height);
-            let (y_n, _, _) = refine(
-                &(y * sys.dinv),
-                &sys.nn,
-                &sys.bs,
-                &sub_w,
-                r?,
-                o.max_iterations,
-            );
-            let y_next = y_n * sys.d;
-            if real(&y) && !real(&y_next) {
-                break;
-            }
-            y = y_next;
-            set = next;
-        }
-        let res = residuals_under(&y);
-        let trimmed = smallest(&res);
+        let y = sel.trim(start, y0)?;
+        let res = sel.residuals_under(&y);
+        let trimmed = sel.smallest(&res);
         let cost: f64 = trimmed.iter().map(|&i| res[i] * res[i]).sum();
-        let score = (real(&y), determined(&trimmed), -cost);
+        let score = (sel.real(&y), sel.determined(&trimmed), -cost);
         tracing::debug!(target: "armcal::upgrade", majority = ?trimmed, cost, real = score.0, determined = score.1, residuals = ?res, "eq. 6 from a start set");
         if cost.is_finite() && best.as_ref().is_none_or(|b| score > b.0) {
-            best = Some((score, y, res));
+            best = Some((score, res));
         }
     }
-    let (_, _, res) = best?;
+    let (_, res) = best?;
     let agree = agreeing_views(&res, reference);
     let mut outliers: Vec<(usize, f64)> = (0..k)
         .filter(|i| !agree.contains(i))
@@ -716,13 +655,118 @@ pub fn solve_robust(
         .collect();
     let solution = match solved.into_iter().find(|(set, _)| *set == kept) {
         Some((_, sol)) => sol,
-        None => solve_on(&kept)?,
+        None => sel.solve_on(&kept)?,
     };
     Some(RobustSolution {
         solution,
         kept,
         outliers,
     })
+}
+
+/// The views of [`solve_robust`] and what its search asks of a set of them.
+struct Selection<'a> {
+    n: &'a [Matrix3x4<f64>],
+    hand_from_ref: &'a [Rigid],
+    weights: &'a [f64],
+    reference: usize,
+    size: (u32, u32),
+    o: &'a UpgradeOptions,
+    /// Views a kept set holds.
+    majority: usize,
+    every_view: Normalised,
+}
+
+impl Selection<'_> {
+    /// The cameras, motions and weights of `set`, and the reference's place in it.
+    fn subset(&self, set: &[usize]) -> (Vec<Matrix3x4<f64>>, Vec<Rigid>, Vec<f64>, Option<usize>) {
+        let sub_n: Vec<Matrix3x4<f64>> = set.iter().map(|&i| self.n[i]).collect();
+        let sub_b: Vec<Rigid> = set.iter().map(|&i| self.hand_from_ref[i]).collect();
+        let sub_w: Vec<f64> = set.iter().map(|&i| self.weights[i]).collect();
+        let r = set.iter().position(|&i| i == self.reference);
+        (sub_n, sub_b, sub_w, r)
+    }
+
+    /// eq. 6 solved on `set` (linear step, then nonlinear).
+    fn solve_on(&self, set: &[usize]) -> Option<Solution> {
+        let (sub_n, sub_b, sub_w, r) = self.subset(set);
+        solve(&sub_n, &sub_b, &sub_w, r?, self.size.0, self.size.1, self.o)
+    }
+
+    /// Every view's residual of eq. 6 under `y`.
+    fn residuals_under(&self, y: &Matrix4<f64>) -> Vec<f64> {
+        view_residuals(&self.every_view, y, self.weights, self.reference)
+    }
+
+    /// The reference and the majority - 1 other views of smallest `score`, in index order.
+    fn smallest(&self, score: &[f64]) -> Vec<usize> {
+        let mut others: Vec<usize> = (0..self.n.len()).filter(|&i| i != self.reference).collect();
+        others.sort_by(|&a, &b| score[a].total_cmp(&score[b]).then(a.cmp(&b)));
+        others.truncate(self.majority - 1);
+        others.push(self.reference);
+        others.sort_unstable();
+        others
+    }
+
+    /// The views that agree with residuals `res`, or the majority of smallest ones where
+    /// fewer agree.
+    fn keep(&self, res: &[f64]) -> Vec<usize> {
+        let agree = agreeing_views(res, self.reference);
+        if agree.len() >= self.majority {
+            agree
+        } else {
+            self.smallest(res)
+        }
+    }
+
+    /// Whether Y_1 implies a real camera: views that agree with a degenerate solution are no
+    /// consensus.
+    fn real(&self, y: &Matrix4<f64>) -> bool {
+        decompose(&(self.n[self.reference] * y))
+            .is_some_and(|(c, _, _)| plausible(&(c / c[(2, 2)]), self.size.0, self.size.1))
+    }
+
+    /// Whether the motions of a set of views determine Y_1 (the motion check's conditions at
+    /// its default limits): a set of pure translations, or of rotations about one axis, fits
+    /// any of a family of solutions, so its small residuals say nothing.
+    fn determined(&self, set: &[usize]) -> bool {
+        let base_from_hand: Vec<Rigid> = std::iter::once(self.reference)
+            .chain(set.iter().copied().filter(|&i| i != self.reference))
+            .map(|i| self.hand_from_ref[i].inverse())
+            .collect();
+        crate::motion::check(&base_from_hand, &crate::motion::MotionOptions::default()).verdict
+            != crate::motion::Verdict::Fail
+    }
+
+    /// From `start` solved at `y`: rounds of keeping the views that agree and refining on them
+    /// (the nonlinear step alone, from the current solution), until the set stays or the
+    /// solution would stop being a real camera. `None` where a kept set lost the reference.
+    fn trim(&self, start: Vec<usize>, y: Matrix4<f64>) -> Option<Matrix4<f64>> {
+        let (mut set, mut y) = (start, y);
+        for _ in 0..MAX_TRIM_ROUNDS {
+            let next = self.keep(&self.residuals_under(&y));
+            if next == set {
+                break;
+            }
+            let (sub_n, sub_b, sub_w, r) = self.subset(&next);
+            let sys = Normalised::new(&sub_n, &sub_b, self.size.0, self.size.1);
+            let (y_n, _, _) = refine(
+                &(y * sys.dinv),
+                &sys.nn,
+                &sys.bs,
+                &sub_w,
+                r?,
+                self.o.max_iterations,
+            );
+            let y_next = y_n * sys.d;
+            if self.real(&y) && !self.real(&y_next) {
+                break;
+            }
+            y = y_next;
+            set = next;
+        }
+        Some(y)
+    }
 }
 
 /// RQ decomposition of M = (C R | C t) (eq. 17): C upper triangular with positive diagonal and
