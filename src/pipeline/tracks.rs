@@ -225,21 +225,14 @@ impl Stage for TracksStage {
             &|a, b| f_of.get(&(a, b)).copied(),
             &ctx.config.tracks,
         );
-        let TrackRows {
-            ids,
-            pos,
-            per_image,
-            hist,
-            shift_sum,
-            shift_max,
-        } = track_rows(&refined, &keypoints, feats.images.len());
-        let m = ids.len() / 3;
-        ctx.write_rows(&super::artifacts::TRACK_IDS, &ids)?;
-        ctx.write_rows(&super::artifacts::TRACK_POSITIONS, &pos)?;
+        let rows = track_rows(&refined, &keypoints, feats.images.len());
+        let m = rows.ids.len() / 3;
+        ctx.write_rows(&super::artifacts::TRACK_IDS, &rows.ids)?;
+        ctx.write_rows(&super::artifacts::TRACK_POSITIONS, &rows.pos)?;
         let images: Vec<String> = feats.images.iter().map(|e| e.image.clone()).collect();
         let weak_images = images
             .iter()
-            .zip(&per_image)
+            .zip(&rows.per_image)
             .filter(|(_, &c)| c < ctx.config.tracks.warn_below)
             .map(|(n, _)| n.clone())
             .collect();
@@ -247,8 +240,8 @@ impl Stage for TracksStage {
             tracks: refined.len(),
             observations: m,
             tracks_3_or_longer: refined.iter().filter(|t| t.len() >= 3).count(),
-            length_histogram: hist,
-            tracks_per_image: per_image,
+            length_histogram: rows.hist,
+            tracks_per_image: rows.per_image,
             images,
             weak_images,
             split: set.split,
@@ -257,8 +250,8 @@ impl Stage for TracksStage {
             refine_dropped,
             refine_unimproved,
             epipolar_removed,
-            refine_mean_shift_px: shift_sum / m.max(1) as f64,
-            refine_max_shift_px: shift_max,
+            refine_mean_shift_px: rows.shift_sum / m.max(1) as f64,
+            refine_max_shift_px: rows.shift_max,
         };
         ctx.write_json(TRACK_STATS_FILE, &stats)?;
         Ok(serde_json::json!({
