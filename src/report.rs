@@ -4,9 +4,6 @@
 
 use std::fmt::Write;
 
-/// The report's pages, section by section, built from these plots.
-pub mod page;
-
 const W: f64 = 560.0;
 const H: f64 = 300.0;
 const MARGIN: f64 = 48.0;

@@ -33,7 +33,7 @@ use crate::optim::{Outcome, Termination};
 use crate::util::sparse_cholesky::{CholeskyError, SparseCholesky, Symbolic};
 
 use super::distortion::RadialDistortion;
-use super::tangent_basis;
+use crate::geometry::tangent_basis;
 
 /// Chunks of points whose Schur contributions are summed separately (in parallel).
 const SCHUR_CHUNKS: usize = 4;

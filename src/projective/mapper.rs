@@ -66,7 +66,7 @@ pub struct ProjectiveOptions {
     /// registered, so that its mismatches neither enter an adjustment nor set off the trigger:
     /// the trigger then answers a view that is badly placed, not one with a few gross
     /// mismatches. Views this lets into the model that do not agree with the robot motions
-    /// are the upgrade's outliers ([`crate::upgrade::solve_robust`]).
+    /// are the upgrade's outliers (`upgrade::solve_robust`).
     pub filter_new_view: bool,
     /// The reconstruction is refused as planar when, distortion removed, a homography explains
     /// more than this share of the initial pair's matches (within 1 px). Lens distortion hides

@@ -19,6 +19,7 @@ use nalgebra::{DMatrix, Matrix3, Matrix3x4, Matrix4, Vector3, Vector4};
 
 use crate::estimators::normalize::{apply, hartley};
 use crate::estimators::Estimator;
+use crate::geometry::tangent_basis;
 
 pub use crate::tracks::{Track, TrackObs};
 
@@ -69,20 +70,6 @@ pub fn triangulate_linear(cams: &[&Matrix3x4<f64>], obs: &[[f64; 2]]) -> Option<
     let k = svd.singular_values.imin();
     let s = Vector4::new(v_t[(k, 0)], v_t[(k, 1)], v_t[(k, 2)], v_t[(k, 3)]);
     Some(s / s.norm())
-}
-
-/// An orthonormal basis (columns) of the tangent space of the unit sphere at unit `x`
-/// (the orthogonal complement of x), from a Householder reflection.
-pub fn tangent_basis<const N: usize, const M: usize>(
-    x: &nalgebra::SVector<f64, N>,
-) -> nalgebra::SMatrix<f64, N, M> {
-    // H = I - 2 v v^T / v^T v maps x to -sign(x0) e0; its other columns span x's complement.
-    let mut v = *x;
-    let s = if x[0] >= 0.0 { 1.0 } else { -1.0 };
-    v[0] += s;
-    let vv = v.dot(&v);
-    let h = nalgebra::SMatrix::<f64, N, N>::identity() - v * v.transpose() * (2.0 / vv.max(1e-300));
-    h.fixed_view::<N, M>(0, 1).into_owned()
 }
 
 /// Squared reprojection errors of a point in each view.

@@ -256,7 +256,7 @@ impl crate::optim::Problem for YRefinement<'_> {
 
     fn linearise(&self, y: &Matrix4<f64>) -> YNormal {
         let v = as_vector(y);
-        let basis: nalgebra::SMatrix<f64, 16, 15> = crate::projective::tangent_basis(&v);
+        let basis: nalgebra::SMatrix<f64, 16, 15> = crate::geometry::tangent_basis(&v);
         let (mut r0, mut r1) = (Vec::new(), Vec::new());
         residuals(y, self.n, self.b, self.w, self.reference, &mut r0);
         let m = r0.len();

@@ -4,15 +4,19 @@
 //! histogram, the RMS per view, the residual vectors over the image (distortion left over
 //! shows there), the track lengths, the camera trajectory and the metric scene from above and
 //! from the side in the base frame, the comparison tables where stage `compare` has run, and
-//! the stage timings. Also `armcal report --work DIR`.
+//! the stage timings. Also `armcal report --work DIR`. The page's sections are built in
+//! [`page`] from the artifacts; the plots are [`crate::report`]'s.
+
+pub mod page;
 
 use crate::calibrate::corrected_pose;
 use crate::geometry::Rigid;
 use crate::motion::MotionReport;
 use crate::options::Config;
-use crate::report::page::{self, Partial, Report};
 use crate::runner::{Stage, StageContext};
 use crate::Error;
+
+use page::{Partial, Report};
 
 use super::calibrate::load_fitted;
 use super::motion::MOTION_FILE;

@@ -15,7 +15,7 @@ use crate::pipeline::projective::ProjectiveArtifact;
 use crate::pipeline::tracks::TrackStats;
 use crate::pipeline::upgrade::UpgradeArtifact;
 
-use super::{bars, esc, histogram, map, markdown_to_html, quiver};
+use crate::report::{bars, esc, histogram, map, markdown_to_html, quiver};
 
 /// The files a run writes for its user, and what each is for.
 const OUTPUT_FILES: &str = "<h2>Output files</h2><ul id=\"outputs\">\
