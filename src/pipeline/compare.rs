@@ -349,6 +349,19 @@ fn board_checks(ws: &Workspace, c: &ClassicalArtifact, rows: &mut [Row]) -> Resu
 /// The tables in Markdown (also what the terminal shows).
 pub fn markdown(a: &CompareArtifact) -> String {
     let mut s = String::new();
+    intrinsics_table(&mut s, a);
+    board_check_table(&mut s, a);
+    hand_eye_table(&mut s, a);
+    truth_error_table(&mut s, a);
+    holdout_table(&mut s, a);
+    for n in &a.notes {
+        s.push_str(&format!("\n{n}\n"));
+    }
+    s
+}
+
+/// The intrinsics table, with a caution where calibrateCameraRO has a row.
+fn intrinsics_table(s: &mut String, a: &CompareArtifact) {
     s.push_str("## Intrinsics (the paper's Table 1)\n\n");
     s.push_str("| method | views | alpha_u | alpha_v | alpha_u/alpha_v | r | u0 | v0 | k1 | k2 | RMS (px) |\n");
     s.push_str("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n");
@@ -376,6 +389,10 @@ pub fn markdown(a: &CompareArtifact) -> String {
     {
         s.push_str("\ncalibrateCameraRO frees the board's points but three; its aspect ratio can trade against the board's row spacing where the views do not tell them apart: read its row as how far the board is from its specification, not as a reference.\n");
     }
+}
+
+/// The board's residuals under each row's camera model, where any row has them.
+fn board_check_table(s: &mut String, a: &CompareArtifact) {
     if a.rows.iter().any(|r| r.board_check.is_some()) {
         s.push_str("\n## The chessboard's corners under each camera model\n\n");
         s.push_str("Intrinsics and distortion held as the row gives them, every board pose refitted; a subset's row is judged on all views, most of which it did not see.\n\n");
@@ -389,6 +406,10 @@ pub fn markdown(a: &CompareArtifact) -> String {
             ));
         }
     }
+}
+
+/// The hand-eye table: each row's hand_from_cam and its differences from the others.
+fn hand_eye_table(s: &mut String, a: &CompareArtifact) {
     s.push_str("\n## Hand-eye (hand_from_cam)\n\n");
     s.push_str("| method | rotation vector (deg) | translation (mm) | vs armcal: rotation (deg), translation (mm) | image-centre ray vs armcal's (deg) | vs joint fit: rotation (deg), translation (mm) |\n");
     s.push_str("| --- | --- | --- | ---: | ---: | ---: |\n");
@@ -421,6 +442,10 @@ pub fn markdown(a: &CompareArtifact) -> String {
             pair(r.vs_joint)
         ));
     }
+}
+
+/// Each row's errors against the ground truth, where there is one.
+fn truth_error_table(s: &mut String, a: &CompareArtifact) {
     if a.ground_truth.is_some() {
         s.push_str("\n## Errors against the ground truth\n\n");
         s.push_str("| method | alpha_u (%) | alpha_v (%) | principal point (px) | hand-eye rotation (deg) | hand-eye translation (mm) |\n");
@@ -438,6 +463,10 @@ pub fn markdown(a: &CompareArtifact) -> String {
             ));
         }
     }
+}
+
+/// The hold-out predictions, where any method made them.
+fn holdout_table(s: &mut String, a: &CompareArtifact) {
     if !a.holdout.is_empty() {
         s.push_str(&format!(
             "\n## Hold-out: every {}th image predicted from its robot pose\n\n",
@@ -459,10 +488,118 @@ pub fn markdown(a: &CompareArtifact) -> String {
             ));
         }
     }
-    for n in &a.notes {
-        s.push_str(&format!("\n{n}\n"));
+}
+
+/// The ground truth, read where the renderer left one beside the pose file.
+fn read_ground_truth(path: &Option<PathBuf>) -> Result<Option<GroundTruth>, Error> {
+    Ok(match path {
+        Some(p) => {
+            let bytes = crate::util::fsio::read(p).map_err(crate::runner::RunnerError::from)?;
+            Some(
+                serde_json::from_slice(&bytes).map_err(|e| crate::runner::RunnerError::Parse {
+                    path: p.clone(),
+                    message: e.to_string(),
+                })?,
+            )
+        }
+        None => None,
+    })
+}
+
+/// The ray through the image centre of a camera of armcal's image size, in the hand frame.
+fn centre_ray(
+    calib: &CalibrationArtifact,
+    intrinsics: Intrinsics,
+    distortion: Distortion,
+    hand_from_cam: &Rigid,
+) -> Option<nalgebra::Vector3<f64>> {
+    let centre = nalgebra::Point2::new(
+        calib.image_width as f64 / 2.0,
+        calib.image_height as f64 / 2.0,
+    );
+    let camera = Camera {
+        width: calib.image_width,
+        height: calib.image_height,
+        intrinsics,
+        distortion,
+    };
+    camera
+        .unproject(centre)
+        .map(|n| hand_from_cam.rotation * nalgebra::Vector3::new(n.x, n.y, 1.0))
+}
+
+/// Fills in every row's comparisons once all rows are there: against armcal's hand-eye and
+/// centre ray, against the classical joint fit's hand-eye, and against the ground truth.
+fn fill_comparisons(
+    rows: &mut [Row],
+    calib: &CalibrationArtifact,
+    classical: Option<&ClassicalArtifact>,
+    truth: Option<&GroundTruth>,
+) {
+    let armcal_he = calib.hand_eye.hand_from_cam;
+    let armcal_ray = centre_ray(calib, calib.intrinsics, calib.distortion, &armcal_he);
+    // A hand-eye row has no camera model of its own: it takes calibrateCamera's.
+    let fallback = classical.map(|c| (c.all_views.intrinsics, c.all_views.distortion));
+    let joint_he = classical.map(|c| c.joint.model.cam_from_hand.inverse());
+    for r in rows.iter_mut() {
+        let h = r.hand_from_cam.map(|m| m.to_rigid());
+        if let Some(h) = &h {
+            if r.kind != RowKind::Armcal {
+                r.vs_armcal = Some(hand_eye_diff(h, &armcal_he));
+                let model = match (r.intrinsics, r.distortion) {
+                    (Some(i), Some(d)) => Some((i, d)),
+                    _ => fallback,
+                };
+                if let (Some((i, d)), Some(a)) = (model, armcal_ray) {
+                    r.centre_ray_vs_armcal_deg =
+                        centre_ray(calib, i, d, h).map(|b| a.angle(&b).to_degrees());
+                }
+            }
+            if let Some(j) = &joint_he {
+                r.vs_joint = Some(hand_eye_diff(h, j));
+            }
+        }
+        if let (Some(t), true) = (truth, r.kind != RowKind::Truth) {
+            r.truth_error = Some(truth_error(t, r.intrinsics.as_ref(), h.as_ref()));
+        }
     }
-    s
+}
+
+/// The hold-out results of armcal and of the classical joint fit, holding out every
+/// `every`-th image (none below 2).
+fn holdout_results(
+    ws: &Workspace,
+    config: &Config,
+    every: usize,
+    poses: &PosesArtifact,
+    calib: &CalibrationArtifact,
+    up: &UpgradeArtifact,
+    classical: Option<&ClassicalArtifact>,
+) -> Result<Vec<HoldoutResult>, Error> {
+    let mut holdout = Vec::new();
+    if every >= 2 {
+        // The calibrate stage's own check where it held out the same views; otherwise the
+        // same check from the upgrade's start.
+        match calib.holdout.as_ref().filter(|h| h.every == every) {
+            Some(h) => holdout.push(holdout_row(h)),
+            None => {
+                let problem = metric_problem(ws, poses, up)?;
+                if let Some(h) = armcal_holdout(&problem, config, every, poses.frames.len()) {
+                    holdout.push(h);
+                }
+            }
+        }
+        if let Some(h) = classical.and_then(|c| c.holdout.as_ref()) {
+            holdout.push(HoldoutResult {
+                method: "classical joint fit (chessboard)".into(),
+                train_views: h.train_images.len(),
+                test_views: h.test_images.len(),
+                fit_rms_px: h.fit_rms_px,
+                prediction: h.prediction.clone(),
+            });
+        }
+    }
+    Ok(holdout)
 }
 
 /// The comparison from what the stages wrote: a pure function of the artifacts.
@@ -475,18 +612,7 @@ pub fn compare(ws: &Workspace, config: &Config) -> Result<CompareArtifact, Error
         .map(|_| ws.read(&super::artifacts::CLASSICAL))
         .transpose()?;
     let gt_path = ground_truth_path(config);
-    let truth: Option<GroundTruth> = match &gt_path {
-        Some(p) => {
-            let bytes = crate::util::fsio::read(p).map_err(crate::runner::RunnerError::from)?;
-            Some(
-                serde_json::from_slice(&bytes).map_err(|e| crate::runner::RunnerError::Parse {
-                    path: p.clone(),
-                    message: e.to_string(),
-                })?,
-            )
-        }
-        None => None,
-    };
+    let truth = read_ground_truth(&gt_path)?;
     let mut rows = Vec::new();
     let mut notes = Vec::new();
     if let Some(t) = &truth {
@@ -514,76 +640,9 @@ pub fn compare(ws: &Workspace, config: &Config) -> Result<CompareArtifact, Error
     if let Some(c) = &classical {
         board_checks(ws, c, &mut rows)?;
     }
-    let armcal_he = calib.hand_eye.hand_from_cam;
-    let centre = nalgebra::Point2::new(
-        calib.image_width as f64 / 2.0,
-        calib.image_height as f64 / 2.0,
-    );
-    // The ray through the image centre in the hand frame.
-    let centre_ray = |intrinsics: Intrinsics, distortion: Distortion, hand_from_cam: &Rigid| {
-        let camera = Camera {
-            width: calib.image_width,
-            height: calib.image_height,
-            intrinsics,
-            distortion,
-        };
-        camera
-            .unproject(centre)
-            .map(|n| hand_from_cam.rotation * nalgebra::Vector3::new(n.x, n.y, 1.0))
-    };
-    let armcal_ray = centre_ray(calib.intrinsics, calib.distortion, &armcal_he);
-    let fallback = classical
-        .as_ref()
-        .map(|c| (c.all_views.intrinsics, c.all_views.distortion));
-    let joint_he = classical
-        .as_ref()
-        .map(|c| c.joint.model.cam_from_hand.inverse());
-    for r in rows.iter_mut() {
-        let h = r.hand_from_cam.map(|m| m.to_rigid());
-        if let Some(h) = &h {
-            if r.kind != RowKind::Armcal {
-                r.vs_armcal = Some(hand_eye_diff(h, &armcal_he));
-                let model = match (r.intrinsics, r.distortion) {
-                    (Some(i), Some(d)) => Some((i, d)),
-                    _ => fallback,
-                };
-                if let (Some((i, d)), Some(a)) = (model, armcal_ray) {
-                    r.centre_ray_vs_armcal_deg =
-                        centre_ray(i, d, h).map(|b| a.angle(&b).to_degrees());
-                }
-            }
-            if let Some(j) = &joint_he {
-                r.vs_joint = Some(hand_eye_diff(h, j));
-            }
-        }
-        if let (Some(t), true) = (&truth, r.kind != RowKind::Truth) {
-            r.truth_error = Some(truth_error(t, r.intrinsics.as_ref(), h.as_ref()));
-        }
-    }
+    fill_comparisons(&mut rows, &calib, classical.as_ref(), truth.as_ref());
     let every = config.compare.holdout_every;
-    let mut holdout = Vec::new();
-    if every >= 2 {
-        // The calibrate stage's own check where it held out the same views; otherwise the
-        // same check from the upgrade's start.
-        match calib.holdout.as_ref().filter(|h| h.every == every) {
-            Some(h) => holdout.push(holdout_row(h)),
-            None => {
-                let problem = metric_problem(ws, &poses, &up)?;
-                if let Some(h) = armcal_holdout(&problem, config, every, poses.frames.len()) {
-                    holdout.push(h);
-                }
-            }
-        }
-        if let Some(h) = classical.as_ref().and_then(|c| c.holdout.as_ref()) {
-            holdout.push(HoldoutResult {
-                method: "classical joint fit (chessboard)".into(),
-                train_views: h.train_images.len(),
-                test_views: h.test_images.len(),
-                fit_rms_px: h.fit_rms_px,
-                prediction: h.prediction.clone(),
-            });
-        }
-    }
+    let holdout = holdout_results(ws, config, every, &poses, &calib, &up, classical.as_ref())?;
     Ok(CompareArtifact {
         rows,
         holdout_every: every,
