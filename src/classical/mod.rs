@@ -285,6 +285,8 @@ pub struct ReleasedBoard {
     pub in_plane_max_mm: f64,
 }
 
+/// calibrateCamera, or calibrateCameraRO with `release`, on the given views: the calibration
+/// and, when released, the board as refined.
 fn calibrate(
     board: &Board,
     size: (u32, u32),
@@ -300,6 +302,34 @@ fn calibrate(
             what: "calibrateCamera".into(),
         });
     }
+    let solved = run_calibration(board, size, views, model, release)?;
+    let released = if release {
+        Some(released_board(board, &solved.new_points)?)
+    } else {
+        None
+    };
+    Ok((intrinsic_calibration(&solved, views)?, released))
+}
+
+/// OpenCV's outputs of calibrateCamera (or calibrateCameraRO), as it returns them.
+struct OpenCvCalibration {
+    /// The camera matrix.
+    k: Mat,
+    /// The distortion coefficients: k1, k2, p1, p2, k3.
+    d: Mat,
+    rvecs: Vector<Mat>,
+    tvecs: Vector<Mat>,
+    std_intrinsics: Mat,
+    /// calibrateCameraRO's refined board points (empty otherwise).
+    new_points: Mat,
+    rms: f64,
+}
+
+/// The board's corners and each view's image corners as OpenCV's single-precision lists.
+fn point_lists(
+    board: &Board,
+    views: &[(usize, &[[f64; 2]])],
+) -> (Vector<Vector<Point3f>>, Vector<Vector<Point2f>>) {
     let obj: Vector<Point3f> = board
         .object_points()
         .iter()
@@ -315,10 +345,12 @@ fn calibrate(
                 .collect(),
         );
     }
-    let mut k = Mat::default();
-    let mut d = Mat::default();
-    let mut rvecs = Vector::<Mat>::new();
-    let mut tvecs = Vector::<Mat>::new();
+    (object_points, image_points)
+}
+
+/// The calibration flags for the distortion model (tangential and k3 terms held at zero
+/// unless asked for).
+fn calibration_flags(model: DistortionModel) -> i32 {
     let mut flags = 0;
     if !model.tangential {
         flags |= opencv::calib3d::CALIB_ZERO_TANGENT_DIST;
@@ -326,6 +358,23 @@ fn calibrate(
     if !model.k3 {
         flags |= opencv::calib3d::CALIB_FIX_K3;
     }
+    flags
+}
+
+/// The OpenCV call itself: calibrateCameraRO (LU solver) with `release`, else calibrateCamera.
+fn run_calibration(
+    board: &Board,
+    size: (u32, u32),
+    views: &[(usize, &[[f64; 2]])],
+    model: DistortionModel,
+    release: bool,
+) -> Result<OpenCvCalibration, ClassicalError> {
+    let (object_points, image_points) = point_lists(board, views);
+    let mut k = Mat::default();
+    let mut d = Mat::default();
+    let mut rvecs = Vector::<Mat>::new();
+    let mut tvecs = Vector::<Mat>::new();
+    let flags = calibration_flags(model);
     let criteria = TermCriteria::new(
         opencv::core::TermCriteria_COUNT + opencv::core::TermCriteria_EPS,
         CALIBRATE_MAX_ITERATIONS,
@@ -373,32 +422,57 @@ fn calibrate(
         )
         .map_err(cv("calibrateCamera"))?
     };
-    let released = if release {
-        let spec = board.object_points();
-        let mut points_mm = Vec::with_capacity(spec.len());
-        for i in 0..new_points.total() as i32 {
-            let p = new_points
-                .at::<opencv::core::Vec3f>(i)
-                .map_err(cv("reading the refined board"))?;
-            points_mm.push([p[0] as f64, p[1] as f64, p[2] as f64]);
-        }
-        let z = points_mm.iter().map(|p| p[2]);
-        let in_plane_max_mm = points_mm
-            .iter()
-            .zip(&spec)
-            .map(|(p, q)| (p[0] - q.x).hypot(p[1] - q.y))
-            .fold(0.0, f64::max);
-        Some(ReleasedBoard {
-            out_of_plane_mm: [
-                z.clone().fold(f64::INFINITY, f64::min),
-                z.fold(f64::NEG_INFINITY, f64::max),
-            ],
-            points_mm,
-            in_plane_max_mm,
-        })
-    } else {
-        None
-    };
+    Ok(OpenCvCalibration {
+        k,
+        d,
+        rvecs,
+        tvecs,
+        std_intrinsics,
+        new_points,
+        rms,
+    })
+}
+
+/// The board as calibrateCameraRO refined it, and how far that is from its specification.
+fn released_board(board: &Board, new_points: &Mat) -> Result<ReleasedBoard, ClassicalError> {
+    let spec = board.object_points();
+    let mut points_mm = Vec::with_capacity(spec.len());
+    for i in 0..new_points.total() as i32 {
+        let p = new_points
+            .at::<opencv::core::Vec3f>(i)
+            .map_err(cv("reading the refined board"))?;
+        points_mm.push([p[0] as f64, p[1] as f64, p[2] as f64]);
+    }
+    let z = points_mm.iter().map(|p| p[2]);
+    let in_plane_max_mm = points_mm
+        .iter()
+        .zip(&spec)
+        .map(|(p, q)| (p[0] - q.x).hypot(p[1] - q.y))
+        .fold(0.0, f64::max);
+    Ok(ReleasedBoard {
+        out_of_plane_mm: [
+            z.clone().fold(f64::INFINITY, f64::min),
+            z.fold(f64::NEG_INFINITY, f64::max),
+        ],
+        points_mm,
+        in_plane_max_mm,
+    })
+}
+
+/// OpenCV's outputs as armcal's intrinsics, distortion, standard deviations and board poses.
+fn intrinsic_calibration(
+    solved: &OpenCvCalibration,
+    views: &[(usize, &[[f64; 2]])],
+) -> Result<IntrinsicCalibration, ClassicalError> {
+    let OpenCvCalibration {
+        k,
+        d,
+        rvecs,
+        tvecs,
+        std_intrinsics,
+        rms,
+        ..
+    } = solved;
     // OpenCV's standard deviations: fx, fy, cx, cy, k1, k2, p1, p2, k3, ... (from J^T J at the
     // solution, scaled by the residual variance).
     let sd: Vec<f64> = (0..std_intrinsics.total() as i32)
@@ -411,7 +485,7 @@ fn calibrate(
         u0: sd[2],
         v0: sd[3],
     });
-    let km = mat3(&k)?;
+    let km = mat3(k)?;
     let dc: Vec<f64> = (0..d.total() as i32)
         .map(|i| d.at::<f64>(i).copied().unwrap_or(0.0))
         .collect();
@@ -422,29 +496,26 @@ fn calibrate(
         let t = vec3(&tv)?;
         cam_from_target.push(rigid(Rotation3::from_scaled_axis(r), t));
     }
-    Ok((
-        IntrinsicCalibration {
-            intrinsics: Intrinsics {
-                alpha_u: km[(0, 0)],
-                alpha_v: km[(1, 1)],
-                skew: km[(0, 1)],
-                u0: km[(0, 2)],
-                v0: km[(1, 2)],
-            },
-            distortion: Distortion {
-                k1: get(0),
-                k2: get(1),
-                p1: get(2),
-                p2: get(3),
-                k3: get(4),
-            },
-            intrinsics_std,
-            rms_px: rms,
-            views: views.iter().map(|v| v.0).collect(),
-            cam_from_target,
+    Ok(IntrinsicCalibration {
+        intrinsics: Intrinsics {
+            alpha_u: km[(0, 0)],
+            alpha_v: km[(1, 1)],
+            skew: km[(0, 1)],
+            u0: km[(0, 2)],
+            v0: km[(1, 2)],
         },
-        released,
-    ))
+        distortion: Distortion {
+            k1: get(0),
+            k2: get(1),
+            p1: get(2),
+            p2: get(3),
+            k3: get(4),
+        },
+        intrinsics_std,
+        rms_px: *rms,
+        views: views.iter().map(|v| v.0).collect(),
+        cam_from_target,
+    })
 }
 
 /// The hand-eye methods OpenCV offers.
