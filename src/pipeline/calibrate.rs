@@ -493,6 +493,8 @@ fn calibration_artifact(
 }
 
 impl Stage for CalibrateStage {
+    type Config = Config;
+    type Error = Error;
     fn name(&self) -> &'static str {
         "calibrate"
     }
@@ -506,10 +508,10 @@ impl Stage for CalibrateStage {
             "upgrade",
         ]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
-        crate::options::to_json("calibrate", &config.calibrate)
+    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
+        Ok(crate::options::to_json("calibrate", &config.calibrate)?)
     }
-    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
         let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
         let up: UpgradeArtifact = ctx.ws.read(&super::artifacts::UPGRADE)?;

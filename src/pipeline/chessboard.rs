@@ -35,19 +35,21 @@ pub struct CornersArtifact {
 pub struct ChessboardStage;
 
 impl Stage for ChessboardStage {
+    type Config = Config;
+    type Error = Error;
     fn name(&self) -> &'static str {
         "chessboard"
     }
     fn upstream(&self) -> &'static [&'static str] {
         &["poses"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
         Ok(serde_json::json!({
             "board": config.classical.board,
             "square_mm": config.classical.square_mm,
         }))
     }
-    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
         let board = ctx.config.classical.board()?;
         let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let bar = ctx.bar("chessboard", "images", poses.frames.len() as u64);

@@ -308,13 +308,15 @@ fn subset_calibrations(
 }
 
 impl Stage for ClassicalStage {
+    type Config = Config;
+    type Error = Error;
     fn name(&self) -> &'static str {
         "classical"
     }
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "chessboard"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
         Ok(serde_json::json!({
             "classical": crate::options::to_json("classical", &config.classical)?,
             "tangential": config.calibrate.tangential,
@@ -322,7 +324,7 @@ impl Stage for ClassicalStage {
             "holdout_every": config.compare.holdout_every,
         }))
     }
-    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
         let o = &ctx.config.classical;
         let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let found: CornersArtifact = ctx.ws.read(&super::artifacts::CORNERS)?;

@@ -653,6 +653,8 @@ pub fn compare(ws: &Workspace, config: &Config) -> Result<CompareArtifact, Error
 }
 
 impl Stage for CompareStage {
+    type Config = Config;
+    type Error = Error;
     fn name(&self) -> &'static str {
         "compare"
     }
@@ -666,7 +668,7 @@ impl Stage for CompareStage {
             "calibrate",
         ]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
         Ok(serde_json::json!({
             "compare": crate::options::to_json("compare", &config.compare)?,
             "calibrate": crate::options::to_json("calibrate", &config.calibrate)?,
@@ -688,7 +690,7 @@ impl Stage for CompareStage {
         m.insert(GROUND_TRUTH_FILE.to_string(), value);
         Ok(m)
     }
-    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
         let a = compare(ctx.ws, ctx.config)?;
         ctx.write_json(COMPARE_FILE, &a)?;
         ctx.write(COMPARE_MARKDOWN, markdown(&a).as_bytes())?;

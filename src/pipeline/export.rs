@@ -252,16 +252,18 @@ fn static_transform_text(hand_from_cam: &Rigid) -> String {
 }
 
 impl Stage for ExportStage {
+    type Config = Config;
+    type Error = Error;
     fn name(&self) -> &'static str {
         "export"
     }
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "tracks", "calibrate"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
         Ok(serde_json::json!({ "max_reprojection_px": config.calibrate.max_reprojection_px }))
     }
-    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
         let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let fitted = load_fitted(ctx.ws)?;
         let cal = &fitted.calibration;

@@ -113,7 +113,7 @@ fn check_headers(poses: &PosesArtifact) -> Result<(), Error> {
 /// written otherwise. The files are named after the hash of the image's bytes and of the
 /// options (`options_key`); the mask is read once, at the first image's size.
 fn image_features(
-    ctx: &StageContext,
+    ctx: &StageContext<Config>,
     images_dir: &std::path::Path,
     image: &str,
     options_key: &str,
@@ -196,16 +196,18 @@ fn common_size(done: &[Done]) -> Result<(u32, u32), Error> {
 }
 
 impl Stage for FeaturesStage {
+    type Config = Config;
+    type Error = Error;
     fn name(&self) -> &'static str {
         "features"
     }
     fn upstream(&self) -> &'static [&'static str] {
         &["poses"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
-        crate::options::to_json("features", &config.features)
+    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
+        Ok(crate::options::to_json("features", &config.features)?)
     }
-    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
         let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let options = &ctx.config.features;
         let options_key = hash_bytes(

@@ -91,16 +91,18 @@ pub fn load_init_points(ws: &Workspace) -> Result<Vec<(usize, nalgebra::Vector4<
 pub struct InitStage;
 
 impl Stage for InitStage {
+    type Config = Config;
+    type Error = Error;
     fn name(&self) -> &'static str {
         "init"
     }
     fn upstream(&self) -> &'static [&'static str] {
         &["match", "tracks"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
-        crate::options::to_json("init", &config.init)
+    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
+        Ok(crate::options::to_json("init", &config.init)?)
     }
-    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
         let o = &ctx.config.init;
         let pairs: PairsArtifact = ctx.ws.read(&super::artifacts::PAIRS)?;
         let tracks = load_tracks(ctx.ws)?;
@@ -165,7 +167,7 @@ fn verified_pairs(pairs: &PairsArtifact) -> Vec<VerifiedPair> {
 }
 
 /// Why no pair shares enough tracks, as far as the matches and features tell.
-fn no_pair_cause(ctx: &StageContext, pairs: &PairsArtifact) -> Result<String, Error> {
+fn no_pair_cause(ctx: &StageContext<Config>, pairs: &PairsArtifact) -> Result<String, Error> {
     // Images that do not move are the first thing to rule out (copies of one image, or
     // a robot that did not move while the camera took them).
     let matched: Vec<&crate::matching::verify::PairReport> = pairs

@@ -31,16 +31,18 @@ pub struct PairsArtifact {
 pub struct MatchStage;
 
 impl Stage for MatchStage {
+    type Config = Config;
+    type Error = Error;
     fn name(&self) -> &'static str {
         "match"
     }
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "features"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
-        crate::options::to_json("matching", &config.matching)
+    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
+        Ok(crate::options::to_json("matching", &config.matching)?)
     }
-    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
         let o = &ctx.config.matching;
         let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;

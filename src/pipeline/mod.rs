@@ -55,9 +55,12 @@ pub use report::ReportStage;
 pub use tracks::TracksStage;
 pub use upgrade::UpgradeStage;
 
+/// A stage of this pipeline: it reads [`Config`] and fails with the crate's [`Error`].
+pub type PipelineStage = dyn Stage<Config = Config, Error = Error>;
+
 /// Every stage, in order: the pipeline, then the classical baseline and the comparison
 /// (which `armcal run` includes only where asked, see [`in_whole_run`]).
-pub fn stages() -> Vec<Box<dyn Stage>> {
+pub fn stages() -> Vec<Box<PipelineStage>> {
     vec![
         Box::new(PosesStage),
         Box::new(MotionStage),

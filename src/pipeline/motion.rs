@@ -14,16 +14,18 @@ pub const MOTION_CSV: &str = "motion.csv";
 pub struct MotionStage;
 
 impl Stage for MotionStage {
+    type Config = Config;
+    type Error = Error;
     fn name(&self) -> &'static str {
         "motion"
     }
     fn upstream(&self) -> &'static [&'static str] {
         &["poses"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
-        crate::options::to_json("motion", &config.motion)
+    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
+        Ok(crate::options::to_json("motion", &config.motion)?)
     }
-    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
         let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let hand: Vec<Rigid> = poses.frames.iter().map(|f| f.base_from_hand).collect();
         let report = motion::check(&hand, &ctx.config.motion);

@@ -102,13 +102,15 @@ pub fn hand_spread_mm(frames: &[Frame]) -> f64 {
 }
 
 impl Stage for PosesStage {
+    type Config = Config;
+    type Error = Error;
     fn name(&self) -> &'static str {
         "poses"
     }
     fn upstream(&self) -> &'static [&'static str] {
         &[]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
         Ok(serde_json::json!({
             "inputs": crate::options::to_json("inputs", &config.inputs)?,
             "poses": crate::options::to_json("poses", &config.poses)?,
@@ -141,7 +143,7 @@ impl Stage for PosesStage {
         }
         Ok(hash_inputs(files)?)
     }
-    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
         let artifact = load_frames(ctx.config)?;
         let spread_mm = hand_spread_mm(&artifact.frames);
         if artifact.frames.len() >= 2 {

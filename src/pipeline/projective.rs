@@ -161,20 +161,22 @@ fn model_rows(st: &Model) -> ModelRows {
 }
 
 impl Stage for ProjectiveStage {
+    type Config = Config;
+    type Error = Error;
     fn name(&self) -> &'static str {
         "projective"
     }
     fn upstream(&self) -> &'static [&'static str] {
         &["features", "tracks", "init"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
         // The runners-up are initialised with the init stage's options.
         Ok(serde_json::json!({
             "projective": crate::options::to_json("projective", &config.projective)?,
             "init": crate::options::to_json("init", &config.init)?,
         }))
     }
-    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
         let o = &ctx.config.projective;
         let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
         let (init, first) = load_two_view(ctx.ws)?;

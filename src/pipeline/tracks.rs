@@ -175,16 +175,18 @@ fn track_rows(
 }
 
 impl Stage for TracksStage {
+    type Config = Config;
+    type Error = Error;
     fn name(&self) -> &'static str {
         "tracks"
     }
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "features", "match"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
-        crate::options::to_json("tracks", &config.tracks)
+    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
+        Ok(crate::options::to_json("tracks", &config.tracks)?)
     }
-    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
         let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
         let pairs: PairsArtifact = ctx.ws.read(&super::artifacts::PAIRS)?;
         let (rows, n) = ctx.ws.read_rows(&super::artifacts::MATCHES)?;

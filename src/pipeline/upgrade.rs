@@ -288,16 +288,18 @@ fn judge(
 }
 
 impl Stage for UpgradeStage {
+    type Config = Config;
+    type Error = Error;
     fn name(&self) -> &'static str {
         "upgrade"
     }
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "motion", "projective"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
-        crate::options::to_json("upgrade", &config.upgrade)
+    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
+        Ok(crate::options::to_json("upgrade", &config.upgrade)?)
     }
-    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
         let motion: MotionReport = ctx.ws.read(&super::artifacts::MOTION)?;
         if motion.verdict == Verdict::Fail {
             return Err(Error::DegenerateMotion {

@@ -19,7 +19,6 @@ use std::time::{Duration, Instant};
 
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
-use crate::options::Config;
 use crate::util::time::unix_now;
 use crate::util::{hash_bytes, hash_file, write_atomic, FsError};
 
@@ -132,8 +131,13 @@ fn fingerprint(
 }
 
 /// A stage of the pipeline: a pure function from its inputs and options to its artifacts,
-/// plus what the runner needs to know to decide whether it must run.
+/// plus what the runner needs to know to decide whether it must run. The runner knows neither
+/// the configuration nor the stages' errors: each stage names them.
 pub trait Stage {
+    /// The configuration the stage reads its options from.
+    type Config: Serialize + Default;
+    /// The stage's error; the runner's own convert into it.
+    type Error: From<RunnerError> + std::fmt::Display;
     fn name(&self) -> &'static str;
     /// Stages whose artifacts this one reads.
     fn upstream(&self) -> &'static [&'static str];
@@ -143,16 +147,22 @@ pub trait Stage {
         &[]
     }
     /// The options this stage depends on, as stored in its manifest.
-    fn options(&self, config: &Config) -> Result<serde_json::Value, crate::options::OptionsError>;
+    fn options(&self, config: &Self::Config) -> Result<serde_json::Value, Self::Error>;
     /// Hashes of the external files this stage reads (not produced by a stage).
-    fn external_inputs(&self, _config: &Config) -> Result<BTreeMap<String, String>, crate::Error> {
+    fn external_inputs(
+        &self,
+        _config: &Self::Config,
+    ) -> Result<BTreeMap<String, String>, Self::Error> {
         Ok(BTreeMap::new())
     }
     /// Computes and writes the artifacts through `ctx`; returns the counts for the manifest.
-    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, crate::Error>;
+    fn run(
+        &self,
+        ctx: &mut StageContext<'_, Self::Config>,
+    ) -> Result<serde_json::Value, Self::Error>;
     /// Checks a done stage's verdict (e.g. the motion check's), whether it ran or was skipped;
     /// returns warnings to print, or the error that stops the pipeline.
-    fn verify(&self, _ws: &Workspace) -> Result<Vec<String>, crate::Error> {
+    fn verify(&self, _ws: &Workspace) -> Result<Vec<String>, Self::Error> {
         Ok(Vec::new())
     }
 }
@@ -395,11 +405,11 @@ impl Workspace {
     }
 
     /// The inputs a stage would record now; `Err(reason)` when an upstream stage is not done.
-    fn expected_inputs(
+    fn expected_inputs<S: Stage + ?Sized>(
         &self,
-        stage: &dyn Stage,
-        config: &Config,
-    ) -> Result<Result<BTreeMap<String, String>, String>, crate::Error> {
+        stage: &S,
+        config: &S::Config,
+    ) -> Result<Result<BTreeMap<String, String>, String>, S::Error> {
         let mut inputs = stage.external_inputs(config)?;
         for up in stage.upstream() {
             match self.manifest(up) {
@@ -421,7 +431,11 @@ impl Workspace {
 
     /// The state of one stage; upstream stages must have been evaluated first by the caller
     /// for the answer to mean "runnable as is" (see [`Self::statuses`]).
-    pub fn status(&self, stage: &dyn Stage, config: &Config) -> Result<Status, crate::Error> {
+    pub fn status<S: Stage + ?Sized>(
+        &self,
+        stage: &S,
+        config: &S::Config,
+    ) -> Result<Status, S::Error> {
         let dir = self.stage_dir(stage.name());
         let Some(m) = self.manifest(stage.name()) else {
             if let Some(r) = self.run_record(stage.name()) {
@@ -464,7 +478,7 @@ impl Workspace {
         }
         let options = stage.options(config)?;
         if m.options != options {
-            return Ok(Status::Stale(describe_option_change(
+            return Ok(Status::Stale(describe_option_change::<S::Config>(
                 stage.name(),
                 &m.options,
                 &options,
@@ -499,11 +513,11 @@ impl Workspace {
     }
 
     /// The state of every stage, in order; a stage after a not-done upstream is stale.
-    pub fn statuses(
+    pub fn statuses<S: Stage + ?Sized>(
         &self,
-        stages: &[Box<dyn Stage>],
-        config: &Config,
-    ) -> Result<Vec<(String, Status)>, crate::Error> {
+        stages: &[Box<S>],
+        config: &S::Config,
+    ) -> Result<Vec<(String, Status)>, S::Error> {
         let mut out: Vec<(String, Status)> = Vec::new();
         for s in stages {
             let blocked = s
@@ -523,17 +537,21 @@ impl Workspace {
     }
 
     /// Runs one stage unconditionally: removes its manifest, runs it, writes the manifest.
-    pub fn execute(&self, stage: &dyn Stage, config: &Config) -> Result<Manifest, crate::Error> {
+    pub fn execute<S: Stage + ?Sized>(
+        &self,
+        stage: &S,
+        config: &S::Config,
+    ) -> Result<Manifest, S::Error> {
         self.execute_with(stage, config, &crate::util::progress::Silent)
     }
 
     /// [`Self::execute`], with the stage's progress shown through `progress`.
-    pub fn execute_with(
+    pub fn execute_with<S: Stage + ?Sized>(
         &self,
-        stage: &dyn Stage,
-        config: &Config,
+        stage: &S,
+        config: &S::Config,
         progress: &dyn crate::util::progress::Progress,
-    ) -> Result<Manifest, crate::Error> {
+    ) -> Result<Manifest, S::Error> {
         let name = stage.name();
         let inputs = match self.expected_inputs(stage, config)? {
             Ok(i) => i,
@@ -703,9 +721,9 @@ impl<T> NpyArtifact<T> {
 /// What a running stage sees: the config, the upstream artifacts, and a writer for its own.
 /// Writing takes `&self`, so workers of a parallel stage write their artifacts as they finish
 /// them (an interrupted run keeps what was done).
-pub struct StageContext<'a> {
+pub struct StageContext<'a, C> {
     pub ws: &'a Workspace,
-    pub config: &'a Config,
+    pub config: &'a C,
     dir: PathBuf,
     outputs: Mutex<BTreeMap<String, String>>,
     notes: Mutex<Vec<String>>,
@@ -713,7 +731,7 @@ pub struct StageContext<'a> {
     progress: &'a dyn crate::util::progress::Progress,
 }
 
-impl StageContext<'_> {
+impl<C> StageContext<'_, C> {
     fn record(&self, file: &str, hash: String) {
         let mut outputs = self.outputs.lock().unwrap_or_else(|e| e.into_inner());
         outputs.insert(file.to_string(), hash);
@@ -779,15 +797,19 @@ impl StageContext<'_> {
     }
 }
 
-fn describe_option_change(stage: &str, old: &serde_json::Value, new: &serde_json::Value) -> String {
-    option_changes(Some(stage), old, new).join("; ")
+fn describe_option_change<C: Serialize + Default>(
+    stage: &str,
+    old: &serde_json::Value,
+    new: &serde_json::Value,
+) -> String {
+    option_changes::<C>(Some(stage), old, new).join("; ")
 }
 
 /// Each option that differs between two option trees, as `option KEY changed (OLD -> NEW)`.
 /// Keys are named as in config.toml: a stage's options that already start with a section of
 /// the configuration (`poses.length_unit`) are not prefixed again with the stage's name; a
-/// null is an option left at its default.
-pub fn option_changes(
+/// null is an option left at its default. The sections are those of the configuration `C`.
+pub fn option_changes<C: Serialize + Default>(
     stage: Option<&str>,
     old: &serde_json::Value,
     new: &serde_json::Value,
@@ -795,7 +817,7 @@ pub fn option_changes(
     let (mut a, mut b) = (BTreeMap::new(), BTreeMap::new());
     flatten("", old, &mut a);
     flatten("", new, &mut b);
-    let sections: Vec<String> = match serde_json::to_value(Config::default()) {
+    let sections: Vec<String> = match serde_json::to_value(C::default()) {
         Ok(serde_json::Value::Object(m)) => m.keys().cloned().collect(),
         _ => Vec::new(),
     };

@@ -125,7 +125,7 @@ fn run(a: flags::RunArgs, ui: &Ui) -> anyhow::Result<()> {
     );
     if let Some(old) = &kept {
         let (o, n) = (serde_json::to_value(old)?, serde_json::to_value(&config)?);
-        for line in armcal::runner::option_changes(None, &o, &n) {
+        for line in armcal::runner::option_changes::<Config>(None, &o, &n) {
             tracing::info!("{line} from the work directory's");
         }
     } else if a.defaults && work.join(WORK_CONFIG).exists() {

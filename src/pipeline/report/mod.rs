@@ -71,6 +71,8 @@ fn view_notes(
 }
 
 impl Stage for ReportStage {
+    type Config = Config;
+    type Error = Error;
     fn name(&self) -> &'static str {
         "report"
     }
@@ -87,10 +89,10 @@ impl Stage for ReportStage {
     fn optional_upstream(&self) -> &'static [&'static str] {
         &["compare"]
     }
-    fn options(&self, _config: &Config) -> Result<serde_json::Value, crate::options::OptionsError> {
+    fn options(&self, _config: &Config) -> Result<serde_json::Value, Error> {
         Ok(serde_json::json!({}))
     }
-    fn run(&self, ctx: &mut StageContext) -> Result<serde_json::Value, Error> {
+    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
         let ws = ctx.ws;
         let poses: PosesArtifact = ws.read(&super::artifacts::POSES)?;
         let motion: MotionReport = ws.read(&super::artifacts::MOTION)?;
