@@ -28,17 +28,17 @@ pub enum Error {
     #[error("the robot motions cannot determine the calibration: {summary}")]
     DegenerateMotion { summary: String },
     #[error(transparent)]
-    Init(#[from] crate::pipeline::init::InitError),
+    Init(#[from] crate::projective::init::InitError),
     #[error(transparent)]
-    Projective(#[from] crate::pipeline::projective::ProjectiveError),
+    Projective(#[from] crate::projective::mapper::ProjectiveError),
     #[error(transparent)]
-    Upgrade(#[from] crate::pipeline::upgrade::UpgradeError),
+    Upgrade(#[from] crate::upgrade::UpgradeError),
     #[error(transparent)]
     Classical(#[from] crate::classical::ClassicalError),
     #[error(transparent)]
-    Calibrate(#[from] crate::pipeline::calibrate::CalibrateError),
+    Calibrate(#[from] crate::calibrate::CalibrateError),
     #[error(transparent)]
-    PoseScale(#[from] crate::pipeline::poses::PosesStageError),
+    PoseScale(#[from] crate::poses::PosesStageError),
 }
 
 impl Error {

@@ -12,6 +12,7 @@ use crate::Error;
 
 use super::matching::PairsArtifact;
 use super::tracks::load_tracks;
+pub use crate::projective::init::InitError;
 
 pub const INIT_FILE: &str = "init.json";
 pub const INIT_POINTS_FILE: &str = "init_points.npy";
@@ -35,23 +36,6 @@ pub struct InitArtifact {
     pub f_inliers: usize,
     pub points: usize,
     pub rms_px: f64,
-}
-
-#[derive(Debug, thiserror::Error)]
-pub enum InitError {
-    #[error("no verified image pair shares {need} tracks (best: {best}); {cause}")]
-    NoPair {
-        need: usize,
-        best: usize,
-        cause: String,
-    },
-    #[error("the initial pair {a} / {b} gives only {points} points (need {need}); the scene may be planar or the pair a pure rotation")]
-    TooFewPoints {
-        a: String,
-        b: String,
-        points: usize,
-        need: usize,
-    },
 }
 
 /// The stage's two-view reconstruction, as the mapper takes it.

@@ -9,7 +9,11 @@ use crate::geometry::rigid::serde_rigid;
 use crate::geometry::Rigid;
 use crate::imageio::list_images;
 use crate::options::Config;
+pub use crate::poses::PosesStageError;
 use crate::poses::{self, PoseFormat};
+use crate::poses::{
+    MAX_HAND_SPREAD_MM, MIN_HAND_SPREAD_MM, WARN_HAND_SPREAD_MM, WARN_MIN_HAND_SPREAD_MM,
+};
 use crate::runner::{hash_inputs, Stage, StageContext};
 use crate::Error;
 
@@ -66,25 +70,6 @@ pub fn load_frames(config: &Config) -> Result<PosesArtifact, Error> {
 pub struct PosesStage;
 
 pub const POSES_FILE: &str = "poses.json";
-
-/// Largest distance between two hand positions of a sequence, mm, beyond which the lengths are
-/// refused as read in the wrong unit (a robot arm's reach is a few metres; millimetres read as
-/// metres multiply it by 1000), and beyond which they are only unusual (a gantry).
-const MAX_HAND_SPREAD_MM: f64 = 20_000.0;
-const WARN_HAND_SPREAD_MM: f64 = 5_000.0;
-/// ... and the smallest: the method needs the camera to move by centimetres (metres read as
-/// millimetres divide the travel by 1000); below the warning bound only a macro setup moves
-/// so little.
-const MIN_HAND_SPREAD_MM: f64 = 2.0;
-const WARN_MIN_HAND_SPREAD_MM: f64 = 10.0;
-
-#[derive(Debug, thiserror::Error)]
-pub enum PosesStageError {
-    #[error("the hand positions spread over {spread_mm:.0} mm ({:.1} m); no robot arm's hand travels that far in a calibration sequence (limit {MAX_HAND_SPREAD_MM:.0} mm): the pose file's lengths are most likely millimetres read as metres; pass --length-unit mm", spread_mm / 1000.0)]
-    TooLarge { spread_mm: f64 },
-    #[error("the hand positions spread over only {spread_mm:.3} mm; the calibration needs the camera to move by centimetres (limit {MIN_HAND_SPREAD_MM} mm): the pose file's lengths are most likely metres read as millimetres; pass --length-unit m")]
-    TooSmall { spread_mm: f64 },
-}
 
 /// The largest distance between two hand positions, mm.
 pub fn hand_spread_mm(frames: &[Frame]) -> f64 {

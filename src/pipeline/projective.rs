@@ -20,6 +20,7 @@ pub use crate::projective::mapper::ProjectiveOptions;
 use super::features::FeaturesArtifact;
 use super::init::load_two_view;
 use super::tracks::load_tracks;
+pub use crate::projective::mapper::ProjectiveError;
 
 pub const PROJECTIVE_FILE: &str = "projective.json";
 pub const CAMERAS_FILE: &str = "cameras.npy";
@@ -89,25 +90,6 @@ pub fn load_reconstruction(
         })
         .collect();
     Ok((cams.collect(), pts))
-}
-
-#[derive(Debug, thiserror::Error)]
-pub enum ProjectiveError {
-    #[error("the scene is planar: with the lens distortion removed, a homography explains {share:.0}% of the matches of {a} / {b} (limit {limit:.0}%); a plane does not determine the structure: add objects off the plane")]
-    Planar {
-        a: String,
-        b: String,
-        share: f64,
-        limit: f64,
-    },
-    #[error("only {registered} of {total} views could be reconstructed from any of {tried} initial pairs; the views left out: {reasons}. Views need {need} points they share with the others: add views between them, or more texture")]
-    TooFewViews {
-        registered: usize,
-        total: usize,
-        tried: usize,
-        need: usize,
-        reasons: String,
-    },
 }
 
 pub struct ProjectiveStage;

@@ -19,6 +19,7 @@ use crate::Error;
 use super::poses::PosesArtifact;
 use super::projective::{load_reconstruction, ProjectiveArtifact};
 use super::tracks::load_tracks;
+pub use crate::upgrade::UpgradeError;
 
 pub const UPGRADE_FILE: &str = "upgrade.json";
 pub const POINTS_BASE_FILE: &str = "points_base.npy";
@@ -60,14 +61,6 @@ pub struct OutlierView {
     pub image: String,
     /// The view's RMS residual of eq. 6 when it was left out.
     pub equation_rms: f64,
-}
-
-#[derive(Debug, thiserror::Error)]
-pub enum UpgradeError {
-    #[error("the self-calibration equations (eq. 6) have no well-conditioned solution from any of the {starts} starts; give a focal length guess (--focal-guess PX) or a hand-eye rotation guess (upgrade.hand_eye_rotation_guess_deg in a --config file)")]
-    NoSolution { starts: usize },
-    #[error("the robot motions do not match the image motions: {finding}. Otherwise the images and poses may not be paired in the same order, the angle unit may be wrong (--angle-unit), or the scene may be nearly planar or the views too few with parallax")]
-    Inconsistent { finding: String },
 }
 
 /// Largest RMS of the (weighted, normalised) residuals of eq. 6 accepted: the residuals are

@@ -466,6 +466,26 @@ pub fn format_matrix_file(poses: &[Rigid]) -> String {
     s
 }
 
+/// Largest distance between two hand positions of a sequence, mm, beyond which the lengths are
+/// refused as read in the wrong unit (a robot arm's reach is a few metres; millimetres read as
+/// metres multiply it by 1000), and beyond which they are only unusual (a gantry).
+pub const MAX_HAND_SPREAD_MM: f64 = 20_000.0;
+pub const WARN_HAND_SPREAD_MM: f64 = 5_000.0;
+/// ... and the smallest: the method needs the camera to move by centimetres (metres read as
+/// millimetres divide the travel by 1000); below the warning bound only a macro setup moves
+/// so little.
+pub const MIN_HAND_SPREAD_MM: f64 = 2.0;
+pub const WARN_MIN_HAND_SPREAD_MM: f64 = 10.0;
+
+/// A pose file whose lengths are in the wrong unit, by the hand's travel.
+#[derive(Debug, thiserror::Error)]
+pub enum PosesStageError {
+    #[error("the hand positions spread over {spread_mm:.0} mm ({:.1} m); no robot arm's hand travels that far in a calibration sequence (limit {MAX_HAND_SPREAD_MM:.0} mm): the pose file's lengths are most likely millimetres read as metres; pass --length-unit mm", spread_mm / 1000.0)]
+    TooLarge { spread_mm: f64 },
+    #[error("the hand positions spread over only {spread_mm:.3} mm; the calibration needs the camera to move by centimetres (limit {MIN_HAND_SPREAD_MM} mm): the pose file's lengths are most likely metres read as millimetres; pass --length-unit m")]
+    TooSmall { spread_mm: f64 },
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -223,6 +223,24 @@ pub fn two_view(
     })
 }
 
+/// Why the two-view initialisation found no start.
+#[derive(Debug, thiserror::Error)]
+pub enum InitError {
+    #[error("no verified image pair shares {need} tracks (best: {best}); {cause}")]
+    NoPair {
+        need: usize,
+        best: usize,
+        cause: String,
+    },
+    #[error("the initial pair {a} / {b} gives only {points} points (need {need}); the scene may be planar or the pair a pure rotation")]
+    TooFewPoints {
+        a: String,
+        b: String,
+        points: usize,
+        need: usize,
+    },
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

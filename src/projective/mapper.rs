@@ -690,6 +690,26 @@ pub fn reconstruct(
     (best, attempts)
 }
 
+/// Why the projective reconstruction is refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ProjectiveError {
+    #[error("the scene is planar: with the lens distortion removed, a homography explains {share:.0}% of the matches of {a} / {b} (limit {limit:.0}%); a plane does not determine the structure: add objects off the plane")]
+    Planar {
+        a: String,
+        b: String,
+        share: f64,
+        limit: f64,
+    },
+    #[error("only {registered} of {total} views could be reconstructed from any of {tried} initial pairs; the views left out: {reasons}. Views need {need} points they share with the others: add views between them, or more texture")]
+    TooFewViews {
+        registered: usize,
+        total: usize,
+        tried: usize,
+        need: usize,
+        reasons: String,
+    },
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -804,6 +804,15 @@ pub fn decompose(
     Some((c, r, t))
 }
 
+/// Why the upgrade (eq. 6) is refused.
+#[derive(Debug, thiserror::Error)]
+pub enum UpgradeError {
+    #[error("the self-calibration equations (eq. 6) have no well-conditioned solution from any of the {starts} starts; give a focal length guess (--focal-guess PX) or a hand-eye rotation guess (upgrade.hand_eye_rotation_guess_deg in a --config file)")]
+    NoSolution { starts: usize },
+    #[error("the robot motions do not match the image motions: {finding}. Otherwise the images and poses may not be paired in the same order, the angle unit may be wrong (--angle-unit), or the scene may be nearly planar or the views too few with parallax")]
+    Inconsistent { finding: String },
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
