@@ -81,7 +81,7 @@ impl Stage for InitStage {
         "init"
     }
     fn upstream(&self) -> &'static [&'static str] {
-        &["match", "tracks"]
+        &["features", "match", "tracks"]
     }
     fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
         Ok(crate::options::to_json("init", &config.init)?)

@@ -287,7 +287,7 @@ impl Stage for UpgradeStage {
         "upgrade"
     }
     fn upstream(&self) -> &'static [&'static str] {
-        &["poses", "motion", "projective"]
+        &["poses", "motion", "tracks", "projective"]
     }
     fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
         Ok(crate::options::to_json("upgrade", &config.upgrade)?)

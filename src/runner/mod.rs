@@ -51,6 +51,12 @@ pub enum RunnerError {
     },
     #[error("unknown stage `{0}`")]
     UnknownStage(String),
+    #[error("stage `{reader}` read {stage}/{file} without declaring stage `{stage}` upstream (an error of armcal's: its cache key would miss that input)")]
+    UndeclaredRead {
+        reader: String,
+        stage: String,
+        file: String,
+    },
     #[error("the work directory {dir} is in use by another armcal process ({holder}); wait for it to finish, or give another --work")]
     Locked { dir: PathBuf, holder: String },
     #[error("the work directory {dir} is a file, not a folder; give --work a folder (it is created where missing)")]
@@ -198,11 +204,19 @@ impl Status {
 #[derive(Debug, Clone)]
 pub struct Workspace {
     pub root: PathBuf,
+    /// In the view a running stage reads through (`StageContext::ws`): its name and the stages
+    /// it declares ([`Stage::upstream`] and [`Stage::optional_upstream`]), whose artifacts alone
+    /// (and its own) it may read, so that a stage cannot depend on an artifact its cache key
+    /// does not hold. `None`: every artifact reads.
+    reading: Option<(String, Vec<String>)>,
 }
 
 impl Workspace {
     pub fn new(root: impl Into<PathBuf>) -> Self {
-        Workspace { root: root.into() }
+        Workspace {
+            root: root.into(),
+            reading: Default::default(),
+        }
     }
 
     /// Takes the work directory's lock, or says who holds it.
@@ -340,6 +354,15 @@ impl Workspace {
 
     /// Reads an artifact of a done stage, checking it against its manifest hash.
     pub fn read_artifact(&self, stage: &str, file: &str) -> Result<Vec<u8>, RunnerError> {
+        if let Some((reader, declared)) = &self.reading {
+            if stage != reader && !declared.iter().any(|d| d == stage) {
+                return Err(RunnerError::UndeclaredRead {
+                    reader: reader.clone(),
+                    stage: stage.into(),
+                    file: file.into(),
+                });
+            }
+        }
         let path = self.artifact_path(stage, file);
         let manifest = self
             .manifest(stage)
@@ -585,8 +608,22 @@ impl Workspace {
             .and_then(|v| v.parse::<u64>().ok())
             .map(Duration::from_millis);
         let start = Instant::now();
+        // The stage reads through a view of the work directory that holds it to what it
+        // declares.
+        let view = Workspace {
+            root: self.root.clone(),
+            reading: Some((
+                name.to_string(),
+                stage
+                    .upstream()
+                    .iter()
+                    .chain(stage.optional_upstream())
+                    .map(|s| s.to_string())
+                    .collect(),
+            )),
+        };
         let mut ctx = StageContext {
-            ws: self,
+            ws: &view,
             config,
             dir: dir.clone(),
             outputs: Mutex::new(BTreeMap::new()),
@@ -894,4 +931,74 @@ pub fn hash_inputs(
                 .map_err(|source| RunnerError::Hash { path, source })
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A stage that writes `value.json` and, where `reads` is given, first reads that stage's
+    /// `value.json`.
+    struct Toy {
+        name: &'static str,
+        upstream: &'static [&'static str],
+        reads: Option<&'static str>,
+    }
+
+    impl Stage for Toy {
+        type Config = ();
+        type Error = RunnerError;
+        fn name(&self) -> &'static str {
+            self.name
+        }
+        fn upstream(&self) -> &'static [&'static str] {
+            self.upstream
+        }
+        fn options(&self, _config: &()) -> Result<serde_json::Value, RunnerError> {
+            Ok(serde_json::json!({}))
+        }
+        fn run(&self, ctx: &mut StageContext<'_, ()>) -> Result<serde_json::Value, RunnerError> {
+            if let Some(up) = self.reads {
+                let _: u32 = ctx.ws.read_json(up, "value.json")?;
+            }
+            ctx.write_json("value.json", &1u32)?;
+            Ok(serde_json::json!({}))
+        }
+    }
+
+    #[test]
+    fn a_stage_reads_only_what_it_declares() {
+        let dir = tempfile::tempdir().expect("a temporary folder");
+        let ws = Workspace::new(dir.path());
+        let first = Toy {
+            name: "first",
+            upstream: &[],
+            reads: None,
+        };
+        ws.execute(&first, &()).expect("the first stage runs");
+        let declared = Toy {
+            name: "declared",
+            upstream: &["first"],
+            reads: Some("first"),
+        };
+        ws.execute(&declared, &())
+            .expect("a declared read is allowed");
+        let undeclared = Toy {
+            name: "undeclared",
+            upstream: &[],
+            reads: Some("first"),
+        };
+        let e = ws
+            .execute(&undeclared, &())
+            .expect_err("an undeclared read fails");
+        assert_eq!(
+            e.to_string(),
+            "stage `undeclared` read first/value.json without declaring stage `first` upstream (an error of armcal's: its cache key would miss that input)"
+        );
+        // Outside a stage's run (a report, a status), every artifact reads.
+        let v: u32 = ws
+            .read_json("first", "value.json")
+            .expect("read outside a run");
+        assert_eq!(v, 1);
+    }
 }
