@@ -894,10 +894,8 @@ fn fit_damped(
         v.iter().filter(|b| **b).count()
     };
     let noise = estimate_noise(&fit, model, o, seen, s, &mut lambda);
-    let mut report = fit_report(&fit, model, views, seen, &noise);
-    report.iterations = it1 + it2 + noise.iterations;
-    report.removed_observations = removed;
-    report
+    let iterations = it1 + it2 + noise.iterations;
+    fit_report(&fit, model, (views, seen), &noise, iterations, removed)
 }
 
 /// The squared reprojection error of `ob` under `model`, px^2 (`None`: behind the camera).
@@ -1115,14 +1113,15 @@ fn estimate_noise(
 
 /// The fit's report: RMS overall and per view, the standard deviations (the inverse of the
 /// reduced normal matrix scaled by the reduced chi-square), the hand-eye covariance, the pose
-/// corrections and the noise levels. The iterations and removed observations are the
-/// caller's to fill in.
+/// corrections and the noise levels, with the fit's `iterations` and the observations it
+/// `removed`. `seen`: the points the kept observations see.
 fn fit_report(
     fit: &FinalFit,
     model: &MetricModel,
-    views: usize,
-    seen: usize,
+    (views, seen): (usize, usize),
     noise: &NoiseEstimate,
+    iterations: usize,
+    removed: usize,
 ) -> FitReport {
     let (obs, hand_from_base, free) = (fit.obs, fit.hand_from_base, fit.free);
     let o = &noise.options;
@@ -1182,9 +1181,9 @@ fn fit_report(
             .iter()
             .map(|(s, c)| (*c > 0).then(|| (s / *c as f64).sqrt()))
             .collect(),
-        iterations: 0,
+        iterations,
         observations: obs.len(),
-        removed_observations: 0,
+        removed_observations: removed,
         std_dev,
         sigma_scale: scale2.sqrt(),
         pose_corrections_deg_mm: model

@@ -419,9 +419,8 @@ pub fn adjust_with(
     let adjustment = Adjustment {
         plan: Plan::new(problem, state.points.len(), o),
         profile: Cell::new(BundleProfile::default()),
-        first_rms: Cell::new(0.0),
+        first_rms: Cell::new(None),
         last_rms: Cell::new(0.0),
-        evaluated: Cell::new(false),
     };
     let options = crate::optim::Options {
         max_iterations: o.max_iterations,
@@ -436,21 +435,17 @@ pub fn adjust_with(
         count_refused: true,
     };
     let mut iterations = Vec::new();
-    let mut initial_rms = None;
-    let mut final_rms = 0.0;
+    // The RMS of the last accepted state (none yet: the start's).
+    let mut accepted_rms = None;
     let (state, result, _) = crate::optim::minimise(&adjustment, state, &options, &mut |t| {
-        let initial = *initial_rms.get_or_insert(adjustment.first_rms.get());
-        if iterations.is_empty() {
-            final_rms = initial;
-        }
         let accepted = t.outcome == Outcome::Accepted;
         if accepted {
-            final_rms = adjustment.last_rms.get();
-            tracing::debug!(target: "armcal::bundle", cost = t.cost, rms_px = final_rms, lambda = t.lambda, "projective bundle adjustment step");
+            accepted_rms = Some(adjustment.last_rms.get());
+            tracing::debug!(target: "armcal::bundle", cost = t.cost, rms_px = adjustment.last_rms.get(), lambda = t.lambda, "projective bundle adjustment step");
         }
         iterations.push(Iteration {
             cost: t.cost,
-            rms_px: final_rms,
+            rms_px: accepted_rms.or(adjustment.first_rms.get()).unwrap_or(0.0),
             lambda: t.lambda,
             accepted,
         });
@@ -458,14 +453,10 @@ pub fn adjust_with(
             on_step(last);
         }
     });
-    let initial_rms_px = adjustment.first_rms.get();
+    let initial_rms_px = adjustment.first_rms.get().unwrap_or(0.0);
     let report = BundleReport {
         initial_rms_px,
-        final_rms_px: if iterations.is_empty() {
-            initial_rms_px
-        } else {
-            final_rms
-        },
+        final_rms_px: accepted_rms.unwrap_or(initial_rms_px),
         iterations,
         termination: match result.termination {
             Termination::Converged => "relative cost decrease below tolerance",
@@ -562,9 +553,8 @@ struct Plan<'a> {
 struct Adjustment<'a> {
     plan: Plan<'a>,
     profile: Cell<BundleProfile>,
-    first_rms: Cell<f64>,
+    first_rms: Cell<Option<f64>>,
     last_rms: Cell<f64>,
-    evaluated: Cell<bool>,
 }
 
 impl<'a> Plan<'a> {
@@ -713,8 +703,8 @@ impl crate::optim::Problem for Adjustment<'_> {
             (&state.cams, &state.points, &state.distortion),
             plan.o,
         );
-        if !self.evaluated.replace(true) {
-            self.first_rms.set(rms);
+        if self.first_rms.get().is_none() {
+            self.first_rms.set(Some(rms));
         }
         self.last_rms.set(rms);
         self.time(|p| &mut p.cost, t);
