@@ -10,7 +10,7 @@ use opencv::prelude::*;
 use crate::draw::{circle, cross, line, to_rgb, CYAN, GREEN, RED, YELLOW};
 use crate::features::{decode_gray, FeatureError};
 use crate::matching::descriptors::{match_brute_force, Descriptors, RatioTest};
-use crate::runner::{RunnerError, Workspace};
+use crate::runner::{RunnerError, Workspace, DRAW_FOLDER};
 use crate::Error;
 
 use super::features::FeaturesArtifact;
@@ -88,7 +88,7 @@ pub fn draw_features(ws: &Workspace) -> Result<Vec<PathBuf>, Error> {
         }
         let path = ws
             .stage_dir("features")
-            .join("draw")
+            .join(DRAW_FOLDER)
             .join(format!("{}.png", e.image));
         save(&img, &path)?;
         out.push(path);
@@ -140,10 +140,10 @@ pub fn draw_match(ws: &Workspace, a: &str, b: &str, ratio: RatioTest) -> Result<
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_default()
     };
-    let path = ws
-        .stage_dir("match")
-        .join("draw")
-        .join(format!("{}__{}.png", stem(ia), stem(ib)));
+    let path =
+        ws.stage_dir("match")
+            .join(DRAW_FOLDER)
+            .join(format!("{}__{}.png", stem(ia), stem(ib)));
     save(&img, &path)?;
     Ok(path)
 }
@@ -157,7 +157,7 @@ pub fn draw_tracks(ws: &Workspace) -> Result<Vec<PathBuf>, Error> {
         .map(|i| gray_image(&poses, i))
         .collect::<Result<_, _>>()?;
     let mut out = Vec::new();
-    let dir = ws.stage_dir("tracks").join("draw");
+    let dir = ws.stage_dir("tracks").join(DRAW_FOLDER);
     for (i, (g, w, h)) in grays.iter().enumerate() {
         let mut img = to_rgb(g, *w, *h);
         for t in &tracks {

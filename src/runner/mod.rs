@@ -77,6 +77,9 @@ pub const LOCK_FILE: &str = ".armcal.lock";
 /// process id), rewritten when it fails ("failed", with the error), removed once its manifest is
 /// written. `status` reads it to tell a running stage from an interrupted or a failed one.
 pub const RUN_RECORD: &str = "run.json";
+/// The sub-folder of a stage folder that holds what is drawn from the stage's artifacts on
+/// request (not an artifact: the runner neither hashes nor removes it).
+pub const DRAW_FOLDER: &str = "draw";
 
 /// What [`RUN_RECORD`] holds.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -699,21 +702,33 @@ impl Workspace {
     }
 }
 
-/// Deletes files of a stage folder that the last run did not write (artifacts of an older
-/// run with other options), keeping the manifest and sub-folders (drawings).
+/// Deletes files of a stage folder, at any depth, that the last run did not write: artifacts of
+/// an older run with other options, and the temporary file of a write a kill interrupted. The
+/// manifest, the run record and the [`DRAW_FOLDER`] stay; folders left empty go.
 fn remove_leftovers(dir: &Path, outputs: &BTreeMap<String, String>) {
-    if let Ok(entries) = std::fs::read_dir(dir) {
+    fn walk(dir: &Path, prefix: &str, outputs: &BTreeMap<String, String>) {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return;
+        };
         for e in entries.flatten() {
             let name = e.file_name().to_string_lossy().into_owned();
-            if e.path().is_file()
-                && name != MANIFEST
-                && name != RUN_RECORD
-                && !outputs.contains_key(&name)
+            let key = format!("{prefix}{name}");
+            let path = e.path();
+            if path.is_dir() {
+                if prefix.is_empty() && name == DRAW_FOLDER {
+                    continue;
+                }
+                walk(&path, &format!("{key}/"), outputs);
+                // Fails, as it should, where the folder still holds an output.
+                let _ = std::fs::remove_dir(&path);
+            } else if !(prefix.is_empty() && (name == MANIFEST || name == RUN_RECORD))
+                && !outputs.contains_key(&key)
             {
-                let _ = std::fs::remove_file(e.path());
+                let _ = std::fs::remove_file(&path);
             }
         }
     }
+    walk(dir, "", outputs);
 }
 
 /// A stage's JSON artifact as a typed handle: the stage that writes it, its file, and the
@@ -1000,5 +1015,47 @@ mod tests {
             .read_json("first", "value.json")
             .expect("read outside a run");
         assert_eq!(v, 1);
+    }
+
+    #[test]
+    fn leftovers_go_at_any_depth_and_drawings_stay() {
+        let dir = tempfile::tempdir().expect("a temporary folder");
+        let stage = dir.path();
+        let files = [
+            "out.json",
+            "sub/kept.txt",
+            "sub/.kept.txt.tmp77",
+            "old/stale.txt",
+            "stale.npy",
+            MANIFEST,
+            RUN_RECORD,
+            "draw/image00.png.png",
+        ];
+        for f in files {
+            let p = stage.join(f);
+            std::fs::create_dir_all(p.parent().expect("a parent")).expect("create folder");
+            std::fs::write(&p, b"x").expect("write");
+        }
+        let outputs: BTreeMap<String, String> = ["out.json", "sub/kept.txt"]
+            .iter()
+            .map(|k| (k.to_string(), String::new()))
+            .collect();
+        remove_leftovers(stage, &outputs);
+        let left: Vec<&str> = files
+            .iter()
+            .copied()
+            .filter(|f| stage.join(f).exists())
+            .collect();
+        assert_eq!(
+            left,
+            [
+                "out.json",
+                "sub/kept.txt",
+                MANIFEST,
+                RUN_RECORD,
+                "draw/image00.png.png"
+            ]
+        );
+        assert!(!stage.join("old").exists(), "an emptied folder goes");
     }
 }

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use armcal::options::Config;
 use armcal::pipeline::{self, RunRequest};
-use armcal::runner::{Status, Workspace};
+use armcal::runner::{RunRecord, Status, Workspace, RUN_RECORD};
 
 fn config(images: &Path, poses: &Path) -> Config {
     let mut c = Config::default();
@@ -392,8 +392,9 @@ fn ten_sigkills_at_seeded_random_moments_resume_to_identical_artifacts() {
     let whole = start.elapsed();
     // Ten kills at seeded random moments across the stages: each picks a stage and a moment
     // inside it (a fraction of the stage's time in the reference run), in pipeline order; the
-    // resumed run is killed that long after the stage has started (its upstream manifests
-    // exist).
+    // resumed run is killed that long after this very process has started the stage (its run
+    // record names the child's pid; the next stage that runs where that one is complete), so a
+    // loaded machine delays the kill rather than moving it to another stage.
     let stages = run_stages();
     let durations: Vec<f64> = stages
         .iter()
@@ -409,16 +410,27 @@ fn ten_sigkills_at_seeded_random_moments_resume_to_identical_artifacts() {
     let mut stages_hit = std::collections::BTreeSet::new();
     for (stage, fraction) in kills {
         let mut child = run(&work).spawn().unwrap();
-        let started = Instant::now();
-        while stages[..stage]
-            .iter()
-            .any(|s| !work.join(s).join("manifest.json").exists())
+        let (started, pid) = (Instant::now(), child.id());
+        // The stage this process is in, at or after the aimed one (a stage already complete
+        // is skipped, so the kill lands in the next one that runs).
+        let running = || {
+            (stage..stages.len()).find(|&s| {
+                std::fs::read(work.join(stages[s]).join(RUN_RECORD))
+                    .ok()
+                    .and_then(|b| serde_json::from_slice::<RunRecord>(&b).ok())
+                    .is_some_and(|r| r.pid == pid && r.state == "running")
+            })
+        };
+        let mut entered = None;
+        while entered.is_none()
             && child.try_wait().unwrap().is_none()
-            && started.elapsed() < whole * 3
+            && started.elapsed() < (whole * 10).max(Duration::from_secs(60))
         {
-            std::thread::sleep(Duration::from_millis(2));
+            std::thread::sleep(Duration::from_millis(1));
+            entered = running();
         }
-        std::thread::sleep(Duration::from_secs_f64(fraction * durations[stage]));
+        let aimed = entered.unwrap_or(stage);
+        std::thread::sleep(Duration::from_secs_f64(fraction * durations[aimed]));
         match child.try_wait().unwrap() {
             Some(status) => {
                 assert!(status.success());

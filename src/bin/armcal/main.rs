@@ -281,7 +281,9 @@ fn features(a: flags::FeaturesArgs, ui: &Ui) -> anyhow::Result<()> {
         tracing::info!(
             "[features] drew {} overlays into {}",
             files.len(),
-            ws.stage_dir("features").join("draw").display()
+            ws.stage_dir("features")
+                .join(armcal::runner::DRAW_FOLDER)
+                .display()
         );
     }
     Ok(())
@@ -310,7 +312,9 @@ fn tracks(a: flags::FeaturesArgs, ui: &Ui) -> anyhow::Result<()> {
         tracing::info!(
             "[tracks] drew {} overlays and the longest tracks' patches into {}",
             files.len() - 1,
-            ws.stage_dir("tracks").join("draw").display()
+            ws.stage_dir("tracks")
+                .join(armcal::runner::DRAW_FOLDER)
+                .display()
         );
     }
     Ok(())
