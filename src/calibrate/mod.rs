@@ -389,8 +389,38 @@ fn priors(o: &CalibrateOptions) -> Option<[f64; 6]> {
 struct Lin {
     r: [f64; 2],
     /// (parameter index, d residual / d parameter), weighted.
-    j: Vec<(usize, [f64; 2])>,
+    j: JacobianRow,
     jp: SMatrix<f64, 2, 3>,
+}
+
+/// The entries of one observation's Jacobian over the globals and its view's pose correction,
+/// in place (at most GLOBALS + 6; a linearisation holds one per observation, so a heap
+/// allocation each would cost more than the entries).
+#[derive(Clone, Copy)]
+struct JacobianRow {
+    len: usize,
+    entries: [(usize, [f64; 2]); GLOBALS + 6],
+}
+
+impl JacobianRow {
+    fn new() -> Self {
+        JacobianRow {
+            len: 0,
+            entries: [(0, [0.0; 2]); GLOBALS + 6],
+        }
+    }
+
+    fn push(&mut self, entry: (usize, [f64; 2])) {
+        self.entries[self.len] = entry;
+        self.len += 1;
+    }
+}
+
+impl std::ops::Deref for JacobianRow {
+    type Target = [(usize, [f64; 2])];
+    fn deref(&self) -> &Self::Target {
+        &self.entries[..self.len]
+    }
 }
 
 /// The weighted residuals and their Jacobians at the current model, one per observation
@@ -439,7 +469,7 @@ fn linearise(
             let dpx_dp = pr.d_pixel_d_point * w;
             let (xn, yn) = (n.x, n.y);
             let r2 = xn * xn + yn * yn;
-            let mut j = Vec::with_capacity(g + if poses { 6 } else { 0 });
+            let mut j = JacobianRow::new();
             let ry = rx * y.coords;
             for (a, &k) in free.iter().enumerate() {
                 // d pixel / d parameter k, weighted.
@@ -666,16 +696,7 @@ impl crate::optim::Problem for MetricProblem<'_> {
             self.w,
             self.ow,
         );
-        let mut u = DMatrix::<f64>::zeros(np, np);
-        let mut gg = DVector::<f64>::zeros(np);
-        for l in lin.iter().flatten() {
-            for &(a, ja) in &l.j {
-                gg[a] += ja[0] * l.r[0] + ja[1] * l.r[1];
-                for &(b, jb) in &l.j {
-                    u[(a, b)] += ja[0] * jb[0] + ja[1] * jb[1];
-                }
-            }
-        }
+        let (mut u, mut gg) = accumulate_normal(&lin, self.obs, g, np);
         if let Some(sd) = self.prior {
             for (v, corr) in model.pose_corrections.iter().enumerate() {
                 for k in 0..6 {
@@ -690,23 +711,41 @@ impl crate::optim::Problem for MetricProblem<'_> {
             .into_par_iter()
             .map(|j| {
                 let mut v = Matrix3::zeros();
-                let mut wmap: std::collections::BTreeMap<usize, nalgebra::RowVector3<f64>> =
-                    std::collections::BTreeMap::new();
+                // W_j's rows: the globals' at 0..g, then six per view of the point in the
+                // order met, each summed in the observations' order.
+                let mut rows: Vec<(usize, nalgebra::RowVector3<f64>)> =
+                    (0..g).map(|a| (a, nalgebra::RowVector3::zeros())).collect();
                 let mut gp = Vector3::zeros();
                 for &k in &self.by_point[j] {
                     let Some(l) = &lin[k] else { continue };
                     v += l.jp.transpose() * l.jp;
                     gp += l.jp.transpose() * nalgebra::Vector2::new(l.r[0], l.r[1]);
-                    for &(a, ja) in &l.j {
+                    for &(a, ja) in l.j.iter() {
                         let row = nalgebra::RowVector3::new(
                             ja[0] * l.jp[(0, 0)] + ja[1] * l.jp[(1, 0)],
                             ja[0] * l.jp[(0, 1)] + ja[1] * l.jp[(1, 1)],
                             ja[0] * l.jp[(0, 2)] + ja[1] * l.jp[(1, 2)],
                         );
-                        *wmap.entry(a).or_insert_with(nalgebra::RowVector3::zeros) += row;
+                        let at = if a < g {
+                            a
+                        } else {
+                            let group = g + 6 * ((a - g) / 6);
+                            match rows[g..].iter().step_by(6).position(|e| e.0 == group) {
+                                Some(i) => g + 6 * i + (a - group),
+                                None => {
+                                    rows.extend(
+                                        (group..group + 6)
+                                            .map(|b| (b, nalgebra::RowVector3::zeros())),
+                                    );
+                                    rows.len() - 6 + (a - group)
+                                }
+                            }
+                        };
+                        rows[at].1 += row;
                     }
                 }
-                (v.trace() > 0.0).then(|| (v, wmap.into_iter().collect(), gp))
+                rows[g..].sort_by_key(|e| e.0);
+                (v.trace() > 0.0).then_some((v, rows, gp))
             })
             .collect();
         MetricNormal { u, gg, blocks }
@@ -766,6 +805,90 @@ impl crate::optim::Problem for MetricProblem<'_> {
     }
 }
 
+/// U = sum J^T J and g = sum J^T r over the globals and pose corrections. An observation's
+/// row has the g globals and its own view's six pose entries, so U is the globals' block, one
+/// globals-by-pose and one pose block per view, and zeros: the globals' block is summed over
+/// every observation while each view's blocks are summed over its own in parallel, every entry
+/// in the observations' order (the sums of the dense serial loop, bit for bit).
+fn accumulate_normal(
+    lin: &[Option<Lin>],
+    obs: &[MetricObs],
+    g: usize,
+    np: usize,
+) -> (DMatrix<f64>, DVector<f64>) {
+    let views = np.saturating_sub(g) / 6;
+    let mut by_view: Vec<Vec<usize>> = vec![Vec::new(); views];
+    for (k, ob) in obs.iter().enumerate() {
+        if let Some(v) = by_view.get_mut(ob.view) {
+            v.push(k);
+        }
+    }
+    let globals = || {
+        let (mut m, mut r) = (vec![0.0; g * g], vec![0.0; g]);
+        for l in lin.iter().flatten() {
+            let j = &l.j[..g];
+            // The upper triangle (the lower one holds the same sums, commuted).
+            for (at, &(a, ja)) in j.iter().enumerate() {
+                r[a] += ja[0] * l.r[0] + ja[1] * l.r[1];
+                let row = &mut m[a * g..(a + 1) * g];
+                for &(b, jb) in &j[at..] {
+                    row[b] += ja[0] * jb[0] + ja[1] * jb[1];
+                }
+            }
+        }
+        (m, r)
+    };
+    // Per view: its six pose rows over the globals and over its own six, and their g.
+    let per_view = || -> Vec<(Vec<f64>, [[f64; 6]; 6], [f64; 6])> {
+        by_view
+            .par_iter()
+            .enumerate()
+            .map(|(_, members)| {
+                let (mut pg, mut pp, mut r) = (vec![0.0; 6 * g], [[0.0; 6]; 6], [0.0; 6]);
+                for &k in members {
+                    let Some(l) = &lin[k] else { continue };
+                    let (jg, jv) = l.j.split_at(g);
+                    for (i, &(_, ja)) in jv.iter().enumerate() {
+                        r[i] += ja[0] * l.r[0] + ja[1] * l.r[1];
+                        for (x, &(_, jb)) in pg[i * g..(i + 1) * g].iter_mut().zip(jg) {
+                            *x += ja[0] * jb[0] + ja[1] * jb[1];
+                        }
+                        for (x, &(_, jb)) in pp[i].iter_mut().zip(jv) {
+                            *x += ja[0] * jb[0] + ja[1] * jb[1];
+                        }
+                    }
+                }
+                (pg, pp, r)
+            })
+            .collect()
+    };
+    let ((m, r), blocks) = rayon::join(globals, per_view);
+    let mut u = DMatrix::<f64>::zeros(np, np);
+    let mut gg = DVector::<f64>::zeros(np);
+    for a in 0..g {
+        gg[a] = r[a];
+        for b in a..g {
+            u[(a, b)] = m[a * g + b];
+            u[(b, a)] = m[a * g + b];
+        }
+    }
+    for (v, (pg, pp, r)) in blocks.into_iter().enumerate() {
+        let base = g + 6 * v;
+        for i in 0..6 {
+            gg[base + i] = r[i];
+            for b in 0..g {
+                // u[(b, a)] sums the same products, commuted: the same values.
+                u[(base + i, b)] = pg[i * g + b];
+                u[(b, base + i)] = pg[i * g + b];
+            }
+            for c in 0..6 {
+                u[(base + i, base + c)] = pp[i][c];
+            }
+        }
+    }
+    (u, gg)
+}
+
 /// Per point j of the metric fit: V_j = J_j^T J_j (3x3), the sparse W_j (parameter index ->
 /// the 1x3 row of J_params^T J_j) and g_j = J_j^T r.
 type PointBlock = (
@@ -818,11 +941,13 @@ fn reduce_points(
                 let (Some((_, wrows, gp)), Some(vi)) = (b, vi) else {
                     continue;
                 };
-                for (a, wa) in wrows {
+                // The rows are sorted by parameter, so the pairs from one on fill the upper
+                // triangle (the complement is symmetric; mirrored once at the end).
+                for (at, (a, wa)) in wrows.iter().enumerate() {
                     let e = wa * vi;
                     r[*a] += (e * gp)[0];
                     let mut column = mt.column_mut(*a);
-                    for (b2, wb) in wrows {
+                    for (b2, wb) in &wrows[at..] {
                         column[*b2] += e.dot(wb);
                     }
                 }
@@ -836,6 +961,7 @@ fn reduce_points(
         m += pm;
         r += pr;
     }
+    m.fill_lower_triangle_with_upper_triangle();
     (m, r, vinvs)
 }
 
@@ -1145,7 +1271,7 @@ fn fit_report(
     let scale2 = chi2 / dof as f64;
     let mut std_dev = vec![0.0; GLOBALS];
     let mut hand_eye_covariance = None;
-    if let Some(inv) = noise.normal.clone().try_inverse() {
+    if let Some(inv) = spd_inverse(&noise.normal) {
         for (a, &k) in free.iter().enumerate() {
             std_dev[k] = (inv[(a, a)].max(0.0) * scale2).sqrt();
         }
@@ -1225,7 +1351,7 @@ fn variance_factors(
     s: &DMatrix<f64>,
 ) -> Option<VarianceFactors> {
     let sd = priors(o)?;
-    let inv = s.clone().try_inverse()?;
+    let inv = spd_inverse(s)?;
     let nv = model.pose_corrections.len();
     let (mut tr, mut omega) = ([0.0; 2], [0.0; 2]);
     for (v, c) in model.pose_corrections.iter().enumerate() {
@@ -1257,6 +1383,15 @@ fn variance_factors(
         ],
         redundancy_share: [r_img / (2 * n) as f64, r_rot / n_prior, r_tr / n_prior],
     })
+}
+
+/// The inverse of a reduced normal matrix (symmetric, positive definite under the pose
+/// prior) by its Cholesky factor, a third of LU's work; LU where the factor does not exist.
+fn spd_inverse(m: &DMatrix<f64>) -> Option<DMatrix<f64>> {
+    match m.clone().cholesky() {
+        Some(c) => Some(c.inverse()),
+        None => m.clone().try_inverse(),
+    }
 }
 
 /// What [`variance_factors`] finds: per group (image, pose rotation, pose translation) the
@@ -1735,7 +1870,7 @@ mod tests {
                 let h = *h;
                 let p = predict(&cam, &x, &h, &q)?;
                 let r = [(p[0] - o.x[0]) * w, (p[1] - o.x[1]) * w];
-                let mut j = Vec::with_capacity(g + 6);
+                let mut j = JacobianRow::new();
                 for (a, &k) in free.iter().enumerate() {
                     let [(c1, x1), (c2, x2)] = &globals[a];
                     let (u, v) = (predict(c1, x1, &h, &q)?, predict(c2, x2, &h, &q)?);
@@ -1815,7 +1950,7 @@ mod tests {
                 assert!((la.r[c] - lb.r[c]).abs() < 1e-9, "{:?} {:?}", la.r, lb.r);
             }
             assert_eq!(la.j.len(), lb.j.len());
-            for ((ia, ja), (ib, jb)) in la.j.iter().zip(&lb.j) {
+            for ((ia, ja), (ib, jb)) in la.j.iter().zip(lb.j.iter()) {
                 assert_eq!(ia, ib);
                 for c in 0..2 {
                     let scale = jb[c].abs().max(1.0);
