@@ -667,7 +667,12 @@ impl<'a> Plan<'a> {
             jfull[(1, 4 + c)] = s[c] / h.z;
             jfull[(1, 8 + c)] = -v * s[c] / h.z;
         }
-        let jc = jfull * bases.0[ob.cam];
+        // A camera held still needs no Jacobian (nor its tangent basis, left zero).
+        let jc = if self.slot[ob.cam] == usize::MAX {
+            SMatrix::<f64, 2, 11>::zeros()
+        } else {
+            jfull * bases.0[ob.cam]
+        };
         let mut js = SMatrix::<f64, 2, 4>::zeros();
         for c in 0..4 {
             js[(0, c)] = (p[(0, c)] - u * p[(2, c)]) / h.z;
@@ -715,10 +720,15 @@ impl crate::optim::Problem for Adjustment<'_> {
         let plan = &self.plan;
         let t = Instant::now();
         let (ncam, npt, nk) = (state.cams.len(), state.points.len(), plan.nk);
+        // Bases of the free cameras only: a camera held still is never stepped.
         let cam_bases: Vec<SMatrix<f64, 12, 11>> = state
             .cams
             .iter()
-            .map(|p| {
+            .zip(&plan.slot)
+            .map(|(p, &slot)| {
+                if slot == usize::MAX {
+                    return SMatrix::zeros();
+                }
                 tangent_basis::<12, 11>(&SVector::<f64, 12>::from_row_slice(
                     p.transpose().as_slice(),
                 ))
@@ -762,19 +772,23 @@ impl crate::optim::Problem for Adjustment<'_> {
                         t.v += jpw * l.jp;
                         t.g += jpw * r;
                         let c = plan.obs[k].cam;
-                        let jcw = l.jc.transpose() * l.w;
-                        if plan.slot[c] != usize::MAX {
+                        // Terms of a camera held still would never be read.
+                        let free_cam = plan.slot[c] != usize::MAX;
+                        if free_cam {
+                            let jcw = l.jc.transpose() * l.w;
                             t.rows.push((plan.slot[c], jcw * l.jp));
+                            let ct = &mut cams[c];
+                            ct.u += jcw * l.jc;
+                            ct.g += jcw * r;
                         }
-                        let ct = &mut cams[c];
-                        ct.u += jcw * l.jc;
-                        ct.g += jcw * r;
                         if nk > 0 {
                             let jkw = l.jk.transpose() * l.w;
                             t.wg += jkw * l.jp;
                             kk += jkw * l.jk;
                             gk += jkw * r;
-                            ct.uk += jkw * l.jc;
+                            if free_cam {
+                                cams[c].uk += jkw * l.jc;
+                            }
                         }
                     }
                     pts.push(t);
