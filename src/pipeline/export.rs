@@ -16,6 +16,7 @@
 //! exported.
 
 use nalgebra::Point3;
+use rayon::prelude::*;
 
 use crate::geometry::Rigid;
 use crate::options::Config;
@@ -84,26 +85,32 @@ impl<'a> ExportedPoints<'a> {
             err_sum[o.point].0 += o.residual[0].powi(2) + o.residual[1].powi(2);
             err_sum[o.point].1 += 1;
         }
-        // Grey levels at the observations, image by image (one decoded image at a time).
+        // Grey levels at the observations, image by image in parallel (one decoded image per
+        // thread at a time; integer sums, so the order does not matter).
         let mut grey = vec![(0u64, 0u64); n];
         let mut by_image: Vec<Vec<&FittedObs>> = vec![Vec::new(); poses.frames.len()];
         for o in obs {
             by_image[o.image].push(o);
         }
-        for (i, list) in by_image.iter().enumerate() {
-            if list.is_empty() {
-                continue;
-            }
-            let path = poses.images_dir.join(&poses.frames[i].image);
-            let Ok(img) = image::open(&path).map(|d| d.to_luma8()) else {
-                continue;
-            };
-            for o in list {
-                if let Some(g) = grey_at(&img, o.x) {
-                    grey[o.point].0 += g as u64;
-                    grey[o.point].1 += 1;
+        let levels: Vec<Vec<(usize, u8)>> = by_image
+            .par_iter()
+            .enumerate()
+            .map(|(i, list)| {
+                if list.is_empty() {
+                    return Vec::new();
                 }
-            }
+                let path = poses.images_dir.join(&poses.frames[i].image);
+                let Ok(img) = image::open(&path).map(|d| d.to_luma8()) else {
+                    return Vec::new();
+                };
+                list.iter()
+                    .filter_map(|o| grey_at(&img, o.x).map(|g| (o.point, g)))
+                    .collect()
+            })
+            .collect();
+        for (point, g) in levels.into_iter().flatten() {
+            grey[point].0 += g as u64;
+            grey[point].1 += 1;
         }
         let kept: Vec<usize> = (0..n).filter(|&k| err_sum[k].1 >= 2).collect();
         let mut id = vec![0usize; n];
