@@ -475,6 +475,9 @@ impl Stage for CalibrateStage {
     fn name(&self) -> &'static str {
         "calibrate"
     }
+    fn about(&self) -> &'static str {
+        "the metric bundle adjustment and calibration.json, with its self-check"
+    }
     fn upstream(&self) -> &'static [&'static str] {
         &[
             "poses",

@@ -40,6 +40,9 @@ impl Stage for ChessboardStage {
     fn name(&self) -> &'static str {
         "chessboard"
     }
+    fn about(&self) -> &'static str {
+        "the board's corners in every image"
+    }
     fn upstream(&self) -> &'static [&'static str] {
         &["poses"]
     }

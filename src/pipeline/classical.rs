@@ -313,6 +313,9 @@ impl Stage for ClassicalStage {
     fn name(&self) -> &'static str {
         "classical"
     }
+    fn about(&self) -> &'static str {
+        "the classical baseline on a visible chessboard: calibrateCamera (all views and disjoint subsets), the OpenCV hand-eye methods, the joint refinement, the hold-out check"
+    }
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "chessboard"]
     }

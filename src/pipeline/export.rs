@@ -264,6 +264,9 @@ impl Stage for ExportStage {
     fn name(&self) -> &'static str {
         "export"
     }
+    fn about(&self) -> &'static str {
+        "COLMAP text model, coloured PLY, hand-eye as a matrix, URDF joint and ROS static transform arguments"
+    }
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "tracks", "calibrate"]
     }

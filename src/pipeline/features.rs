@@ -201,6 +201,9 @@ impl Stage for FeaturesStage {
     fn name(&self) -> &'static str {
         "features"
     }
+    fn about(&self) -> &'static str {
+        "SIFT keypoints and RootSIFT descriptors per image"
+    }
     fn upstream(&self) -> &'static [&'static str] {
         &["poses"]
     }

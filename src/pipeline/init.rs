@@ -80,6 +80,9 @@ impl Stage for InitStage {
     fn name(&self) -> &'static str {
         "init"
     }
+    fn about(&self) -> &'static str {
+        "the initial pair, F, canonical projective cameras, first points"
+    }
     fn upstream(&self) -> &'static [&'static str] {
         &["features", "match", "tracks"]
     }

@@ -36,6 +36,9 @@ impl Stage for MatchStage {
     fn name(&self) -> &'static str {
         "match"
     }
+    fn about(&self) -> &'static str {
+        "pairs, descriptor matches, geometric verification (F, H), guided matching"
+    }
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "features"]
     }

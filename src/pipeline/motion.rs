@@ -19,6 +19,9 @@ impl Stage for MotionStage {
     fn name(&self) -> &'static str {
         "motion"
     }
+    fn about(&self) -> &'static str {
+        "check that the hand motions determine the calibration (section 4.1)"
+    }
     fn upstream(&self) -> &'static [&'static str] {
         &["poses"]
     }

@@ -148,6 +148,9 @@ impl Stage for ProjectiveStage {
     fn name(&self) -> &'static str {
         "projective"
     }
+    fn about(&self) -> &'static str {
+        "all views (DLT resection) and the projective bundle adjustment"
+    }
     fn upstream(&self) -> &'static [&'static str] {
         &["features", "tracks", "init"]
     }

@@ -180,6 +180,9 @@ impl Stage for TracksStage {
     fn name(&self) -> &'static str {
         "tracks"
     }
+    fn about(&self) -> &'static str {
+        "verified matches joined into tracks across the sequence"
+    }
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "features", "match"]
     }

@@ -286,6 +286,9 @@ impl Stage for UpgradeStage {
     fn name(&self) -> &'static str {
         "upgrade"
     }
+    fn about(&self) -> &'static str {
+        "the metric upgrade by the robot motions (eq. 6), intrinsics and hand-eye"
+    }
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "motion", "tracks", "projective"]
     }

@@ -148,6 +148,8 @@ pub trait Stage {
     /// The stage's error; the runner's own convert into it.
     type Error: From<RunnerError> + std::fmt::Display;
     fn name(&self) -> &'static str;
+    /// What the stage computes, in a line (the command line's help for it).
+    fn about(&self) -> &'static str;
     /// Stages whose artifacts this one reads.
     fn upstream(&self) -> &'static [&'static str];
     /// Stages whose artifacts this one reads where they exist (their fingerprint, or their
@@ -965,6 +967,9 @@ mod tests {
         type Error = RunnerError;
         fn name(&self) -> &'static str {
             self.name
+        }
+        fn about(&self) -> &'static str {
+            "a toy stage"
         }
         fn upstream(&self) -> &'static [&'static str] {
             self.upstream

@@ -558,3 +558,36 @@ fn skipped_files_of_the_images_folder_are_listed_with_verbose() {
     ]);
     assert!(!stderr(&o).contains("skipped"), "{}", stderr(&o));
 }
+
+#[test]
+fn every_stage_has_a_command_from_the_stage_list() {
+    let help = stdout(&armcal(&["--help"]));
+    for stage in armcal::pipeline::stages() {
+        let line = format!(
+            "{:<11} Stage `{}`: {}",
+            stage.name(),
+            stage.name(),
+            stage.about()
+        );
+        assert!(
+            help.lines().any(|l| l.trim_start() == line.trim_end()),
+            "no command line for stage {}: {help}",
+            stage.name()
+        );
+        let o = armcal(&[stage.name(), "--help"]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let own = stdout(&o);
+        assert!(own.contains("--work <WORK>"), "{own}");
+        // The stages with drawings take --draw; the others do not.
+        let draws = matches!(stage.name(), "features" | "match" | "tracks");
+        assert_eq!(own.contains("--draw"), draws, "{}: {own}", stage.name());
+    }
+    // Two values for a pair, none for overlays.
+    let o = armcal(&["match", "--work", "/nonexistent", "--draw", "a"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("2 values required for '--draw <A> <B>' but 1 was provided"),
+        "{}",
+        stderr(&o)
+    );
+}

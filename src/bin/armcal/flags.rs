@@ -26,43 +26,166 @@ pub struct Cli {
     pub log_json: bool,
 }
 
-#[derive(Subcommand)]
+/// A command: `run`, `status`, or one stage of [`pipeline::stages`], each of which gets its
+/// subcommand from that list (its name and [`armcal::runner::Stage::about`]), so a new stage
+/// is a new command without an edit here. A stage command takes [`StageArgs`]; `classical`
+/// takes its inputs and board instead ([`ClassicalArgs`]: it can start a work directory), and
+/// the stages with drawings take `--draw` ([`STAGE_DRAWINGS`]).
 pub enum Command {
-    /// Run the whole pipeline (as far as it is built) on a folder of images and a pose file.
+    /// Run the whole pipeline on a folder of images and a pose file.
     Run(RunArgs),
     /// Print each stage of a work directory as done, stale (and why) or missing.
     Status(WorkArgs),
-    /// Stage `poses`: pair the images with the pose file's hand poses.
-    Poses(StageArgs),
-    /// Stage `motion`: check that the hand motions determine the calibration (section 4.1).
-    Motion(StageArgs),
-    /// Stage `features`: SIFT keypoints and RootSIFT descriptors per image.
-    Features(FeaturesArgs),
-    /// Stage `match`: pairs, descriptor matches, geometric verification (F, H), guided matching.
-    Match(MatchArgs),
-    /// Stage `tracks`: verified matches joined into tracks across the sequence.
-    Tracks(FeaturesArgs),
-    /// Stage `init`: the initial pair, F, canonical projective cameras, first points.
-    Init(StageArgs),
-    /// Stage `projective`: all views (DLT resection) and the projective bundle adjustment.
-    Projective(StageArgs),
-    /// Stage `upgrade`: the metric upgrade by the robot motions (eq. 6), intrinsics and hand-eye.
-    Upgrade(StageArgs),
-    /// Stage `calibrate`: the metric bundle adjustment, calibration.json and the exports.
-    Calibrate(StageArgs),
-    /// Stage `export`: COLMAP text model, coloured PLY, hand-eye as a matrix, URDF joint and
-    /// ROS static transform arguments.
-    Export(StageArgs),
-    /// The classical baseline on a visible chessboard: corners, calibrateCamera (all views and
-    /// disjoint subsets), the OpenCV hand-eye methods, the joint refinement, the hold-out check.
+    /// The classical baseline on a visible chessboard, from the images and poses.
     Classical(ClassicalArgs),
-    /// The HTML report of a work directory (also written at the end of `run`).
-    Report(StageArgs),
-    /// Stage `chessboard` alone: the board's corners in every image.
-    Chessboard(StageArgs),
-    /// The paper's Table 1 for a work directory: classical rows, armcal's, the ground truth
-    /// where known, and the hold-out prediction error (compare.json, compare.md).
-    Compare(StageArgs),
+    /// One stage (and what it needs) in a work directory.
+    Stage(StageCommand),
+}
+
+/// A stage command as parsed: the stage's name, its flags, and what to draw.
+pub struct StageCommand {
+    pub name: String,
+    pub args: StageArgs,
+    pub draw: Draw,
+}
+
+/// What a stage command draws into WORK/STAGE/draw/ besides running the stage.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Draw {
+    Nothing,
+    /// The stage's overlays (`--draw`).
+    Overlays,
+    /// One pair's matches (`--draw A B`: image names or indices).
+    Pair(String, String),
+}
+
+/// The stages whose command draws, and how: `features` and `tracks` overlays on every image,
+/// `match` one pair.
+pub const STAGE_DRAWINGS: [(&str, DrawKind); 3] = [
+    ("features", DrawKind::Overlays),
+    ("match", DrawKind::Pair),
+    ("tracks", DrawKind::Overlays),
+];
+
+/// The shape of a stage's `--draw` flag.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum DrawKind {
+    Overlays,
+    Pair,
+}
+
+const RUN_ABOUT: &str =
+    "Run the whole pipeline (as far as it is built) on a folder of images and a pose file";
+const STATUS_ABOUT: &str =
+    "Print each stage of a work directory as done, stale (and why) or missing";
+
+fn draw_kind(stage: &str) -> Option<DrawKind> {
+    STAGE_DRAWINGS
+        .iter()
+        .find(|(name, _)| *name == stage)
+        .map(|(_, kind)| *kind)
+}
+
+/// The subcommand of one stage: its help from the stage, its flags from its shape.
+fn stage_subcommand(name: &'static str, about: &'static str) -> clap::Command {
+    let cmd = clap::Command::new(name);
+    // After the flags: a flattened struct's doc would otherwise stand as the command's help.
+    let about = |c: clap::Command| c.about(format!("Stage `{name}`: {about}")).long_about(None);
+    if name == "classical" {
+        return about(ClassicalArgs::augment_args(cmd));
+    }
+    let cmd = about(StageArgs::augment_args(cmd));
+    match draw_kind(name) {
+        Some(DrawKind::Overlays) => cmd.arg(
+            clap::Arg::new("draw")
+                .long("draw")
+                .action(clap::ArgAction::SetTrue)
+                .help(format!("Also write PNG overlays into WORK/{name}/draw/")),
+        ),
+        Some(DrawKind::Pair) => cmd.arg(
+            clap::Arg::new("draw")
+                .long("draw")
+                .num_args(2)
+                .value_names(["A", "B"])
+                .help(format!(
+                    "Also draw the matches of one pair (image names or indices) into WORK/{name}/draw/"
+                )),
+        ),
+        None => cmd,
+    }
+}
+
+impl clap::FromArgMatches for Command {
+    fn from_arg_matches(m: &clap::ArgMatches) -> Result<Self, clap::Error> {
+        let (name, sub) = m.subcommand().ok_or_else(|| {
+            clap::Error::raw(
+                clap::error::ErrorKind::MissingSubcommand,
+                "a command is required (see --help)",
+            )
+        })?;
+        Ok(match name {
+            "run" => Command::Run(RunArgs::from_arg_matches(sub)?),
+            "status" => Command::Status(WorkArgs::from_arg_matches(sub)?),
+            "classical" => Command::Classical(ClassicalArgs::from_arg_matches(sub)?),
+            _ if armcal::pipeline::stage_names().contains(&name) => {
+                let draw = match draw_kind(name) {
+                    Some(DrawKind::Overlays) if sub.get_flag("draw") => Draw::Overlays,
+                    Some(DrawKind::Pair) => match sub.get_many::<String>("draw") {
+                        Some(v) => {
+                            let v: Vec<&String> = v.collect();
+                            Draw::Pair(v[0].clone(), v[1].clone())
+                        }
+                        None => Draw::Nothing,
+                    },
+                    _ => Draw::Nothing,
+                };
+                Command::Stage(StageCommand {
+                    name: name.to_string(),
+                    args: StageArgs::from_arg_matches(sub)?,
+                    draw,
+                })
+            }
+            _ => {
+                return Err(clap::Error::raw(
+                    clap::error::ErrorKind::InvalidSubcommand,
+                    format!("unknown command `{name}`"),
+                ))
+            }
+        })
+    }
+
+    fn update_from_arg_matches(&mut self, m: &clap::ArgMatches) -> Result<(), clap::Error> {
+        *self = Self::from_arg_matches(m)?;
+        Ok(())
+    }
+}
+
+impl Subcommand for Command {
+    fn augment_subcommands(cmd: clap::Command) -> clap::Command {
+        let mut cmd = cmd
+            .subcommand(
+                RunArgs::augment_args(clap::Command::new("run"))
+                    .about(RUN_ABOUT)
+                    .long_about(None),
+            )
+            .subcommand(
+                WorkArgs::augment_args(clap::Command::new("status"))
+                    .about(STATUS_ABOUT)
+                    .long_about(None),
+            );
+        for stage in armcal::pipeline::stages() {
+            cmd = cmd.subcommand(stage_subcommand(stage.name(), stage.about()));
+        }
+        cmd.subcommand_required(true)
+    }
+
+    fn augment_subcommands_for_update(cmd: clap::Command) -> clap::Command {
+        Self::augment_subcommands(cmd)
+    }
+
+    fn has_subcommand(name: &str) -> bool {
+        matches!(name, "run" | "status") || armcal::pipeline::stage_names().contains(&name)
+    }
 }
 
 #[derive(Args)]
@@ -135,24 +258,6 @@ pub struct StageArgs {
     pub force: bool,
     #[command(flatten)]
     pub options: OptionFlags,
-}
-
-#[derive(Args)]
-pub struct FeaturesArgs {
-    #[command(flatten)]
-    pub stage: StageArgs,
-    /// Also write PNG overlays into WORK/<stage>/draw/.
-    #[arg(long)]
-    pub draw: bool,
-}
-
-#[derive(Args)]
-pub struct MatchArgs {
-    #[command(flatten)]
-    pub stage: StageArgs,
-    /// Also draw the matches of one pair (image names or indices) into WORK/match/draw/.
-    #[arg(long, num_args = 2, value_names = ["A", "B"])]
-    pub draw: Option<Vec<String>>,
 }
 
 /// Options that override the config file.

@@ -13,7 +13,7 @@ use armcal::pipeline::{self, RunRequest};
 use armcal::runner::Workspace;
 use clap::Parser;
 
-use flags::{Cli, Command, StageArgs};
+use flags::{Cli, Command, Draw, StageArgs, StageCommand};
 use ui::{print_line, stdout_line, Ui};
 
 /// Name of the effective configuration a work directory keeps.
@@ -67,24 +67,37 @@ fn real_main(cli: Cli, ui: &Ui) -> anyhow::Result<()> {
     match cli.command {
         Command::Run(a) => run(a, ui),
         Command::Classical(a) => classical(a, ui),
-        Command::Report(a) => report(a, ui),
-        Command::Compare(a) => compare(a, ui),
         Command::Status(a) => status(a),
-        Command::Export(a) => {
-            let ws = run_stage("export", a, ui)?;
-            tracing::info!("[export] wrote {}", ws.stage_dir("export").display());
+        Command::Stage(c) => stage_command(c, ui),
+    }
+}
+
+/// A stage command: the stage (and what it needs), then what that stage's command does
+/// besides (its drawings, the report's partial page, the comparison's table).
+fn stage_command(c: StageCommand, ui: &Ui) -> anyhow::Result<()> {
+    match c.name.as_str() {
+        "report" => report(c.args, ui),
+        "compare" => compare(c.args, ui),
+        name => {
+            let ws = run_stage(name, c.args, ui)?;
+            match c.draw {
+                Draw::Nothing if name == "export" => {
+                    tracing::info!("[export] wrote {}", ws.stage_dir("export").display());
+                }
+                Draw::Nothing => {}
+                Draw::Overlays => draw_overlays(&ws, name)?,
+                Draw::Pair(a, b) => {
+                    let config = load_work_config(&ws.root)?;
+                    let ratio = armcal::matching::descriptors::RatioTest {
+                        ratio: config.matching.ratio as f32,
+                        mutual: config.matching.mutual,
+                    };
+                    let file = pipeline::draw::draw_match(&ws, &a, &b, ratio)?;
+                    tracing::info!("[{name}] drew {}", file.display());
+                }
+            }
             Ok(())
         }
-        Command::Features(a) => features(a, ui),
-        Command::Match(a) => matching(a, ui),
-        Command::Tracks(a) => tracks(a, ui),
-        Command::Chessboard(a) => run_stage("chessboard", a, ui).map(drop),
-        Command::Init(a) => run_stage("init", a, ui).map(drop),
-        Command::Projective(a) => run_stage("projective", a, ui).map(drop),
-        Command::Upgrade(a) => run_stage("upgrade", a, ui).map(drop),
-        Command::Calibrate(a) => run_stage("calibrate", a, ui).map(drop),
-        Command::Poses(a) => run_stage("poses", a, ui).map(drop),
-        Command::Motion(a) => run_stage("motion", a, ui).map(drop),
     }
 }
 
@@ -273,49 +286,28 @@ fn status(a: flags::WorkArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `armcal features`, with the overlays where asked.
-fn features(a: flags::FeaturesArgs, ui: &Ui) -> anyhow::Result<()> {
-    let ws = run_stage("features", a.stage, ui)?;
-    if a.draw {
-        let files = pipeline::draw::draw_features(&ws)?;
-        tracing::info!(
-            "[features] drew {} overlays into {}",
-            files.len(),
-            ws.stage_dir("features")
-                .join(armcal::runner::DRAW_FOLDER)
-                .display()
-        );
-    }
-    Ok(())
-}
-
-/// `armcal match`, with one pair drawn where asked.
-fn matching(a: flags::MatchArgs, ui: &Ui) -> anyhow::Result<()> {
-    let ws = run_stage("match", a.stage, ui)?;
-    if let Some(pair) = a.draw {
-        let config = load_work_config(&ws.root)?;
-        let ratio = armcal::matching::descriptors::RatioTest {
-            ratio: config.matching.ratio as f32,
-            mutual: config.matching.mutual,
-        };
-        let file = pipeline::draw::draw_match(&ws, &pair[0], &pair[1], ratio)?;
-        tracing::info!("[match] drew {}", file.display());
-    }
-    Ok(())
-}
-
-/// `armcal tracks`, with the overlays where asked.
-fn tracks(a: flags::FeaturesArgs, ui: &Ui) -> anyhow::Result<()> {
-    let ws = run_stage("tracks", a.stage, ui)?;
-    if a.draw {
-        let files = pipeline::draw::draw_tracks(&ws)?;
-        tracing::info!(
-            "[tracks] drew {} overlays and the longest tracks' patches into {}",
-            files.len() - 1,
-            ws.stage_dir("tracks")
-                .join(armcal::runner::DRAW_FOLDER)
-                .display()
-        );
+/// The overlays of `stage` (features: keypoints on every image; tracks: tracked points and
+/// the longest tracks' patches).
+fn draw_overlays(ws: &Workspace, stage: &str) -> anyhow::Result<()> {
+    let dir = ws.stage_dir(stage).join(armcal::runner::DRAW_FOLDER);
+    match stage {
+        "features" => {
+            let files = pipeline::draw::draw_features(ws)?;
+            tracing::info!(
+                "[features] drew {} overlays into {}",
+                files.len(),
+                dir.display()
+            );
+        }
+        "tracks" => {
+            let files = pipeline::draw::draw_tracks(ws)?;
+            tracing::info!(
+                "[tracks] drew {} overlays and the longest tracks' patches into {}",
+                files.len().saturating_sub(1),
+                dir.display()
+            );
+        }
+        other => anyhow::bail!("stage `{other}` has no overlays to draw"),
     }
     Ok(())
 }
