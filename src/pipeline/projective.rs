@@ -1,17 +1,18 @@
 //! Stage `projective`: every view and every track in one projective frame, refined by the
 //! projective bundle adjustment (the paper's section 2). The incremental mapper is
-//! [`crate::projective::mapper`]; this stage feeds it the init stage's pair and runners-up,
-//! runs the final adjustments and the planar-scene check, and writes the artifacts. Views left
-//! out are named with the reason.
+//! [`crate::projective::mapper`], whose `reconstruct_sequence` also runs the final
+//! adjustments and the planar-scene check; this stage feeds it the init stage's pair and
+//! runners-up and writes the artifacts. Views left out are named with the reason.
 
 use nalgebra::{Matrix3x4, Vector4};
 use serde::{Deserialize, Serialize};
 
-use crate::estimators::ransac::RansacOptions;
 use crate::options::Config;
 use crate::projective::bundle::BundleReport;
 use crate::projective::distortion::RadialDistortion;
-use crate::projective::mapper::{reconstruct, Attempt, Model};
+use crate::projective::mapper::{
+    reconstruct_sequence, unregistered_reason, Attempt, Model, Reconstruction,
+};
 use crate::runner::{Stage, StageContext, Workspace};
 use crate::Error;
 
@@ -162,68 +163,29 @@ impl Stage for ProjectiveStage {
         }))
     }
     fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
-        let o = &ctx.config.projective;
         let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
         let (init, first) = load_two_view(ctx.ws)?;
         let tracks = load_tracks(ctx.ws)?;
-        let n = feats.images.len();
+        let names: Vec<String> = feats.images.iter().map(|e| e.image.clone()).collect();
+        let n = names.len();
         let bar = ctx.bar("projective", "views", n.saturating_sub(2) as u64);
-        let (model, attempts) = reconstruct(
+        let Reconstruction {
+            model: st,
+            attempts,
+            report,
+            removed,
+            homography_share,
+        } = reconstruct_sequence(
             &tracks,
-            n,
+            &names,
             RadialDistortion::none(feats.width, feats.height),
-            Some(&first),
-            &init.candidates,
+            (Some(&first), &init.candidates),
             &ctx.config.init,
-            o,
+            &ctx.config.projective,
             bar.as_ref(),
-        );
-        let name = |i: usize| feats.images[i].image.clone();
-        let reasons = |m: &Model| -> String {
-            (0..n)
-                .filter(|&i| m.cams[i].is_none())
-                .map(|i| {
-                    let why = unregistered_reason(m, i);
-                    format!("{} ({why})", name(i))
-                })
-                .collect::<Vec<_>>()
-                .join(", ")
-        };
-        let too_few = |m: Option<&Model>| ProjectiveError::TooFewViews {
-            registered: m.map(|m| m.registered()).unwrap_or(0),
-            total: n,
-            tried: attempts.len(),
-            need: o.min_resection_inliers,
-            reasons: m.map(reasons).unwrap_or_default(),
-        };
-        let Some(mut st) = model else {
-            return Err(too_few(None).into());
-        };
-        let registered = st.registered();
-        if registered < 3 || registered * 2 < n {
-            return Err(too_few(Some(&st)).into());
-        }
+        )?;
         let (ia, ib) = st.initial;
-        st.bundle(o.distortion, &o.bundle, bar.as_ref());
-        let removed = st.prune(o.max_reprojection_px, o.min_resection_inliers);
-        st.triangulate_new(o.max_reprojection_px);
-        let report = st.bundle(o.distortion, &o.bundle, bar.as_ref());
-        let history = st.history.clone();
-        // A plane, seen through a distorting lens, passes the match stage's homography test;
-        // with the estimated distortion removed it does not.
-        let homography_share = st.initial_pair_homography_share(&RansacOptions {
-            threshold: 1.0,
-            ..o.resection.clone()
-        });
-        if homography_share > o.planar_share {
-            return Err(ProjectiveError::Planar {
-                a: name(ia),
-                b: name(ib),
-                share: 100.0 * homography_share,
-                limit: 100.0 * o.planar_share,
-            }
-            .into());
-        }
+        let name = |i: usize| names[i].clone();
         let ModelRows {
             cam_rows,
             pt_rows,
@@ -257,16 +219,16 @@ impl Stage for ProjectiveStage {
             removed_observations: removed,
             homography_share,
             bundle: report,
-            bundle_history: history,
+            bundle_history: st.history.clone(),
             global_iterations: st.global_iterations,
             local_adjustments: st.local_adjustments,
             local_iterations: st.local_iterations,
-            initial_pairs: attempts.clone(),
+            initial_pairs: attempts,
             initial_pair: [name(ia), name(ib)],
         };
         ctx.write_json(PROJECTIVE_FILE, &artifact)?;
         Ok(serde_json::json!({
-            "registered": registered,
+            "registered": st.registered(),
             "views": n,
             "points": points,
             "observations": observations,
@@ -292,12 +254,4 @@ impl Stage for ProjectiveStage {
             })
             .collect())
     }
-}
-
-/// Why view `i` is not in the model: the resection's failure, or that it was never tried.
-fn unregistered_reason(m: &Model, i: usize) -> String {
-    m.failed[i]
-        .as_ref()
-        .map(|f| f.0.clone())
-        .unwrap_or_else(|| "not tried: the registration stopped before reaching it".into())
 }

@@ -690,6 +690,92 @@ pub fn reconstruct(
     (best, attempts)
 }
 
+/// Why view `i` is not in the model: the resection's failure, or that it was never tried.
+pub fn unregistered_reason(m: &Model, i: usize) -> String {
+    m.failed[i]
+        .as_ref()
+        .map(|f| f.0.clone())
+        .unwrap_or_else(|| "not tried: the registration stopped before reaching it".into())
+}
+
+/// The projective reconstruction of a sequence, accepted: the model after its final
+/// adjustments, and what they found.
+pub struct Reconstruction {
+    pub model: Model,
+    /// Every initial pair tried.
+    pub attempts: Vec<Attempt>,
+    /// The last global adjustment.
+    pub report: BundleReport,
+    /// Observations the filter between the final adjustments removed.
+    pub removed: usize,
+    /// The share of the initial pair's matches a homography explains, distortion removed.
+    pub homography_share: f64,
+}
+
+/// The whole projective stage's mathematics: [`reconstruct`] from `first` (or the
+/// `candidates`), refused where fewer than three views or half of them register; then two
+/// global adjustments with a filter and a triangulation between, and the planar-scene test
+/// (a plane seen through a distorting lens passes the match stage's homography test; with the
+/// estimated distortion removed it does not). `names` name the views in the errors.
+pub fn reconstruct_sequence(
+    tracks: &[Track],
+    names: &[String],
+    distortion: RadialDistortion,
+    (first, candidates): (Option<&TwoView>, &[PairCandidate]),
+    init: &InitOptions,
+    o: &ProjectiveOptions,
+    bar: &dyn Bar,
+) -> Result<Reconstruction, ProjectiveError> {
+    let n = names.len();
+    let (model, attempts) = reconstruct(tracks, n, distortion, first, candidates, init, o, bar);
+    let too_few = |m: Option<&Model>| ProjectiveError::TooFewViews {
+        registered: m.map(|m| m.registered()).unwrap_or(0),
+        total: n,
+        tried: attempts.len(),
+        need: o.min_resection_inliers,
+        reasons: m
+            .map(|m| {
+                (0..n)
+                    .filter(|&i| m.cams[i].is_none())
+                    .map(|i| format!("{} ({})", names[i], unregistered_reason(m, i)))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            })
+            .unwrap_or_default(),
+    };
+    let Some(mut model) = model else {
+        return Err(too_few(None));
+    };
+    let registered = model.registered();
+    if registered < 3 || registered * 2 < n {
+        return Err(too_few(Some(&model)));
+    }
+    model.bundle(o.distortion, &o.bundle, bar);
+    let removed = model.prune(o.max_reprojection_px, o.min_resection_inliers);
+    model.triangulate_new(o.max_reprojection_px);
+    let report = model.bundle(o.distortion, &o.bundle, bar);
+    let homography_share = model.initial_pair_homography_share(&RansacOptions {
+        threshold: 1.0,
+        ..o.resection.clone()
+    });
+    if homography_share > o.planar_share {
+        let (a, b) = model.initial;
+        return Err(ProjectiveError::Planar {
+            a: names[a].clone(),
+            b: names[b].clone(),
+            share: 100.0 * homography_share,
+            limit: 100.0 * o.planar_share,
+        });
+    }
+    Ok(Reconstruction {
+        model,
+        attempts,
+        report,
+        removed,
+        homography_share,
+    })
+}
+
 /// Why the projective reconstruction is refused.
 #[derive(Debug, thiserror::Error)]
 pub enum ProjectiveError {
@@ -786,6 +872,39 @@ mod tests {
         for v in 0..6 {
             assert!(m.view_rms(v) < 1e-3, "view {v}: {}", m.view_rms(v));
         }
+    }
+
+    /// The whole reconstruction accepts a sequence whose views all register, and refuses one
+    /// where fewer than half do, naming the views left out.
+    #[test]
+    fn a_sequence_is_refused_when_fewer_than_half_its_views_register() {
+        let cams = cameras(6);
+        let names: Vec<String> = (0..6).map(|i| format!("v{i}.png")).collect();
+        let bar = Silent.bar("t", "views", 0);
+        let run = |t: &[Track]| {
+            let tv = two_view(t, 0, 1, &InitOptions::default()).unwrap();
+            reconstruct_sequence(
+                t,
+                &names,
+                RadialDistortion::none(640, 480),
+                (Some(&tv), &[]),
+                &InitOptions::default(),
+                &options(),
+                bar.as_ref(),
+            )
+        };
+        let all = tracks(&cams, 300, &|_| (0..6).collect(), 0);
+        let r = run(&all).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(r.model.registered(), 6);
+        assert!(r.report.final_rms_px < 1e-3, "{}", r.report.final_rms_px);
+        // Views 2 to 5 see no point: only the pair registers.
+        let pair = tracks(&cams, 300, &|_| vec![0, 1], 0);
+        let e = run(&pair).err().expect("refused");
+        let text = e.to_string();
+        assert!(
+            text.starts_with("only 2 of 6 views could be reconstructed from any of 1 initial pairs; the views left out: v2.png ("),
+            "{text}"
+        );
     }
 
     /// The first pair sees a corner of the sequence that links to nothing else (views 4, 5 share

@@ -581,33 +581,7 @@ impl Workspace {
         progress: &dyn crate::util::progress::Progress,
     ) -> Result<Manifest, S::Error> {
         let name = stage.name();
-        let inputs = match self.expected_inputs(stage, config)? {
-            Ok(i) => i,
-            Err(_) => {
-                let upstream = stage
-                    .upstream()
-                    .iter()
-                    .find(|u| self.manifest(u).is_none())
-                    .map(|u| u.to_string())
-                    // Every upstream has a manifest, yet the inputs could not be gathered.
-                    .unwrap_or_else(|| stage.upstream().join(", "));
-                return Err(RunnerError::UpstreamNotDone {
-                    stage: name.into(),
-                    upstream,
-                }
-                .into());
-            }
-        };
-        let dir = self.stage_dir(name);
-        let manifest_path = dir.join(MANIFEST);
-        if manifest_path.exists() {
-            std::fs::remove_file(&manifest_path).map_err(|source| {
-                RunnerError::Fs(FsError::Write {
-                    path: manifest_path.clone(),
-                    source,
-                })
-            })?;
-        }
+        let (inputs, dir, manifest_path) = self.prepare(stage, config)?;
         let pause = std::env::var(PAUSE_ENV)
             .ok()
             .and_then(|v| v.parse::<u64>().ok())
@@ -680,8 +654,59 @@ impl Workspace {
             notes,
             counts,
         };
-        let bytes = serde_json::to_vec_pretty(&manifest).map_err(|e| RunnerError::Parse {
-            path: manifest_path.clone(),
+        self.commit(&dir, &manifest_path, &manifest)?;
+        Ok(manifest)
+    }
+}
+
+impl Workspace {
+    /// A stage's inputs as now in force, its folder and its manifest's path, the old manifest
+    /// removed (a stage being run is not done); an upstream stage not done is an error.
+    fn prepare<S: Stage + ?Sized>(
+        &self,
+        stage: &S,
+        config: &S::Config,
+    ) -> Result<(BTreeMap<String, String>, PathBuf, PathBuf), S::Error> {
+        let name = stage.name();
+        let inputs = match self.expected_inputs(stage, config)? {
+            Ok(i) => i,
+            Err(_) => {
+                let upstream = stage
+                    .upstream()
+                    .iter()
+                    .find(|u| self.manifest(u).is_none())
+                    .map(|u| u.to_string())
+                    // Every upstream has a manifest, yet the inputs could not be gathered.
+                    .unwrap_or_else(|| stage.upstream().join(", "));
+                return Err(RunnerError::UpstreamNotDone {
+                    stage: name.into(),
+                    upstream,
+                }
+                .into());
+            }
+        };
+        let dir = self.stage_dir(name);
+        let manifest_path = dir.join(MANIFEST);
+        if manifest_path.exists() {
+            std::fs::remove_file(&manifest_path).map_err(|source| {
+                RunnerError::Fs(FsError::Write {
+                    path: manifest_path.clone(),
+                    source,
+                })
+            })?;
+        }
+        Ok((inputs, dir, manifest_path))
+    }
+
+    /// Writes a finished stage's manifest, its run record removed first.
+    fn commit(
+        &self,
+        dir: &Path,
+        manifest_path: &Path,
+        manifest: &Manifest,
+    ) -> Result<(), RunnerError> {
+        let bytes = serde_json::to_vec_pretty(manifest).map_err(|e| RunnerError::Parse {
+            path: manifest_path.to_path_buf(),
             message: e.to_string(),
         })?;
         // The run record goes before the manifest comes: a process killed in between leaves a
@@ -693,14 +718,13 @@ impl Workspace {
                 return Err(RunnerError::Fs(FsError::Write {
                     path: record_path,
                     source: e,
-                })
-                .into())
+                }))
             }
             _ => {}
         }
-        write_atomic(&manifest_path, &bytes).map_err(RunnerError::from)?;
-        tracing::debug!(stage = name, outputs = ?manifest.outputs, fingerprint = %manifest.fingerprint, "done");
-        Ok(manifest)
+        write_atomic(manifest_path, &bytes)?;
+        tracing::debug!(stage = %manifest.stage, outputs = ?manifest.outputs, fingerprint = %manifest.fingerprint, "done");
+        Ok(())
     }
 }
 
