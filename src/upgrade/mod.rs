@@ -14,6 +14,8 @@
 //!   sides is divided out, e_i = A_i / |A_i| - sign(<A_i, C_i>) C_i / |C_i| with
 //!   A_i = N_1 Y_1 B_1i, C_i = N_i Y_1 (12 residuals a view, independent of lambda_i).
 
+pub mod sequence;
+
 use nalgebra::{DMatrix, DVector, Matrix3, Matrix3x4, Matrix4, SVector};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
