@@ -11,6 +11,7 @@
 //! The board's inner corner (c, r) is at (c s, r s, 0) in the target frame, row-major with
 //! the column index fastest, as OpenCV orders findChessboardCorners' output.
 
+pub mod baseline;
 pub mod bowed;
 pub mod corners;
 pub mod joint;
