@@ -8,7 +8,7 @@ use crate::features::decode_gray;
 use crate::options::Config;
 use crate::runner::{Stage, StageContext, Workspace};
 use crate::tracks::refine::Image;
-use crate::tracks::{build_tracks, epipolar_filter, refine_tracks, Match, Track, TrackObs};
+use crate::tracks::{track_sequence, Match, Track, TrackObs};
 use crate::Error;
 use opencv::prelude::*;
 use rayon::prelude::*;
@@ -207,30 +207,23 @@ impl Stage for TracksStage {
         let keypoints: Vec<Vec<crate::features::Keypoint>> = (0..feats.images.len())
             .map(|i| feats.load(ctx.ws, i).map(|f| f.keypoints))
             .collect::<Result<_, _>>()?;
-        let positions: Vec<Vec<[f32; 2]>> = keypoints
-            .iter()
-            .map(|k| k.iter().map(|p| [p.x, p.y]).collect())
-            .collect();
-        let set = build_tracks(&positions, &matches, &ctx.config.tracks);
         let images: Vec<Image> = if ctx.config.tracks.refine.enabled {
             let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
             grey_images(&poses)?
         } else {
             Vec::new()
         };
-        let crate::tracks::RefinedTracks {
-            tracks: mut refined,
-            dropped: refine_dropped,
-            unimproved: refine_unimproved,
-        } = refine_tracks(&set.tracks, &keypoints, &images, &ctx.config.tracks);
-        drop(images);
         let f_of = verified_fundamentals(&pairs);
-        let epipolar_removed = epipolar_filter(
-            &mut refined,
+        let set = track_sequence(
+            &keypoints,
+            &matches,
+            &images,
             &|a, b| f_of.get(&(a, b)).copied(),
             &ctx.config.tracks,
         );
-        let rows = track_rows(&refined, &keypoints, feats.images.len());
+        drop(images);
+        let refined = &set.tracks;
+        let rows = track_rows(refined, &keypoints, feats.images.len());
         let m = rows.ids.len() / 3;
         ctx.write_rows(&super::artifacts::TRACK_IDS, &rows.ids)?;
         ctx.write_rows(&super::artifacts::TRACK_POSITIONS, &rows.pos)?;
@@ -252,9 +245,9 @@ impl Stage for TracksStage {
             split: set.split,
             features_cut: set.features_cut,
             dropped: set.dropped,
-            refine_dropped,
-            refine_unimproved,
-            epipolar_removed,
+            refine_dropped: set.refine_dropped,
+            refine_unimproved: set.refine_unimproved,
+            epipolar_removed: set.epipolar_removed,
             refine_mean_shift_px: rows.shift_sum / m.max(1) as f64,
             refine_max_shift_px: rows.shift_max,
         };

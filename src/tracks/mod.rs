@@ -257,6 +257,39 @@ mod tests {
         Match { a, fa, b, fb }
     }
 
+    /// Three images: two chains of matches become two tracks of three; an observation off its
+    /// pair's epipolar line (image 2's of the second track) is removed.
+    #[test]
+    fn a_sequence_is_tracked_and_filtered() {
+        let kp = |x: f32, y: f32| crate::features::Keypoint {
+            x,
+            y,
+            size: 2.0,
+            angle: 0.0,
+            response: 1.0,
+        };
+        // Image i sees feature 0 at (100 + 10 i, 50) and feature 1 at (200 + 10 i, 80), but
+        // image 2's feature 1 sits 9 px off its row.
+        let keypoints: Vec<Vec<crate::features::Keypoint>> = (0..3)
+            .map(|i| {
+                let dx = 10.0 * i as f32;
+                let off = if i == 2 { 9.0 } else { 0.0 };
+                vec![kp(100.0 + dx, 50.0), kp(200.0 + dx, 80.0 + off)]
+            })
+            .collect();
+        let matches = [m(0, 0, 1, 0), m(1, 0, 2, 0), m(0, 1, 1, 1), m(1, 1, 2, 1)];
+        // A pure horizontal motion: epipolar lines are image rows, F = [e]x with e = (1, 0, 0).
+        let f = nalgebra::Matrix3::new(0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0);
+        let mut o = TrackOptions::default();
+        o.refine.enabled = false;
+        let t = track_sequence(&keypoints, &matches, &[], &|_, _| Some(f), &o);
+        assert_eq!(t.tracks.len(), 2);
+        assert_eq!(t.tracks[0].len(), 3);
+        assert_eq!((t.split, t.dropped, t.refine_dropped), (0, 0, 0));
+        assert!(t.epipolar_removed >= 1, "{}", t.epipolar_removed);
+        assert!(t.tracks[1].iter().all(|o| o.image != 2));
+    }
+
     #[test]
     fn joins_chains_and_splits_conflicts() {
         // Track A: (0,0)-(1,0)-(2,0); track B: (0,1)-(1,1); a wrong match (2,0)-(0,1) merges them,
@@ -393,6 +426,53 @@ pub fn refine_tracks(
         tracks: refined.into_iter().filter(|t| !t.is_empty()).collect(),
         dropped: total - kept,
         unimproved: unimproved.into_inner(),
+    }
+}
+
+/// A sequence's tracks, built, refined and filtered, and what each step removed.
+pub struct SequenceTracks {
+    pub tracks: Vec<Track>,
+    /// [`build_tracks`]'s counts.
+    pub split: usize,
+    pub features_cut: usize,
+    pub dropped: usize,
+    /// [`refine_tracks`]'s counts.
+    pub refine_dropped: usize,
+    pub refine_unimproved: usize,
+    /// Observations [`epipolar_filter`] removed.
+    pub epipolar_removed: usize,
+}
+
+/// The tracks of a sequence: the verified matches joined ([`build_tracks`]), each observation
+/// aligned to its track's reference ([`refine_tracks`]; `images` empty where the refinement
+/// is off), and observations off a verified pair's epipolar line removed
+/// ([`epipolar_filter`], `fundamental` of an image pair).
+pub fn track_sequence(
+    keypoints: &[Vec<crate::features::Keypoint>],
+    matches: &[Match],
+    images: &[refine::Image],
+    fundamental: &(dyn Fn(usize, usize) -> Option<nalgebra::Matrix3<f64>> + Sync),
+    options: &TrackOptions,
+) -> SequenceTracks {
+    let positions: Vec<Vec<[f32; 2]>> = keypoints
+        .iter()
+        .map(|k| k.iter().map(|p| [p.x, p.y]).collect())
+        .collect();
+    let set = build_tracks(&positions, matches, options);
+    let RefinedTracks {
+        mut tracks,
+        dropped: refine_dropped,
+        unimproved: refine_unimproved,
+    } = refine_tracks(&set.tracks, keypoints, images, options);
+    let epipolar_removed = epipolar_filter(&mut tracks, fundamental, options);
+    SequenceTracks {
+        tracks,
+        split: set.split,
+        features_cut: set.features_cut,
+        dropped: set.dropped,
+        refine_dropped,
+        refine_unimproved,
+        epipolar_removed,
     }
 }
 
