@@ -25,6 +25,8 @@
 //! ([`add_weak_view_tracks`]). [`holdout`] is the self-check: a fit without every k-th view
 //! predicts those views from their robot poses alone.
 
+pub mod sequence;
+
 use nalgebra::{DMatrix, DVector, Matrix3, Point2, Point3, Rotation3, SMatrix, Vector2, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};

@@ -31,11 +31,12 @@ use crate::runner::{Stage, StageContext, Workspace};
 use crate::util::hash_file;
 use crate::Error;
 
-use super::calibrate::{metric_problem, CalibrationArtifact, MetricProblem};
+use super::calibrate::{metric_problem, CalibrationArtifact};
 use super::chessboard::CornersArtifact;
 use super::classical::ClassicalArtifact;
 use super::poses::PosesArtifact;
 use super::upgrade::UpgradeArtifact;
+use crate::calibrate::sequence::SequenceProblem;
 
 pub const COMPARE_FILE: &str = "compare.json";
 pub const COMPARE_MARKDOWN: &str = "compare.md";
@@ -173,7 +174,7 @@ fn truth_error(
 
 /// armcal's hold-out (crate::calibrate::holdout) from the upgrade's start.
 fn armcal_holdout(
-    problem: &MetricProblem,
+    problem: &SequenceProblem,
     config: &Config,
     every: usize,
     views: usize,
