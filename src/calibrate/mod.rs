@@ -1729,7 +1729,7 @@ mod tests {
     /// A synthetic eye-in-hand sequence: 16 cameras about 1 m from a 400 mm cloud of points,
     /// the reported robot poses off by `pose_noise` (deg, mm per axis), the pixels by
     /// `pixel_noise`. Returns the true model, the observations and the reported poses.
-    fn sequence(
+    pub(super) fn sequence(
         seed: u64,
         pose_noise: (f64, f64),
         pixel_noise: f64,

@@ -246,3 +246,45 @@ pub fn calibrate_sequence(
     let holdout = self_check(&fitted, views, size, o, &mut warnings)?;
     Ok((fitted, holdout, warnings))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn problem() -> SequenceProblem {
+        let (model, obs, hand_from_base) = crate::calibrate::tests::sequence(5, (0.02, 0.05), 0.2);
+        SequenceProblem {
+            track_of_point: (0..model.points.len()).collect(),
+            model,
+            obs,
+            hand_from_base,
+            other_tracks: Vec::new(),
+        }
+    }
+
+    /// A synthetic sequence (16 views, the truth as the start) calibrates with its self-check
+    /// and no warning; with the hand-eye offset limit below the camera's 75 mm it is refused,
+    /// saying how far the camera sits and which option to raise.
+    #[test]
+    fn a_sequence_calibrates_and_an_implausible_offset_is_refused() {
+        let o = CalibrateOptions::default();
+        let (fitted, holdout, warnings) =
+            calibrate_sequence(problem(), 16, (640, 480), &o).unwrap_or_else(|e| panic!("{e}"));
+        assert!(warnings.is_empty(), "{warnings:?}");
+        assert!((fitted.model.intrinsics.alpha_u - 800.0).abs() < 2.0);
+        let h = holdout.expect("a self-check");
+        assert!(h.prediction.median_px < 1.0, "{h:?}");
+        let tight = CalibrateOptions {
+            max_hand_eye_mm: 50.0,
+            ..o
+        };
+        let e = calibrate_sequence(problem(), 16, (640, 480), &tight)
+            .err()
+            .expect("refused");
+        let text = e.to_string();
+        assert!(
+            text.contains("the camera sits 75 mm from the hand's origin (limit calibrate.max_hand_eye_mm = 50 mm"),
+            "{text}"
+        );
+    }
+}
