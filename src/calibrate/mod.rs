@@ -603,8 +603,13 @@ fn solve_lm(
     let nv = model.pose_corrections.len();
     let np = g + if prior.is_some() { 6 * nv } else { 0 };
     let mut by_point: Vec<Vec<usize>> = vec![Vec::new(); model.points.len()];
+    // Per view with a pose correction in the fit (none without the prior).
+    let mut by_view: Vec<Vec<usize>> = vec![Vec::new(); (np - g) / 6];
     for (k, ob) in obs.iter().enumerate() {
         by_point[ob.point].push(k);
+        if let Some(v) = by_view.get_mut(ob.view) {
+            v.push(k);
+        }
     }
     let problem = MetricProblem {
         obs,
@@ -614,6 +619,7 @@ fn solve_lm(
         w,
         ow,
         by_point,
+        by_view,
         np,
     };
     let options = crate::optim::Options {
@@ -656,7 +662,9 @@ struct MetricProblem<'a> {
     w: f64,
     /// The robust start's weight per observation.
     ow: &'a [f64],
+    /// Observations by point, and by view where the poses are corrected.
     by_point: Vec<Vec<usize>>,
+    by_view: Vec<Vec<usize>>,
     /// Globals and pose corrections.
     np: usize,
 }
@@ -698,7 +706,7 @@ impl crate::optim::Problem for MetricProblem<'_> {
             self.w,
             self.ow,
         );
-        let (mut u, mut gg) = accumulate_normal(&lin, self.obs, g, np);
+        let (mut u, mut gg) = accumulate_normal(&lin, &self.by_view, g, np);
         if let Some(sd) = self.prior {
             for (v, corr) in model.pose_corrections.iter().enumerate() {
                 for k in 0..6 {
@@ -811,20 +819,14 @@ impl crate::optim::Problem for MetricProblem<'_> {
 /// row has the g globals and its own view's six pose entries, so U is the globals' block, one
 /// globals-by-pose and one pose block per view, and zeros: the globals' block is summed over
 /// every observation while each view's blocks are summed over its own in parallel, every entry
-/// in the observations' order (the sums of the dense serial loop, bit for bit).
+/// in the observations' order (the sums of the dense serial loop, bit for bit). `by_view`: the
+/// observations of each view with a pose correction.
 fn accumulate_normal(
     lin: &[Option<Lin>],
-    obs: &[MetricObs],
+    by_view: &[Vec<usize>],
     g: usize,
     np: usize,
 ) -> (DMatrix<f64>, DVector<f64>) {
-    let views = np.saturating_sub(g) / 6;
-    let mut by_view: Vec<Vec<usize>> = vec![Vec::new(); views];
-    for (k, ob) in obs.iter().enumerate() {
-        if let Some(v) = by_view.get_mut(ob.view) {
-            v.push(k);
-        }
-    }
     let globals = || {
         let (mut m, mut r) = (vec![0.0; g * g], vec![0.0; g]);
         for l in lin.iter().flatten() {

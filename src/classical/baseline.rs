@@ -402,7 +402,7 @@ mod tests {
     use super::*;
     use crate::geometry::camera::Camera;
     use crate::geometry::rigid::rigid;
-    use crate::geometry::{Distortion, Intrinsics};
+    use crate::geometry::Intrinsics;
     use nalgebra::{Rotation3, Vector3};
 
     /// Eleven views of an 8x6 board by a camera on a hand, the board found in ten: the baseline
@@ -410,22 +410,16 @@ mod tests {
     /// predicts the held-out views from their robot poses.
     #[test]
     fn the_baseline_recovers_the_camera_and_predicts_held_out_views() {
-        let board = Board::parse("8x6", 28.5).unwrap_or_else(|e| panic!("{e}"));
+        let (board, camera, cam_from_target) =
+            crate::classical::tests::board_views(11, std::f64::consts::PI / 5.0, 0.3);
         let camera = Camera {
-            width: 640,
-            height: 480,
             intrinsics: Intrinsics {
-                alpha_u: 800.0,
                 alpha_v: 795.0,
-                skew: 0.0,
                 u0: 322.0,
                 v0: 238.0,
+                ..camera.intrinsics
             },
-            distortion: Distortion {
-                k1: -0.1,
-                k2: 0.05,
-                ..Default::default()
-            },
+            ..camera
         };
         let cam_from_hand = rigid(
             Rotation3::from_scaled_axis(Vector3::new(0.1, -0.2, 0.3)),
@@ -435,15 +429,6 @@ mod tests {
             Rotation3::from_scaled_axis(Vector3::new(0.0, 0.3, 0.1)),
             Vector3::new(600.0, 50.0, -20.0),
         );
-        let cam_from_target: Vec<Rigid> = (0..11)
-            .map(|k| {
-                let a = k as f64 * std::f64::consts::PI / 5.0;
-                rigid(
-                    Rotation3::from_euler_angles(0.35 * a.cos(), 0.35 * a.sin(), 0.3 * a),
-                    Vector3::new(-100.0, -70.0, 500.0 + 15.0 * k as f64),
-                )
-            })
-            .collect();
         let base_from_hand: Vec<Rigid> = cam_from_target
             .iter()
             .map(|c| base_from_target * c.inverse() * cam_from_hand)

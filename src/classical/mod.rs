@@ -776,8 +776,11 @@ mod tests {
     use super::*;
     use crate::geometry::camera::Camera;
 
-    /// Eight views of an 8x6 board by a 640x480 camera with radial distortion.
-    fn views() -> (Board, Vec<(usize, Vec<[f64; 2]>)>) {
+    /// An 8x6 board of 28.5 mm squares, a 640x480 camera with radial distortion, and `n`
+    /// cam_from_target poses: the board tilted 0.35 rad towards a direction turning by `step`
+    /// rad a view, turned by `turn` times that angle about the optical axis, 500 mm plus 15 mm a
+    /// view away.
+    pub(super) fn board_views(n: usize, step: f64, turn: f64) -> (Board, Camera, Vec<Rigid>) {
         let board = Board::parse("8x6", 28.5).unwrap_or_else(|e| panic!("{e}"));
         let camera = Camera {
             width: 640,
@@ -795,15 +798,21 @@ mod tests {
                 ..Default::default()
             },
         };
-        let poses: Vec<Rigid> = (0..8)
+        let poses: Vec<Rigid> = (0..n)
             .map(|k| {
-                let a = k as f64 * std::f64::consts::PI / 4.0;
+                let a = k as f64 * step;
                 rigid(
-                    Rotation3::from_euler_angles(0.35 * a.cos(), 0.35 * a.sin(), 0.1 * a),
+                    Rotation3::from_euler_angles(0.35 * a.cos(), 0.35 * a.sin(), turn * a),
                     Vector3::new(-100.0, -70.0, 500.0 + 15.0 * k as f64),
                 )
             })
             .collect();
+        (board, camera, poses)
+    }
+
+    /// Eight views of the board, the tilt's direction an eighth of a turn apart.
+    fn views() -> (Board, Vec<(usize, Vec<[f64; 2]>)>) {
+        let (board, camera, poses) = board_views(8, std::f64::consts::PI / 4.0, 0.1);
         let images = pnp::project_views(&camera, &board.object_points(), &poses);
         (board, images.into_iter().enumerate().collect())
     }

@@ -64,10 +64,10 @@ pub struct OutlierView {
 
 pub struct UpgradeStage;
 
-/// Observations each of the views `ids` kept in the projective model (its residuals): how
-/// well each camera is known. A track's other observations, filtered out as disagreeing with
-/// the model, say nothing of the camera.
-fn kept_observations(ws: &Workspace, views: usize, ids: &[usize]) -> Result<Vec<usize>, Error> {
+/// Observations each view kept in the projective model (its residuals): how well each camera
+/// is known. A track's other observations, filtered out as disagreeing with the model, say
+/// nothing of the camera.
+fn kept_observations(ws: &Workspace, views: usize) -> Result<Vec<usize>, Error> {
     let (res, nres) = ws.read_rows(&super::artifacts::PROJECTIVE_RESIDUALS)?;
     let mut seen = vec![0usize; views];
     for r in 0..nres {
@@ -75,7 +75,7 @@ fn kept_observations(ws: &Workspace, views: usize, ids: &[usize]) -> Result<Vec<
             *c += 1;
         }
     }
-    Ok(ids.iter().map(|&i| seen[i]).collect())
+    Ok(seen)
 }
 
 /// The upgrade's warnings: views left out of eq. 6, weak motions, a large skew.
@@ -135,7 +135,6 @@ impl Stage for UpgradeStage {
         let proj: ProjectiveArtifact = ctx.ws.read(&super::artifacts::PROJECTIVE)?;
         let (cams, points) = load_reconstruction(ctx.ws)?;
         let tracks = load_tracks(ctx.ws)?;
-        let ids: Vec<usize> = (0..cams.len()).filter(|&i| cams[i].is_some()).collect();
         let base_from_hand: Vec<Rigid> = poses.frames.iter().map(|f| f.base_from_hand).collect();
         let up = upgrade_sequence(
             &SequenceInput {
@@ -143,7 +142,7 @@ impl Stage for UpgradeStage {
                 points: &points,
                 tracks: &tracks,
                 base_from_hand: &base_from_hand,
-                kept_observations: &kept_observations(ctx.ws, cams.len(), &ids)?,
+                kept_observations: &kept_observations(ctx.ws, cams.len())?,
                 distortion: &proj.distortion,
                 other_direction: match ctx.config.poses.direction {
                     crate::poses::Direction::BaseFromHand => "hand_from_base",

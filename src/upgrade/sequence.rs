@@ -51,7 +51,7 @@ pub struct SequenceInput<'a> {
     pub tracks: &'a [crate::tracks::Track],
     /// Per view: base_from_hand as the robot reported it (mm).
     pub base_from_hand: &'a [Rigid],
-    /// Per registered view (in view order): the observations the projective model kept.
+    /// Per view: the observations the projective model kept.
     pub kept_observations: &'a [usize],
     pub distortion: &'a RadialDistortion,
     /// The pose direction other than the one in force, as the option names it.
@@ -92,7 +92,8 @@ pub fn upgrade_sequence(
         input.distortion.center[0] * 2.0 + 1.0,
         input.distortion.center[1] * 2.0 + 1.0,
     );
-    let weights = observation_weights(input.kept_observations);
+    let kept: Vec<usize> = ids.iter().map(|&i| input.kept_observations[i]).collect();
+    let weights = observation_weights(&kept);
     let solve_with = |b: &[Rigid]| {
         solve_robust(
             &n,
