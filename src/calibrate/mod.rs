@@ -1408,6 +1408,13 @@ struct VarianceFactors {
 /// Training views the hold-out needs at least (fewer motions do not determine the fit).
 pub const MIN_HOLDOUT_TRAIN_VIEWS: usize = 6;
 
+/// The smallest angle (deg) between two training rays of a point for the hold-out to predict
+/// it. Below it the training views barely fix the point's depth (its relative uncertainty is
+/// about sigma / (f theta): 4 % for 1 px at f = 1000 px and 1.5 deg, and growing as 1 / theta),
+/// so a held-out view that sees it from elsewhere tests the point's depth, not the calibration.
+/// The same bound as incremental SfM's for a well-triangulated point.
+pub const HOLDOUT_MIN_TRIANGULATION_DEG: f64 = 1.5;
+
 /// The hold-out check: how well a calibration predicts views it did not see.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Holdout {
@@ -1415,12 +1422,36 @@ pub struct Holdout {
     pub train_views: usize,
     pub test_views: usize,
     pub fit_rms_px: f64,
-    /// Distances between the held-out views' observations and their predictions, px.
+    /// Distances between the held-out views' observations and their predictions, px. No
+    /// outlier test touches the held-out views, so their mismatches are in it: the median and
+    /// the 90th percentile judge the calibration, the RMS and the maximum show the mismatches.
     pub prediction: crate::classical::ErrorSummary,
+    /// Held-out observations not predicted: their point's training rays meet at less than
+    /// [`HOLDOUT_MIN_TRIANGULATION_DEG`].
+    #[serde(default)]
+    pub weakly_triangulated: usize,
     /// The calibration the training views alone give: what a prediction of other points in
     /// the held-out views (a board's corners, say) must use to stay a hold-out.
     #[serde(default)]
     pub fitted: Option<HoldoutCalibration>,
+}
+
+impl Holdout {
+    /// The prediction in words: "0.45 px off (median; 90% within 0.70 px, over 5049
+    /// observations)", naming the observations of weakly triangulated points left out.
+    pub fn prediction_words(&self) -> String {
+        let p = &self.prediction;
+        let weak = match self.weakly_triangulated {
+            0 => String::new(),
+            n => format!(
+                "; {n} more of points whose training rays meet at under {HOLDOUT_MIN_TRIANGULATION_DEG} deg not predicted"
+            ),
+        };
+        format!(
+            "{:.2} px off (median; 90% within {:.2} px, over {} observations{weak})",
+            p.median_px, p.p90_px, p.count
+        )
+    }
 }
 
 /// The camera and hand-eye transform of a hold-out fit.
@@ -1514,9 +1545,18 @@ pub fn holdout(
     for ob in &train {
         kept[ob.point] += 1;
     }
-    let errors: Vec<f64> = test
+    let well_triangulated = triangulation_angles_deg(&model, &train, hand_from_base)
+        .into_iter()
+        .map(|a| a >= HOLDOUT_MIN_TRIANGULATION_DEG)
+        .collect::<Vec<_>>();
+    let predicted: Vec<&MetricObs> = test.iter().filter(|ob| kept[ob.point] >= 2).collect();
+    let weakly_triangulated = predicted
         .iter()
-        .filter(|ob| kept[ob.point] >= 2)
+        .filter(|ob| !well_triangulated[ob.point])
+        .count();
+    let errors: Vec<f64> = predicted
+        .iter()
+        .filter(|ob| well_triangulated[ob.point])
         .map(|ob| {
             cam.project(&(model.cam_from_hand * (hand_from_base[ob.view] * model.points[ob.point])))
                 .map(|p| (p.x - ob.x[0]).hypot(p.y - ob.x[1]))
@@ -1529,12 +1569,51 @@ pub fn holdout(
         test_views,
         fit_rms_px: report.rms_px,
         prediction: crate::classical::ErrorSummary::of(&errors),
+        weakly_triangulated,
         fitted: Some(HoldoutCalibration {
             intrinsics: model.intrinsics,
             distortion: model.distortion,
             cam_from_hand: model.cam_from_hand,
         }),
     })
+}
+
+/// Per point of `model`, the largest angle (deg) between two of its rays in `obs`: from the
+/// point to the centres of the cameras that observe it (their poses corrected), H&Z 12.6's
+/// measure of how well the rays fix it. 0 for a point seen from one centre.
+pub fn triangulation_angles_deg(
+    model: &MetricModel,
+    obs: &[MetricObs],
+    hand_from_base: &[Rigid],
+) -> Vec<f64> {
+    let centres: Vec<Point3<f64>> = (0..hand_from_base.len())
+        .map(|v| {
+            let hand_from_base = match model.pose_corrections.get(v) {
+                Some(c) => corrected_pose(&hand_from_base[v], c),
+                None => hand_from_base[v],
+            };
+            let cam_from_base = model.cam_from_hand * hand_from_base;
+            Point3::from(cam_from_base.inverse().translation.vector)
+        })
+        .collect();
+    let mut rays: Vec<Vec<Vector3<f64>>> = vec![Vec::new(); model.points.len()];
+    for ob in obs {
+        if let Some(ray) = (centres[ob.view] - model.points[ob.point]).try_normalize(0.0) {
+            rays[ob.point].push(ray);
+        }
+    }
+    rays.iter()
+        .map(|r| {
+            // The smallest cosine over all pairs is the widest angle.
+            let mut min_cos = 1.0f64;
+            for (i, a) in r.iter().enumerate() {
+                for b in &r[i + 1..] {
+                    min_cos = min_cos.min(a.dot(b));
+                }
+            }
+            min_cos.clamp(-1.0, 1.0).acos().to_degrees()
+        })
+        .collect()
 }
 
 /// A view tied to the fit by fewer observations than this is weak (every view of a sequence
@@ -2046,6 +2125,46 @@ mod tests {
             );
         }
         assert!(hand_from_cam_translation_std(&x, &rows[..5]).is_none());
+    }
+
+    #[test]
+    fn triangulation_angles_are_the_widest_pair_of_rays() {
+        // Cameras at the hand (identity hand-eye) with centres (0,0,0), (100,0,0) and again
+        // (0,0,0): hand_from_base translates by minus the centre.
+        let at = |x: f64| rigid(Rotation3::identity(), Vector3::new(-x, 0.0, 0.0));
+        let model = MetricModel {
+            intrinsics: Intrinsics {
+                alpha_u: 1000.0,
+                alpha_v: 1000.0,
+                skew: 0.0,
+                u0: 320.0,
+                v0: 240.0,
+            },
+            distortion: Distortion::default(),
+            cam_from_hand: Rigid::identity(),
+            points: vec![
+                Point3::new(50.0, 0.0, 50.0),
+                Point3::new(50.0, 0.0, 1e5),
+                Point3::new(0.0, 0.0, 10.0),
+            ],
+            pose_corrections: vec![[0.0; 6]; 3],
+        };
+        let ob = |view, point| MetricObs {
+            view,
+            point,
+            x: [0.0; 2],
+        };
+        let obs = [ob(0, 0), ob(1, 0), ob(2, 0), ob(0, 1), ob(1, 1), ob(2, 2)];
+        let a = triangulation_angles_deg(&model, &obs, &[at(0.0), at(100.0), at(0.0)]);
+        // Rays of 45 deg either side of the normal; 100 mm seen from 100 m: 0.057 deg; a
+        // point seen once: 0.
+        assert!((a[0] - 90.0).abs() < 1e-9, "{a:?}");
+        assert!(
+            (a[1] - (100.0f64 / 1e5).atan().to_degrees()).abs() < 1e-6,
+            "{a:?}"
+        );
+        assert_eq!(a[2], 0.0);
+        assert!(a[1] < HOLDOUT_MIN_TRIANGULATION_DEG);
     }
 
     #[test]

@@ -317,8 +317,8 @@ impl Stage for CalibrateStage {
         lines.extend(a.warnings.iter().map(|w| format!("warning: {w}")));
         lines.push(match &a.holdout {
             Some(h) => format!(
-                "self-check: fitted without every {}th view, the {} views left out are predicted from their robot poses {:.2} px off (median; 90% within {:.2} px, over {} observations)",
-                h.every, h.test_views, h.prediction.median_px, h.prediction.p90_px, h.prediction.count
+                "self-check: fitted without every {}th view, the {} views left out are predicted from their robot poses {}",
+                h.every, h.test_views, h.prediction_words()
             ),
             None => "self-check: none (calibrate.holdout_every is off, or too few views to leave some out)".to_string(),
         });

@@ -162,8 +162,8 @@ fn verdict(cal: &CalibrationArtifact) -> String {
         Some(h) => {
             let _ = write!(
                 verdict,
-                "<p>Self-check: fitted without every {}th image, the {} images left out are predicted from their robot poses {:.2} px off (median; 90% within {:.2} px, over {} observations); the fit reprojects its own images to {:.2} px RMS.</p>",
-                h.every, h.test_views, h.prediction.median_px, h.prediction.p90_px, h.prediction.count, h.fit_rms_px
+                "<p>Self-check: fitted without every {}th image, the {} images left out are predicted from their robot poses {}; the fit reprojects its own images to {:.2} px RMS.</p>",
+                h.every, h.test_views, h.prediction_words(), h.fit_rms_px
             );
         }
         None => verdict.push_str("<p>Self-check: none (switched off, or too few images).</p>"),
