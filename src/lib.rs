@@ -20,7 +20,8 @@
 //!   adjustment), [`upgrade`] (eq. 6 for Y1, linear then nonlinear; the RQ decomposition of
 //!   eq. 17), [`classical`] (the chessboard baselines: intrinsics, hand-eye, the joint fit,
 //!   the hold-out), [`calibrate`] (the metric bundle adjustment against the robot poses, with
-//!   the sigmas).
+//!   the sigmas), [`compare`] (every calibration of a sequence side by side, the paper's
+//!   Table 1, with the hold-out).
 //! - [`render`] (synthetic sequences with ground truth), [`draw`] and [`report`] (pictures
 //!   and the HTML report's plots).
 //! - [`options`]: every module's options in one validated [`options::Config`].
@@ -30,6 +31,7 @@
 
 pub mod calibrate;
 pub mod classical;
+pub mod compare;
 pub mod draw;
 pub mod error;
 pub mod estimators;

@@ -22,6 +22,13 @@ use serde::{Deserialize, Serialize};
 use super::{cv, Board, ClassicalError};
 use crate::geometry::Rigid;
 
+/// One image's corners (in the detector's order), if the board was found whole.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ImageCorners {
+    pub image: String,
+    pub corners: Option<Vec<[f64; 2]>>,
+}
+
 /// Passes of the flip assignment (it settles in two or three).
 const MAX_PASSES: usize = 10;
 

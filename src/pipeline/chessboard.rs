@@ -16,12 +16,7 @@ use super::poses::PosesArtifact;
 
 pub const CORNERS_FILE: &str = "corners.json";
 
-/// One image's corners (in the detector's order), if the board was found whole.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ImageCorners {
-    pub image: String,
-    pub corners: Option<Vec<[f64; 2]>>,
-}
+pub use crate::classical::corners::ImageCorners;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CornersArtifact {
