@@ -6,7 +6,8 @@
 //!
 //! - Linear step (section 4.2, docs/conventions.md): from an approximation M_0 = C_0 X_0, each view
 //!   gives N_i Y_1 = mu_i M_0 B_1i, 12 equations linear and homogeneous in the 16 entries of Y_1
-//!   and mu_i; all views are stacked and solved by SVD. Image coordinates are normalised
+//!   and mu_i; all views are stacked and solved in the least-squares sense (the smallest
+//!   eigenvector of the system's normal matrix, formed from its structure). Image coordinates are normalised
 //!   (Hartley) and translations divided by their mean length L (hand coordinates in units of L:
 //!   B~ = D B D^-1, Y = Y~ D, D = diag(1, 1, 1, L)), else the system is badly conditioned.
 //! - Nonlinear step: Levenberg-Marquardt on Y_1 (unit Frobenius norm, 15 dof) over all the
@@ -195,7 +196,14 @@ fn cost(
     r.iter().map(|v| v * v).sum()
 }
 
-/// The linear step: Y~ from N_i Y~ = mu_i M0 B~_1i, all views stacked (SVD).
+/// The linear step: Y~ from N_i Y~ = mu_i M0 B~_1i, all views stacked: the unit vector
+/// x = (Y~, mu) that minimises |A x|, A's right singular vector of the smallest singular value,
+/// found as the eigenvector of A^T A of its smallest eigenvalue. A^T A is formed from its
+/// structure, never from A's 12 k rows: the Y~ block is sum_i (N_i^T N_i) repeated for each of
+/// Y~'s four columns, the coupling of Y~ with mu_i is -N_i^T (M0 B~_1i), and the mu block is
+/// diagonal. The eigenvector is as exact as the SVD's where the smallest singular value is
+/// well apart from the next (a unique solution); it takes a tenth of the work, which counts
+/// here: the step runs once for each of the 72 starts.
 pub fn linear(
     n: &[Matrix3x4<f64>],
     b: &[Matrix4<f64>],
@@ -203,27 +211,39 @@ pub fn linear(
     m0: &Matrix3x4<f64>,
 ) -> Option<Matrix4<f64>> {
     let k = n.len();
-    let mut a = DMatrix::<f64>::zeros(12 * k, 16 + k);
+    let mut ata = DMatrix::<f64>::zeros(16 + k, 16 + k);
+    let mut ntn = Matrix4::<f64>::zeros();
     for i in 0..k {
         let ni = normalised(&n[i]) * w[i];
         let rhs = m0 * b[i];
         let rhs = rhs / rhs.norm().max(1e-300) * w[i];
-        for r in 0..3 {
+        ntn += ni.transpose() * ni;
+        // The row (i, r, c) of A is sum_q N_i[r, q] Y[q, c] - mu_i rhs[r, c]; Y[q, c] is
+        // unknown 4 q + c.
+        let coupling = ni.transpose() * rhs;
+        for q in 0..4 {
             for c in 0..4 {
-                let row = 12 * i + 4 * r + c;
-                // (N_i Y)_{rc} = sum_q N_i[r, q] Y[q, c]
-                for q in 0..4 {
-                    a[(row, 4 * q + c)] = ni[(r, q)];
-                }
-                a[(row, 16 + i)] = -rhs[(r, c)];
+                ata[(4 * q + c, 16 + i)] = -coupling[(q, c)];
+                ata[(16 + i, 4 * q + c)] = -coupling[(q, c)];
+            }
+        }
+        ata[(16 + i, 16 + i)] = rhs.norm_squared();
+    }
+    for q in 0..4 {
+        for p in 0..4 {
+            for c in 0..4 {
+                ata[(4 * q + c, 4 * p + c)] = ntn[(q, p)];
             }
         }
     }
-    let svd = a.svd(false, true);
-    let v_t = svd.v_t?;
-    let j = svd.singular_values.imin();
-    let y = Matrix4::from_fn(|q, c| v_t[(j, 4 * q + c)]);
-    Some(y / y.norm())
+    if !ata.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let eigen = ata.symmetric_eigen();
+    let j = eigen.eigenvalues.imin();
+    let y = Matrix4::from_fn(|q, c| eigen.eigenvectors[(4 * q + c, j)]);
+    let norm = y.norm();
+    (norm > 0.0).then(|| y / norm)
 }
 
 /// [`refine`]'s least squares: eq. 6's residuals over Y at unit norm, in the tangent space of
@@ -820,6 +840,58 @@ mod tests {
     use super::*;
     use crate::geometry::rigid::rigid;
     use nalgebra::{Rotation3, Vector3, Vector4};
+
+    /// The linear step's eigenvector of A^T A against the SVD of the stacked A itself, on
+    /// cameras with noise (so that |A x| > 0) and a start far from the truth.
+    #[test]
+    fn the_linear_step_is_the_stacked_systems_least_squares_solution() {
+        let (c, cam_from_hand, b) = setup(20);
+        let h = Matrix4::new(
+            1.0, 0.2, -0.1, 30.0, 0.05, 0.9, 0.3, -20.0, -0.2, 0.1, 1.1, 10.0, 1e-4, -2e-4, 3e-4,
+            1.0,
+        );
+        let Normalised { nn, bs, .. } = {
+            let n: Vec<Matrix3x4<f64>> = b
+                .iter()
+                .enumerate()
+                .map(|(i, bi)| {
+                    let p = projective_camera(&c, &cam_from_hand, bi, &h);
+                    p.map_with_location(|r, k, v| {
+                        v * (1.0 + 1e-3 * ((7 * i + 3 * r + k) as f64).sin())
+                    })
+                })
+                .collect();
+            Normalised::new(&n, &b, 640, 480)
+        };
+        let w: Vec<f64> = (0..nn.len()).map(|i| 1.0 + 0.1 * i as f64).collect();
+        let m0 = Matrix3x4::from_fn(|r, k| if r == k { 1.0 } else { 0.1 * (r + k) as f64 });
+        let y = linear(&nn, &bs, &w, &m0).expect("a solution");
+        // The stacked system, solved by SVD.
+        let k = nn.len();
+        let mut a = DMatrix::<f64>::zeros(12 * k, 16 + k);
+        for i in 0..k {
+            let ni = normalised(&nn[i]) * w[i];
+            let rhs = m0 * bs[i];
+            let rhs = rhs / rhs.norm() * w[i];
+            for r in 0..3 {
+                for col in 0..4 {
+                    for q in 0..4 {
+                        a[(12 * i + 4 * r + col, 4 * q + col)] = ni[(r, q)];
+                    }
+                    a[(12 * i + 4 * r + col, 16 + i)] = -rhs[(r, col)];
+                }
+            }
+        }
+        let svd = a.svd(false, true);
+        let v_t = svd.v_t.expect("V^T");
+        let j = svd.singular_values.imin();
+        let want = Matrix4::from_fn(|q, col| v_t[(j, 4 * q + col)]);
+        let want = want / want.norm();
+        let sign = if y.dot(&want) < 0.0 { -1.0 } else { 1.0 };
+        assert!((y * sign - want).norm() < 1e-9, "{y} against {want}");
+        // Not a trivial solution: the noise leaves a residual.
+        assert!(svd.singular_values[j] > 1e-8);
+    }
 
     #[test]
     fn there_are_24_axis_aligned_rotations() {
