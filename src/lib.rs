@@ -29,6 +29,10 @@
 //! - [`pipeline`]: the stages, each wiring the functions above to the runner; [`error`], the
 //!   crate's error, which wraps each module's.
 
+// Range checks are written so that a NaN fails them: `!(x > 0.0)` holds for a NaN, where the
+// "simpler" `x <= 0.0` does not.
+#![allow(clippy::neg_cmp_op_on_partial_ord, clippy::nonminimal_bool)]
+
 pub mod calibrate;
 pub mod classical;
 pub mod compare;

@@ -801,8 +801,8 @@ impl crate::optim::Problem for MetricProblem<'_> {
         trial.cam_from_hand = x;
         if self.prior.is_some() {
             for (v, corr) in trial.pose_corrections.iter_mut().enumerate() {
-                for k in 0..6 {
-                    corr[k] += step.dg[g + 6 * v + k];
+                for (k, c) in corr.iter_mut().enumerate() {
+                    *c += step.dg[g + 6 * v + k];
                 }
             }
         }
@@ -1721,6 +1721,31 @@ pub enum CalibrateError {
     },
 }
 
+/// The standard deviations of hand_from_cam's translation (mm) from the covariance of
+/// cam_from_hand = (R, t) over (rotation left perturbation d, translation e): hand_from_cam's
+/// translation is -R^T t, and to first order it moves by -R^T [t]x d - R^T e.
+pub fn hand_from_cam_translation_std(
+    cam_from_hand: &Rigid,
+    covariance: &[Vec<f64>],
+) -> Option<[f64; 3]> {
+    if covariance.len() != 6 || covariance.iter().any(|r| r.len() != 6) {
+        return None;
+    }
+    let rt = cam_from_hand
+        .rotation
+        .to_rotation_matrix()
+        .matrix()
+        .transpose();
+    let t = cam_from_hand.translation.vector;
+    let jd = -rt * t.cross_matrix();
+    let mut j = SMatrix::<f64, 3, 6>::zeros();
+    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&jd);
+    j.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-rt));
+    let c = SMatrix::<f64, 6, 6>::from_fn(|r, k| covariance[r][k]);
+    let cov = j * c * j.transpose();
+    Some(std::array::from_fn(|k| cov[(k, k)].max(0.0).sqrt()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -2182,29 +2207,4 @@ mod tests {
         let few: Vec<MetricObs> = obs.iter().filter(|ob| ob.view < 6).copied().collect();
         assert!(holdout(&model, &few, &reported[..6], 6, 4, &o).is_none());
     }
-}
-
-/// The standard deviations of hand_from_cam's translation (mm) from the covariance of
-/// cam_from_hand = (R, t) over (rotation left perturbation d, translation e): hand_from_cam's
-/// translation is -R^T t, and to first order it moves by -R^T [t]x d - R^T e.
-pub fn hand_from_cam_translation_std(
-    cam_from_hand: &Rigid,
-    covariance: &[Vec<f64>],
-) -> Option<[f64; 3]> {
-    if covariance.len() != 6 || covariance.iter().any(|r| r.len() != 6) {
-        return None;
-    }
-    let rt = cam_from_hand
-        .rotation
-        .to_rotation_matrix()
-        .matrix()
-        .transpose();
-    let t = cam_from_hand.translation.vector;
-    let jd = -rt * t.cross_matrix();
-    let mut j = SMatrix::<f64, 3, 6>::zeros();
-    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&jd);
-    j.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-rt));
-    let c = SMatrix::<f64, 6, 6>::from_fn(|r, k| covariance[r][k]);
-    let cov = j * c * j.transpose();
-    Some(std::array::from_fn(|k| cov[(k, k)].max(0.0).sqrt()))
 }

@@ -324,14 +324,14 @@ pub fn fit(
         free: &free,
         obs,
         hand_from_base,
-        object: &object,
+        object,
     };
     let options = crate::optim::Options::new(MAX_ITERATIONS, RELATIVE_DECREASE);
     let (m, report, _) = crate::optim::minimise(&problem, m, &options, &mut |_| {});
     let (cost, iterations) = (report.cost, report.iterations);
-    let r = residuals(&m, &[0.0; PARAMS], obs, hand_from_base, &object);
+    let r = residuals(&m, &[0.0; PARAMS], obs, hand_from_base, object);
     // Covariance at the solution.
-    let j = jacobian(&m, &free, obs, hand_from_base, &object);
+    let j = jacobian(&m, &free, obs, hand_from_base, object);
     let jtj = j.transpose() * &j;
     let dof = (2 * obs.len()).saturating_sub(free.len()).max(1);
     let s2 = cost / dof as f64;

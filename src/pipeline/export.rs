@@ -12,6 +12,7 @@
 //!   (metres, rpy = URDF's fixed-axis roll, pitch, yaw); `static_transform_publisher.txt`: the
 //!   arguments of ROS's static transform publisher (metres, quaternion x y z w), ROS 2 and
 //!   ROS 1 forms.
+//!
 //! Only observations that the metric fit kept (within `calibrate.max_reprojection_px`) are
 //! exported.
 
@@ -129,11 +130,7 @@ impl<'a> ExportedPoints<'a> {
     /// Point `k`'s mean grey level (mid-grey where no image showed it).
     fn grey_level(&self, k: usize) -> u8 {
         let (s, c) = self.grey[k];
-        if c == 0 {
-            128
-        } else {
-            (s / c) as u8
-        }
+        s.checked_div(c).map_or(128, |m| m as u8)
     }
 }
 

@@ -71,7 +71,7 @@ fn strip_count(path: &Path, lines: &mut Vec<Line>, per_pose_lines: usize) -> Res
         let first = lines.remove(0);
         let said = first.values[0] as usize;
         let held = lines.len() / per_pose_lines.max(1);
-        if said != held || lines.len() % per_pose_lines.max(1) != 0 {
+        if said != held || !lines.len().is_multiple_of(per_pose_lines.max(1)) {
             return Err(PoseError::Malformed {
                 path: path.to_path_buf(),
                 line: first.number,

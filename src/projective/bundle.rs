@@ -562,9 +562,9 @@ impl<'a> Plan<'a> {
         let ncam = problem.fixed.len();
         let mut slot = vec![usize::MAX; ncam];
         let mut free = 0;
-        for c in 0..ncam {
-            if !problem.fixed[c] {
-                slot[c] = free;
+        for (s, &fixed) in slot.iter_mut().zip(&problem.fixed) {
+            if !fixed {
+                *s = free;
                 free += 1;
             }
         }
@@ -734,11 +734,8 @@ impl crate::optim::Problem for Adjustment<'_> {
                 ))
             })
             .collect();
-        let pt_bases: Vec<SMatrix<f64, 4, 3>> = state
-            .points
-            .par_iter()
-            .map(|s| tangent_basis::<4, 3>(s))
-            .collect();
+        let pt_bases: Vec<SMatrix<f64, 4, 3>> =
+            state.points.par_iter().map(tangent_basis::<4, 3>).collect();
         // One pass over the points, in a fixed number of chunks (parallel): each point's
         // terms, and the camera terms summed per chunk, then over the chunks in order:
         // deterministic whatever the thread count.

@@ -249,81 +249,6 @@ pub fn build_tracks(
     result
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn m(a: u32, fa: u32, b: u32, fb: u32) -> Match {
-        Match { a, fa, b, fb }
-    }
-
-    /// Three images: two chains of matches become two tracks of three; an observation off its
-    /// pair's epipolar line (image 2's of the second track) is removed.
-    #[test]
-    fn a_sequence_is_tracked_and_filtered() {
-        let kp = |x: f32, y: f32| crate::features::Keypoint {
-            x,
-            y,
-            size: 2.0,
-            angle: 0.0,
-            response: 1.0,
-        };
-        // Image i sees feature 0 at (100 + 10 i, 50) and feature 1 at (200 + 10 i, 80), but
-        // image 2's feature 1 sits 9 px off its row.
-        let keypoints: Vec<Vec<crate::features::Keypoint>> = (0..3)
-            .map(|i| {
-                let dx = 10.0 * i as f32;
-                let off = if i == 2 { 9.0 } else { 0.0 };
-                vec![kp(100.0 + dx, 50.0), kp(200.0 + dx, 80.0 + off)]
-            })
-            .collect();
-        let matches = [m(0, 0, 1, 0), m(1, 0, 2, 0), m(0, 1, 1, 1), m(1, 1, 2, 1)];
-        // A pure horizontal motion: epipolar lines are image rows, F = [e]x with e = (1, 0, 0).
-        let f = nalgebra::Matrix3::new(0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0);
-        let mut o = TrackOptions::default();
-        o.refine.enabled = false;
-        let t = track_sequence(&keypoints, &matches, &[], &|_, _| Some(f), &o);
-        assert_eq!(t.tracks.len(), 2);
-        assert_eq!(t.tracks[0].len(), 3);
-        assert_eq!((t.split, t.dropped, t.refine_dropped), (0, 0, 0));
-        assert!(t.epipolar_removed >= 1, "{}", t.epipolar_removed);
-        assert!(t.tracks[1].iter().all(|o| o.image != 2));
-    }
-
-    #[test]
-    fn joins_chains_and_splits_conflicts() {
-        // Track A: (0,0)-(1,0)-(2,0); track B: (0,1)-(1,1); a wrong match (2,0)-(0,1) merges them,
-        // putting features 0 and 1 of image 0 into one track.
-        let matches = [
-            m(0, 0, 1, 0),
-            m(1, 0, 2, 0),
-            m(0, 0, 2, 0),
-            m(0, 1, 1, 1),
-            m(2, 0, 0, 1),
-        ];
-        let pos = |n: usize| (0..n).map(|k| [k as f32 * 10.0, 0.0]).collect::<Vec<_>>();
-        let positions = vec![pos(2), pos(2), pos(1)];
-        let t = build_tracks(&positions, &matches, &TrackOptions::default());
-        assert_eq!(t.split, 1);
-        assert_eq!(t.tracks, vec![vec![(0, 0), (1, 0), (2, 0)]]);
-        assert!(t.features_cut >= 1);
-        // Without the wrong match both tracks survive, in a deterministic order.
-        let t = build_tracks(&positions, &matches[..4], &TrackOptions::default());
-        assert_eq!(
-            t.tracks,
-            vec![vec![(0, 0), (1, 0), (2, 0)], vec![(0, 1), (1, 1)]]
-        );
-        assert_eq!(t.split, 0);
-        // Features at one position (two SIFT orientations) are one point, not a conflict.
-        let mut same = positions.clone();
-        same[0][1] = same[0][0];
-        same[1][1] = same[1][0];
-        let t = build_tracks(&same, &matches, &TrackOptions::default());
-        assert_eq!(t.split, 0);
-        assert_eq!(t.tracks, vec![vec![(0, 0), (1, 0), (2, 0)]]);
-    }
-}
-
 /// Refines the positions of every track (see [`refine`]): `keypoints[i]` are image i's
 /// keypoints, `images[i]` the image. Returns, per track, the kept observations with their
 /// refined positions (the SIFT position where the alignment could not improve it), with the
@@ -530,4 +455,79 @@ pub fn epipolar_filter(
         .sum();
     tracks.retain(|t| !t.is_empty());
     removed
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn m(a: u32, fa: u32, b: u32, fb: u32) -> Match {
+        Match { a, fa, b, fb }
+    }
+
+    /// Three images: two chains of matches become two tracks of three; an observation off its
+    /// pair's epipolar line (image 2's of the second track) is removed.
+    #[test]
+    fn a_sequence_is_tracked_and_filtered() {
+        let kp = |x: f32, y: f32| crate::features::Keypoint {
+            x,
+            y,
+            size: 2.0,
+            angle: 0.0,
+            response: 1.0,
+        };
+        // Image i sees feature 0 at (100 + 10 i, 50) and feature 1 at (200 + 10 i, 80), but
+        // image 2's feature 1 sits 9 px off its row.
+        let keypoints: Vec<Vec<crate::features::Keypoint>> = (0..3)
+            .map(|i| {
+                let dx = 10.0 * i as f32;
+                let off = if i == 2 { 9.0 } else { 0.0 };
+                vec![kp(100.0 + dx, 50.0), kp(200.0 + dx, 80.0 + off)]
+            })
+            .collect();
+        let matches = [m(0, 0, 1, 0), m(1, 0, 2, 0), m(0, 1, 1, 1), m(1, 1, 2, 1)];
+        // A pure horizontal motion: epipolar lines are image rows, F = [e]x with e = (1, 0, 0).
+        let f = nalgebra::Matrix3::new(0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0);
+        let mut o = TrackOptions::default();
+        o.refine.enabled = false;
+        let t = track_sequence(&keypoints, &matches, &[], &|_, _| Some(f), &o);
+        assert_eq!(t.tracks.len(), 2);
+        assert_eq!(t.tracks[0].len(), 3);
+        assert_eq!((t.split, t.dropped, t.refine_dropped), (0, 0, 0));
+        assert!(t.epipolar_removed >= 1, "{}", t.epipolar_removed);
+        assert!(t.tracks[1].iter().all(|o| o.image != 2));
+    }
+
+    #[test]
+    fn joins_chains_and_splits_conflicts() {
+        // Track A: (0,0)-(1,0)-(2,0); track B: (0,1)-(1,1); a wrong match (2,0)-(0,1) merges them,
+        // putting features 0 and 1 of image 0 into one track.
+        let matches = [
+            m(0, 0, 1, 0),
+            m(1, 0, 2, 0),
+            m(0, 0, 2, 0),
+            m(0, 1, 1, 1),
+            m(2, 0, 0, 1),
+        ];
+        let pos = |n: usize| (0..n).map(|k| [k as f32 * 10.0, 0.0]).collect::<Vec<_>>();
+        let positions = vec![pos(2), pos(2), pos(1)];
+        let t = build_tracks(&positions, &matches, &TrackOptions::default());
+        assert_eq!(t.split, 1);
+        assert_eq!(t.tracks, vec![vec![(0, 0), (1, 0), (2, 0)]]);
+        assert!(t.features_cut >= 1);
+        // Without the wrong match both tracks survive, in a deterministic order.
+        let t = build_tracks(&positions, &matches[..4], &TrackOptions::default());
+        assert_eq!(
+            t.tracks,
+            vec![vec![(0, 0), (1, 0), (2, 0)], vec![(0, 1), (1, 1)]]
+        );
+        assert_eq!(t.split, 0);
+        // Features at one position (two SIFT orientations) are one point, not a conflict.
+        let mut same = positions.clone();
+        same[0][1] = same[0][0];
+        same[1][1] = same[1][0];
+        let t = build_tracks(&same, &matches, &TrackOptions::default());
+        assert_eq!(t.split, 0);
+        assert_eq!(t.tracks, vec![vec![(0, 0), (1, 0), (2, 0)]]);
+    }
 }

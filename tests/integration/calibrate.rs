@@ -247,7 +247,7 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
             target: Some(target.into()),
             ..Default::default()
         };
-        armcal::pipeline::run(&ws, &c, &req, &mut |l| eprintln!("{l}")).unwrap();
+        armcal::pipeline::run(ws, &c, &req, &mut |l| eprintln!("{l}")).unwrap();
     }
     let cl: armcal::pipeline::classical::ClassicalArtifact =
         ws.read(&armcal::pipeline::artifacts::CLASSICAL).unwrap();
@@ -349,7 +349,7 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
     }
     // Golden file: statistics and final values of every stage, kept small.
     let summary = common::golden::summary(
-        &ws,
+        ws,
         &[
             "poses",
             "motion",

@@ -31,7 +31,7 @@ fn sample_tracks_agree_with_the_ground_truth_cameras() {
     let ws = &common::sample_run().ws;
     let truth = common::sample_truth();
     let cams = common::true_cam_from_base(&truth);
-    let tracks = load_tracks(&ws).unwrap();
+    let tracks = load_tracks(ws).unwrap();
     let mut good = 0;
     let mut long = 0;
     for t in &tracks {

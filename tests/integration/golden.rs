@@ -35,9 +35,9 @@ fn sample_run_matches_the_golden_file() {
         target: Some("compare".into()),
         ..Default::default()
     };
-    armcal::pipeline::run(&ws, &c, &req, &mut |_| {}).unwrap();
+    armcal::pipeline::run(ws, &c, &req, &mut |_| {}).unwrap();
     let summary = common::golden::summary(
-        &ws,
+        ws,
         &[
             "poses",
             "motion",

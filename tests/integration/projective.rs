@@ -55,8 +55,8 @@ fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
     let cam_from_base = common::true_cam_from_base(&truth);
     let art: ProjectiveArtifact = ws.read(&armcal::pipeline::artifacts::PROJECTIVE).unwrap();
     assert!(art.registered.iter().all(|r| *r), "{:?}", art.unregistered);
-    let (cams, points) = load_reconstruction(&ws).unwrap();
-    let tracks = load_tracks(&ws).unwrap();
+    let (cams, points) = load_reconstruction(ws).unwrap();
+    let tracks = load_tracks(ws).unwrap();
     // Ground-truth points: each track triangulated with the true cameras, through the true lens.
     let mut gt = Vec::new();
     let mut rec = Vec::new();
