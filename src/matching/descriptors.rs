@@ -236,12 +236,120 @@ fn tile_avx2(a: &[i16], b: &[i16], acc: &mut [[i32; NR]; MR]) {
     }
 }
 
+/// The running best two of one tile of A's rows, lane by lane (lane c sees B's rows
+/// j = c mod NR): similarities and the row of B of the best.
+struct RowTile {
+    b1: [[f32; NR]; MR],
+    b2: [[f32; NR]; MR],
+    bj: [[u32; NR]; MR],
+}
+
+/// One tile of B's rows: their inverse norms and biases, and the first row's index.
+struct Columns<'a> {
+    inv_norm: &'a [f32; NR],
+    bias: &'a [f32; NR],
+    first: usize,
+}
+
+/// A's tile: its rows' inverse norms and biases, and the first row's index.
+type RowsOfA<'a> = (&'a [f32; MR], &'a [f32; MR], usize);
+
+/// The best similarity of each of B's tile rows so far, and A's row that gave it.
+type ColumnBest<'a> = (&'a mut [f32; NR], &'a mut [u32; NR]);
+
+/// NR entries of `v` from `at`.
+fn tile_of(v: &[f32], at: usize) -> &[f32; NR] {
+    v[at..at + NR].try_into().expect("NR entries")
+}
+
+/// One tile's similarities s = (dot ia) ib + (bb + ba) folded into the rows' best two and the
+/// columns' best; plain Rust for every kernel but AVX-512.
+fn update_portable(
+    acc: &[[i32; NR]; MR],
+    (ia, ba, i0): RowsOfA,
+    cols: &Columns,
+    t: &mut RowTile,
+    (cs, ci): ColumnBest,
+) {
+    let (ib, bb, j0) = (cols.inv_norm, cols.bias, cols.first);
+    for r in 0..MR {
+        for c in 0..NR {
+            let s = (acc[r][c] as f32 * ia[r]) * ib[c] + (bb[c] + ba[r]);
+            let better = s > t.b1[r][c];
+            t.b2[r][c] = max(t.b2[r][c], min(s, t.b1[r][c]));
+            t.bj[r][c] = if better { (j0 + c) as u32 } else { t.bj[r][c] };
+            t.b1[r][c] = max(t.b1[r][c], s);
+            // Rows ascend, so a strict > keeps the first best row on ties.
+            let col_better = s > cs[c];
+            cs[c] = if col_better { s } else { cs[c] };
+            ci[c] = if col_better { (i0 + r) as u32 } else { ci[c] };
+        }
+    }
+}
+
+/// [`update_portable`] in AVX-512, 16 lanes at a time, operation for operation: the same
+/// products and sums (the dot products are exact in f32), and each `max`, `min` and choice
+/// as the same comparison (ordered, so a NaN compares false as in Rust). Written out rather
+/// than left to the compiler, which vectorised the plain loop in some builds and not in
+/// others (the match stage's time then doubled).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn update_avx512(
+    acc: &[[i32; NR]; MR],
+    (ia, ba, i0): RowsOfA,
+    cols: &Columns,
+    t: &mut RowTile,
+    (cs, ci): ColumnBest,
+) {
+    use std::arch::x86_64::*;
+    const LANES: usize = 16;
+    for h in 0..NR / LANES {
+        let at = h * LANES;
+        // SAFETY: every pointer below addresses LANES entries from `at` of an array of NR.
+        unsafe {
+            let ib = _mm512_loadu_ps(cols.inv_norm.as_ptr().add(at));
+            let bb = _mm512_loadu_ps(cols.bias.as_ptr().add(at));
+            let lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+            let j = _mm512_add_epi32(_mm512_set1_epi32((cols.first + at) as i32), lane);
+            let mut col_s = _mm512_loadu_ps(cs.as_ptr().add(at));
+            let mut col_i = _mm512_loadu_si512(ci.as_ptr().add(at).cast());
+            for r in 0..MR {
+                let dot = _mm512_cvtepi32_ps(_mm512_loadu_si512(acc[r].as_ptr().add(at).cast()));
+                let s = _mm512_add_ps(
+                    _mm512_mul_ps(_mm512_mul_ps(dot, _mm512_set1_ps(ia[r])), ib),
+                    _mm512_add_ps(bb, _mm512_set1_ps(ba[r])),
+                );
+                let b1 = _mm512_loadu_ps(t.b1[r].as_ptr().add(at));
+                let b2 = _mm512_loadu_ps(t.b2[r].as_ptr().add(at));
+                let bj = _mm512_loadu_si512(t.bj[r].as_ptr().add(at).cast());
+                let better = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(s, b1);
+                // min(s, b1) = if s < b1 { s } else { b1 }; max(b2, m) = if b2 > m { b2 } else { m }.
+                let m = _mm512_mask_blend_ps(_mm512_cmp_ps_mask::<_CMP_LT_OQ>(s, b1), b1, s);
+                let b2 = _mm512_mask_blend_ps(_mm512_cmp_ps_mask::<_CMP_GT_OQ>(b2, m), m, b2);
+                let bj = _mm512_mask_blend_epi32(better, bj, j);
+                // max(b1, s) = if b1 > s { b1 } else { s }.
+                let b1 = _mm512_mask_blend_ps(_mm512_cmp_ps_mask::<_CMP_GT_OQ>(b1, s), s, b1);
+                _mm512_storeu_ps(t.b1[r].as_mut_ptr().add(at), b1);
+                _mm512_storeu_ps(t.b2[r].as_mut_ptr().add(at), b2);
+                _mm512_storeu_si512(t.bj[r].as_mut_ptr().add(at).cast(), bj);
+                let col_better = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(s, col_s);
+                col_s = _mm512_mask_blend_ps(col_better, col_s, s);
+                col_i =
+                    _mm512_mask_blend_epi32(col_better, col_i, _mm512_set1_epi32((i0 + r) as i32));
+            }
+            _mm512_storeu_ps(cs.as_mut_ptr().add(at), col_s);
+            _mm512_storeu_si512(ci.as_mut_ptr().add(at).cast(), col_i);
+        }
+    }
+}
+
 /// The scan over every tile, given the tile kernel.
 #[inline(always)]
 fn scan_impl(
     a: &Descriptors,
     b: &Descriptors,
     tile: impl Fn(&[i16], &[i16], &mut [[i32; NR]; MR]),
+    update: impl Fn(&[[i32; NR]; MR], RowsOfA, &Columns, &mut RowTile, ColumnBest),
 ) -> Scan {
     let nb = padded(b.rows, NR);
     let mut col_s = vec![f32::NEG_INFINITY; nb];
@@ -251,31 +359,25 @@ fn scan_impl(
         let a_tile = &a.values[i0 * DESCRIPTOR_LEN..(i0 + MR) * DESCRIPTOR_LEN];
         let ia: [f32; MR] = std::array::from_fn(|r| a.inv_norm[i0 + r]);
         let ba: [f32; MR] = std::array::from_fn(|r| a.bias[i0 + r]);
-        let mut b1 = [[f32::NEG_INFINITY; NR]; MR];
-        let mut b2 = [[f32::NEG_INFINITY; NR]; MR];
-        let mut bj = [[0u32; NR]; MR];
+        let mut best = RowTile {
+            b1: [[f32::NEG_INFINITY; NR]; MR],
+            b2: [[f32::NEG_INFINITY; NR]; MR],
+            bj: [[0u32; NR]; MR],
+        };
         for j0 in (0..nb).step_by(NR) {
             let b_tile = &b.packed[j0 * DESCRIPTOR_LEN..(j0 + NR) * DESCRIPTOR_LEN];
             let mut acc = [[0i32; NR]; MR];
             tile(a_tile, b_tile, &mut acc);
-            let ib = &b.inv_norm[j0..j0 + NR];
-            let bb = &b.bias[j0..j0 + NR];
-            let cs = &mut col_s[j0..j0 + NR];
-            let ci = &mut col_i[j0..j0 + NR];
-            for r in 0..MR {
-                for c in 0..NR {
-                    let s = (acc[r][c] as f32 * ia[r]) * ib[c] + (bb[c] + ba[r]);
-                    let better = s > b1[r][c];
-                    b2[r][c] = max(b2[r][c], min(s, b1[r][c]));
-                    bj[r][c] = if better { (j0 + c) as u32 } else { bj[r][c] };
-                    b1[r][c] = max(b1[r][c], s);
-                    // Rows ascend, so a strict > keeps the first best row on ties.
-                    let col_better = s > cs[c];
-                    cs[c] = if col_better { s } else { cs[c] };
-                    ci[c] = if col_better { (i0 + r) as u32 } else { ci[c] };
-                }
-            }
+            let columns = Columns {
+                inv_norm: tile_of(&b.inv_norm, j0),
+                bias: tile_of(&b.bias, j0),
+                first: j0,
+            };
+            let cs: &mut [f32; NR] = (&mut col_s[j0..j0 + NR]).try_into().expect("NR columns");
+            let ci: &mut [u32; NR] = (&mut col_i[j0..j0 + NR]).try_into().expect("NR columns");
+            update(&acc, (&ia, &ba, i0), &columns, &mut best, (cs, ci));
         }
+        let RowTile { b1, b2, bj } = best;
         for r in 0..MR.min(a.rows - i0) {
             // Merge the lanes: the multiset's top two, and the smallest column holding the top.
             let s1 = b1[r].iter().copied().fold(f32::NEG_INFINITY, max);
@@ -307,17 +409,22 @@ fn scan_impl(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 fn scan_avx512(a: &Descriptors, b: &Descriptors) -> Scan {
-    scan_impl(a, b, |x, y, acc| tile_avx512(x, y, acc))
+    scan_impl(
+        a,
+        b,
+        |x, y, acc| tile_avx512(x, y, acc),
+        |acc, rows, cols, best, col| update_avx512(acc, rows, cols, best, col),
+    )
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn scan_avx2(a: &Descriptors, b: &Descriptors) -> Scan {
-    scan_impl(a, b, |x, y, acc| tile_avx2(x, y, acc))
+    scan_impl(a, b, |x, y, acc| tile_avx2(x, y, acc), update_portable)
 }
 
 fn scan_baseline(a: &Descriptors, b: &Descriptors) -> Scan {
-    scan_impl(a, b, tile_baseline)
+    scan_impl(a, b, tile_baseline, update_portable)
 }
 
 /// Which compiled copy of the kernel this CPU runs.
@@ -525,6 +632,20 @@ mod tests {
                         // SAFETY: checked just above.
                         let s = unsafe { scan_avx2(&a, &b) };
                         assert_eq!(run(&s), reference, "avx2 {na}x{nb}");
+                    }
+                    if kernel_name() == "avx512-vnni" {
+                        // The written-out update against the plain one: every row's best two
+                        // and every column's best, bit for bit.
+                        // SAFETY: the CPU has the features (kernel_name checked them).
+                        let (v, p) = (unsafe { scan_avx512(&a, &b) }, scan_baseline(&a, &b));
+                        let bits = |s: &Scan| -> Vec<(u32, u32, usize)> {
+                            s.rows
+                                .iter()
+                                .map(|r| (r.s1.to_bits(), r.s2.to_bits(), r.j))
+                                .collect()
+                        };
+                        assert_eq!(bits(&v), bits(&p), "avx512 rows {na}x{nb}");
+                        assert_eq!(v.col_i, p.col_i, "avx512 columns {na}x{nb}");
                     }
                 }
             }
