@@ -242,6 +242,9 @@ impl Stage for CalibrateStage {
     fn name(&self) -> &'static str {
         "calibrate"
     }
+    fn code(&self) -> &'static str {
+        super::code_of(file!())
+    }
     fn about(&self) -> &'static str {
         "the metric bundle adjustment and calibration.json, with its self-check"
     }

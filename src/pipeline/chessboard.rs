@@ -35,6 +35,9 @@ impl Stage for ChessboardStage {
     fn name(&self) -> &'static str {
         "chessboard"
     }
+    fn code(&self) -> &'static str {
+        super::code_of(file!())
+    }
     fn about(&self) -> &'static str {
         "the board's corners in every image"
     }

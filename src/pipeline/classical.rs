@@ -26,6 +26,9 @@ impl Stage for ClassicalStage {
     fn name(&self) -> &'static str {
         "classical"
     }
+    fn code(&self) -> &'static str {
+        super::code_of(file!())
+    }
     fn about(&self) -> &'static str {
         "the classical baseline on a visible chessboard: calibrateCamera (all views and disjoint subsets), the OpenCV hand-eye methods, the joint refinement, the hold-out check"
     }

@@ -132,6 +132,9 @@ impl Stage for CompareStage {
     fn name(&self) -> &'static str {
         "compare"
     }
+    fn code(&self) -> &'static str {
+        super::code_of(file!())
+    }
     fn about(&self) -> &'static str {
         "the paper's Table 1: classical rows, armcal's, the ground truth where known, and the hold-out prediction error (compare.json, compare.md)"
     }

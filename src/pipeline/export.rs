@@ -261,6 +261,9 @@ impl Stage for ExportStage {
     fn name(&self) -> &'static str {
         "export"
     }
+    fn code(&self) -> &'static str {
+        super::code_of(file!())
+    }
     fn about(&self) -> &'static str {
         "COLMAP text model, coloured PLY, hand-eye as a matrix, URDF joint and ROS static transform arguments"
     }

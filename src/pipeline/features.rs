@@ -201,6 +201,9 @@ impl Stage for FeaturesStage {
     fn name(&self) -> &'static str {
         "features"
     }
+    fn code(&self) -> &'static str {
+        super::code_of(file!())
+    }
     fn about(&self) -> &'static str {
         "SIFT keypoints and RootSIFT descriptors per image"
     }

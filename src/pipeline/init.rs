@@ -80,6 +80,9 @@ impl Stage for InitStage {
     fn name(&self) -> &'static str {
         "init"
     }
+    fn code(&self) -> &'static str {
+        super::code_of(file!())
+    }
     fn about(&self) -> &'static str {
         "the initial pair, F, canonical projective cameras, first points"
     }

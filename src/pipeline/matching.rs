@@ -36,6 +36,9 @@ impl Stage for MatchStage {
     fn name(&self) -> &'static str {
         "match"
     }
+    fn code(&self) -> &'static str {
+        super::code_of(file!())
+    }
     fn about(&self) -> &'static str {
         "pairs, descriptor matches, geometric verification (F, H), guided matching"
     }

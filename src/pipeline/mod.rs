@@ -55,6 +55,23 @@ pub use report::ReportStage;
 pub use tracks::TracksStage;
 pub use upgrade::UpgradeStage;
 
+/// The code each file of the pipeline reaches, with its fingerprint (made by build.rs, which
+/// says what a file reaches).
+pub mod code {
+    include!(concat!(env!("OUT_DIR"), "/stage_code.rs"));
+}
+
+/// The fingerprint of the code that the stage in `file` (its `file!()`) reaches: what its
+/// manifest records as [`Stage::code`]. The whole build's where the table lacks the file.
+pub fn code_of(file: &str) -> &'static str {
+    let file = file.replace('\\', "/");
+    code::STAGE_CODE
+        .iter()
+        .find(|(f, _, _)| *f == file)
+        .map(|(_, c, _)| *c)
+        .unwrap_or(crate::runner::CODE)
+}
+
 /// A stage of this pipeline: it reads [`Config`] and fails with the crate's [`Error`].
 pub type PipelineStage = dyn Stage<Config = Config, Error = Error>;
 
@@ -219,4 +236,55 @@ pub fn run_with(
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod code_tests {
+    use super::*;
+
+    fn sources(file: &str) -> &'static [&'static str] {
+        code::STAGE_SOURCES
+            .iter()
+            .find(|(f, _)| *f == file)
+            .map(|(_, s)| *s)
+            .unwrap_or_else(|| panic!("{file} is not in the table"))
+    }
+
+    #[test]
+    fn each_stage_records_the_code_it_reaches() {
+        // Every stage finds its file in the table (else it would record the whole build's).
+        for stage in stages() {
+            assert_ne!(stage.code(), crate::runner::CODE, "{}", stage.name());
+        }
+        // SIFT does not rerun for a change of the metric fit or of the matcher ...
+        let features = sources("src/pipeline/features.rs");
+        assert!(features.contains(&"src/features/mod.rs"), "{features:?}");
+        assert!(
+            !features
+                .iter()
+                .any(|f| f.starts_with("src/calibrate/") || f.starts_with("src/matching/")),
+            "{features:?}"
+        );
+        // ... while the calibrate stage reaches the fit and the upgrade it starts from, and
+        // the report reaches its page.
+        let calibrate = sources("src/pipeline/calibrate.rs");
+        for f in [
+            "src/calibrate/mod.rs",
+            "src/calibrate/sequence.rs",
+            "src/upgrade/mod.rs",
+        ] {
+            assert!(calibrate.contains(&f), "{f} missing from {calibrate:?}");
+        }
+        assert!(sources("src/pipeline/report/mod.rs").contains(&"src/pipeline/report/page.rs"));
+        // The runner and the libraries' versions are in every stage's code; a text file a
+        // module includes is in its users' (the renderer's scene, for the compare stage,
+        // which reads the renderer's ground truth).
+        for (f, s) in code::STAGE_SOURCES {
+            assert!(
+                s.contains(&"src/runner/mod.rs") && s.contains(&"Cargo.lock"),
+                "{f}"
+            );
+        }
+        assert!(sources("src/pipeline/compare.rs").contains(&"tools/scenes/lab.toml"));
+    }
 }

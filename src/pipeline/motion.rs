@@ -19,6 +19,9 @@ impl Stage for MotionStage {
     fn name(&self) -> &'static str {
         "motion"
     }
+    fn code(&self) -> &'static str {
+        super::code_of(file!())
+    }
     fn about(&self) -> &'static str {
         "check that the hand motions determine the calibration (section 4.1)"
     }

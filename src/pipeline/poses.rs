@@ -92,6 +92,9 @@ impl Stage for PosesStage {
     fn name(&self) -> &'static str {
         "poses"
     }
+    fn code(&self) -> &'static str {
+        super::code_of(file!())
+    }
     fn about(&self) -> &'static str {
         "pair the images with the pose file's hand poses"
     }

@@ -149,6 +149,9 @@ impl Stage for ProjectiveStage {
     fn name(&self) -> &'static str {
         "projective"
     }
+    fn code(&self) -> &'static str {
+        super::code_of(file!())
+    }
     fn about(&self) -> &'static str {
         "all views (DLT resection) and the projective bundle adjustment"
     }

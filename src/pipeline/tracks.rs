@@ -180,6 +180,9 @@ impl Stage for TracksStage {
     fn name(&self) -> &'static str {
         "tracks"
     }
+    fn code(&self) -> &'static str {
+        super::code_of(file!())
+    }
     fn about(&self) -> &'static str {
         "verified matches joined into tracks across the sequence"
     }

@@ -115,6 +115,9 @@ impl Stage for UpgradeStage {
     fn name(&self) -> &'static str {
         "upgrade"
     }
+    fn code(&self) -> &'static str {
+        super::code_of(file!())
+    }
     fn about(&self) -> &'static str {
         "the metric upgrade by the robot motions (eq. 6), intrinsics and hand-eye"
     }

@@ -104,7 +104,7 @@ pub struct WorkLock {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Manifest {
     pub armcal_version: String,
-    /// [`CODE`] of the build that wrote it.
+    /// The fingerprint of the stage's code in the build that wrote it ([`Stage::code`]).
     #[serde(default)]
     pub code: String,
     pub stage: String,
@@ -128,12 +128,13 @@ pub struct Manifest {
 
 fn fingerprint(
     stage: &str,
+    code: &str,
     options: &serde_json::Value,
     inputs: &BTreeMap<String, String>,
     outputs: &BTreeMap<String, String>,
 ) -> String {
     let v = serde_json::json!({
-        "version": VERSION, "code": CODE, "stage": stage, "options": options,
+        "version": VERSION, "code": code, "stage": stage, "options": options,
         "inputs": inputs, "outputs": outputs,
     });
     hash_bytes(v.to_string().as_bytes())
@@ -152,6 +153,13 @@ pub trait Stage {
     fn about(&self) -> &'static str;
     /// Stages whose artifacts this one reads.
     fn upstream(&self) -> &'static [&'static str];
+    /// A fingerprint of the code this stage runs: its manifest records it, and a change of it
+    /// makes the stage's artifacts stale. By default the whole build's ([`CODE`]); a stage
+    /// that knows which code it reaches gives that code's alone, so that changing one
+    /// algorithm reruns only the stages that use it.
+    fn code(&self) -> &'static str {
+        CODE
+    }
     /// Stages whose artifacts this one reads where they exist (their fingerprint, or their
     /// absence, is an input: one appearing or changing reruns this stage).
     fn optional_upstream(&self) -> &'static [&'static str] {
@@ -494,9 +502,10 @@ impl Workspace {
                 m.armcal_version
             )));
         }
-        if m.code != CODE {
+        let code = stage.code();
+        if m.code != code {
             return Ok(Status::Stale(format!(
-                "armcal's code changed (build {} -> {CODE})",
+                "the stage's code changed (build {} -> {code})",
                 if m.code.is_empty() {
                     "unknown"
                 } else {
@@ -643,9 +652,9 @@ impl Workspace {
         let options = stage.options(config)?;
         let manifest = Manifest {
             armcal_version: VERSION.into(),
-            code: CODE.into(),
+            code: stage.code().into(),
             stage: name.into(),
-            fingerprint: fingerprint(name, &options, &inputs, &outputs),
+            fingerprint: fingerprint(name, stage.code(), &options, &inputs, &outputs),
             options,
             inputs,
             outputs,

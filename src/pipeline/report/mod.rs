@@ -76,6 +76,9 @@ impl Stage for ReportStage {
     fn name(&self) -> &'static str {
         "report"
     }
+    fn code(&self) -> &'static str {
+        super::code_of(file!())
+    }
     fn about(&self) -> &'static str {
         "the HTML report of a work directory (also written at the end of `run`)"
     }
