@@ -427,14 +427,25 @@ fn scan_baseline(a: &Descriptors, b: &Descriptors) -> Scan {
     scan_impl(a, b, tile_baseline, update_portable)
 }
 
-/// Which compiled copy of the kernel this CPU runs.
+/// The environment variable that picks a narrower kernel than the CPU's widest (`avx2` or
+/// `baseline`), to time them on one machine: every kernel gives the same matches bit for bit,
+/// so it changes the time alone.
+pub const KERNEL_VARIABLE: &str = "ARMCAL_MATCH_KERNEL";
+
+/// Which compiled copy of the kernel this CPU runs: the widest it has, or a narrower one that
+/// [`KERNEL_VARIABLE`] names.
 pub fn kernel_name() -> &'static str {
+    let asked = std::env::var(KERNEL_VARIABLE).ok();
+    let allowed = |k: &str| asked.as_deref().is_none_or(|a| a == k);
     #[cfg(target_arch = "x86_64")]
     {
-        if is_x86_feature_detected!("avx512vnni") && is_x86_feature_detected!("avx512bw") {
+        if allowed("avx512-vnni")
+            && is_x86_feature_detected!("avx512vnni")
+            && is_x86_feature_detected!("avx512bw")
+        {
             return "avx512-vnni";
         }
-        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        if allowed("avx2") && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
             return "avx2";
         }
     }
