@@ -9,7 +9,9 @@
 //! depend on the parameters' units), and how to move a state by a step on its parameters'
 //! manifold (a rotation by a rotation vector, a homogeneous vector in its tangent space).
 //! Structure stays with the problem: a dense one solves by Cholesky ([`solve_dense`]), one
-//! with many small blocks (poses, points) eliminates them first (Schur complement).
+//! with many small blocks (poses, points) eliminates them first (Schur complement) and solves
+//! the reduced system by the dense Cholesky of [`cholesky`] or the block-sparse one of
+//! [`sparse_cholesky`] (minimum-degree ordering of the block graph).
 //!
 //! The policy (Nielsen 1999's multiplicative schedule, as Ceres's and COLMAP's trust regions
 //! behave): a step that lowers the cost is taken and lambda divided by `LAMBDA_DOWN`; one that
@@ -21,6 +23,9 @@
 //! the precision the cost can be evaluated), or at `Options::max_iterations`. A problem whose
 //! every solve costs as much as a linearisation (the projective bundle adjustment's Schur
 //! complement) counts refused steps as iterations (`Options::count_refused`), as Ceres does.
+
+pub mod cholesky;
+pub mod sparse_cholesky;
 
 use nalgebra::{DMatrix, DVector};
 

@@ -6,8 +6,8 @@
 //!
 //! Jacobians are analytic and evaluated in parallel (rayon). The normal equations are reduced
 //! to the cameras (and distortion) by the Schur complement over the points (H&Z A6.3), and the
-//! reduced camera system solved by Cholesky, dense ([`crate::util::cholesky`]) or block-sparse
-//! ([`crate::util::sparse_cholesky`], minimum-degree ordering of the camera graph), whichever
+//! reduced camera system solved by Cholesky, dense ([`crate::optim::cholesky`]) or block-sparse
+//! ([`crate::optim::sparse_cholesky`], minimum-degree ordering of the camera graph), whichever
 //! needs less work for the graph at hand (a sequence's graph is banded: sparse wins from a few
 //! tens of views; the choice is in the report); the points are recovered by
 //! back-substitution. The point blocks V_j, W_j are formed once per linearisation, not per
@@ -29,8 +29,8 @@ use nalgebra::{DMatrix, DVector, Matrix3, Matrix3x4, SMatrix, SVector, Vector4};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::optim::sparse_cholesky::{CholeskyError, SparseCholesky, Symbolic};
 use crate::optim::{Outcome, Termination};
-use crate::util::sparse_cholesky::{CholeskyError, SparseCholesky, Symbolic};
 
 use super::distortion::RadialDistortion;
 use crate::geometry::tangent_basis;
@@ -331,7 +331,7 @@ impl Rcs<'_> {
     fn solve(self, rhs: &DVector<f64>) -> Result<DVector<f64>, CholeskyError> {
         match self {
             Rcs::Dense(s) => {
-                crate::util::cholesky::solve(s, rhs).ok_or(CholeskyError::NotPositiveDefinite {
+                crate::optim::cholesky::solve(s, rhs).ok_or(CholeskyError::NotPositiveDefinite {
                     pivot: 0,
                     value: f64::NAN,
                 })

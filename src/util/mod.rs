@@ -1,14 +1,12 @@
 //! Small shared helpers: content hashes, atomic writes, natural ordering of file names, UTC
 //! dates.
 
-pub mod cholesky;
 pub mod fsio;
 pub mod hash;
 pub mod natural;
 pub mod npy;
 pub mod opencv;
 pub mod progress;
-pub mod sparse_cholesky;
 pub mod time;
 
 pub use fsio::{write_atomic, FsError};

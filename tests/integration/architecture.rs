@@ -5,7 +5,8 @@ use std::path::{Path, PathBuf};
 
 /// The layers, lowest first; `runner` is generic and uses `util` alone.
 const LAYERS: &[&[&str]] = &[
-    &["util", "geometry", "optim", "draw", "report"],
+    &["util"],
+    &["geometry", "optim", "draw", "report"],
     &["poses", "imageio", "features", "motion", "estimators"],
     &["matching", "tracks", "render"],
     &["projective"],

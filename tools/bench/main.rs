@@ -658,8 +658,8 @@ fn bundle(b: &BundleArgs) -> anyhow::Result<()> {
 /// Times dense and block-sparse Cholesky (factor and solve) on random SPD matrices with the
 /// pattern of a camera graph: a band of 7 neighbours plus random pairs of the given density.
 fn cholesky(a: &CholeskyArgs) -> anyhow::Result<()> {
+    use armcal::optim::sparse_cholesky::Symbolic;
     use armcal::util::hash::mix;
-    use armcal::util::sparse_cholesky::Symbolic;
     use nalgebra::{DMatrix, DVector};
     let u = |x: u64, y: u64| (mix(x, y) >> 11) as f64 / (1u64 << 53) as f64;
     println!("dense (blocked, {} threads) against block-sparse Cholesky (minimum degree), factor + solve, best of {}", rayon::current_num_threads(), a.repeat);
@@ -698,7 +698,7 @@ fn cholesky(a: &CholeskyArgs) -> anyhow::Result<()> {
             let mut diff = 0.0;
             for _ in 0..a.repeat {
                 let t = Instant::now();
-                let xd = armcal::util::cholesky::solve(m.clone(), &b)
+                let xd = armcal::optim::cholesky::solve(m.clone(), &b)
                     .context("dense Cholesky failed")?;
                 best.0 = best.0.min(t.elapsed().as_secs_f64());
                 let t = Instant::now();

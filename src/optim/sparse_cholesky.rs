@@ -489,7 +489,7 @@ impl SparseCholesky<'_> {
             } else {
                 // Golub & Van Loan alg. 4.2.1 in blocks on the diagonal block, in place, then
                 // L21 = A21 L11^-T by a blocked triangular solve.
-                if !crate::util::cholesky::factor_view(&mut p.view_mut((0, 0), (w, w))) {
+                if !crate::optim::cholesky::factor_view(&mut p.view_mut((0, 0), (w, w))) {
                     return Err(CholeskyError::NotPositiveDefinite {
                         pivot: pivot0,
                         value: f64::NAN,
@@ -875,7 +875,7 @@ mod tests {
         let mut m = fill(&sym, &a, sizes, pattern);
         m.factor().unwrap();
         let x = m.solve(&b).unwrap();
-        let reference = crate::util::cholesky::solve(a.clone(), &b).unwrap();
+        let reference = crate::optim::cholesky::solve(a.clone(), &b).unwrap();
         let rel = (&x - &reference).norm() / reference.norm();
         assert!(rel < 1e-9, "seed {seed}: relative difference {rel}");
         assert!((&a * &x - &b).norm() < 1e-9 * b.norm());
@@ -901,7 +901,7 @@ mod tests {
             }
         }
         let mut dense_l = pap.clone();
-        assert!(crate::util::cholesky::factor(&mut dense_l));
+        assert!(crate::optim::cholesky::factor(&mut dense_l));
         let dense_l = dense_l.lower_triangle();
         let rel = (&l - &dense_l).norm() / dense_l.norm();
         assert!(rel < 1e-9, "seed {seed}: factor differs by {rel}");
