@@ -244,33 +244,40 @@ struct RowTile {
     bj: [[u32; NR]; MR],
 }
 
-/// One tile of B's rows: their inverse norms and biases, and the first row's index.
-struct Columns<'a> {
-    inv_norm: &'a [f32; NR],
-    bias: &'a [f32; NR],
+/// N rows of one side of a tile (MR of A, NR of B): their inverse norms and biases, and the
+/// first row's index.
+struct TileRows<'a, const N: usize> {
+    inv_norm: &'a [f32; N],
+    bias: &'a [f32; N],
     first: usize,
 }
 
-/// A's tile: its rows' inverse norms and biases, and the first row's index.
-type RowsOfA<'a> = (&'a [f32; MR], &'a [f32; MR], usize);
+impl<'a, const N: usize> TileRows<'a, N> {
+    /// Rows `first..first + N` of `d` (its padding makes every tile whole).
+    fn of(d: &'a Descriptors, first: usize) -> Self {
+        let part =
+            |v: &'a [f32]| -> &'a [f32; N] { v[first..first + N].try_into().expect("N rows") };
+        TileRows {
+            inv_norm: part(&d.inv_norm),
+            bias: part(&d.bias),
+            first,
+        }
+    }
+}
 
 /// The best similarity of each of B's tile rows so far, and A's row that gave it.
 type ColumnBest<'a> = (&'a mut [f32; NR], &'a mut [u32; NR]);
-
-/// NR entries of `v` from `at`.
-fn tile_of(v: &[f32], at: usize) -> &[f32; NR] {
-    v[at..at + NR].try_into().expect("NR entries")
-}
 
 /// One tile's similarities s = (dot ia) ib + (bb + ba) folded into the rows' best two and the
 /// columns' best; plain Rust for every kernel but AVX-512.
 fn update_portable(
     acc: &[[i32; NR]; MR],
-    (ia, ba, i0): RowsOfA,
-    cols: &Columns,
+    rows: &TileRows<MR>,
+    cols: &TileRows<NR>,
     t: &mut RowTile,
     (cs, ci): ColumnBest,
 ) {
+    let (ia, ba, i0) = (rows.inv_norm, rows.bias, rows.first);
     let (ib, bb, j0) = (cols.inv_norm, cols.bias, cols.first);
     for r in 0..MR {
         for c in 0..NR {
@@ -296,13 +303,14 @@ fn update_portable(
 #[target_feature(enable = "avx512f")]
 fn update_avx512(
     acc: &[[i32; NR]; MR],
-    (ia, ba, i0): RowsOfA,
-    cols: &Columns,
+    rows: &TileRows<MR>,
+    cols: &TileRows<NR>,
     t: &mut RowTile,
     (cs, ci): ColumnBest,
 ) {
     use std::arch::x86_64::*;
     const LANES: usize = 16;
+    let (ia, ba, i0) = (rows.inv_norm, rows.bias, rows.first);
     for h in 0..NR / LANES {
         let at = h * LANES;
         // SAFETY: every pointer below addresses LANES entries from `at` of an array of NR.
@@ -349,7 +357,7 @@ fn scan_impl(
     a: &Descriptors,
     b: &Descriptors,
     tile: impl Fn(&[i16], &[i16], &mut [[i32; NR]; MR]),
-    update: impl Fn(&[[i32; NR]; MR], RowsOfA, &Columns, &mut RowTile, ColumnBest),
+    update: impl Fn(&[[i32; NR]; MR], &TileRows<MR>, &TileRows<NR>, &mut RowTile, ColumnBest),
 ) -> Scan {
     let nb = padded(b.rows, NR);
     let mut col_s = vec![f32::NEG_INFINITY; nb];
@@ -357,8 +365,7 @@ fn scan_impl(
     let mut rows = Vec::with_capacity(a.rows + MR);
     for i0 in (0..a.rows).step_by(MR) {
         let a_tile = &a.values[i0 * DESCRIPTOR_LEN..(i0 + MR) * DESCRIPTOR_LEN];
-        let ia: [f32; MR] = std::array::from_fn(|r| a.inv_norm[i0 + r]);
-        let ba: [f32; MR] = std::array::from_fn(|r| a.bias[i0 + r]);
+        let rows_of_a = TileRows::<MR>::of(a, i0);
         let mut best = RowTile {
             b1: [[f32::NEG_INFINITY; NR]; MR],
             b2: [[f32::NEG_INFINITY; NR]; MR],
@@ -368,14 +375,10 @@ fn scan_impl(
             let b_tile = &b.packed[j0 * DESCRIPTOR_LEN..(j0 + NR) * DESCRIPTOR_LEN];
             let mut acc = [[0i32; NR]; MR];
             tile(a_tile, b_tile, &mut acc);
-            let columns = Columns {
-                inv_norm: tile_of(&b.inv_norm, j0),
-                bias: tile_of(&b.bias, j0),
-                first: j0,
-            };
+            let columns = TileRows::<NR>::of(b, j0);
             let cs: &mut [f32; NR] = (&mut col_s[j0..j0 + NR]).try_into().expect("NR columns");
             let ci: &mut [u32; NR] = (&mut col_i[j0..j0 + NR]).try_into().expect("NR columns");
-            update(&acc, (&ia, &ba, i0), &columns, &mut best, (cs, ci));
+            update(&acc, &rows_of_a, &columns, &mut best, (cs, ci));
         }
         let RowTile { b1, b2, bj } = best;
         for r in 0..MR.min(a.rows - i0) {
