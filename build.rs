@@ -6,7 +6,8 @@
 //!   code can reach, so that a change to one algorithm reruns the stages that use it and no
 //!   others. A file reaches what it names: `crate::M` (all of module M's files; for
 //!   `crate::pipeline::S`, stage file S), `super::S` in src/pipeline (stage file S, or the
-//!   pipeline's mod.rs for an item of its own), and `include_str!` files; then what those reach.
+//!   pipeline's mod.rs for an item of its own), and `include_str!` files; then what those reach
+//!   (the paths are read by tools/shared/crate_paths.rs, the layering test's scanner too).
 //!   Three files are taken as they are, without following what they name: src/options.rs and
 //!   src/error.rs (they name every module, for its options and its errors, but compute
 //!   nothing a stage writes) and src/pipeline/artifacts.rs (the table of artifact handles: an
@@ -44,29 +45,7 @@ fn fnv(paths: &BTreeSet<String>, text: &BTreeMap<String, Vec<u8>>) -> String {
     format!("{h:016x}")
 }
 
-/// The identifiers that follow each `prefix` in the code of `text` (comments skipped).
-fn named_after(text: &str, prefix: &str) -> Vec<(String, Option<String>)> {
-    let ident = |s: &str| -> String {
-        s.chars()
-            .take_while(|c| c.is_alphanumeric() || *c == '_')
-            .collect()
-    };
-    let mut out = Vec::new();
-    for line in text.lines() {
-        let code = line.split("//").next().unwrap_or("");
-        let mut rest = code;
-        while let Some(at) = rest.find(prefix) {
-            rest = &rest[at + prefix.len()..];
-            let first = ident(rest);
-            let second = rest[first.len()..]
-                .strip_prefix("::")
-                .map(ident)
-                .filter(|s| !s.is_empty());
-            out.push((first, second));
-        }
-    }
-    out
-}
+include!("tools/shared/crate_paths.rs");
 
 struct Tree {
     text: BTreeMap<String, Vec<u8>>,
@@ -122,7 +101,7 @@ impl Tree {
         };
         let text = String::from_utf8_lossy(bytes);
         let mut out = Vec::new();
-        for (first, second) in named_after(&text, "crate::") {
+        for (_, first, second) in paths_after(&text, "crate::") {
             match (first.as_str(), second) {
                 ("pipeline", Some(s)) => out.extend(self.pipeline_unit(&s)),
                 ("pipeline", None) => out.push("src/pipeline/mod.rs".into()),
@@ -143,7 +122,7 @@ impl Tree {
                 out.extend(self.text.keys().filter(|k| k.starts_with(dir)).cloned());
             }
             let nested = in_pipeline.contains('/') && !in_pipeline.ends_with("/mod.rs");
-            for (first, _) in named_after(&text, "super::") {
+            for (_, first, _) in paths_after(&text, "super::") {
                 if nested {
                     // super:: of a file in a stage's folder is that folder's module.
                     let dir = &file[..file.rfind('/').unwrap_or(0) + 1];
@@ -194,29 +173,29 @@ fn normalise(p: &Path) -> String {
 fn main() {
     println!("cargo:rerun-if-changed=src");
     println!("cargo:rerun-if-changed=Cargo.lock");
+    println!("cargo:rerun-if-changed=tools/shared/crate_paths.rs");
     let mut list = Vec::new();
     files(Path::new("src"), &mut list);
-    let mut text: BTreeMap<String, Vec<u8>> = list
+    let text: BTreeMap<String, Vec<u8>> = list
         .iter()
         .map(|p| {
             let key = p.to_string_lossy().replace('\\', "/");
             (key, std::fs::read(p).unwrap_or_default())
         })
         .collect();
+    let mut tree = Tree { text };
     // Included files and the lock file take part as well.
-    let included: Vec<String> = {
-        let tree = Tree { text: text.clone() };
-        text.keys()
-            .flat_map(|f| tree.reaches(f))
-            .filter(|f| !f.starts_with("src/"))
-            .collect()
-    };
+    let included: Vec<String> = tree
+        .text
+        .keys()
+        .flat_map(|f| tree.reaches(f))
+        .filter(|f| !f.starts_with("src/"))
+        .collect();
     for f in included.into_iter().chain(["Cargo.lock".to_string()]) {
         println!("cargo:rerun-if-changed={f}");
         let bytes = std::fs::read(&f).unwrap_or_default();
-        text.insert(f, bytes);
+        tree.text.insert(f, bytes);
     }
-    let tree = Tree { text };
     let all: BTreeSet<String> = tree.text.keys().cloned().collect();
     println!("cargo:rustc-env=ARMCAL_CODE_HASH={}", fnv(&all, &tree.text));
 
@@ -228,24 +207,8 @@ fn main() {
     common.extend(tree.module("runner"));
     common.extend(tree.module("util"));
     let mut table = String::from(
-        "/// Per stage file of src/pipeline: the fingerprint of the code it reaches, and how many\n/// files that is (build.rs).\npub const STAGE_CODE: &[(&str, &str, usize)] = &[\n",
+        "/// Per stage file of src/pipeline: the fingerprint of the code it reaches, and the files\n/// it reaches (build.rs).\npub const STAGE_CODE: &[(&str, &str, &[&str])] = &[\n",
     );
-    let stage_files: Vec<&String> = tree
-        .text
-        .keys()
-        .filter(|k| k.starts_with("src/pipeline/") && k.as_str() != "src/pipeline/mod.rs")
-        .collect();
-    for f in stage_files {
-        let mut start = common.clone();
-        start.push(f.clone());
-        let reach = tree.closure(&start);
-        table.push_str(&format!(
-            "    ({f:?}, {:?}, {}),\n",
-            fnv(&reach, &tree.text),
-            reach.len()
-        ));
-    }
-    table.push_str("];\n\n/// Per stage file: the files its code reaches.\npub const STAGE_SOURCES: &[(&str, &[&str])] = &[\n");
     for f in tree
         .text
         .keys()
@@ -255,7 +218,8 @@ fn main() {
         start.push(f.clone());
         let reach = tree.closure(&start);
         table.push_str(&format!(
-            "    ({f:?}, &{:?}),\n",
+            "    ({f:?}, {:?}, &{:?}),\n",
+            fnv(&reach, &tree.text),
             reach.iter().collect::<Vec<_>>()
         ));
     }

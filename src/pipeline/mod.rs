@@ -243,10 +243,10 @@ mod code_tests {
     use super::*;
 
     fn sources(file: &str) -> &'static [&'static str] {
-        code::STAGE_SOURCES
+        code::STAGE_CODE
             .iter()
-            .find(|(f, _)| *f == file)
-            .map(|(_, s)| *s)
+            .find(|(f, _, _)| *f == file)
+            .map(|(_, _, s)| *s)
             .unwrap_or_else(|| panic!("{file} is not in the table"))
     }
 
@@ -279,7 +279,7 @@ mod code_tests {
         // The runner and the libraries' versions are in every stage's code; a text file a
         // module includes is in its users' (the renderer's scene, for the compare stage,
         // which reads the renderer's ground truth).
-        for (f, s) in code::STAGE_SOURCES {
+        for (f, _, s) in code::STAGE_CODE {
             assert!(
                 s.contains(&"src/runner/mod.rs") && s.contains(&"Cargo.lock"),
                 "{f}"

@@ -34,29 +34,24 @@ fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
     }
 }
 
-/// Every `crate::NAME` in the code of `text` (not in its comments).
+include!("../../tools/shared/crate_paths.rs");
+
+/// Every `crate::NAME` in the code of `text` (not in its comments), with its line; the crate
+/// root's `Error` is the error module's.
 fn named_modules(text: &str) -> Vec<(usize, String)> {
-    let mut names = Vec::new();
-    for (n, line) in text.lines().enumerate() {
-        let code = line.split("//").next().unwrap_or("");
-        let mut rest = code;
-        while let Some(at) = rest.find("crate::") {
-            rest = &rest[at + "crate::".len()..];
-            let name: String = rest
-                .chars()
-                .take_while(|c| c.is_alphanumeric() || *c == '_')
-                .collect();
-            names.push((
-                n + 1,
+    paths_after(text, "crate::")
+        .into_iter()
+        .map(|(n, name, _)| {
+            (
+                n,
                 if name == "Error" {
                     "error".into()
                 } else {
                     name
                 },
-            ));
-        }
-    }
-    names
+            )
+        })
+        .collect()
 }
 
 #[test]
