@@ -222,6 +222,7 @@ pub fn truth_error(
     hand_from_cam: Option<&Rigid>,
 ) -> TruthError {
     let t = &truth.camera.intrinsics;
+    let hand_eye = hand_from_cam.map(|h| hand_eye_diff(h, &truth.hand_from_cam));
     TruthError {
         focal_pct: intrinsics.map(|c| {
             [
@@ -230,8 +231,8 @@ pub fn truth_error(
             ]
         }),
         principal_point_px: intrinsics.map(|c| (c.u0 - t.u0).hypot(c.v0 - t.v0)),
-        rotation_deg: hand_from_cam.map(|h| hand_eye_diff(h, &truth.hand_from_cam)[0]),
-        translation_mm: hand_from_cam.map(|h| hand_eye_diff(h, &truth.hand_from_cam)[1]),
+        rotation_deg: hand_eye.map(|d| d[0]),
+        translation_mm: hand_eye.map(|d| d[1]),
     }
 }
 

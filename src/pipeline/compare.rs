@@ -86,19 +86,16 @@ pub fn compare(ws: &Workspace, config: &Config) -> Result<CompareArtifact, Error
     let every = config.compare.holdout_every;
     // The calibrate stage's own check where it held out the same views; otherwise the same
     // check from the upgrade's start.
-    let rerun = match calib.holdout.as_ref() {
-        Some(h) if h.every == every => None,
-        _ if every >= 2 => {
-            let poses: PosesArtifact = ws.read(&super::artifacts::POSES)?;
-            let up: UpgradeArtifact = ws.read(&super::artifacts::UPGRADE)?;
-            let problem = metric_problem(ws, &poses, &up)?;
-            armcal_holdout(&problem, config, every, poses.frames.len())
-        }
-        _ => None,
+    let own = calib.holdout.as_ref().filter(|h| h.every == every);
+    let rerun = if own.is_none() && every >= 2 {
+        let poses: PosesArtifact = ws.read(&super::artifacts::POSES)?;
+        let up: UpgradeArtifact = ws.read(&super::artifacts::UPGRADE)?;
+        let problem = metric_problem(ws, &poses, &up)?;
+        armcal_holdout(&problem, config, every, poses.frames.len())
+    } else {
+        None
     };
-    let armcal_holdout = rerun
-        .as_ref()
-        .or(calib.holdout.as_ref().filter(|h| h.every == every));
+    let armcal_holdout = own.or(rerun.as_ref());
     let views = calib
         .fit
         .rms_per_view_px

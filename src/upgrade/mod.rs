@@ -846,10 +846,7 @@ mod tests {
     #[test]
     fn the_linear_step_is_the_stacked_systems_least_squares_solution() {
         let (c, cam_from_hand, b) = setup(20);
-        let h = Matrix4::new(
-            1.0, 0.2, -0.1, 30.0, 0.05, 0.9, 0.3, -20.0, -0.2, 0.1, 1.1, 10.0, 1e-4, -2e-4, 3e-4,
-            1.0,
-        );
+        let h = projective_frame();
         let Normalised { nn, bs, .. } = {
             let n: Vec<Matrix3x4<f64>> = b
                 .iter()
@@ -950,6 +947,14 @@ mod tests {
         (c, cam_from_hand, b)
     }
 
+    /// The projective frame the tests' cameras are put in: N_i = M_i H.
+    fn projective_frame() -> Matrix4<f64> {
+        Matrix4::new(
+            1.0, 0.2, -0.1, 30.0, 0.05, 0.9, 0.3, -20.0, -0.2, 0.1, 1.1, 10.0, 1e-4, -2e-4, 3e-4,
+            1.0,
+        )
+    }
+
     /// The projective camera N_i = M_i H of motion `b` (Y_1 = H^-1), unit norm.
     fn projective_camera(
         c: &Matrix3<f64>,
@@ -973,10 +978,7 @@ mod tests {
     #[test]
     fn a_large_minority_of_wrong_views_is_left_out() {
         let (c, cam_from_hand, b) = setup(12);
-        let h = Matrix4::new(
-            1.0, 0.2, -0.1, 30.0, 0.05, 0.9, 0.3, -20.0, -0.2, 0.1, 1.1, 10.0, 1e-4, -2e-4, 3e-4,
-            1.0,
-        );
+        let h = projective_frame();
         let wrong = h * Matrix4::new(
             1.0, 0.05, 0.0, 15.0, -0.03, 1.0, 0.02, -8.0, 0.01, 0.0, 0.95, 5.0, 2e-4, 1e-4, -1e-4,
             1.0,
@@ -1031,10 +1033,7 @@ mod tests {
     #[test]
     fn noise_free_upgrade_recovers_c_and_x() {
         let (c, cam_from_hand, b) = setup(8);
-        let h = Matrix4::new(
-            1.0, 0.2, -0.1, 30.0, 0.05, 0.9, 0.3, -20.0, -0.2, 0.1, 1.1, 10.0, 1e-4, -2e-4, 3e-4,
-            1.0,
-        );
+        let h = projective_frame();
         // N_i = M_i H, so Y_1 = H^-1.
         let n: Vec<Matrix3x4<f64>> = b
             .iter()

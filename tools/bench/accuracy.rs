@@ -145,11 +145,7 @@ fn one_in(
         let pp = (j.intrinsics.u0 - t.camera.intrinsics.u0)
             .hypot(j.intrinsics.v0 - t.camera.intrinsics.v0);
         let he = j.cam_from_hand.inverse();
-        let rot = armcal::geometry::rotation::angle_between_deg(
-            &he.rotation.to_rotation_matrix(),
-            &t.hand_from_cam.rotation.to_rotation_matrix(),
-        );
-        let tr = (he.translation.vector - t.hand_from_cam.translation.vector).norm();
+        let [rot, tr] = armcal::compare::hand_eye_diff(&he, &t.hand_from_cam);
         let h = c
             .holdout
             .map(|h| h.prediction.median_px)
