@@ -238,6 +238,7 @@ fn calibration_artifact(
 
 impl Stage for CalibrateStage {
     type Config = Config;
+    type Options = crate::calibrate::CalibrateOptions;
     type Error = Error;
     fn name(&self) -> &'static str {
         "calibrate"
@@ -258,10 +259,13 @@ impl Stage for CalibrateStage {
             "upgrade",
         ]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
-        Ok(crate::options::to_json("calibrate", &config.calibrate)?)
+    fn options(&self, config: &Config) -> crate::calibrate::CalibrateOptions {
+        config.calibrate.clone()
     }
-    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
+    fn run(
+        &self,
+        ctx: &mut StageContext<crate::calibrate::CalibrateOptions>,
+    ) -> Result<serde_json::Value, Error> {
         let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
         let up: UpgradeArtifact = ctx.ws.read(&super::artifacts::UPGRADE)?;
@@ -269,7 +273,7 @@ impl Stage for CalibrateStage {
         let problem = metric_problem(ctx.ws, &poses, &up)?;
         let size = (feats.width, feats.height);
         let (fitted, holdout, warnings) =
-            calibrate_sequence(problem, poses.frames.len(), size, &ctx.config.calibrate)?;
+            calibrate_sequence(problem, poses.frames.len(), size, ctx.options)?;
         let MetricFit {
             model,
             report,

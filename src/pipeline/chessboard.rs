@@ -29,8 +29,18 @@ pub struct CornersArtifact {
 
 pub struct ChessboardStage;
 
+/// What the chessboard stage reads of the configuration: the board.
+#[derive(Debug, Clone, Serialize)]
+pub struct ChessboardStageOptions {
+    #[serde(rename = "classical.board")]
+    pub board: Option<String>,
+    #[serde(rename = "classical.square_mm")]
+    pub square_mm: Option<f64>,
+}
+
 impl Stage for ChessboardStage {
     type Config = Config;
+    type Options = ChessboardStageOptions;
     type Error = Error;
     fn name(&self) -> &'static str {
         "chessboard"
@@ -44,14 +54,22 @@ impl Stage for ChessboardStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["poses"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
-        Ok(serde_json::json!({
-            "board": config.classical.board,
-            "square_mm": config.classical.square_mm,
-        }))
+    fn options(&self, config: &Config) -> ChessboardStageOptions {
+        ChessboardStageOptions {
+            board: config.classical.board.clone(),
+            square_mm: config.classical.square_mm,
+        }
     }
-    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
-        let board = ctx.config.classical.board()?;
+    fn run(
+        &self,
+        ctx: &mut StageContext<ChessboardStageOptions>,
+    ) -> Result<serde_json::Value, Error> {
+        let board = crate::classical::ClassicalOptions {
+            board: ctx.options.board.clone(),
+            square_mm: ctx.options.square_mm,
+            ..Default::default()
+        }
+        .board()?;
         let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let bar = ctx.bar("chessboard", "images", poses.frames.len() as u64);
         let results: Vec<Result<(ImageCorners, (u32, u32)), Error>> = poses

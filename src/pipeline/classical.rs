@@ -20,8 +20,23 @@ pub use crate::classical::baseline::{Baseline as ClassicalArtifact, Dropped, Hol
 
 pub struct ClassicalStage;
 
+/// What the classical stage reads of the configuration: its own section, the metric fit's
+/// distortion model (the baseline fits the same one), and the comparison's hold-out interval
+/// (the baseline's hold-out check leaves out the same views).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ClassicalStageOptions {
+    pub classical: crate::classical::ClassicalOptions,
+    #[serde(rename = "calibrate.tangential")]
+    pub tangential: bool,
+    #[serde(rename = "calibrate.k3")]
+    pub k3: bool,
+    #[serde(rename = "compare.holdout_every")]
+    pub holdout_every: usize,
+}
+
 impl Stage for ClassicalStage {
     type Config = Config;
+    type Options = ClassicalStageOptions;
     type Error = Error;
     fn name(&self) -> &'static str {
         "classical"
@@ -35,15 +50,18 @@ impl Stage for ClassicalStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "chessboard"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
-        Ok(serde_json::json!({
-            "classical": crate::options::to_json("classical", &config.classical)?,
-            "tangential": config.calibrate.tangential,
-            "k3": config.calibrate.k3,
-            "holdout_every": config.compare.holdout_every,
-        }))
+    fn options(&self, config: &Config) -> ClassicalStageOptions {
+        ClassicalStageOptions {
+            classical: config.classical.clone(),
+            tangential: config.calibrate.tangential,
+            k3: config.calibrate.k3,
+            holdout_every: config.compare.holdout_every,
+        }
     }
-    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
+    fn run(
+        &self,
+        ctx: &mut StageContext<ClassicalStageOptions>,
+    ) -> Result<serde_json::Value, Error> {
         let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let found: CornersArtifact = ctx.ws.read(&super::artifacts::CORNERS)?;
         let names: Vec<String> = found.images.iter().map(|c| c.image.clone()).collect();
@@ -51,8 +69,8 @@ impl Stage for ClassicalStage {
             found.images.iter().map(|c| c.corners.clone()).collect();
         let base_from_hand: Vec<Rigid> = poses.frames.iter().map(|f| f.base_from_hand).collect();
         let model = DistortionModel {
-            tangential: ctx.config.calibrate.tangential,
-            k3: ctx.config.calibrate.k3,
+            tangential: ctx.options.tangential,
+            k3: ctx.options.k3,
         };
         let (art, notes) = baseline(
             &BaselineInput {
@@ -62,9 +80,9 @@ impl Stage for ClassicalStage {
                 corners: &corners,
                 base_from_hand: &base_from_hand,
             },
-            &ctx.config.classical,
+            &ctx.options.classical,
             model,
-            ctx.config.compare.holdout_every,
+            ctx.options.holdout_every,
         )?;
         for n in notes {
             ctx.note(n);

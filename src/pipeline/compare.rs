@@ -30,20 +30,31 @@ pub const GROUND_TRUTH_FILE: &str = "ground_truth.json";
 
 pub struct CompareStage;
 
-fn ground_truth_path(config: &Config) -> Option<PathBuf> {
-    let p = config.inputs.poses.parent()?.join(GROUND_TRUTH_FILE);
+/// What the compare stage reads of the configuration: its own section, the metric fit's
+/// (its hold-out refits with them), and the pose file, beside which the ground truth is
+/// looked for.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct CompareStageOptions {
+    pub compare: CompareOptions,
+    pub calibrate: crate::calibrate::CalibrateOptions,
+    #[serde(rename = "inputs.poses")]
+    pub pose_file: PathBuf,
+}
+
+fn ground_truth_path(options: &CompareStageOptions) -> Option<PathBuf> {
+    let p = options.pose_file.parent()?.join(GROUND_TRUTH_FILE);
     p.is_file().then_some(p)
 }
 
 /// armcal's hold-out (crate::calibrate::holdout) from the upgrade's start.
 fn armcal_holdout(
     problem: &SequenceProblem,
-    config: &Config,
+    calibrate: &crate::calibrate::CalibrateOptions,
     every: usize,
     views: usize,
 ) -> Option<crate::calibrate::Holdout> {
     let mut start = problem.model.clone();
-    if !config.calibrate.skew {
+    if !calibrate.skew {
         start.intrinsics.skew = 0.0;
     }
     crate::calibrate::holdout(
@@ -52,7 +63,7 @@ fn armcal_holdout(
         &problem.hand_from_base,
         views,
         every,
-        &config.calibrate,
+        calibrate,
     )
 }
 
@@ -69,7 +80,7 @@ fn read_ground_truth(p: &Path) -> Result<GroundTruth, Error> {
 
 /// The comparison from what the stages wrote: reads the artifacts, runs armcal's hold-out
 /// where the calibrate stage's self-check left out other views, and compares.
-pub fn compare(ws: &Workspace, config: &Config) -> Result<CompareArtifact, Error> {
+pub fn compare(ws: &Workspace, options: &CompareStageOptions) -> Result<CompareArtifact, Error> {
     let calib: CalibrationArtifact = ws.read(&super::artifacts::CALIBRATION)?;
     let classical: Option<ClassicalArtifact> = ws
         .manifest("classical")
@@ -79,11 +90,11 @@ pub fn compare(ws: &Workspace, config: &Config) -> Result<CompareArtifact, Error
         .as_ref()
         .map(|_| ws.read(&super::artifacts::CORNERS))
         .transpose()?;
-    let truth = match ground_truth_path(config) {
+    let truth = match ground_truth_path(options) {
         Some(p) => Some((read_ground_truth(&p)?, p)),
         None => None,
     };
-    let every = config.compare.holdout_every;
+    let every = options.compare.holdout_every;
     // The calibrate stage's own check where it held out the same views; otherwise the same
     // check from the upgrade's start.
     let own = calib.holdout.as_ref().filter(|h| h.every == every);
@@ -91,7 +102,7 @@ pub fn compare(ws: &Workspace, config: &Config) -> Result<CompareArtifact, Error
         let poses: PosesArtifact = ws.read(&super::artifacts::POSES)?;
         let up: UpgradeArtifact = ws.read(&super::artifacts::UPGRADE)?;
         let problem = metric_problem(ws, &poses, &up)?;
-        armcal_holdout(&problem, config, every, poses.frames.len())
+        armcal_holdout(&problem, &options.calibrate, every, poses.frames.len())
     } else {
         None
     };
@@ -125,6 +136,7 @@ pub fn compare(ws: &Workspace, config: &Config) -> Result<CompareArtifact, Error
 
 impl Stage for CompareStage {
     type Config = Config;
+    type Options = CompareStageOptions;
     type Error = Error;
     fn name(&self) -> &'static str {
         "compare"
@@ -145,19 +157,23 @@ impl Stage for CompareStage {
             "calibrate",
         ]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
-        Ok(serde_json::json!({
-            "compare": crate::options::to_json("compare", &config.compare)?,
-            "calibrate": crate::options::to_json("calibrate", &config.calibrate)?,
-        }))
+    fn options(&self, config: &Config) -> CompareStageOptions {
+        CompareStageOptions {
+            compare: config.compare.clone(),
+            calibrate: config.calibrate.clone(),
+            pose_file: config.inputs.poses.clone(),
+        }
     }
     fn optional_upstream(&self) -> &'static [&'static str] {
         &["chessboard", "classical"]
     }
     /// The ground truth's hash (or its absence) is an input: it appearing reruns the table.
-    fn external_inputs(&self, config: &Config) -> Result<BTreeMap<String, String>, Error> {
+    fn external_inputs(
+        &self,
+        options: &CompareStageOptions,
+    ) -> Result<BTreeMap<String, String>, Error> {
         let mut m = BTreeMap::new();
-        let value = match ground_truth_path(config) {
+        let value = match ground_truth_path(options) {
             Some(p) => hash_file(&p).map_err(|source| crate::runner::RunnerError::Hash {
                 path: p.clone(),
                 source,
@@ -167,8 +183,8 @@ impl Stage for CompareStage {
         m.insert(GROUND_TRUTH_FILE.to_string(), value);
         Ok(m)
     }
-    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
-        let a = compare(ctx.ws, ctx.config)?;
+    fn run(&self, ctx: &mut StageContext<CompareStageOptions>) -> Result<serde_json::Value, Error> {
+        let a = compare(ctx.ws, ctx.options)?;
         ctx.write_json(COMPARE_FILE, &a)?;
         ctx.write(COMPARE_MARKDOWN, markdown(&a).as_bytes())?;
         Ok(serde_json::json!({

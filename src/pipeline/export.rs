@@ -18,6 +18,7 @@
 
 use nalgebra::Point3;
 use rayon::prelude::*;
+use serde::Serialize;
 
 use crate::geometry::Rigid;
 use crate::options::Config;
@@ -255,8 +256,17 @@ fn static_transform_text(hand_from_cam: &Rigid) -> String {
     )
 }
 
+/// What the export stage reads of the configuration: the reprojection limit above which an
+/// observation is not exported.
+#[derive(Debug, Clone, Serialize)]
+pub struct ExportStageOptions {
+    #[serde(rename = "calibrate.max_reprojection_px")]
+    pub max_reprojection_px: f64,
+}
+
 impl Stage for ExportStage {
     type Config = Config;
+    type Options = ExportStageOptions;
     type Error = Error;
     fn name(&self) -> &'static str {
         "export"
@@ -270,21 +280,19 @@ impl Stage for ExportStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "tracks", "calibrate"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
-        Ok(serde_json::json!({ "max_reprojection_px": config.calibrate.max_reprojection_px }))
+    fn options(&self, config: &Config) -> ExportStageOptions {
+        ExportStageOptions {
+            max_reprojection_px: config.calibrate.max_reprojection_px,
+        }
     }
-    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
+    fn run(&self, ctx: &mut StageContext<ExportStageOptions>) -> Result<serde_json::Value, Error> {
         let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let fitted = load_fitted(ctx.ws)?;
         let cal = &fitted.calibration;
         let points = &fitted.points;
         let tracks = load_tracks(ctx.ws)?;
         let cam_from_base = super::calibrate::cam_from_base(&cal.hand_eye.cam_from_hand, &poses);
-        let obs = fitted.observations(
-            &tracks,
-            &cam_from_base,
-            ctx.config.calibrate.max_reprojection_px,
-        );
+        let obs = fitted.observations(&tracks, &cam_from_base, ctx.options.max_reprojection_px);
         let scene = ExportedPoints::new(&poses, points.len(), &obs);
         let cameras = colmap_cameras(cal);
         let (images, track_of, registered) = colmap_images(&poses, &cam_from_base, &scene);

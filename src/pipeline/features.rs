@@ -113,14 +113,14 @@ fn check_headers(poses: &PosesArtifact) -> Result<(), Error> {
 /// written otherwise. The files are named after the hash of the image's bytes and of the
 /// options (`options_key`); the mask is read once, at the first image's size.
 fn image_features(
-    ctx: &StageContext<Config>,
+    ctx: &StageContext<crate::features::FeatureOptions>,
     images_dir: &std::path::Path,
     image: &str,
     options_key: &str,
     mask: &std::sync::OnceLock<Result<opencv::core::Mat, FeatureError>>,
     bar: &dyn crate::util::progress::Bar,
 ) -> Result<Done, Error> {
-    let options = &ctx.config.features;
+    let options = ctx.options;
     let path = images_dir.join(image);
     let bytes = std::fs::read(&path).map_err(|e| FeatureError::Read {
         path: path.clone(),
@@ -197,6 +197,7 @@ fn common_size(done: &[Done]) -> Result<(u32, u32), Error> {
 
 impl Stage for FeaturesStage {
     type Config = Config;
+    type Options = crate::features::FeatureOptions;
     type Error = Error;
     fn name(&self) -> &'static str {
         "features"
@@ -210,12 +211,15 @@ impl Stage for FeaturesStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["poses"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
-        Ok(crate::options::to_json("features", &config.features)?)
+    fn options(&self, config: &Config) -> crate::features::FeatureOptions {
+        config.features.clone()
     }
-    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
+    fn run(
+        &self,
+        ctx: &mut StageContext<crate::features::FeatureOptions>,
+    ) -> Result<serde_json::Value, Error> {
         let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
-        let options = &ctx.config.features;
+        let options = ctx.options;
         let options_key = hash_bytes(
             serde_json::to_string(options)
                 .map_err(crate::options::OptionsError::store("features"))?

@@ -74,8 +74,23 @@ pub fn load_init_points(ws: &Workspace) -> Result<Vec<(usize, nalgebra::Vector4<
 
 pub struct InitStage;
 
+/// What the init stage reads of the configuration: its own section, the resection floor the
+/// pairs are ranked by (a pair whose points the next views cannot resect from is no start),
+/// and the two limits its message on a failure judges the matches and features by.
+#[derive(Debug, Clone, Serialize)]
+pub struct InitStageOptions {
+    pub init: InitOptions,
+    #[serde(rename = "projective.min_resection_inliers")]
+    pub min_resection_inliers: usize,
+    #[serde(rename = "match.min_inliers")]
+    pub min_match_inliers: usize,
+    #[serde(rename = "features.warn_below")]
+    pub features_warn_below: usize,
+}
+
 impl Stage for InitStage {
     type Config = Config;
+    type Options = InitStageOptions;
     type Error = Error;
     fn name(&self) -> &'static str {
         "init"
@@ -89,11 +104,16 @@ impl Stage for InitStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["features", "match", "tracks"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
-        Ok(crate::options::to_json("init", &config.init)?)
+    fn options(&self, config: &Config) -> InitStageOptions {
+        InitStageOptions {
+            init: config.init.clone(),
+            min_resection_inliers: config.projective.min_resection_inliers,
+            min_match_inliers: config.matching.min_inliers,
+            features_warn_below: config.features.warn_below,
+        }
     }
-    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
-        let o = &ctx.config.init;
+    fn run(&self, ctx: &mut StageContext<InitStageOptions>) -> Result<serde_json::Value, Error> {
+        let o = &ctx.options.init;
         let pairs: PairsArtifact = ctx.ws.read(&super::artifacts::PAIRS)?;
         let tracks = load_tracks(ctx.ws)?;
         let n = pairs.images.len();
@@ -101,7 +121,7 @@ impl Stage for InitStage {
             &verified_pairs(&pairs),
             &tracks,
             n,
-            ctx.config.projective.min_resection_inliers,
+            ctx.options.min_resection_inliers,
         );
         let best_common = candidates.first().map(|c| c.common_tracks).unwrap_or(0);
         if best_common < o.min_points {
@@ -157,13 +177,16 @@ fn verified_pairs(pairs: &PairsArtifact) -> Vec<VerifiedPair> {
 }
 
 /// Why no pair shares enough tracks, as far as the matches and features tell.
-fn no_pair_cause(ctx: &StageContext<Config>, pairs: &PairsArtifact) -> Result<String, Error> {
+fn no_pair_cause(
+    ctx: &StageContext<InitStageOptions>,
+    pairs: &PairsArtifact,
+) -> Result<String, Error> {
     // Images that do not move are the first thing to rule out (copies of one image, or
     // a robot that did not move while the camera took them).
     let matched: Vec<&crate::matching::verify::PairReport> = pairs
         .pairs
         .iter()
-        .filter(|p| p.putative >= ctx.config.matching.min_inliers)
+        .filter(|p| p.putative >= ctx.options.min_match_inliers)
         .collect();
     let still = matched
         .iter()
@@ -185,7 +208,7 @@ fn no_pair_cause(ctx: &StageContext<Config>, pairs: &PairsArtifact) -> Result<St
     let poor: Vec<&str> = feats
         .images
         .iter()
-        .filter(|e| e.count < ctx.config.features.warn_below)
+        .filter(|e| e.count < ctx.options.features_warn_below)
         .map(|e| e.image.as_str())
         .collect();
     Ok(if poor.is_empty() {

@@ -32,6 +32,7 @@ pub struct MatchStage;
 
 impl Stage for MatchStage {
     type Config = Config;
+    type Options = crate::matching::MatchOptions;
     type Error = Error;
     fn name(&self) -> &'static str {
         "match"
@@ -45,11 +46,14 @@ impl Stage for MatchStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "features"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
-        Ok(crate::options::to_json("matching", &config.matching)?)
+    fn options(&self, config: &Config) -> crate::matching::MatchOptions {
+        config.matching.clone()
     }
-    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
-        let o = &ctx.config.matching;
+    fn run(
+        &self,
+        ctx: &mut StageContext<crate::matching::MatchOptions>,
+    ) -> Result<serde_json::Value, Error> {
+        let o = ctx.options;
         let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
         let loaded: Vec<_> = (0..feats.images.len())

@@ -37,7 +37,7 @@ pub mod tracks;
 pub mod upgrade;
 
 use crate::options::Config;
-use crate::runner::{RunnerError, Stage, Status, Workspace};
+use crate::runner::{DynStage, RunnerError, Status, Workspace};
 use crate::Error;
 
 pub use calibrate::CalibrateStage;
@@ -62,7 +62,7 @@ pub mod code {
 }
 
 /// The fingerprint of the code that the stage in `file` (its `file!()`) reaches: what its
-/// manifest records as [`Stage::code`]. The whole build's where the table lacks the file.
+/// manifest records as [`crate::runner::Stage::code`]. The whole build's where the table lacks the file.
 pub fn code_of(file: &str) -> &'static str {
     let file = file.replace('\\', "/");
     code::STAGE_CODE
@@ -73,7 +73,7 @@ pub fn code_of(file: &str) -> &'static str {
 }
 
 /// A stage of this pipeline: it reads [`Config`] and fails with the crate's [`Error`].
-pub type PipelineStage = dyn Stage<Config = Config, Error = Error>;
+pub type PipelineStage = dyn DynStage<Config = Config, Error = Error>;
 
 /// Every stage, in order: the pipeline, then the classical baseline and the comparison
 /// (which `armcal run` includes only where asked, see [`in_whole_run`]).
@@ -286,5 +286,92 @@ mod code_tests {
             );
         }
         assert!(sources("src/pipeline/compare.rs").contains(&"tools/scenes/lab.toml"));
+    }
+}
+
+#[cfg(test)]
+mod options_tests {
+    use super::*;
+    use crate::runner::{option_changes, option_keys};
+
+    /// Every key a stage's manifest holds is a key of config.toml, named as config.toml names
+    /// it (so that a changed-option message points at the key to edit).
+    #[test]
+    fn each_stage_hashes_config_keys_under_their_config_names() {
+        let config = Config::default();
+        let all: std::collections::BTreeSet<String> = option_keys::<Config>(
+            None,
+            &serde_json::to_value(&config).expect("the configuration serialises"),
+        )
+        .into_iter()
+        .collect();
+        for stage in stages() {
+            let options = stage.options_json(&config).expect("options serialise");
+            let keys = option_keys::<Config>(Some(stage.name()), &options);
+            assert!(!keys.is_empty(), "{} reads no option", stage.name());
+            for k in keys {
+                assert!(
+                    all.contains(&k),
+                    "{}: {k} is not a config key",
+                    stage.name()
+                );
+            }
+        }
+    }
+
+    /// A stage reads only its declared options, so each option it reads is in its cache key:
+    /// the init stage ranks pairs by the resection floor of the projective section, and the
+    /// classical baseline fits the metric fit's distortion model.
+    #[test]
+    fn an_option_a_stage_reads_beyond_its_section_reruns_it() {
+        let stage = |name: &str| {
+            stages()
+                .into_iter()
+                .find(|s| s.name() == name)
+                .unwrap_or_else(|| panic!("no stage {name}"))
+        };
+        let base = Config::default();
+        let mut changed = base.clone();
+        changed.projective.min_resection_inliers += 1;
+        changed.calibrate.tangential = !base.calibrate.tangential;
+        changed.calibrate.max_reprojection_px += 1.0;
+        changed.poses.direction = crate::poses::Direction::HandFromBase;
+        let change = |name: &str| {
+            let s = stage(name);
+            option_changes::<Config>(
+                Some(name),
+                &s.options_json(&base).expect("options serialise"),
+                &s.options_json(&changed).expect("options serialise"),
+            )
+        };
+        let floor = base.projective.min_resection_inliers;
+        assert_eq!(
+            change("init"),
+            vec![format!(
+                "option projective.min_resection_inliers changed ({floor} -> {})",
+                floor + 1
+            )]
+        );
+        assert_eq!(
+            change("classical"),
+            vec![format!(
+                "option calibrate.tangential changed ({} -> {})",
+                base.calibrate.tangential, !base.calibrate.tangential
+            )]
+        );
+        let limit = base.calibrate.max_reprojection_px;
+        assert_eq!(
+            change("export"),
+            vec![format!(
+                "option calibrate.max_reprojection_px changed ({limit:?} -> {:?})",
+                limit + 1.0
+            )]
+        );
+        assert_eq!(
+            change("upgrade"),
+            vec!["option poses.direction changed (\"base_from_hand\" -> \"hand_from_base\")"]
+        );
+        // The features stage reads none of these.
+        assert!(change("features").is_empty());
     }
 }

@@ -15,6 +15,7 @@ pub struct MotionStage;
 
 impl Stage for MotionStage {
     type Config = Config;
+    type Options = crate::motion::MotionOptions;
     type Error = Error;
     fn name(&self) -> &'static str {
         "motion"
@@ -28,13 +29,16 @@ impl Stage for MotionStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["poses"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
-        Ok(crate::options::to_json("motion", &config.motion)?)
+    fn options(&self, config: &Config) -> crate::motion::MotionOptions {
+        config.motion.clone()
     }
-    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
+    fn run(
+        &self,
+        ctx: &mut StageContext<crate::motion::MotionOptions>,
+    ) -> Result<serde_json::Value, Error> {
         let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let hand: Vec<Rigid> = poses.frames.iter().map(|f| f.base_from_hand).collect();
-        let report = motion::check(&hand, &ctx.config.motion);
+        let report = motion::check(&hand, ctx.options);
         ctx.write(MOTION_CSV, report.to_csv().as_bytes())?;
         ctx.write_json(MOTION_FILE, &report)?;
         Ok(serde_json::json!({

@@ -36,8 +36,16 @@ pub struct PosesArtifact {
     pub frames: Vec<Frame>,
 }
 
+/// What the poses stage reads of the configuration: where the data are and how to read the
+/// pose file.
+#[derive(Debug, Clone, Serialize)]
+pub struct PosesStageOptions {
+    pub inputs: crate::options::Inputs,
+    pub poses: poses::PoseOptions,
+}
+
 /// Reads and pairs the images and the poses: the pure part of the `poses` stage.
-pub fn load_frames(config: &Config) -> Result<PosesArtifact, Error> {
+pub fn load_frames(config: &PosesStageOptions) -> Result<PosesArtifact, Error> {
     let folder = crate::imageio::scan_images(&config.inputs.images)?;
     for (name, why) in &folder.skipped {
         tracing::debug!(target: "armcal::poses", "skipped {name} in the images folder: {why}");
@@ -88,6 +96,7 @@ pub fn hand_spread_mm(frames: &[Frame]) -> f64 {
 
 impl Stage for PosesStage {
     type Config = Config;
+    type Options = PosesStageOptions;
     type Error = Error;
     fn name(&self) -> &'static str {
         "poses"
@@ -101,13 +110,16 @@ impl Stage for PosesStage {
     fn upstream(&self) -> &'static [&'static str] {
         &[]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
-        Ok(serde_json::json!({
-            "inputs": crate::options::to_json("inputs", &config.inputs)?,
-            "poses": crate::options::to_json("poses", &config.poses)?,
-        }))
+    fn options(&self, config: &Config) -> PosesStageOptions {
+        PosesStageOptions {
+            inputs: config.inputs.clone(),
+            poses: config.poses.clone(),
+        }
     }
-    fn external_inputs(&self, config: &Config) -> Result<BTreeMap<String, String>, Error> {
+    fn external_inputs(
+        &self,
+        config: &PosesStageOptions,
+    ) -> Result<BTreeMap<String, String>, Error> {
         let dir = &config.inputs.images;
         let mut files: Vec<(String, PathBuf)> = list_images(dir)?
             .into_iter()
@@ -134,8 +146,8 @@ impl Stage for PosesStage {
         }
         Ok(hash_inputs(files)?)
     }
-    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
-        let artifact = load_frames(ctx.config)?;
+    fn run(&self, ctx: &mut StageContext<PosesStageOptions>) -> Result<serde_json::Value, Error> {
+        let artifact = load_frames(ctx.options)?;
         let spread_mm = hand_spread_mm(&artifact.frames);
         if artifact.frames.len() >= 2 {
             if spread_mm > MAX_HAND_SPREAD_MM {

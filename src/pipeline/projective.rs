@@ -143,8 +143,18 @@ fn model_rows(st: &Model) -> ModelRows {
     }
 }
 
+/// What the projective stage reads of the configuration: its own section, and the init
+/// stage's, with which it initialises the runners-up when a model grown from the best pair
+/// stalls.
+#[derive(Debug, Clone, Serialize)]
+pub struct ProjectiveStageOptions {
+    pub projective: crate::projective::mapper::ProjectiveOptions,
+    pub init: crate::projective::init::InitOptions,
+}
+
 impl Stage for ProjectiveStage {
     type Config = Config;
+    type Options = ProjectiveStageOptions;
     type Error = Error;
     fn name(&self) -> &'static str {
         "projective"
@@ -158,14 +168,16 @@ impl Stage for ProjectiveStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["features", "tracks", "init"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
-        // The runners-up are initialised with the init stage's options.
-        Ok(serde_json::json!({
-            "projective": crate::options::to_json("projective", &config.projective)?,
-            "init": crate::options::to_json("init", &config.init)?,
-        }))
+    fn options(&self, config: &Config) -> ProjectiveStageOptions {
+        ProjectiveStageOptions {
+            projective: config.projective.clone(),
+            init: config.init.clone(),
+        }
     }
-    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
+    fn run(
+        &self,
+        ctx: &mut StageContext<ProjectiveStageOptions>,
+    ) -> Result<serde_json::Value, Error> {
         let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
         let (init, first) = load_two_view(ctx.ws)?;
         let tracks = load_tracks(ctx.ws)?;
@@ -183,8 +195,8 @@ impl Stage for ProjectiveStage {
             &names,
             RadialDistortion::none(feats.width, feats.height),
             (Some(&first), &init.candidates),
-            &ctx.config.init,
-            &ctx.config.projective,
+            &ctx.options.init,
+            &ctx.options.projective,
             bar.as_ref(),
         )?;
         let (ia, ib) = st.initial;

@@ -176,6 +176,7 @@ fn track_rows(
 
 impl Stage for TracksStage {
     type Config = Config;
+    type Options = crate::tracks::TrackOptions;
     type Error = Error;
     fn name(&self) -> &'static str {
         "tracks"
@@ -189,10 +190,13 @@ impl Stage for TracksStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "features", "match"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
-        Ok(crate::options::to_json("tracks", &config.tracks)?)
+    fn options(&self, config: &Config) -> crate::tracks::TrackOptions {
+        config.tracks.clone()
     }
-    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
+    fn run(
+        &self,
+        ctx: &mut StageContext<crate::tracks::TrackOptions>,
+    ) -> Result<serde_json::Value, Error> {
         let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
         let pairs: PairsArtifact = ctx.ws.read(&super::artifacts::PAIRS)?;
         let (rows, n) = ctx.ws.read_rows(&super::artifacts::MATCHES)?;
@@ -210,7 +214,7 @@ impl Stage for TracksStage {
         let keypoints: Vec<Vec<crate::features::Keypoint>> = (0..feats.images.len())
             .map(|i| feats.load(ctx.ws, i).map(|f| f.keypoints))
             .collect::<Result<_, _>>()?;
-        let images: Vec<Image> = if ctx.config.tracks.refine.enabled {
+        let images: Vec<Image> = if ctx.options.refine.enabled {
             let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
             grey_images(&poses)?
         } else {
@@ -222,7 +226,7 @@ impl Stage for TracksStage {
             &matches,
             &images,
             &|a, b| f_of.get(&(a, b)).copied(),
-            &ctx.config.tracks,
+            ctx.options,
         );
         drop(images);
         let refined = &set.tracks;
@@ -234,7 +238,7 @@ impl Stage for TracksStage {
         let weak_images = images
             .iter()
             .zip(&rows.per_image)
-            .filter(|(_, &c)| c < ctx.config.tracks.warn_below)
+            .filter(|(_, &c)| c < ctx.options.warn_below)
             .map(|(n, _)| n.clone())
             .collect();
         let stats = TrackStats {

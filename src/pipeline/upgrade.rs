@@ -109,8 +109,18 @@ fn upgrade_warnings(
     warnings
 }
 
+/// What the upgrade stage reads of the configuration: its own section, and the pose
+/// direction, whose alternative it names when the motions disagree.
+#[derive(Debug, Clone, Serialize)]
+pub struct UpgradeStageOptions {
+    pub upgrade: crate::upgrade::UpgradeOptions,
+    #[serde(rename = "poses.direction")]
+    pub pose_direction: crate::poses::Direction,
+}
+
 impl Stage for UpgradeStage {
     type Config = Config;
+    type Options = UpgradeStageOptions;
     type Error = Error;
     fn name(&self) -> &'static str {
         "upgrade"
@@ -124,10 +134,13 @@ impl Stage for UpgradeStage {
     fn upstream(&self) -> &'static [&'static str] {
         &["poses", "motion", "tracks", "projective"]
     }
-    fn options(&self, config: &Config) -> Result<serde_json::Value, Error> {
-        Ok(crate::options::to_json("upgrade", &config.upgrade)?)
+    fn options(&self, config: &Config) -> UpgradeStageOptions {
+        UpgradeStageOptions {
+            upgrade: config.upgrade.clone(),
+            pose_direction: config.poses.direction,
+        }
     }
-    fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
+    fn run(&self, ctx: &mut StageContext<UpgradeStageOptions>) -> Result<serde_json::Value, Error> {
         let motion: MotionReport = ctx.ws.read(&super::artifacts::MOTION)?;
         if motion.verdict == Verdict::Fail {
             return Err(Error::DegenerateMotion {
@@ -147,12 +160,12 @@ impl Stage for UpgradeStage {
                 base_from_hand: &base_from_hand,
                 kept_observations: &kept_observations(ctx.ws, cams.len())?,
                 distortion: &proj.distortion,
-                other_direction: match ctx.config.poses.direction {
+                other_direction: match ctx.options.pose_direction {
                     crate::poses::Direction::BaseFromHand => "hand_from_base",
                     crate::poses::Direction::HandFromBase => "base_from_hand",
                 },
             },
-            &ctx.config.upgrade,
+            &ctx.options.upgrade,
         )?;
         let (sol, intrinsics, cam_from_hand) = (&up.solution, up.intrinsics, up.cam_from_hand);
         let outlier_views: Vec<OutlierView> = up

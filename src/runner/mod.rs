@@ -49,6 +49,8 @@ pub enum RunnerError {
         #[source]
         source: std::io::Error,
     },
+    #[error("cannot store the options of stage `{stage}`: {message}")]
+    Options { stage: String, message: String },
     #[error("unknown stage `{0}`")]
     UnknownStage(String),
     #[error("stage `{reader}` read {stage}/{file} without declaring stage `{stage}` upstream (an error of armcal's: its cache key would miss that input)")]
@@ -143,9 +145,18 @@ fn fingerprint(
 /// A stage of the pipeline: a pure function from its inputs and options to its artifacts,
 /// plus what the runner needs to know to decide whether it must run. The runner knows neither
 /// the configuration nor the stages' errors: each stage names them.
+///
+/// A stage declares its [`Options`](Stage::Options): the part of the configuration it reads,
+/// selected by [`Stage::options`]. The runner hashes exactly that into the manifest and hands
+/// only that to [`Stage::run`] (as [`StageContext::options`]), so a stage cannot depend on an
+/// option its cache key does not hold.
 pub trait Stage {
-    /// The configuration the stage reads its options from.
+    /// The configuration the stage's options are selected from.
     type Config: Serialize + Default;
+    /// What the stage reads of the configuration. Its JSON is the manifest's `options`; a key
+    /// that starts with a section of the configuration (`projective.min_resection_inliers`) is
+    /// named as it is in config.toml, any other as `<stage>.<key>`.
+    type Options: Serialize;
     /// The stage's error; the runner's own convert into it.
     type Error: From<RunnerError> + std::fmt::Display;
     fn name(&self) -> &'static str;
@@ -165,24 +176,108 @@ pub trait Stage {
     fn optional_upstream(&self) -> &'static [&'static str] {
         &[]
     }
-    /// The options this stage depends on, as stored in its manifest.
-    fn options(&self, config: &Self::Config) -> Result<serde_json::Value, Self::Error>;
-    /// Hashes of the external files this stage reads (not produced by a stage).
+    /// The options this stage reads, taken from the configuration.
+    fn options(&self, config: &Self::Config) -> Self::Options;
+    /// Hashes of the external files this stage reads (not produced by a stage), found through
+    /// its options.
     fn external_inputs(
         &self,
-        _config: &Self::Config,
+        _options: &Self::Options,
     ) -> Result<BTreeMap<String, String>, Self::Error> {
         Ok(BTreeMap::new())
     }
     /// Computes and writes the artifacts through `ctx`; returns the counts for the manifest.
     fn run(
         &self,
-        ctx: &mut StageContext<'_, Self::Config>,
+        ctx: &mut StageContext<'_, Self::Options>,
     ) -> Result<serde_json::Value, Self::Error>;
     /// Checks a done stage's verdict (e.g. the motion check's), whether it ran or was skipped;
     /// returns warnings to print, or the error that stops the pipeline.
     fn verify(&self, _ws: &Workspace) -> Result<Vec<String>, Self::Error> {
         Ok(Vec::new())
+    }
+}
+
+/// A [`Stage`] with its options type erased: what the runner drives, and what a list of
+/// stages of one pipeline holds (`Box<dyn DynStage<Config = C, Error = E>>`). Every stage is
+/// one, through the blanket implementation.
+pub trait DynStage {
+    type Config: Serialize + Default;
+    type Error: From<RunnerError> + std::fmt::Display;
+    fn name(&self) -> &'static str;
+    fn about(&self) -> &'static str;
+    fn upstream(&self) -> &'static [&'static str];
+    fn optional_upstream(&self) -> &'static [&'static str];
+    fn code(&self) -> &'static str;
+    /// The stage's options as its manifest stores them.
+    fn options_json(&self, config: &Self::Config) -> Result<serde_json::Value, Self::Error>;
+    fn external_inputs(
+        &self,
+        config: &Self::Config,
+    ) -> Result<BTreeMap<String, String>, Self::Error>;
+    /// Runs the stage on its options taken from `config`, writing through `io`; returns the
+    /// options it ran with (as stored in the manifest) and its counts.
+    fn run_on(
+        &self,
+        config: &Self::Config,
+        ws: &Workspace,
+        io: &StageIo<'_>,
+    ) -> Result<(serde_json::Value, serde_json::Value), Self::Error>;
+    fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Self::Error>;
+}
+
+fn options_json<S: Stage + ?Sized>(
+    stage: &S,
+    options: &S::Options,
+) -> Result<serde_json::Value, RunnerError> {
+    serde_json::to_value(options).map_err(|e| RunnerError::Options {
+        stage: Stage::name(stage).to_string(),
+        message: e.to_string(),
+    })
+}
+
+impl<S: Stage> DynStage for S {
+    type Config = S::Config;
+    type Error = S::Error;
+    fn name(&self) -> &'static str {
+        Stage::name(self)
+    }
+    fn about(&self) -> &'static str {
+        Stage::about(self)
+    }
+    fn upstream(&self) -> &'static [&'static str] {
+        Stage::upstream(self)
+    }
+    fn optional_upstream(&self) -> &'static [&'static str] {
+        Stage::optional_upstream(self)
+    }
+    fn code(&self) -> &'static str {
+        Stage::code(self)
+    }
+    fn options_json(&self, config: &S::Config) -> Result<serde_json::Value, S::Error> {
+        Ok(options_json(self, &Stage::options(self, config))?)
+    }
+    fn external_inputs(&self, config: &S::Config) -> Result<BTreeMap<String, String>, S::Error> {
+        Stage::external_inputs(self, &Stage::options(self, config))
+    }
+    fn run_on(
+        &self,
+        config: &S::Config,
+        ws: &Workspace,
+        io: &StageIo<'_>,
+    ) -> Result<(serde_json::Value, serde_json::Value), S::Error> {
+        let options = Stage::options(self, config);
+        let json = options_json(self, &options)?;
+        let mut ctx = StageContext {
+            ws,
+            options: &options,
+            io,
+        };
+        let counts = Stage::run(self, &mut ctx)?;
+        Ok((json, counts))
+    }
+    fn verify(&self, ws: &Workspace) -> Result<Vec<String>, S::Error> {
+        Stage::verify(self, ws)
     }
 }
 
@@ -441,7 +536,7 @@ impl Workspace {
     }
 
     /// The inputs a stage would record now; `Err(reason)` when an upstream stage is not done.
-    fn expected_inputs<S: Stage + ?Sized>(
+    fn expected_inputs<S: DynStage + ?Sized>(
         &self,
         stage: &S,
         config: &S::Config,
@@ -467,7 +562,7 @@ impl Workspace {
 
     /// The state of one stage; upstream stages must have been evaluated first by the caller
     /// for the answer to mean "runnable as is" (see [`Self::statuses`]).
-    pub fn status<S: Stage + ?Sized>(
+    pub fn status<S: DynStage + ?Sized>(
         &self,
         stage: &S,
         config: &S::Config,
@@ -513,7 +608,7 @@ impl Workspace {
                 }
             )));
         }
-        let options = stage.options(config)?;
+        let options = stage.options_json(config)?;
         if m.options != options {
             return Ok(Status::Stale(describe_option_change::<S::Config>(
                 stage.name(),
@@ -550,7 +645,7 @@ impl Workspace {
     }
 
     /// The state of every stage, in order; a stage after a not-done upstream is stale.
-    pub fn statuses<S: Stage + ?Sized>(
+    pub fn statuses<S: DynStage + ?Sized>(
         &self,
         stages: &[Box<S>],
         config: &S::Config,
@@ -574,7 +669,7 @@ impl Workspace {
     }
 
     /// Runs one stage unconditionally: removes its manifest, runs it, writes the manifest.
-    pub fn execute<S: Stage + ?Sized>(
+    pub fn execute<S: DynStage + ?Sized>(
         &self,
         stage: &S,
         config: &S::Config,
@@ -583,7 +678,7 @@ impl Workspace {
     }
 
     /// [`Self::execute`], with the stage's progress shown through `progress`.
-    pub fn execute_with<S: Stage + ?Sized>(
+    pub fn execute_with<S: DynStage + ?Sized>(
         &self,
         stage: &S,
         config: &S::Config,
@@ -610,9 +705,7 @@ impl Workspace {
                     .collect(),
             )),
         };
-        let mut ctx = StageContext {
-            ws: &view,
-            config,
+        let io = StageIo {
             dir: dir.clone(),
             outputs: Mutex::new(BTreeMap::new()),
             notes: Mutex::new(Vec::new()),
@@ -633,7 +726,7 @@ impl Workspace {
             })
         })?;
         self.write_run_record(name, &record)?;
-        let counts = match stage.run(&mut ctx) {
+        let (options, counts) = match stage.run_on(config, &view, &io) {
             Ok(c) => c,
             Err(e) => {
                 record.state = "failed".into();
@@ -646,10 +739,9 @@ impl Workspace {
                 return Err(e);
             }
         };
-        let notes = ctx.notes.into_inner().unwrap_or_else(|e| e.into_inner());
-        let outputs = ctx.outputs.into_inner().unwrap_or_else(|e| e.into_inner());
+        let notes = io.notes.into_inner().unwrap_or_else(|e| e.into_inner());
+        let outputs = io.outputs.into_inner().unwrap_or_else(|e| e.into_inner());
         remove_leftovers(&dir, &outputs);
-        let options = stage.options(config)?;
         let manifest = Manifest {
             armcal_version: VERSION.into(),
             code: stage.code().into(),
@@ -671,7 +763,7 @@ impl Workspace {
 impl Workspace {
     /// A stage's inputs as now in force, its folder and its manifest's path, the old manifest
     /// removed (a stage being run is not done); an upstream stage not done is an error.
-    fn prepare<S: Stage + ?Sized>(
+    fn prepare<S: DynStage + ?Sized>(
         &self,
         stage: &S,
         config: &S::Config,
@@ -805,12 +897,26 @@ impl<T> NpyArtifact<T> {
     }
 }
 
-/// What a running stage sees: the config, the upstream artifacts, and a writer for its own.
+/// What a running stage sees: its options, the upstream artifacts (through `ws`), and a
+/// writer for its own (through the [`StageIo`] it dereferences to).
+pub struct StageContext<'a, O> {
+    pub ws: &'a Workspace,
+    /// The options the stage declared ([`Stage::Options`]): all it reads of the configuration.
+    pub options: &'a O,
+    io: &'a StageIo<'a>,
+}
+
+impl<'a, O> std::ops::Deref for StageContext<'a, O> {
+    type Target = StageIo<'a>;
+    fn deref(&self) -> &StageIo<'a> {
+        self.io
+    }
+}
+
+/// A running stage's writer: its folder, the hashes of what it wrote, its notes.
 /// Writing takes `&self`, so workers of a parallel stage write their artifacts as they finish
 /// them (an interrupted run keeps what was done).
-pub struct StageContext<'a, C> {
-    pub ws: &'a Workspace,
-    pub config: &'a C,
+pub struct StageIo<'a> {
     dir: PathBuf,
     outputs: Mutex<BTreeMap<String, String>>,
     notes: Mutex<Vec<String>>,
@@ -818,7 +924,7 @@ pub struct StageContext<'a, C> {
     progress: &'a dyn crate::util::progress::Progress,
 }
 
-impl<C> StageContext<'_, C> {
+impl StageIo<'_> {
     fn record(&self, file: &str, hash: String) {
         let mut outputs = self.outputs.lock().unwrap_or_else(|e| e.into_inner());
         outputs.insert(file.to_string(), hash);
@@ -904,10 +1010,7 @@ pub fn option_changes<C: Serialize + Default>(
     let (mut a, mut b) = (BTreeMap::new(), BTreeMap::new());
     flatten("", old, &mut a);
     flatten("", new, &mut b);
-    let sections: Vec<String> = match serde_json::to_value(C::default()) {
-        Ok(serde_json::Value::Object(m)) => m.keys().cloned().collect(),
-        _ => Vec::new(),
-    };
+    let sections = sections_of::<C>();
     let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
     keys.into_iter()
         .filter(|k| a.get(*k) != b.get(*k))
@@ -915,14 +1018,45 @@ pub fn option_changes<C: Serialize + Default>(
             let show = |m: &BTreeMap<String, String>| {
                 m.get(k).cloned().unwrap_or_else(|| "(unset)".into())
             };
-            let first = k.split('.').next().unwrap_or("");
-            let name = match stage {
-                Some(s) if !sections.iter().any(|x| x == first) => format!("{s}.{k}"),
-                _ => k.clone(),
-            };
-            format!("option {name} changed ({} -> {})", show(&a), show(&b))
+            format!(
+                "option {} changed ({} -> {})",
+                option_name(stage, &sections, k),
+                show(&a),
+                show(&b)
+            )
         })
         .collect()
+}
+
+/// The keys of an option tree, named as in config.toml (as [`option_changes`] names them).
+pub fn option_keys<C: Serialize + Default>(
+    stage: Option<&str>,
+    options: &serde_json::Value,
+) -> Vec<String> {
+    let mut leaves = BTreeMap::new();
+    flatten("", options, &mut leaves);
+    let sections = sections_of::<C>();
+    leaves
+        .keys()
+        .map(|k| option_name(stage, &sections, k))
+        .collect()
+}
+
+fn sections_of<C: Serialize + Default>() -> Vec<String> {
+    match serde_json::to_value(C::default()) {
+        Ok(serde_json::Value::Object(m)) => m.keys().cloned().collect(),
+        _ => Vec::new(),
+    }
+}
+
+/// A stage's option key as config.toml names it: keys that start with a section of the
+/// configuration are named as they are, others are the stage's own section's.
+fn option_name(stage: Option<&str>, sections: &[String], key: &str) -> String {
+    let first = key.split('.').next().unwrap_or("");
+    match stage {
+        Some(s) if !sections.iter().any(|x| x == first) => format!("{s}.{key}"),
+        _ => key.to_string(),
+    }
 }
 
 fn flatten(prefix: &str, v: &serde_json::Value, out: &mut BTreeMap<String, String>) {
@@ -997,6 +1131,7 @@ mod tests {
 
     impl Stage for Toy {
         type Config = ();
+        type Options = ();
         type Error = RunnerError;
         fn name(&self) -> &'static str {
             self.name
@@ -1007,9 +1142,7 @@ mod tests {
         fn upstream(&self) -> &'static [&'static str] {
             self.upstream
         }
-        fn options(&self, _config: &()) -> Result<serde_json::Value, RunnerError> {
-            Ok(serde_json::json!({}))
-        }
+        fn options(&self, _config: &()) {}
         fn run(&self, ctx: &mut StageContext<'_, ()>) -> Result<serde_json::Value, RunnerError> {
             if let Some(up) = self.reads {
                 let _: u32 = ctx.ws.read_json(up, "value.json")?;

@@ -224,8 +224,12 @@ fn default_work_dir_is_beside_the_images_and_one_stage_reruns_alone() {
         .iter()
         .filter(|n| armcal::pipeline::in_whole_run(n, &config))
         .map(|n| match *n {
-            "upgrade" | "calibrate" | "report" => {
+            "upgrade" | "calibrate" => {
                 format!("{n:<10} stale: upstream stage `motion` changed\n")
+            }
+            // The report lists every option, so each is in its cache key.
+            "report" => {
+                format!("{n:<10} stale: option motion.weak_axis_angle_deg changed (10.0 -> 20.0)\n")
             }
             "export" => format!("{n:<10} stale: upstream stage `calibrate` is not done\n"),
             _ => format!("{n:<10} done\n"),

@@ -72,6 +72,8 @@ fn view_notes(
 
 impl Stage for ReportStage {
     type Config = Config;
+    /// The whole configuration: the report lists every option.
+    type Options = Config;
     type Error = Error;
     fn name(&self) -> &'static str {
         "report"
@@ -95,8 +97,8 @@ impl Stage for ReportStage {
     fn optional_upstream(&self) -> &'static [&'static str] {
         &["compare"]
     }
-    fn options(&self, _config: &Config) -> Result<serde_json::Value, Error> {
-        Ok(serde_json::json!({}))
+    fn options(&self, config: &Config) -> Config {
+        config.clone()
     }
     fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
         let ws = ctx.ws;
@@ -110,7 +112,7 @@ impl Stage for ReportStage {
         let n = fitted.points.len();
         let tracks = load_tracks(ws)?;
         let cam_from_base = fitted_cam_from_base(&poses, cal);
-        let limit = ctx.config.calibrate.max_reprojection_px;
+        let limit = ctx.options.calibrate.max_reprojection_px;
         let obs = fitted.observations(&tracks, &cam_from_base, limit);
         let comparison = match ws.manifest("compare") {
             Some(_) => {
@@ -131,7 +133,7 @@ impl Stage for ReportStage {
             notes: view_notes(&poses, &proj, &up, cal),
             calibrated_on: calibrated_on(ws),
             comparison,
-            options_toml: ctx.config.to_toml()?,
+            options_toml: ctx.options.to_toml()?,
             timings: stage_timings(ws),
         });
         ctx.write(REPORT_FILE, html.as_bytes())?;
