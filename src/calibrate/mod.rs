@@ -769,7 +769,7 @@ impl crate::optim::Problem for MetricProblem<'_> {
         }
         s -= reduction;
         let rhs = rhs_add - &n.gg;
-        let dg = s.cholesky()?.solve(&rhs);
+        let dg = crate::optim::cholesky::solve(s, &rhs)?;
         let points = n
             .blocks
             .iter()
@@ -1392,10 +1392,7 @@ fn variance_factors(
 /// The inverse of a reduced normal matrix (symmetric, positive definite under the pose
 /// prior) by its Cholesky factor, a third of LU's work; LU where the factor does not exist.
 fn spd_inverse(m: &DMatrix<f64>) -> Option<DMatrix<f64>> {
-    match m.clone().cholesky() {
-        Some(c) => Some(c.inverse()),
-        None => m.clone().try_inverse(),
-    }
+    crate::optim::cholesky::inverse(m.clone()).or_else(|| m.clone().try_inverse())
 }
 
 /// What [`variance_factors`] finds: per group (image, pose rotation, pose translation) the

@@ -110,6 +110,40 @@ pub fn solve(mut a: DMatrix<f64>, b: &DVector<f64>) -> Option<DVector<f64>> {
     Some(x)
 }
 
+/// The inverse of the symmetric positive definite `a`, (L L^T)^-1 = L^-T L^-1 (the covariance
+/// of a least-squares fit from its normal matrix); `None` if `a` is not positive definite.
+pub fn inverse(mut a: DMatrix<f64>) -> Option<DMatrix<f64>> {
+    if !factor(&mut a) {
+        return None;
+    }
+    let l_inv = lower_inverse(&a);
+    Some(l_inv.transpose() * l_inv)
+}
+
+/// L^-1 for the lower triangle L of `l` (its upper triangle ignored): column j of L^-1 solves
+/// L x = e_j from row j down (its rows above are zero), by columns of L (contiguous), so the
+/// work is n^3 / 6; the columns are independent, solved in parallel.
+fn lower_inverse(l: &DMatrix<f64>) -> DMatrix<f64> {
+    use rayon::prelude::*;
+    let n = l.nrows();
+    let mut inv = DMatrix::<f64>::zeros(n, n);
+    inv.as_mut_slice()
+        .par_chunks_mut(n.max(1))
+        .enumerate()
+        .for_each(|(j, x)| {
+            x[j] = 1.0;
+            for p in j..n {
+                let column = &l.as_slice()[p * n..(p + 1) * n];
+                x[p] /= column[p];
+                let xp = x[p];
+                for (xi, lip) in x[p + 1..].iter_mut().zip(&column[p + 1..]) {
+                    *xi -= lip * xp;
+                }
+            }
+        });
+    inv
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -129,9 +163,17 @@ mod tests {
             let l = l.lower_triangle();
             let reference = a.clone().cholesky().unwrap().l();
             assert!((l - reference).norm() < 1e-9 * a.norm(), "{n}");
+            let inv = inverse(a.clone()).unwrap();
+            let identity = DMatrix::<f64>::identity(n, n);
+            assert!(
+                (&a * &inv - &identity).norm() < 1e-9 * (n as f64).sqrt(),
+                "{n}"
+            );
+            assert!((&inv - inv.transpose()).norm() < 1e-12 * inv.norm(), "{n}");
         }
         let mut not_pd = DMatrix::<f64>::identity(3, 3);
         not_pd[(2, 2)] = -1.0;
+        assert!(inverse(not_pd.clone()).is_none());
         assert!(!factor(&mut not_pd));
     }
 }

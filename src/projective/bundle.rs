@@ -359,6 +359,7 @@ fn sub_outer(block: &mut Mat11, e: &Mat11x3, wc: &Mat11x3) {
 
 /// The point terms of the normal equations, which do not depend on the damping: V_j = J_p^T
 /// J_p, g_j = J_p^T r, W_ij = J_c^T J_p per free camera, and the distortion's J_k^T J_p.
+#[derive(Debug, PartialEq)]
 struct PointTerms {
     v: Matrix3<f64>,
     g: SVector<f64, 3>,
@@ -489,7 +490,7 @@ struct State {
 
 /// The camera terms of the normal equations, summed over a camera's observations: U_c, g_c and
 /// the distortion's coupling J_k^T J_c.
-#[derive(Clone)]
+#[derive(Clone, Debug, PartialEq)]
 struct CamTerms {
     u: Mat11,
     g: SVector<f64, 11>,
@@ -643,6 +644,7 @@ impl<'a> Plan<'a> {
 
     /// The Jacobians of observation `k` at `state`; not stored (at 50k points they would be
     /// ~100 MB a linearisation), but folded into the point and camera terms as they come.
+    #[inline(always)]
     fn lin_of(
         &self,
         state: &State,
@@ -719,78 +721,17 @@ impl crate::optim::Problem for Adjustment<'_> {
     fn linearise(&self, state: &State) -> Linearisation {
         let plan = &self.plan;
         let t = Instant::now();
-        let (ncam, npt, nk) = (state.cams.len(), state.points.len(), plan.nk);
-        // Bases of the free cameras only: a camera held still is never stepped.
-        let cam_bases: Vec<SMatrix<f64, 12, 11>> = state
-            .cams
-            .iter()
-            .zip(&plan.slot)
-            .map(|(p, &slot)| {
-                if slot == usize::MAX {
-                    return SMatrix::zeros();
-                }
-                tangent_basis::<12, 11>(&SVector::<f64, 12>::from_row_slice(
-                    p.transpose().as_slice(),
-                ))
-            })
-            .collect();
-        let pt_bases: Vec<SMatrix<f64, 4, 3>> =
-            state.points.par_iter().map(tangent_basis::<4, 3>).collect();
+        let (ncam, npt) = (state.cams.len(), state.points.len());
+        let (cam_bases, pt_bases) = tangent_bases(plan, state);
         // One pass over the points, in a fixed number of chunks (parallel): each point's
         // terms, and the camera terms summed per chunk, then over the chunks in order:
         // deterministic whatever the thread count.
         let chunk = npt.div_ceil(LIN_CHUNKS).max(1);
-        type ChunkTerms = (
-            Vec<PointTerms>,
-            Vec<CamTerms>,
-            SMatrix<f64, 2, 2>,
-            SVector<f64, 2>,
-        );
         let parts: Vec<ChunkTerms> = (0..LIN_CHUNKS)
             .into_par_iter()
             .map(|ci| {
                 let (lo, hi) = ((ci * chunk).min(npt), ((ci + 1) * chunk).min(npt));
-                let mut cams = vec![CamTerms::zero(); ncam];
-                let (mut kk, mut gk) = (SMatrix::<f64, 2, 2>::zeros(), SVector::<f64, 2>::zeros());
-                let mut pts = Vec::with_capacity(hi - lo);
-                for j in lo..hi {
-                    let mut t = PointTerms {
-                        v: Matrix3::zeros(),
-                        g: SVector::zeros(),
-                        rows: Vec::with_capacity(plan.by_point[j].len()),
-                        wg: Mat2x3::zeros(),
-                    };
-                    for &k in &plan.by_point[j] {
-                        let Some(l) = plan.lin_of(state, (&cam_bases, &pt_bases), k) else {
-                            continue;
-                        };
-                        let r = SVector::<f64, 2>::new(l.r[0], l.r[1]);
-                        let jpw = l.jp.transpose() * l.w;
-                        t.v += jpw * l.jp;
-                        t.g += jpw * r;
-                        let c = plan.obs[k].cam;
-                        // Terms of a camera held still would never be read.
-                        let free_cam = plan.slot[c] != usize::MAX;
-                        if free_cam {
-                            let jcw = l.jc.transpose() * l.w;
-                            t.rows.push((plan.slot[c], jcw * l.jp));
-                            let ct = &mut cams[c];
-                            ct.u += jcw * l.jc;
-                            ct.g += jcw * r;
-                        }
-                        if nk > 0 {
-                            let jkw = l.jk.transpose() * l.w;
-                            t.wg += jkw * l.jp;
-                            kk += jkw * l.jk;
-                            gk += jkw * r;
-                            if free_cam {
-                                cams[c].uk += jkw * l.jc;
-                            }
-                        }
-                    }
-                    pts.push(t);
-                }
-                (pts, cams, kk, gk)
+                linearise_chunk(plan, state, (&cam_bases, &pt_bases), lo..hi)
             })
             .collect();
         let mut lin = Linearisation {
@@ -936,13 +877,6 @@ impl Plan<'_> {
     /// on the scheduling nor on the thread count (bit-for-bit reproducible runs). Returns the
     /// reduced system and the points' inverted blocks (`None`: singular).
     fn reduce(&self, lin: &Linearisation, lambda: f64) -> (Reduced, Vec<Option<Matrix3<f64>>>) {
-        struct Partial {
-            pairs: Vec<Mat11>,
-            cam_global: Vec<SMatrix<f64, 11, 2>>,
-            global: SMatrix<f64, 2, 2>,
-            rhs: DVector<f64>,
-            vinv: Vec<Option<Matrix3<f64>>>,
-        }
         let (free, nk, n) = (self.free, self.nk, self.n);
         let npt = lin.terms.len();
         let g0 = 11 * free;
@@ -950,47 +884,7 @@ impl Plan<'_> {
         let partial: Vec<Partial> = lin
             .terms
             .par_chunks(chunk)
-            .map(|part| {
-                let mut acc = Partial {
-                    pairs: vec![Mat11::zeros(); self.pairs.len()],
-                    cam_global: vec![SMatrix::<f64, 11, 2>::zeros(); if nk > 0 { free } else { 0 }],
-                    global: SMatrix::<f64, 2, 2>::zeros(),
-                    rhs: DVector::<f64>::zeros(n),
-                    vinv: Vec::with_capacity(part.len()),
-                };
-                for b in part {
-                    let mut v = b.v;
-                    for d in 0..3 {
-                        v[(d, d)] += lambda * v[(d, d)].max(1e-12) + 1e-12;
-                    }
-                    let Some(vinv) = v.try_inverse() else {
-                        acc.vinv.push(None);
-                        continue;
-                    };
-                    acc.vinv.push(Some(vinv));
-                    let vig = vinv * b.g;
-                    for (a, wa) in &b.rows {
-                        let e = wa * vinv;
-                        for (c, wc) in &b.rows {
-                            if a <= c {
-                                let k = self.pair_at[a * free + c] as usize;
-                                sub_outer(&mut acc.pairs[k], &e, wc);
-                            }
-                        }
-                        let mut rv = acc.rhs.fixed_rows_mut::<11>(11 * a);
-                        rv += wa * vig;
-                        if nk > 0 {
-                            acc.cam_global[*a] -= e * b.wg.transpose();
-                        }
-                    }
-                    if nk > 0 {
-                        acc.global -= b.wg * vinv * b.wg.transpose();
-                        let mut rv = acc.rhs.fixed_rows_mut::<2>(g0);
-                        rv += b.wg * vig;
-                    }
-                }
-                acc
-            })
+            .map(|part| reduce_chunk(self, part, lambda))
             .collect();
         // Sum of the chunks, in order, with the damped camera blocks.
         let mut blocks = vec![Mat11::zeros(); self.pairs.len()];
@@ -1032,6 +926,161 @@ impl Plan<'_> {
         }
         ((blocks, cam_global, global, rhs), vinv)
     }
+}
+
+/// The tangent bases of the cameras (the free ones only: a camera held still is never
+/// stepped, its basis left zero) and of the points at `state`.
+type Bases = (Vec<SMatrix<f64, 12, 11>>, Vec<SMatrix<f64, 4, 3>>);
+
+fn tangent_bases(plan: &Plan<'_>, state: &State) -> Bases {
+    let cam_bases = state
+        .cams
+        .iter()
+        .zip(&plan.slot)
+        .map(|(p, &slot)| {
+            if slot == usize::MAX {
+                return SMatrix::zeros();
+            }
+            tangent_basis::<12, 11>(&SVector::<f64, 12>::from_row_slice(
+                p.transpose().as_slice(),
+            ))
+        })
+        .collect();
+    let pt_bases = state.points.par_iter().map(tangent_basis::<4, 3>).collect();
+    (cam_bases, pt_bases)
+}
+
+/// One chunk's part of a linearisation: each point's terms, and the camera and distortion
+/// terms summed over the chunk.
+type ChunkTerms = (
+    Vec<PointTerms>,
+    Vec<CamTerms>,
+    SMatrix<f64, 2, 2>,
+    SVector<f64, 2>,
+);
+
+crate::util::simd::wide_kernel!(
+    /// The terms of the points `range` (`Adjustment::linearise`), built for the CPU's vector
+    /// width ([`crate::util::simd`]).
+    fn linearise_chunk(
+        plan: &Plan<'_>,
+        state: &State,
+        bases: (&[SMatrix<f64, 12, 11>], &[SMatrix<f64, 4, 3>]),
+        range: std::ops::Range<usize>,
+    ) -> ChunkTerms = linearise_chunk_body
+);
+
+#[inline(always)]
+fn linearise_chunk_body(
+    plan: &Plan<'_>,
+    state: &State,
+    bases: (&[SMatrix<f64, 12, 11>], &[SMatrix<f64, 4, 3>]),
+    range: std::ops::Range<usize>,
+) -> ChunkTerms {
+    let (ncam, nk) = (state.cams.len(), plan.nk);
+    let (lo, hi) = (range.start, range.end);
+    let mut cams = vec![CamTerms::zero(); ncam];
+    let (mut kk, mut gk) = (SMatrix::<f64, 2, 2>::zeros(), SVector::<f64, 2>::zeros());
+    let mut pts = Vec::with_capacity(hi - lo);
+    for j in lo..hi {
+        let mut t = PointTerms {
+            v: Matrix3::zeros(),
+            g: SVector::zeros(),
+            rows: Vec::with_capacity(plan.by_point[j].len()),
+            wg: Mat2x3::zeros(),
+        };
+        for &k in &plan.by_point[j] {
+            let Some(l) = plan.lin_of(state, bases, k) else {
+                continue;
+            };
+            let r = SVector::<f64, 2>::new(l.r[0], l.r[1]);
+            let jpw = l.jp.transpose() * l.w;
+            t.v += jpw * l.jp;
+            t.g += jpw * r;
+            let c = plan.obs[k].cam;
+            // Terms of a camera held still would never be read.
+            let free_cam = plan.slot[c] != usize::MAX;
+            if free_cam {
+                let jcw = l.jc.transpose() * l.w;
+                t.rows.push((plan.slot[c], jcw * l.jp));
+                let ct = &mut cams[c];
+                ct.u += jcw * l.jc;
+                ct.g += jcw * r;
+            }
+            if nk > 0 {
+                let jkw = l.jk.transpose() * l.w;
+                t.wg += jkw * l.jp;
+                kk += jkw * l.jk;
+                gk += jkw * r;
+                if free_cam {
+                    cams[c].uk += jkw * l.jc;
+                }
+            }
+        }
+        pts.push(t);
+    }
+    (pts, cams, kk, gk)
+}
+
+/// One chunk's part of [`Plan::reduce`].
+#[derive(Debug, PartialEq)]
+struct Partial {
+    pairs: Vec<Mat11>,
+    cam_global: Vec<SMatrix<f64, 11, 2>>,
+    global: SMatrix<f64, 2, 2>,
+    rhs: DVector<f64>,
+    vinv: Vec<Option<Matrix3<f64>>>,
+}
+
+crate::util::simd::wide_kernel!(
+    /// The points of one chunk eliminated ([`Plan::reduce`]), built for the CPU's vector width
+    /// ([`crate::util::simd`]).
+    fn reduce_chunk(plan: &Plan<'_>, part: &[PointTerms], lambda: f64) -> Partial = reduce_chunk_body
+);
+
+#[inline(always)]
+fn reduce_chunk_body(plan: &Plan<'_>, part: &[PointTerms], lambda: f64) -> Partial {
+    let (free, nk, n) = (plan.free, plan.nk, plan.n);
+    let g0 = 11 * free;
+    let mut acc = Partial {
+        pairs: vec![Mat11::zeros(); plan.pairs.len()],
+        cam_global: vec![SMatrix::<f64, 11, 2>::zeros(); if nk > 0 { free } else { 0 }],
+        global: SMatrix::<f64, 2, 2>::zeros(),
+        rhs: DVector::<f64>::zeros(n),
+        vinv: Vec::with_capacity(part.len()),
+    };
+    for b in part {
+        let mut v = b.v;
+        for d in 0..3 {
+            v[(d, d)] += lambda * v[(d, d)].max(1e-12) + 1e-12;
+        }
+        let Some(vinv) = v.try_inverse() else {
+            acc.vinv.push(None);
+            continue;
+        };
+        acc.vinv.push(Some(vinv));
+        let vig = vinv * b.g;
+        for (a, wa) in &b.rows {
+            let e = wa * vinv;
+            for (c, wc) in &b.rows {
+                if a <= c {
+                    let k = plan.pair_at[a * free + c] as usize;
+                    sub_outer(&mut acc.pairs[k], &e, wc);
+                }
+            }
+            let mut rv = acc.rhs.fixed_rows_mut::<11>(11 * a);
+            rv += wa * vig;
+            if nk > 0 {
+                acc.cam_global[*a] -= e * b.wg.transpose();
+            }
+        }
+        if nk > 0 {
+            acc.global -= b.wg * vinv * b.wg.transpose();
+            let mut rv = acc.rhs.fixed_rows_mut::<2>(g0);
+            rv += b.wg * vig;
+        }
+    }
+    acc
 }
 
 #[cfg(test)]
@@ -1216,5 +1265,35 @@ mod tests {
                 assert_eq!(one.3, other.3);
             }
         }
+    }
+
+    /// The AVX2 builds of the linearisation and of the points' elimination give the baseline
+    /// builds' bits (where the CPU has AVX2 and FMA; elsewhere both are the baseline).
+    #[test]
+    fn the_wide_kernels_give_the_baseline_bits() {
+        if !crate::util::simd::wide() {
+            eprintln!("this CPU has no AVX2 and FMA: the kernels have one build here");
+        }
+        let problem = sequence(12, 300);
+        let o = BundleOptions {
+            loss: Loss::Cauchy,
+            ..Default::default()
+        };
+        let plan = Plan::new(&problem, problem.points.len(), &o);
+        let state = State {
+            cams: problem.cams.clone(),
+            points: problem.points.clone(),
+            distortion: problem.distortion,
+        };
+        let (cam_bases, pt_bases) = tangent_bases(&plan, &state);
+        let bases = (cam_bases.as_slice(), pt_bases.as_slice());
+        let all = 0..problem.points.len();
+        let wide = linearise_chunk(&plan, &state, bases, all.clone());
+        let baseline = linearise_chunk_body(&plan, &state, bases, all);
+        assert!(wide.0.iter().any(|t| !t.rows.is_empty()));
+        assert_eq!(wide, baseline);
+        let wide = reduce_chunk(&plan, &baseline.0, 1e-3);
+        assert!(wide.pairs.iter().any(|b| b.norm() > 0.0));
+        assert_eq!(wide, reduce_chunk_body(&plan, &baseline.0, 1e-3));
     }
 }

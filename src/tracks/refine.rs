@@ -106,11 +106,13 @@ impl Image {
     }
 
     /// Whether [`Self::sample`] is defined at (x, y).
+    #[inline(always)]
     fn inside(&self, x: f64, y: f64) -> bool {
         x >= 1.0 && y >= 1.0 && x < (self.width - 2) as f64 && y < (self.height - 2) as f64
     }
 
     /// Bilinear sample of the image and its gradient; `None` outside the image.
+    #[inline(always)]
     fn sample(&self, x: f64, y: f64) -> Option<(f64, f64, f64)> {
         if !self.inside(x, y) {
             return None;
@@ -211,10 +213,23 @@ pub fn align_any(
     }
 }
 
-/// Aligns the patch of `reference` (in `ref_img`) to `target` (in `tgt_img`); returns the
-/// refined target position and the patches' correlation, or `None` where the alignment
-/// cannot be done or does not converge.
-fn align_with(
+crate::util::simd::wide_kernel!(
+    /// Aligns the patch of `reference` (in `ref_img`) to `target` (in `tgt_img`); returns the
+    /// refined target position and the patches' correlation, or `None` where the alignment
+    /// cannot be done or does not converge. Built for the CPU's vector width
+    /// ([`crate::util::simd`]).
+    fn align_with(
+        ref_img: &Image,
+        reference: &Keypoint,
+        tgt_img: &Image,
+        target: &Keypoint,
+        rotation_deg: f32,
+        o: &RefineOptions,
+    ) -> Option<([f64; 2], f64)> = align_with_body
+);
+
+#[inline(always)]
+fn align_with_body(
     ref_img: &Image,
     reference: &Keypoint,
     tgt_img: &Image,
@@ -330,4 +345,48 @@ fn align_with(
     let wvar = warped.iter().map(|w| (w - wmean).powi(2)).sum::<f64>() / n;
     let ncc = cov / (wvar * tvar).sqrt().max(1e-12);
     Some(([p[0], p[1]], ncc))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A smooth texture moved by (2.4, 1.2) px is aligned to that move, and the AVX2 build of
+    /// the alignment gives the baseline build's bits (where the CPU has AVX2 and FMA).
+    #[test]
+    fn a_moved_patch_is_aligned_and_the_wide_build_gives_the_baseline_bits() {
+        let (w, h) = (80usize, 80usize);
+        let texture = |x: f64, y: f64| {
+            let v = 0.5 + 0.2 * (0.31 * x).sin() * (0.23 * y).cos() + 0.15 * (0.17 * (x + y)).sin();
+            (255.0 * v).round().clamp(0.0, 255.0) as u8
+        };
+        let (dx, dy) = (2.4, 1.2);
+        let reference: Vec<u8> = (0..w * h)
+            .map(|k| texture((k % w) as f64, (k / w) as f64))
+            .collect();
+        let moved: Vec<u8> = (0..w * h)
+            .map(|k| texture((k % w) as f64 - dx, (k / w) as f64 - dy))
+            .collect();
+        let (ref_img, tgt_img) = (
+            Image::from_gray(w, h, &reference),
+            Image::from_gray(w, h, &moved),
+        );
+        let kp = |x: f32, y: f32| crate::features::Keypoint {
+            x,
+            y,
+            size: 4.0,
+            angle: 0.0,
+            response: 1.0,
+        };
+        let (r, t) = (kp(40.0, 40.0), kp(42.0, 41.0));
+        let o = RefineOptions::default();
+        let wide = align_with(&ref_img, &r, &tgt_img, &t, 0.0, &o);
+        assert_eq!(wide, align_with_body(&ref_img, &r, &tgt_img, &t, 0.0, &o));
+        let (p, ncc) = wide.expect("the patch aligns");
+        assert!(
+            (p[0] - 42.4).abs() < 0.05 && (p[1] - 41.2).abs() < 0.05,
+            "{p:?}"
+        );
+        assert!(ncc > 0.99, "{ncc}");
+    }
 }

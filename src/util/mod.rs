@@ -7,6 +7,7 @@ pub mod natural;
 pub mod npy;
 pub mod opencv;
 pub mod progress;
+pub mod simd;
 pub mod time;
 
 pub use fsio::{write_atomic, FsError};
