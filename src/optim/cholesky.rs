@@ -50,34 +50,41 @@ pub fn factor_view(a: &mut DMatrixViewMut<f64>) -> bool {
         a.view_mut((k, k), (b, b)).copy_from(&d);
         let rest = n - k - b;
         if rest > 0 {
-            // L21 = A21 L11^-T: solve L11 Y = A21^T.
+            // L21 = A21 L11^-T: solve L11 Y = A21^T, whose columns are independent: solved in
+            // parallel, BLOCK at a time (each column as nalgebra solves it alone).
+            use rayon::prelude::*;
             let a21t = a.view((k + b, k), (rest, b)).transpose();
-            let Some(y) = d.solve_lower_triangular(&a21t) else {
+            let starts: Vec<usize> = (0..rest).step_by(BLOCK).collect();
+            let solved: Option<Vec<DMatrix<f64>>> = starts
+                .par_iter()
+                .map(|&j0| d.solve_lower_triangular(&a21t.columns(j0, BLOCK.min(rest - j0))))
+                .collect();
+            let Some(solved) = solved else {
                 return false;
             };
-            let l21 = y.transpose();
-            a.view_mut((k + b, k), (rest, b)).copy_from(&l21);
-            // A22 -= L21 L21^T, lower triangle only: one product per column block, computed in
-            // parallel (rows from the block's first column down), then subtracted in order.
-            use rayon::prelude::*;
-            let col_blocks: Vec<usize> = (0..rest).step_by(BLOCK).collect();
-            let products: Vec<DMatrix<f64>> = col_blocks
-                .par_iter()
-                .map(|&j0| {
-                    let w = BLOCK.min(rest - j0);
-                    let below = l21.rows(j0, rest - j0);
-                    let cols = l21.rows(j0, w);
-                    below * cols.transpose()
-                })
-                .collect();
-            let mut a22 = a.view_mut((k + b, k + b), (rest, rest));
-            for (&j0, prod) in col_blocks.iter().zip(&products) {
-                for c in 0..prod.ncols() {
-                    for r in c..prod.nrows() {
-                        a22[(j0 + r, j0 + c)] -= prod[(r, c)];
-                    }
-                }
+            let mut l21 = DMatrix::<f64>::zeros(rest, b);
+            for (&j0, y) in starts.iter().zip(&solved) {
+                l21.rows_mut(j0, y.ncols()).copy_from(&y.transpose());
             }
+            a.view_mut((k + b, k), (rest, b)).copy_from(&l21);
+            // A22 -= L21 L21^T, lower triangle only: per column block, in parallel, the product
+            // of the rows from the block's first column down, subtracted from its own columns
+            // (disjoint between blocks, so every entry gets the same operations in any order).
+            let first = k + b;
+            let mut tail = a.columns_mut(first, rest);
+            let mut columns: Vec<_> = tail.column_iter_mut().collect();
+            columns
+                .par_chunks_mut(BLOCK)
+                .enumerate()
+                .for_each(|(block, columns)| {
+                    let j0 = block * BLOCK;
+                    let product = l21.rows(j0, rest - j0) * l21.rows(j0, columns.len()).transpose();
+                    for (c, column) in columns.iter_mut().enumerate() {
+                        for r in c..product.nrows() {
+                            column[first + j0 + r] -= product[(r, c)];
+                        }
+                    }
+                });
         }
         k += b;
     }
