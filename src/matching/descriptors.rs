@@ -438,7 +438,12 @@ pub const KERNEL_VARIABLE: &str = "ARMCAL_MATCH_KERNEL";
 /// Which compiled copy of the kernel this CPU runs: the widest it has, or a narrower one that
 /// [`KERNEL_VARIABLE`] names.
 pub fn kernel_name() -> &'static str {
-    let asked = std::env::var(KERNEL_VARIABLE).ok();
+    // The crate-wide choice of the baseline build (crate::util::simd) holds here too.
+    let asked = std::env::var(KERNEL_VARIABLE).ok().or_else(|| {
+        std::env::var(crate::util::simd::KERNEL_ENV)
+            .ok()
+            .filter(|v| v == "baseline")
+    });
     let allowed = |k: &str| asked.as_deref().is_none_or(|a| a == k);
     #[cfg(target_arch = "x86_64")]
     {

@@ -8,7 +8,8 @@
 //! not reorder any sum, so the wider registers change only how many elements one instruction
 //! computes. Each kernel's unit test checks this against its baseline build.
 
-/// Set to `baseline` to run the baseline build of every kernel (for comparisons).
+/// Set to `baseline` to run the baseline build of every kernel (for comparisons; the match
+/// stage's scan too, which has its own variable for its narrower builds).
 pub const KERNEL_ENV: &str = "ARMCAL_KERNEL";
 
 /// Whether the AVX2 and FMA builds of the kernels run: the CPU has both, and
