@@ -73,14 +73,6 @@ impl OptionsError {
     }
 }
 
-/// `value` as JSON, for a manifest's options; `what` names it in the error.
-pub fn to_json<T: Serialize>(
-    what: &'static str,
-    value: &T,
-) -> Result<serde_json::Value, OptionsError> {
-    serde_json::to_value(value).map_err(OptionsError::store(what))
-}
-
 impl Config {
     /// Reads a TOML config; absent keys take their defaults, unknown keys are an error.
     pub fn from_toml_file(path: &Path) -> Result<Config, OptionsError> {

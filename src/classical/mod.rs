@@ -65,6 +65,18 @@ pub struct Board {
 }
 
 impl Board {
+    /// The board the options `classical.board` and `classical.square_mm` give, or the error
+    /// that says how to give it where one is missing.
+    pub fn from_options(
+        spec: Option<&str>,
+        square_mm: Option<f64>,
+    ) -> Result<Board, ClassicalError> {
+        match (spec, square_mm) {
+            (Some(b), Some(s)) => Board::parse(b, s),
+            _ => Err(ClassicalError::NoBoard),
+        }
+    }
+
     /// Parses `COLSxROWS` (inner corners) and checks the square size.
     pub fn parse(spec: &str, square_mm: f64) -> Result<Board, ClassicalError> {
         let bad = || ClassicalError::BadBoard(spec.to_string());
@@ -694,10 +706,7 @@ pub const MIN_SUBSET_VIEWS: usize = 4;
 impl ClassicalOptions {
     /// The board, or the error that says how to give it.
     pub fn board(&self) -> Result<Board, ClassicalError> {
-        match (&self.board, self.square_mm) {
-            (Some(b), Some(s)) => Board::parse(b, s),
-            _ => Err(ClassicalError::NoBoard),
-        }
+        Board::from_options(self.board.as_deref(), self.square_mm)
     }
 
     pub fn validate(&self) -> Result<(), String> {

@@ -748,16 +748,21 @@ mod tests {
         (mix(a, b) >> 11) as f64 / (1u64 << 53) as f64
     }
 
+    /// The first row of each block of `sizes`.
+    fn offsets_of(sizes: &[usize]) -> Vec<usize> {
+        sizes
+            .iter()
+            .scan(0, |next, &s| {
+                let first = *next;
+                *next += s;
+                Some(first)
+            })
+            .collect()
+    }
+
     /// A random SPD block-sparse matrix: blocks of `sizes`, the given pattern, dense copy.
     fn random_spd(sizes: &[usize], pattern: &[(usize, usize)], seed: u64) -> DMatrix<f64> {
-        let offsets: Vec<usize> = sizes
-            .iter()
-            .scan(0, |a, &s| {
-                let o = *a;
-                *a += s;
-                Some(o)
-            })
-            .collect();
+        let offsets = offsets_of(sizes);
         let n: usize = sizes.iter().sum();
         let mut a = DMatrix::<f64>::zeros(n, n);
         for (k, &(i, j)) in pattern.iter().enumerate() {
@@ -786,14 +791,7 @@ mod tests {
         sizes: &[usize],
         pattern: &[(usize, usize)],
     ) -> SparseCholesky<'a> {
-        let offsets: Vec<usize> = sizes
-            .iter()
-            .scan(0, |acc, &s| {
-                let o = *acc;
-                *acc += s;
-                Some(o)
-            })
-            .collect();
+        let offsets = offsets_of(sizes);
         let mut m = sym.zeros();
         for i in 0..sizes.len() {
             m.add(

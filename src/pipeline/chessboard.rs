@@ -64,12 +64,7 @@ impl Stage for ChessboardStage {
         &self,
         ctx: &mut StageContext<ChessboardStageOptions>,
     ) -> Result<serde_json::Value, Error> {
-        let board = crate::classical::ClassicalOptions {
-            board: ctx.options.board.clone(),
-            square_mm: ctx.options.square_mm,
-            ..Default::default()
-        }
-        .board()?;
+        let board = Board::from_options(ctx.options.board.as_deref(), ctx.options.square_mm)?;
         let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
         let bar = ctx.bar("chessboard", "images", poses.frames.len() as u64);
         let results: Vec<Result<(ImageCorners, (u32, u32)), Error>> = poses

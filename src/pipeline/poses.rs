@@ -45,25 +45,25 @@ pub struct PosesStageOptions {
 }
 
 /// Reads and pairs the images and the poses: the pure part of the `poses` stage.
-pub fn load_frames(config: &PosesStageOptions) -> Result<PosesArtifact, Error> {
-    let folder = crate::imageio::scan_images(&config.inputs.images)?;
+pub fn load_frames(options: &PosesStageOptions) -> Result<PosesArtifact, Error> {
+    let folder = crate::imageio::scan_images(&options.inputs.images)?;
     for (name, why) in &folder.skipped {
         tracing::debug!(target: "armcal::poses", "skipped {name} in the images folder: {why}");
     }
     let images = folder.names;
-    let format = match config.poses.format {
-        PoseFormat::Auto => poses::detect_format(&config.inputs.poses)?,
+    let format = match options.poses.format {
+        PoseFormat::Auto => poses::detect_format(&options.inputs.poses)?,
         f => f,
     };
-    let options = poses::PoseOptions {
+    let reading = poses::PoseOptions {
         format,
-        ..config.poses.clone()
+        ..options.poses.clone()
     };
-    let records = poses::read_poses(&config.inputs.poses, &options)?;
-    let paired = poses::pair_with_images(&records, &images, &config.inputs.images)?;
+    let records = poses::read_poses(&options.inputs.poses, &reading)?;
+    let paired = poses::pair_with_images(&records, &images, &options.inputs.images)?;
     Ok(PosesArtifact {
-        images_dir: config.inputs.images.clone(),
-        pose_source: config.inputs.poses.clone(),
+        images_dir: options.inputs.images.clone(),
+        pose_source: options.inputs.poses.clone(),
         format,
         frames: paired
             .into_iter()
@@ -118,14 +118,14 @@ impl Stage for PosesStage {
     }
     fn external_inputs(
         &self,
-        config: &PosesStageOptions,
+        options: &PosesStageOptions,
     ) -> Result<BTreeMap<String, String>, Error> {
-        let dir = &config.inputs.images;
+        let dir = &options.inputs.images;
         let mut files: Vec<(String, PathBuf)> = list_images(dir)?
             .into_iter()
             .map(|n| (format!("image:{n}"), dir.join(&n)))
             .collect();
-        let p = &config.inputs.poses;
+        let p = &options.inputs.poses;
         if p.is_dir() {
             let entries = std::fs::read_dir(p).map_err(|source| poses::PoseError::Io {
                 path: p.clone(),
