@@ -283,11 +283,17 @@ const SIGMA_NAMES: [&str; 11] = [
     "alpha_u", "alpha_v", "skew", "u0", "v0", "rot_x", "rot_y", "rot_z", "t_x", "t_y", "t_z",
 ];
 
-/// Errors of one calibration against the truth in units of its own standard deviations.
-fn z_scores(
+/// Units of [`SIGMA_NAMES`]' errors, as the table prints them.
+const SIGMA_UNITS: [&str; 11] = [
+    "px", "px", "px", "px", "px", "deg", "deg", "deg", "mm", "mm", "mm",
+];
+
+/// Errors of one calibration against the truth (in [`SIGMA_UNITS`]) and its own standard
+/// deviations of them.
+fn errors_and_sigmas(
     cal: &armcal::pipeline::calibrate::CalibrationArtifact,
     truth: &armcal::render::GroundTruth,
-) -> Vec<f64> {
+) -> (Vec<f64>, Vec<f64>) {
     let (i, t) = (&cal.intrinsics, &truth.camera.intrinsics);
     let s = |k: &str| cal.std_dev.get(k).copied().unwrap_or(f64::NAN);
     // cam_from_hand's rotation error as the left perturbation the fit's covariance is about:
@@ -296,19 +302,25 @@ fn z_scores(
     let r_true = truth.cam_from_hand.rotation;
     let d = (r_est * r_true.inverse()).scaled_axis();
     let te = cal.hand_eye.cam_from_hand.translation.vector - truth.cam_from_hand.translation.vector;
-    vec![
-        (i.alpha_u - t.alpha_u) / s("alpha_u"),
-        (i.alpha_v - t.alpha_v) / s("alpha_v"),
-        (i.skew - t.skew) / s("skew"),
-        (i.u0 - t.u0) / s("u0"),
-        (i.v0 - t.v0) / s("v0"),
-        d.x / s("rot_x"),
-        d.y / s("rot_y"),
-        d.z / s("rot_z"),
-        te.x / s("t_x"),
-        te.y / s("t_y"),
-        te.z / s("t_z"),
-    ]
+    let errors = vec![
+        i.alpha_u - t.alpha_u,
+        i.alpha_v - t.alpha_v,
+        i.skew - t.skew,
+        i.u0 - t.u0,
+        i.v0 - t.v0,
+        d.x.to_degrees(),
+        d.y.to_degrees(),
+        d.z.to_degrees(),
+        te.x,
+        te.y,
+        te.z,
+    ];
+    let sigmas = SIGMA_NAMES
+        .iter()
+        .zip(&SIGMA_UNITS)
+        .map(|(k, u)| if *u == "deg" { s(k).to_degrees() } else { s(k) })
+        .collect();
+    (errors, sigmas)
 }
 
 /// `armcal-bench sigmas`: are the reported standard deviations the errors' size? Over rendered
@@ -331,7 +343,7 @@ pub fn sigmas(a: &SigmasArgs) -> anyhow::Result<()> {
     for r in &a.robot_noise {
         let (d, m) = r.split_once(':').context("robot noise as deg:mm")?;
         let (d, m): (f64, f64) = (d.parse()?, m.parse()?);
-        let mut all: Vec<Vec<f64>> = Vec::new();
+        let mut all: Vec<(Vec<f64>, Vec<f64>)> = Vec::new();
         let mut noise = Vec::new();
         let mut failed = 0;
         for &seed in &a.seeds {
@@ -352,14 +364,25 @@ pub fn sigmas(a: &SigmasArgs) -> anyhow::Result<()> {
             noise.iter().map(|n: &[f64; 2]| n[0]).sum::<f64>() / noise.len().max(1) as f64,
             noise.iter().map(|n| n[1]).sum::<f64>() / noise.len().max(1) as f64
         );
-        println!("| parameter | RMS of error / sigma | mean of error / sigma | within 3 sigma (%) | largest abs(error / sigma) |");
-        println!("| --- | ---: | ---: | ---: | ---: |");
+        println!("| parameter | RMS of error / sigma | mean of error / sigma | within 3 sigma (%) | largest abs(error / sigma) | RMS of error | RMS of sigma |");
+        println!("| --- | ---: | ---: | ---: | ---: | ---: | ---: |");
         for (k, name) in names.iter().enumerate() {
-            let z: Vec<f64> = all.iter().map(|v| v[k]).filter(|z| z.is_finite()).collect();
+            let z: Vec<f64> = all
+                .iter()
+                .map(|(e, s)| e[k] / s[k])
+                .filter(|z| z.is_finite())
+                .collect();
             if z.is_empty() {
-                println!("| {name} | - | - | - | - |");
+                println!("| {name} | - | - | - | - | - | - |");
                 continue;
             }
+            let rms_of = |v: &mut dyn Iterator<Item = f64>| {
+                let v: Vec<f64> = v.filter(|x| x.is_finite()).collect();
+                (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt()
+            };
+            let unit = SIGMA_UNITS[k];
+            let e_rms = rms_of(&mut all.iter().map(|(e, _)| e[k]));
+            let s_rms = rms_of(&mut all.iter().map(|(_, s)| s[k]));
             let rms = (z.iter().map(|z| z * z).sum::<f64>() / z.len() as f64).sqrt();
             let within =
                 100.0 * z.iter().filter(|z| z.abs() <= 3.0).count() as f64 / z.len() as f64;
@@ -367,7 +390,7 @@ pub fn sigmas(a: &SigmasArgs) -> anyhow::Result<()> {
             // A mean far from 0 (beyond about 2 / sqrt(n)) is a bias, which no sigma scale
             // can make calibrated.
             let mean = z.iter().sum::<f64>() / z.len() as f64;
-            println!("| {name} | {rms:.2} | {mean:+.2} | {within:.0} | {worst:.1} |");
+            println!("| {name} | {rms:.2} | {mean:+.2} | {within:.0} | {worst:.1} | {e_rms:.4} {unit} | {s_rms:.4} {unit} |");
         }
     }
     Ok(())
@@ -380,7 +403,7 @@ fn sigma_run(
     robot_mm: f64,
     count: usize,
     base: &Config,
-) -> anyhow::Result<(Vec<f64>, [f64; 2])> {
+) -> anyhow::Result<((Vec<f64>, Vec<f64>), [f64; 2])> {
     let (seq, _) = armcal::render::lab_board_sequence(seed, count, sensor, robot_deg, robot_mm)
         .map_err(anyhow::Error::msg)?;
     let (dir, images, poses) = write_sequence(&seq)?;
@@ -402,5 +425,5 @@ fn sigma_run(
         .noise
         .map(|n| [n.pose_deg, n.pose_mm])
         .unwrap_or([f64::NAN; 2]);
-    Ok((z_scores(&cal, &seq.truth), n))
+    Ok((errors_and_sigmas(&cal, &seq.truth), n))
 }
