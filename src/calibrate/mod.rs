@@ -215,6 +215,10 @@ pub struct CalibrateOptions {
     /// The self-check: fit again without every k-th view and predict those views from their
     /// robot poses alone (0 or 1: no check).
     pub holdout_every: usize,
+    /// Refit the hand-eye transform, the camera held, for the robot poses as reported (see
+    /// [`refit_for_reported_poses`]): reported beside the fit's, and the self-check predicts
+    /// through it.
+    pub reported_poses_hand_eye: bool,
 }
 
 impl Default for CalibrateOptions {
@@ -231,6 +235,7 @@ impl Default for CalibrateOptions {
             max_hand_eye_mm: 1500.0,
             estimate_noise: true,
             holdout_every: 4,
+            reported_poses_hand_eye: true,
         }
     }
 }
@@ -978,22 +983,30 @@ pub fn fit(
     views: usize,
     o: &CalibrateOptions,
 ) -> FitReport {
-    fit_damped(model, obs, hand_from_base, views, o, INITIAL_LAMBDA)
+    fit_damped(
+        model,
+        obs,
+        hand_from_base,
+        views,
+        o,
+        (INITIAL_LAMBDA, &mask(o)),
+    )
 }
 
-/// [`fit`] from the damping `initial_lambda`: a start already at a nearby minimum (the
-/// hold-out's, from the full fit) takes [`WARM_LAMBDA`]. Marquardt's damping scales each
-/// point's diagonal, so a large one holds back the poorly conditioned direction of a point
-/// seen at a small baseline (its depth) for many iterations.
+/// [`fit`] from the damping `initial_lambda` over the global parameters `free` (the others
+/// held): a start already at a nearby minimum (the hold-out's, from the full fit) takes
+/// [`WARM_LAMBDA`]. Marquardt's damping scales each point's diagonal, so a large one holds
+/// back the poorly conditioned direction of a point seen at a small baseline (its depth) for
+/// many iterations.
 fn fit_damped(
     model: &mut MetricModel,
     obs: &mut Vec<MetricObs>,
     hand_from_base: &[Rigid],
     views: usize,
     o: &CalibrateOptions,
-    initial_lambda: f64,
+    (initial_lambda, free): (f64, &[usize]),
 ) -> FitReport {
-    let free = mask(o);
+    let free = free.to_vec();
     if model.pose_corrections.len() != hand_from_base.len() {
         model.pose_corrections = vec![[0.0; 6]; hand_from_base.len()];
     }
@@ -1026,6 +1039,60 @@ fn fit_damped(
     let noise = estimate_noise(&fit, model, o, seen, s, &mut lambda);
     let iterations = it1 + it2 + noise.iterations;
     fit_report(&fit, model, (views, seen), &noise, iterations, removed)
+}
+
+/// What [`refit_for_reported_poses`] gave on a whole sequence.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReportedPosesFit {
+    #[serde(with = "crate::geometry::rigid::serde_rigid")]
+    pub cam_from_hand: Rigid,
+    /// The views' RMS under their reported poses, px.
+    pub rms_px: f64,
+    pub observations: usize,
+}
+
+/// The hand-eye parameters among the globals (cam_from_hand's rotation and translation).
+const HAND_EYE_PARAMS: std::ops::Range<usize> = 10..GLOBALS;
+
+/// The hand-eye transform refitted for the robot poses as reported: from `model` (a fit's
+/// solution), the camera (intrinsics, distortion) held, the pose corrections dropped and the
+/// poses held as given, cam_from_hand and the points refitted to the image residuals alone.
+/// The fit's own cam_from_hand is the transform between the flange and the camera under the
+/// corrected poses, each pose's kinematic error taken up by its correction. A new view comes
+/// with its reported pose only, and where the kinematics' errors are systematic over the
+/// workspace (as a real arm's are: on kuka_1 and tabb1 the corrections predict worse than
+/// none), the transform that places the training views best from their reported poses is
+/// the one that predicts new views best. Returns that model (its points refitted too), its
+/// report (the RMS is the training views' under the reported poses) and the observations it
+/// kept.
+pub fn refit_for_reported_poses(
+    model: &MetricModel,
+    obs: &[MetricObs],
+    hand_from_base: &[Rigid],
+    views: usize,
+    o: &CalibrateOptions,
+) -> (MetricModel, FitReport, Vec<MetricObs>) {
+    let held = CalibrateOptions {
+        pose_prior_deg: None,
+        pose_prior_mm: None,
+        estimate_noise: false,
+        ..o.clone()
+    };
+    let mut m = MetricModel {
+        pose_corrections: vec![[0.0; 6]; hand_from_base.len()],
+        ..model.clone()
+    };
+    let mut kept = obs.to_vec();
+    let free: Vec<usize> = HAND_EYE_PARAMS.collect();
+    let report = fit_damped(
+        &mut m,
+        &mut kept,
+        hand_from_base,
+        views,
+        &held,
+        (WARM_LAMBDA, &free),
+    );
+    (m, report, kept)
 }
 
 /// The squared reprojection error of `ob` under `model`, px^2 (`None`: behind the camera).
@@ -1431,9 +1498,37 @@ pub struct Holdout {
     /// the held-out views (a board's corners, say) must use to stay a hold-out.
     #[serde(default)]
     pub fitted: Option<HoldoutCalibration>,
+    /// The same check through the hand-eye transform refitted on the training views for the
+    /// poses as reported ([`refit_for_reported_poses`]; `None` where
+    /// `reported_poses_hand_eye` is off).
+    #[serde(default)]
+    pub reported_poses: Option<HoldoutReportedPoses>,
+}
+
+/// The self-check through the hand-eye refitted for the reported poses.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HoldoutReportedPoses {
+    /// The training views' RMS under their reported poses, px.
+    pub fit_rms_px: f64,
+    /// The held-out observations' prediction errors (those of [`Holdout::prediction`]).
+    pub prediction: crate::classical::ErrorSummary,
+    /// Its cam_from_hand (the camera is the hold-out fit's).
+    #[serde(with = "crate::geometry::rigid::serde_rigid")]
+    pub cam_from_hand: Rigid,
 }
 
 impl Holdout {
+    /// Whether the hand-eye refitted for the reported poses predicts the held-out views
+    /// better than the fit's own: over the bulk of the errors, its median and its 90th
+    /// percentile both lower (`None` where it was not refitted).
+    pub fn reported_poses_predict_better(&self) -> Option<bool> {
+        let r = self.reported_poses.as_ref()?;
+        Some(
+            r.prediction.median_px < self.prediction.median_px
+                && r.prediction.p90_px < self.prediction.p90_px,
+        )
+    }
+
     /// The prediction in words: "0.45 px off (median; 90% within 0.70 px, over 5049
     /// observations)", naming the observations of weakly triangulated points left out.
     pub fn prediction_words(&self) -> String {
@@ -1528,51 +1623,92 @@ pub fn holdout(
         hand_from_base,
         views,
         o,
-        WARM_LAMBDA,
+        (WARM_LAMBDA, &mask(o)),
     );
-    let cam = Camera {
-        width: 0,
-        height: 0,
-        intrinsics: model.intrinsics,
-        distortion: model.distortion,
-    };
-    // Only points the fit kept: one whose training observations it removed as outliers keeps
-    // its start position and would be predicted from that.
-    let mut kept = vec![0usize; model.points.len()];
-    for ob in &train {
-        kept[ob.point] += 1;
-    }
-    let well_triangulated = triangulation_angles_deg(&model, &train, hand_from_base)
-        .into_iter()
-        .map(|a| a >= HOLDOUT_MIN_TRIANGULATION_DEG)
-        .collect::<Vec<_>>();
-    let predicted: Vec<&MetricObs> = test.iter().filter(|ob| kept[ob.point] >= 2).collect();
-    let weakly_triangulated = predicted
-        .iter()
-        .filter(|ob| !well_triangulated[ob.point])
-        .count();
-    let errors: Vec<f64> = predicted
-        .iter()
-        .filter(|ob| well_triangulated[ob.point])
-        .map(|ob| {
-            cam.project(&(model.cam_from_hand * (hand_from_base[ob.view] * model.points[ob.point])))
-                .map(|p| (p.x - ob.x[0]).hypot(p.y - ob.x[1]))
-                .unwrap_or(f64::INFINITY)
-        })
-        .collect();
+    let (predicted, weakly_triangulated) =
+        held_out_predicted(&model, &train, &test, hand_from_base);
+    let prediction = prediction_errors(&model, &predicted, hand_from_base);
+    // The same observations predicted through the hand-eye transform refitted for the poses as
+    // reported (its points refitted too).
+    let reported_poses = o.reported_poses_hand_eye.then(|| {
+        let (m, r, _) = refit_for_reported_poses(&model, &train, hand_from_base, views, o);
+        let prediction = prediction_errors(&m, &predicted, hand_from_base);
+        HoldoutReportedPoses {
+            fit_rms_px: r.rms_px,
+            prediction,
+            cam_from_hand: m.cam_from_hand,
+        }
+    });
     Some(Holdout {
         every,
         train_views,
         test_views,
         fit_rms_px: report.rms_px,
-        prediction: crate::classical::ErrorSummary::of(&errors),
+        prediction,
         weakly_triangulated,
         fitted: Some(HoldoutCalibration {
             intrinsics: model.intrinsics,
             distortion: model.distortion,
             cam_from_hand: model.cam_from_hand,
         }),
+        reported_poses,
     })
+}
+
+/// The held-out observations `test` a hold-out fit (`model`, the training observations it
+/// kept `train`) predicts: those of points it kept whose training rays meet at
+/// [`HOLDOUT_MIN_TRIANGULATION_DEG`] or more; and the count of those whose rays meet at less.
+fn held_out_predicted(
+    model: &MetricModel,
+    train: &[MetricObs],
+    test: &[MetricObs],
+    hand_from_base: &[Rigid],
+) -> (Vec<MetricObs>, usize) {
+    // Only points the fit kept: one whose training observations it removed as outliers keeps
+    // its start position and would be predicted from that.
+    let mut kept = vec![0usize; model.points.len()];
+    for ob in train {
+        kept[ob.point] += 1;
+    }
+    let well_triangulated = triangulation_angles_deg(model, train, hand_from_base)
+        .into_iter()
+        .map(|a| a >= HOLDOUT_MIN_TRIANGULATION_DEG)
+        .collect::<Vec<_>>();
+    let kept_points: Vec<&MetricObs> = test.iter().filter(|ob| kept[ob.point] >= 2).collect();
+    let weak = kept_points
+        .iter()
+        .filter(|ob| !well_triangulated[ob.point])
+        .count();
+    let predicted = kept_points
+        .into_iter()
+        .filter(|ob| well_triangulated[ob.point])
+        .cloned()
+        .collect();
+    (predicted, weak)
+}
+
+/// The distances between `predicted` observations and their prediction by `model` from the
+/// robot poses as reported (no correction: a new view has none), px.
+fn prediction_errors(
+    model: &MetricModel,
+    predicted: &[MetricObs],
+    hand_from_base: &[Rigid],
+) -> crate::classical::ErrorSummary {
+    let cam = Camera {
+        width: 0,
+        height: 0,
+        intrinsics: model.intrinsics,
+        distortion: model.distortion,
+    };
+    let errors: Vec<f64> = predicted
+        .iter()
+        .map(|ob| {
+            cam.project(&(model.cam_from_hand * (hand_from_base[ob.view] * model.points[ob.point])))
+                .map(|p| (p.x - ob.x[0]).hypot(p.y - ob.x[1]))
+                .unwrap_or(f64::INFINITY)
+        })
+        .collect();
+    crate::classical::ErrorSummary::of(&errors)
 }
 
 /// Per point of `model`, the largest angle (deg) between two of its rays in `obs`: from the
@@ -2203,5 +2339,56 @@ mod tests {
         // Too few views to leave some out (6 views: 5 to train on): no hold-out.
         let few: Vec<MetricObs> = obs.iter().filter(|ob| ob.view < 6).copied().collect();
         assert!(holdout(&model, &few, &reported[..6], 6, 4, &o).is_none());
+    }
+
+    /// Kinematic errors that follow the pose (systematic over the workspace, as a real arm's
+    /// are) are taken up by the fit's per-pose corrections, which a new view lacks: the
+    /// hand-eye refitted for the reported poses predicts the held-out views better, at the
+    /// median (by more than 10 %) and the 90th percentile. With exact poses the refit keeps
+    /// the fit's transform.
+    #[test]
+    fn the_hand_eye_for_reported_poses_predicts_better_under_systematic_pose_errors() {
+        let o = CalibrateOptions::default();
+        let (model, obs, exact) = sequence(5, (0.0, 0.0), 0.2);
+        // Reported = true but for a stretch of the reach (link lengths off by 0.1 to 0.2 %) and a
+        // tilt growing with it (2 urad a mm): about 2 mm and 0.1 deg at the sequence's 1 m.
+        let stretch = Matrix3::new(0.002, 0.001, 0.0, 0.0, -0.0015, 0.0, 0.0, 0.0, 0.001);
+        let systematic: Vec<Rigid> = exact
+            .iter()
+            .map(|hand_from_base| {
+                let base_from_hand = hand_from_base.inverse();
+                let t = base_from_hand.translation.vector;
+                let tilt = Rotation3::from_scaled_axis(Vector3::new(t.y, -t.x, 0.0) * 2e-6);
+                rigid(
+                    tilt * base_from_hand.rotation.to_rotation_matrix(),
+                    t + stretch * t,
+                )
+                .inverse()
+            })
+            .collect();
+        let h = holdout(&model, &obs, &systematic, 16, 4, &o).expect("a hold-out");
+        let r = h
+            .reported_poses
+            .as_ref()
+            .expect("refitted for the reported poses");
+        assert_eq!(h.reported_poses_predict_better(), Some(true), "{h:?}");
+        assert!(
+            r.prediction.median_px < 0.9 * h.prediction.median_px,
+            "{:?} against {:?}",
+            r.prediction,
+            h.prediction
+        );
+        // Exact poses: the refit from the fit's solution stays within a fraction of the
+        // translation's standard deviations (0.05, 0.05, 0.4 mm here) of the fit's transform.
+        let (mut fitted, mut kept) = (model.clone(), obs.clone());
+        fit(&mut fitted, &mut kept, &exact, 16, &o);
+        let (refit, report, _) = refit_for_reported_poses(&fitted, &obs, &exact, 16, &o);
+        let d = fitted.cam_from_hand.inverse() * refit.cam_from_hand;
+        assert!(
+            d.rotation.angle().to_degrees() < 0.005 && d.translation.vector.norm() < 0.2,
+            "{d:?}"
+        );
+        // 0.2 px of noise an axis: 0.28 px an observation.
+        assert!(report.rms_px < 0.3, "{}", report.rms_px);
     }
 }

@@ -45,6 +45,9 @@ pub struct MetricFit {
     pub report: FitReport,
     pub start: Intrinsics,
     pub track_of_point: Vec<usize>,
+    /// The hand-eye transform refitted for the poses as reported
+    /// ([`super::refit_for_reported_poses`]), where `reported_poses_hand_eye` is on.
+    pub reported_poses: Option<super::ReportedPosesFit>,
 }
 
 /// Fits the metric model from the upgrade's start. Views the projective stage left weak (or
@@ -107,6 +110,7 @@ pub fn fit_sequence(
         report,
         start,
         track_of_point,
+        reported_poses: None,
     })
 }
 
@@ -241,9 +245,23 @@ pub fn calibrate_sequence(
     size: (u32, u32),
     o: &CalibrateOptions,
 ) -> Result<(MetricFit, Option<Holdout>, Vec<String>), CalibrateError> {
-    let fitted = fit_sequence(problem, views, o)?;
+    let mut fitted = fit_sequence(problem, views, o)?;
     let mut warnings = check_plausible(&fitted, size, o)?;
     let holdout = self_check(&fitted, views, size, o, &mut warnings)?;
+    if o.reported_poses_hand_eye {
+        let (m, r, _) = super::refit_for_reported_poses(
+            &fitted.model,
+            &fitted.all_obs,
+            &fitted.hand_from_base,
+            views,
+            o,
+        );
+        fitted.reported_poses = Some(super::ReportedPosesFit {
+            cam_from_hand: m.cam_from_hand,
+            rms_px: r.rms_px,
+            observations: r.observations,
+        });
+    }
     Ok((fitted, holdout, warnings))
 }
 

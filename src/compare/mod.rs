@@ -471,6 +471,7 @@ mod tests {
             prediction: ErrorSummary::of(&[0.1, 0.3, 0.2]),
             weakly_triangulated: 0,
             fitted: None,
+            reported_poses: None,
         };
         let input = CompareInput {
             armcal: ArmcalCalibration {

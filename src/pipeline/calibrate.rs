@@ -40,6 +40,41 @@ pub struct HandEye {
     pub cam_from_hand: Rigid,
 }
 
+impl HandEye {
+    /// The transform's forms from cam_from_hand.
+    pub fn from_cam_from_hand(cam_from_hand: Rigid) -> HandEye {
+        let hand_from_cam = cam_from_hand.inverse();
+        let q = hand_from_cam.rotation;
+        let t = hand_from_cam.translation.vector;
+        HandEye {
+            hand_from_cam,
+            hand_from_cam_quaternion_xyzw: [q.i, q.j, q.k, q.w],
+            hand_from_cam_translation_mm: [t.x, t.y, t.z],
+            cam_from_hand,
+        }
+    }
+}
+
+/// The hand-eye transform refitted with the camera held for the robot poses as reported
+/// (crate::calibrate::refit_for_reported_poses): the one to place the camera from the poses
+/// the robot reports, and the one the self-check predicts through.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ReportedPosesHandEye {
+    #[serde(flatten)]
+    pub hand_eye: HandEye,
+    /// The views' RMS under their reported poses, px (the fit's own is under the corrected
+    /// poses).
+    pub rms_px: f64,
+    pub observations: usize,
+    /// How far it is from `hand_eye`: rotation (deg) and hand_from_cam's translation (mm).
+    pub from_hand_eye_deg: f64,
+    pub from_hand_eye_mm: f64,
+    /// Whether it predicts the self-check's held-out views better than `hand_eye` (its
+    /// median and 90th percentile both lower; `None` without a self-check): then it is the
+    /// one to place the camera from the robot's reported poses.
+    pub predicts_better: Option<bool>,
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CalibrationArtifact {
     pub image_width: u32,
@@ -72,6 +107,10 @@ pub struct CalibrationArtifact {
     /// cam_from_hand's).
     #[serde(default)]
     pub hand_from_cam_translation_std_mm: Option<[f64; 3]>,
+    /// The hand-eye transform for the robot poses as reported (`None` where
+    /// calibrate.reported_poses_hand_eye is off).
+    #[serde(default)]
+    pub hand_eye_reported_poses: Option<ReportedPosesHandEye>,
 }
 
 /// Where the fit started (the upgrade's values), to see what the bundle adjustment changed.
@@ -193,10 +232,9 @@ fn calibration_artifact(
     motion: MotionReport,
     holdout: Option<crate::calibrate::Holdout>,
     warnings: Vec<String>,
+    reported_poses: Option<&crate::calibrate::ReportedPosesFit>,
 ) -> CalibrationArtifact {
-    let hand_from_cam = model.cam_from_hand.inverse();
-    let q = hand_from_cam.rotation;
-    let t = hand_from_cam.translation.vector;
+    let hand_eye = HandEye::from_cam_from_hand(model.cam_from_hand);
     let std_dev: std::collections::BTreeMap<String, f64> = PARAM_NAMES
         .iter()
         .zip(&report.std_dev)
@@ -215,12 +253,23 @@ fn calibration_artifact(
         image_height: height,
         intrinsics: model.intrinsics,
         distortion: model.distortion,
-        hand_eye: HandEye {
-            hand_from_cam,
-            hand_from_cam_quaternion_xyzw: [q.i, q.j, q.k, q.w],
-            hand_from_cam_translation_mm: [t.x, t.y, t.z],
-            cam_from_hand: model.cam_from_hand,
-        },
+        hand_eye_reported_poses: reported_poses.map(|r| {
+            let other = HandEye::from_cam_from_hand(r.cam_from_hand);
+            let d = hand_eye.hand_from_cam.inverse() * other.hand_from_cam;
+            ReportedPosesHandEye {
+                from_hand_eye_deg: d.rotation.angle().to_degrees(),
+                from_hand_eye_mm: (other.hand_from_cam.translation.vector
+                    - hand_eye.hand_from_cam.translation.vector)
+                    .norm(),
+                hand_eye: other,
+                rms_px: r.rms_px,
+                observations: r.observations,
+                predicts_better: holdout
+                    .as_ref()
+                    .and_then(|h| h.reported_poses_predict_better()),
+            }
+        }),
+        hand_eye,
         std_dev,
         hand_eye_rotation_std_deg: rot_std,
         fit: report,
@@ -275,18 +324,27 @@ impl Stage for CalibrateStage {
         let (fitted, holdout, warnings) =
             calibrate_sequence(problem, poses.frames.len(), size, ctx.options)?;
         let MetricFit {
-            model,
-            report,
-            track_of_point,
+            ref model,
+            ref track_of_point,
             ..
         } = fitted;
-        let art = calibration_artifact(&model, report, size, &up, motion, holdout, warnings);
+        let report = fitted.report.clone();
+        let art = calibration_artifact(
+            &model,
+            report,
+            size,
+            &up,
+            motion,
+            holdout,
+            warnings,
+            fitted.reported_poses.as_ref(),
+        );
         ctx.write_json(CALIBRATION_FILE, &art)?;
         ctx.write("points.ply", ply(&model.points).as_bytes())?;
         let rows: Vec<f64> = model
             .points
             .iter()
-            .zip(&track_of_point)
+            .zip(track_of_point)
             .flat_map(|(p, t)| [*t as f64, p.x, p.y, p.z])
             .collect();
         ctx.write_rows(&super::artifacts::CALIBRATED_POINTS, &rows)?;
@@ -324,8 +382,15 @@ impl Stage for CalibrateStage {
         lines.extend(a.warnings.iter().map(|w| format!("warning: {w}")));
         lines.push(match &a.holdout {
             Some(h) => format!(
-                "self-check: fitted without every {}th view, the {} views left out are predicted from their robot poses {}",
-                h.every, h.test_views, h.prediction_words()
+                "self-check: fitted without every {}th view, the {} views left out are predicted from their robot poses {}{}",
+                h.every, h.test_views, h.prediction_words(),
+                match &h.reported_poses {
+                    Some(r) => format!(
+                        "; through the hand-eye for the poses as reported {:.2} px off (median; 90% within {:.2} px)",
+                        r.prediction.median_px, r.prediction.p90_px
+                    ),
+                    None => String::new(),
+                }
             ),
             None => "self-check: none (calibrate.holdout_every is off, or too few views to leave some out)".to_string(),
         });
@@ -367,6 +432,32 @@ impl Stage for CalibrateStage {
                 None => "noise: image residuals unweighted (poses held)".to_string(),
             },
         ]);
+        if let Some(p) = &a.hand_eye_reported_poses {
+            let t = p.hand_eye.hand_from_cam_translation_mm;
+            let r = p
+                .hand_eye
+                .hand_from_cam
+                .rotation
+                .scaled_axis()
+                .map(f64::to_degrees);
+            let verdict = match a.holdout.as_ref().and_then(|h| Some((h, h.reported_poses.as_ref()?))) {
+                Some((h, rp)) => format!(
+                    "; it predicts the held-out views {} ({:.2} against {:.2} px median, {:.2} against {:.2} px at the 90th percentile): {}",
+                    if p.predicts_better == Some(true) { "better" } else { "no better" },
+                    rp.prediction.median_px, h.prediction.median_px, rp.prediction.p90_px, h.prediction.p90_px,
+                    if p.predicts_better == Some(true) {
+                        "use it to place the camera from the robot's reported poses"
+                    } else {
+                        "the hand_from_cam above is the one to use"
+                    }
+                ),
+                None => String::new(),
+            };
+            lines.push(format!(
+                "hand_from_cam for the poses as reported (the camera held, the poses uncorrected): rotation vector ({:.3}, {:.3}, {:.3}) deg, translation ({:.2}, {:.2}, {:.2}) mm, {:.3} deg and {:.2} mm from the fit's; RMS {:.3} px under the reported poses{verdict}",
+                r.x, r.y, r.z, t[0], t[1], t[2], p.from_hand_eye_deg, p.from_hand_eye_mm, p.rms_px
+            ));
+        }
         Ok(lines)
     }
 }

@@ -381,15 +381,26 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
                 // same ones.
                 let every = cl.holdout.as_ref().map(|h| h.every).unwrap_or(0);
                 if let (Some(p), true) = (&pos, every >= 2) {
-                    let fitted = cal
+                    let own = cal
                         .as_ref()
                         .and_then(|c| c.holdout.as_ref())
-                        .filter(|h| h.every == every)
-                        .and_then(|h| h.fitted.as_ref());
-                    armcal_hold = fitted.and_then(|h| {
+                        .filter(|h| h.every == every);
+                    // Through the hand-eye transform armcal recommends for the reported poses:
+                    // the one its own self-check (natural features, not these corners) found
+                    // to predict better.
+                    let recommended = own.and_then(|h| {
+                        let f = h.fitted.as_ref()?;
+                        let cam_from_hand =
+                            match (&h.reported_poses, h.reported_poses_predict_better()) {
+                                (Some(r), Some(true)) => r.cam_from_hand,
+                                _ => f.cam_from_hand,
+                            };
+                        Some((f, cam_from_hand))
+                    });
+                    armcal_hold = recommended.and_then(|(f, cam_from_hand)| {
                         corner_holdout(
-                            &camera(h.intrinsics, h.distortion),
-                            &h.cam_from_hand,
+                            &camera(f.intrinsics, f.distortion),
+                            &cam_from_hand,
                             p,
                             &used,
                             every,
