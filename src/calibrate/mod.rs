@@ -24,6 +24,11 @@
 //! their other tracks are triangulated from cam_from_base_i = X hand_i_from_base
 //! ([`add_weak_view_tracks`]). [`holdout`] is the self-check: a fit without every k-th view
 //! predicts those views from their robot poses alone.
+//!
+//! The corrections make the camera right, but a new view comes with its reported pose only:
+//! [`refit_for_reported_poses`] refits X and the points with the camera held and the poses as
+//! reported, the transform that places views best from the robot's poses where its kinematic
+//! errors are systematic. The self-check predicts through both, and says which predicts better.
 
 pub mod sequence;
 
