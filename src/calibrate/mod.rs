@@ -1011,14 +1011,13 @@ fn fit_damped(
     o: &CalibrateOptions,
     (initial_lambda, free): (f64, &[usize]),
 ) -> FitReport {
-    let free = free.to_vec();
     if model.pose_corrections.len() != hand_from_base.len() {
         model.pose_corrections = vec![[0.0; 6]; hand_from_base.len()];
     }
     let all = obs.clone();
     let before = all.len();
     let mut lambda = initial_lambda;
-    let it1 = robust_start(model, &all, hand_from_base, &free, o, &mut lambda);
+    let it1 = robust_start(model, &all, hand_from_base, free, o, &mut lambda);
     retriangulate(model, &all, hand_from_base, o.max_reprojection_px);
     let t2 = o.max_reprojection_px * o.max_reprojection_px;
     *obs = all;
@@ -1029,7 +1028,7 @@ fn fit_damped(
     let fit = FinalFit {
         obs,
         hand_from_base,
-        free: &free,
+        free,
         ones: &ones,
     };
     let (it2, s) = fit.solve(model, o, o.max_iterations, &mut lambda);
@@ -1067,16 +1066,15 @@ const HAND_EYE_PARAMS: std::ops::Range<usize> = 10..GLOBALS;
 /// with its reported pose only, and where the kinematics' errors are systematic over the
 /// workspace (as a real arm's are: on kuka_1 and tabb1 the corrections predict worse than
 /// none), the transform that places the training views best from their reported poses is
-/// the one that predicts new views best. Returns that model (its points refitted too), its
-/// report (the RMS is the training views' under the reported poses) and the observations it
-/// kept.
+/// the one that predicts new views best. Returns that model (its points refitted too) and its
+/// report (the RMS is the training views' under the reported poses).
 pub fn refit_for_reported_poses(
     model: &MetricModel,
     obs: &[MetricObs],
     hand_from_base: &[Rigid],
     views: usize,
     o: &CalibrateOptions,
-) -> (MetricModel, FitReport, Vec<MetricObs>) {
+) -> (MetricModel, FitReport) {
     let held = CalibrateOptions {
         pose_prior_deg: None,
         pose_prior_mm: None,
@@ -1097,7 +1095,7 @@ pub fn refit_for_reported_poses(
         &held,
         (WARM_LAMBDA, &free),
     );
-    (m, report, kept)
+    (m, report)
 }
 
 /// The squared reprojection error of `ob` under `model`, px^2 (`None`: behind the camera).
@@ -1534,6 +1532,26 @@ impl Holdout {
         )
     }
 
+    /// Which hand-eye to place the camera with from the robot's reported poses, in words, with
+    /// the two predictions' figures (`None` where it was not refitted).
+    pub fn reported_poses_words(&self) -> Option<String> {
+        let r = self.reported_poses.as_ref()?;
+        let better = self.reported_poses_predict_better() == Some(true);
+        Some(format!(
+            "it predicts the held-out views {} ({:.2} against {:.2} px median, {:.2} against {:.2} px at the 90th percentile): {}",
+            if better { "better" } else { "no better" },
+            r.prediction.median_px,
+            self.prediction.median_px,
+            r.prediction.p90_px,
+            self.prediction.p90_px,
+            if better {
+                "use it to place the camera from the robot's reported poses"
+            } else {
+                "the fit's hand_from_cam is the one to use"
+            }
+        ))
+    }
+
     /// The prediction in words: "0.45 px off (median; 90% within 0.70 px, over 5049
     /// observations)", naming the observations of weakly triangulated points left out.
     pub fn prediction_words(&self) -> String {
@@ -1636,7 +1654,7 @@ pub fn holdout(
     // The same observations predicted through the hand-eye transform refitted for the poses as
     // reported (its points refitted too).
     let reported_poses = o.reported_poses_hand_eye.then(|| {
-        let (m, r, _) = refit_for_reported_poses(&model, &train, hand_from_base, views, o);
+        let (m, r) = refit_for_reported_poses(&model, &train, hand_from_base, views, o);
         let prediction = prediction_errors(&m, &predicted, hand_from_base);
         HoldoutReportedPoses {
             fit_rms_px: r.rms_px,
@@ -2387,7 +2405,7 @@ mod tests {
         // translation's standard deviations (0.05, 0.05, 0.4 mm here) of the fit's transform.
         let (mut fitted, mut kept) = (model.clone(), obs.clone());
         fit(&mut fitted, &mut kept, &exact, 16, &o);
-        let (refit, report, _) = refit_for_reported_poses(&fitted, &obs, &exact, 16, &o);
+        let (refit, report) = refit_for_reported_poses(&fitted, &obs, &exact, 16, &o);
         let d = fitted.cam_from_hand.inverse() * refit.cam_from_hand;
         assert!(
             d.rotation.angle().to_degrees() < 0.005 && d.translation.vector.norm() < 0.2,

@@ -249,7 +249,7 @@ pub fn calibrate_sequence(
     let mut warnings = check_plausible(&fitted, size, o)?;
     let holdout = self_check(&fitted, views, size, o, &mut warnings)?;
     if o.reported_poses_hand_eye {
-        let (m, r, _) = super::refit_for_reported_poses(
+        let (m, r) = super::refit_for_reported_poses(
             &fitted.model,
             &fitted.all_obs,
             &fitted.hand_from_base,

@@ -324,11 +324,12 @@ impl Stage for CalibrateStage {
         let (fitted, holdout, warnings) =
             calibrate_sequence(problem, poses.frames.len(), size, ctx.options)?;
         let MetricFit {
-            ref model,
-            ref track_of_point,
+            model,
+            report,
+            track_of_point,
+            reported_poses,
             ..
         } = fitted;
-        let report = fitted.report.clone();
         let art = calibration_artifact(
             &model,
             report,
@@ -337,14 +338,14 @@ impl Stage for CalibrateStage {
             motion,
             holdout,
             warnings,
-            fitted.reported_poses.as_ref(),
+            reported_poses.as_ref(),
         );
         ctx.write_json(CALIBRATION_FILE, &art)?;
         ctx.write("points.ply", ply(&model.points).as_bytes())?;
         let rows: Vec<f64> = model
             .points
             .iter()
-            .zip(track_of_point)
+            .zip(&track_of_point)
             .flat_map(|(p, t)| [*t as f64, p.x, p.y, p.z])
             .collect();
         ctx.write_rows(&super::artifacts::CALIBRATED_POINTS, &rows)?;
@@ -440,19 +441,11 @@ impl Stage for CalibrateStage {
                 .rotation
                 .scaled_axis()
                 .map(f64::to_degrees);
-            let verdict = match a.holdout.as_ref().and_then(|h| Some((h, h.reported_poses.as_ref()?))) {
-                Some((h, rp)) => format!(
-                    "; it predicts the held-out views {} ({:.2} against {:.2} px median, {:.2} against {:.2} px at the 90th percentile): {}",
-                    if p.predicts_better == Some(true) { "better" } else { "no better" },
-                    rp.prediction.median_px, h.prediction.median_px, rp.prediction.p90_px, h.prediction.p90_px,
-                    if p.predicts_better == Some(true) {
-                        "use it to place the camera from the robot's reported poses"
-                    } else {
-                        "the hand_from_cam above is the one to use"
-                    }
-                ),
-                None => String::new(),
-            };
+            let verdict = a
+                .holdout
+                .as_ref()
+                .and_then(|h| h.reported_poses_words())
+                .map_or(String::new(), |w| format!("; {w}"));
             lines.push(format!(
                 "hand_from_cam for the poses as reported (the camera held, the poses uncorrected): rotation vector ({:.3}, {:.3}, {:.3}) deg, translation ({:.2}, {:.2}, {:.2}) mm, {:.3} deg and {:.2} mm from the fit's; RMS {:.3} px under the reported poses{verdict}",
                 r.x, r.y, r.z, t[0], t[1], t[2], p.from_hand_eye_deg, p.from_hand_eye_mm, p.rms_px

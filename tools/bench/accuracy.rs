@@ -283,6 +283,12 @@ const SIGMA_NAMES: [&str; 11] = [
     "alpha_u", "alpha_v", "skew", "u0", "v0", "rot_x", "rot_y", "rot_z", "t_x", "t_y", "t_z",
 ];
 
+/// The root mean square of the finite values (0 where there are none).
+fn rms_finite(values: impl Iterator<Item = f64>) -> f64 {
+    let v: Vec<f64> = values.filter(|x| x.is_finite()).collect();
+    (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt()
+}
+
 /// Units of [`SIGMA_NAMES`]' errors, as the table prints them.
 const SIGMA_UNITS: [&str; 11] = [
     "px", "px", "px", "px", "px", "deg", "deg", "deg", "mm", "mm", "mm",
@@ -376,14 +382,10 @@ pub fn sigmas(a: &SigmasArgs) -> anyhow::Result<()> {
                 println!("| {name} | - | - | - | - | - | - |");
                 continue;
             }
-            let rms_of = |v: &mut dyn Iterator<Item = f64>| {
-                let v: Vec<f64> = v.filter(|x| x.is_finite()).collect();
-                (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt()
-            };
             let unit = SIGMA_UNITS[k];
-            let e_rms = rms_of(&mut all.iter().map(|(e, _)| e[k]));
-            let s_rms = rms_of(&mut all.iter().map(|(_, s)| s[k]));
-            let rms = (z.iter().map(|z| z * z).sum::<f64>() / z.len() as f64).sqrt();
+            let e_rms = rms_finite(all.iter().map(|(e, _)| e[k]));
+            let s_rms = rms_finite(all.iter().map(|(_, s)| s[k]));
+            let rms = rms_finite(z.iter().copied());
             let within =
                 100.0 * z.iter().filter(|z| z.abs() <= 3.0).count() as f64 / z.len() as f64;
             let worst = z.iter().fold(0.0f64, |w, z| w.max(z.abs()));

@@ -252,22 +252,11 @@ fn reported_poses(cal: &CalibrationArtifact) -> String {
         .rotation
         .scaled_axis()
         .map(f64::to_degrees);
-    let advice = match (p.predicts_better, cal.holdout.as_ref().and_then(|h| Some((h, h.reported_poses.as_ref()?)))) {
-        (Some(better), Some((h, r))) => format!(
-            " It predicts the images the self-check left out {} ({:.2} against {:.2} px median, {:.2} against {:.2} px at the 90th percentile): {}.",
-            if better { "better" } else { "no better" },
-            r.prediction.median_px,
-            h.prediction.median_px,
-            r.prediction.p90_px,
-            h.prediction.p90_px,
-            if better {
-                "use it to place the camera from the robot's reported poses"
-            } else {
-                "hand_from_cam above is the one to use"
-            }
-        ),
-        _ => String::new(),
-    };
+    let advice = cal
+        .holdout
+        .as_ref()
+        .and_then(|h| h.reported_poses_words())
+        .map_or(String::new(), |w| format!(" The self-check: {w}."));
     format!(
         "<p>hand_from_cam for the poses as reported (the camera held, the poses uncorrected): rotation vector ({:.3}, {:.3}, {:.3}) deg, translation ({:.2}, {:.2}, {:.2}) mm, {:.3} deg and {:.2} mm from the one above; {:.3} px RMS under the reported poses.{advice}</p>\n",
         rv.x, rv.y, rv.z, t[0], t[1], t[2], p.from_hand_eye_deg, p.from_hand_eye_mm, p.rms_px
