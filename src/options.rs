@@ -193,6 +193,10 @@ mod tests {
                 "projective.resection.max_trials must be at least 1 and at least projective.resection.min_trials",
             ),
             (
+                Box::new(|c| c.projective.intermediate_function_tolerance = 1.0),
+                "projective.intermediate_function_tolerance must lie in [0, 1)",
+            ),
+            (
                 Box::new(|c| c.matching.ransac.confidence = 1.0),
                 "match.ransac.confidence must lie in (0, 1)",
             ),

@@ -87,6 +87,39 @@ fn score(residuals: &[f64], t2: f64) -> (f64, usize) {
     (s, n)
 }
 
+/// Data scored between two checks of [`score_below`] against the best score.
+const SCORE_CHUNK: usize = 64;
+
+/// The MSAC score of `model` if it is below `bound`, with every datum's residual in
+/// `residuals`; `None` as soon as the partial sum reaches `bound`. Each term is at least 0 and
+/// the terms are summed in the data's order, as [`score`] sums them, so the partial sums only
+/// grow and a model is dropped exactly where its whole score would not have beaten `bound`:
+/// the same models win, at a fraction of the residuals for the many that lose (most of a
+/// homography's trials on a scene that is not a plane).
+fn score_below<E: Estimator>(
+    estimator: &E,
+    model: &E::Model,
+    data: &[E::Datum],
+    t2: f64,
+    bound: f64,
+    residuals: &mut Vec<f64>,
+    chunk: &mut Vec<f64>,
+) -> Option<f64> {
+    residuals.clear();
+    let mut s = 0.0;
+    for part in data.chunks(SCORE_CHUNK) {
+        estimator.residuals(model, part, chunk);
+        for &r in chunk.iter() {
+            s += if r < t2 { r } else { t2 };
+        }
+        if s >= bound {
+            return None;
+        }
+        residuals.extend_from_slice(chunk);
+    }
+    Some(s)
+}
+
 /// Trials needed for `confidence` with inlier ratio `w` and samples of `s`.
 pub fn required_trials(w: f64, s: usize, confidence: f64) -> usize {
     let ws = w.powi(s as i32);
@@ -119,6 +152,7 @@ pub fn ransac<E: Estimator>(
     }
     let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
     let mut residuals = Vec::with_capacity(n);
+    let mut chunk = Vec::with_capacity(SCORE_CHUNK);
     let mut needed = options.max_trials;
     let mut trials = 0;
     while trials < needed.max(options.min_trials).min(options.max_trials) {
@@ -126,9 +160,18 @@ pub fn ransac<E: Estimator>(
         let idx = sample(&mut rng, n, E::MIN_SAMPLES);
         let subset: Vec<&E::Datum> = idx.iter().map(|i| &data[i]).collect();
         for model in estimator.estimate(&subset) {
-            estimator.residuals(&model, data, &mut residuals);
-            let (s, _) = score(&residuals, t2);
-            if s < best.score {
+            let Some(s) = score_below(
+                estimator,
+                &model,
+                data,
+                t2,
+                best.score,
+                &mut residuals,
+                &mut chunk,
+            ) else {
+                continue;
+            };
+            {
                 let (mut m, mut s) = (model, s);
                 if options.local_optimization {
                     for _ in 0..LOCAL_OPTIMIZATION_STEPS {
@@ -206,6 +249,35 @@ mod tests {
         let wrong = a.inliers.iter().zip(&truth).filter(|(x, y)| x != y).count();
         assert!(wrong <= 2, "{wrong} misclassified");
         assert!(a.trials < 5000, "adaptive stop: {} trials", a.trials);
+    }
+
+    /// The bounded score drops a model exactly where the whole score would not beat the bound,
+    /// and otherwise gives the whole score's bits and every residual.
+    #[test]
+    fn the_bounded_score_is_the_whole_score_or_none() {
+        let (mut data, f) = two_views(300);
+        for (i, c) in data.iter_mut().enumerate().filter(|(i, _)| i % 3 == 0) {
+            c.x2[0] += 5.0 + i as f64 * 0.01;
+        }
+        let est = FundamentalEstimator::new(&data);
+        let t2 = 1.0;
+        let mut whole = Vec::new();
+        est.residuals(&f, &data, &mut whole);
+        let (full, _) = score(&whole, t2);
+        assert!(
+            full > 50.0 && full < 300.0,
+            "a score with inliers and outliers: {full}"
+        );
+        let (mut residuals, mut chunk) = (Vec::new(), Vec::new());
+        for bound in [f64::INFINITY, full.next_up(), full, full * 0.5, 1.0] {
+            let got = score_below(&est, &f, &data, t2, bound, &mut residuals, &mut chunk);
+            if full < bound {
+                assert_eq!(got.map(f64::to_bits), Some(full.to_bits()));
+                assert_eq!(residuals, whole);
+            } else {
+                assert_eq!(got, None, "bound {bound}");
+            }
+        }
     }
 
     #[test]

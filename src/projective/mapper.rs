@@ -13,6 +13,9 @@
 //!   adjustment ([`Model::bundle_local`]: the new view and its most connected neighbours move,
 //!   the rest holds, Cauchy's loss as the view's mismatches are not filtered yet), whose cost
 //!   does not grow with the model; the trigger then judges the view after it.
+//!   These intermediate adjustments, local and global, stop at a relative decrease of the cost
+//!   of `intermediate_function_tolerance` (0.1 %): they keep the model close enough for the
+//!   next resections and pixel-sized filters, and the two final adjustments converge fully.
 //! - Filtering ([`Model::filter`]): observations reprojecting worse than a bound are removed,
 //!   points left with fewer than two dropped; after each adjustment, and optionally
 //!   (`filter_new_view`) for each new view as soon as it is registered.
@@ -57,6 +60,11 @@ pub struct ProjectiveOptions {
     /// Iteration cap of the intermediate adjustments, local and global (the final one uses
     /// `bundle`'s).
     pub intermediate_iterations: usize,
+    /// The intermediate adjustments (local and global) stop once an iteration lowers the cost
+    /// by less than this fraction of it (the final ones use `bundle`'s tolerance). They only
+    /// keep the model close enough for the next resections and filters, whose thresholds are
+    /// pixels: past a decrease of 0.1 % an iteration moves the RMS by under 0.05 % of itself.
+    pub intermediate_function_tolerance: f64,
     /// Views the local adjustment after each new view moves: the new one and its most
     /// connected registered neighbours (by shared points), 6 as COLMAP's. 0: no local
     /// adjustment, every intermediate adjustment global (a cost that grows with the model at
@@ -91,6 +99,7 @@ impl Default for ProjectiveOptions {
             distortion: true,
             bundle_trigger_ratio: 3.0,
             intermediate_iterations: 10,
+            intermediate_function_tolerance: 1e-3,
             local_bundle_views: 6,
             filter_new_view: true,
             planar_share: 0.9,
@@ -121,6 +130,11 @@ impl ProjectiveOptions {
         }
         if !(0.0..=1.0).contains(&self.planar_share) {
             return Err("projective.planar_share must lie in [0, 1]".into());
+        }
+        if !(self.intermediate_function_tolerance >= 0.0
+            && self.intermediate_function_tolerance < 1.0)
+        {
+            return Err("projective.intermediate_function_tolerance must lie in [0, 1)".into());
         }
         if self.bundle_every == 0 || self.intermediate_iterations == 0 {
             return Err(
@@ -568,6 +582,7 @@ impl Model {
         let mut last_rms = init_rms_px.max(MIN_TRIGGER_RMS_PX);
         let quick = BundleOptions {
             max_iterations: o.intermediate_iterations,
+            function_tolerance: o.intermediate_function_tolerance,
             ..o.bundle.clone()
         };
         // The local adjustment meets a new view's observations before any filter has: its

@@ -39,6 +39,10 @@ pub struct AccuracyArgs {
     /// stage on it.
     #[arg(long)]
     keep: bool,
+    /// Options merged over the defaults (a TOML file as `armcal run --config` takes), to
+    /// compare a variant with the defaults on the same sequences.
+    #[arg(long)]
+    config: Option<PathBuf>,
 }
 
 /// Writes a rendered sequence into a temporary folder: `images/`, `poses.txt` (the reported
@@ -86,11 +90,12 @@ fn one(
     robot_mm: f64,
     count: usize,
     keep: bool,
+    base: &Config,
 ) -> anyhow::Result<(Errors, Errors, usize)> {
     let (seq, board) = armcal::render::lab_board_sequence(seed, count, sensor, robot_deg, robot_mm)
         .map_err(anyhow::Error::msg)?;
     let (dir, images, poses) = write_sequence(&seq)?;
-    let result = one_in(&seq, &board, &dir, images, poses);
+    let result = one_in(&seq, &board, &dir, images, poses, base);
     if keep {
         let kept = dir.keep();
         eprintln!(
@@ -107,8 +112,9 @@ fn one_in(
     dir: &tempfile::TempDir,
     images: PathBuf,
     poses: PathBuf,
+    base: &Config,
 ) -> anyhow::Result<(Errors, Errors, usize)> {
-    let mut cfg = Config::default();
+    let mut cfg = base.clone();
     cfg.inputs.images = images;
     cfg.inputs.poses = poses;
     cfg.classical.board = Some(format!("{}x{}", board.cols, board.rows));
@@ -175,6 +181,13 @@ fn fmt(e: &Errors) -> String {
 }
 
 pub fn accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
+    let base = match &a.config {
+        Some(p) => Config::merged_with_file(&Config::default(), p)?,
+        None => Config::default(),
+    };
+    if let Some(p) = &a.config {
+        println!("options merged from {}", p.display());
+    }
     println!("armcal (pattern-free) beside the classical joint fit on the chessboard (robot poses fixed), against the ground truth; rendered lab scene with the board on the table, {} images a sequence; hold-out: every 4th image predicted from its robot pose (median px); NaN: the method failed on that sequence", a.count);
     println!("| seed | sensor noise (grey) | robot noise (deg / mm) | board views | armcal focal (%) | pp (px) | rot (deg) | trans (mm) | hold-out (px) | classical focal (%) | pp (px) | rot (deg) | trans (mm) | hold-out (px) |");
     println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
@@ -191,7 +204,7 @@ pub fn accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
         let mut sums = [[0.0; 5]; 2];
         let mut ok = [0usize; 2];
         for &seed in &a.seeds {
-            let (ours, theirs) = match one(seed, s, d, m, a.count, a.keep) {
+            let (ours, theirs) = match one(seed, s, d, m, a.count, a.keep, &base) {
                 Ok((ours, theirs, views)) => {
                     println!(
                         "| {seed} | {s} | {d} / {m} | {views} | {} | {} |",
