@@ -171,43 +171,40 @@ pub fn ransac<E: Estimator>(
             ) else {
                 continue;
             };
-            {
-                let (mut m, mut s) = (model, s);
-                if options.local_optimization {
-                    for _ in 0..LOCAL_OPTIMIZATION_STEPS {
-                        let inl: Vec<&E::Datum> = data
-                            .iter()
-                            .zip(&residuals)
-                            .filter(|(_, r)| **r < t2)
-                            .map(|(d, _)| d)
-                            .collect();
-                        if inl.len() <= E::MIN_SAMPLES {
-                            break;
-                        }
-                        let Some(refit) = estimator.estimate(&inl).into_iter().next() else {
-                            break;
-                        };
-                        let mut r2 = Vec::with_capacity(n);
-                        estimator.residuals(&refit, data, &mut r2);
-                        let (s2, _) = score(&r2, t2);
-                        if s2 < s {
-                            m = refit;
-                            s = s2;
-                            residuals = r2;
-                        } else {
-                            break;
-                        }
+            let (mut m, mut s) = (model, s);
+            if options.local_optimization {
+                for _ in 0..LOCAL_OPTIMIZATION_STEPS {
+                    let inl: Vec<&E::Datum> = data
+                        .iter()
+                        .zip(&residuals)
+                        .filter(|(_, r)| **r < t2)
+                        .map(|(d, _)| d)
+                        .collect();
+                    if inl.len() <= E::MIN_SAMPLES {
+                        break;
+                    }
+                    let Some(refit) = estimator.estimate(&inl).into_iter().next() else {
+                        break;
+                    };
+                    let mut r2 = Vec::with_capacity(n);
+                    estimator.residuals(&refit, data, &mut r2);
+                    let (s2, _) = score(&r2, t2);
+                    if s2 < s {
+                        m = refit;
+                        s = s2;
+                        residuals = r2;
+                    } else {
+                        break;
                     }
                 }
-                estimator.residuals(&m, data, &mut residuals);
-                let (s, count) = score(&residuals, t2);
-                best.inliers = residuals.iter().map(|r| *r < t2).collect();
-                best.num_inliers = count;
-                best.model = Some(m);
-                best.score = s;
-                needed =
-                    required_trials(count as f64 / n as f64, E::MIN_SAMPLES, options.confidence);
             }
+            estimator.residuals(&m, data, &mut residuals);
+            let (s, count) = score(&residuals, t2);
+            best.inliers = residuals.iter().map(|r| *r < t2).collect();
+            best.num_inliers = count;
+            best.model = Some(m);
+            best.score = s;
+            needed = required_trials(count as f64 / n as f64, E::MIN_SAMPLES, options.confidence);
         }
     }
     best.trials = trials;

@@ -75,6 +75,25 @@ pub struct ReportedPosesHandEye {
     pub predicts_better: Option<bool>,
 }
 
+impl ReportedPosesHandEye {
+    /// The transform in words, for the verify lines and the report: hand_from_cam's rotation
+    /// vector and translation, its distance from the fit's, and its RMS under the reported
+    /// poses.
+    pub fn describe(&self) -> String {
+        let t = self.hand_eye.hand_from_cam_translation_mm;
+        let r = self
+            .hand_eye
+            .hand_from_cam
+            .rotation
+            .scaled_axis()
+            .map(f64::to_degrees);
+        format!(
+            "hand_from_cam for the poses as reported (the camera held, the poses uncorrected): rotation vector ({:.3}, {:.3}, {:.3}) deg, translation ({:.2}, {:.2}, {:.2}) mm, {:.3} deg and {:.2} mm from the fit's; RMS {:.3} px under the reported poses",
+            r.x, r.y, r.z, t[0], t[1], t[2], self.from_hand_eye_deg, self.from_hand_eye_mm, self.rms_px
+        )
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CalibrationArtifact {
     pub image_width: u32,
@@ -434,22 +453,12 @@ impl Stage for CalibrateStage {
             },
         ]);
         if let Some(p) = &a.hand_eye_reported_poses {
-            let t = p.hand_eye.hand_from_cam_translation_mm;
-            let r = p
-                .hand_eye
-                .hand_from_cam
-                .rotation
-                .scaled_axis()
-                .map(f64::to_degrees);
             let verdict = a
                 .holdout
                 .as_ref()
                 .and_then(|h| h.reported_poses_words())
                 .map_or(String::new(), |w| format!("; {w}"));
-            lines.push(format!(
-                "hand_from_cam for the poses as reported (the camera held, the poses uncorrected): rotation vector ({:.3}, {:.3}, {:.3}) deg, translation ({:.2}, {:.2}, {:.2}) mm, {:.3} deg and {:.2} mm from the fit's; RMS {:.3} px under the reported poses{verdict}",
-                r.x, r.y, r.z, t[0], t[1], t[2], p.from_hand_eye_deg, p.from_hand_eye_mm, p.rms_px
-            ));
+            lines.push(format!("{}{verdict}", p.describe()));
         }
         Ok(lines)
     }

@@ -83,6 +83,14 @@ fn errors(cmp: &CompareArtifact, label: &str, holdout: &str) -> Errors {
     ]
 }
 
+/// The defaults, with a config file's keys merged over them where one is given (`--config`).
+fn defaults_with(config: Option<&std::path::Path>) -> anyhow::Result<Config> {
+    Ok(match config {
+        Some(p) => Config::merged_with_file(&Config::default(), p)?,
+        None => Config::default(),
+    })
+}
+
 fn one(
     seed: u64,
     sensor: f64,
@@ -181,10 +189,7 @@ fn fmt(e: &Errors) -> String {
 }
 
 pub fn accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
-    let base = match &a.config {
-        Some(p) => Config::merged_with_file(&Config::default(), p)?,
-        None => Config::default(),
-    };
+    let base = defaults_with(a.config.as_deref())?;
     if let Some(p) = &a.config {
         println!("options merged from {}", p.display());
     }
@@ -347,10 +352,7 @@ fn errors_and_sigmas(
 /// sigmas are right) and the share of errors within 3 sigma (99.7% for a normal error).
 pub fn sigmas(a: &SigmasArgs) -> anyhow::Result<()> {
     let names = SIGMA_NAMES;
-    let base = match &a.config {
-        Some(p) => Config::merged_with_file(&Config::default(), p)?,
-        None => Config::default(),
-    };
+    let base = defaults_with(a.config.as_deref())?;
     println!(
         "armcal with {} on rendered lab sequences ({} images, sensor noise {} grey), errors against the truth in units of the reported standard deviations",
         a.config

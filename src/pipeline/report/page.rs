@@ -245,22 +245,12 @@ fn reported_poses(cal: &CalibrationArtifact) -> String {
     let Some(p) = &cal.hand_eye_reported_poses else {
         return String::new();
     };
-    let t = p.hand_eye.hand_from_cam_translation_mm;
-    let rv = p
-        .hand_eye
-        .hand_from_cam
-        .rotation
-        .scaled_axis()
-        .map(f64::to_degrees);
     let advice = cal
         .holdout
         .as_ref()
         .and_then(|h| h.reported_poses_words())
         .map_or(String::new(), |w| format!(" The self-check: {w}."));
-    format!(
-        "<p>hand_from_cam for the poses as reported (the camera held, the poses uncorrected): rotation vector ({:.3}, {:.3}, {:.3}) deg, translation ({:.2}, {:.2}, {:.2}) mm, {:.3} deg and {:.2} mm from the one above; {:.3} px RMS under the reported poses.{advice}</p>\n",
-        rv.x, rv.y, rv.z, t[0], t[1], t[2], p.from_hand_eye_deg, p.from_hand_eye_mm, p.rms_px
-    )
+    format!("<p>{}.{advice}</p>\n", p.describe())
 }
 
 /// The motion check's figures (section 4.1).
