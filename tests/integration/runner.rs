@@ -413,14 +413,13 @@ fn ten_sigkills_at_seeded_random_moments_resume_to_identical_artifacts() {
         let (started, pid) = (Instant::now(), child.id());
         // The stage this process is in, at or after the aimed one (a stage already complete
         // is skipped, so the kill lands in the next one that runs).
-        let running = || {
-            (stage..stages.len()).find(|&s| {
-                std::fs::read(work.join(stages[s]).join(RUN_RECORD))
-                    .ok()
-                    .and_then(|b| serde_json::from_slice::<RunRecord>(&b).ok())
-                    .is_some_and(|r| r.pid == pid && r.state == "running")
-            })
+        let running_in = |s: usize| {
+            std::fs::read(work.join(stages[s]).join(RUN_RECORD))
+                .ok()
+                .and_then(|b| serde_json::from_slice::<RunRecord>(&b).ok())
+                .is_some_and(|r| r.pid == pid && r.state == "running")
         };
+        let running = || (stage..stages.len()).find(|&s| running_in(s));
         let mut entered = None;
         while entered.is_none()
             && child.try_wait().unwrap().is_none()
@@ -430,7 +429,14 @@ fn ten_sigkills_at_seeded_random_moments_resume_to_identical_artifacts() {
             entered = running();
         }
         let aimed = entered.unwrap_or(stage);
-        std::thread::sleep(Duration::from_secs_f64(fraction * durations[aimed]));
+        // The moment inside the stage, measured by the reference run. Where this run goes
+        // through the stage faster (the reference run met a loaded machine), the kill comes as
+        // the stage ends rather than in whichever later stage the remaining sleep reaches, or
+        // after the run has finished.
+        let deadline = Instant::now() + Duration::from_secs_f64(fraction * durations[aimed]);
+        while Instant::now() < deadline && (entered.is_none() || running_in(aimed)) {
+            std::thread::sleep(Duration::from_millis(1));
+        }
         match child.try_wait().unwrap() {
             Some(status) => {
                 assert!(status.success());
