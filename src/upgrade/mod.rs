@@ -602,8 +602,14 @@ fn agreeing_views(res: &[f64], reference: usize) -> Vec<usize> {
 /// Eq. 6 solved on the views that agree with it. From a start set of views: solve, keep the
 /// views that agree under that solution ([`agreeing_views`]; the majority of smallest
 /// residuals where fewer agree), refine on them, until the set stays (the concentration steps
-/// of least trimmed squares). Two starts: every view, and the best-observed majority (highest
-/// `weights`). The winner has a real camera, a majority of smallest residuals whose motions
+/// of least trimmed squares). Three starts: every view, the best-observed majority (highest
+/// `weights`), and the majority most tied to the reference (grown from it, each time by the
+/// view sharing the most points, `ties`, with the views chosen). The last is there because a
+/// projective reconstruction need not be one projective frame: a group of views tied to the
+/// rest only by few points, or by points on one plane (which fix a 3-D homography only up to
+/// the four-parameter family that keeps the plane), reprojects well in a frame of its own,
+/// however many points its views share among themselves; such a group can be better observed
+/// than the views in the reference's frame, and then fills the best-observed start. The winner has a real camera, a majority of smallest residuals whose motions
 /// determine Y_1 (the motion check's conditions), and the lowest sum of their squares (the
 /// least trimmed squares objective). Several wrongly resected views pull a solution on every
 /// view towards them and so hide one another from a test that leaves out one view at a time;
@@ -618,6 +624,7 @@ pub fn solve_robust(
     n: &[Matrix3x4<f64>],
     hand_from_ref: &[Rigid],
     weights: &[f64],
+    ties: &[Vec<usize>],
     reference: usize,
     width: u32,
     height: u32,
@@ -647,7 +654,12 @@ pub fn solve_robust(
     let mut best: Option<((bool, bool, f64), Vec<f64>)> = None;
     // Each start's full solution, reused where the views kept at the end are a start's.
     let mut solved: Vec<(Vec<usize>, Solution)> = Vec::new();
-    for start in [all.clone(), best_observed] {
+    let most_tied = sel.most_tied(ties);
+    let mut starts = vec![all.clone(), best_observed];
+    if !starts.contains(&most_tied) {
+        starts.push(most_tied);
+    }
+    for start in starts {
         let Some(first) = sel.solve_on(&start) else {
             continue;
         };
@@ -728,6 +740,30 @@ impl Selection<'_> {
         others.push(self.reference);
         others.sort_unstable();
         others
+    }
+
+    /// The reference and the majority - 1 other views grown from it greedily, each time the
+    /// view sharing the most points (`ties[i][j]`: points seen in views i and j) with those
+    /// chosen (the lower index on a tie), in index order.
+    fn most_tied(&self, ties: &[Vec<usize>]) -> Vec<usize> {
+        let tie = |i: usize, j: usize| ties.get(i).and_then(|t| t.get(j)).copied().unwrap_or(0);
+        let mut set = vec![self.reference];
+        while set.len() < self.majority {
+            let next = (0..self.n.len())
+                .filter(|i| !set.contains(i))
+                .max_by_key(|&i| {
+                    (
+                        set.iter().map(|&j| tie(i, j)).sum::<usize>(),
+                        usize::MAX - i,
+                    )
+                });
+            match next {
+                Some(i) => set.push(i),
+                None => break,
+            }
+        }
+        set.sort_unstable();
+        set
     }
 
     /// The views that agree with residuals `res`, or the majority of smallest ones where
@@ -971,6 +1007,39 @@ mod tests {
         p / p.norm()
     }
 
+    /// A projective frame other than `h`: views resected into it reproject as well, but do not
+    /// agree with the robot motions under h's Y_1.
+    fn another_frame(h: &Matrix4<f64>) -> Matrix4<f64> {
+        h * Matrix4::new(
+            1.0, 0.05, 0.0, 15.0, -0.03, 1.0, 0.02, -8.0, 0.01, 0.0, 0.95, 5.0, 2e-4, 1e-4, -1e-4,
+            1.0,
+        )
+    }
+
+    /// [`solve_robust`] leaves out exactly `expected` and recovers the camera and hand-eye.
+    fn assert_leaves_out(
+        n: &[Matrix3x4<f64>],
+        b: &[Rigid],
+        weights: &[f64],
+        ties: &[Vec<usize>],
+        expected: &[usize],
+        c: &Matrix3<f64>,
+        cam_from_hand: &Rigid,
+    ) {
+        let sol =
+            solve_robust(n, b, weights, ties, 0, 640, 480, &UpgradeOptions::default()).unwrap();
+        let mut out: Vec<usize> = sol.outliers.iter().map(|o| o.0).collect();
+        out.sort_unstable();
+        assert_eq!(out, expected, "{:?}", sol.outliers);
+        let (c2, r2, t2) = decompose(&(n[0] * sol.solution.y)).unwrap();
+        assert!((c2 - c).norm() / c.norm() < 1e-6, "{c2}");
+        assert!((r2 - cam_from_hand.rotation.to_rotation_matrix().into_inner()).norm() < 1e-6);
+        assert!(
+            (t2 - cam_from_hand.translation.vector).norm() < 1e-4,
+            "{t2}"
+        );
+    }
+
     /// Five of twelve views resected into another projective frame (a group of views glued to
     /// the rest by too few points, so also seen on fewer points): together they pull a solution
     /// on every view, and more than a third of the views must go. The trimmed solution finds
@@ -979,10 +1048,7 @@ mod tests {
     fn a_large_minority_of_wrong_views_is_left_out() {
         let (c, cam_from_hand, b) = setup(12);
         let h = projective_frame();
-        let wrong = h * Matrix4::new(
-            1.0, 0.05, 0.0, 15.0, -0.03, 1.0, 0.02, -8.0, 0.01, 0.0, 0.95, 5.0, 2e-4, 1e-4, -1e-4,
-            1.0,
-        );
+        let wrong = another_frame(&h);
         // The cameras with the views `off` in the wrong frame.
         let cameras_with = |off: &[usize]| -> Vec<Matrix3x4<f64>> {
             b.iter()
@@ -1005,21 +1071,23 @@ mod tests {
             })
             .collect();
         let weights = observation_weights(&counts);
-        let sol = solve_robust(&n, &b, &weights, 0, 640, 480, &UpgradeOptions::default()).unwrap();
-        let mut out: Vec<usize> = sol.outliers.iter().map(|o| o.0).collect();
-        out.sort_unstable();
-        assert_eq!(out, bad, "{:?}", sol.outliers);
-        let (c2, r2, t2) = decompose(&(n[0] * sol.solution.y)).unwrap();
-        assert!((c2 - c).norm() / c.norm() < 1e-6, "{c2}");
-        assert!((r2 - cam_from_hand.rotation.to_rotation_matrix().into_inner()).norm() < 1e-6);
-        assert!(
-            (t2 - cam_from_hand.translation.vector).norm() < 1e-4,
-            "{t2}"
-        );
+        // Every pair of views shares as many points: the ties tell nothing here.
+        let ties = vec![vec![100usize; n.len()]; n.len()];
+        assert_leaves_out(&n, &b, &weights, &ties, &bad, &c, &cam_from_hand);
         // Where the views that agree are no majority, no more than the minority is left out.
         let most_bad = [1usize, 2, 3, 5, 8, 9, 11];
         let n = cameras_with(&most_bad);
-        let sol = solve_robust(&n, &b, &weights, 0, 640, 480, &UpgradeOptions::default()).unwrap();
+        let sol = solve_robust(
+            &n,
+            &b,
+            &weights,
+            &ties,
+            0,
+            640,
+            480,
+            &UpgradeOptions::default(),
+        )
+        .unwrap();
         assert!(
             sol.outliers.len() <= max_outlier_views(12),
             "{:?}",
@@ -1030,6 +1098,51 @@ mod tests {
     }
 
     /// Noise-free projective cameras of a known metric setup, in a random projective frame.
+    /// A group of views in a projective frame of its own (tied to the rest by few points) and
+    /// better observed than the views in the reference's frame: it fills the best-observed
+    /// start and pulls the start on every view, so only the start grown by ties from the
+    /// reference finds the views that agree.
+    #[test]
+    fn a_well_observed_group_in_a_frame_of_its_own_is_left_out() {
+        let (c, cam_from_hand, b) = setup(12);
+        let h = projective_frame();
+        let own = another_frame(&h);
+        let group = [1usize, 4, 6, 7, 10];
+        let n: Vec<Matrix3x4<f64>> = b
+            .iter()
+            .enumerate()
+            .map(|(i, bi)| {
+                let frame = if group.contains(&i) { &own } else { &h };
+                projective_camera(&c, &cam_from_hand, bi, frame)
+            })
+            .collect();
+        let counts: Vec<usize> = (0..n.len())
+            .map(|i| {
+                if group.contains(&i) {
+                    2000 + 10 * i
+                } else {
+                    600 + 10 * i
+                }
+            })
+            .collect();
+        let weights = observation_weights(&counts);
+        // Views share 300 points within their frame's group, 5 across.
+        let ties: Vec<Vec<usize>> = (0..n.len())
+            .map(|i| {
+                (0..n.len())
+                    .map(|j| {
+                        if group.contains(&i) == group.contains(&j) {
+                            300
+                        } else {
+                            5
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
+        assert_leaves_out(&n, &b, &weights, &ties, &group, &c, &cam_from_hand);
+    }
+
     #[test]
     fn noise_free_upgrade_recovers_c_and_x() {
         let (c, cam_from_hand, b) = setup(8);

@@ -41,6 +41,40 @@ pub fn median(v: &[f64]) -> f64 {
     s.get(s.len() / 2).copied().unwrap_or(0.0)
 }
 
+/// For the views `ids` (in that order), how many of the model's points each pair sees: the
+/// points' tracks, the observations of views outside `ids` ignored.
+pub fn shared_points(
+    points: &[(usize, Vector4<f64>)],
+    tracks: &[crate::tracks::Track],
+    ids: &[usize],
+) -> Vec<Vec<usize>> {
+    let mut place = vec![None; ids.iter().max().map_or(0, |m| m + 1)];
+    for (k, &i) in ids.iter().enumerate() {
+        place[i] = Some(k);
+    }
+    let mut ties = vec![vec![0usize; ids.len()]; ids.len()];
+    let mut seen = Vec::new();
+    for &(track, _) in points {
+        let Some(obs) = tracks.get(track) else {
+            continue;
+        };
+        seen.clear();
+        seen.extend(
+            obs.iter()
+                .filter_map(|o| place.get(o.image).copied().flatten()),
+        );
+        for (a, &i) in seen.iter().enumerate() {
+            for &j in &seen[a..] {
+                ties[i][j] += 1;
+                if i != j {
+                    ties[j][i] += 1;
+                }
+            }
+        }
+    }
+    ties
+}
+
 /// What the upgrade of a sequence needs: the registered views' projective cameras, the points
 /// with their tracks, the robot poses, and how many observations each view kept.
 pub struct SequenceInput<'a> {
@@ -94,11 +128,13 @@ pub fn upgrade_sequence(
     );
     let kept: Vec<usize> = ids.iter().map(|&i| input.kept_observations[i]).collect();
     let weights = observation_weights(&kept);
+    let ties = shared_points(input.points, input.tracks, &ids);
     let solve_with = |b: &[Rigid]| {
         solve_robust(
             &n,
             b,
             &weights,
+            &ties,
             0,
             size.0.round() as u32,
             size.1.round() as u32,

@@ -209,7 +209,11 @@ fn kuka_1_calibrates_with_the_defaults_and_stays_stable() {
 
 /// CS_synthetic_1 (rendered, wide baselines, hand-eye truth published) with the defaults: focal
 /// within 0.3% of the chessboard, principal point within 3 px, hand-eye within 0.2 deg and 10
-/// mm of the truth.
+/// mm of the truth; and the same with another seed of the match stage's RANSAC, which gives
+/// the projective reconstruction a well-observed group of views in a frame of its own (tied to
+/// the rest by few points): the upgrade's start grown from the reference by shared points
+/// leaves them out (without it this seed was refused, "none of the starts gives a real
+/// camera").
 #[test]
 fn cs_synthetic_1_calibrates_with_the_defaults() {
     let Some(dir) = data_set(
@@ -220,34 +224,55 @@ fn cs_synthetic_1_calibrates_with_the_defaults() {
     };
     let r = reference(&dir);
     let work = tempfile::tempdir().unwrap();
-    let (cal, proj) = calibrate(&dir, &dir.join("poses.txt"), &work.path().join("w"));
-    let c = &cal.intrinsics;
     let au = r["chessboard"]["alpha_u"].as_f64().unwrap();
     let (u0, v0) = (
         r["chessboard"]["u0"].as_f64().unwrap(),
         r["chessboard"]["v0"].as_f64().unwrap(),
     );
-    let h = cal.hand_eye.hand_from_cam;
     // Truth: hand_from_cam = diag(1, -1, -1), zero translation.
     let truth = nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_diagonal(
         &nalgebra::Vector3::new(1.0, -1.0, -1.0),
     ));
-    let rot_err = (truth.inverse() * h.rotation.to_rotation_matrix())
-        .angle()
-        .to_degrees();
-    let t_err = h.translation.vector.norm();
-    eprintln!(
-        "CS_synthetic_1: alpha_u {:.1} ({:+.3}%), pp {:.2} px off, hand-eye {:.3} deg / {:.2} mm from the truth; {} of {} views registered, {} used",
-        c.alpha_u,
-        100.0 * (c.alpha_u - au) / au,
-        (c.u0 - u0).hypot(c.v0 - v0),
-        rot_err,
-        t_err,
-        proj.registered.iter().filter(|b| **b).count(),
-        proj.images.len(),
-        cal.fit.rms_per_view_px.iter().filter(|v| v.is_some()).count()
-    );
-    assert!((c.alpha_u - au).abs() / au < 0.003, "alpha_u {}", c.alpha_u);
-    assert!((c.u0 - u0).hypot(c.v0 - v0) < 3.0);
-    assert!(rot_err < 0.2 && t_err < 10.0, "{rot_err} deg, {t_err} mm");
+    for seed in [0, 2] {
+        let mut c = config();
+        c.matching.ransac.seed = seed;
+        // One work directory: the second run reuses the features.
+        let (ws, _) = common::run_pipeline(
+            &dir,
+            &dir.join("poses.txt"),
+            &work.path().join("w"),
+            c,
+            Some("calibrate"),
+        )
+        .unwrap_or_else(|e| panic!("CS_synthetic_1, RANSAC seed {seed}: {e}"));
+        let cal: CalibrationArtifact = ws.read(&armcal::pipeline::artifacts::CALIBRATION).unwrap();
+        let proj: ProjectiveArtifact = ws.read(&armcal::pipeline::artifacts::PROJECTIVE).unwrap();
+        let c = &cal.intrinsics;
+        let h = cal.hand_eye.hand_from_cam;
+        let rot_err = (truth.inverse() * h.rotation.to_rotation_matrix())
+            .angle()
+            .to_degrees();
+        let t_err = h.translation.vector.norm();
+        eprintln!(
+            "CS_synthetic_1, RANSAC seed {seed}: alpha_u {:.1} ({:+.3}%), pp {:.2} px off, hand-eye {:.3} deg / {:.2} mm from the truth; {} of {} views registered, {} used",
+            c.alpha_u,
+            100.0 * (c.alpha_u - au) / au,
+            (c.u0 - u0).hypot(c.v0 - v0),
+            rot_err,
+            t_err,
+            proj.registered.iter().filter(|b| **b).count(),
+            proj.images.len(),
+            cal.fit.rms_per_view_px.iter().filter(|v| v.is_some()).count()
+        );
+        assert!(
+            (c.alpha_u - au).abs() / au < 0.003,
+            "seed {seed}: alpha_u {}",
+            c.alpha_u
+        );
+        assert!((c.u0 - u0).hypot(c.v0 - v0) < 3.0, "seed {seed}");
+        assert!(
+            rot_err < 0.2 && t_err < 10.0,
+            "seed {seed}: {rot_err} deg, {t_err} mm"
+        );
+    }
 }
