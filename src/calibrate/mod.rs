@@ -18,7 +18,10 @@
 //! but estimated from the fit by variance component estimation (Foerstner 1979): each group's
 //! weighted residual square sum over its share of the redundancy, re-weighted and refitted until
 //! they agree; so the weights and the covariance follow the robot and camera at hand. The
-//! covariance is scaled by the reduced chi-square of the fit.
+//! covariance is clustered by track (the sandwich S^-1 B S^-1 with B = sum_j g_j g_j^T over
+//! the tracks' gradients, [`track_clustered_covariance`]): a track's observations are aligned
+//! to one reference patch and share part of their errors, which sigma^2 S^-1 (the reduced
+//! chi-square times the inverse, the option's off state) counts as independent.
 //!
 //! Views the projective stage left weak (few observations) are tied in through the robot:
 //! their other tracks are triangulated from cam_from_base_i = X hand_i_from_base
@@ -224,6 +227,14 @@ pub struct CalibrateOptions {
     /// [`refit_for_reported_poses`]): reported beside the fit's, and the self-check predicts
     /// through it.
     pub reported_poses_hand_eye: bool,
+    /// The standard deviations from the covariance clustered by track (the sandwich
+    /// S^-1 B S^-1, B summing each track's outer product of its gradient): it holds whatever
+    /// the errors of one track's observations share, as the sub-pixel refinement's do (each
+    /// is aligned to one reference patch; two observations of a track correlate about 0.4 on
+    /// rendered sequences). Off: sigma^2 S^-1, which takes every observation's error as
+    /// independent, and on rendered sequences with known truth gave intrinsics 1.3 to 2 of
+    /// their standard deviations off on average (README, "Benchmarks", `sigmas`).
+    pub track_clustered_covariance: bool,
 }
 
 impl Default for CalibrateOptions {
@@ -241,6 +252,7 @@ impl Default for CalibrateOptions {
             estimate_noise: true,
             holdout_every: 4,
             reported_poses_hand_eye: true,
+            track_clustered_covariance: true,
         }
     }
 }
@@ -1311,8 +1323,9 @@ fn estimate_noise(
     e
 }
 
-/// The fit's report: RMS overall and per view, the standard deviations (the inverse of the
-/// reduced normal matrix scaled by the reduced chi-square), the hand-eye covariance, the pose
+/// The fit's report: RMS overall and per view, the standard deviations (clustered by track,
+/// [`track_clustered_covariance`], or the inverse of the reduced normal matrix scaled by the
+/// reduced chi-square), the hand-eye covariance, the pose
 /// corrections and the noise levels, with the fit's `iterations` and the observations it
 /// `removed`. `seen`: the points the kept observations see.
 fn fit_report(
@@ -1346,8 +1359,28 @@ fn fit_report(
     let mut std_dev = vec![0.0; GLOBALS];
     let mut hand_eye_covariance = None;
     if let Some(inv) = spd_inverse(&noise.normal) {
+        let inv = if o.track_clustered_covariance {
+            let lin = linearise(
+                model,
+                obs,
+                hand_from_base,
+                free,
+                prior.is_some(),
+                w,
+                fit.ones,
+            );
+            track_clustered_covariance(
+                &lin,
+                obs,
+                model.points.len(),
+                &inv.rows(0, free.len()).into_owned(),
+                prior.map(|sd| (&model.pose_corrections[..], sd)),
+            )
+        } else {
+            inv.view((0, 0), (free.len(), free.len())) * scale2
+        };
         for (a, &k) in free.iter().enumerate() {
-            std_dev[k] = (inv[(a, a)].max(0.0) * scale2).sqrt();
+            std_dev[k] = inv[(a, a)].max(0.0).sqrt();
         }
         // The hand-eye block (rotation, translation of cam_from_hand), where all six are free.
         let at: Vec<Option<usize>> = (10..16)
@@ -1357,7 +1390,7 @@ fn fit_report(
             let at: Vec<usize> = at.into_iter().flatten().collect();
             hand_eye_covariance = Some(
                 (0..6)
-                    .map(|r| (0..6).map(|c| inv[(at[r], at[c])] * scale2).collect())
+                    .map(|r| (0..6).map(|c| inv[(at[r], at[c])]).collect())
                     .collect(),
             );
         }
@@ -1405,6 +1438,80 @@ fn fit_report(
             at_bound: noise.at_bound,
         }),
     }
+}
+
+/// The globals' block of the covariance clustered by track, the sandwich S^-1 B S^-1 (White
+/// 1980; clustered as in Liang & Zeger 1986), `rows` the globals' rows of S^-1. The meat
+/// B = sum_j g_j g_j^T runs over the points j, g_j = sum_k J_k^T r_k over the point's
+/// observations k (weighted, over the globals and pose corrections: at the solution the
+/// point's own gradient is zero, so this is the track's gradient of the reduced problem), and
+/// each view's pose prior term is a cluster of its own (`prior`: the corrections and their
+/// prior standard deviations). Where the errors are independent and the model right,
+/// E[B] = sigma^2 S and the sandwich is the usual sigma^2 S^-1; errors that a track's
+/// observations share add to B and not to S. Summed as sum_j (R g_j)(R g_j)^T with R = `rows`,
+/// so a track costs its support times the globals, not its support squared.
+fn track_clustered_covariance(
+    lin: &[Option<Lin>],
+    obs: &[MetricObs],
+    points: usize,
+    rows: &DMatrix<f64>,
+    prior: Option<(&[[f64; 6]], [f64; 6])>,
+) -> DMatrix<f64> {
+    let (g, np) = (rows.nrows(), rows.ncols());
+    let mut by_point: Vec<Vec<usize>> = vec![Vec::new(); points];
+    for (k, o) in obs.iter().enumerate() {
+        if let Some(list) = by_point.get_mut(o.point) {
+            list.push(k);
+        }
+    }
+    let add = |cov: &mut DMatrix<f64>, h: &DVector<f64>| {
+        for c in 0..g {
+            for a in 0..g {
+                cov[(a, c)] += h[a] * h[c];
+            }
+        }
+    };
+    let chunk = points.div_ceil(REDUCE_CHUNKS).max(1);
+    let parts: Vec<DMatrix<f64>> = by_point
+        .par_chunks(chunk)
+        .map(|tracks| {
+            let mut cov = DMatrix::<f64>::zeros(g, g);
+            let mut h = DVector::<f64>::zeros(g);
+            for members in tracks {
+                h.fill(0.0);
+                for &k in members {
+                    let Some(l) = &lin[k] else { continue };
+                    for &(a, ja) in l.j.iter() {
+                        if a < np {
+                            let e = ja[0] * l.r[0] + ja[1] * l.r[1];
+                            h.axpy(e, &rows.column(a), 1.0);
+                        }
+                    }
+                }
+                add(&mut cov, &h);
+            }
+            cov
+        })
+        .collect();
+    let mut cov = DMatrix::<f64>::zeros(g, g);
+    for p in parts {
+        cov += p;
+    }
+    if let Some((corrections, sd)) = prior {
+        let mut h = DVector::<f64>::zeros(g);
+        for (v, c) in corrections.iter().enumerate() {
+            let base = g + 6 * v;
+            if base + 6 > np {
+                break;
+            }
+            h.fill(0.0);
+            for k in 0..6 {
+                h.axpy(c[k] / (sd[k] * sd[k]), &rows.column(base + k), 1.0);
+            }
+            add(&mut cov, &h);
+        }
+    }
+    cov
 }
 
 /// Variance component estimation (Foerstner 1979; Koch, Parameter Estimation and Hypothesis
@@ -2227,6 +2334,49 @@ mod tests {
             }
         }
         assert!(worst < 1e-4, "largest relative difference {worst:e}");
+    }
+
+    /// The covariance clustered by track: with independent errors it is the model's, within
+    /// the scatter of an estimate over 400 tracks; with every observation entered twice (the
+    /// same pixel twice in its track: errors shared, no new information) the model's standard
+    /// deviations shrink by about sqrt(2) while the clustered ones stay.
+    #[test]
+    fn the_track_clustered_covariance_holds_errors_a_track_shares() {
+        let (model, obs, reported) = sequence(11, (0.0, 0.0), 0.3);
+        let fixed = CalibrateOptions {
+            pose_prior_deg: None,
+            pose_prior_mm: None,
+            estimate_noise: false,
+            holdout_every: 0,
+            reported_poses_hand_eye: false,
+            track_clustered_covariance: false,
+            ..CalibrateOptions::default()
+        };
+        let clustered = CalibrateOptions {
+            track_clustered_covariance: true,
+            ..fixed.clone()
+        };
+        let sd = |o: &CalibrateOptions, obs: &[MetricObs]| {
+            let (mut m, mut ob) = (model.clone(), obs.to_vec());
+            fit(&mut m, &mut ob, &reported, 16, o).std_dev
+        };
+        let twice: Vec<MetricObs> = obs.iter().flat_map(|o| [*o, *o]).collect();
+        let (model_sd, clustered_sd) = (sd(&fixed, &obs), sd(&clustered, &obs));
+        let (model_twice, clustered_twice) = (sd(&fixed, &twice), sd(&clustered, &twice));
+        // alpha_u, u0, the hand-eye rotation about x and translation along z.
+        for k in [0, 3, 10, 15] {
+            let ratio = clustered_sd[k] / model_sd[k];
+            assert!((0.8..1.25).contains(&ratio), "{}: {ratio}", PARAM_NAMES[k]);
+            let shrunk = model_twice[k] / model_sd[k];
+            // (1 / sqrt(2), less the residual degrees of freedom the points take: 3 a track.)
+            assert!(
+                (shrunk * 2f64.sqrt() - 1.0).abs() < 0.05,
+                "{}: {shrunk}",
+                PARAM_NAMES[k]
+            );
+            let kept = clustered_twice[k] / clustered_sd[k];
+            assert!((kept - 1.0).abs() < 1e-3, "{}: {kept}", PARAM_NAMES[k]);
+        }
     }
 
     #[test]
