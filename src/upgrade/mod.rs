@@ -651,7 +651,7 @@ pub fn solve_robust(
         });
     }
     let best_observed = sel.smallest(&weights.iter().map(|w| -w).collect::<Vec<f64>>());
-    let mut best: Option<((bool, bool, f64), Vec<f64>)> = None;
+    let mut best: Option<((bool, bool, f64), Vec<f64>, Vec<usize>)> = None;
     // Each start's full solution, reused where the views kept at the end are a start's.
     let mut solved: Vec<(Vec<usize>, Solution)> = Vec::new();
     let most_tied = sel.most_tied(ties);
@@ -665,32 +665,57 @@ pub fn solve_robust(
         };
         let y0 = first.y;
         solved.push((start.clone(), first));
-        let y = sel.trim(start, y0)?;
+        let (y, fitted_on) = sel.trim(start, y0)?;
         let res = sel.residuals_under(&y);
         let trimmed = sel.smallest(&res);
         let cost: f64 = trimmed.iter().map(|&i| res[i] * res[i]).sum();
         let score = (sel.real(&y), sel.determined(&trimmed), -cost);
         tracing::debug!(target: "armcal::upgrade", majority = ?trimmed, cost, real = score.0, determined = score.1, residuals = ?res, "eq. 6 from a start set");
         if cost.is_finite() && best.as_ref().is_none_or(|b| score > b.0) {
-            best = Some((score, res));
+            best = Some((score, res, fitted_on));
         }
     }
-    let (_, res) = best?;
+    let (_, res, fitted_on) = best?;
     let agree = agreeing_views(&res, reference);
-    let mut outliers: Vec<(usize, f64)> = (0..k)
-        .filter(|i| !agree.contains(i))
-        .map(|i| (i, res[i]))
-        .collect();
-    outliers.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-    outliers.truncate(max_out);
-    let kept: Vec<usize> = all
-        .into_iter()
+    let outliers_beside = |set: &[usize], limit: usize| {
+        let mut out: Vec<(usize, f64)> = (0..k)
+            .filter(|i| !set.contains(i))
+            .map(|i| (i, res[i]))
+            .collect();
+        out.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+        out.truncate(limit);
+        out
+    };
+    let outliers = outliers_beside(&agree, max_out);
+    let kept: Vec<usize> = (0..k)
         .filter(|i| !outliers.iter().any(|o| o.0 == *i))
         .collect();
-    let solution = match solved.into_iter().find(|(set, _)| *set == kept) {
-        Some((_, sol)) => sol,
+    let cached = |set: &[usize]| {
+        solved
+            .iter()
+            .find(|(s, _)| s == set)
+            .map(|(_, sol)| sol.clone())
+    };
+    let solution = match cached(&kept) {
+        Some(sol) => sol,
         None => sel.solve_on(&kept)?,
     };
+    // The agreeing views are judged against the median of every view's residual; where the
+    // views of frames of their own are nearly half, that median is theirs as much as the
+    // majority's, and views that lie within 4 times it can still pull the solution off a real
+    // camera. Then the views the winning solution was fitted on (its trimmed set) are kept.
+    if !sel.real(&solution.y) && fitted_on != kept {
+        if let Some(alt) = cached(&fitted_on).or_else(|| sel.solve_on(&fitted_on)) {
+            if sel.real(&alt.y) {
+                let outliers = outliers_beside(&fitted_on, k);
+                return Some(RobustSolution {
+                    solution: alt,
+                    kept: fitted_on,
+                    outliers,
+                });
+            }
+        }
+    }
     Some(RobustSolution {
         solution,
         kept,
@@ -798,8 +823,9 @@ impl Selection<'_> {
 
     /// From `start` solved at `y`: rounds of keeping the views that agree and refining on them
     /// (the nonlinear step alone, from the current solution), until the set stays or the
-    /// solution would stop being a real camera. `None` where a kept set lost the reference.
-    fn trim(&self, start: Vec<usize>, y: Matrix4<f64>) -> Option<Matrix4<f64>> {
+    /// solution would stop being a real camera. The solution and the views it was fitted on;
+    /// `None` where a kept set lost the reference.
+    fn trim(&self, start: Vec<usize>, y: Matrix4<f64>) -> Option<(Matrix4<f64>, Vec<usize>)> {
         let (mut set, mut y) = (start, y);
         for _ in 0..MAX_TRIM_ROUNDS {
             let next = self.keep(&self.residuals_under(&y));
@@ -823,7 +849,7 @@ impl Selection<'_> {
             y = y_next;
             set = next;
         }
-        Some(y)
+        Some((y, set))
     }
 }
 

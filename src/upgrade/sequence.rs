@@ -75,6 +75,25 @@ pub fn shared_points(
     ties
 }
 
+/// The view (its place in `ties`) that shares the most points with the others, the lowest on
+/// a tie: the upgrade's reference. The reference is never left out of eq. 6, and its hand
+/// frame is Y_1's, so it must lie in the projective frame most views share; a view tied to the
+/// rest by few points may sit in a frame of its own (see [`solve_robust`]), and the first
+/// registered view can be such a one (CS_synthetic_1 in reverse order: its first image is).
+pub fn hub(ties: &[Vec<usize>]) -> usize {
+    let shared = |i: usize| -> usize {
+        ties[i]
+            .iter()
+            .enumerate()
+            .filter(|&(j, _)| j != i)
+            .map(|(_, t)| *t)
+            .sum()
+    };
+    (0..ties.len())
+        .max_by_key(|&i| (shared(i), usize::MAX - i))
+        .unwrap_or(0)
+}
+
 /// What the upgrade of a sequence needs: the registered views' projective cameras, the points
 /// with their tracks, the robot poses, and how many observations each view kept.
 pub struct SequenceInput<'a> {
@@ -94,7 +113,7 @@ pub struct SequenceInput<'a> {
 
 /// The accepted upgrade of a sequence.
 pub struct SequenceUpgrade {
-    /// The view whose hand frame is position 1 (the first registered).
+    /// The view whose hand frame is position 1 ([`hub`]: the one sharing the most points).
     pub reference: usize,
     /// The views eq. 6 kept, and those it left out with their residual.
     pub kept: Vec<usize>,
@@ -115,8 +134,13 @@ pub fn upgrade_sequence(
 ) -> Result<SequenceUpgrade, UpgradeError> {
     let cams = input.cams;
     let ids: Vec<usize> = (0..cams.len()).filter(|&i| cams[i].is_some()).collect();
-    let reference = *ids.first().ok_or(UpgradeError::NoSolution { starts: 0 })?;
+    if ids.is_empty() {
+        return Err(UpgradeError::NoSolution { starts: 0 });
+    }
     let n: Vec<Matrix3x4<f64>> = ids.iter().filter_map(|&i| cams[i]).collect();
+    let ties = shared_points(input.points, input.tracks, &ids);
+    let at = hub(&ties);
+    let reference = ids[at];
     let base_from_ref = input.base_from_hand[reference];
     let b: Vec<Rigid> = ids
         .iter()
@@ -128,14 +152,13 @@ pub fn upgrade_sequence(
     );
     let kept: Vec<usize> = ids.iter().map(|&i| input.kept_observations[i]).collect();
     let weights = observation_weights(&kept);
-    let ties = shared_points(input.points, input.tracks, &ids);
     let solve_with = |b: &[Rigid]| {
         solve_robust(
             &n,
             b,
             &weights,
             &ties,
-            0,
+            at,
             size.0.round() as u32,
             size.1.round() as u32,
             o,
@@ -156,7 +179,7 @@ pub fn upgrade_sequence(
             .map(|a| a.solution.rms)
     };
     judge(&robust, alternative, input.other_direction)?;
-    let m = n[0] * sol.y;
+    let m = n[at] * sol.y;
     let (c, cam_from_hand, intrinsics, yinv) = metric_camera(&m, &sol.y, sol.starts.len())?;
     let points = metric_points(
         input.points,
@@ -335,6 +358,40 @@ mod tests {
     use super::*;
     use crate::tracks::{Track, TrackObs};
     use nalgebra::{Matrix3, Point3, Rotation3, Vector3};
+
+    /// The reference is the view sharing the most points with the others, not the first: the
+    /// points of each view counted over tracks, a view's own observations not counted.
+    #[test]
+    fn the_reference_is_the_view_sharing_the_most_points() {
+        let obs = |images: &[usize]| -> Track {
+            images
+                .iter()
+                .map(|&image| TrackObs {
+                    image,
+                    feature: 0,
+                    x: [0.0, 0.0],
+                })
+                .collect()
+        };
+        // View 0 shares 5 tracks with view 1 only; views 1, 2 and 3 share 20; views 2 and 3
+        // 10 more; view 2 has 100 tracks of its own, which do not count. Views 2 and 3 share
+        // 50 points each with the others: the lower index wins.
+        let mut tracks: Vec<Track> = vec![obs(&[0, 1]); 5];
+        tracks.extend(vec![obs(&[1, 2, 3]); 20]);
+        tracks.extend(vec![obs(&[2]); 100]);
+        tracks.extend(vec![obs(&[2, 3]); 10]);
+        let points: Vec<(usize, Vector4<f64>)> = (0..tracks.len())
+            .map(|t| (t, Vector4::new(0.0, 0.0, 0.0, 1.0)))
+            .collect();
+        let ties = shared_points(&points, &tracks, &[0, 1, 2, 3]);
+        assert_eq!(ties[0], vec![5, 5, 0, 0]);
+        assert_eq!(ties[2], vec![0, 20, 130, 30]);
+        assert_eq!(hub(&ties), 2);
+        // Views outside the registered ones are not counted.
+        let ties = shared_points(&points, &tracks, &[0, 3]);
+        assert_eq!(ties, vec![vec![5, 0], vec![0, 30]]);
+        assert_eq!(hub(&ties), 0);
+    }
 
     /// A camera on a hand at 10 poses looking at points near the base frame's (600, 0, 0), in a
     /// random projective frame; the upgrade recovers C and X, puts the points back in the base

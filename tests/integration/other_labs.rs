@@ -213,7 +213,8 @@ fn kuka_1_calibrates_with_the_defaults_and_stays_stable() {
 /// the projective reconstruction a well-observed group of views in a frame of its own (tied to
 /// the rest by few points): the upgrade's start grown from the reference by shared points
 /// leaves them out (without it this seed was refused, "none of the starts gives a real
-/// camera").
+/// camera"); and the set in reverse order, whose first image lies in such a group (the
+/// upgrade's reference is the view sharing the most points, not the first registered).
 #[test]
 fn cs_synthetic_1_calibrates_with_the_defaults() {
     let Some(dir) = data_set(
@@ -233,18 +234,26 @@ fn cs_synthetic_1_calibrates_with_the_defaults() {
     let truth = nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_diagonal(
         &nalgebra::Vector3::new(1.0, -1.0, -1.0),
     ));
-    for seed in [0, 2] {
+    // The set in reverse order: its first image (im_15) lies in a group of views in a frame of
+    // their own, so the upgrade's reference must not be the first registered view.
+    let reversed = variant(
+        &dir,
+        &work.path().join("reversed"),
+        &(0..15).rev().collect::<Vec<_>>(),
+        false,
+    );
+    let runs = [
+        ("RANSAC seed 0", dir.clone(), dir.join("poses.txt"), 0, "w"),
+        ("RANSAC seed 2", dir.clone(), dir.join("poses.txt"), 2, "w"),
+        ("in reverse order", reversed.0, reversed.1, 0, "reversed/w"),
+    ];
+    for (what, images, poses, seed, at) in runs {
         let mut c = config();
         c.matching.ransac.seed = seed;
-        // One work directory: the second run reuses the features.
-        let (ws, _) = common::run_pipeline(
-            &dir,
-            &dir.join("poses.txt"),
-            &work.path().join("w"),
-            c,
-            Some("calibrate"),
-        )
-        .unwrap_or_else(|e| panic!("CS_synthetic_1, RANSAC seed {seed}: {e}"));
+        // One work directory for the seeds: the second run reuses the features.
+        let (ws, _) =
+            common::run_pipeline(&images, &poses, &work.path().join(at), c, Some("calibrate"))
+                .unwrap_or_else(|e| panic!("CS_synthetic_1, {what}: {e}"));
         let cal: CalibrationArtifact = ws.read(&armcal::pipeline::artifacts::CALIBRATION).unwrap();
         let proj: ProjectiveArtifact = ws.read(&armcal::pipeline::artifacts::PROJECTIVE).unwrap();
         let c = &cal.intrinsics;
@@ -254,7 +263,7 @@ fn cs_synthetic_1_calibrates_with_the_defaults() {
             .to_degrees();
         let t_err = h.translation.vector.norm();
         eprintln!(
-            "CS_synthetic_1, RANSAC seed {seed}: alpha_u {:.1} ({:+.3}%), pp {:.2} px off, hand-eye {:.3} deg / {:.2} mm from the truth; {} of {} views registered, {} used",
+            "CS_synthetic_1, {what}: alpha_u {:.1} ({:+.3}%), pp {:.2} px off, hand-eye {:.3} deg / {:.2} mm from the truth; {} of {} views registered, {} used",
             c.alpha_u,
             100.0 * (c.alpha_u - au) / au,
             (c.u0 - u0).hypot(c.v0 - v0),
