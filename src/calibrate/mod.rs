@@ -624,11 +624,10 @@ fn solve_lm(
     let g = free.len();
     let nv = model.pose_corrections.len();
     let np = g + if prior.is_some() { 6 * nv } else { 0 };
-    let mut by_point: Vec<Vec<usize>> = vec![Vec::new(); model.points.len()];
+    let by_point = observations_by_point(obs, model.points.len());
     // Per view with a pose correction in the fit (none without the prior).
     let mut by_view: Vec<Vec<usize>> = vec![Vec::new(); (np - g) / 6];
     for (k, ob) in obs.iter().enumerate() {
-        by_point[ob.point].push(k);
         if let Some(v) = by_view.get_mut(ob.view) {
             v.push(k);
         }
@@ -1440,6 +1439,18 @@ fn fit_report(
     }
 }
 
+/// The observations (indices into `obs`) of each of `points` points, in the observations'
+/// order.
+fn observations_by_point(obs: &[MetricObs], points: usize) -> Vec<Vec<usize>> {
+    let mut by_point: Vec<Vec<usize>> = vec![Vec::new(); points];
+    for (k, ob) in obs.iter().enumerate() {
+        if let Some(list) = by_point.get_mut(ob.point) {
+            list.push(k);
+        }
+    }
+    by_point
+}
+
 /// The globals' block of the covariance clustered by track, the sandwich S^-1 B S^-1 (White
 /// 1980; clustered as in Liang & Zeger 1986), `rows` the globals' rows of S^-1. The meat
 /// B = sum_j g_j g_j^T runs over the points j, g_j = sum_k J_k^T r_k over the point's
@@ -1458,12 +1469,7 @@ fn track_clustered_covariance(
     prior: Option<(&[[f64; 6]], [f64; 6])>,
 ) -> DMatrix<f64> {
     let (g, np) = (rows.nrows(), rows.ncols());
-    let mut by_point: Vec<Vec<usize>> = vec![Vec::new(); points];
-    for (k, o) in obs.iter().enumerate() {
-        if let Some(list) = by_point.get_mut(o.point) {
-            list.push(k);
-        }
-    }
+    let by_point = observations_by_point(obs, points);
     let add = |cov: &mut DMatrix<f64>, h: &DVector<f64>| {
         for c in 0..g {
             for a in 0..g {

@@ -609,8 +609,8 @@ fn agreeing_views(res: &[f64], reference: usize) -> Vec<usize> {
 /// rest only by few points, or by points on one plane (which fix a 3-D homography only up to
 /// the four-parameter family that keeps the plane), reprojects well in a frame of its own,
 /// however many points its views share among themselves; such a group can be better observed
-/// than the views in the reference's frame, and then fills the best-observed start. The winner has a real camera, a majority of smallest residuals whose motions
-/// determine Y_1 (the motion check's conditions), and the lowest sum of their squares (the
+/// than the views in the reference's frame, and then fills the best-observed start. The
+/// winner has a real camera, a majority of smallest residuals whose motions determine Y_1 (the motion check's conditions), and the lowest sum of their squares (the
 /// least trimmed squares objective). Several wrongly resected views pull a solution on every
 /// view towards them and so hide one another from a test that leaves out one view at a time;
 /// a start without them cannot be pulled. A majority whose motions leave eq. 6 underdetermined
@@ -618,8 +618,9 @@ fn agreeing_views(res: &[f64], reference: usize) -> Vec<usize> {
 /// rest, so it does not count.
 ///
 /// Eq. 6 is then solved again (every start) on the agreeing views; the others, the worst
-/// first and at most [`max_outlier_views`], are the outliers. The reference view is never
-/// left out.
+/// first and at most [`max_outlier_views`], are the outliers; where that solution is no real
+/// camera and the winner's own solution is, the views the winner was fitted on are kept
+/// instead. The reference view is never left out.
 pub fn solve_robust(
     n: &[Matrix3x4<f64>],
     hand_from_ref: &[Rigid],
@@ -1042,6 +1043,22 @@ mod tests {
         )
     }
 
+    /// The projective cameras of motions `b` in frame `h`, the views `off` in `other` instead.
+    fn cameras_in_frames(
+        (c, cam_from_hand): (&Matrix3<f64>, &Rigid),
+        b: &[Rigid],
+        (h, other): (&Matrix4<f64>, &Matrix4<f64>),
+        off: &[usize],
+    ) -> Vec<Matrix3x4<f64>> {
+        b.iter()
+            .enumerate()
+            .map(|(i, bi)| {
+                let frame = if off.contains(&i) { other } else { h };
+                projective_camera(c, cam_from_hand, bi, frame)
+            })
+            .collect()
+    }
+
     /// [`solve_robust`] leaves out exactly `expected` and recovers the camera and hand-eye.
     fn assert_leaves_out(
         n: &[Matrix3x4<f64>],
@@ -1076,15 +1093,8 @@ mod tests {
         let h = projective_frame();
         let wrong = another_frame(&h);
         // The cameras with the views `off` in the wrong frame.
-        let cameras_with = |off: &[usize]| -> Vec<Matrix3x4<f64>> {
-            b.iter()
-                .enumerate()
-                .map(|(i, bi)| {
-                    let frame = if off.contains(&i) { &wrong } else { &h };
-                    projective_camera(&c, &cam_from_hand, bi, frame)
-                })
-                .collect()
-        };
+        let cameras_with =
+            |off: &[usize]| cameras_in_frames((&c, &cam_from_hand), &b, (&h, &wrong), off);
         let bad = [3usize, 5, 8, 9, 11];
         let n = cameras_with(&bad);
         let counts: Vec<usize> = (0..n.len())
@@ -1123,7 +1133,6 @@ mod tests {
         assert_eq!(max_outlier_views(15), 7);
     }
 
-    /// Noise-free projective cameras of a known metric setup, in a random projective frame.
     /// A group of views in a projective frame of its own (tied to the rest by few points) and
     /// better observed than the views in the reference's frame: it fills the best-observed
     /// start and pulls the start on every view, so only the start grown by ties from the
@@ -1134,14 +1143,7 @@ mod tests {
         let h = projective_frame();
         let own = another_frame(&h);
         let group = [1usize, 4, 6, 7, 10];
-        let n: Vec<Matrix3x4<f64>> = b
-            .iter()
-            .enumerate()
-            .map(|(i, bi)| {
-                let frame = if group.contains(&i) { &own } else { &h };
-                projective_camera(&c, &cam_from_hand, bi, frame)
-            })
-            .collect();
+        let n = cameras_in_frames((&c, &cam_from_hand), &b, (&h, &own), &group);
         let counts: Vec<usize> = (0..n.len())
             .map(|i| {
                 if group.contains(&i) {
@@ -1169,6 +1171,7 @@ mod tests {
         assert_leaves_out(&n, &b, &weights, &ties, &group, &c, &cam_from_hand);
     }
 
+    /// Noise-free projective cameras of a known metric setup, in a random projective frame.
     #[test]
     fn noise_free_upgrade_recovers_c_and_x() {
         let (c, cam_from_hand, b) = setup(8);
