@@ -78,11 +78,12 @@ fn kept_observations(ws: &Workspace, views: usize) -> Result<Vec<usize>, Error> 
     Ok(seen)
 }
 
-/// The upgrade's warnings: views left out of eq. 6, weak motions, a large skew.
+/// The upgrade's warnings: views left out of eq. 6, weak motions (of every view, or of the
+/// views eq. 6 kept), a large skew.
 fn upgrade_warnings(
     outlier_views: &[OutlierView],
     view_rms: &[f64],
-    motion: &MotionReport,
+    (motion, kept_motion): (&MotionReport, Option<&MotionReport>),
     intrinsics: &Intrinsics,
 ) -> Vec<String> {
     let mut warnings = Vec::new();
@@ -100,6 +101,12 @@ fn upgrade_warnings(
             motion.summary()
         ));
     }
+    if let Some(k) = kept_motion.filter(|k| k.verdict == Verdict::Weak) {
+        warnings.push(format!(
+            "the motions of the views eq. 6 kept determine the calibration only weakly: {}",
+            k.summary()
+        ));
+    }
     if intrinsics.skew.abs() > 0.05 * intrinsics.alpha_u {
         warnings.push(format!(
             "the skew r = {:.1} px is large: a sign of a poor solution, not of the camera",
@@ -109,11 +116,14 @@ fn upgrade_warnings(
     warnings
 }
 
-/// What the upgrade stage reads of the configuration: its own section, and the pose
-/// direction, whose alternative it names when the motions disagree.
+/// What the upgrade stage reads of the configuration: its own section, the motion check's
+/// thresholds (applied again to the views eq. 6 keeps), and the pose direction, whose
+/// alternative it names when the motions disagree.
 #[derive(Debug, Clone, Serialize)]
 pub struct UpgradeStageOptions {
     pub upgrade: crate::upgrade::UpgradeOptions,
+    /// The motion check's thresholds, applied again to the views eq. 6 keeps.
+    pub motion: crate::motion::MotionOptions,
     #[serde(rename = "poses.direction")]
     pub pose_direction: crate::poses::Direction,
 }
@@ -137,6 +147,7 @@ impl Stage for UpgradeStage {
     fn options(&self, config: &Config) -> UpgradeStageOptions {
         UpgradeStageOptions {
             upgrade: config.upgrade.clone(),
+            motion: config.motion.clone(),
             pose_direction: config.poses.direction,
         }
     }
@@ -152,6 +163,7 @@ impl Stage for UpgradeStage {
         let (cams, points) = load_reconstruction(ctx.ws)?;
         let tracks = load_tracks(ctx.ws)?;
         let base_from_hand: Vec<Rigid> = poses.frames.iter().map(|f| f.base_from_hand).collect();
+        let images: Vec<String> = poses.frames.iter().map(|f| f.image.clone()).collect();
         let up = upgrade_sequence(
             &SequenceInput {
                 cams: &cams,
@@ -164,6 +176,8 @@ impl Stage for UpgradeStage {
                     crate::poses::Direction::BaseFromHand => "hand_from_base",
                     crate::poses::Direction::HandFromBase => "base_from_hand",
                 },
+                images: &images,
+                motion: &ctx.options.motion,
             },
             &ctx.options.upgrade,
         )?;
@@ -184,7 +198,12 @@ impl Stage for UpgradeStage {
         } = up.points;
         let npts = rows.len() / 4;
         ctx.write_rows(&super::artifacts::UPGRADE_POINTS, &rows)?;
-        let warnings = upgrade_warnings(&outlier_views, &sol.view_rms, &motion, &intrinsics);
+        let warnings = upgrade_warnings(
+            &outlier_views,
+            &sol.view_rms,
+            (&motion, up.kept_motion.as_ref()),
+            &intrinsics,
+        );
         let art = UpgradeArtifact {
             reference: poses.frames[up.reference].image.clone(),
             views: up.kept.len(),

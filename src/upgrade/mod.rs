@@ -894,6 +894,13 @@ pub fn decompose(
 pub enum UpgradeError {
     #[error("the self-calibration equations (eq. 6) have no well-conditioned solution from any of the {starts} starts; give a focal length guess (--focal-guess PX) or a hand-eye rotation guess (upgrade.hand_eye_rotation_guess_deg in a --config file)")]
     NoSolution { starts: usize },
+    #[error("only {kept} of the {views} registered views agree on one solution of the self-calibration equations (eq. 6), and their motions cannot determine the calibration: {reasons}. Left out as disagreeing with the robot motions: {left_out} (a view tied to the others by few points, or by points on one plane, can sit in a projective frame of its own). Add images that overlap both groups, or views rotating about a second axis")]
+    KeptMotionDegenerate {
+        kept: usize,
+        views: usize,
+        left_out: String,
+        reasons: String,
+    },
     #[error("the robot motions do not match the image motions: {finding}. Otherwise the images and poses may not be paired in the same order, the angle unit may be wrong (--angle-unit), or the scene may be nearly planar or the views too few with parallax")]
     Inconsistent { finding: String },
 }

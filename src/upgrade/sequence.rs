@@ -8,6 +8,7 @@ use nalgebra::{Matrix3x4, Matrix4, Vector4};
 use crate::geometry::rigid::rigid;
 use crate::geometry::rotation::nearest_rotation;
 use crate::geometry::{Intrinsics, Rigid};
+use crate::motion::{MotionOptions, MotionReport, Verdict};
 use crate::projective::distortion::RadialDistortion;
 
 use super::{
@@ -109,6 +110,10 @@ pub struct SequenceInput<'a> {
     pub distortion: &'a RadialDistortion,
     /// The pose direction other than the one in force, as the option names it.
     pub other_direction: &'a str,
+    /// Per view: its image's name (for the messages).
+    pub images: &'a [String],
+    /// The motion check's thresholds, applied again to the views eq. 6 keeps.
+    pub motion: &'a MotionOptions,
 }
 
 /// The accepted upgrade of a sequence.
@@ -122,6 +127,9 @@ pub struct SequenceUpgrade {
     pub intrinsics: Intrinsics,
     pub cam_from_hand: Rigid,
     pub points: MetricPoints,
+    /// The motion check of the kept views alone, where eq. 6 left some out (`None` where it
+    /// kept every registered view, whose motions the motion stage checked).
+    pub kept_motion: Option<MotionReport>,
 }
 
 /// Upgrades a sequence: eq. 6 by [`solve_robust`] on the motions B_1i = hand_i_from_base
@@ -179,6 +187,10 @@ pub fn upgrade_sequence(
             .map(|a| a.solution.rms)
     };
     judge(&robust, alternative, input.other_direction)?;
+    let kept: Vec<usize> = robust.kept.iter().map(|&k| ids[k]).collect();
+    let kept_motion = (kept.len() < ids.len())
+        .then(|| kept_views_motion(input, &kept, &ids))
+        .transpose()?;
     let m = n[at] * sol.y;
     let (c, cam_from_hand, intrinsics, yinv) = metric_camera(&m, &sol.y, sol.starts.len())?;
     let points = metric_points(
@@ -203,13 +215,50 @@ pub fn upgrade_sequence(
     }
     Ok(SequenceUpgrade {
         reference,
-        kept: robust.kept.iter().map(|&k| ids[k]).collect(),
+        kept,
         outliers: robust.outliers.iter().map(|&(k, r)| (ids[k], r)).collect(),
         solution: robust.solution,
         intrinsics,
         cam_from_hand,
         points,
+        kept_motion,
     })
+}
+
+/// The motion check (section 4.1's conditions, [`crate::motion::check`]) of the views eq. 6
+/// kept (`kept`, of the registered `ids`). The motion stage checked every view's motion, but
+/// eq. 6 is solved by the kept views alone: where the views it left out held the only
+/// rotations about a second axis, Y1 is not determined (the solution then found is one of a
+/// family, and the metric fit ends metres away). A failed check is refused here, naming the
+/// cause; a weak one is returned for a warning.
+fn kept_views_motion(
+    input: &SequenceInput,
+    kept: &[usize],
+    ids: &[usize],
+) -> Result<MotionReport, UpgradeError> {
+    let poses: Vec<Rigid> = kept.iter().map(|&i| input.base_from_hand[i]).collect();
+    let report = crate::motion::check(&poses, input.motion);
+    if report.verdict == Verdict::Fail {
+        let name = |i: usize| {
+            input
+                .images
+                .get(i)
+                .cloned()
+                .unwrap_or_else(|| format!("view {i}"))
+        };
+        let left_out: Vec<String> = ids
+            .iter()
+            .filter(|i| !kept.contains(i))
+            .map(|&i| name(i))
+            .collect();
+        return Err(UpgradeError::KeptMotionDegenerate {
+            kept: kept.len(),
+            views: ids.len(),
+            left_out: left_out.join(", "),
+            reasons: report.reasons.join("; "),
+        });
+    }
+    Ok(report)
 }
 
 /// The upgraded scene in the robot-base frame, and how it reprojects through the robot poses.
@@ -361,6 +410,57 @@ mod tests {
 
     /// The reference is the view sharing the most points with the others, not the first: the
     /// points of each view counted over tracks, a view's own observations not counted.
+    /// Every view's motions rotate about two axes, but the views eq. 6 keeps rotate about one:
+    /// the kept views' check refuses, naming the views left out; with one of the views that
+    /// rotate about the second axis kept, it passes.
+    #[test]
+    fn kept_views_that_rotate_about_one_axis_are_refused() {
+        let pose = |axis: Vector3<f64>, deg: f64, k: f64| {
+            rigid(
+                Rotation3::from_scaled_axis(axis * deg.to_radians()),
+                Vector3::new(100.0 * k, 40.0 * k.sin(), 500.0 + 30.0 * k),
+            )
+        };
+        // Views 0..6 turn about z; 6 and 7 about x as well.
+        let mut base_from_hand: Vec<Rigid> = (0..6)
+            .map(|k| pose(Vector3::z(), 10.0 * k as f64, k as f64))
+            .collect();
+        base_from_hand.push(pose(Vector3::x(), 25.0, 6.0));
+        base_from_hand.push(pose(Vector3::x(), -20.0, 7.0));
+        let images: Vec<String> = (0..8).map(|k| format!("im_{k}.png")).collect();
+        let motion = MotionOptions::default();
+        assert_eq!(
+            crate::motion::check(&base_from_hand, &motion).verdict,
+            Verdict::Pass
+        );
+        let distortion = RadialDistortion::none(640, 480);
+        let input = SequenceInput {
+            cams: &[],
+            points: &[],
+            tracks: &[],
+            base_from_hand: &base_from_hand,
+            kept_observations: &[],
+            distortion: &distortion,
+            other_direction: "hand_from_base",
+            images: &images,
+            motion: &motion,
+        };
+        let ids: Vec<usize> = (0..8).collect();
+        let e = kept_views_motion(&input, &[0, 1, 2, 3, 4, 5], &ids)
+            .err()
+            .expect("refused");
+        let text = e.to_string();
+        for words in [
+            "only 6 of the 8 registered views agree",
+            "all rotation axes are parallel",
+            "Left out as disagreeing with the robot motions: im_6.png, im_7.png",
+        ] {
+            assert!(text.contains(words), "{text}");
+        }
+        let report = kept_views_motion(&input, &[0, 1, 2, 3, 4, 6], &ids).expect("passes");
+        assert_eq!(report.verdict, Verdict::Pass);
+    }
+
     #[test]
     fn the_reference_is_the_view_sharing_the_most_points() {
         let obs = |images: &[usize]| -> Track {
@@ -482,6 +582,8 @@ mod tests {
                     kept_observations: &kept,
                     distortion: &distortion,
                     other_direction: other,
+                    images: &[],
+                    motion: &MotionOptions::default(),
                 },
                 &UpgradeOptions::default(),
             )

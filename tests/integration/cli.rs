@@ -224,11 +224,10 @@ fn default_work_dir_is_beside_the_images_and_one_stage_reruns_alone() {
         .iter()
         .filter(|n| armcal::pipeline::in_whole_run(n, &config))
         .map(|n| match *n {
-            "upgrade" | "calibrate" => {
-                format!("{n:<10} stale: upstream stage `motion` changed\n")
-            }
-            // The report lists every option, so each is in its cache key.
-            "report" => {
+            "calibrate" => format!("{n:<10} stale: upstream stage `motion` changed\n"),
+            // The upgrade checks the motions of the views it keeps with the motion options,
+            // and the report lists every option: each is in their cache keys.
+            "upgrade" | "report" => {
                 format!("{n:<10} stale: option motion.weak_axis_angle_deg changed (10.0 -> 20.0)\n")
             }
             "export" => format!("{n:<10} stale: upstream stage `calibrate` is not done\n"),

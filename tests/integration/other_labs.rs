@@ -285,3 +285,34 @@ fn cs_synthetic_1_calibrates_with_the_defaults() {
         );
     }
 }
+
+/// CS_synthetic_1 less im_02: the motion check of all 14 views passes, but the views the
+/// upgrade can tie into one projective frame hold a single rotating motion (im_02 held the
+/// other axis), so eq. 6 does not determine the calibration. Refused at the upgrade (exit 1)
+/// with that cause and the views left out, not at the metric fit with a camera metres from
+/// the hand, as before.
+#[test]
+fn cs_synthetic_1_without_its_second_rotation_axis_is_refused_naming_the_cause() {
+    let Some(dir) = data_set(
+        "CS_synthetic_1",
+        "cs_synthetic_1_without_its_second_rotation_axis_is_refused_naming_the_cause",
+    ) else {
+        return;
+    };
+    let work = tempfile::tempdir().unwrap();
+    let order: Vec<usize> = (0..15).filter(|&i| i != 1).collect();
+    let (images, poses) = variant(&dir, &work.path().join("no_im_02"), &order, false);
+    let e = common::run_pipeline(&images, &poses, &work.path().join("w"), config(), None)
+        .err()
+        .expect("refused");
+    assert_eq!(e.exit_code(), 1, "{e}");
+    let text = e.to_string();
+    for words in [
+        "registered views agree on one solution of the self-calibration equations (eq. 6), and their motions cannot determine the calibration",
+        "the solution needs two with non-parallel axes",
+        "Left out as disagreeing with the robot motions: ",
+        "views rotating about a second axis",
+    ] {
+        assert!(text.contains(words), "{text}");
+    }
+}
