@@ -408,8 +408,6 @@ mod tests {
     use crate::tracks::{Track, TrackObs};
     use nalgebra::{Matrix3, Point3, Rotation3, Vector3};
 
-    /// The reference is the view sharing the most points with the others, not the first: the
-    /// points of each view counted over tracks, a view's own observations not counted.
     /// Every view's motions rotate about two axes, but the views eq. 6 keeps rotate about one:
     /// the kept views' check refuses, naming the views left out; with one of the views that
     /// rotate about the second axis kept, it passes.
@@ -461,6 +459,8 @@ mod tests {
         assert_eq!(report.verdict, Verdict::Pass);
     }
 
+    /// The reference is the view sharing the most points with the others, not the first: the
+    /// points of each view counted over tracks, a view's own observations not counted.
     #[test]
     fn the_reference_is_the_view_sharing_the_most_points() {
         let obs = |images: &[usize]| -> Track {
