@@ -43,6 +43,9 @@ pub struct TrackStats {
     pub refine_unimproved: usize,
     /// Observations removed for breaking a verified pair's epipolar geometry.
     pub epipolar_removed: usize,
+    /// The images' blur the refinement matched resolutions with.
+    #[serde(default)]
+    pub image_blur: crate::tracks::BlurEstimate,
     /// Mean and largest move of the refined positions from the SIFT positions, px.
     pub refine_mean_shift_px: f64,
     pub refine_max_shift_px: f64,
@@ -255,11 +258,12 @@ impl Stage for TracksStage {
             refine_dropped: set.refine_dropped,
             refine_unimproved: set.refine_unimproved,
             epipolar_removed: set.epipolar_removed,
+            image_blur: set.image_blur.clone(),
             refine_mean_shift_px: rows.shift_sum / m.max(1) as f64,
             refine_max_shift_px: rows.shift_max,
         };
         ctx.write_json(TRACK_STATS_FILE, &stats)?;
-        Ok(serde_json::json!({
+        let mut summary = serde_json::json!({
             "tracks": stats.tracks,
             "tracks_3_or_longer": stats.tracks_3_or_longer,
             "observations": stats.observations,
@@ -270,7 +274,13 @@ impl Stage for TracksStage {
             "refine_unimproved": stats.refine_unimproved,
             "epipolar_removed": stats.epipolar_removed,
             "refine_mean_shift_px": stats.refine_mean_shift_px,
-        }))
+        });
+        // The matched-resolution alignment's blur, where it is used.
+        if stats.image_blur.sigma_px > 0.0 {
+            summary["image_blur_px"] = stats.image_blur.sigma_px.into();
+            summary["image_blur_estimated"] = stats.image_blur.estimated.into();
+        }
+        Ok(summary)
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
         let s: TrackStats = ws.read(&super::artifacts::TRACK_STATS)?;

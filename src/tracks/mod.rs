@@ -39,7 +39,34 @@ pub struct RefinedTracks {
     pub dropped: usize,
     /// Observations kept unimproved at their SIFT position.
     pub unimproved: usize,
+    /// The images' blur the alignment matched resolutions with, px.
+    pub image_blur: BlurEstimate,
 }
+
+/// The images' blur ([`estimate_image_blur`]), or the option's value where it was not
+/// estimated.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct BlurEstimate {
+    /// The blur used, px (a Gaussian's sigma).
+    pub sigma_px: f64,
+    /// Whether it was estimated (false: the option's value).
+    pub estimated: bool,
+    /// Observation pairs the estimate used (the most any two neighbouring blurs both aligned).
+    pub pairs: usize,
+    /// Each blur tried, px, with its score: the pairs' mean correlation under it less that
+    /// under the first, summed from blur to blur over the pairs both align.
+    pub candidates: Vec<(f64, f64)>,
+}
+
+/// Blurs tried by [`estimate_image_blur`], px: a factor sqrt 2 apart, from a sharp sensor
+/// (0.25) to a soft lens (2.8).
+const BLUR_CANDIDATES_PX: [f64; 8] = [0.25, 0.35, 0.5, 0.7, 1.0, 1.4, 2.0, 2.8];
+/// Scale ratio between an observation and its reference from which a pair tells blurs apart
+/// (at 1.25 the matching blur is 0.75 of the image's).
+const BLUR_MIN_SCALE_RATIO: f32 = 1.25;
+/// Pairs the estimate uses at most (spread evenly over the tracks), and needs at least.
+const BLUR_MAX_PAIRS: usize = 400;
+const BLUR_MIN_PAIRS: usize = 30;
 
 /// Rounds of conflict splitting before conflicting tracks are dropped.
 pub const MAX_SPLIT_ROUNDS: usize = 4;
@@ -249,19 +276,31 @@ pub fn build_tracks(
     result
 }
 
-/// Refines the positions of every track (see [`refine`]): `keypoints[i]` are image i's
-/// keypoints, `images[i]` the image. Returns, per track, the kept observations with their
-/// refined positions (the SIFT position where the alignment could not improve it), with the
-/// number of observations dropped and the number kept unimproved.
-pub fn refine_tracks(
-    tracks: &[Vec<(u32, u32)>],
+/// The rotations to try between an observation's keypoint angles and its reference's
+/// (within 5 deg counts as one).
+fn candidate_rotations(angles: &[f32], ref_angles: &[f32]) -> Vec<f32> {
+    let mut rotations: Vec<f32> = Vec::new();
+    for a in angles {
+        for b in ref_angles {
+            let d = (a - b).rem_euclid(360.0);
+            if !rotations
+                .iter()
+                .any(|r| ((r - d + 180.0).rem_euclid(360.0) - 180.0).abs() < 5.0)
+            {
+                rotations.push(d);
+            }
+        }
+    }
+    rotations
+}
+
+/// The orientations of all keypoints at each position, per image (SIFT gives a position one
+/// keypoint per dominant orientation).
+fn keypoint_orientations(
     keypoints: &[Vec<crate::features::Keypoint>],
-    images: &[refine::Image],
-    options: &TrackOptions,
-) -> RefinedTracks {
+) -> Vec<std::collections::HashMap<(u32, u32), Vec<f32>>> {
     use rayon::prelude::*;
-    // The orientations of all keypoints at each position, per image.
-    let orientations: Vec<std::collections::HashMap<(u32, u32), Vec<f32>>> = keypoints
+    keypoints
         .par_iter()
         .map(|kps| {
             let mut m: std::collections::HashMap<(u32, u32), Vec<f32>> =
@@ -273,14 +312,183 @@ pub fn refine_tracks(
             }
             m
         })
-        .collect();
-    let angles = |o: &(u32, u32)| {
-        let k = &keypoints[o.0 as usize][o.1 as usize];
-        orientations[o.0 as usize]
-            .get(&(k.x.to_bits(), k.y.to_bits()))
-            .cloned()
-            .unwrap_or_else(|| vec![k.angle])
+        .collect()
+}
+
+/// The orientations of observation `o`'s keypoint position ([`keypoint_orientations`]).
+fn angles_of(
+    orientations: &[std::collections::HashMap<(u32, u32), Vec<f32>>],
+    keypoints: &[Vec<crate::features::Keypoint>],
+    o: &(u32, u32),
+) -> Vec<f32> {
+    let k = &keypoints[o.0 as usize][o.1 as usize];
+    orientations[o.0 as usize]
+        .get(&(k.x.to_bits(), k.y.to_bits()))
+        .cloned()
+        .unwrap_or_else(|| vec![k.angle])
+}
+
+/// A track's reference: its finest-scale observation; ties go to the lowest image.
+fn reference_of<'a>(
+    track: &'a [(u32, u32)],
+    keypoints: &[Vec<crate::features::Keypoint>],
+) -> Option<&'a (u32, u32)> {
+    let kp = |o: &(u32, u32)| &keypoints[o.0 as usize][o.1 as usize];
+    track
+        .iter()
+        .min_by(|a, b| kp(a).size.total_cmp(&kp(b).size).then(a.0.cmp(&b.0)))
+}
+
+/// Estimates the images' blur (px, a Gaussian's sigma) from the tracks: two views of a patch
+/// at scales s apart differ, once warped, by a blur of sigma sqrt(s^2 - 1) besides the
+/// motion, and the alignment removes that only with the right sigma ([`refine`]). Under a
+/// wrong one the warped patches still differ (too sharp or too soft), so the sigma under
+/// which they correlate best is the images' own. Each track gives at most one pair (its
+/// reference and the observation seen largest against it, at a scale ratio of at least
+/// 1.25), at most 400 spread over the tracks; each blur of [`BLUR_CANDIDATES_PX`] aligns all
+/// of them, each is scored against the next by the mean change of correlation over the pairs
+/// both align, and the best blur is refined by a parabola through its neighbours' scores (in
+/// log sigma). Where fewer than 30 pairs qualify (a sequence without depth changes needs no
+/// matching), the option's value is kept. Deterministic: the pairs and their order do not
+/// depend on the threads.
+pub fn estimate_image_blur(
+    tracks: &[Vec<(u32, u32)>],
+    keypoints: &[Vec<crate::features::Keypoint>],
+    images: &[refine::Image],
+    options: &RefineOptions,
+) -> BlurEstimate {
+    use rayon::prelude::*;
+    let fallback = BlurEstimate {
+        sigma_px: options.image_blur_px,
+        estimated: false,
+        pairs: 0,
+        candidates: Vec::new(),
     };
+    if !options.enabled || !options.estimate_image_blur || images.is_empty() {
+        return fallback;
+    }
+    let kp = |o: &(u32, u32)| &keypoints[o.0 as usize][o.1 as usize];
+    let candidates: Vec<((u32, u32), (u32, u32))> = tracks
+        .iter()
+        .filter_map(|t| {
+            let r = reference_of(t, keypoints)?;
+            let o = t
+                .iter()
+                .filter(|o| *o != r)
+                .max_by(|a, b| kp(a).size.total_cmp(&kp(b).size).then(b.0.cmp(&a.0)))?;
+            (kp(o).size >= BLUR_MIN_SCALE_RATIO * kp(r).size).then_some((*r, *o))
+        })
+        .collect();
+    if candidates.len() < BLUR_MIN_PAIRS {
+        return BlurEstimate {
+            pairs: candidates.len(),
+            ..fallback
+        };
+    }
+    let stride = candidates.len().div_ceil(BLUR_MAX_PAIRS);
+    let pairs: Vec<_> = candidates.iter().step_by(stride).collect();
+    let orientations = keypoint_orientations(keypoints);
+    let angles = |o: &(u32, u32)| angles_of(&orientations, keypoints, o);
+    // Every converged alignment reports its correlation (none is called a mismatch here).
+    let probe = RefineOptions {
+        min_ncc: -1.0,
+        ..options.clone()
+    };
+    let ncc: Vec<Vec<Option<f64>>> = pairs
+        .par_iter()
+        .map(|(r, o)| {
+            let rotations = candidate_rotations(&angles(o), &angles(r));
+            BLUR_CANDIDATES_PX
+                .iter()
+                .map(|&sigma| {
+                    let o_sigma = RefineOptions {
+                        image_blur_px: sigma,
+                        ..probe.clone()
+                    };
+                    match refine::align_any(
+                        &images[r.0 as usize],
+                        kp(r),
+                        &images[o.0 as usize],
+                        kp(o),
+                        &rotations,
+                        &o_sigma,
+                    ) {
+                        refine::Alignment::Refined { matched_ncc, .. } => Some(matched_ncc),
+                        _ => None,
+                    }
+                })
+                .collect()
+        })
+        .collect();
+    // Each blur against the next on the pairs both align: a pair that only one of them aligns
+    // says nothing of which makes the views alike (a strong blur flattens fine texture until
+    // its alignment stops converging), so the scores are the running sums of those mean
+    // differences, up to the first step with fewer than BLUR_MIN_PAIRS pairs in common.
+    let mut scores = vec![0.0f64];
+    let mut pairs_used = 0;
+    for c in 1..BLUR_CANDIDATES_PX.len() {
+        let both: Vec<f64> = ncc
+            .iter()
+            .filter_map(|row| Some(row[c]? - row[c - 1]?))
+            .collect();
+        if both.len() < BLUR_MIN_PAIRS {
+            break;
+        }
+        pairs_used = pairs_used.max(both.len());
+        let last = scores[c - 1];
+        scores.push(last + both.iter().sum::<f64>() / both.len() as f64);
+    }
+    if scores.len() < 2 {
+        return BlurEstimate {
+            pairs: pairs_used,
+            ..fallback
+        };
+    }
+    let best = scores
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .map_or(0, |(i, _)| i);
+    let log = |i: usize| BLUR_CANDIDATES_PX[i].ln();
+    let sigma = if best == 0 || best + 1 == scores.len() {
+        BLUR_CANDIDATES_PX[best]
+    } else {
+        // The vertex of the parabola through the three scores, on a uniform grid in log sigma.
+        let (a, b, c) = (scores[best - 1], scores[best], scores[best + 1]);
+        let curvature = a - 2.0 * b + c;
+        let offset = if curvature < 0.0 {
+            0.5 * (a - c) / curvature
+        } else {
+            0.0
+        };
+        (log(best) + offset.clamp(-0.5, 0.5) * (log(best + 1) - log(best))).exp()
+    };
+    BlurEstimate {
+        sigma_px: sigma,
+        estimated: true,
+        pairs: pairs_used,
+        candidates: BLUR_CANDIDATES_PX.iter().copied().zip(scores).collect(),
+    }
+}
+
+/// Refines the positions of every track (see [`refine`]): `keypoints[i]` are image i's
+/// keypoints, `images[i]` the image. Returns, per track, the kept observations with their
+/// refined positions (the SIFT position where the alignment could not improve it), with the
+/// number of observations dropped and the number kept unimproved.
+pub fn refine_tracks(
+    tracks: &[Vec<(u32, u32)>],
+    keypoints: &[Vec<crate::features::Keypoint>],
+    images: &[refine::Image],
+    options: &TrackOptions,
+) -> RefinedTracks {
+    use rayon::prelude::*;
+    let image_blur = estimate_image_blur(tracks, keypoints, images, &options.refine);
+    let refine_options = RefineOptions {
+        image_blur_px: image_blur.sigma_px,
+        ..options.refine.clone()
+    };
+    let orientations = keypoint_orientations(keypoints);
+    let angles = |o: &(u32, u32)| angles_of(&orientations, keypoints, o);
     let unimproved = std::sync::atomic::AtomicUsize::new(0);
     let obs = |o: &(u32, u32), x: [f64; 2]| TrackObs {
         image: o.0 as usize,
@@ -295,50 +503,36 @@ pub fn refine_tracks(
             if !options.refine.enabled {
                 return t.iter().map(|o| obs(o, position(o))).collect();
             }
-            // The finest-scale observation is the reference; ties go to the lowest image.
-            let Some(r) = t
-                .iter()
-                .min_by(|a, b| kp(a).size.total_cmp(&kp(b).size).then(a.0.cmp(&b.0)))
-            else {
+            let Some(r) = reference_of(t, keypoints) else {
                 return Vec::new();
             };
             let reference = kp(r);
             let ref_angles = angles(r);
-            let mut out: Track =
-                t.iter()
-                    .filter_map(|o| {
-                        if o == r {
-                            return Some(obs(o, position(o)));
+            let mut out: Track = t
+                .iter()
+                .filter_map(|o| {
+                    if o == r {
+                        return Some(obs(o, position(o)));
+                    }
+                    let rotations = candidate_rotations(&angles(o), &ref_angles);
+                    match refine::align_any(
+                        &images[r.0 as usize],
+                        reference,
+                        &images[o.0 as usize],
+                        kp(o),
+                        &rotations,
+                        &refine_options,
+                    ) {
+                        refine::Alignment::Refined { position, .. } => Some(obs(o, position)),
+                        refine::Alignment::Unimproved if options.refine.keep_unimproved => {
+                            unimproved.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                            Some(obs(o, position(o)))
                         }
-                        let mut rotations: Vec<f32> = Vec::new();
-                        for a in angles(o) {
-                            for b in &ref_angles {
-                                let d = (a - b).rem_euclid(360.0);
-                                if !rotations.iter().any(|r| {
-                                    ((r - d + 180.0).rem_euclid(360.0) - 180.0).abs() < 5.0
-                                }) {
-                                    rotations.push(d);
-                                }
-                            }
-                        }
-                        match refine::align_any(
-                            &images[r.0 as usize],
-                            reference,
-                            &images[o.0 as usize],
-                            kp(o),
-                            &rotations,
-                            &options.refine,
-                        ) {
-                            refine::Alignment::Refined(p) => Some(obs(o, p)),
-                            refine::Alignment::Unimproved if options.refine.keep_unimproved => {
-                                unimproved.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                                Some(obs(o, position(o)))
-                            }
-                            refine::Alignment::Unimproved => None,
-                            refine::Alignment::Mismatch => None,
-                        }
-                    })
-                    .collect();
+                        refine::Alignment::Unimproved => None,
+                        refine::Alignment::Mismatch => None,
+                    }
+                })
+                .collect();
             if out.len() < options.min_length.max(2) {
                 out.clear();
             }
@@ -351,6 +545,7 @@ pub fn refine_tracks(
         tracks: refined.into_iter().filter(|t| !t.is_empty()).collect(),
         dropped: total - kept,
         unimproved: unimproved.into_inner(),
+        image_blur,
     }
 }
 
@@ -364,6 +559,7 @@ pub struct SequenceTracks {
     /// [`refine_tracks`]'s counts.
     pub refine_dropped: usize,
     pub refine_unimproved: usize,
+    pub image_blur: BlurEstimate,
     /// Observations [`epipolar_filter`] removed.
     pub epipolar_removed: usize,
 }
@@ -388,6 +584,7 @@ pub fn track_sequence(
         mut tracks,
         dropped: refine_dropped,
         unimproved: refine_unimproved,
+        image_blur,
     } = refine_tracks(&set.tracks, keypoints, images, options);
     let epipolar_removed = epipolar_filter(&mut tracks, fundamental, options);
     SequenceTracks {
@@ -397,6 +594,7 @@ pub fn track_sequence(
         dropped: set.dropped,
         refine_dropped,
         refine_unimproved,
+        image_blur,
         epipolar_removed,
     }
 }
@@ -460,6 +658,70 @@ pub fn epipolar_filter(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Two views of sharp-edged discs, the second at 1.5 times the first's scale, rendered
+    /// with 0.4 px and with 1.0 px of optical blur (with the pixel's own box, about 0.49 and
+    /// 1.04 px): the estimate finds each within 30 %, and falls back to the option's value
+    /// where the views share their scale or the estimate is off.
+    #[test]
+    fn the_images_blur_is_estimated_from_views_at_different_scales() {
+        use refine::test_scene::{discs, keypoint as kp};
+        let (size, centre, scale) = (200usize, 100.0, 1.5);
+        let grid: Vec<(f64, f64)> = (0..8)
+            .flat_map(|gy| {
+                (0..8).map(move |gx| {
+                    (
+                        62.0 + 11.0 * gx as f64 + 0.31 * gy as f64,
+                        62.0 + 11.0 * gy as f64 + 0.23 * gx as f64,
+                    )
+                })
+            })
+            .collect();
+        let estimate = |blur: f64, scale: f64, options: &RefineOptions| {
+            let images = vec![
+                refine::Image::from_gray(size, size, &discs(size, centre, 1.0, blur)),
+                refine::Image::from_gray(size, size, &discs(size, centre, scale, blur)),
+            ];
+            let keypoints = vec![
+                grid.iter().map(|&(x, y)| kp(x, y, 4.0)).collect::<Vec<_>>(),
+                grid.iter()
+                    .map(|&(x, y)| {
+                        kp(
+                            centre + scale * (x - centre) + 0.1,
+                            centre + scale * (y - centre) - 0.1,
+                            4.0 * scale,
+                        )
+                    })
+                    .collect(),
+            ];
+            let tracks: Vec<Vec<(u32, u32)>> = (0..grid.len() as u32)
+                .map(|k| vec![(0, k), (1, k)])
+                .collect();
+            estimate_image_blur(&tracks, &keypoints, &images, options)
+        };
+        let o = RefineOptions {
+            estimate_image_blur: true,
+            image_blur_px: refine::IMAGE_BLUR_PX,
+            ..RefineOptions::default()
+        };
+        for (blur, truth) in [(0.4, 0.49), (1.0, 1.04)] {
+            let e = estimate(blur, scale, &o);
+            assert!(e.estimated && e.pairs >= BLUR_MIN_PAIRS, "{e:?}");
+            assert!((e.sigma_px / truth - 1.0).abs() < 0.3, "blur {blur}: {e:?}");
+        }
+        let same = estimate(1.0, 1.0, &o);
+        assert!(
+            !same.estimated && same.sigma_px == o.image_blur_px && same.pairs == 0,
+            "{same:?}"
+        );
+        let off = RefineOptions {
+            estimate_image_blur: false,
+            image_blur_px: 0.7,
+            ..o.clone()
+        };
+        let fixed = estimate(1.0, scale, &off);
+        assert!(!fixed.estimated && fixed.sigma_px == 0.7, "{fixed:?}");
+    }
 
     fn m(a: u32, fa: u32, b: u32, fb: u32) -> Match {
         Match { a, fa, b, fb }

@@ -14,6 +14,20 @@
 //! move beyond `max_shift_px`) is dropped too by default; with `keep_unimproved` it keeps its
 //! SIFT position for the later geometric checks to judge (README, "Sequences from other labs",
 //! for why the default drops them).
+//!
+//! Matched resolution. Two views of a patch at scales s apart do not differ by the warp
+//! alone: the view that sees it larger resolves detail the other averages away. With images
+//! of blur sigma (a Gaussian's, px), the warped target carries sigma / s of blur in the
+//! reference's pixels against the reference's sigma, and where the patch has sharp edges
+//! (print, object contours) the alignment fits that difference with the warp and moves the
+//! centre. So the sharper view is blurred first, by sigma sqrt(s^2 - 1) in its own pixels
+//! (variances add; the warp scales them by s^2), s from the SIFT sizes: both then carry the
+//! same blur. On a rendered plane with the lab scene's texture, seen at 1.4 times the
+//! reference's scale (SIFT's keypoints, 4 x 4 rays a pixel), the error per axis goes from
+//! 0.146 to 0.110 px with 0.4 px of optical blur (sigma about 0.5 px with the pixel's box),
+//! and with 1.0 px of blur from 0.237 to 0.068 px, but only with sigma right: 0.184 px with
+//! 0.5 px assumed, 0.113 with 1.4. So sigma is estimated from the tracks
+//! ([`crate::tracks::estimate_image_blur`]).
 
 use nalgebra::{SMatrix, SVector};
 use serde::{Deserialize, Serialize};
@@ -24,6 +38,13 @@ use crate::features::Keypoint;
 const CONVERGED_PX: f64 = 1e-2;
 /// A translation update below this after the last iteration counts as converged too, px.
 const STALLED_PX: f64 = 5e-2;
+/// A typical image's blur, px: the pixel's own box (sigma 1/sqrt 12 = 0.29) and a lens near
+/// its best focus; SIFT makes the same assumption of its input (Lowe 2004, 0.5).
+pub const IMAGE_BLUR_PX: f64 = 0.5;
+/// Beyond this an assumed blur is not a focused camera's.
+pub const MAX_IMAGE_BLUR_PX: f64 = 3.0;
+/// A matching blur below this is not applied (its kernel would be a delta), px.
+const MIN_MATCHING_BLUR_PX: f64 = 0.05;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -40,6 +61,15 @@ pub struct RefineOptions {
     /// Keep an observation the alignment cannot improve at its SIFT position (instead of
     /// dropping it).
     pub keep_unimproved: bool,
+    /// The blur every image is taken to have, px (a Gaussian's sigma): the sharper of the two
+    /// patches is blurred to the other's resolution before they are aligned (module docs). 0
+    /// (the default: measured, not adopted, README "Benchmarks") aligns the images as they
+    /// are. Used as it is where `estimate_image_blur` is false or too few observations see
+    /// their reference at a different scale.
+    pub image_blur_px: f64,
+    /// Estimate the images' blur from the tracks before refining (the blur under which
+    /// patches seen at different scales correlate best; [`crate::tracks::estimate_image_blur`]).
+    pub estimate_image_blur: bool,
 }
 
 impl Default for RefineOptions {
@@ -53,6 +83,8 @@ impl Default for RefineOptions {
             min_ncc: 0.85,
             max_shift_px: 6.0,
             keep_unimproved: false,
+            image_blur_px: 0.0,
+            estimate_image_blur: false,
         }
     }
 }
@@ -79,6 +111,11 @@ impl RefineOptions {
         if !(self.max_shift_px > 0.0) {
             return Err("tracks.refine.max_shift_px must be positive".into());
         }
+        if !(0.0..=MAX_IMAGE_BLUR_PX).contains(&self.image_blur_px) {
+            return Err(format!(
+                "tracks.refine.image_blur_px must lie in [0, {MAX_IMAGE_BLUR_PX}] (px; 0: off)"
+            ));
+        }
         Ok(())
     }
 }
@@ -103,6 +140,78 @@ impl Image {
             }
         }
         Image { width, height, px }
+    }
+
+    /// The window of `radius` px about `centre`, its values blurred by a Gaussian of `sigma`
+    /// px ([`gaussian_kernel`], separable, the image's own pixels read beyond the window's
+    /// edge so that only the image's border is clamped) and its gradients recomputed, with
+    /// the window's origin in this image's pixels.
+    fn blurred_window(
+        &self,
+        centre: (f64, f64),
+        radius: f64,
+        sigma: f64,
+    ) -> (Image, (usize, usize)) {
+        let clamp = |v: f64, hi: usize| (v.max(0.0) as usize).min(hi);
+        let (x0, y0) = (
+            clamp((centre.0 - radius).floor(), self.width),
+            clamp((centre.1 - radius).floor(), self.height),
+        );
+        let (x1, y1) = (
+            clamp((centre.0 + radius).ceil() + 2.0, self.width),
+            clamp((centre.1 + radius).ceil() + 2.0, self.height),
+        );
+        let (w, h) = (x1.saturating_sub(x0), y1.saturating_sub(y0));
+        let kernel: Vec<f32> = gaussian_kernel(sigma).iter().map(|&k| k as f32).collect();
+        let kr = kernel.len() / 2;
+        // The source with the kernel's reach on every side, clamped at the image's border.
+        let (sw, sh) = (w + 2 * kr, h + 2 * kr);
+        let mut source = vec![0.0f32; sw * sh];
+        for r in 0..sh {
+            let y = (y0 as i64 + r as i64 - kr as i64).clamp(0, self.height as i64 - 1) as usize;
+            let row = &self.px[y * self.width..(y + 1) * self.width];
+            for (c, v) in source[r * sw..(r + 1) * sw].iter_mut().enumerate() {
+                let x = (x0 as i64 + c as i64 - kr as i64).clamp(0, self.width as i64 - 1);
+                *v = row[x as usize][0];
+            }
+        }
+        // Rows first over the window's height plus the kernel's reach, then columns.
+        let mut horizontal = vec![0.0f32; sh * w];
+        for r in 0..sh {
+            let src = &source[r * sw..(r + 1) * sw];
+            for (c, out) in horizontal[r * w..(r + 1) * w].iter_mut().enumerate() {
+                *out = kernel
+                    .iter()
+                    .zip(&src[c..c + kernel.len()])
+                    .map(|(k, v)| k * v)
+                    .sum();
+            }
+        }
+        let mut px = vec![[0.0f32; 3]; w * h];
+        for r in 0..h {
+            for c in 0..w {
+                px[r * w + c][0] = kernel
+                    .iter()
+                    .enumerate()
+                    .map(|(j, k)| k * horizontal[(r + j) * w + c])
+                    .sum();
+            }
+        }
+        for y in 1..h.saturating_sub(1) {
+            for x in 1..w.saturating_sub(1) {
+                let k = y * w + x;
+                px[k][1] = 0.5 * (px[k + 1][0] - px[k - 1][0]);
+                px[k][2] = 0.5 * (px[k + w][0] - px[k - w][0]);
+            }
+        }
+        (
+            Image {
+                width: w,
+                height: h,
+                px,
+            },
+            (x0, y0),
+        )
     }
 
     /// Whether [`Self::sample`] is defined at (x, y).
@@ -160,6 +269,50 @@ impl Image {
     }
 }
 
+/// A normalised sampled Gaussian whose variance is sigma^2 (its width chosen by bisection):
+/// sampled at whole pixels with the nominal width, a Gaussian of sigma below about 0.7 px has
+/// a smaller variance than sigma^2 (0.21 px^2 at sigma 0.5), and below 0.4 px it is all but a
+/// delta, while the blur to match is set by its variance (variances add).
+fn gaussian_kernel(sigma: f64) -> Vec<f64> {
+    let sampled = |width: f64| -> Vec<f64> {
+        let radius = (3.0 * width).ceil().max(1.0) as i64;
+        let k: Vec<f64> = (-radius..=radius)
+            .map(|i| (-((i * i) as f64) / (2.0 * width * width)).exp())
+            .collect();
+        let sum: f64 = k.iter().sum();
+        k.iter().map(|v| v / sum).collect()
+    };
+    let variance = |k: &[f64]| {
+        let r = (k.len() / 2) as f64;
+        k.iter()
+            .enumerate()
+            .map(|(i, v)| v * (i as f64 - r).powi(2))
+            .sum::<f64>()
+    };
+    // From 0.7 px on, the sampled Gaussian's variance is sigma^2 within 0.5 % (0.2 % at 0.7 px).
+    if sigma >= 0.7 {
+        return sampled(sigma);
+    }
+    let target = sigma * sigma;
+    let (mut lo, mut hi) = (1e-3, 1.0);
+    for _ in 0..30 {
+        let mid = 0.5 * (lo + hi);
+        if variance(&sampled(mid)) < target {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    sampled(0.5 * (lo + hi))
+}
+
+/// Half size of the reference patch, px.
+fn patch_half(reference: &Keypoint, o: &RefineOptions) -> i32 {
+    (reference.size as f64 * o.patch_scale)
+        .clamp(o.min_half_px, o.max_half_px)
+        .round() as i32
+}
+
 /// The initial affine map from reference patch offsets to target offsets: the scale ratio and
 /// the rotation `rotation_deg` (OpenCV's keypoint angle is the orientation in image
 /// coordinates, y down, in degrees, so the difference of two is the rotation between them).
@@ -169,19 +322,24 @@ fn initial_affine(reference: &Keypoint, target: &Keypoint, rotation_deg: f32) ->
     [s * d.cos(), -s * d.sin(), s * d.sin(), s * d.cos()]
 }
 
-/// Aligns with each candidate rotation (SIFT gives a point one keypoint per dominant
-/// orientation, and which of them correspond is not known) and keeps the best correlation.
 /// What the alignment of one observation gave.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Alignment {
-    /// The refined position.
-    Refined([f64; 2]),
+    /// The refined position, and the aligned patches' correlation as the images are and at
+    /// matched resolution (the same where no blur was needed).
+    Refined {
+        position: [f64; 2],
+        ncc: f64,
+        matched_ncc: f64,
+    },
     /// The alignment could not improve the SIFT position (kept as it is).
     Unimproved,
     /// The aligned patch does not look like the reference (a wrong match).
     Mismatch,
 }
 
+/// Aligns with each candidate rotation (SIFT gives a point one keypoint per dominant
+/// orientation, and which of them correspond is not known) and keeps the best correlation.
 pub fn align_any(
     ref_img: &Image,
     reference: &Keypoint,
@@ -190,24 +348,87 @@ pub fn align_any(
     rotations_deg: &[f32],
     o: &RefineOptions,
 ) -> Alignment {
-    let mut best: Option<([f64; 2], f64)> = None;
+    // Matched resolution: the view that sees the patch larger (scale ratio s from the SIFT
+    // sizes, as the start of A) resolves detail the other cannot; blurred by
+    // image_blur_px * sqrt(s^2 - 1) in its own pixels, it has the other's blur once warped
+    // (Gaussian variances add; the warp scales them by s^2), so the two patches differ by the
+    // motion alone. Unmatched, a patch's sharp edges are sampled at different resolutions,
+    // which on a rendered plane seen at 1.4 times the reference's scale leaves 0.15 px of
+    // error per axis where 0.08 px remain matched.
+    let s = (target.size / reference.size.max(1e-3)) as f64;
+    let blur = |ratio: f64| o.image_blur_px * (ratio * ratio - 1.0).max(0.0).sqrt();
+    let (sigma_target, sigma_reference) = (blur(s), blur(1.0 / s.max(1e-3)));
+    let half = patch_half(reference, o) as f64;
+    let window = |img: &Image, kp: &Keypoint, radius: f64, sigma: f64| {
+        (sigma >= MIN_MATCHING_BLUR_PX)
+            .then(|| img.blurred_window((kp.x as f64, kp.y as f64), radius, sigma))
+    };
+    let moved = |kp: &Keypoint, origin: (usize, usize)| Keypoint {
+        x: kp.x - origin.0 as f32,
+        y: kp.y - origin.1 as f32,
+        ..*kp
+    };
+    // The reference patch and, for the target, its warped image (at most s sqrt 2 times the
+    // half size with a rotation) anywhere within max_shift_px of the start.
+    let ref_window = window(ref_img, reference, half + 2.0, sigma_reference);
+    let tgt_window = window(
+        tgt_img,
+        target,
+        half * s.max(1.0) * std::f64::consts::SQRT_2 + o.max_shift_px + 2.0,
+        sigma_target,
+    );
+    let (ref_view, ref_origin) = match &ref_window {
+        Some((img, origin)) => (img, *origin),
+        None => (ref_img, (0, 0)),
+    };
+    let (tgt_view, tgt_origin) = match &tgt_window {
+        Some((img, origin)) => (img, *origin),
+        None => (tgt_img, (0, 0)),
+    };
+    let (moved_reference, moved_target) = (moved(reference, ref_origin), moved(target, tgt_origin));
+    let blurred = ref_window.is_some() || tgt_window.is_some();
+    // (position, correlation as the images are, correlation at matched resolution)
+    let mut best: Option<([f64; 2], f64, f64)> = None;
     let mut unimproved = false;
     for &r in rotations_deg {
-        match align_with(ref_img, reference, tgt_img, target, r, o) {
-            Some((p, ncc)) if ncc >= o.min_ncc => {
-                if best.is_none_or(|b| ncc > b.1) {
-                    best = Some((p, ncc));
-                }
-                if ncc > 0.97 {
-                    break;
+        let Some((map, matched_ncc)) =
+            align_with(ref_view, &moved_reference, tgt_view, &moved_target, r, o)
+        else {
+            unimproved = true;
+            continue;
+        };
+        let (dx, dy) = (tgt_origin.0 as f64, tgt_origin.1 as f64);
+        let map = [map[0] + dx, map[1] + dy, map[2], map[3], map[4], map[5]];
+        // Whether the observation is the reference's point is judged on the images as they
+        // are: the matching blur makes every pair of patches more alike, wrong ones too.
+        let ncc = if blurred {
+            let half = patch_half(reference, o);
+            let centre = (reference.x as f64, reference.y as f64);
+            match correlation(ref_img, centre, tgt_img, map, half) {
+                Some(ncc) => ncc,
+                None => {
+                    unimproved = true;
+                    continue;
                 }
             }
-            Some(_) => {}
-            None => unimproved = true,
+        } else {
+            matched_ncc
+        };
+        if ncc >= o.min_ncc {
+            if best.is_none_or(|b| ncc > b.1) {
+                best = Some(([map[0], map[1]], ncc, matched_ncc));
+            }
+            if ncc > 0.97 {
+                break;
+            }
         }
     }
     match best {
-        Some((p, _)) => Alignment::Refined(p),
+        Some((position, ncc, matched_ncc)) => Alignment::Refined {
+            position,
+            ncc,
+            matched_ncc,
+        },
         None if unimproved => Alignment::Unimproved,
         None => Alignment::Mismatch,
     }
@@ -225,7 +446,7 @@ crate::util::simd::wide_kernel!(
         target: &Keypoint,
         rotation_deg: f32,
         o: &RefineOptions,
-    ) -> Option<([f64; 2], f64)> = align_with_body
+    ) -> Option<([f64; 6], f64)> = align_with_body
 );
 
 #[inline(always)]
@@ -236,10 +457,8 @@ fn align_with_body(
     target: &Keypoint,
     rotation_deg: f32,
     o: &RefineOptions,
-) -> Option<([f64; 2], f64)> {
-    let half = (reference.size as f64 * o.patch_scale)
-        .clamp(o.min_half_px, o.max_half_px)
-        .round() as i32;
+) -> Option<([f64; 6], f64)> {
+    let half = patch_half(reference, o);
     let (rx, ry) = (reference.x as f64, reference.y as f64);
     let mut offsets = Vec::with_capacity(((2 * half + 1) * (2 * half + 1)) as usize);
     let mut template = Vec::with_capacity(offsets.capacity());
@@ -328,13 +547,38 @@ fn align_with_body(
     if !converged {
         return None;
     }
-    // Zero-mean normalised cross-correlation of the aligned patches.
-    let mut warped = Vec::with_capacity(offsets.len());
-    for &(ox, oy) in &offsets {
-        let (i, _, _) =
-            tgt_img.sample(p[0] + p[2] * ox + p[3] * oy, p[1] + p[4] * ox + p[5] * oy)?;
-        warped.push(i);
+    let map = [p[0], p[1], p[2], p[3], p[4], p[5]];
+    let ncc = correlation(ref_img, (rx, ry), tgt_img, map, half)?;
+    Some((map, ncc))
+}
+
+/// Zero-mean normalised cross-correlation of the reference's patch of half size `half` about
+/// `centre` with the target's under `map` (t, A: x' = t + A x); `None` where the warped patch
+/// leaves the image.
+fn correlation(
+    ref_img: &Image,
+    centre: (f64, f64),
+    tgt_img: &Image,
+    map: [f64; 6],
+    half: i32,
+) -> Option<f64> {
+    let mut template = Vec::with_capacity(((2 * half + 1) * (2 * half + 1)) as usize);
+    let mut warped = Vec::with_capacity(template.capacity());
+    for dy in -half..=half {
+        for dx in -half..=half {
+            let (ox, oy) = (dx as f64, dy as f64);
+            let (v, _, _) = ref_img.sample(centre.0 + ox, centre.1 + oy)?;
+            let (i, _, _) = tgt_img.sample(
+                map[0] + map[2] * ox + map[3] * oy,
+                map[1] + map[4] * ox + map[5] * oy,
+            )?;
+            template.push(v);
+            warped.push(i);
+        }
     }
+    let n = template.len() as f64;
+    let tmean = template.iter().sum::<f64>() / n;
+    let tvar = template.iter().map(|v| (v - tmean).powi(2)).sum::<f64>() / n;
     let wmean = warped.iter().sum::<f64>() / n;
     let cov: f64 = warped
         .iter()
@@ -343,8 +587,7 @@ fn align_with_body(
         .sum::<f64>()
         / n;
     let wvar = warped.iter().map(|w| (w - wmean).powi(2)).sum::<f64>() / n;
-    let ncc = cov / (wvar * tvar).sqrt().max(1e-12);
-    Some(([p[0], p[1]], ncc))
+    Some(cov / (wvar * tvar).sqrt().max(1e-12))
 }
 
 #[cfg(test)]
@@ -388,5 +631,156 @@ mod tests {
             "{p:?}"
         );
         assert!(ncc > 0.99, "{ncc}");
+    }
+    /// Sharp-edged discs seen at 1.5 times the reference's scale (rendered with 4 x 4 rays a
+    /// pixel and 0.4 px of optical blur, about the 0.5 px assumed): aligned at matched
+    /// resolution the positions are nearer the truth than aligned as the images are or under
+    /// twice the blur, and where both views share the scale the matching changes nothing.
+    #[test]
+    fn a_magnified_view_is_aligned_at_the_reference_resolution() {
+        use super::test_scene::{discs, hash, keypoint as kp};
+        let (size, centre) = (140usize, 70.0);
+        let scale = 1.5;
+        let (ref_img, tgt_img) = (
+            Image::from_gray(size, size, &discs(size, centre, 1.0, 0.4)),
+            Image::from_gray(size, size, &discs(size, centre, scale, 0.4)),
+        );
+        let rms = |image_blur_px: f64, target: &Image, scale: f64| {
+            let o = RefineOptions {
+                image_blur_px,
+                ..RefineOptions::default()
+            };
+            let (mut sum, mut n) = (0.0, 0usize);
+            for gy in 0..11 {
+                for gx in 0..11 {
+                    let (rx, ry) = (
+                        50.0 + 4.0 * gx as f64 + 0.37 * gy as f64,
+                        50.0 + 4.0 * gy as f64 + 0.29 * gx as f64,
+                    );
+                    let (tx, ty) = (
+                        centre + scale * (rx - centre),
+                        centre + scale * (ry - centre),
+                    );
+                    let start = kp(
+                        tx + 0.3 * hash(gx, gy, 5) - 0.15,
+                        ty + 0.3 * hash(gx, gy, 6) - 0.15,
+                        4.0 * scale,
+                    );
+                    if let Alignment::Refined { position: p, .. } =
+                        align_any(&ref_img, &kp(rx, ry, 4.0), target, &start, &[0.0], &o)
+                    {
+                        sum += (p[0] - tx).powi(2) + (p[1] - ty).powi(2);
+                        n += 1;
+                    }
+                }
+            }
+            assert!(n >= 100, "{n} of 121 aligned");
+            (sum / (2 * n) as f64).sqrt()
+        };
+        let (matched, unmatched) = (
+            rms(IMAGE_BLUR_PX, &tgt_img, scale),
+            rms(0.0, &tgt_img, scale),
+        );
+        let overblurred = rms(2.0 * IMAGE_BLUR_PX, &tgt_img, scale);
+        assert!(
+            matched < 0.8 * unmatched && matched < 0.05 && overblurred > matched,
+            "matched {matched:.4} px, unmatched {unmatched:.4} px, over-blurred {overblurred:.4} px"
+        );
+        let same = Image::from_gray(size, size, &discs(size, centre, 1.0, 0.4));
+        assert_eq!(rms(IMAGE_BLUR_PX, &same, 1.0), rms(0.0, &same, 1.0));
+    }
+}
+
+/// Rendered test images shared by the refinement's and the blur estimate's tests.
+#[cfg(test)]
+pub(crate) mod test_scene {
+    /// An upright keypoint at (x, y) of SIFT size `size`.
+    pub fn keypoint(x: f64, y: f64, size: f64) -> crate::features::Keypoint {
+        crate::features::Keypoint {
+            x: x as f32,
+            y: y as f32,
+            size: size as f32,
+            angle: 0.0,
+            response: 1.0,
+        }
+    }
+
+    /// A hash of (i, j, k) in [0, 1).
+    pub fn hash(i: i64, j: i64, k: u64) -> f64 {
+        let mut h = (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            ^ (j as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F)
+            ^ k.wrapping_mul(0x1656_67B1_9E37_79F9);
+        h ^= h >> 31;
+        h = h.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        h ^= h >> 29;
+        (h >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    /// Sharp-edged discs of radius 0.7 to 2.2 units, dark or bright, one per 4-unit cell (and
+    /// its neighbours' reaching in), on grey.
+    fn texture(u: f64, v: f64) -> f64 {
+        let (ci, cj) = ((u / 4.0).floor() as i64, (v / 4.0).floor() as i64);
+        let mut value = 0.5;
+        for i in ci - 1..=ci + 1 {
+            for j in cj - 1..=cj + 1 {
+                let (cx, cy) = (
+                    4.0 * (i as f64 + hash(i, j, 1)),
+                    4.0 * (j as f64 + hash(i, j, 2)),
+                );
+                let r = 0.7 + 1.5 * hash(i, j, 3);
+                if (u - cx).powi(2) + (v - cy).powi(2) < r * r {
+                    value = if hash(i, j, 4) < 0.5 { 0.15 } else { 0.85 };
+                }
+            }
+        }
+        value
+    }
+
+    /// The texture (one unit a pixel at scale 1) magnified by `scale` about `centre`, `size`
+    /// px square, 4 x 4 rays a pixel, then a Gaussian optical blur of `blur` px; 8-bit.
+    pub fn discs(size: usize, centre: f64, scale: f64, blur: f64) -> Vec<u8> {
+        let (w, h) = (size, size);
+        let mut img = vec![0.0f64; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let mut acc = 0.0;
+                for sy in 0..4 {
+                    for sx in 0..4 {
+                        let px = x as f64 + (sx as f64 + 0.5) / 4.0 - 0.5;
+                        let py = y as f64 + (sy as f64 + 0.5) / 4.0 - 0.5;
+                        acc += texture(
+                            (px - centre) / scale + centre,
+                            (py - centre) / scale + centre,
+                        );
+                    }
+                }
+                img[y * w + x] = acc / 16.0;
+            }
+        }
+        let r = (4.0 * blur).ceil() as i64;
+        let kernel: Vec<f64> = (-r..=r)
+            .map(|i| (-((i * i) as f64) / (2.0 * blur * blur)).exp())
+            .collect();
+        let ksum: f64 = kernel.iter().sum();
+        for pass in 0..2 {
+            let mut out = vec![0.0; w * h];
+            for y in 0..h {
+                for x in 0..w {
+                    let mut acc = 0.0;
+                    for (j, k) in kernel.iter().enumerate() {
+                        let d = j as i64 - r;
+                        let (xx, yy) = if pass == 0 {
+                            ((x as i64 + d).clamp(0, w as i64 - 1) as usize, y)
+                        } else {
+                            (x, (y as i64 + d).clamp(0, h as i64 - 1) as usize)
+                        };
+                        acc += k * img[yy * w + xx];
+                    }
+                    out[y * w + x] = acc / ksum;
+                }
+            }
+            img = out;
+        }
+        img.iter().map(|v| (255.0 * v).round() as u8).collect()
     }
 }

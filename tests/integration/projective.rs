@@ -61,6 +61,7 @@ fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
     let mut gt = Vec::new();
     let mut rec = Vec::new();
     let (mut gt_sq, mut nobs) = (0.0, 0usize);
+    let (mut unexplained, mut kept) = (0usize, Vec::new());
     for (t, s) in &points {
         let obs: Vec<(usize, Point2<f64>)> = tracks[*t]
             .iter()
@@ -87,14 +88,30 @@ fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
             continue;
         };
         let x = Point3::from(x.xyz() / x.w);
-        for (i, p) in &obs {
-            let q = truth.camera.project(&(cam_from_base[*i] * x)).unwrap();
+        // A track whose observations no true point explains (one of them is a wrong match)
+        // triangulates behind a camera; such tracks must stay rare, and are left out.
+        let projected: Option<Vec<Point2<f64>>> = obs
+            .iter()
+            .map(|(i, _)| truth.camera.project(&(cam_from_base[*i] * x)))
+            .collect();
+        let Some(projected) = projected else {
+            unexplained += 1;
+            continue;
+        };
+        for ((_, p), q) in obs.iter().zip(&projected) {
             gt_sq += (q - p).norm_squared();
             nobs += 1;
         }
         gt.push(x);
         rec.push(*s);
+        kept.push((*t, *s));
     }
+    assert!(
+        unexplained * 1000 <= points.len(),
+        "{unexplained} of {} tracks explained by no true point",
+        points.len()
+    );
+    let points = kept;
     let gt_rms = (gt_sq / nobs as f64).sqrt();
     let h = fit_homography(&rec, &gt);
     // After mapping, the points agree with the truth, and reproject as the truth does.
@@ -113,7 +130,7 @@ fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
     let mapped_rms = (sq / nobs as f64).sqrt();
     let median_mm = dist[dist.len() / 2];
     eprintln!(
-        "sample: BA RMS {:.3} px, ground-truth RMS {gt_rms:.3} px, mapped-points RMS {mapped_rms:.3} px, median point distance {median_mm:.3} mm, {} points",
+        "sample: BA RMS {:.3} px, ground-truth RMS {gt_rms:.3} px, mapped-points RMS {mapped_rms:.3} px, median point distance {median_mm:.3} mm, {} points ({unexplained} explained by no true point)",
         art.rms_px,
         points.len()
     );

@@ -292,6 +292,10 @@ pub struct SigmasArgs {
     /// other settings.
     #[arg(long)]
     config: Option<std::path::PathBuf>,
+    /// Also print every sequence's errors (and the images' blur the tracks used), so that two
+    /// settings can be compared seed by seed.
+    #[arg(long)]
+    per_seed: bool,
 }
 
 /// The parameters whose standard deviations are checked: the intrinsics, and the hand-eye
@@ -366,10 +370,12 @@ pub fn sigmas(a: &SigmasArgs) -> anyhow::Result<()> {
         let (d, m): (f64, f64) = (d.parse()?, m.parse()?);
         let mut all: Vec<(Vec<f64>, Vec<f64>)> = Vec::new();
         let mut noise = Vec::new();
+        let mut rows = Vec::new();
         let mut failed = 0;
         for &seed in &a.seeds {
             match sigma_run(seed, a.sensor_noise, d, m, a.count, &base) {
-                Ok((z, n)) => {
+                Ok((z, n, blur)) => {
+                    rows.push((seed, z.0.clone(), blur));
                     all.push(z);
                     noise.push(n);
                 }
@@ -409,6 +415,20 @@ pub fn sigmas(a: &SigmasArgs) -> anyhow::Result<()> {
             let mean = z.iter().sum::<f64>() / z.len() as f64;
             println!("| {name} | {rms:.2} | {mean:+.2} | {within:.0} | {worst:.1} | {e_rms:.4} {unit} | {s_rms:.4} {unit} |");
         }
+        if a.per_seed {
+            println!("\nerrors per sequence ({}), and the images' blur the tracks used (px; * estimated)", SIGMA_UNITS.join(", "));
+            println!("| seed | {} | blur |", names.join(" | "));
+            println!("| ---: |{} ---: |", " ---: |".repeat(names.len()));
+            for (seed, errors, blur) in &rows {
+                let cells: Vec<String> = errors.iter().map(|e| format!("{e:+.4}")).collect();
+                let star = if blur.estimated { "*" } else { "" };
+                println!(
+                    "| {seed} | {} | {:.3}{star} |",
+                    cells.join(" | "),
+                    blur.sigma_px
+                );
+            }
+        }
     }
     Ok(())
 }
@@ -420,7 +440,7 @@ fn sigma_run(
     robot_mm: f64,
     count: usize,
     base: &Config,
-) -> anyhow::Result<((Vec<f64>, Vec<f64>), [f64; 2])> {
+) -> anyhow::Result<((Vec<f64>, Vec<f64>), [f64; 2], armcal::tracks::BlurEstimate)> {
     let (seq, _) = armcal::render::lab_board_sequence(seed, count, sensor, robot_deg, robot_mm)
         .map_err(anyhow::Error::msg)?;
     let (dir, images, poses) = write_sequence(&seq)?;
@@ -442,5 +462,7 @@ fn sigma_run(
         .noise
         .map(|n| [n.pose_deg, n.pose_mm])
         .unwrap_or([f64::NAN; 2]);
-    Ok((errors_and_sigmas(&cal, &seq.truth), n))
+    let tracks: armcal::pipeline::tracks::TrackStats =
+        ws.read(&armcal::pipeline::artifacts::TRACK_STATS)?;
+    Ok((errors_and_sigmas(&cal, &seq.truth), n, tracks.image_blur))
 }
