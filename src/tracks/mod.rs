@@ -357,6 +357,19 @@ pub fn estimate_image_blur(
     images: &[refine::Image],
     options: &RefineOptions,
 ) -> BlurEstimate {
+    let orientations = keypoint_orientations(keypoints);
+    estimate_image_blur_with(tracks, keypoints, &orientations, images, options)
+}
+
+/// [`estimate_image_blur`] with the keypoints' orientations ([`keypoint_orientations`])
+/// already gathered.
+fn estimate_image_blur_with(
+    tracks: &[Vec<(u32, u32)>],
+    keypoints: &[Vec<crate::features::Keypoint>],
+    orientations: &[std::collections::HashMap<(u32, u32), Vec<f32>>],
+    images: &[refine::Image],
+    options: &RefineOptions,
+) -> BlurEstimate {
     use rayon::prelude::*;
     let fallback = BlurEstimate {
         sigma_px: options.image_blur_px,
@@ -387,8 +400,7 @@ pub fn estimate_image_blur(
     }
     let stride = candidates.len().div_ceil(BLUR_MAX_PAIRS);
     let pairs: Vec<_> = candidates.iter().step_by(stride).collect();
-    let orientations = keypoint_orientations(keypoints);
-    let angles = |o: &(u32, u32)| angles_of(&orientations, keypoints, o);
+    let angles = |o: &(u32, u32)| angles_of(orientations, keypoints, o);
     // Every converged alignment reports its correlation (none is called a mismatch here).
     let probe = RefineOptions {
         min_ncc: -1.0,
@@ -482,12 +494,13 @@ pub fn refine_tracks(
     options: &TrackOptions,
 ) -> RefinedTracks {
     use rayon::prelude::*;
-    let image_blur = estimate_image_blur(tracks, keypoints, images, &options.refine);
+    let orientations = keypoint_orientations(keypoints);
+    let image_blur =
+        estimate_image_blur_with(tracks, keypoints, &orientations, images, &options.refine);
     let refine_options = RefineOptions {
         image_blur_px: image_blur.sigma_px,
         ..options.refine.clone()
     };
-    let orientations = keypoint_orientations(keypoints);
     let angles = |o: &(u32, u32)| angles_of(&orientations, keypoints, o);
     let unimproved = std::sync::atomic::AtomicUsize::new(0);
     let obs = |o: &(u32, u32), x: [f64; 2]| TrackObs {

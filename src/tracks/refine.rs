@@ -26,8 +26,9 @@
 //! reference's scale (SIFT's keypoints, 4 x 4 rays a pixel), the error per axis goes from
 //! 0.146 to 0.110 px with 0.4 px of optical blur (sigma about 0.5 px with the pixel's box),
 //! and with 1.0 px of blur from 0.237 to 0.068 px, but only with sigma right: 0.184 px with
-//! 0.5 px assumed, 0.113 with 1.4. So sigma is estimated from the tracks
-//! ([`crate::tracks::estimate_image_blur`]).
+//! 0.5 px assumed, 0.113 with 1.4. So sigma can be estimated from the tracks
+//! ([`crate::tracks::estimate_image_blur`]). Off by default (`image_blur_px = 0`): on the
+//! sample it leaves grossly wrong observations (README, "Benchmarks").
 
 use nalgebra::{SMatrix, SVector};
 use serde::{Deserialize, Serialize};
@@ -352,13 +353,11 @@ pub fn align_any(
     // sizes, as the start of A) resolves detail the other cannot; blurred by
     // image_blur_px * sqrt(s^2 - 1) in its own pixels, it has the other's blur once warped
     // (Gaussian variances add; the warp scales them by s^2), so the two patches differ by the
-    // motion alone. Unmatched, a patch's sharp edges are sampled at different resolutions,
-    // which on a rendered plane seen at 1.4 times the reference's scale leaves 0.15 px of
-    // error per axis where 0.08 px remain matched.
+    // motion alone (module docs for the figures).
     let s = (target.size / reference.size.max(1e-3)) as f64;
     let blur = |ratio: f64| o.image_blur_px * (ratio * ratio - 1.0).max(0.0).sqrt();
     let (sigma_target, sigma_reference) = (blur(s), blur(1.0 / s.max(1e-3)));
-    let half = patch_half(reference, o) as f64;
+    let half = patch_half(reference, o);
     let window = |img: &Image, kp: &Keypoint, radius: f64, sigma: f64| {
         (sigma >= MIN_MATCHING_BLUR_PX)
             .then(|| img.blurred_window((kp.x as f64, kp.y as f64), radius, sigma))
@@ -370,11 +369,11 @@ pub fn align_any(
     };
     // The reference patch and, for the target, its warped image (at most s sqrt 2 times the
     // half size with a rotation) anywhere within max_shift_px of the start.
-    let ref_window = window(ref_img, reference, half + 2.0, sigma_reference);
+    let ref_window = window(ref_img, reference, half as f64 + 2.0, sigma_reference);
     let tgt_window = window(
         tgt_img,
         target,
-        half * s.max(1.0) * std::f64::consts::SQRT_2 + o.max_shift_px + 2.0,
+        half as f64 * s.max(1.0) * std::f64::consts::SQRT_2 + o.max_shift_px + 2.0,
         sigma_target,
     );
     let (ref_view, ref_origin) = match &ref_window {
@@ -386,7 +385,17 @@ pub fn align_any(
         None => (tgt_img, (0, 0)),
     };
     let (moved_reference, moved_target) = (moved(reference, ref_origin), moved(target, tgt_origin));
-    let blurred = ref_window.is_some() || tgt_window.is_some();
+    // Whether the observation is the reference's point is judged on the images as they are:
+    // the matching blur makes every pair of patches more alike, wrong ones too. So where a
+    // patch was blurred the correlation is taken again against the reference's own patch.
+    let plain_template = if ref_window.is_some() || tgt_window.is_some() {
+        match reference_patch(ref_img, (reference.x as f64, reference.y as f64), half) {
+            Some(t) => Some(t),
+            None => return Alignment::Unimproved,
+        }
+    } else {
+        None
+    };
     // (position, correlation as the images are, correlation at matched resolution)
     let mut best: Option<([f64; 2], f64, f64)> = None;
     let mut unimproved = false;
@@ -399,20 +408,15 @@ pub fn align_any(
         };
         let (dx, dy) = (tgt_origin.0 as f64, tgt_origin.1 as f64);
         let map = [map[0] + dx, map[1] + dy, map[2], map[3], map[4], map[5]];
-        // Whether the observation is the reference's point is judged on the images as they
-        // are: the matching blur makes every pair of patches more alike, wrong ones too.
-        let ncc = if blurred {
-            let half = patch_half(reference, o);
-            let centre = (reference.x as f64, reference.y as f64);
-            match correlation(ref_img, centre, tgt_img, map, half) {
+        let ncc = match &plain_template {
+            Some(template) => match correlation(template, tgt_img, map, half) {
                 Some(ncc) => ncc,
                 None => {
                     unimproved = true;
                     continue;
                 }
-            }
-        } else {
-            matched_ncc
+            },
+            None => matched_ncc,
         };
         if ncc >= o.min_ncc {
             if best.is_none_or(|b| ncc > b.1) {
@@ -460,16 +464,10 @@ fn align_with_body(
 ) -> Option<([f64; 6], f64)> {
     let half = patch_half(reference, o);
     let (rx, ry) = (reference.x as f64, reference.y as f64);
-    let mut offsets = Vec::with_capacity(((2 * half + 1) * (2 * half + 1)) as usize);
-    let mut template = Vec::with_capacity(offsets.capacity());
-    for dy in -half..=half {
-        for dx in -half..=half {
-            let (ox, oy) = (dx as f64, dy as f64);
-            let (v, _, _) = ref_img.sample(rx + ox, ry + oy)?;
-            offsets.push((ox, oy));
-            template.push(v);
-        }
-    }
+    let template = reference_patch(ref_img, (rx, ry), half)?;
+    let offsets: Vec<(f64, f64)> = (-half..=half)
+        .flat_map(|dy| (-half..=half).map(move |dx| (dx as f64, dy as f64)))
+        .collect();
     let n = template.len() as f64;
     let tmean = template.iter().sum::<f64>() / n;
     let tvar = template.iter().map(|v| (v - tmean).powi(2)).sum::<f64>() / n;
@@ -548,31 +546,38 @@ fn align_with_body(
         return None;
     }
     let map = [p[0], p[1], p[2], p[3], p[4], p[5]];
-    let ncc = correlation(ref_img, (rx, ry), tgt_img, map, half)?;
+    let ncc = correlation(&template, tgt_img, map, half)?;
     Some((map, ncc))
 }
 
-/// Zero-mean normalised cross-correlation of the reference's patch of half size `half` about
-/// `centre` with the target's under `map` (t, A: x' = t + A x); `None` where the warped patch
-/// leaves the image.
-fn correlation(
-    ref_img: &Image,
-    centre: (f64, f64),
-    tgt_img: &Image,
-    map: [f64; 6],
-    half: i32,
-) -> Option<f64> {
+/// The reference's patch of half size `half` about `centre`, row by row (the order
+/// [`correlation`] reads it in); `None` where it leaves the image.
+fn reference_patch(ref_img: &Image, centre: (f64, f64), half: i32) -> Option<Vec<f64>> {
     let mut template = Vec::with_capacity(((2 * half + 1) * (2 * half + 1)) as usize);
-    let mut warped = Vec::with_capacity(template.capacity());
+    for dy in -half..=half {
+        for dx in -half..=half {
+            template.push(
+                ref_img
+                    .sample(centre.0 + dx as f64, centre.1 + dy as f64)?
+                    .0,
+            );
+        }
+    }
+    Some(template)
+}
+
+/// Zero-mean normalised cross-correlation of `template` (the reference's patch of half size
+/// `half`, row by row) with the target's patch under `map` (t, A: x' = t + A x); `None` where
+/// the warped patch leaves the image.
+fn correlation(template: &[f64], tgt_img: &Image, map: [f64; 6], half: i32) -> Option<f64> {
+    let mut warped = Vec::with_capacity(template.len());
     for dy in -half..=half {
         for dx in -half..=half {
             let (ox, oy) = (dx as f64, dy as f64);
-            let (v, _, _) = ref_img.sample(centre.0 + ox, centre.1 + oy)?;
             let (i, _, _) = tgt_img.sample(
                 map[0] + map[2] * ox + map[3] * oy,
                 map[1] + map[4] * ox + map[5] * oy,
             )?;
-            template.push(v);
             warped.push(i);
         }
     }
@@ -582,7 +587,7 @@ fn correlation(
     let wmean = warped.iter().sum::<f64>() / n;
     let cov: f64 = warped
         .iter()
-        .zip(&template)
+        .zip(template)
         .map(|(w, t)| (w - wmean) * (t - tmean))
         .sum::<f64>()
         / n;

@@ -375,7 +375,7 @@ pub fn sigmas(a: &SigmasArgs) -> anyhow::Result<()> {
         for &seed in &a.seeds {
             match sigma_run(seed, a.sensor_noise, d, m, a.count, &base) {
                 Ok((z, n, blur)) => {
-                    rows.push((seed, z.0.clone(), blur));
+                    rows.push((seed, blur));
                     all.push(z);
                     noise.push(n);
                 }
@@ -419,7 +419,7 @@ pub fn sigmas(a: &SigmasArgs) -> anyhow::Result<()> {
             println!("\nerrors per sequence ({}), and the images' blur the tracks used (px; * estimated)", SIGMA_UNITS.join(", "));
             println!("| seed | {} | blur |", names.join(" | "));
             println!("| ---: |{} ---: |", " ---: |".repeat(names.len()));
-            for (seed, errors, blur) in &rows {
+            for ((seed, blur), (errors, _)) in rows.iter().zip(&all) {
                 let cells: Vec<String> = errors.iter().map(|e| format!("{e:+.4}")).collect();
                 let star = if blur.estimated { "*" } else { "" };
                 println!(
