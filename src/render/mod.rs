@@ -359,10 +359,24 @@ pub fn lab_board_sequence(
     robot_noise_deg: f64,
     robot_noise_mm: f64,
 ) -> Result<(Sequence, scene::ChessboardSpec), String> {
+    lab_sequence(seed, images, sensor_noise, robot_noise_deg, robot_noise_mm, true)
+}
+
+/// [`lab_board_sequence`], with the chessboard on the table or, `board` false, without it
+/// (the table's own texture where it lay): the same views of a scene with no pattern.
+pub fn lab_sequence(
+    seed: u64,
+    images: usize,
+    sensor_noise: f64,
+    robot_noise_deg: f64,
+    robot_noise_mm: f64,
+    board: bool,
+) -> Result<(Sequence, scene::ChessboardSpec), String> {
     let mut spec = SceneSpec::from_toml(scene::DEFAULT_SCENE)?;
-    let board = scene::ChessboardSpec::lab_table();
-    let c = board.centre();
-    spec.chessboard = Some(board.clone());
+    let chessboard = scene::ChessboardSpec::lab_table();
+    let c = chessboard.centre();
+    spec.chessboard = board.then(|| chessboard.clone());
+    let board = chessboard;
     let mut o = RenderOptions {
         seed,
         images,

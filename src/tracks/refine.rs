@@ -27,8 +27,10 @@
 //! 0.146 to 0.110 px with 0.4 px of optical blur (sigma about 0.5 px with the pixel's box),
 //! and with 1.0 px of blur from 0.237 to 0.068 px, but only with sigma right: 0.184 px with
 //! 0.5 px assumed, 0.113 with 1.4. So sigma can be estimated from the tracks
-//! ([`crate::tracks::estimate_image_blur`]). Off by default (`image_blur_px = 0`): on the
-//! sample it leaves grossly wrong observations (README, "Benchmarks").
+//! ([`crate::tracks::estimate_image_blur`]). Off by default (`image_blur_px = 0`): it places
+//! the sample's observations better at every scale ratio, but on the rendered sequences its
+//! standard deviations shrink more than its errors, and on a scene without a chessboard its
+//! focal error is larger (README, "Benchmarks").
 
 use nalgebra::{SMatrix, SVector};
 use serde::{Deserialize, Serialize};

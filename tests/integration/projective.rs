@@ -57,6 +57,14 @@ fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
     assert!(art.registered.iter().all(|r| *r), "{:?}", art.unregistered);
     let (cams, points) = load_reconstruction(ws).unwrap();
     let tracks = load_tracks(ws).unwrap();
+    // The observations the reconstruction kept (its outlier removal's survivors): it is
+    // judged on what it reconstructed, not on the observations it rejected.
+    let (res, nres) = ws
+        .read_rows(&armcal::pipeline::artifacts::PROJECTIVE_RESIDUALS)
+        .unwrap();
+    let kept_obs: std::collections::HashSet<(usize, usize)> = (0..nres)
+        .map(|r| (res[6 * r] as usize, res[6 * r + 1] as usize))
+        .collect();
     // Ground-truth points: each track triangulated with the true cameras, through the true lens.
     let mut gt = Vec::new();
     let mut rec = Vec::new();
@@ -65,8 +73,12 @@ fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
     for (t, s) in &points {
         let obs: Vec<(usize, Point2<f64>)> = tracks[*t]
             .iter()
+            .filter(|o| kept_obs.contains(&(*t, o.image)))
             .map(|o| (o.image, Point2::new(o.x[0], o.x[1])))
             .collect();
+        if obs.len() < 2 {
+            continue;
+        }
         let mats: Vec<Matrix3x4<f64>> = obs
             .iter()
             .map(|(i, _)| {
@@ -121,7 +133,10 @@ fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
         let y = h * s;
         let y = Point3::from(y.xyz() / y.w);
         dist.push((y - gt[j]).norm());
-        for o in &tracks[*t] {
+        for o in tracks[*t]
+            .iter()
+            .filter(|o| kept_obs.contains(&(*t, o.image)))
+        {
             let q = truth.camera.project(&(cam_from_base[o.image] * y)).unwrap();
             sq += (q - Point2::new(o.x[0], o.x[1])).norm_squared();
         }

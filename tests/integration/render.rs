@@ -249,3 +249,51 @@ fn sift_finds_over_1000_features_in_each_sample_image() {
         assert!(kp.len() >= 1000, "{name}: {} SIFT features", kp.len());
     }
 }
+
+/// The lab scene without its chessboard (`armcal-bench sigmas --no-board`): the same views,
+/// the images differing only where the board lay, and no board corners in the truth.
+#[test]
+fn the_lab_sequence_without_its_board_differs_only_where_the_board_lay() {
+    let (with, board) = armcal::render::lab_board_sequence(1, 2, 0.0, 0.0, 0.0).unwrap();
+    let (without, _) = armcal::render::lab_sequence(1, 2, 0.0, 0.0, 0.0, false).unwrap();
+    assert!(with.truth.chessboard_corners.is_some());
+    assert!(without.truth.chessboard_corners.is_none());
+    assert_eq!(with.truth.base_from_hand_true, without.truth.base_from_hand_true);
+    let truth = &with.truth;
+    let (o, u, v) = (
+        nalgebra::Vector3::from(board.origin),
+        nalgebra::Vector3::from(board.u_axis).normalize(),
+        nalgebra::Vector3::from(board.v_axis).normalize(),
+    );
+    let (w, h) = (
+        (board.cols + 3) as f64 * board.square_mm,
+        (board.rows + 3) as f64 * board.square_mm,
+    );
+    for (i, (a, b)) in with.images.iter().zip(&without.images).enumerate() {
+        let cam_from_base = (truth.base_from_hand_true[i] * truth.hand_from_cam).inverse();
+        // The board's outline in the image, with a margin for the pixel's footprint.
+        let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+        for (s, t) in [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)] {
+            let p = truth
+                .camera
+                .project(&(cam_from_base * Point3::from(o + u * s + v * t)))
+                .unwrap();
+            lo = [lo[0].min(p.x - 2.0), lo[1].min(p.y - 2.0)];
+            hi = [hi[0].max(p.x + 2.0), hi[1].max(p.y + 2.0)];
+        }
+        let (mut inside, mut outside) = (0usize, 0usize);
+        for (x, y, pa) in a.enumerate_pixels() {
+            if pa.0[0] == b.get_pixel(x, y).0[0] {
+                continue;
+            }
+            let (xf, yf) = (x as f64, y as f64);
+            if xf >= lo[0] && xf <= hi[0] && yf >= lo[1] && yf <= hi[1] {
+                inside += 1;
+            } else {
+                outside += 1;
+            }
+        }
+        assert_eq!(outside, 0, "image {i}: {outside} pixels differ away from the board");
+        assert!(inside > 5000, "image {i}: only {inside} pixels differ where the board lay");
+    }
+}

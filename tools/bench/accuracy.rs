@@ -296,6 +296,10 @@ pub struct SigmasArgs {
     /// settings can be compared seed by seed.
     #[arg(long)]
     per_seed: bool,
+    /// Render the lab scene without its chessboard (the table's texture where it lay), the
+    /// views aimed as with it.
+    #[arg(long)]
+    no_board: bool,
 }
 
 /// The parameters whose standard deviations are checked: the intrinsics, and the hand-eye
@@ -358,10 +362,11 @@ pub fn sigmas(a: &SigmasArgs) -> anyhow::Result<()> {
     let names = SIGMA_NAMES;
     let base = defaults_with(a.config.as_deref())?;
     println!(
-        "armcal with {} on rendered lab sequences ({} images, sensor noise {} grey), errors against the truth in units of the reported standard deviations",
+        "armcal with {} on rendered lab sequences{} ({} images, sensor noise {} grey), errors against the truth in units of the reported standard deviations",
         a.config
             .as_ref()
             .map_or("its defaults".to_string(), |p| format!("the options of {}", p.display())),
+        if a.no_board { " without the chessboard" } else { "" },
         a.count,
         a.sensor_noise
     );
@@ -373,7 +378,7 @@ pub fn sigmas(a: &SigmasArgs) -> anyhow::Result<()> {
         let mut rows = Vec::new();
         let mut failed = 0;
         for &seed in &a.seeds {
-            match sigma_run(seed, a.sensor_noise, d, m, a.count, &base) {
+            match sigma_run(seed, a.sensor_noise, d, m, a.count, !a.no_board, &base) {
                 Ok((z, n, blur)) => {
                     rows.push((seed, blur));
                     all.push(z);
@@ -439,9 +444,10 @@ fn sigma_run(
     robot_deg: f64,
     robot_mm: f64,
     count: usize,
+    board: bool,
     base: &Config,
 ) -> anyhow::Result<((Vec<f64>, Vec<f64>), [f64; 2], armcal::tracks::BlurEstimate)> {
-    let (seq, _) = armcal::render::lab_board_sequence(seed, count, sensor, robot_deg, robot_mm)
+    let (seq, _) = armcal::render::lab_sequence(seed, count, sensor, robot_deg, robot_mm, board)
         .map_err(anyhow::Error::msg)?;
     let (dir, images, poses) = write_sequence(&seq)?;
     let mut cfg = base.clone();
