@@ -359,7 +359,14 @@ pub fn lab_board_sequence(
     robot_noise_deg: f64,
     robot_noise_mm: f64,
 ) -> Result<(Sequence, scene::ChessboardSpec), String> {
-    lab_sequence(seed, images, sensor_noise, robot_noise_deg, robot_noise_mm, true)
+    lab_sequence(
+        seed,
+        images,
+        sensor_noise,
+        robot_noise_deg,
+        robot_noise_mm,
+        true,
+    )
 }
 
 /// [`lab_board_sequence`], with the chessboard on the table or, `board` false, without it

@@ -258,7 +258,10 @@ fn the_lab_sequence_without_its_board_differs_only_where_the_board_lay() {
     let (without, _) = armcal::render::lab_sequence(1, 2, 0.0, 0.0, 0.0, false).unwrap();
     assert!(with.truth.chessboard_corners.is_some());
     assert!(without.truth.chessboard_corners.is_none());
-    assert_eq!(with.truth.base_from_hand_true, without.truth.base_from_hand_true);
+    assert_eq!(
+        with.truth.base_from_hand_true,
+        without.truth.base_from_hand_true
+    );
     let truth = &with.truth;
     let (o, u, v) = (
         nalgebra::Vector3::from(board.origin),
@@ -293,7 +296,13 @@ fn the_lab_sequence_without_its_board_differs_only_where_the_board_lay() {
                 outside += 1;
             }
         }
-        assert_eq!(outside, 0, "image {i}: {outside} pixels differ away from the board");
-        assert!(inside > 5000, "image {i}: only {inside} pixels differ where the board lay");
+        assert_eq!(
+            outside, 0,
+            "image {i}: {outside} pixels differ away from the board"
+        );
+        assert!(
+            inside > 5000,
+            "image {i}: only {inside} pixels differ where the board lay"
+        );
     }
 }

@@ -84,7 +84,23 @@ fn errors(cmp: &CompareArtifact, label: &str, holdout: &str) -> Errors {
 }
 
 /// The defaults, with a config file's keys merged over them where one is given (`--config`).
-fn defaults_with(config: Option<&std::path::Path>) -> anyhow::Result<Config> {
+/// How a bench names the options it ran with.
+pub fn options_label(config: Option<&std::path::Path>) -> String {
+    config.map_or("its defaults".to_string(), |p| {
+        format!("the options of {}", p.display())
+    })
+}
+
+/// How a bench names the lab scene it rendered (with or without its chessboard).
+pub fn scene_label(no_board: bool) -> &'static str {
+    if no_board {
+        " without the chessboard"
+    } else {
+        ""
+    }
+}
+
+pub fn defaults_with(config: Option<&std::path::Path>) -> anyhow::Result<Config> {
     Ok(match config {
         Some(p) => Config::merged_with_file(&Config::default(), p)?,
         None => Config::default(),
@@ -363,10 +379,8 @@ pub fn sigmas(a: &SigmasArgs) -> anyhow::Result<()> {
     let base = defaults_with(a.config.as_deref())?;
     println!(
         "armcal with {} on rendered lab sequences{} ({} images, sensor noise {} grey), errors against the truth in units of the reported standard deviations",
-        a.config
-            .as_ref()
-            .map_or("its defaults".to_string(), |p| format!("the options of {}", p.display())),
-        if a.no_board { " without the chessboard" } else { "" },
+        options_label(a.config.as_deref()),
+        scene_label(a.no_board),
         a.count,
         a.sensor_noise
     );

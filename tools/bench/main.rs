@@ -11,10 +11,12 @@
 //! - `cholesky`: dense against block-sparse Cholesky on reduced-camera-system patterns of
 //!   growing density: the measured crossover behind the bundle's choice.
 //! - `accuracy`: armcal beside the classical chessboard calibration (see accuracy.rs).
+//! - `bias`: where in a rendered scene the tracks' positions move the calibration (bias.rs).
 //! - `corpus [DIR...]`: armcal with its defaults on every data set of a corpus, against each
 //!   set's reference.json, with COLMAP beside it where pycolmap is installed (see corpus.rs).
 
 mod accuracy;
+mod bias;
 mod corpus;
 mod speed;
 
@@ -69,6 +71,8 @@ enum Command {
     Accuracy(accuracy::AccuracyArgs),
     /// Whether the reported standard deviations are the errors' size (rendered sequences).
     Sigmas(accuracy::SigmasArgs),
+    /// Where in a rendered scene the tracks' positions move the calibration (a linear model).
+    Bias(bias::BiasArgs),
     /// Per stage wall time, CPU time and peak memory beside the bare-SIFT floor.
     Speed(speed::SpeedArgs),
     /// Dense against block-sparse Cholesky over camera-graph densities (the crossover).
@@ -806,6 +810,7 @@ fn main() -> anyhow::Result<()> {
         Command::Sweep(a) => sweep(&a),
         Command::Accuracy(a) => accuracy::accuracy(&a),
         Command::Sigmas(a) => accuracy::sigmas(&a),
+        Command::Bias(a) => bias::bias(&a),
         Command::Speed(a) => speed::speed(&a),
         Command::Cholesky(a) => cholesky(&a),
         Command::Corpus(a) => corpus::corpus(&a),

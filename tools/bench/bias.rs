@@ -1,0 +1,411 @@
+//! `bias`: where in a rendered scene the tracks' positions move the calibration. For each
+//! sequence the tracks stage runs (the options given), then a linear model attributes the
+//! parameters' move to the observations: the robot poses held at their truth, the points
+//! eliminated (the Schur complement per track), the 13 camera and hand-eye parameters
+//! theta = (alpha_u, alpha_v, skew, u0, v0, k1, k2, cam_from_hand's rotation and translation)
+//! moved from their truth by
+//!   d theta = H^-1 sum_k Jr_k^T e_k,   H = sum_k Jr_k^T Jr_k,
+//! with e_k the observation's error against the projection of its track's point (triangulated
+//! through the true cameras) and Jr_k its reduced Jacobian, J_k - Jp_k V_j^-1 W_j (Jp the
+//! point's, V_j = sum Jp^T Jp and W_j = sum Jp^T J over the track). A track's share,
+//! H^-1 sum over its observations, does not depend on where its point was triangulated, so
+//! the shares of the tracks on each surface of the scene (the board, each plane, the boxes)
+//! and of each size of the reference's SIFT feature add up to the whole. Tracks with an
+//! observation more than 1 px off are left out, as the metric fit's robust start removes them.
+//! The model leaves out the pose corrections and the robot's noise: it says where a move
+//! comes from, not how large the fit's is.
+
+use armcal::geometry::{Camera, Rigid};
+use armcal::pipeline::tracks::load_tracks;
+use armcal::pipeline::{self, RunRequest};
+use armcal::render::scene::SceneSpec;
+use armcal::render::GroundTruth;
+use armcal::runner::Workspace;
+use nalgebra::{
+    Isometry3, Matrix3, Matrix3x4, Point2, Point3, SMatrix, SVector, Translation3, UnitQuaternion,
+    Vector2, Vector3,
+};
+
+use crate::accuracy::{defaults_with, options_label, scene_label, write_sequence};
+
+#[derive(clap::Args)]
+pub struct BiasArgs {
+    /// Seeds of the rendered sequences.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "1,2,3,4,5,6,7,8,9,10,11,12"
+    )]
+    seeds: Vec<u64>,
+    /// Images per sequence.
+    #[arg(long, default_value_t = 16)]
+    count: usize,
+    /// Sensor noise, grey levels.
+    #[arg(long, default_value_t = 1.0)]
+    sensor_noise: f64,
+    /// Options (TOML, as `armcal run --config`) over the defaults.
+    #[arg(long)]
+    config: Option<std::path::PathBuf>,
+    /// The lab scene without its chessboard.
+    #[arg(long)]
+    no_board: bool,
+    /// Also attribute the SIFT positions of the same observations (the refinement's input).
+    #[arg(long)]
+    sift: bool,
+}
+
+const NP: usize = 13;
+const NAMES: [&str; NP] = [
+    "alpha_u", "alpha_v", "skew", "u0", "v0", "k1", "k2", "rot_x", "rot_y", "rot_z", "t_x", "t_y",
+    "t_z",
+];
+/// Central-difference steps of the parameters (px, px, px, px, px, -, -, rad x3, mm x3).
+const STEPS: [f64; NP] = [
+    1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-6, 1e-6, 1e-7, 1e-7, 1e-7, 1e-4, 1e-4, 1e-4,
+];
+/// A point this close to a surface (mm) lies on it.
+const ON_SURFACE_MM: f64 = 3.0;
+/// A track with an observation further off than this (px) is left out.
+const MAX_ERROR_PX: f64 = 1.0;
+/// Bands of the reference's SIFT size (px): upper edges.
+const SIZE_BANDS: [f64; 5] = [3.0, 6.0, 12.0, 24.0, f64::INFINITY];
+
+type Params = SVector<f64, NP>;
+
+/// The truth with parameter `k` moved by `d`: the camera and cam_from_hand.
+fn moved(truth: &GroundTruth, k: usize, d: f64) -> (Camera, Rigid) {
+    let mut cam = truth.camera.clone();
+    let mut cam_from_hand = truth.hand_from_cam.inverse();
+    match k {
+        0 => cam.intrinsics.alpha_u += d,
+        1 => cam.intrinsics.alpha_v += d,
+        2 => cam.intrinsics.skew += d,
+        3 => cam.intrinsics.u0 += d,
+        4 => cam.intrinsics.v0 += d,
+        5 => cam.distortion.k1 += d,
+        6 => cam.distortion.k2 += d,
+        7..=9 => {
+            let mut w = Vector3::zeros();
+            w[k - 7] = d;
+            cam_from_hand = Isometry3::from_parts(
+                Translation3::identity(),
+                UnitQuaternion::from_scaled_axis(w),
+            ) * cam_from_hand;
+        }
+        _ => {
+            let mut t = Vector3::zeros();
+            t[k - 10] = d;
+            cam_from_hand =
+                Isometry3::from_parts(Translation3::from(t), UnitQuaternion::identity())
+                    * cam_from_hand;
+        }
+    }
+    (cam, cam_from_hand)
+}
+
+/// The surfaces a point is attributed to: the board, each named plane, and the rest (boxes).
+fn surface_names(scene: &SceneSpec) -> Vec<String> {
+    let mut names = Vec::new();
+    if scene.chessboard.is_some() {
+        names.push("chessboard".to_string());
+    }
+    names.extend(scene.planes.iter().map(|p| p.name.clone()));
+    names.push("boxes and the rest".to_string());
+    names
+}
+
+/// Whether `x` lies on the rectangle origin + s u + t v, s in [0, size_u], t in [0, size_v].
+fn on_rectangle(
+    x: &Point3<f64>,
+    origin: [f64; 3],
+    u: [f64; 3],
+    v: [f64; 3],
+    size: [f64; 2],
+) -> bool {
+    let (u, v) = (Vector3::from(u).normalize(), Vector3::from(v).normalize());
+    let d = x.coords - Vector3::from(origin);
+    let n = u.cross(&v).normalize();
+    let (s, t) = (d.dot(&u), d.dot(&v));
+    d.dot(&n).abs() < ON_SURFACE_MM
+        && (-ON_SURFACE_MM..=size[0] + ON_SURFACE_MM).contains(&s)
+        && (-ON_SURFACE_MM..=size[1] + ON_SURFACE_MM).contains(&t)
+}
+
+fn surface_of(scene: &SceneSpec, x: &Point3<f64>) -> usize {
+    let mut k = 0;
+    if let Some(b) = &scene.chessboard {
+        let size = [
+            (b.cols + 3) as f64 * b.square_mm,
+            (b.rows + 3) as f64 * b.square_mm,
+        ];
+        if on_rectangle(x, b.origin, b.u_axis, b.v_axis, size) {
+            return 0;
+        }
+        k = 1;
+    }
+    for (i, p) in scene.planes.iter().enumerate() {
+        if on_rectangle(x, p.origin, p.u_axis, p.v_axis, p.size) {
+            return k + i;
+        }
+    }
+    k + scene.planes.len()
+}
+
+/// One sequence's attribution: the whole move, its shares by surface and by the reference's
+/// SIFT size band, and the observations counted in each.
+struct Attribution {
+    total: Params,
+    by_surface: Vec<(Params, usize)>,
+    by_size: Vec<(Params, usize)>,
+}
+
+fn attribute(truth: &GroundTruth, ws: &Workspace, sift: bool) -> anyhow::Result<Attribution> {
+    let variants: Vec<((Camera, Rigid), (Camera, Rigid))> = (0..NP)
+        .map(|k| (moved(truth, k, STEPS[k]), moved(truth, k, -STEPS[k])))
+        .collect();
+    let hand_from_base: Vec<Rigid> = truth
+        .base_from_hand_true
+        .iter()
+        .map(|p| p.inverse())
+        .collect();
+    let cam_from_hand = truth.hand_from_cam.inverse();
+    let cam = &truth.camera;
+    let features: armcal::pipeline::features::FeaturesArtifact =
+        ws.read(&armcal::pipeline::artifacts::FEATURES)?;
+    let keypoints: Vec<Vec<armcal::features::Keypoint>> = (0..features.images.len())
+        .map(|i| features.load(ws, i).map(|f| f.keypoints))
+        .collect::<Result<_, _>>()?;
+    let tracks = load_tracks(ws)?;
+    let surfaces = surface_names(&truth.scene).len();
+    let mut h = SMatrix::<f64, NP, NP>::zeros();
+    let mut by_surface = vec![(Params::zeros(), 0usize); surfaces];
+    let mut by_size = vec![(Params::zeros(), 0usize); SIZE_BANDS.len()];
+    for t in tracks.iter().filter(|t| t.len() >= 3) {
+        let kp = |o: &armcal::tracks::TrackObs| &keypoints[o.image][o.feature as usize];
+        let pos: Vec<Vector2<f64>> = t
+            .iter()
+            .map(|o| {
+                if sift {
+                    Vector2::new(kp(o).x as f64, kp(o).y as f64)
+                } else {
+                    Vector2::new(o.x[0], o.x[1])
+                }
+            })
+            .collect();
+        let cams: Vec<Rigid> = t
+            .iter()
+            .map(|o| cam_from_hand * hand_from_base[o.image])
+            .collect();
+        let Some(x) = triangulate(cam, &cams, &pos) else {
+            continue;
+        };
+        // Per observation: the point's Jacobian, the parameters', the error.
+        let mut rows = Vec::with_capacity(t.len());
+        for ((o, c), p) in t.iter().zip(&cams).zip(&pos) {
+            let Some(pr) = cam.project_with_jacobian(&(c * x)) else {
+                break;
+            };
+            let jp = pr.d_pixel_d_point * c.rotation.to_rotation_matrix().into_inner();
+            let mut j = SMatrix::<f64, 2, NP>::zeros();
+            let hb = hand_from_base[o.image];
+            for (k, ((ca, xa), (cb, xb))) in variants.iter().enumerate() {
+                let (Some(a), Some(b)) =
+                    (ca.project(&((xa * hb) * x)), cb.project(&((xb * hb) * x)))
+                else {
+                    break;
+                };
+                j[(0, k)] = (a.x - b.x) / (2.0 * STEPS[k]);
+                j[(1, k)] = (a.y - b.y) / (2.0 * STEPS[k]);
+            }
+            rows.push((jp, j, p - Vector2::new(pr.pixel.x, pr.pixel.y)));
+        }
+        if rows.len() < t.len() || rows.iter().any(|r| r.2.norm() > MAX_ERROR_PX) {
+            continue;
+        }
+        let (mut v, mut w) = (Matrix3::<f64>::zeros(), SMatrix::<f64, 3, NP>::zeros());
+        for (jp, j, _) in &rows {
+            v += jp.transpose() * jp;
+            w += jp.transpose() * j;
+        }
+        let Some(v_inv) = v.try_inverse() else {
+            continue;
+        };
+        let elimination = v_inv * w;
+        let mut g = Params::zeros();
+        for (jp, j, e) in &rows {
+            let jr = j - jp * elimination;
+            h += jr.transpose() * jr;
+            g += jr.transpose() * e;
+        }
+        let s = surface_of(&truth.scene, &x);
+        by_surface[s].0 += g;
+        by_surface[s].1 += t.len();
+        let ref_size = t
+            .iter()
+            .map(|o| kp(o).size as f64)
+            .fold(f64::INFINITY, f64::min);
+        let band = SIZE_BANDS
+            .iter()
+            .position(|&b| ref_size < b)
+            .unwrap_or(SIZE_BANDS.len() - 1);
+        by_size[band].0 += g;
+        by_size[band].1 += t.len();
+    }
+    let h_inv = h
+        .try_inverse()
+        .ok_or_else(|| anyhow::anyhow!("the attribution's normal matrix is singular"))?;
+    let scale = |parts: Vec<(Params, usize)>| -> Vec<(Params, usize)> {
+        parts.into_iter().map(|(g, n)| (h_inv * g, n)).collect()
+    };
+    let by_surface = scale(by_surface);
+    let by_size = scale(by_size);
+    let total = by_surface.iter().fold(Params::zeros(), |a, (d, _)| a + d);
+    Ok(Attribution {
+        total,
+        by_surface,
+        by_size,
+    })
+}
+
+/// The least-squares point of the observations `pos` through `cams` (linear start, then
+/// Gauss-Newton on the pixel errors).
+fn triangulate(cam: &Camera, cams: &[Rigid], pos: &[Vector2<f64>]) -> Option<Point3<f64>> {
+    let mats: Vec<Matrix3x4<f64>> = cams
+        .iter()
+        .map(|c| c.to_homogeneous().fixed_view::<3, 4>(0, 0).into_owned())
+        .collect();
+    let refs: Vec<&Matrix3x4<f64>> = mats.iter().collect();
+    let norm: Vec<[f64; 2]> = pos
+        .iter()
+        .map(|p| cam.unproject(Point2::new(p.x, p.y)).map(|n| [n.x, n.y]))
+        .collect::<Option<_>>()?;
+    let x = armcal::projective::triangulate_linear(&refs, &norm)?;
+    let mut x = Point3::from(x.xyz() / x.w);
+    for _ in 0..5 {
+        let (mut v, mut g) = (Matrix3::<f64>::zeros(), Vector3::<f64>::zeros());
+        for (c, p) in cams.iter().zip(pos) {
+            let pr = cam.project_with_jacobian(&(c * x))?;
+            let jp = pr.d_pixel_d_point * c.rotation.to_rotation_matrix().into_inner();
+            v += jp.transpose() * jp;
+            g += jp.transpose() * (p - Vector2::new(pr.pixel.x, pr.pixel.y));
+        }
+        x += v.try_inverse()? * g;
+    }
+    Some(x)
+}
+
+fn tracks_of(
+    seed: u64,
+    a: &BiasArgs,
+    base: &armcal::options::Config,
+) -> anyhow::Result<(GroundTruth, tempfile::TempDir)> {
+    let (seq, _) =
+        armcal::render::lab_sequence(seed, a.count, a.sensor_noise, 0.0, 0.0, !a.no_board)
+            .map_err(anyhow::Error::msg)?;
+    let (dir, images, poses) = write_sequence(&seq)?;
+    let mut cfg = base.clone();
+    cfg.inputs.images = images;
+    cfg.inputs.poses = poses;
+    let ws = Workspace::new(dir.path().join("w"));
+    let req = RunRequest {
+        target: Some("tracks".into()),
+        ..Default::default()
+    };
+    pipeline::run(&ws, &cfg, &req, &mut |_| {})?;
+    Ok((seq.truth, dir))
+}
+
+fn print_parts(label: &str, names: &[String], parts: &[(Params, usize)], n: f64) {
+    println!(
+        "| {label} | observations | alpha_u (px) | alpha_v (px) | u0 (px) | v0 (px) | t_z (mm) |"
+    );
+    println!("| --- | ---: | ---: | ---: | ---: | ---: | ---: |");
+    for (name, (d, count)) in names.iter().zip(parts) {
+        let d = d / n;
+        println!(
+            "| {name} | {count} | {:+.4} | {:+.4} | {:+.4} | {:+.4} | {:+.4} |",
+            d[0], d[1], d[3], d[4], d[12]
+        );
+    }
+}
+
+pub fn bias(a: &BiasArgs) -> anyhow::Result<()> {
+    let base = defaults_with(a.config.as_deref())?;
+    println!(
+        "where the positions move the calibration: armcal's tracks ({}) on rendered lab sequences{} ({} images, sensor noise {} grey), robot poses and points as in the module docs of tools/bench/bias.rs",
+        options_label(a.config.as_deref()),
+        scene_label(a.no_board),
+        a.count,
+        a.sensor_noise
+    );
+    let methods: &[(bool, &str)] = if a.sift {
+        &[(false, "refined positions"), (true, "SIFT positions")]
+    } else {
+        &[(false, "refined positions")]
+    };
+    let mut runs = Vec::new();
+    for &seed in &a.seeds {
+        let (truth, dir) = tracks_of(seed, a, &base)?;
+        let ws = Workspace::new(dir.path().join("w"));
+        let per: Vec<Attribution> = methods
+            .iter()
+            .map(|(sift, _)| attribute(&truth, &ws, *sift))
+            .collect::<anyhow::Result<_>>()?;
+        runs.push((truth, per));
+    }
+    let Some((truth0, _)) = runs.first() else {
+        anyhow::bail!("no seeds");
+    };
+    let surfaces = surface_names(&truth0.scene);
+    let sizes: Vec<String> = SIZE_BANDS
+        .iter()
+        .scan(0.0, |lo, &hi| {
+            let s = if hi.is_finite() {
+                format!("reference SIFT size {lo:.0} to {hi:.0} px")
+            } else {
+                format!("reference SIFT size {lo:.0} px and more")
+            };
+            *lo = hi;
+            Some(s)
+        })
+        .collect();
+    for (m, (_, name)) in methods.iter().enumerate() {
+        let n = runs.len() as f64;
+        let totals: Vec<Params> = runs.iter().map(|(_, p)| p[m].total).collect();
+        let mean = totals.iter().fold(Params::zeros(), |a, b| a + b) / n;
+        println!("\n{name}: the parameters' move from the truth, mean over {} sequences (standard error of the mean)", runs.len());
+        println!("| parameter | move | standard error |");
+        println!("| --- | ---: | ---: |");
+        for k in 0..NP {
+            let sd = (totals.iter().map(|d| (d[k] - mean[k]).powi(2)).sum::<f64>()
+                / (n - 1.0).max(1.0))
+            .sqrt();
+            println!("| {} | {:+.5} | {:.5} |", NAMES[k], mean[k], sd / n.sqrt());
+        }
+        let sum_parts = |pick: &dyn Fn(&Attribution) -> &Vec<(Params, usize)>, len: usize| {
+            let mut acc = vec![(Params::zeros(), 0usize); len];
+            for (_, p) in &runs {
+                for (a, (d, c)) in acc.iter_mut().zip(pick(&p[m])) {
+                    a.0 += d;
+                    a.1 += c;
+                }
+            }
+            acc
+        };
+        println!("\nshares by where the track's point lies (mean over the sequences; observations summed)");
+        print_parts(
+            "surface",
+            &surfaces,
+            &sum_parts(&|p| &p.by_surface, surfaces.len()),
+            n,
+        );
+        println!("\nshares by the size of the track's reference feature");
+        print_parts(
+            "reference size",
+            &sizes,
+            &sum_parts(&|p| &p.by_size, sizes.len()),
+            n,
+        );
+    }
+    Ok(())
+}
