@@ -1,19 +1,20 @@
 //! `bias`: where in a rendered scene the tracks' positions move the calibration. For each
-//! sequence the tracks stage runs (the options given), then a linear model attributes the
-//! parameters' move to the observations: the robot poses held at their truth, the points
-//! eliminated (the Schur complement per track), the 13 camera and hand-eye parameters
+//! sequence (robot poses exact) the tracks stage runs with the options given, then the metric
+//! fit's linear model attributes the parameters' move from the truth to the observations: the
+//! points eliminated (the Schur complement per track), the 13 camera and hand-eye parameters
 //! theta = (alpha_u, alpha_v, skew, u0, v0, k1, k2, cam_from_hand's rotation and translation)
-//! moved from their truth by
-//!   d theta = H^-1 sum_k Jr_k^T e_k,   H = sum_k Jr_k^T Jr_k,
+//! and each view's pose correction (hand_i_from_base <- exp(c_i) hand_i_from_base, under a
+//! Gaussian prior as the fit has it; `--pose-prior 0:0` holds the poses) move by
+//!   d theta = H^-1 sum_k Jr_k^T e_k / sigma^2,   H = sum_k Jr_k^T Jr_k / sigma^2 + P,
 //! with e_k the observation's error against the projection of its track's point (triangulated
-//! through the true cameras) and Jr_k its reduced Jacobian, J_k - Jp_k V_j^-1 W_j (Jp the
-//! point's, V_j = sum Jp^T Jp and W_j = sum Jp^T J over the track). A track's share,
-//! H^-1 sum over its observations, does not depend on where its point was triangulated, so
-//! the shares of the tracks on each surface of the scene (the board, each plane, the boxes)
-//! and of each size of the reference's SIFT feature add up to the whole. Tracks with an
-//! observation more than 1 px off are left out, as the metric fit's robust start removes them.
-//! The model leaves out the pose corrections and the robot's noise: it says where a move
-//! comes from, not how large the fit's is.
+//! through the true cameras), Jr_k its reduced Jacobian J_k - Jp_k V_j^-1 W_j (Jp the point's,
+//! V_j = sum Jp^T Jp and W_j = sum Jp^T J over the track), sigma the image noise the prior P is
+//! weighed against. A track's share, H^-1 sum over its observations, does not depend on where
+//! its point was triangulated, so the shares of the tracks on each surface of the scene (the
+//! board, each plane, the boxes) and of each size of the reference's SIFT feature add up to
+//! the whole. Tracks with an observation more than 1 px off are left out, as the metric fit's
+//! robust start removes them. The model is the fit's first step from the truth: it says where
+//! a move comes from, and its size to first order.
 
 use armcal::geometry::{Camera, Rigid};
 use armcal::pipeline::tracks::load_tracks;
@@ -22,8 +23,8 @@ use armcal::render::scene::SceneSpec;
 use armcal::render::GroundTruth;
 use armcal::runner::Workspace;
 use nalgebra::{
-    Isometry3, Matrix3, Matrix3x4, Point2, Point3, SMatrix, SVector, Translation3, UnitQuaternion,
-    Vector2, Vector3,
+    DMatrix, DVector, Isometry3, Matrix3, Matrix3x4, Point2, Point3, SVector, Translation3,
+    UnitQuaternion, Vector2, Vector3,
 };
 
 use crate::accuracy::{defaults_with, options_label, scene_label, write_sequence};
@@ -52,6 +53,13 @@ pub struct BiasArgs {
     /// Also attribute the SIFT positions of the same observations (the refinement's input).
     #[arg(long)]
     sift: bool,
+    /// Free each view's robot pose under a prior of these standard deviations (deg:mm), as
+    /// the metric fit corrects them; "0:0" holds the poses at their truth.
+    #[arg(long, default_value = "0.02:0.05")]
+    pose_prior: String,
+    /// The image noise the prior is weighed against (px).
+    #[arg(long, default_value_t = 0.15)]
+    image_sigma: f64,
 }
 
 const NP: usize = 13;
@@ -159,7 +167,31 @@ struct Attribution {
     by_size: Vec<(Params, usize)>,
 }
 
-fn attribute(truth: &GroundTruth, ws: &Workspace, sift: bool) -> anyhow::Result<Attribution> {
+/// The pose prior's standard deviations (rad x3, mm x3), or `None` (poses held).
+type PosePrior = Option<[f64; 6]>;
+
+fn pose_prior(spec: &str) -> anyhow::Result<PosePrior> {
+    let (d, m) = spec
+        .split_once(':')
+        .ok_or_else(|| anyhow::anyhow!("--pose-prior as deg:mm"))?;
+    let (d, m): (f64, f64) = (d.parse()?, m.parse()?);
+    if d <= 0.0 || m <= 0.0 {
+        return Ok(None);
+    }
+    let r = d.to_radians();
+    Ok(Some([r, r, r, m, m, m]))
+}
+
+/// A pose correction's central-difference steps (rad x3, mm x3).
+const POSE_STEPS: [f64; 6] = [1e-7, 1e-7, 1e-7, 1e-4, 1e-4, 1e-4];
+
+fn attribute(
+    truth: &GroundTruth,
+    ws: &Workspace,
+    sift: bool,
+    prior: PosePrior,
+    image_sigma: f64,
+) -> anyhow::Result<Attribution> {
     let variants: Vec<((Camera, Rigid), (Camera, Rigid))> = (0..NP)
         .map(|k| (moved(truth, k, STEPS[k]), moved(truth, k, -STEPS[k])))
         .collect();
@@ -168,6 +200,21 @@ fn attribute(truth: &GroundTruth, ws: &Workspace, sift: bool) -> anyhow::Result<
         .iter()
         .map(|p| p.inverse())
         .collect();
+    let views = hand_from_base.len();
+    // The views' poses moved by each correction component (hand_i_from_base <- exp(c) it).
+    let pose_variants: Vec<[(Rigid, Rigid); 6]> = hand_from_base
+        .iter()
+        .map(|h| {
+            std::array::from_fn(|k| {
+                let mut c = [0.0; 6];
+                c[k] = POSE_STEPS[k];
+                let plus = armcal::calibrate::corrected_pose(h, &c);
+                c[k] = -POSE_STEPS[k];
+                (plus, armcal::calibrate::corrected_pose(h, &c))
+            })
+        })
+        .collect();
+    let np = NP + if prior.is_some() { 6 * views } else { 0 };
     let cam_from_hand = truth.hand_from_cam.inverse();
     let cam = &truth.camera;
     let features: armcal::pipeline::features::FeaturesArtifact =
@@ -177,9 +224,17 @@ fn attribute(truth: &GroundTruth, ws: &Workspace, sift: bool) -> anyhow::Result<
         .collect::<Result<_, _>>()?;
     let tracks = load_tracks(ws)?;
     let surfaces = surface_names(&truth.scene).len();
-    let mut h = SMatrix::<f64, NP, NP>::zeros();
-    let mut by_surface = vec![(Params::zeros(), 0usize); surfaces];
-    let mut by_size = vec![(Params::zeros(), 0usize); SIZE_BANDS.len()];
+    let w = 1.0 / (image_sigma * image_sigma);
+    let mut h = DMatrix::<f64>::zeros(np, np);
+    if let Some(sd) = prior {
+        for v in 0..views {
+            for k in 0..6 {
+                h[(NP + 6 * v + k, NP + 6 * v + k)] = 1.0 / (sd[k] * sd[k]);
+            }
+        }
+    }
+    let mut by_surface = vec![(DVector::<f64>::zeros(np), 0usize); surfaces];
+    let mut by_size = vec![(DVector::<f64>::zeros(np), 0usize); SIZE_BANDS.len()];
     for t in tracks.iter().filter(|t| t.len() >= 3) {
         let kp = |o: &armcal::tracks::TrackObs| &keypoints[o.image][o.feature as usize];
         let pos: Vec<Vector2<f64>> = t
@@ -199,46 +254,65 @@ fn attribute(truth: &GroundTruth, ws: &Workspace, sift: bool) -> anyhow::Result<
         let Some(x) = triangulate(cam, &cams, &pos) else {
             continue;
         };
-        // Per observation: the point's Jacobian, the parameters', the error.
+        // Per observation: the point's Jacobian, the parameters' (dense over np), the error.
         let mut rows = Vec::with_capacity(t.len());
         for ((o, c), p) in t.iter().zip(&cams).zip(&pos) {
             let Some(pr) = cam.project_with_jacobian(&(c * x)) else {
                 break;
             };
             let jp = pr.d_pixel_d_point * c.rotation.to_rotation_matrix().into_inner();
-            let mut j = SMatrix::<f64, 2, NP>::zeros();
+            let mut j = DMatrix::<f64>::zeros(2, np);
             let hb = hand_from_base[o.image];
+            let mut ok = true;
             for (k, ((ca, xa), (cb, xb))) in variants.iter().enumerate() {
                 let (Some(a), Some(b)) =
                     (ca.project(&((xa * hb) * x)), cb.project(&((xb * hb) * x)))
                 else {
+                    ok = false;
                     break;
                 };
                 j[(0, k)] = (a.x - b.x) / (2.0 * STEPS[k]);
                 j[(1, k)] = (a.y - b.y) / (2.0 * STEPS[k]);
+            }
+            if prior.is_some() {
+                for (k, (hp, hm)) in pose_variants[o.image].iter().enumerate() {
+                    let (Some(a), Some(b)) = (
+                        cam.project(&((cam_from_hand * hp) * x)),
+                        cam.project(&((cam_from_hand * hm) * x)),
+                    ) else {
+                        ok = false;
+                        break;
+                    };
+                    j[(0, NP + 6 * o.image + k)] = (a.x - b.x) / (2.0 * POSE_STEPS[k]);
+                    j[(1, NP + 6 * o.image + k)] = (a.y - b.y) / (2.0 * POSE_STEPS[k]);
+                }
+            }
+            if !ok {
+                break;
             }
             rows.push((jp, j, p - Vector2::new(pr.pixel.x, pr.pixel.y)));
         }
         if rows.len() < t.len() || rows.iter().any(|r| r.2.norm() > MAX_ERROR_PX) {
             continue;
         }
-        let (mut v, mut w) = (Matrix3::<f64>::zeros(), SMatrix::<f64, 3, NP>::zeros());
+        let mut v = Matrix3::<f64>::zeros();
+        let mut wt = DMatrix::<f64>::zeros(3, np);
         for (jp, j, _) in &rows {
             v += jp.transpose() * jp;
-            w += jp.transpose() * j;
+            wt += DMatrix::from_column_slice(3, 2, jp.transpose().as_slice()) * j;
         }
         let Some(v_inv) = v.try_inverse() else {
             continue;
         };
-        let elimination = v_inv * w;
-        let mut g = Params::zeros();
+        let elimination = DMatrix::from_column_slice(3, 3, v_inv.as_slice()) * wt;
+        let mut g = DVector::<f64>::zeros(np);
         for (jp, j, e) in &rows {
-            let jr = j - jp * elimination;
-            h += jr.transpose() * jr;
-            g += jr.transpose() * e;
+            let jr = j - DMatrix::from_column_slice(2, 3, jp.as_slice()) * &elimination;
+            h += (jr.transpose() * &jr) * w;
+            g += jr.transpose() * DVector::from_column_slice(e.as_slice()) * w;
         }
         let s = surface_of(&truth.scene, &x);
-        by_surface[s].0 += g;
+        by_surface[s].0 += &g;
         by_surface[s].1 += t.len();
         let ref_size = t
             .iter()
@@ -248,14 +322,18 @@ fn attribute(truth: &GroundTruth, ws: &Workspace, sift: bool) -> anyhow::Result<
             .iter()
             .position(|&b| ref_size < b)
             .unwrap_or(SIZE_BANDS.len() - 1);
-        by_size[band].0 += g;
+        by_size[band].0 += &g;
         by_size[band].1 += t.len();
     }
     let h_inv = h
         .try_inverse()
         .ok_or_else(|| anyhow::anyhow!("the attribution's normal matrix is singular"))?;
-    let scale = |parts: Vec<(Params, usize)>| -> Vec<(Params, usize)> {
-        parts.into_iter().map(|(g, n)| (h_inv * g, n)).collect()
+    let head = |d: DVector<f64>| Params::from_iterator(d.iter().take(NP).copied());
+    let scale = |parts: Vec<(DVector<f64>, usize)>| -> Vec<(Params, usize)> {
+        parts
+            .into_iter()
+            .map(|(g, n)| (head(&h_inv * g), n))
+            .collect()
     };
     let by_surface = scale(by_surface);
     let by_size = scale(by_size);
@@ -331,6 +409,7 @@ fn print_parts(label: &str, names: &[String], parts: &[(Params, usize)], n: f64)
 
 pub fn bias(a: &BiasArgs) -> anyhow::Result<()> {
     let base = defaults_with(a.config.as_deref())?;
+    let prior = pose_prior(&a.pose_prior)?;
     println!(
         "where the positions move the calibration: armcal's tracks ({}) on rendered lab sequences{} ({} images, sensor noise {} grey), robot poses and points as in the module docs of tools/bench/bias.rs",
         options_label(a.config.as_deref()),
@@ -349,7 +428,7 @@ pub fn bias(a: &BiasArgs) -> anyhow::Result<()> {
         let ws = Workspace::new(dir.path().join("w"));
         let per: Vec<Attribution> = methods
             .iter()
-            .map(|(sift, _)| attribute(&truth, &ws, *sift))
+            .map(|(sift, _)| attribute(&truth, &ws, *sift, prior, a.image_sigma))
             .collect::<anyhow::Result<_>>()?;
         runs.push((truth, per));
     }
