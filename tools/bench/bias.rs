@@ -165,6 +165,8 @@ struct Attribution {
     total: Params,
     by_surface: Vec<(Params, usize)>,
     by_size: Vec<(Params, usize)>,
+    /// The board's tracks alone, by the reference's size (empty without a board).
+    board_by_size: Vec<(Params, usize)>,
 }
 
 /// The pose prior's standard deviations (rad x3, mm x3), or `None` (poses held).
@@ -235,6 +237,7 @@ fn attribute(
     }
     let mut by_surface = vec![(DVector::<f64>::zeros(np), 0usize); surfaces];
     let mut by_size = vec![(DVector::<f64>::zeros(np), 0usize); SIZE_BANDS.len()];
+    let mut board_by_size = by_size.clone();
     for t in tracks.iter().filter(|t| t.len() >= 3) {
         let kp = |o: &armcal::tracks::TrackObs| &keypoints[o.image][o.feature as usize];
         let pos: Vec<Vector2<f64>> = t
@@ -324,6 +327,10 @@ fn attribute(
             .unwrap_or(SIZE_BANDS.len() - 1);
         by_size[band].0 += &g;
         by_size[band].1 += t.len();
+        if truth.scene.chessboard.is_some() && s == 0 {
+            board_by_size[band].0 += &g;
+            board_by_size[band].1 += t.len();
+        }
     }
     let h_inv = h
         .try_inverse()
@@ -337,11 +344,13 @@ fn attribute(
     };
     let by_surface = scale(by_surface);
     let by_size = scale(by_size);
+    let board_by_size = scale(board_by_size);
     let total = by_surface.iter().fold(Params::zeros(), |a, (d, _)| a + d);
     Ok(Attribution {
         total,
         by_surface,
         by_size,
+        board_by_size,
     })
 }
 
@@ -485,6 +494,15 @@ pub fn bias(a: &BiasArgs) -> anyhow::Result<()> {
             &sum_parts(&|p| &p.by_size, sizes.len()),
             n,
         );
+        if truth0.scene.chessboard.is_some() {
+            println!("\nthe board's share by the size of the track's reference feature");
+            print_parts(
+                "reference size, on the board",
+                &sizes,
+                &sum_parts(&|p| &p.board_by_size, sizes.len()),
+                n,
+            );
+        }
     }
     Ok(())
 }
