@@ -369,7 +369,7 @@ pub fn lab_board_sequence(
     )
 }
 
-/// [`lab_board_sequence`], with the chessboard on the table or, `board` false, without it
+/// [`lab_board_sequence`], with the chessboard on the table or, `with_board` false, without it
 /// (the table's own texture where it lay): the same views of a scene with no pattern.
 pub fn lab_sequence(
     seed: u64,
@@ -377,13 +377,12 @@ pub fn lab_sequence(
     sensor_noise: f64,
     robot_noise_deg: f64,
     robot_noise_mm: f64,
-    board: bool,
+    with_board: bool,
 ) -> Result<(Sequence, scene::ChessboardSpec), String> {
     let mut spec = SceneSpec::from_toml(scene::DEFAULT_SCENE)?;
-    let chessboard = scene::ChessboardSpec::lab_table();
-    let c = chessboard.centre();
-    spec.chessboard = board.then(|| chessboard.clone());
-    let board = chessboard;
+    let board = scene::ChessboardSpec::lab_table();
+    let c = board.centre();
+    spec.chessboard = with_board.then(|| board.clone());
     let mut o = RenderOptions {
         seed,
         images,

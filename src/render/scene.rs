@@ -105,6 +105,15 @@ impl ChessboardSpec {
         }
     }
 
+    /// The board's size along u and v, mm: its squares (one more than the inner corners each
+    /// way) and a white margin of one square around them.
+    pub fn extent_mm(&self) -> [f64; 2] {
+        [
+            (self.cols + 3) as f64 * self.square_mm,
+            (self.rows + 3) as f64 * self.square_mm,
+        ]
+    }
+
     /// The board's centre, where the cameras look when it is to be seen whole (with a small
     /// jitter, [`LAB_BOARD_JITTER_MM`]).
     pub fn centre(&self) -> [f64; 3] {
@@ -113,9 +122,8 @@ impl ChessboardSpec {
             unit(self.u_axis),
             unit(self.v_axis),
         );
-        let c = o
-            + u * (0.5 * (self.cols + 3) as f64 * self.square_mm)
-            + v * (0.5 * (self.rows + 3) as f64 * self.square_mm);
+        let [w, h] = self.extent_mm();
+        let c = o + u * (0.5 * w) + v * (0.5 * h);
         [c.x, c.y, c.z]
     }
 
@@ -257,10 +265,7 @@ impl SceneSpec {
             }
         }
         if let Some(cb) = &self.chessboard {
-            let size = [
-                (cb.cols + 3) as f64 * cb.square_mm,
-                (cb.rows + 3) as f64 * cb.square_mm,
-            ];
+            let size = cb.extent_mm();
             let spec = TextureSpec::Chessboard {
                 rows: cb.rows,
                 cols: cb.cols,

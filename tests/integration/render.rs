@@ -268,12 +268,10 @@ fn the_lab_sequence_without_its_board_differs_only_where_the_board_lay() {
         nalgebra::Vector3::from(board.u_axis).normalize(),
         nalgebra::Vector3::from(board.v_axis).normalize(),
     );
-    let (w, h) = (
-        (board.cols + 3) as f64 * board.square_mm,
-        (board.rows + 3) as f64 * board.square_mm,
-    );
+    let [w, h] = board.extent_mm();
+    let cams_from_base = common::true_cam_from_base(truth);
     for (i, (a, b)) in with.images.iter().zip(&without.images).enumerate() {
-        let cam_from_base = (truth.base_from_hand_true[i] * truth.hand_from_cam).inverse();
+        let cam_from_base = cams_from_base[i];
         // The board's outline in the image, with a margin for the pixel's footprint.
         let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
         for (s, t) in [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)] {

@@ -83,7 +83,6 @@ fn errors(cmp: &CompareArtifact, label: &str, holdout: &str) -> Errors {
     ]
 }
 
-/// The defaults, with a config file's keys merged over them where one is given (`--config`).
 /// How a bench names the options it ran with.
 pub fn options_label(config: Option<&std::path::Path>) -> String {
     config.map_or("its defaults".to_string(), |p| {
@@ -100,6 +99,7 @@ pub fn scene_label(no_board: bool) -> &'static str {
     }
 }
 
+/// The defaults, with a config file's keys merged over them where one is given (`--config`).
 pub fn defaults_with(config: Option<&std::path::Path>) -> anyhow::Result<Config> {
     Ok(match config {
         Some(p) => Config::merged_with_file(&Config::default(), p)?,

@@ -22,10 +22,7 @@ use armcal::pipeline::{self, RunRequest};
 use armcal::render::scene::SceneSpec;
 use armcal::render::GroundTruth;
 use armcal::runner::Workspace;
-use nalgebra::{
-    DMatrix, DVector, Isometry3, Matrix3, Matrix3x4, Point2, Point3, SVector, Translation3,
-    UnitQuaternion, Vector2, Vector3,
-};
+use nalgebra::{DMatrix, DVector, Matrix3, Point3, SVector, Vector2, Vector3};
 
 use crate::accuracy::{defaults_with, options_label, scene_label, write_sequence};
 
@@ -92,20 +89,11 @@ fn moved(truth: &GroundTruth, k: usize, d: f64) -> (Camera, Rigid) {
         4 => cam.intrinsics.v0 += d,
         5 => cam.distortion.k1 += d,
         6 => cam.distortion.k2 += d,
-        7..=9 => {
-            let mut w = Vector3::zeros();
-            w[k - 7] = d;
-            cam_from_hand = Isometry3::from_parts(
-                Translation3::identity(),
-                UnitQuaternion::from_scaled_axis(w),
-            ) * cam_from_hand;
-        }
+        // The rotation and translation of cam_from_hand, as a left perturbation (the fit's).
         _ => {
-            let mut t = Vector3::zeros();
-            t[k - 10] = d;
-            cam_from_hand =
-                Isometry3::from_parts(Translation3::from(t), UnitQuaternion::identity())
-                    * cam_from_hand;
+            let mut c = [0.0; 6];
+            c[k - 7] = d;
+            cam_from_hand = armcal::calibrate::corrected_pose(&cam_from_hand, &c);
         }
     }
     (cam, cam_from_hand)
@@ -142,11 +130,7 @@ fn on_rectangle(
 fn surface_of(scene: &SceneSpec, x: &Point3<f64>) -> usize {
     let mut k = 0;
     if let Some(b) = &scene.chessboard {
-        let size = [
-            (b.cols + 3) as f64 * b.square_mm,
-            (b.rows + 3) as f64 * b.square_mm,
-        ];
-        if on_rectangle(x, b.origin, b.u_axis, b.v_axis, size) {
+        if on_rectangle(x, b.origin, b.u_axis, b.v_axis, b.extent_mm()) {
             return 0;
         }
         k = 1;
@@ -187,9 +171,27 @@ fn pose_prior(spec: &str) -> anyhow::Result<PosePrior> {
 /// A pose correction's central-difference steps (rad x3, mm x3).
 const POSE_STEPS: [f64; 6] = [1e-7, 1e-7, 1e-7, 1e-4, 1e-4, 1e-4];
 
+/// A sequence's tracks and the SIFT keypoints they refer to, read once for every attribution.
+struct SequenceTracks {
+    keypoints: Vec<Vec<armcal::features::Keypoint>>,
+    tracks: Vec<armcal::tracks::Track>,
+}
+
+fn read_tracks(ws: &Workspace) -> anyhow::Result<SequenceTracks> {
+    let features: armcal::pipeline::features::FeaturesArtifact =
+        ws.read(&armcal::pipeline::artifacts::FEATURES)?;
+    let keypoints = (0..features.images.len())
+        .map(|i| features.load(ws, i).map(|f| f.keypoints))
+        .collect::<Result<_, _>>()?;
+    Ok(SequenceTracks {
+        keypoints,
+        tracks: load_tracks(ws)?,
+    })
+}
+
 fn attribute(
     truth: &GroundTruth,
-    ws: &Workspace,
+    data: &SequenceTracks,
     sift: bool,
     prior: PosePrior,
     image_sigma: f64,
@@ -219,12 +221,7 @@ fn attribute(
     let np = NP + if prior.is_some() { 6 * views } else { 0 };
     let cam_from_hand = truth.hand_from_cam.inverse();
     let cam = &truth.camera;
-    let features: armcal::pipeline::features::FeaturesArtifact =
-        ws.read(&armcal::pipeline::artifacts::FEATURES)?;
-    let keypoints: Vec<Vec<armcal::features::Keypoint>> = (0..features.images.len())
-        .map(|i| features.load(ws, i).map(|f| f.keypoints))
-        .collect::<Result<_, _>>()?;
-    let tracks = load_tracks(ws)?;
+    let (keypoints, tracks) = (&data.keypoints, &data.tracks);
     let surfaces = surface_names(&truth.scene).len();
     let w = 1.0 / (image_sigma * image_sigma);
     let mut h = DMatrix::<f64>::zeros(np, np);
@@ -254,7 +251,12 @@ fn attribute(
             .iter()
             .map(|o| cam_from_hand * hand_from_base[o.image])
             .collect();
-        let Some(x) = triangulate(cam, &cams, &pos) else {
+        let views: Vec<(Rigid, [f64; 2])> = cams
+            .iter()
+            .zip(&pos)
+            .map(|(c, p)| (*c, [p.x, p.y]))
+            .collect();
+        let Some(x) = armcal::calibrate::triangulate_optimal(cam, &views) else {
             continue;
         };
         // Per observation: the point's Jacobian, the parameters' (dense over np), the error.
@@ -354,33 +356,6 @@ fn attribute(
     })
 }
 
-/// The least-squares point of the observations `pos` through `cams` (linear start, then
-/// Gauss-Newton on the pixel errors).
-fn triangulate(cam: &Camera, cams: &[Rigid], pos: &[Vector2<f64>]) -> Option<Point3<f64>> {
-    let mats: Vec<Matrix3x4<f64>> = cams
-        .iter()
-        .map(|c| c.to_homogeneous().fixed_view::<3, 4>(0, 0).into_owned())
-        .collect();
-    let refs: Vec<&Matrix3x4<f64>> = mats.iter().collect();
-    let norm: Vec<[f64; 2]> = pos
-        .iter()
-        .map(|p| cam.unproject(Point2::new(p.x, p.y)).map(|n| [n.x, n.y]))
-        .collect::<Option<_>>()?;
-    let x = armcal::projective::triangulate_linear(&refs, &norm)?;
-    let mut x = Point3::from(x.xyz() / x.w);
-    for _ in 0..5 {
-        let (mut v, mut g) = (Matrix3::<f64>::zeros(), Vector3::<f64>::zeros());
-        for (c, p) in cams.iter().zip(pos) {
-            let pr = cam.project_with_jacobian(&(c * x))?;
-            let jp = pr.d_pixel_d_point * c.rotation.to_rotation_matrix().into_inner();
-            v += jp.transpose() * jp;
-            g += jp.transpose() * (p - Vector2::new(pr.pixel.x, pr.pixel.y));
-        }
-        x += v.try_inverse()? * g;
-    }
-    Some(x)
-}
-
 fn tracks_of(
     seed: u64,
     a: &BiasArgs,
@@ -434,10 +409,10 @@ pub fn bias(a: &BiasArgs) -> anyhow::Result<()> {
     let mut runs = Vec::new();
     for &seed in &a.seeds {
         let (truth, dir) = tracks_of(seed, a, &base)?;
-        let ws = Workspace::new(dir.path().join("w"));
+        let data = read_tracks(&Workspace::new(dir.path().join("w")))?;
         let per: Vec<Attribution> = methods
             .iter()
-            .map(|(sift, _)| attribute(&truth, &ws, *sift, prior, a.image_sigma))
+            .map(|(sift, _)| attribute(&truth, &data, *sift, prior, a.image_sigma))
             .collect::<anyhow::Result<_>>()?;
         runs.push((truth, per));
     }
