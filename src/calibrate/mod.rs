@@ -79,6 +79,19 @@ const MAX_NOISE_CONTRACTION: f64 = 0.75;
 /// A noise group (pose rotations, pose translations) whose share of redundancy falls below this
 /// is no longer re-estimated.
 const MIN_REDUNDANCY_SHARE: f64 = 0.2;
+/// Degrees of freedom of Student's t over the tracks' weights ([`weigh_tracks`]): 4, the
+/// value Lange, Little & Taylor (1989) recommend where nothing is known of the tails; a track
+/// whose residuals are twice the rest's then weighs about a third.
+const TRACK_T_DOF: f64 = 4.0;
+/// The tracks' weights count as converged when none moves by more than this.
+const TRACK_WEIGHT_TOLERANCE: f64 = 0.02;
+/// Iterations and relative tolerance of the scale's fixed point within one re-weighting.
+const SCALE_ITERATIONS: usize = 100;
+const SCALE_TOLERANCE: f64 = 1e-9;
+/// Re-weighting rounds at most (track weights and noise levels together).
+const REWEIGHT_ROUNDS: usize = 8;
+/// A track weighing less than this counts as down-weighted in the report.
+pub const DOWN_WEIGHTED_BELOW: f64 = 0.5;
 
 /// A point (in the frame the poses map from) from its pixels in several views: the linear
 /// (DLT) triangulation in normalised coordinates (H&Z 12.2); `views` holds each view's
@@ -235,6 +248,12 @@ pub struct CalibrateOptions {
     /// independent, and on rendered sequences with known truth gave intrinsics 1.3 to 2 of
     /// their standard deviations off on average (README, "Benchmarks", `sigmas`).
     pub track_clustered_covariance: bool,
+    /// Weigh each track by how well its observations agree on one point (Student's t over
+    /// the tracks, [`weigh_tracks`]): a feature that is not a fixed point of the scene (where
+    /// one surface's edge crosses another's texture, a board's rim over the table, a highlight)
+    /// moves with the viewpoint, and its misfit is systematic rather than noise. Off: every
+    /// track weighs the same.
+    pub track_weights: bool,
 }
 
 impl Default for CalibrateOptions {
@@ -253,6 +272,7 @@ impl Default for CalibrateOptions {
             holdout_every: 4,
             reported_poses_hand_eye: true,
             track_clustered_covariance: true,
+            track_weights: true,
         }
     }
 }
@@ -321,6 +341,22 @@ pub struct FitReport {
     /// px, and the robot poses' deg and mm per axis (`None` where the poses were held).
     #[serde(default)]
     pub noise: Option<NoiseLevels>,
+    /// How the tracks were weighed (`None` where `track_weights` is off).
+    #[serde(default)]
+    pub track_weights: Option<TrackWeighting>,
+}
+
+/// The tracks' weights of the final fit ([`weigh_tracks`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrackWeighting {
+    /// Tracks (points) the final fit weighed.
+    pub tracks: usize,
+    /// Of those, the ones weighing less than [`DOWN_WEIGHTED_BELOW`] (0.5).
+    pub down_weighted: usize,
+    /// The observations' mean weight.
+    pub mean_weight: f64,
+    /// Re-weighting rounds run.
+    pub rounds: usize,
 }
 
 /// Standard deviations of the two kinds of measurement, and how they were found.
@@ -1035,12 +1071,13 @@ fn fit_damped(
     obs.retain(|ob| squared_error(model, hand_from_base, ob).is_some_and(|e| e <= t2));
     let removed = before - obs.len();
     // The final fit over the kept observations, unweighted by the robust start.
-    let ones = vec![1.0; obs.len()];
-    let fit = FinalFit {
+    let mut fit = FinalFit {
+        ow: vec![1.0; obs.len()],
+        consistency: 1.0,
+        by_point: observations_by_point(obs, model.points.len()),
         obs,
         hand_from_base,
         free,
-        ones: &ones,
     };
     let (it2, s) = fit.solve(model, o, o.max_iterations, &mut lambda);
     // Points the kept observations see.
@@ -1051,7 +1088,7 @@ fn fit_damped(
         }
         v.iter().filter(|b| **b).count()
     };
-    let noise = estimate_noise(&fit, model, o, seen, s, &mut lambda);
+    let noise = reweight(&mut fit, model, o, seen, s, &mut lambda);
     let iterations = it1 + it2 + noise.iterations;
     fit_report(&fit, model, (views, seen), &noise, iterations, removed)
 }
@@ -1183,12 +1220,18 @@ fn robust_start(
     iterations
 }
 
-/// The final fit's data: the kept observations, unweighted.
+/// The final fit's data: the kept observations, and per observation the square root of its
+/// track's weight (1 until [`weigh_tracks`] sets them).
 struct FinalFit<'a> {
     obs: &'a [MetricObs],
     hand_from_base: &'a [Rigid],
     free: &'a [usize],
-    ones: &'a [f64],
+    ow: Vec<f64>,
+    /// The share of the image residuals' expected square sum the weights keep under Gaussian
+    /// errors (1 unweighted; [`TrackWeights::consistency`]).
+    consistency: f64,
+    /// The observations of each point (indices into `obs`).
+    by_point: Vec<Vec<usize>>,
 }
 
 impl FinalFit<'_> {
@@ -1207,19 +1250,22 @@ impl FinalFit<'_> {
             self.hand_from_base,
             self.free,
             o,
-            self.ones,
+            &self.ow,
             iterations,
             lambda,
         )
     }
 }
 
-/// The noise levels the final fit weighs with, and what estimating them took.
+/// The noise levels and track weights the final fit weighs with, and what finding them took.
 struct NoiseEstimate {
     /// The options with the estimated levels.
     options: CalibrateOptions,
-    /// Re-weighting rounds run, and whether a level reached its bound.
+    /// Re-weighting rounds run, those that moved the noise levels and those that moved the
+    /// tracks' weights, and whether a level reached its bound.
     rounds: usize,
+    noise_rounds: usize,
+    weight_rounds: usize,
     at_bound: bool,
     /// Iterations of the refits.
     iterations: usize,
@@ -1227,11 +1273,159 @@ struct NoiseEstimate {
     normal: DMatrix<f64>,
 }
 
-/// The noise levels estimated from the fit itself (variance component estimation, see
-/// [`variance_factors`]), each round refitting under the new weights; the levels as given
-/// where `estimate_noise` is off or the poses are held.
-fn estimate_noise(
-    fit: &FinalFit,
+/// The weight of a track of `d` degrees of freedom whose squared residual sum is `t` times
+/// the scale ([`weigh_tracks`]): Student's t's, (nu + d) / (nu + t), capped at 1.
+fn track_weight(t: f64, d: f64) -> f64 {
+    ((TRACK_T_DOF + d) / (TRACK_T_DOF + t)).min(1.0)
+}
+
+/// Steps of the quadrature of [`gaussian_consistency`].
+const CONSISTENCY_STEPS: usize = 4000;
+
+/// E[w(t) t] / d for t ~ chi-square(d), w = [`track_weight`]: the share of a track's
+/// squared residuals the weights keep where the errors are Gaussian and the scale right.
+/// Dividing the weighted square sum by it makes the scale (and the image noise estimated
+/// from it) unbiased under Gaussian errors, which the weights alone would understate (a
+/// track above its expected misfit by chance weighs less). By the trapezoid rule over
+/// [0, d + 12 sqrt(2 d) + 30] of the unnormalised density t^(d/2) e^(-t/2) (the chi-square's
+/// times t, whose integral is the mean d times the normalisation, which cancels).
+fn gaussian_consistency(d: f64) -> f64 {
+    let end = d + 12.0 * (2.0 * d).sqrt() + 30.0;
+    let h = end / CONSISTENCY_STEPS as f64;
+    // log of t^(d/2) e^(-t/2) less its maximum (at t = d), so nothing overflows.
+    let peak = 0.5 * d * d.ln() - 0.5 * d;
+    let (mut num, mut den) = (0.0, 0.0);
+    for k in 1..=CONSISTENCY_STEPS {
+        let t = k as f64 * h;
+        let f = (0.5 * d * t.ln() - 0.5 * t - peak).exp();
+        let edge = if k == CONSISTENCY_STEPS { 0.5 } else { 1.0 };
+        num += edge * f * track_weight(t, d);
+        den += edge * f;
+    }
+    if den > 0.0 {
+        num / den
+    } else {
+        1.0
+    }
+}
+
+/// New track weights ([`weigh_tracks`]).
+struct TrackWeights {
+    /// Per observation, the square root of its track's weight.
+    ow: Vec<f64>,
+    /// The largest change of a track's weight from the fit's current ones.
+    change: f64,
+    /// sum_j c(d_j) d_j / sum_j d_j ([`gaussian_consistency`]): the share of the image
+    /// residuals' expected square sum the weights keep under Gaussian errors.
+    consistency: f64,
+}
+
+/// Each track's weight by how well its observations agree on one point: Student's t over
+/// the tracks (Lange, Little & Taylor 1989, the E step of its EM), capped at 1. A track j of
+/// n_j observations and squared residual sum s_j (px^2) has d_j = 2 n_j - 3 degrees of
+/// freedom (its point takes three) and weighs
+///   w_j = min(1, (nu + d_j) / (nu + s_j / sigma^2)),
+///   sigma^2 = sum_j w_j s_j / sum_j c(d_j) d_j,
+/// with nu = [`TRACK_T_DOF`], c the consistency factor that makes sigma^2 unbiased under
+/// Gaussian errors ([`gaussian_consistency`]), and sigma^2 and the weights solved together
+/// for the current residuals. A track that agrees on its point as the noise lets weighs 1;
+/// one whose observations no single point explains (a feature that moves with the
+/// viewpoint) weighs less by how far it is off, rather than in or out at a threshold. The
+/// cap keeps a track that agrees better than the noise from counting as more precise: a
+/// track's observations share part of their errors (the refinement aligns them to one
+/// reference patch), which a small misfit cannot reveal. `None` where no track has a
+/// residual.
+fn weigh_tracks(model: &MetricModel, fit: &FinalFit) -> Option<TrackWeights> {
+    let errors: Vec<Option<f64>> = fit
+        .obs
+        .par_iter()
+        .map(|ob| squared_error(model, fit.hand_from_base, ob))
+        .collect();
+    // Per track: (squared residual sum, degrees of freedom, current weight).
+    let tracks: Vec<(f64, f64, f64)> = fit
+        .by_point
+        .iter()
+        .filter(|m| !m.is_empty())
+        .map(|m| {
+            let (s, n) = m
+                .iter()
+                .filter_map(|&k| errors[k])
+                .fold((0.0, 0usize), |(s, n), e| (s + e, n + 1));
+            let d = (2.0 * n as f64 - 3.0).max(1.0);
+            (s, d, fit.ow[m[0]] * fit.ow[m[0]])
+        })
+        .collect();
+    let sums: Vec<(f64, f64)> = tracks.iter().map(|t| (t.0, t.1)).collect();
+    let (weights, consistency) = student_track_weights(&sums)?;
+    let mut ow = vec![1.0; fit.obs.len()];
+    let mut change: f64 = 0.0;
+    let members = fit.by_point.iter().filter(|m| !m.is_empty());
+    for ((m, &(_, _, w_old)), &w) in members.zip(&tracks).zip(&weights) {
+        change = change.max((w - w_old).abs());
+        for &k in m {
+            ow[k] = w.sqrt();
+        }
+    }
+    Some(TrackWeights {
+        ow,
+        change,
+        consistency,
+    })
+}
+
+/// The tracks' weights of [`weigh_tracks`] for their squared residual sums s_j (px^2) and
+/// degrees of freedom d_j (`tracks`, as (s_j, d_j)), with the scale sigma^2 and the weights
+/// solved together (a fixed point: the weights fall with sigma^2 and sigma^2 with them, a
+/// slow mode refits would otherwise take round by round), from the unweighted scale. Returns
+/// the weights and the consistency sum_j c(d_j) d_j / sum_j d_j; `None` where no track has
+/// a residual.
+pub fn student_track_weights(tracks: &[(f64, f64)]) -> Option<(Vec<f64>, f64)> {
+    let mut by_dof: std::collections::HashMap<u64, f64> = std::collections::HashMap::new();
+    let expected: f64 = tracks
+        .iter()
+        .map(|t| {
+            t.1 * *by_dof
+                .entry(t.1 as u64)
+                .or_insert_with(|| gaussian_consistency(t.1))
+        })
+        .sum();
+    let dofs: f64 = tracks.iter().map(|t| t.1).sum();
+    if !(expected > 0.0) {
+        return None;
+    }
+    let mut sigma2 = tracks.iter().map(|t| t.0).sum::<f64>() / expected;
+    for _ in 0..SCALE_ITERATIONS {
+        if !(sigma2 > 0.0) {
+            return None;
+        }
+        let next = tracks
+            .iter()
+            .map(|t| track_weight(t.0 / sigma2, t.1) * t.0)
+            .sum::<f64>()
+            / expected;
+        let done = (next / sigma2 - 1.0).abs() < SCALE_TOLERANCE;
+        sigma2 = next;
+        if done {
+            break;
+        }
+    }
+    if !(sigma2 > 0.0) {
+        return None;
+    }
+    let weights = tracks
+        .iter()
+        .map(|t| track_weight(t.0 / sigma2, t.1))
+        .collect();
+    Some((weights, expected / dofs.max(1.0)))
+}
+
+/// The re-weighting of the final fit, each round refitting under the new weights: the
+/// tracks' weights ([`weigh_tracks`], where `track_weights`) and the noise levels estimated
+/// from the fit itself (variance component estimation, see [`variance_factors`], where
+/// `estimate_noise` and the poses are corrected; otherwise the levels as given), until
+/// neither moves.
+fn reweight(
+    fit: &mut FinalFit,
     model: &mut MetricModel,
     o: &CalibrateOptions,
     seen: usize,
@@ -1241,11 +1435,14 @@ fn estimate_noise(
     let mut e = NoiseEstimate {
         options: o.clone(),
         rounds: 0,
+        noise_rounds: 0,
+        weight_rounds: 0,
         at_bound: false,
         iterations: 0,
         normal,
     };
-    if !(o.estimate_noise && priors(o).is_some()) {
+    let noise = o.estimate_noise && priors(o).is_some();
+    if !(noise || o.track_weights) {
         return e;
     }
     let o = &mut e.options;
@@ -1253,62 +1450,79 @@ fn estimate_noise(
     // the rest (its prior decides its corrections): its variance cannot be told, so it is
     // kept from then on. The image group always has redundancy to spare.
     let mut frozen = [false; 3];
+    let mut noise_settled = !noise;
     let mut capped = false;
     let mut last_log_factor: [Option<f64>; 3] = [None; 3];
-    while e.rounds < NOISE_ROUNDS {
-        let Some(v) = variance_factors(
-            model,
-            fit.obs,
-            fit.hand_from_base,
-            fit.free.len(),
-            seen,
-            o,
-            &e.normal,
-        ) else {
-            break;
-        };
-        let mut f = v.factor;
-        for k in 1..3 {
-            frozen[k] |= v.redundancy_share[k] < MIN_REDUNDANCY_SHARE;
-            if frozen[k] {
-                f[k] = 1.0;
+    while e.rounds < REWEIGHT_ROUNDS {
+        let mut moved = false;
+        if o.track_weights {
+            if let Some(t) = weigh_tracks(model, fit) {
+                tracing::debug!(target: "armcal::calibrate", round = e.rounds, largest_change = t.change, consistency = t.consistency, "track weights");
+                if t.change > TRACK_WEIGHT_TOLERANCE {
+                    moved = true;
+                    e.weight_rounds += 1;
+                }
+                fit.ow = t.ow;
+                fit.consistency = t.consistency;
             }
         }
-        tracing::debug!(target: "armcal::calibrate", factors = ?v.factor, redundancy_share = ?v.redundancy_share, ?frozen, "variance components");
-        if f.iter().all(|f| (f.sqrt() - 1.0).abs() <= NOISE_TOLERANCE) {
-            break;
-        }
-        // The re-weighting converges linearly: where a group's factor shrinks by a steady
-        // ratio rho (in log variance), its fixed point lies l / (1 - rho) away rather than
-        // l (Aitken's extrapolation), rho capped so that a step is at most
-        // 1 / (1 - MAX_NOISE_CONTRACTION) times the plain one.
-        for k in 0..3 {
-            let l = f[k].ln();
-            let mut step = l;
-            if let Some(p) = last_log_factor[k] {
-                let rho = l / p;
-                if rho > 0.0 && p.abs() > 0.0 {
-                    step = l / (1.0 - rho.min(MAX_NOISE_CONTRACTION));
+        if !noise_settled && e.noise_rounds < NOISE_ROUNDS {
+            match variance_factors(model, fit, seen, o, &e.normal) {
+                None => noise_settled = true,
+                Some(v) => {
+                    let mut f = v.factor;
+                    for k in 1..3 {
+                        frozen[k] |= v.redundancy_share[k] < MIN_REDUNDANCY_SHARE;
+                        if frozen[k] {
+                            f[k] = 1.0;
+                        }
+                    }
+                    tracing::debug!(target: "armcal::calibrate", factors = ?v.factor, redundancy_share = ?v.redundancy_share, ?frozen, "variance components");
+                    if f.iter().all(|f| (f.sqrt() - 1.0).abs() <= NOISE_TOLERANCE) {
+                        noise_settled = true;
+                    } else {
+                        moved = true;
+                        // The re-weighting converges linearly: where a group's factor shrinks
+                        // by a steady ratio rho (in log variance), its fixed point lies
+                        // l / (1 - rho) away rather than l (Aitken's extrapolation), rho
+                        // capped so that a step is at most 1 / (1 - MAX_NOISE_CONTRACTION)
+                        // times the plain one.
+                        for k in 0..3 {
+                            let l = f[k].ln();
+                            let mut step = l;
+                            if let Some(p) = last_log_factor[k] {
+                                let rho = l / p;
+                                if rho > 0.0 && p.abs() > 0.0 {
+                                    step = l / (1.0 - rho.min(MAX_NOISE_CONTRACTION));
+                                }
+                            }
+                            last_log_factor[k] = Some(l);
+                            f[k] = step.exp();
+                        }
+                        let clamp = |v: f64, (lo, hi): (f64, f64), hit: &mut bool| {
+                            *hit |= v <= lo || v >= hi;
+                            v.clamp(lo, hi)
+                        };
+                        let mut hit = false;
+                        o.image_sigma_px =
+                            clamp(o.image_sigma_px * f[0].sqrt(), IMAGE_NOISE_PX, &mut hit);
+                        o.pose_prior_deg = o
+                            .pose_prior_deg
+                            .map(|d| clamp(d * f[1].sqrt(), POSE_NOISE_DEG, &mut hit));
+                        o.pose_prior_mm = o
+                            .pose_prior_mm
+                            .map(|m| clamp(m * f[2].sqrt(), POSE_NOISE_MM, &mut hit));
+                        e.at_bound = hit;
+                        e.noise_rounds += 1;
+                        tracing::debug!(target: "armcal::calibrate", round = e.rounds, image_px = o.image_sigma_px, pose_deg = ?o.pose_prior_deg, pose_mm = ?o.pose_prior_mm, "noise levels re-estimated");
+                    }
                 }
             }
-            last_log_factor[k] = Some(l);
-            f[k] = step.exp();
         }
-        let clamp = |v: f64, (lo, hi): (f64, f64), hit: &mut bool| {
-            *hit |= v <= lo || v >= hi;
-            v.clamp(lo, hi)
-        };
-        let mut hit = false;
-        o.image_sigma_px = clamp(o.image_sigma_px * f[0].sqrt(), IMAGE_NOISE_PX, &mut hit);
-        o.pose_prior_deg = o
-            .pose_prior_deg
-            .map(|d| clamp(d * f[1].sqrt(), POSE_NOISE_DEG, &mut hit));
-        o.pose_prior_mm = o
-            .pose_prior_mm
-            .map(|m| clamp(m * f[2].sqrt(), POSE_NOISE_MM, &mut hit));
-        e.at_bound = hit;
+        if !moved {
+            break;
+        }
         e.rounds += 1;
-        tracing::debug!(target: "armcal::calibrate", round = e.rounds, image_px = o.image_sigma_px, pose_deg = ?o.pose_prior_deg, pose_mm = ?o.pose_prior_mm, "noise levels re-estimated");
         let (i, s2) = fit.solve(model, o, NOISE_ROUND_ITERATIONS, lambda);
         e.iterations += i;
         e.normal = s2;
@@ -1338,7 +1552,9 @@ fn fit_report(
     let (obs, hand_from_base, free) = (fit.obs, fit.hand_from_base, fit.free);
     let o = &noise.options;
     let prior = priors(o);
-    let (sq, n, pr) = cost(model, obs, hand_from_base, prior, fit.ones);
+    // The chi-square weighs each track as the fit did; the RMS is the plain one.
+    let (sq, n, pr) = cost(model, obs, hand_from_base, prior, &fit.ow);
+    let plain = cost(model, obs, hand_from_base, prior, &vec![1.0; obs.len()]).0;
     let w = if prior.is_some() {
         1.0 / o.image_sigma_px.max(1e-9)
     } else {
@@ -1353,7 +1569,9 @@ fn fit_report(
     let dof = (2 * n + extra)
         .saturating_sub(free.len() + extra + 3 * seen)
         .max(1);
-    let chi2 = sq * w * w + pr;
+    // The weighted image square sum over the share the weights keep under Gaussian errors,
+    // so that the reduced chi-square is about 1 where the noise model holds.
+    let chi2 = sq * w * w / fit.consistency + pr;
     let scale2 = chi2 / dof as f64;
     let mut std_dev = vec![0.0; GLOBALS];
     let mut hand_eye_covariance = None;
@@ -1366,7 +1584,7 @@ fn fit_report(
                 free,
                 prior.is_some(),
                 w,
-                fit.ones,
+                &fit.ow,
             );
             track_clustered_covariance(
                 &lin,
@@ -1408,7 +1626,7 @@ fn fit_report(
         }
     }
     FitReport {
-        rms_px: (sq / n.max(1) as f64).sqrt(),
+        rms_px: (plain / n.max(1) as f64).sqrt(),
         rms_per_view_px: per
             .iter()
             .map(|(s, c)| (*c > 0).then(|| (s / *c as f64).sqrt()))
@@ -1433,8 +1651,22 @@ fn fit_report(
             image_px: o.image_sigma_px,
             pose_deg: o.pose_prior_deg.unwrap_or(0.0),
             pose_mm: o.pose_prior_mm.unwrap_or(0.0),
-            rounds: noise.rounds,
+            rounds: noise.noise_rounds,
             at_bound: noise.at_bound,
+        }),
+        track_weights: o.track_weights.then(|| {
+            let weights: Vec<f64> = fit
+                .by_point
+                .iter()
+                .filter(|m| !m.is_empty())
+                .map(|m| fit.ow[m[0]] * fit.ow[m[0]])
+                .collect();
+            TrackWeighting {
+                tracks: weights.len(),
+                down_weighted: weights.iter().filter(|w| **w < DOWN_WEIGHTED_BELOW).count(),
+                mean_weight: fit.ow.iter().map(|f| f * f).sum::<f64>() / fit.ow.len().max(1) as f64,
+                rounds: noise.weight_rounds,
+            }
         }),
     }
 }
@@ -1530,13 +1762,12 @@ fn track_clustered_covariance(
 /// the image group has less than one degree of freedom.
 fn variance_factors(
     model: &MetricModel,
-    obs: &[MetricObs],
-    hand_from_base: &[Rigid],
-    g: usize,
+    fit: &FinalFit,
     seen: usize,
     o: &CalibrateOptions,
     s: &DMatrix<f64>,
 ) -> Option<VarianceFactors> {
+    let (obs, hand_from_base, g) = (fit.obs, fit.hand_from_base, fit.free.len());
     let sd = priors(o)?;
     let inv = spd_inverse(s)?;
     let nv = model.pose_corrections.len();
@@ -1551,8 +1782,9 @@ fn variance_factors(
             omega[k / 3] += (c[k] / sd[k]).powi(2);
         }
     }
-    let ones = vec![1.0; obs.len()];
-    let (sq, n, _) = cost(model, obs, hand_from_base, Some(sd), &ones);
+    // The image group's residuals weighed as the fit weighs them (the tracks' weights are
+    // relative weights within the group).
+    let (sq, n, _) = cost(model, obs, hand_from_base, Some(sd), &fit.ow);
     let total = (2 * n) as f64 - (g + 3 * seen) as f64;
     let r_rot = 3.0 * nv as f64 - tr[0];
     let r_tr = 3.0 * nv as f64 - tr[1];
@@ -1564,7 +1796,7 @@ fn variance_factors(
     let n_prior = 3.0 * nv as f64;
     Some(VarianceFactors {
         factor: [
-            sq * w2 / r_img,
+            sq * w2 / (r_img * fit.consistency),
             omega[0] / r_rot.max(1e-12),
             omega[1] / r_tr.max(1e-12),
         ],
@@ -2356,6 +2588,9 @@ mod tests {
             holdout_every: 0,
             reported_poses_hand_eye: false,
             track_clustered_covariance: false,
+            // The tracks' weights count a duplicated observation as new degrees of freedom;
+            // this test is of the covariance alone.
+            track_weights: false,
             ..CalibrateOptions::default()
         };
         let clustered = CalibrateOptions {
@@ -2382,6 +2617,99 @@ mod tests {
             );
             let kept = clustered_twice[k] / clustered_sd[k];
             assert!((kept - 1.0).abs() < 1e-3, "{}: {kept}", PARAM_NAMES[k]);
+        }
+    }
+
+    /// The consistency factor against a Monte Carlo estimate of E[w(t) t] / d over
+    /// chi-square draws (sums of squared standard normals), 100 000 a degree of freedom.
+    #[test]
+    fn the_consistency_factor_is_the_weights_share_under_gaussian_errors() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
+        let unit = Normal::new(0.0, 1.0).unwrap_or_else(|_| unreachable!());
+        for d in [1usize, 5, 29, 120] {
+            let n = 100_000;
+            let mut sum = 0.0;
+            for _ in 0..n {
+                let t: f64 = (0..d)
+                    .map(|_| {
+                        let z: f64 = unit.sample(&mut rng);
+                        z * z
+                    })
+                    .sum();
+                sum += track_weight(t, d as f64) * t;
+            }
+            let mc = sum / (n as f64 * d as f64);
+            let c = gaussian_consistency(d as f64);
+            assert!((c - mc).abs() < 0.004, "d = {d}: {c} against {mc}");
+            assert!(c < 1.0 && c > 0.7, "d = {d}: {c}");
+        }
+    }
+
+    /// Tracks whose feature moves with the viewpoint (a tenth of them, 1 px around a circle
+    /// as the camera circles the scene, as where one surface's edge crosses another's texture
+    /// at a different depth) are down-weighted, all of them and nearly nothing else, and the
+    /// calibration stays with the truth where the unweighted fit is pulled off it.
+    #[test]
+    fn tracks_that_move_with_the_viewpoint_are_down_weighted() {
+        let (model, obs, reported) = sequence(3, (0.02, 0.05), 0.2);
+        let moving = |ob: &MetricObs| ob.point % 10 == 0;
+        let shifted: Vec<MetricObs> = obs
+            .iter()
+            .map(|ob| {
+                let a = 0.4 * ob.view as f64 + ob.point as f64;
+                let x = if moving(ob) {
+                    [ob.x[0] + 2.0 * a.cos(), ob.x[1] + 2.0 * a.sin()]
+                } else {
+                    ob.x
+                };
+                MetricObs { x, ..*ob }
+            })
+            .collect();
+        let sliders = (0..model.points.len()).filter(|p| p % 10 == 0).count();
+        let on = CalibrateOptions {
+            holdout_every: 0,
+            reported_poses_hand_eye: false,
+            ..CalibrateOptions::default()
+        };
+        let off = CalibrateOptions {
+            track_weights: false,
+            ..on.clone()
+        };
+        let run = |o: &CalibrateOptions| {
+            let (mut m, mut ob) = (model.clone(), shifted.clone());
+            let r = fit(&mut m, &mut ob, &reported, 16, o);
+            (m, r)
+        };
+        let (m_on, r_on) = run(&on);
+        let (m_off, r_off) = run(&off);
+        let w = r_on.track_weights.expect("weights");
+        // As many tracks weigh under 0.5 as move, within 2 (the moving ones; the others'
+        // chance of it is nil: 16 views, d = 29, w < 0.5 takes a chi-square beyond 62).
+        assert!(
+            (sliders - 2..=sliders + 2).contains(&w.down_weighted),
+            "{w:?}, {sliders} moving"
+        );
+        // The image noise is the other tracks' (0.2 px), where unweighted it is inflated.
+        let image = |r: &FitReport| r.noise.map_or(f64::NAN, |n| n.image_px);
+        assert!((image(&r_on) / 0.2 - 1.0).abs() < 0.05, "{:?}", r_on.noise);
+        assert!(image(&r_off) > 0.3, "{:?}", r_off.noise);
+        // alpha_u, u0, v0: within 2 of their standard deviations of the truth, and at most
+        // half as far off as unweighted (u0 and v0; alpha_u: closer).
+        let get = |m: &MetricModel| [m.intrinsics.alpha_u, m.intrinsics.u0, m.intrinsics.v0];
+        let (on_err, off_err) = (get(&m_on), get(&m_off));
+        for (i, (k, truth)) in [(0, 800.0), (3, 322.0), (4, 241.0)].into_iter().enumerate() {
+            let (e_on, e_off) = ((on_err[i] - truth).abs(), (off_err[i] - truth).abs());
+            let name = PARAM_NAMES[k];
+            assert!(
+                e_on < 2.0 * r_on.std_dev[k],
+                "{name}: {e_on} sd {}",
+                r_on.std_dev[k]
+            );
+            let factor = if k == 0 { 1.0 } else { 0.5 };
+            assert!(
+                e_on < factor * e_off,
+                "{name}: {e_on} against {e_off} unweighted"
+            );
         }
     }
 

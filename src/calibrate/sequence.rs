@@ -281,7 +281,7 @@ mod tests {
     }
 
     /// A synthetic sequence (16 views, the truth as the start) calibrates with its self-check
-    /// and no warning; with the hand-eye offset limit below the camera's 75 mm it is refused,
+    /// and no warning; with the hand-eye offset limit below the camera's 74.8 mm it is refused,
     /// saying how far the camera sits and which option to raise.
     #[test]
     fn a_sequence_calibrates_and_an_implausible_offset_is_refused() {
@@ -300,8 +300,20 @@ mod tests {
             .err()
             .expect("refused");
         let text = e.to_string();
+        // The camera's true offset is |(40, -20, 60)| = 74.8 mm; the fit's, rounded to the mm.
+        let said = |t: &str| -> Option<f64> {
+            t.split("the camera sits ")
+                .nth(1)?
+                .split(" mm")
+                .next()?
+                .parse()
+                .ok()
+        };
         assert!(
-            text.contains("the camera sits 75 mm from the hand's origin (limit calibrate.max_hand_eye_mm = 50 mm"),
+            said(&text).is_some_and(|mm| (mm - 74.8).abs() < 1.0)
+                && text.contains(
+                    " mm from the hand's origin (limit calibrate.max_hand_eye_mm = 50 mm"
+                ),
             "{text}"
         );
     }

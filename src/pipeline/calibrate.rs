@@ -452,6 +452,12 @@ impl Stage for CalibrateStage {
                 None => "noise: image residuals unweighted (poses held)".to_string(),
             },
         ]);
+        if let Some(w) = &a.fit.track_weights {
+            lines.push(format!(
+                "tracks weighed by how well their observations agree on one point: {} of {} weigh under {} (poorly located features, and ones that move with the viewpoint, such as one surface's edge over another's texture), mean weight {:.2}; the image noise above is the agreeing tracks'",
+                w.down_weighted, w.tracks, crate::calibrate::DOWN_WEIGHTED_BELOW, w.mean_weight
+            ));
+        }
         if let Some(p) = &a.hand_eye_reported_poses {
             let verdict = a
                 .holdout

@@ -19,13 +19,20 @@ fn sample_run_matches_the_golden_file() {
     );
     assert!(
         log.iter().any(|l| l.starts_with(
-            "[calibrate] self-check: fitted without every 4th view, the 4 views left out are predicted from their robot poses 0.45 px off (median; "
+            "[calibrate] self-check: fitted without every 4th view, the 4 views left out are predicted from their robot poses 0.44 px off (median; "
         )),
         "{log:?}"
     );
     assert!(
         log.iter()
             .any(|l| l.starts_with("[calibrate] noise estimated from the fit (")),
+        "{log:?}"
+    );
+    // ... and how it weighed the tracks.
+    assert!(
+        log.iter().any(|l| l.starts_with(
+            "[calibrate] tracks weighed by how well their observations agree on one point: "
+        )),
         "{log:?}"
     );
     let mut c = armcal::options::Config::default();

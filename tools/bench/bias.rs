@@ -13,7 +13,9 @@
 //! its point was triangulated, so the shares of the tracks on each surface of the scene (the
 //! board, each plane, the boxes) and of each size of the reference's SIFT feature add up to
 //! the whole. Tracks with an observation more than 1 px off are left out, as the metric fit's
-//! robust start removes them. The model is the fit's first step from the truth: it says where
+//! robust start removes them. Each track weighs as the fit weighs it
+//! (`calibrate.track_weights`, `armcal::calibrate::student_track_weights`), by its misfit
+//! against the point through the true cameras. The model is the fit's first step from the truth: it says where
 //! a move comes from, and its size to first order.
 
 use armcal::geometry::{Camera, Rigid};
@@ -189,12 +191,21 @@ fn read_tracks(ws: &Workspace) -> anyhow::Result<SequenceTracks> {
     })
 }
 
+/// A track's reduced Jacobians and errors per observation, its squared misfit (px^2), and
+/// where it lies.
+struct KeptTrack {
+    reduced: Vec<(DMatrix<f64>, DVector<f64>)>,
+    misfit: f64,
+    surface: usize,
+    band: usize,
+}
+
 fn attribute(
     truth: &GroundTruth,
     data: &SequenceTracks,
     sift: bool,
-    prior: PosePrior,
-    image_sigma: f64,
+    (prior, image_sigma): (PosePrior, f64),
+    weighted: bool,
 ) -> anyhow::Result<Attribution> {
     let variants: Vec<((Camera, Rigid), (Camera, Rigid))> = (0..NP)
         .map(|k| (moved(truth, k, STEPS[k]), moved(truth, k, -STEPS[k])))
@@ -235,6 +246,7 @@ fn attribute(
     let mut by_surface = vec![(DVector::<f64>::zeros(np), 0usize); surfaces];
     let mut by_size = vec![(DVector::<f64>::zeros(np), 0usize); SIZE_BANDS.len()];
     let mut board_by_size = by_size.clone();
+    let mut kept: Vec<KeptTrack> = Vec::new();
     for t in tracks.iter().filter(|t| t.len() >= 3) {
         let kp = |o: &armcal::tracks::TrackObs| &keypoints[o.image][o.feature as usize];
         let pos: Vec<Vector2<f64>> = t
@@ -310,15 +322,17 @@ fn attribute(
             continue;
         };
         let elimination = DMatrix::from_column_slice(3, 3, v_inv.as_slice()) * wt;
-        let mut g = DVector::<f64>::zeros(np);
-        for (jp, j, e) in &rows {
-            let jr = j - DMatrix::from_column_slice(2, 3, jp.as_slice()) * &elimination;
-            h += (jr.transpose() * &jr) * w;
-            g += jr.transpose() * DVector::from_column_slice(e.as_slice()) * w;
-        }
+        let reduced: Vec<(DMatrix<f64>, DVector<f64>)> = rows
+            .iter()
+            .map(|(jp, j, e)| {
+                (
+                    j - DMatrix::from_column_slice(2, 3, jp.as_slice()) * &elimination,
+                    DVector::from_column_slice(e.as_slice()),
+                )
+            })
+            .collect();
+        let misfit: f64 = rows.iter().map(|r| r.2.norm_squared()).sum();
         let s = surface_of(&truth.scene, &x);
-        by_surface[s].0 += &g;
-        by_surface[s].1 += t.len();
         let ref_size = t
             .iter()
             .map(|o| kp(o).size as f64)
@@ -327,11 +341,40 @@ fn attribute(
             .iter()
             .position(|&b| ref_size < b)
             .unwrap_or(SIZE_BANDS.len() - 1);
-        by_size[band].0 += &g;
-        by_size[band].1 += t.len();
-        if truth.scene.chessboard.is_some() && s == 0 {
-            board_by_size[band].0 += &g;
-            board_by_size[band].1 += t.len();
+        kept.push(KeptTrack {
+            reduced,
+            misfit,
+            surface: s,
+            band,
+        });
+    }
+    // Each track weighs as the fit weighs it (calibrate.track_weights): by its misfit
+    // against its own point, here the one through the true cameras.
+    let weights = if weighted {
+        let sums: Vec<(f64, f64)> = kept
+            .iter()
+            .map(|k| (k.misfit, (2.0 * k.reduced.len() as f64 - 3.0).max(1.0)))
+            .collect();
+        armcal::calibrate::student_track_weights(&sums)
+            .map(|(w, _)| w)
+            .unwrap_or_else(|| vec![1.0; kept.len()])
+    } else {
+        vec![1.0; kept.len()]
+    };
+    for (k, wt) in kept.iter().zip(&weights) {
+        let mut g = DVector::<f64>::zeros(np);
+        for (jr, e) in &k.reduced {
+            h += (jr.transpose() * jr) * (w * wt);
+            g += jr.transpose() * e * (w * wt);
+        }
+        let n = k.reduced.len();
+        by_surface[k.surface].0 += &g;
+        by_surface[k.surface].1 += n;
+        by_size[k.band].0 += &g;
+        by_size[k.band].1 += n;
+        if truth.scene.chessboard.is_some() && k.surface == 0 {
+            board_by_size[k.band].0 += &g;
+            board_by_size[k.band].1 += n;
         }
     }
     let h_inv = h
@@ -412,7 +455,15 @@ pub fn bias(a: &BiasArgs) -> anyhow::Result<()> {
         let data = read_tracks(&Workspace::new(dir.path().join("w")))?;
         let per: Vec<Attribution> = methods
             .iter()
-            .map(|(sift, _)| attribute(&truth, &data, *sift, prior, a.image_sigma))
+            .map(|(sift, _)| {
+                attribute(
+                    &truth,
+                    &data,
+                    *sift,
+                    (prior, a.image_sigma),
+                    base.calibrate.track_weights,
+                )
+            })
             .collect::<anyhow::Result<_>>()?;
         runs.push((truth, per));
     }
