@@ -1074,6 +1074,7 @@ fn fit_damped(
     let mut fit = FinalFit {
         ow: vec![1.0; obs.len()],
         consistency: 1.0,
+        track_scale2: None,
         by_point: observations_by_point(obs, model.points.len()),
         obs,
         hand_from_base,
@@ -1230,6 +1231,8 @@ struct FinalFit<'a> {
     /// The share of the image residuals' expected square sum the weights keep under Gaussian
     /// errors (1 unweighted; [`TrackWeights::consistency`]).
     consistency: f64,
+    /// The tracks' weights' scale sigma^2 (px^2), once they are set.
+    track_scale2: Option<f64>,
     /// The observations of each point (indices into `obs`).
     by_point: Vec<Vec<usize>>,
 }
@@ -1318,6 +1321,8 @@ struct TrackWeights {
     /// sum_j c(d_j) d_j / sum_j d_j ([`gaussian_consistency`]): the share of the image
     /// residuals' expected square sum the weights keep under Gaussian errors.
     consistency: f64,
+    /// The weights' scale sigma^2, px^2.
+    scale2: f64,
 }
 
 /// Each track's weight by how well its observations agree on one point: Student's t over
@@ -1356,7 +1361,7 @@ fn weigh_tracks(model: &MetricModel, fit: &FinalFit) -> Option<TrackWeights> {
         })
         .collect();
     let sums: Vec<(f64, f64)> = tracks.iter().map(|t| (t.0, t.1)).collect();
-    let (weights, consistency) = student_track_weights(&sums)?;
+    let (weights, consistency, scale2) = student_track_weights(&sums)?;
     let mut ow = vec![1.0; fit.obs.len()];
     let mut change: f64 = 0.0;
     let members = fit.by_point.iter().filter(|m| !m.is_empty());
@@ -1370,6 +1375,7 @@ fn weigh_tracks(model: &MetricModel, fit: &FinalFit) -> Option<TrackWeights> {
         ow,
         change,
         consistency,
+        scale2,
     })
 }
 
@@ -1377,9 +1383,9 @@ fn weigh_tracks(model: &MetricModel, fit: &FinalFit) -> Option<TrackWeights> {
 /// degrees of freedom d_j (`tracks`, as (s_j, d_j)), with the scale sigma^2 and the weights
 /// solved together (a fixed point: the weights fall with sigma^2 and sigma^2 with them, a
 /// slow mode refits would otherwise take round by round), from the unweighted scale. Returns
-/// the weights and the consistency sum_j c(d_j) d_j / sum_j d_j; `None` where no track has
-/// a residual.
-pub fn student_track_weights(tracks: &[(f64, f64)]) -> Option<(Vec<f64>, f64)> {
+/// the weights, the consistency sum_j c(d_j) d_j / sum_j d_j and the scale sigma^2 (px^2);
+/// `None` where no track has a residual.
+pub fn student_track_weights(tracks: &[(f64, f64)]) -> Option<(Vec<f64>, f64, f64)> {
     let mut by_dof: std::collections::HashMap<u64, f64> = std::collections::HashMap::new();
     let expected: f64 = tracks
         .iter()
@@ -1416,7 +1422,7 @@ pub fn student_track_weights(tracks: &[(f64, f64)]) -> Option<(Vec<f64>, f64)> {
         .iter()
         .map(|t| track_weight(t.0 / sigma2, t.1))
         .collect();
-    Some((weights, expected / dofs.max(1.0)))
+    Some((weights, expected / dofs.max(1.0), sigma2))
 }
 
 /// The re-weighting of the final fit, each round refitting under the new weights: the
@@ -1464,6 +1470,7 @@ fn reweight(
                 }
                 fit.ow = t.ow;
                 fit.consistency = t.consistency;
+                fit.track_scale2 = Some(t.scale2);
             }
         }
         if !noise_settled && e.noise_rounds < NOISE_ROUNDS {
@@ -1575,19 +1582,27 @@ fn fit_report(
     let scale2 = chi2 / dof as f64;
     let mut std_dev = vec![0.0; GLOBALS];
     let mut hand_eye_covariance = None;
-    if let Some(inv) = spd_inverse(&noise.normal) {
-        let inv = if o.track_clustered_covariance {
-            let lin = linearise(
-                model,
-                obs,
-                hand_from_base,
-                free,
-                prior.is_some(),
-                w,
-                &fit.ow,
-            );
+    let lin = o.track_clustered_covariance.then(|| {
+        linearise(
+            model,
+            obs,
+            hand_from_base,
+            free,
+            prior.is_some(),
+            w,
+            &fit.ow,
+        )
+    });
+    // The sandwich's bread is the robust objective's Hessian where the tracks are weighed
+    // ([`robust_bread`]); the plain normal matrix otherwise (and where that is not definite).
+    let bread = match (&lin, fit.track_scale2) {
+        (Some(lin), Some(scale2)) => robust_bread(&noise.normal, lin, fit, scale2, w),
+        _ => None,
+    };
+    if let Some(inv) = spd_inverse(bread.as_ref().unwrap_or(&noise.normal)) {
+        let inv = if let Some(lin) = &lin {
             track_clustered_covariance(
-                &lin,
+                lin,
                 obs,
                 model.points.len(),
                 &inv.rows(0, free.len()).into_owned(),
@@ -1669,6 +1684,64 @@ fn fit_report(
             }
         }),
     }
+}
+
+/// The Hessian of the robust objective the weighed fit minimises, the bread of its sandwich
+/// (Huber 1967): with the tracks' weights w_j = w(s_j) of [`weigh_tracks`] the image part of
+/// the objective is (1/2) w_i^2 sum_j rho(s_j) with rho' = w, whose Hessian is
+///   sum_j w_i^2 (w_j J_j^T J_j + 2 w'(s_j) g_j g_j^T),   g_j = J_j^T r_j,
+/// w_i the image weight. The first sum is the weighed normal matrix `normal` (reduced over
+/// the points, whose own gradient is zero at the solution, so the second term lies in the
+/// globals' and corrections' block); the second is negative for each down-weighted track
+/// (w'(s) = -w^2 / ((nu + d) sigma^2) where w < 1, 0 where the cap holds), so a direction
+/// that rests on tracks the fit has discounted is not counted as better known than they
+/// make it. In `lin`'s weighted terms (g~_j = w_j w_i^2 g_j) a track adds
+/// -2 / ((nu + d_j) sigma^2 w_i^2) g~_j g~_j^T. `None` where the result is not positive
+/// definite (the plain normal matrix is then the bread).
+fn robust_bread(
+    normal: &DMatrix<f64>,
+    lin: &[Option<Lin>],
+    fit: &FinalFit,
+    scale2: f64,
+    w_image: f64,
+) -> Option<DMatrix<f64>> {
+    let np = normal.nrows();
+    let mut bread = normal.clone();
+    let mut g = vec![0.0; np];
+    let mut mark = vec![false; np];
+    let mut touched: Vec<usize> = Vec::new();
+    for members in fit.by_point.iter().filter(|m| !m.is_empty()) {
+        let wt = fit.ow[members[0]] * fit.ow[members[0]];
+        if wt >= 1.0 {
+            continue;
+        }
+        let n = members.iter().filter(|&&k| lin[k].is_some()).count();
+        let d = (2.0 * n as f64 - 3.0).max(1.0);
+        for &k in members {
+            let Some(l) = &lin[k] else { continue };
+            for &(a, ja) in l.j.iter() {
+                if a < np {
+                    if !mark[a] {
+                        mark[a] = true;
+                        touched.push(a);
+                    }
+                    g[a] += ja[0] * l.r[0] + ja[1] * l.r[1];
+                }
+            }
+        }
+        let c = 2.0 / ((TRACK_T_DOF + d) * scale2 * w_image * w_image);
+        for &a in &touched {
+            for &b in &touched {
+                bread[(a, b)] -= c * g[a] * g[b];
+            }
+        }
+        for &a in &touched {
+            g[a] = 0.0;
+            mark[a] = false;
+        }
+        touched.clear();
+    }
+    crate::optim::cholesky::inverse(bread.clone()).map(|_| bread)
 }
 
 /// The observations (indices into `obs`) of each of `points` points, in the observations'
@@ -2652,7 +2725,7 @@ mod tests {
     #[test]
     fn tracks_that_move_with_the_viewpoint_are_down_weighted() {
         let (model, obs, reported) = sequence(3, (0.02, 0.05), 0.2);
-        let moving = |ob: &MetricObs| ob.point % 10 == 0;
+        let moving = |ob: &MetricObs| ob.point.is_multiple_of(10);
         let shifted: Vec<MetricObs> = obs
             .iter()
             .map(|ob| {
@@ -2665,7 +2738,9 @@ mod tests {
                 MetricObs { x, ..*ob }
             })
             .collect();
-        let sliders = (0..model.points.len()).filter(|p| p % 10 == 0).count();
+        let sliders = (0..model.points.len())
+            .filter(|p| p.is_multiple_of(10))
+            .count();
         let on = CalibrateOptions {
             holdout_every: 0,
             reported_poses_hand_eye: false,

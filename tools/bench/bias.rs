@@ -356,7 +356,7 @@ fn attribute(
             .map(|k| (k.misfit, (2.0 * k.reduced.len() as f64 - 3.0).max(1.0)))
             .collect();
         armcal::calibrate::student_track_weights(&sums)
-            .map(|(w, _)| w)
+            .map(|(w, _, _)| w)
             .unwrap_or_else(|| vec![1.0; kept.len()])
     } else {
         vec![1.0; kept.len()]
