@@ -43,6 +43,7 @@ fn report_is_self_contained_and_renders_in_a_headless_browser() {
     assert!(verdict < html.find("<h2>Result</h2>").unwrap());
     assert!(html.contains("<p>Self-check: none (switched off, or too few images).</p>"));
     assert!(html.contains("<p>Noise levels the fit weighed with (estimated from the fit): image "));
+    assert!(html.contains("<p>Tracks weighed by how well their observations agree on one point: "));
     // Per image by name, the output files with their purpose, and the options of the run.
     let truth = common::sample_truth();
     for name in &truth.images[..6] {
