@@ -2693,6 +2693,60 @@ mod tests {
         }
     }
 
+    /// The robust bread is the weighed normal matrix less a positive semi-definite term from
+    /// the down-weighted tracks alone: the same matrix where every track weighs 1, smaller
+    /// (never larger in any direction) where the moving tracks of the test above are
+    /// discounted.
+    #[test]
+    fn the_robust_bread_discounts_only_the_down_weighted_tracks() {
+        let (model, obs, reported) = sequence(3, (0.02, 0.05), 0.2);
+        let shifted: Vec<MetricObs> = obs
+            .iter()
+            .map(|ob| {
+                let a = 0.4 * ob.view as f64 + ob.point as f64;
+                let x = if ob.point.is_multiple_of(10) {
+                    [ob.x[0] + 2.0 * a.cos(), ob.x[1] + 2.0 * a.sin()]
+                } else {
+                    ob.x
+                };
+                MetricObs { x, ..*ob }
+            })
+            .collect();
+        let o = CalibrateOptions {
+            holdout_every: 0,
+            reported_poses_hand_eye: false,
+            estimate_noise: false,
+            ..CalibrateOptions::default()
+        };
+        let (mut m, mut kept) = (model.clone(), shifted);
+        fit(&mut m, &mut kept, &reported, 16, &o);
+        let free = mask(&o);
+        let mut f = FinalFit {
+            ow: vec![1.0; kept.len()],
+            consistency: 1.0,
+            track_scale2: None,
+            by_point: observations_by_point(&kept, m.points.len()),
+            obs: &kept,
+            hand_from_base: &reported,
+            free: &free,
+        };
+        let t = weigh_tracks(&m, &f).expect("weights");
+        f.ow = t.ow;
+        let mut lambda = WARM_LAMBDA;
+        let (_, normal) = f.solve(&mut m, &o, 1, &mut lambda);
+        let w = 1.0 / o.image_sigma_px;
+        let lin = linearise(&m, &kept, &reported, &free, true, w, &f.ow);
+        let bread = robust_bread(&normal, &lin, &f, t.scale2, w).expect("definite");
+        let eig = (&normal - &bread).symmetric_eigen().eigenvalues;
+        let (lo, hi) = (eig.min(), eig.max());
+        assert!(hi > 0.0 && lo > -1e-9 * hi, "eigenvalues {lo} to {hi}");
+        // Where no track is discounted, the bread is the normal matrix itself.
+        f.ow = vec![1.0; kept.len()];
+        let lin = linearise(&m, &kept, &reported, &free, true, w, &f.ow);
+        let same = robust_bread(&normal, &lin, &f, t.scale2, w).expect("definite");
+        assert_eq!(same, normal);
+    }
+
     /// The consistency factor against a Monte Carlo estimate of E[w(t) t] / d over
     /// chi-square draws (sums of squared standard normals), 100 000 a degree of freedom.
     #[test]
