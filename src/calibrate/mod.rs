@@ -23,6 +23,13 @@
 //! to one reference patch and share part of their errors, which sigma^2 S^-1 (the reduced
 //! chi-square times the inverse, the option's off state) counts as independent.
 //!
+//! Each track weighs by how well its observations agree on one point ([`weigh_tracks`]:
+//! Student's t over the tracks, capped at 1, refitted with the noise levels): a feature that
+//! moves with the viewpoint (where one surface's edge crosses another's texture at another
+//! depth, a board's rim over the table) has a misfit that is systematic, not noise, and under
+//! any outlier threshold; with its weight the covariance's bread is the weighed objective's
+//! Hessian ([`robust_bread`]).
+//!
 //! Views the projective stage left weak (few observations) are tied in through the robot:
 //! their other tracks are triangulated from cam_from_base_i = X hand_i_from_base
 //! ([`add_weak_view_tracks`]). [`holdout`] is the self-check: a fit without every k-th view
