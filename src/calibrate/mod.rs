@@ -1500,13 +1500,16 @@ fn reweight(
                         // by a steady ratio rho (in log variance), its fixed point lies
                         // l / (1 - rho) away rather than l (Aitken's extrapolation), rho
                         // capped so that a step is at most 1 / (1 - MAX_NOISE_CONTRACTION)
-                        // times the plain one.
+                        // times the plain one. Only where the factor did shrink (rho < 1):
+                        // one that grew is no contraction, and extrapolating it would
+                        // overshoot (a pose group 6 times under its truth, then frozen there
+                        // as its redundancy fell with it).
                         for k in 0..3 {
                             let l = f[k].ln();
                             let mut step = l;
                             if let Some(p) = last_log_factor[k] {
                                 let rho = l / p;
-                                if rho > 0.0 && p.abs() > 0.0 {
+                                if rho > 0.0 && rho < 1.0 && p.abs() > 0.0 {
                                     step = l / (1.0 - rho.min(MAX_NOISE_CONTRACTION));
                                 }
                             }
