@@ -1245,6 +1245,11 @@ struct FinalFit<'a> {
 }
 
 impl FinalFit<'_> {
+    /// The weight of the track whose observations are `members` (not empty).
+    fn track_weight(&self, members: &[usize]) -> f64 {
+        self.ow[members[0]] * self.ow[members[0]]
+    }
+
     /// At most `iterations` of the fit under the noise levels of `o`; the iterations run and
     /// the undamped reduced normal matrix of the globals.
     fn solve(
@@ -1281,6 +1286,12 @@ struct NoiseEstimate {
     iterations: usize,
     /// The undamped reduced normal matrix of the globals at the end.
     normal: DMatrix<f64>,
+}
+
+/// The degrees of freedom of a track's misfit: 2 per observation, less the 3 of its point
+/// (at least 1, a track of two observations).
+pub fn track_dof(observations: usize) -> f64 {
+    (2.0 * observations as f64 - 3.0).max(1.0)
 }
 
 /// The weight of a track of `d` degrees of freedom whose squared residual sum is `t` times
@@ -1363,8 +1374,7 @@ fn weigh_tracks(model: &MetricModel, fit: &FinalFit) -> Option<TrackWeights> {
                 .iter()
                 .filter_map(|&k| errors[k])
                 .fold((0.0, 0usize), |(s, n), e| (s + e, n + 1));
-            let d = (2.0 * n as f64 - 3.0).max(1.0);
-            (s, d, fit.ow[m[0]] * fit.ow[m[0]])
+            (s, track_dof(n), fit.track_weight(m))
         })
         .collect();
     let sums: Vec<(f64, f64)> = tracks.iter().map(|t| (t.0, t.1)).collect();
@@ -1604,12 +1614,15 @@ fn fit_report(
         )
     });
     // The sandwich's bread is the robust objective's Hessian where the tracks are weighed
-    // ([`robust_bread`]); the plain normal matrix otherwise (and where that is not definite).
-    let bread = match (&lin, fit.track_scale2) {
-        (Some(lin), Some(scale2)) => robust_bread(&noise.normal, lin, fit, scale2, w),
+    // ([`robust_bread`], inverted by its Cholesky factor, which fails where it is not
+    // definite); the plain normal matrix otherwise.
+    let robust_inverse = match (&lin, fit.track_scale2) {
+        (Some(lin), Some(scale2)) => {
+            crate::optim::cholesky::inverse(robust_bread(&noise.normal, lin, fit, scale2, w))
+        }
         _ => None,
     };
-    if let Some(inv) = spd_inverse(bread.as_ref().unwrap_or(&noise.normal)) {
+    if let Some(inv) = robust_inverse.or_else(|| spd_inverse(&noise.normal)) {
         let inv = if let Some(lin) = &lin {
             track_clustered_covariance(
                 lin,
@@ -1684,7 +1697,7 @@ fn fit_report(
                 .by_point
                 .iter()
                 .filter(|m| !m.is_empty())
-                .map(|m| fit.ow[m[0]] * fit.ow[m[0]])
+                .map(|m| fit.track_weight(m))
                 .collect();
             TrackWeighting {
                 tracks: weights.len(),
@@ -1706,27 +1719,25 @@ fn fit_report(
 /// (w'(s) = -w^2 / ((nu + d) sigma^2) where w < 1, 0 where the cap holds), so a direction
 /// that rests on tracks the fit has discounted is not counted as better known than they
 /// make it. In `lin`'s weighted terms (g~_j = w_j w_i^2 g_j) a track adds
-/// -2 / ((nu + d_j) sigma^2 w_i^2) g~_j g~_j^T. `None` where the result is not positive
-/// definite (the plain normal matrix is then the bread).
+/// -2 / ((nu + d_j) sigma^2 w_i^2) g~_j g~_j^T. Where the result is not positive definite,
+/// [`fit_report`] takes the plain normal matrix as the bread.
 fn robust_bread(
     normal: &DMatrix<f64>,
     lin: &[Option<Lin>],
     fit: &FinalFit,
     scale2: f64,
     w_image: f64,
-) -> Option<DMatrix<f64>> {
+) -> DMatrix<f64> {
     let np = normal.nrows();
     let mut bread = normal.clone();
     let mut g = vec![0.0; np];
     let mut mark = vec![false; np];
     let mut touched: Vec<usize> = Vec::new();
     for members in fit.by_point.iter().filter(|m| !m.is_empty()) {
-        let wt = fit.ow[members[0]] * fit.ow[members[0]];
-        if wt >= 1.0 {
+        if fit.track_weight(members) >= 1.0 {
             continue;
         }
-        let n = members.iter().filter(|&&k| lin[k].is_some()).count();
-        let d = (2.0 * n as f64 - 3.0).max(1.0);
+        let d = track_dof(members.iter().filter(|&&k| lin[k].is_some()).count());
         for &k in members {
             let Some(l) = &lin[k] else { continue };
             for &(a, ja) in l.j.iter() {
@@ -1751,7 +1762,7 @@ fn robust_bread(
         }
         touched.clear();
     }
-    crate::optim::cholesky::inverse(bread.clone()).map(|_| bread)
+    bread
 }
 
 /// The observations (indices into `obs`) of each of `points` points, in the observations'
@@ -2703,15 +2714,11 @@ mod tests {
         }
     }
 
-    /// The robust bread is the weighed normal matrix less a positive semi-definite term from
-    /// the down-weighted tracks alone: the same matrix where every track weighs 1, smaller
-    /// (never larger in any direction) where the moving tracks of the test above are
-    /// discounted.
-    #[test]
-    fn the_robust_bread_discounts_only_the_down_weighted_tracks() {
-        let (model, obs, reported) = sequence(3, (0.02, 0.05), 0.2);
-        let shifted: Vec<MetricObs> = obs
-            .iter()
+    /// The observations with every tenth track's feature moving with the viewpoint: 2 px
+    /// around a circle as the camera circles the scene (0.4 rad a view), each track from its
+    /// own phase.
+    fn moving_every_tenth_track(obs: &[MetricObs]) -> Vec<MetricObs> {
+        obs.iter()
             .map(|ob| {
                 let a = 0.4 * ob.view as f64 + ob.point as f64;
                 let x = if ob.point.is_multiple_of(10) {
@@ -2721,7 +2728,17 @@ mod tests {
                 };
                 MetricObs { x, ..*ob }
             })
-            .collect();
+            .collect()
+    }
+
+    /// The robust bread is the weighed normal matrix less a positive semi-definite term from
+    /// the down-weighted tracks alone: the same matrix where every track weighs 1, smaller
+    /// (never larger in any direction) where the moving tracks of
+    /// [`moving_every_tenth_track`] are discounted.
+    #[test]
+    fn the_robust_bread_discounts_only_the_down_weighted_tracks() {
+        let (model, obs, reported) = sequence(3, (0.02, 0.05), 0.2);
+        let shifted = moving_every_tenth_track(&obs);
         let o = CalibrateOptions {
             holdout_every: 0,
             reported_poses_hand_eye: false,
@@ -2746,14 +2763,18 @@ mod tests {
         let (_, normal) = f.solve(&mut m, &o, 1, &mut lambda);
         let w = 1.0 / o.image_sigma_px;
         let lin = linearise(&m, &kept, &reported, &free, true, w, &f.ow);
-        let bread = robust_bread(&normal, &lin, &f, t.scale2, w).expect("definite");
+        let bread = robust_bread(&normal, &lin, &f, t.scale2, w);
+        assert!(
+            crate::optim::cholesky::inverse(bread.clone()).is_some(),
+            "not definite"
+        );
         let eig = (&normal - &bread).symmetric_eigen().eigenvalues;
         let (lo, hi) = (eig.min(), eig.max());
         assert!(hi > 0.0 && lo > -1e-9 * hi, "eigenvalues {lo} to {hi}");
         // Where no track is discounted, the bread is the normal matrix itself.
         f.ow = vec![1.0; kept.len()];
         let lin = linearise(&m, &kept, &reported, &free, true, w, &f.ow);
-        let same = robust_bread(&normal, &lin, &f, t.scale2, w).expect("definite");
+        let same = robust_bread(&normal, &lin, &f, t.scale2, w);
         assert_eq!(same, normal);
     }
 
@@ -2782,26 +2803,14 @@ mod tests {
         }
     }
 
-    /// Tracks whose feature moves with the viewpoint (a tenth of them, 1 px around a circle
-    /// as the camera circles the scene, as where one surface's edge crosses another's texture
+    /// Tracks whose feature moves with the viewpoint (a tenth of them, 2 px around a circle
+    /// as the camera circles the scene, [`moving_every_tenth_track`], as where one surface's edge crosses another's texture
     /// at a different depth) are down-weighted, all of them and nearly nothing else, and the
     /// calibration stays with the truth where the unweighted fit is pulled off it.
     #[test]
     fn tracks_that_move_with_the_viewpoint_are_down_weighted() {
         let (model, obs, reported) = sequence(3, (0.02, 0.05), 0.2);
-        let moving = |ob: &MetricObs| ob.point.is_multiple_of(10);
-        let shifted: Vec<MetricObs> = obs
-            .iter()
-            .map(|ob| {
-                let a = 0.4 * ob.view as f64 + ob.point as f64;
-                let x = if moving(ob) {
-                    [ob.x[0] + 2.0 * a.cos(), ob.x[1] + 2.0 * a.sin()]
-                } else {
-                    ob.x
-                };
-                MetricObs { x, ..*ob }
-            })
-            .collect();
+        let shifted = moving_every_tenth_track(&obs);
         let sliders = (0..model.points.len())
             .filter(|p| p.is_multiple_of(10))
             .count();

@@ -353,7 +353,7 @@ fn attribute(
     let weights = if weighted {
         let sums: Vec<(f64, f64)> = kept
             .iter()
-            .map(|k| (k.misfit, (2.0 * k.reduced.len() as f64 - 3.0).max(1.0)))
+            .map(|k| (k.misfit, armcal::calibrate::track_dof(k.reduced.len())))
             .collect();
         armcal::calibrate::student_track_weights(&sums)
             .map(|(w, _, _)| w)
