@@ -420,6 +420,47 @@ fn corrected(hand_from_base: &Rigid, c: &[f64; 6], d: &[f64; 6]) -> Rigid {
     ) * hand_from_base
 }
 
+/// The model's camera, cam_from_hand and corrected hand poses, made once for predicting many
+/// observations (the same arithmetic as per observation, so the same bits).
+struct Predictor<'a> {
+    cam: Camera,
+    cam_from_hand: Rigid,
+    hand_from_base: Vec<Rigid>,
+    points: &'a [Point3<f64>],
+}
+
+impl<'a> Predictor<'a> {
+    fn new(model: &'a MetricModel, hand_from_base: &[Rigid]) -> Predictor<'a> {
+        let (cam, cam_from_hand) = apply(model, &[0.0; GLOBALS]);
+        Predictor {
+            cam,
+            cam_from_hand,
+            hand_from_base: hand_from_base
+                .iter()
+                .zip(&model.pose_corrections)
+                .map(|(h, c)| corrected(h, c, &[0.0; 6]))
+                .collect(),
+            points: &model.points,
+        }
+    }
+
+    /// `ob`'s predicted pixel (`None`: behind the camera).
+    fn predict(&self, ob: &MetricObs) -> Option<[f64; 2]> {
+        predict(
+            &self.cam,
+            &self.cam_from_hand,
+            &self.hand_from_base[ob.view],
+            &self.points[ob.point],
+        )
+    }
+
+    /// The squared reprojection error of `ob`, px^2 (`None`: behind the camera).
+    fn squared_error(&self, ob: &MetricObs) -> Option<f64> {
+        self.predict(ob)
+            .map(|p| (p[0] - ob.x[0]).powi(2) + (p[1] - ob.x[1]).powi(2))
+    }
+}
+
 fn predict(
     cam: &Camera,
     cam_from_hand: &Rigid,
@@ -591,19 +632,11 @@ fn cost(
     prior: Option<[f64; 6]>,
     ow: &[f64],
 ) -> (f64, usize, f64) {
-    let (cam, x) = apply(model, &[0.0; GLOBALS]);
+    let predictor = Predictor::new(model, hand_from_base);
     let terms: Vec<Option<f64>> = obs
         .par_iter()
         .zip(ow.par_iter())
-        .map(|(o, f)| {
-            let h = corrected(
-                &hand_from_base[o.view],
-                &model.pose_corrections[o.view],
-                &[0.0; 6],
-            );
-            predict(&cam, &x, &h, &model.points[o.point])
-                .map(|p| f * f * ((p[0] - o.x[0]).powi(2) + (p[1] - o.x[1]).powi(2)))
-        })
+        .map(|(o, f)| predictor.squared_error(o).map(|e| f * f * e))
         .collect();
     let mut s = 0.0;
     let mut n = 0;
@@ -1075,7 +1108,8 @@ fn fit_damped(
     retriangulate(model, &all, hand_from_base, o.max_reprojection_px);
     let t2 = o.max_reprojection_px * o.max_reprojection_px;
     *obs = all;
-    obs.retain(|ob| squared_error(model, hand_from_base, ob).is_some_and(|e| e <= t2));
+    let predictor = Predictor::new(model, hand_from_base);
+    obs.retain(|ob| predictor.squared_error(ob).is_some_and(|e| e <= t2));
     let removed = before - obs.len();
     // The final fit over the kept observations, unweighted by the robust start.
     let mut fit = FinalFit {
@@ -1154,18 +1188,6 @@ pub fn refit_for_reported_poses(
     (m, report)
 }
 
-/// The squared reprojection error of `ob` under `model`, px^2 (`None`: behind the camera).
-fn squared_error(model: &MetricModel, hand_from_base: &[Rigid], ob: &MetricObs) -> Option<f64> {
-    let (cam, x) = apply(model, &[0.0; GLOBALS]);
-    let h = corrected(
-        &hand_from_base[ob.view],
-        &model.pose_corrections[ob.view],
-        &[0.0; 6],
-    );
-    predict(&cam, &x, &h, &model.points[ob.point])
-        .map(|p| (p[0] - ob.x[0]).powi(2) + (p[1] - ob.x[1]).powi(2))
-}
-
 /// A robust start: the upgrade's camera may be some way off (its translation most, where
 /// few motions rotate), and the observations that would correct it are then the ones
 /// furthest off. Rounds of Cauchy-weighted fits (IRLS, w = 1 / (1 + e^2 / s^2)) over every
@@ -1183,8 +1205,9 @@ fn robust_start(
     lambda: &mut f64,
 ) -> usize {
     let errors = |model: &MetricModel| -> Vec<Option<f64>> {
+        let predictor = Predictor::new(model, hand_from_base);
         all.par_iter()
-            .map(|ob| squared_error(model, hand_from_base, ob).map(f64::sqrt))
+            .map(|ob| predictor.squared_error(ob).map(f64::sqrt))
             .collect()
     };
     let mut scale = {
@@ -1359,10 +1382,11 @@ struct TrackWeights {
 /// reference patch), which a small misfit cannot reveal. `None` where no track has a
 /// residual.
 fn weigh_tracks(model: &MetricModel, fit: &FinalFit) -> Option<TrackWeights> {
+    let predictor = Predictor::new(model, fit.hand_from_base);
     let errors: Vec<Option<f64>> = fit
         .obs
         .par_iter()
-        .map(|ob| squared_error(model, fit.hand_from_base, ob))
+        .map(|ob| predictor.squared_error(ob))
         .collect();
     // Per track: (squared residual sum, degrees of freedom, current weight).
     let tracks: Vec<(f64, f64, f64)> = fit
@@ -1650,16 +1674,11 @@ fn fit_report(
             );
         }
     }
-    let (cam, x) = apply(model, &[0.0; GLOBALS]);
+    let predictor = Predictor::new(model, hand_from_base);
     let mut per = vec![(0.0, 0usize); views];
     for ob in obs.iter() {
-        let h = corrected(
-            &hand_from_base[ob.view],
-            &model.pose_corrections[ob.view],
-            &[0.0; 6],
-        );
-        if let Some(p) = predict(&cam, &x, &h, &model.points[ob.point]) {
-            per[ob.view].0 += (p[0] - ob.x[0]).powi(2) + (p[1] - ob.x[1]).powi(2);
+        if let Some(e) = predictor.squared_error(ob) {
+            per[ob.view].0 += e;
             per[ob.view].1 += 1;
         }
     }

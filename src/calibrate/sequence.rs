@@ -247,21 +247,30 @@ pub fn calibrate_sequence(
 ) -> Result<(MetricFit, Option<Holdout>, Vec<String>), CalibrateError> {
     let mut fitted = fit_sequence(problem, views, o)?;
     let mut warnings = check_plausible(&fitted, size, o)?;
-    let holdout = self_check(&fitted, views, size, o, &mut warnings)?;
-    if o.reported_poses_hand_eye {
-        let (m, r) = super::refit_for_reported_poses(
-            &fitted.model,
-            &fitted.all_obs,
-            &fitted.hand_from_base,
-            views,
-            o,
-        );
-        fitted.reported_poses = Some(super::ReportedPosesFit {
-            cam_from_hand: m.cam_from_hand,
-            rms_px: r.rms_px,
-            observations: r.observations,
-        });
-    }
+    // The self-check and the reported-poses refit are two independent fits from the same
+    // full fit: run side by side (each one's own parallel loops leave cores idle between
+    // them), their results as if one after the other.
+    let (holdout, reported_poses) = rayon::join(
+        || self_check(&fitted, views, size, o, &mut warnings),
+        || {
+            o.reported_poses_hand_eye.then(|| {
+                let (m, r) = super::refit_for_reported_poses(
+                    &fitted.model,
+                    &fitted.all_obs,
+                    &fitted.hand_from_base,
+                    views,
+                    o,
+                );
+                super::ReportedPosesFit {
+                    cam_from_hand: m.cam_from_hand,
+                    rms_px: r.rms_px,
+                    observations: r.observations,
+                }
+            })
+        },
+    );
+    let holdout = holdout?;
+    fitted.reported_poses = reported_poses;
     Ok((fitted, holdout, warnings))
 }
 
