@@ -221,7 +221,33 @@ fn cv_err(image: &str) -> impl Fn(opencv::Error) -> FeatureError + '_ {
     }
 }
 
-/// Decodes image bytes to 8-bit grey.
+/// Decoded grey images kept for the stages after the first that decodes them (a whole run
+/// decodes each image for the features, the refinement, the export and the drawings: on a
+/// 640 x 480 PNG the decoding costs about a third of what its SIFT does), up to this many
+/// bytes of pixels; images beyond it are decoded each time.
+pub const DECODED_CACHE_BYTES: usize = 256 << 20;
+
+/// The grey pixels of decoded images, by the BLAKE3 hash of the file's bytes (so a changed
+/// file is decoded again), with the bytes they hold.
+struct DecodedCache {
+    images: std::collections::HashMap<[u8; 32], std::sync::Arc<(i32, i32, Vec<u8>)>>,
+    bytes: usize,
+}
+
+fn decoded_cache() -> &'static std::sync::Mutex<DecodedCache> {
+    static CACHE: std::sync::OnceLock<std::sync::Mutex<DecodedCache>> =
+        std::sync::OnceLock::new();
+    CACHE.get_or_init(|| {
+        std::sync::Mutex::new(DecodedCache {
+            images: std::collections::HashMap::new(),
+            bytes: 0,
+        })
+    })
+}
+
+/// Decodes image bytes to 8-bit grey (OpenCV's decoder and grey conversion, whoever asks, so
+/// every stage sees the same pixels); an image decoded before in this process is copied from
+/// [`DECODED_CACHE_BYTES`]' cache instead.
 pub fn decode_gray(name: &str, bytes: &[u8]) -> Result<Mat, FeatureError> {
     crate::util::opencv::serial();
     if bytes.is_empty() {
@@ -229,6 +255,24 @@ pub fn decode_gray(name: &str, bytes: &[u8]) -> Result<Mat, FeatureError> {
             image: name.to_string(),
             bytes: 0,
         });
+    }
+    let key = *blake3::hash(bytes).as_bytes();
+    let cached = decoded_cache()
+        .lock()
+        .ok()
+        .and_then(|c| c.images.get(&key).cloned());
+    if let Some(entry) = cached {
+        let (cols, rows, data) = &*entry;
+        let flat = Mat::from_slice(data).map_err(cv_err(name))?;
+        return flat
+            .reshape(1, *rows)
+            .and_then(|m| m.try_clone())
+            .ok()
+            .filter(|m| m.cols() == *cols)
+            .ok_or_else(|| FeatureError::OpenCv {
+                image: name.to_string(),
+                message: "a cached image could not be copied".to_string(),
+            });
     }
     let buf = Vector::<u8>::from_slice(bytes);
     let img = opencv::imgcodecs::imdecode(&buf, opencv::imgcodecs::IMREAD_GRAYSCALE)
@@ -238,6 +282,14 @@ pub fn decode_gray(name: &str, bytes: &[u8]) -> Result<Mat, FeatureError> {
             image: name.to_string(),
             bytes: bytes.len(),
         });
+    }
+    if let (Ok(data), Ok(mut cache)) = (img.data_bytes(), decoded_cache().lock()) {
+        if cache.bytes + data.len() <= DECODED_CACHE_BYTES && !cache.images.contains_key(&key) {
+            cache.bytes += data.len();
+            cache
+                .images
+                .insert(key, std::sync::Arc::new((img.cols(), img.rows(), data.to_vec())));
+        }
     }
     Ok(img)
 }

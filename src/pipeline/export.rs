@@ -88,7 +88,8 @@ impl<'a> ExportedPoints<'a> {
             err_sum[o.point].1 += 1;
         }
         // Grey levels at the observations, image by image in parallel (one decoded image per
-        // thread at a time; integer sums, so the order does not matter).
+        // thread at a time; integer sums, so the order does not matter), decoded as the
+        // features were.
         let mut grey = vec![(0u64, 0u64); n];
         let mut by_image: Vec<Vec<&FittedObs>> = vec![Vec::new(); poses.frames.len()];
         for o in obs {
@@ -101,8 +102,16 @@ impl<'a> ExportedPoints<'a> {
                 if list.is_empty() {
                     return Vec::new();
                 }
-                let path = poses.images_dir.join(&poses.frames[i].image);
-                let Ok(img) = image::open(&path).map(|d| d.to_luma8()) else {
+                let name = &poses.frames[i].image;
+                let Some(img) = std::fs::read(poses.images_dir.join(name))
+                    .ok()
+                    .and_then(|bytes| crate::features::decode_gray(name, &bytes).ok())
+                    .and_then(|m| {
+                        use opencv::prelude::*;
+                        let (w, h) = (m.cols() as u32, m.rows() as u32);
+                        image::GrayImage::from_raw(w, h, m.data_bytes().ok()?.to_vec())
+                    })
+                else {
                     return Vec::new();
                 };
                 list.iter()
