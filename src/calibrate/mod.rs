@@ -1653,7 +1653,7 @@ fn fit_report(
                 obs,
                 model.points.len(),
                 &inv.rows(0, free.len()).into_owned(),
-                prior.map(|sd| (&model.pose_corrections[..], sd)),
+                prior.map(|sd| (model.pose_corrections.len(), sd)),
             )
         } else {
             inv.view((0, 0), (free.len(), free.len())) * scale2
@@ -1800,18 +1800,30 @@ fn observations_by_point(obs: &[MetricObs], points: usize) -> Vec<Vec<usize>> {
 /// 1980; clustered as in Liang & Zeger 1986), `rows` the globals' rows of S^-1. The meat
 /// B = sum_j g_j g_j^T runs over the points j, g_j = sum_k J_k^T r_k over the point's
 /// observations k (weighted, over the globals and pose corrections: at the solution the
-/// point's own gradient is zero, so this is the track's gradient of the reduced problem), and
-/// each view's pose prior term is a cluster of its own (`prior`: the corrections and their
-/// prior standard deviations). Where the errors are independent and the model right,
+/// point's own gradient is zero, so this is the track's gradient of the reduced problem).
+/// Where the errors are independent and the model right,
 /// E[B] = sigma^2 S and the sandwich is the usual sigma^2 S^-1; errors that a track's
 /// observations share add to B and not to S. Summed as sum_j (R g_j)(R g_j)^T with R = `rows`,
 /// so a track costs its support times the globals, not its support squared.
+///
+/// The pose priors enter at their expected share instead, J_v^T J_v = D^-2 for view v with D
+/// the priors' standard deviations (`prior`: the views and those deviations), as in the usual
+/// covariance. Their scores would be clusters too, but poor ones: a view's prior is one of a
+/// few clusters (one a view) that together fix the hand-eye transform, so its residual is
+/// shorter than its error by the share the fit absorbed (its hat block, about 6 / n of the
+/// identity where n views' images leave the correction to the prior), and n outer products
+/// estimate a 6 x 6 block with few degrees of freedom. Measured on the unit test's sequences
+/// (16 views, the noise levels known): the prior scores made the hand-eye translation's
+/// variance 0.50 to 0.81 of the usual covariance's, and left out by their leverage
+/// (Bell & McCaffrey 2002, CR2) still 0.66 to 1.0. The priors' noise levels are estimated
+/// from all their residuals at once (the variance components), and robot noise is independent
+/// from view to view by the model the priors state, so nothing is lost that the scores held.
 fn track_clustered_covariance(
     lin: &[Option<Lin>],
     obs: &[MetricObs],
     points: usize,
     rows: &DMatrix<f64>,
-    prior: Option<(&[[f64; 6]], [f64; 6])>,
+    prior: Option<(usize, [f64; 6])>,
 ) -> DMatrix<f64> {
     let (g, np) = (rows.nrows(), rows.ncols());
     let by_point = observations_by_point(obs, points);
@@ -1848,18 +1860,19 @@ fn track_clustered_covariance(
     for p in parts {
         cov += p;
     }
-    if let Some((corrections, sd)) = prior {
+    if let Some((views, sd)) = prior {
+        // Each view's pose prior at its expected outer product, J_v^T J_v = D^-2.
         let mut h = DVector::<f64>::zeros(g);
-        for (v, c) in corrections.iter().enumerate() {
+        for v in 0..views {
             let base = g + 6 * v;
             if base + 6 > np {
                 break;
             }
-            h.fill(0.0);
             for k in 0..6 {
-                h.axpy(c[k] / (sd[k] * sd[k]), &rows.column(base + k), 1.0);
+                h.fill(0.0);
+                h.axpy(1.0 / sd[k], &rows.column(base + k), 1.0);
+                add(&mut cov, &h);
             }
-            add(&mut cov, &h);
         }
     }
     cov
@@ -2730,6 +2743,48 @@ mod tests {
             );
             let kept = clustered_twice[k] / clustered_sd[k];
             assert!((kept - 1.0).abs() < 1e-3, "{}: {kept}", PARAM_NAMES[k]);
+        }
+    }
+
+    /// The pose priors enter the clustered covariance at their expected share: on the test
+    /// sequences with the robot's noise carrying most of the hand-eye's error (0.05 deg and
+    /// 0.3 mm against 0.05 px) and the noise levels known, so that the usual covariance is
+    /// right, the clustered hand-eye standard deviations are within 15 % of it in every
+    /// sequence (measured: 0.92 to 1.01). With the priors' scores as clusters of their own
+    /// the first sequence's rotation about x had 0.76 of it (their leverage: each is one of
+    /// 16 that fix the hand-eye).
+    #[test]
+    fn the_pose_priors_enter_the_clustered_covariance_at_their_expected_share() {
+        for seed in 1..=8u64 {
+            let (model, obs, reported) = sequence(seed, (0.05, 0.3), 0.05);
+            let usual = CalibrateOptions {
+                pose_prior_deg: Some(0.05),
+                pose_prior_mm: Some(0.3),
+                image_sigma_px: 0.05,
+                estimate_noise: false,
+                holdout_every: 0,
+                reported_poses_hand_eye: false,
+                track_clustered_covariance: false,
+                track_weights: false,
+                ..CalibrateOptions::default()
+            };
+            let clustered = CalibrateOptions {
+                track_clustered_covariance: true,
+                ..usual.clone()
+            };
+            let sd = |o: &CalibrateOptions| {
+                let (mut m, mut ob) = (model.clone(), obs.clone());
+                fit(&mut m, &mut ob, &reported, 16, o).std_dev
+            };
+            let (usual_sd, clustered_sd) = (sd(&usual), sd(&clustered));
+            for k in 10..16 {
+                let ratio = clustered_sd[k] / usual_sd[k];
+                assert!(
+                    (0.85..1.15).contains(&ratio),
+                    "seed {seed}, {}: clustered / usual {ratio:.3}",
+                    PARAM_NAMES[k]
+                );
+            }
         }
     }
 
