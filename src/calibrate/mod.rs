@@ -2700,6 +2700,25 @@ mod tests {
         assert!(worst < 1e-4, "largest relative difference {worst:e}");
     }
 
+    /// `noise`'s noise levels as they are (not estimated), one fit with no refits, the tracks
+    /// unweighted (the weights count a duplicated observation as new degrees of freedom; the
+    /// tests using this are of the covariance alone): the usual covariance, and clustered.
+    fn covariance_options(noise: CalibrateOptions) -> [CalibrateOptions; 2] {
+        let usual = CalibrateOptions {
+            estimate_noise: false,
+            holdout_every: 0,
+            reported_poses_hand_eye: false,
+            track_clustered_covariance: false,
+            track_weights: false,
+            ..noise
+        };
+        let clustered = CalibrateOptions {
+            track_clustered_covariance: true,
+            ..usual.clone()
+        };
+        [usual, clustered]
+    }
+
     /// The covariance clustered by track: with independent errors it is the model's, within
     /// the scatter of an estimate over 400 tracks; with every observation entered twice (the
     /// same pixel twice in its track: errors shared, no new information) the model's standard
@@ -2707,22 +2726,11 @@ mod tests {
     #[test]
     fn the_track_clustered_covariance_holds_errors_a_track_shares() {
         let (model, obs, reported) = sequence(11, (0.0, 0.0), 0.3);
-        let fixed = CalibrateOptions {
+        let [fixed, clustered] = covariance_options(CalibrateOptions {
             pose_prior_deg: None,
             pose_prior_mm: None,
-            estimate_noise: false,
-            holdout_every: 0,
-            reported_poses_hand_eye: false,
-            track_clustered_covariance: false,
-            // The tracks' weights count a duplicated observation as new degrees of freedom;
-            // this test is of the covariance alone.
-            track_weights: false,
             ..CalibrateOptions::default()
-        };
-        let clustered = CalibrateOptions {
-            track_clustered_covariance: true,
-            ..fixed.clone()
-        };
+        });
         let sd = |o: &CalibrateOptions, obs: &[MetricObs]| {
             let (mut m, mut ob) = (model.clone(), obs.to_vec());
             fit(&mut m, &mut ob, &reported, 16, o).std_dev
@@ -2757,21 +2765,12 @@ mod tests {
     fn the_pose_priors_enter_the_clustered_covariance_at_their_expected_share() {
         for seed in 1..=8u64 {
             let (model, obs, reported) = sequence(seed, (0.05, 0.3), 0.05);
-            let usual = CalibrateOptions {
+            let [usual, clustered] = covariance_options(CalibrateOptions {
                 pose_prior_deg: Some(0.05),
                 pose_prior_mm: Some(0.3),
                 image_sigma_px: 0.05,
-                estimate_noise: false,
-                holdout_every: 0,
-                reported_poses_hand_eye: false,
-                track_clustered_covariance: false,
-                track_weights: false,
                 ..CalibrateOptions::default()
-            };
-            let clustered = CalibrateOptions {
-                track_clustered_covariance: true,
-                ..usual.clone()
-            };
+            });
             let sd = |o: &CalibrateOptions| {
                 let (mut m, mut ob) = (model.clone(), obs.clone());
                 fit(&mut m, &mut ob, &reported, 16, o).std_dev
