@@ -454,6 +454,11 @@ impl<'a> Predictor<'a> {
         )
     }
 
+    /// `ob`'s point's depth in its view's camera, mm.
+    fn depth(&self, ob: &MetricObs) -> f64 {
+        (self.cam_from_hand * (self.hand_from_base[ob.view] * self.points[ob.point])).z
+    }
+
     /// The squared reprojection error of `ob`, px^2 (`None`: behind the camera).
     fn squared_error(&self, ob: &MetricObs) -> Option<f64> {
         self.predict(ob)
@@ -1109,7 +1114,14 @@ fn fit_damped(
     let t2 = o.max_reprojection_px * o.max_reprojection_px;
     *obs = all;
     let predictor = Predictor::new(model, hand_from_base);
-    obs.retain(|ob| predictor.squared_error(ob).is_some_and(|e| e <= t2));
+    let near = near_camera(&predictor, obs);
+    obs.retain(|ob| {
+        near.binary_search(&ob.point).is_err()
+            && predictor.squared_error(ob).is_some_and(|e| e <= t2)
+    });
+    if !near.is_empty() {
+        tracing::debug!(target: "armcal::calibrate", points = near.len(), "points at a camera left out");
+    }
     let removed = before - obs.len();
     // The final fit over the kept observations, unweighted by the robust start.
     let mut fit = FinalFit {
@@ -1133,6 +1145,47 @@ fn fit_damped(
     let noise = reweight(&mut fit, model, o, seen, s, &mut lambda);
     let iterations = it1 + it2 + noise.iterations;
     fit_report(&fit, model, (views, seen), &noise, iterations, removed)
+}
+
+/// A point nearer a camera that sees it than this share of the view's median depth is left
+/// out of the fit. No focused camera images such a point (it lies far inside the near limit
+/// of the depth of field of a lens focused on the scene), and a point there is a degenerate
+/// triangulation rather than the scene: a track whose features sit at the epipoles of one
+/// view in the others (where the rays have no parallax) is explained by a point at that
+/// view's centre, where its own observation is matched by any direction. Its image moves by
+/// f / Z px per mm of the camera's motion, so at a fraction of a millimetre from the centre
+/// it outweighs every other observation of the hand-eye translation (on CS_synthetic_1, one
+/// observation 0.15 mm from its camera carried all but 1e-6 of that translation's
+/// information and made its standard deviation 1e-5 mm with the poses held).
+pub const MIN_DEPTH_SHARE: f64 = 0.01;
+
+/// The points of `obs` nearer a camera that sees them than [`MIN_DEPTH_SHARE`] of that
+/// view's median depth (sorted).
+fn near_camera(predictor: &Predictor, obs: &[MetricObs]) -> Vec<usize> {
+    let depths: Vec<f64> = obs.iter().map(|ob| predictor.depth(ob)).collect();
+    let views = obs.iter().map(|ob| ob.view + 1).max().unwrap_or(0);
+    let mut by_view: Vec<Vec<f64>> = vec![Vec::new(); views];
+    for (ob, &z) in obs.iter().zip(&depths) {
+        if z > 0.0 {
+            by_view[ob.view].push(z);
+        }
+    }
+    let median: Vec<f64> = by_view
+        .iter_mut()
+        .map(|z| {
+            z.sort_by(f64::total_cmp);
+            z.get(z.len() / 2).copied().unwrap_or(0.0)
+        })
+        .collect();
+    let mut near: Vec<usize> = obs
+        .iter()
+        .zip(&depths)
+        .filter(|(ob, &z)| z > 0.0 && z < MIN_DEPTH_SHARE * median[ob.view])
+        .map(|(ob, _)| ob.point)
+        .collect();
+    near.sort_unstable();
+    near.dedup();
+    near
 }
 
 /// What [`refit_for_reported_poses`] gave on a whole sequence.

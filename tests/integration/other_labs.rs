@@ -209,7 +209,9 @@ fn kuka_1_calibrates_with_the_defaults_and_stays_stable() {
 
 /// CS_synthetic_1 (rendered, wide baselines, hand-eye truth published) with the defaults: focal
 /// within 0.3% of the chessboard, principal point within 3 px, hand-eye within 0.2 deg and 10
-/// mm of the truth; and the same with another seed of the match stage's RANSAC, which gives
+/// mm of the truth, and its translation within 3 of its standard deviations on every axis
+/// (measured: 0.42 to 0.53 mm off, at most 1.4 sd; 2.2 mm and 23 sd while points at a
+/// camera's centre were kept, `calibrate::MIN_DEPTH_SHARE`); and the same with another seed of the match stage's RANSAC, which gives
 /// the projective reconstruction a well-observed group of views in a frame of its own (tied to
 /// the rest by few points): the upgrade's start grown from the reference by shared points
 /// leaves them out (without it this seed was refused, "none of the starts gives a real
@@ -283,6 +285,17 @@ fn cs_synthetic_1_calibrates_with_the_defaults() {
             rot_err < 0.2 && t_err < 10.0,
             "seed {seed}: {rot_err} deg, {t_err} mm"
         );
+        // The translation is zero: each axis within 3 of its standard deviations.
+        let sd = cal
+            .hand_from_cam_translation_std_mm
+            .expect("a translation standard deviation");
+        for k in 0..3 {
+            assert!(
+                h.translation.vector[k].abs() <= 3.0 * sd[k],
+                "{what}: translation {:?} mm, sd {sd:?}",
+                h.translation.vector
+            );
+        }
     }
 }
 
