@@ -235,8 +235,7 @@ struct DecodedCache {
 }
 
 fn decoded_cache() -> &'static std::sync::Mutex<DecodedCache> {
-    static CACHE: std::sync::OnceLock<std::sync::Mutex<DecodedCache>> =
-        std::sync::OnceLock::new();
+    static CACHE: std::sync::OnceLock<std::sync::Mutex<DecodedCache>> = std::sync::OnceLock::new();
     CACHE.get_or_init(|| {
         std::sync::Mutex::new(DecodedCache {
             images: std::collections::HashMap::new(),
@@ -286,9 +285,10 @@ pub fn decode_gray(name: &str, bytes: &[u8]) -> Result<Mat, FeatureError> {
     if let (Ok(data), Ok(mut cache)) = (img.data_bytes(), decoded_cache().lock()) {
         if cache.bytes + data.len() <= DECODED_CACHE_BYTES && !cache.images.contains_key(&key) {
             cache.bytes += data.len();
-            cache
-                .images
-                .insert(key, std::sync::Arc::new((img.cols(), img.rows(), data.to_vec())));
+            cache.images.insert(
+                key,
+                std::sync::Arc::new((img.cols(), img.rows(), data.to_vec())),
+            );
         }
     }
     Ok(img)
