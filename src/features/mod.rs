@@ -408,6 +408,32 @@ pub fn read_mask(path: &std::path::Path, width: i32, height: i32) -> Result<Mat,
 mod tests {
     use super::*;
 
+    /// An image decoded again comes from the cache with the pixels of the first decoding, as
+    /// a copy of its own (writing into one result leaves the next as it was), and other bytes
+    /// are another image: the cache is keyed by the bytes, not by a name.
+    #[test]
+    fn a_second_decoding_gives_the_first_ones_pixels_as_a_copy() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("images/image00.png");
+        let bytes = std::fs::read(&path).unwrap_or_default();
+        let pixels = |m: &Mat| m.data_bytes().map(|d| d.to_vec()).unwrap_or_default();
+        let first = decode_gray("image00.png", &bytes).unwrap_or_else(|e| panic!("{e}"));
+        let mut second = decode_gray("image00.png", &bytes).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!((second.cols(), second.rows()), (first.cols(), first.rows()));
+        assert!(!pixels(&first).is_empty() && pixels(&first) == pixels(&second));
+        // A write into one copy does not reach the cache.
+        let before = pixels(&second);
+        if let Ok(d) = second.data_bytes_mut() {
+            d.iter_mut().for_each(|v| *v = 255 - *v);
+        }
+        assert_ne!(pixels(&second), before);
+        let third = decode_gray("image00.png", &bytes).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(pixels(&third), before);
+        // Another file under the same name is decoded, not taken from the cache.
+        let other = std::fs::read(path.with_file_name("image01.png")).unwrap_or_default();
+        let fourth = decode_gray("image00.png", &other).unwrap_or_else(|e| panic!("{e}"));
+        assert_ne!(pixels(&fourth), before);
+    }
+
     /// Features detected on a half-size copy land where the full image's features are: the
     /// same scene points, once mapped back, within a fraction of a full-resolution pixel (a
     /// mapping off by half a pixel of the copy would put them 0.5 px off), their sizes doubled.
