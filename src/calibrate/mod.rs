@@ -2840,6 +2840,50 @@ mod tests {
         }
     }
 
+    /// A point 0.2 mm in front of one camera, seen there at the principal point and where it
+    /// projects in two neighbouring views (a triangulation a track at that view's epipoles
+    /// allows), is left out of the fit: its observations are among the removed ones, and the
+    /// hand-eye translation's standard deviations are those of the fit without it (kept, its
+    /// image moves by f / 0.2 px per mm of the camera, and t_x's came out at 0.75 of them).
+    #[test]
+    fn a_point_at_a_cameras_centre_is_left_out() {
+        let (model, obs, reported) = sequence(3, (0.0, 0.0), 0.2);
+        let o = CalibrateOptions {
+            holdout_every: 0,
+            reported_poses_hand_eye: false,
+            ..CalibrateOptions::default()
+        };
+        let (mut plain, mut plain_obs) = (model.clone(), obs.clone());
+        let without = fit(&mut plain, &mut plain_obs, &reported, 16, &o);
+        let (mut with, mut with_obs) = (model.clone(), obs.clone());
+        let (cam, cam_from_hand) = apply(&model, &[0.0; GLOBALS]);
+        let base_from_cam = (cam_from_hand * reported[5]).inverse();
+        let q = base_from_cam * Point3::new(0.0, 0.0, 0.2);
+        with.points.push(q);
+        let j = with.points.len() - 1;
+        let mut added = 0;
+        for v in [4, 5, 6] {
+            if let Some(p) = cam.project(&(cam_from_hand * (reported[v] * q))) {
+                with_obs.push(MetricObs {
+                    view: v,
+                    point: j,
+                    x: [p.x, p.y],
+                });
+                added += 1;
+            }
+        }
+        assert!(added >= 2, "the point is seen in {added} views");
+        let report = fit(&mut with, &mut with_obs, &reported, 16, &o);
+        assert_eq!(
+            report.removed_observations,
+            without.removed_observations + added
+        );
+        for k in 13..16 {
+            let ratio = report.std_dev[k] / without.std_dev[k];
+            assert!((ratio - 1.0).abs() < 0.01, "{}: {ratio}", PARAM_NAMES[k]);
+        }
+    }
+
     /// The observations with every tenth track's feature moving with the viewpoint: 2 px
     /// around a circle as the camera circles the scene (0.4 rad a view), each track from its
     /// own phase.
