@@ -1122,30 +1122,48 @@ fn fit_damped(
     if !near.is_empty() {
         tracing::debug!(target: "armcal::calibrate", points = near.len(), "points at a camera left out");
     }
-    let removed = before - obs.len();
-    // The final fit over the kept observations, unweighted by the robust start.
-    let mut fit = FinalFit {
-        ow: vec![1.0; obs.len()],
-        consistency: 1.0,
-        track_scale2: None,
-        by_point: observations_by_point(obs, model.points.len()),
-        obs,
-        hand_from_base,
-        free,
-    };
-    let (it2, s) = fit.solve(model, o, o.max_iterations, &mut lambda);
-    // Points the kept observations see.
-    let seen = {
-        let mut v = vec![false; model.points.len()];
-        for ob in obs.iter() {
-            v[ob.point] = true;
+    let mut removed = before - obs.len();
+    let mut iterations = it1;
+    let mut round = 0;
+    loop {
+        // The final fit over the kept observations, unweighted by the robust start.
+        let mut fit = FinalFit {
+            ow: vec![1.0; obs.len()],
+            consistency: 1.0,
+            track_scale2: None,
+            by_point: observations_by_point(obs, model.points.len()),
+            obs,
+            hand_from_base,
+            free,
+        };
+        let (it2, s) = fit.solve(model, o, o.max_iterations, &mut lambda);
+        // Points the kept observations see.
+        let seen = {
+            let mut v = vec![false; model.points.len()];
+            for ob in fit.obs.iter() {
+                v[ob.point] = true;
+            }
+            v.iter().filter(|b| **b).count()
+        };
+        let noise = reweight(&mut fit, model, o, seen, s, &mut lambda);
+        iterations += it2 + noise.iterations;
+        // A point can reach a camera's centre during the fit (another track's at that view's
+        // epipoles): then it is left out too, and the final fit run again.
+        let near = near_camera(&Predictor::new(model, hand_from_base), fit.obs);
+        if near.is_empty() || round == NEAR_CAMERA_REFITS {
+            return fit_report(&fit, model, (views, seen), &noise, iterations, removed);
         }
-        v.iter().filter(|b| **b).count()
-    };
-    let noise = reweight(&mut fit, model, o, seen, s, &mut lambda);
-    let iterations = it1 + it2 + noise.iterations;
-    fit_report(&fit, model, (views, seen), &noise, iterations, removed)
+        tracing::debug!(target: "armcal::calibrate", points = near.len(), round, "points that reached a camera left out, the final fit again");
+        round += 1;
+        let kept = obs.len();
+        obs.retain(|ob| near.binary_search(&ob.point).is_err());
+        removed += kept - obs.len();
+    }
 }
+
+/// How many times the final fit is run again without the points that reached a camera's
+/// centre during it ([`MIN_DEPTH_SHARE`]).
+const NEAR_CAMERA_REFITS: usize = 3;
 
 /// A point nearer a camera that sees it than this share of the view's median depth is left
 /// out of the fit. No focused camera images such a point (it lies far inside the near limit
