@@ -366,6 +366,17 @@ pub struct TrackWeighting {
     pub rounds: usize,
 }
 
+impl TrackWeighting {
+    /// The weighting in words, as `calibrate` and the report's verdict print it: "1339 of
+    /// 5783 weigh under 0.5 (...), mean weight 0.74; ...".
+    pub fn words(&self) -> String {
+        format!(
+            "{} of {} weigh under {} (poorly located features, and ones that move with the viewpoint, such as one surface's edge over another's texture), mean weight {:.2}; the image noise above is the agreeing tracks'",
+            self.down_weighted, self.tracks, DOWN_WEIGHTED_BELOW, self.mean_weight
+        )
+    }
+}
+
 /// Standard deviations of the two kinds of measurement, and how they were found.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct NoiseLevels {
@@ -1114,18 +1125,15 @@ fn fit_damped(
     let t2 = o.max_reprojection_px * o.max_reprojection_px;
     *obs = all;
     let predictor = Predictor::new(model, hand_from_base);
-    let near = near_camera(&predictor, obs);
-    obs.retain(|ob| {
-        near.binary_search(&ob.point).is_err()
-            && predictor.squared_error(ob).is_some_and(|e| e <= t2)
-    });
-    if !near.is_empty() {
-        tracing::debug!(target: "armcal::calibrate", points = near.len(), "points at a camera left out");
-    }
-    let mut removed = before - obs.len();
+    let mut near = near_camera(&predictor, obs);
+    obs.retain(|ob| predictor.squared_error(ob).is_some_and(|e| e <= t2));
     let mut iterations = it1;
     let mut round = 0;
     loop {
+        if !near.is_empty() {
+            tracing::debug!(target: "armcal::calibrate", points = near.len(), round, "points at a camera left out");
+            obs.retain(|ob| near.binary_search(&ob.point).is_err());
+        }
         // The final fit over the kept observations, unweighted by the robust start.
         let mut fit = FinalFit {
             ow: vec![1.0; obs.len()],
@@ -1149,15 +1157,12 @@ fn fit_damped(
         iterations += it2 + noise.iterations;
         // A point can reach a camera's centre during the fit (another track's at that view's
         // epipoles): then it is left out too, and the final fit run again.
-        let near = near_camera(&Predictor::new(model, hand_from_base), fit.obs);
+        near = near_camera(&Predictor::new(model, hand_from_base), fit.obs);
         if near.is_empty() || round == NEAR_CAMERA_REFITS {
+            let removed = before - fit.obs.len();
             return fit_report(&fit, model, (views, seen), &noise, iterations, removed);
         }
-        tracing::debug!(target: "armcal::calibrate", points = near.len(), round, "points that reached a camera left out, the final fit again");
         round += 1;
-        let kept = obs.len();
-        obs.retain(|ob| near.binary_search(&ob.point).is_err());
-        removed += kept - obs.len();
     }
 }
 
@@ -1181,8 +1186,7 @@ pub const MIN_DEPTH_SHARE: f64 = 0.01;
 /// view's median depth (sorted).
 fn near_camera(predictor: &Predictor, obs: &[MetricObs]) -> Vec<usize> {
     let depths: Vec<f64> = obs.iter().map(|ob| predictor.depth(ob)).collect();
-    let views = obs.iter().map(|ob| ob.view + 1).max().unwrap_or(0);
-    let mut by_view: Vec<Vec<f64>> = vec![Vec::new(); views];
+    let mut by_view: Vec<Vec<f64>> = vec![Vec::new(); predictor.hand_from_base.len()];
     for (ob, &z) in obs.iter().zip(&depths) {
         if z > 0.0 {
             by_view[ob.view].push(z);
@@ -1724,7 +1728,7 @@ fn fit_report(
                 obs,
                 model.points.len(),
                 &inv.rows(0, free.len()).into_owned(),
-                prior.map(|sd| (model.pose_corrections.len(), sd)),
+                prior,
             )
         } else {
             inv.view((0, 0), (free.len(), free.len())) * scale2
@@ -1878,7 +1882,8 @@ fn observations_by_point(obs: &[MetricObs], points: usize) -> Vec<Vec<usize>> {
 /// so a track costs its support times the globals, not its support squared.
 ///
 /// The pose priors enter at their expected share instead, J_v^T J_v = D^-2 for view v with D
-/// the priors' standard deviations (`prior`: the views and those deviations), as in the usual
+/// the priors' standard deviations (`prior`; the views' corrections are `rows`' columns after
+/// the globals'), as in the usual
 /// covariance. Their scores would be clusters too, but poor ones: a view's prior is one of a
 /// few clusters (one a view) that together fix the hand-eye transform, so its residual is
 /// shorter than its error by the share the fit absorbed (its hat block, about 6 / n of the
@@ -1894,7 +1899,7 @@ fn track_clustered_covariance(
     obs: &[MetricObs],
     points: usize,
     rows: &DMatrix<f64>,
-    prior: Option<(usize, [f64; 6])>,
+    prior: Option<[f64; 6]>,
 ) -> DMatrix<f64> {
     let (g, np) = (rows.nrows(), rows.ncols());
     let by_point = observations_by_point(obs, points);
@@ -1931,17 +1936,13 @@ fn track_clustered_covariance(
     for p in parts {
         cov += p;
     }
-    if let Some((views, sd)) = prior {
+    if let Some(sd) = prior {
         // Each view's pose prior at its expected outer product, J_v^T J_v = D^-2.
         let mut h = DVector::<f64>::zeros(g);
-        for v in 0..views {
-            let base = g + 6 * v;
-            if base + 6 > np {
-                break;
-            }
-            for k in 0..6 {
+        for base in (g..np.saturating_sub(5)).step_by(6) {
+            for (k, sd) in sd.iter().enumerate() {
                 h.fill(0.0);
-                h.axpy(1.0 / sd[k], &rows.column(base + k), 1.0);
+                h.axpy(1.0 / sd, &rows.column(base + k), 1.0);
                 add(&mut cov, &h);
             }
         }

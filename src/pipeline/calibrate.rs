@@ -454,8 +454,8 @@ impl Stage for CalibrateStage {
         ]);
         if let Some(w) = &a.fit.track_weights {
             lines.push(format!(
-                "tracks weighed by how well their observations agree on one point: {} of {} weigh under {} (poorly located features, and ones that move with the viewpoint, such as one surface's edge over another's texture), mean weight {:.2}; the image noise above is the agreeing tracks'",
-                w.down_weighted, w.tracks, crate::calibrate::DOWN_WEIGHTED_BELOW, w.mean_weight
+                "tracks weighed by how well their observations agree on one point: {}",
+                w.words()
             ));
         }
         if let Some(p) = &a.hand_eye_reported_poses {

@@ -179,8 +179,8 @@ fn verdict(cal: &CalibrationArtifact) -> String {
     if let Some(w) = &cal.fit.track_weights {
         let _ = write!(
             verdict,
-            "<p>Tracks weighed by how well their observations agree on one point: {} of {} weigh under {} (poorly located features, and ones that move with the viewpoint, such as one surface's edge over another's texture), mean weight {:.2}; the image noise above is the agreeing tracks'.</p>",
-            w.down_weighted, w.tracks, crate::calibrate::DOWN_WEIGHTED_BELOW, w.mean_weight
+            "<p>Tracks weighed by how well their observations agree on one point: {}.</p>",
+            w.words()
         );
     }
     verdict
