@@ -9,9 +9,10 @@
 //! so exact in f32 as well), and turned into s by the same two f32 products on every path:
 //! the matches do not depend on the SIMD width or the summation order, so a run gives the same
 //! matches bit for bit on any x86-64 or other CPU. One kernel, written once in plain Rust over
-//! register tiles of MR rows of A x NR rows of B, is compiled for AVX-512 VNNI (`vpdpwssd`:
-//! 32 multiply-adds an instruction), AVX2 (`vpmaddwd`) and the baseline, and chosen at run
-//! time. Each tile's similarities update the running best two of every row and the best of
+//! register tiles of MR rows of A x NR rows of B, is compiled for AVX2 (`vpmaddwd` on i16
+//! pairs) and the baseline, and written out for AVX-512 VNNI (`vpdpbusd` on byte quads: 64
+//! multiply-adds an instruction, with B's bytes offset by 128 to fit an i8 and the offset's
+//! share added back exactly), and chosen at run time. Each tile's similarities update the running best two of every row and the best of
 //! every column at once, so the full |A| x |B| similarity matrix (144 MB at 6000 x 6000) is
 //! never written. [`KdTreeMatcher`] (kiddo, exact k-d tree search) gives the same matches and
 //! is kept for the benchmark that decided against it in 128-D.
@@ -26,6 +27,20 @@ const MR: usize = 8;
 const NR: usize = 32;
 /// Pairs of descriptor components (the kernel multiplies i16 pairs into i32 lanes).
 const KPAIRS: usize = DESCRIPTOR_LEN / 2;
+/// Quads of descriptor components (AVX-512 VNNI multiplies u8 x i8 quads into i32 lanes).
+const KQUADS: usize = DESCRIPTOR_LEN / 4;
+
+/// Whether the CPU has AVX-512 VNNI (and BW): the kernel [`tile_avx512`] and its layouts.
+fn vnni() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        is_x86_feature_detected!("avx512vnni") && is_x86_feature_detected!("avx512bw")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
 
 /// RootSIFT descriptors of one image, laid out for the matching kernel.
 #[derive(Debug, Clone)]
@@ -36,6 +51,12 @@ pub struct Descriptors {
     /// The same, packed for the B side of a tile: blocks of NR rows, in each block for every
     /// component pair k the NR rows' (q[2k], q[2k+1]); padded with zero rows to NR.
     packed: Vec<i16>,
+    /// For AVX-512 VNNI (empty on CPUs without it): the bytes row-major as they are (A's side),
+    /// each row's byte sum, and B's side packed as `packed` but by quads of components, each
+    /// byte less 128 so that it fits an i8 ([`tile_avx512`]).
+    bytes: Vec<u8>,
+    byte_sums: Vec<i32>,
+    packed_quads: Vec<i8>,
     /// 1 / |q| per row, 0 on padding rows.
     inv_norm: Vec<f32>,
     /// 0 on real rows, -inf on padding rows (added to a similarity, it can never win).
@@ -72,10 +93,34 @@ impl Descriptors {
                 packed[at + 1] = values[j * DESCRIPTOR_LEN + 2 * k + 1];
             }
         }
+        let (bytes, byte_sums, packed_quads) = if vnni() {
+            let bytes: Vec<u8> = values.iter().map(|&v| v as u8).collect();
+            let byte_sums: Vec<i32> = bytes
+                .chunks_exact(DESCRIPTOR_LEN)
+                .map(|row| row.iter().map(|&v| v as i32).sum())
+                .collect();
+            // A padding row is zeros: -128 here, and its dot products come out 0 as well.
+            let mut quads = vec![-128i8; nb * DESCRIPTOR_LEN];
+            for j in 0..rows {
+                let (block, c) = (j / NR, j % NR);
+                for k in 0..KQUADS {
+                    let at = block * NR * DESCRIPTOR_LEN + k * 4 * NR + 4 * c;
+                    for m in 0..4 {
+                        quads[at + m] = (values[j * DESCRIPTOR_LEN + 4 * k + m] - 128) as i8;
+                    }
+                }
+            }
+            (bytes, byte_sums, quads)
+        } else {
+            (Vec::new(), Vec::new(), Vec::new())
+        };
         Descriptors {
             rows,
             values,
             packed,
+            bytes,
+            byte_sums,
+            packed_quads,
             inv_norm,
             bias,
         }
@@ -173,34 +218,51 @@ fn pair(a: &[i16], r: usize, k: usize) -> i32 {
     (a[i] as u16 as u32 | ((a[i + 1] as u16 as u32) << 16)) as i32
 }
 
-/// AVX-512 VNNI: `vpdpwssd` multiplies 32 i16 pairs and adds them to 16 i32 lanes; the
-/// 8 x 32 tile is 16 accumulators.
+/// The quad (a[4k], .., a[4k+3]) of row r as one i32, to broadcast.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn quad(a: &[u8], r: usize, k: usize) -> i32 {
+    let i = r * DESCRIPTOR_LEN + 4 * k;
+    i32::from_le_bytes([a[i], a[i + 1], a[i + 2], a[i + 3]])
+}
+
+/// AVX-512 VNNI: `vpdpbusd` multiplies 64 pairs of an unsigned and a signed byte and adds
+/// them, four by four, to 16 i32 lanes, twice the products of `vpdpwssd` on i16 pairs. The
+/// bytes q are unsigned (0 to 255), so B's side holds q - 128 (an i8) and
+///   a . b = a . (b - 128) + 128 sum(a),
+/// with A's byte sums added once per tile: the same integers, exactly, as the other kernels
+/// (each quad's sum is at most 4 * 255 * 128, far inside an i32). The 8 x 32 tile is 16
+/// accumulators.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-fn tile_avx512(a: &[i16], b: &[i16], acc: &mut [[i32; NR]; MR]) {
+fn tile_avx512(a: &[u8], sums: &[i32], b: &[i8], acc: &mut [[i32; NR]; MR]) {
     use std::arch::x86_64::*;
-    assert!(a.len() >= MR * DESCRIPTOR_LEN && b.len() >= NR * DESCRIPTOR_LEN);
+    assert!(a.len() >= MR * DESCRIPTOR_LEN && sums.len() >= MR && b.len() >= NR * DESCRIPTOR_LEN);
     let mut v = [[_mm512_setzero_si512(); 2]; MR];
-    for k in 0..KPAIRS {
-        // SAFETY: the assertion above bounds both 64-byte reads of B's pair k.
+    for k in 0..KQUADS {
+        // SAFETY: the assertion above bounds both 64-byte reads of B's quad k.
         let (b0, b1) = unsafe {
-            let p = b.as_ptr().add(k * 2 * NR);
+            let p = b.as_ptr().add(k * 4 * NR);
             (
                 _mm512_loadu_si512(p.cast()),
-                _mm512_loadu_si512(p.add(32).cast()),
+                _mm512_loadu_si512(p.add(64).cast()),
             )
         };
         for (r, vr) in v.iter_mut().enumerate() {
-            let x = _mm512_set1_epi32(pair(a, r, k));
-            vr[0] = _mm512_dpwssd_epi32(vr[0], x, b0);
-            vr[1] = _mm512_dpwssd_epi32(vr[1], x, b1);
+            let x = _mm512_set1_epi32(quad(a, r, k));
+            vr[0] = _mm512_dpbusd_epi32(vr[0], x, b0);
+            vr[1] = _mm512_dpbusd_epi32(vr[1], x, b1);
         }
     }
-    for (row, vr) in acc.iter_mut().zip(&v) {
+    for ((row, vr), &sum) in acc.iter_mut().zip(&v).zip(sums) {
+        let offset = _mm512_set1_epi32(128 * sum);
         // SAFETY: each row of acc holds 32 i32, two 64-byte stores.
         unsafe {
-            _mm512_storeu_si512(row.as_mut_ptr().cast(), vr[0]);
-            _mm512_storeu_si512(row.as_mut_ptr().add(16).cast(), vr[1]);
+            _mm512_storeu_si512(row.as_mut_ptr().cast(), _mm512_add_epi32(vr[0], offset));
+            _mm512_storeu_si512(
+                row.as_mut_ptr().add(16).cast(),
+                _mm512_add_epi32(vr[1], offset),
+            );
         }
     }
 }
@@ -416,12 +478,26 @@ fn update_avx2(
     }
 }
 
+/// The i16 layouts' tiles: A's MR rows from i0 (row-major), B's NR rows from j0 (packed).
+#[inline(always)]
+fn i16_tiles<'a>(
+    a: &'a Descriptors,
+    i0: usize,
+    b: &'a Descriptors,
+    j0: usize,
+) -> (&'a [i16], &'a [i16]) {
+    (
+        &a.values[i0 * DESCRIPTOR_LEN..(i0 + MR) * DESCRIPTOR_LEN],
+        &b.packed[j0 * DESCRIPTOR_LEN..(j0 + NR) * DESCRIPTOR_LEN],
+    )
+}
+
 /// The scan over every tile, given the tile kernel.
 #[inline(always)]
 fn scan_impl(
     a: &Descriptors,
     b: &Descriptors,
-    tile: impl Fn(&[i16], &[i16], &mut [[i32; NR]; MR]),
+    tile: impl Fn(&Descriptors, usize, &Descriptors, usize, &mut [[i32; NR]; MR]),
     update: impl Fn(&[[i32; NR]; MR], &TileRows<MR>, &TileRows<NR>, &mut RowTile, ColumnBest),
 ) -> Scan {
     let nb = padded(b.rows, NR);
@@ -429,7 +505,6 @@ fn scan_impl(
     let mut col_i = vec![u32::MAX; nb];
     let mut rows = Vec::with_capacity(a.rows + MR);
     for i0 in (0..a.rows).step_by(MR) {
-        let a_tile = &a.values[i0 * DESCRIPTOR_LEN..(i0 + MR) * DESCRIPTOR_LEN];
         let rows_of_a = TileRows::<MR>::of(a, i0);
         let mut best = RowTile {
             b1: [[f32::NEG_INFINITY; NR]; MR],
@@ -437,9 +512,8 @@ fn scan_impl(
             bj: [[0u32; NR]; MR],
         };
         for j0 in (0..nb).step_by(NR) {
-            let b_tile = &b.packed[j0 * DESCRIPTOR_LEN..(j0 + NR) * DESCRIPTOR_LEN];
             let mut acc = [[0i32; NR]; MR];
-            tile(a_tile, b_tile, &mut acc);
+            tile(a, i0, b, j0, &mut acc);
             let columns = TileRows::<NR>::of(b, j0);
             let cs: &mut [f32; NR] = (&mut col_s[j0..j0 + NR]).try_into().expect("NR columns");
             let ci: &mut [u32; NR] = (&mut col_i[j0..j0 + NR]).try_into().expect("NR columns");
@@ -477,10 +551,21 @@ fn scan_impl(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 fn scan_avx512(a: &Descriptors, b: &Descriptors) -> Scan {
+    assert!(
+        !a.bytes.is_empty() && !b.packed_quads.is_empty(),
+        "the VNNI layouts exist where the CPU has VNNI"
+    );
     scan_impl(
         a,
         b,
-        |x, y, acc| tile_avx512(x, y, acc),
+        |a, i0, b, j0, acc| {
+            tile_avx512(
+                &a.bytes[i0 * DESCRIPTOR_LEN..(i0 + MR) * DESCRIPTOR_LEN],
+                &a.byte_sums[i0..i0 + MR],
+                &b.packed_quads[j0 * DESCRIPTOR_LEN..(j0 + NR) * DESCRIPTOR_LEN],
+                acc,
+            )
+        },
         |acc, rows, cols, best, col| update_avx512(acc, rows, cols, best, col),
     )
 }
@@ -491,13 +576,24 @@ fn scan_avx2(a: &Descriptors, b: &Descriptors) -> Scan {
     scan_impl(
         a,
         b,
-        |x, y, acc| tile_avx2(x, y, acc),
+        |a, i0, b, j0, acc| {
+            let (x, y) = i16_tiles(a, i0, b, j0);
+            tile_avx2(x, y, acc)
+        },
         |acc, rows, cols, best, col| update_avx2(acc, rows, cols, best, col),
     )
 }
 
 fn scan_baseline(a: &Descriptors, b: &Descriptors) -> Scan {
-    scan_impl(a, b, tile_baseline, update_portable)
+    scan_impl(
+        a,
+        b,
+        |a, i0, b, j0, acc| {
+            let (x, y) = i16_tiles(a, i0, b, j0);
+            tile_baseline(x, y, acc)
+        },
+        update_portable,
+    )
 }
 
 /// The environment variable that picks a narrower kernel than the CPU's widest (`avx2` or
