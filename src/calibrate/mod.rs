@@ -65,6 +65,12 @@ const START_GATE_FACTOR: f64 = 10.0;
 const MAX_ROBUST_ROUNDS: usize = 8;
 const ROBUST_SHRINK: f64 = 3.0;
 const ROBUST_ROUND_ITERATIONS: usize = 15;
+/// A robust round stops at this relative decrease of its cost, as the projective mapper's
+/// intermediate adjustments do (`intermediate_function_tolerance`): each round is the start
+/// of the next, under other weights, and the last of the final fit, which converges to
+/// [`FUNCTION_TOLERANCE`] from there. Past it, a round's iterations move the cost by under
+/// 0.01 % of itself and change which observations the final fit's pixel gate keeps by a few.
+const ROBUST_ROUND_TOLERANCE: f64 = 1e-4;
 
 /// Bounds of the estimated robot pose noise, deg and mm per axis. Below the lower bounds the
 /// corrections are numerically nil (far under any arm's repeatability, about 0.01 mm), and the
@@ -704,7 +710,7 @@ fn solve_lm(
     free: &[usize],
     o: &CalibrateOptions,
     ow: &[f64],
-    max_iterations: usize,
+    (max_iterations, function_tolerance): (usize, f64),
     damping: &mut f64,
 ) -> (usize, DMatrix<f64>) {
     let prior = priors(o);
@@ -737,7 +743,7 @@ fn solve_lm(
     };
     let options = crate::optim::Options {
         max_iterations,
-        function_tolerance: FUNCTION_TOLERANCE,
+        function_tolerance,
         initial_lambda: lambda_start(*damping),
         ..Default::default()
     };
@@ -1314,7 +1320,7 @@ fn robust_start(
             free,
             o,
             &ow,
-            ROBUST_ROUND_ITERATIONS,
+            (ROBUST_ROUND_ITERATIONS, ROBUST_ROUND_TOLERANCE),
             lambda,
         )
         .0;
@@ -1364,7 +1370,7 @@ impl FinalFit<'_> {
             self.free,
             o,
             &self.ow,
-            iterations,
+            (iterations, FUNCTION_TOLERANCE),
             lambda,
         )
     }

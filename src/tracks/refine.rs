@@ -8,7 +8,9 @@
 //! Matthews 2004, forwards additive) with an affine warp and a gain and bias:
 //!   r(x) = alpha I_t(t + A x) + beta - T(x),   T(x) = I_ref(p_ref + x),
 //! over a square patch of the reference, minimised by Gauss-Newton over (t, A, alpha, beta),
-//! A started from the SIFT scales and orientations. An observation whose aligned patch
+//! A started from the SIFT scales and orientations. The normal equations are summed row by
+//! row of the patch, 25 products a pixel instead of 44 ([`WarpedPatch::normal_equations`]),
+//! and the target is interpolated in single precision, as its pixels are stored. An observation whose aligned patch
 //! correlates worse than `min_ncc` does not look like the reference: a wrong match, dropped
 //! from the track. One the alignment cannot improve (a flat or clipped patch, no convergence, a
 //! move beyond `max_shift_px`) is dropped too by default; with `keep_unimproved` it keeps its
@@ -237,24 +239,28 @@ impl Image {
     fn sample_inside(&self, x: f64, y: f64) -> (f64, f64, f64) {
         // Both are at least 1 here, so truncation is the floor (and needs no call).
         let (x0, y0) = (x as usize, y as usize);
-        let (fx, fy) = (x - x0 as f64, y - y0 as f64);
-        let k = y0 * self.width + x0;
-        let (w00, w10, w01, w11) = (
-            (1.0 - fx) * (1.0 - fy),
-            fx * (1.0 - fy),
-            (1.0 - fx) * fy,
-            fx * fy,
-        );
-        let (a, b, c, d) = (
-            self.px[k],
-            self.px[k + 1],
-            self.px[k + self.width],
-            self.px[k + self.width + 1],
-        );
-        let bil = |i: usize| {
-            w00 * a[i] as f64 + w10 * b[i] as f64 + w01 * c[i] as f64 + w11 * d[i] as f64
+        // In single precision, as the pixels are: 1e-7 of a grey level's range, against the
+        // alignment's 1e-2 px steps.
+        let (fx, fy) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
+        // Each corner's (value, d/dx, d/dy) read as four floats (the fourth belongs to the
+        // next pixel and is not used), so the interpolation is three vector operations a row.
+        // The last corner's fourth float exists: x0 + 1 is at most width - 2 (`inside`).
+        let flat = self.px.as_flattened();
+        let k = 3 * (y0 * self.width + x0);
+        let corner = |at: usize| -> [f32; 4] {
+            let c = &flat[at..at + 4];
+            [c[0], c[1], c[2], c[3]]
         };
-        (bil(0), bil(1), bil(2))
+        let lerp = |a: [f32; 4], b: [f32; 4], t: f32| -> [f32; 4] {
+            std::array::from_fn(|l| a[l] + t * (b[l] - a[l]))
+        };
+        let below = k + 3 * self.width;
+        let v = lerp(
+            lerp(corner(k), corner(k + 3), fx),
+            lerp(corner(below), corner(below + 3), fx),
+            fy,
+        );
+        (v[0] as f64, v[1] as f64, v[2] as f64)
     }
 
     /// Whether the affine image of the square patch of half size `half` about `centre`,
@@ -467,9 +473,6 @@ fn align_with_body(
     let half = patch_half(reference, o);
     let (rx, ry) = (reference.x as f64, reference.y as f64);
     let template = reference_patch(ref_img, (rx, ry), half)?;
-    let offsets: Vec<(f64, f64)> = (-half..=half)
-        .flat_map(|dy| (-half..=half).map(move |dx| (dx as f64, dy as f64)))
-        .collect();
     let n = template.len() as f64;
     let tmean = template.iter().sum::<f64>() / n;
     let tvar = template.iter().map(|v| (v - tmean).powi(2)).sum::<f64>() / n;
@@ -491,33 +494,10 @@ fn align_with_body(
     let start = (p[0], p[1]);
     let mut converged = false;
     let mut last_step = f64::INFINITY;
+    let mut patch = WarpedPatch::new(half);
     for _ in 0..o.iterations {
-        // J^T J's upper triangle, packed row by row, and J^T r, as plain arrays (the loops
-        // unroll into vector code), mirrored into the matrix after the patch.
-        let mut upper = [0.0f64; 36];
-        let mut jtr_acc = [0.0f64; 8];
-        // One bounds check for the whole patch where it is well inside (the same samples).
-        let inside = tgt_img.patch_inside((p[0], p[1]), [p[2], p[3], p[4], p[5]], half as f64);
-        for (k, &(ox, oy)) in offsets.iter().enumerate() {
-            let wx = p[0] + p[2] * ox + p[3] * oy;
-            let wy = p[1] + p[4] * ox + p[5] * oy;
-            let (i, gx, gy) = if inside {
-                tgt_img.sample_inside(wx, wy)
-            } else {
-                tgt_img.sample(wx, wy)?
-            };
-            let r = p[6] * i + p[7] - template[k];
-            let (ax, ay) = (p[6] * gx, p[6] * gy);
-            let j = [ax, ay, ax * ox, ax * oy, ay * ox, ay * oy, i, 1.0];
-            let mut at = 0;
-            for a in 0..8 {
-                for b in a..8 {
-                    upper[at] += j[a] * j[b];
-                    at += 1;
-                }
-                jtr_acc[a] += j[a] * r;
-            }
-        }
+        patch.sample(tgt_img, &p, &template)?;
+        let (upper, jtr_acc) = patch.normal_equations();
         let mut jtj = SMatrix::<f64, 8, 8>::zeros();
         let mut at = 0;
         for a in 0..8 {
@@ -550,6 +530,216 @@ fn align_with_body(
     let map = [p[0], p[1], p[2], p[3], p[4], p[5]];
     let ncc = correlation(&template, tgt_img, map, half)?;
     Some((map, ncc))
+}
+
+/// Lanes of the normal equations' sums: each lane adds every `LANES`-th pixel of a row, so
+/// the sums vectorise without reordering any one of them (the baseline and wide builds agree
+/// bit for bit).
+const LANES: usize = 4;
+type Lane = [f64; LANES];
+
+#[inline(always)]
+fn lane(v: &[f64]) -> Lane {
+    std::array::from_fn(|l| v[l])
+}
+
+#[inline(always)]
+fn mul(a: Lane, b: Lane) -> Lane {
+    std::array::from_fn(|l| a[l] * b[l])
+}
+
+#[inline(always)]
+fn add(a: Lane, b: Lane) -> Lane {
+    std::array::from_fn(|l| a[l] + b[l])
+}
+
+/// The target's patch under the current warp, one Gauss-Newton iteration's worth: per pixel
+/// the gain-scaled gradient (a_x, a_y) = alpha grad I_t, the warped intensity i and the
+/// residual r = alpha i + beta - T, row by row, each row padded with zeros to a whole number
+/// of lanes (a padded pixel adds nothing to any sum).
+struct WarpedPatch {
+    half: i32,
+    /// Row length with its padding.
+    stride: usize,
+    ax: Vec<f64>,
+    ay: Vec<f64>,
+    i: Vec<f64>,
+    r: Vec<f64>,
+    /// The column offsets o_x of one row (0 in the padding).
+    ox: Vec<f64>,
+}
+
+impl WarpedPatch {
+    fn new(half: i32) -> WarpedPatch {
+        let side = (2 * half + 1) as usize;
+        let stride = side.div_ceil(LANES) * LANES;
+        let mut ox = vec![0.0; stride];
+        for (c, v) in ox.iter_mut().take(side).enumerate() {
+            *v = c as f64 - half as f64;
+        }
+        let zeros = vec![0.0; stride * side];
+        WarpedPatch {
+            half,
+            stride,
+            ax: zeros.clone(),
+            ay: zeros.clone(),
+            i: zeros.clone(),
+            r: zeros,
+            ox,
+        }
+    }
+
+    /// Samples the target under p = (t, A, alpha, beta) against `template` (row by row);
+    /// `None` where the warped patch leaves the image.
+    #[inline(always)]
+    fn sample(&mut self, tgt_img: &Image, p: &SVector<f64, 8>, template: &[f64]) -> Option<()> {
+        let half = self.half;
+        let side = (2 * half + 1) as usize;
+        // One bounds check for the whole patch where it is well inside (the same samples).
+        let inside = tgt_img.patch_inside((p[0], p[1]), [p[2], p[3], p[4], p[5]], half as f64);
+        for row in 0..side {
+            let oy = row as f64 - half as f64;
+            for col in 0..side {
+                let ox = col as f64 - half as f64;
+                let wx = p[0] + p[2] * ox + p[3] * oy;
+                let wy = p[1] + p[4] * ox + p[5] * oy;
+                let (i, gx, gy) = if inside {
+                    tgt_img.sample_inside(wx, wy)
+                } else {
+                    tgt_img.sample(wx, wy)?
+                };
+                let k = row * self.stride + col;
+                self.ax[k] = p[6] * gx;
+                self.ay[k] = p[6] * gy;
+                self.i[k] = i;
+                self.r[k] = p[6] * i + p[7] - template[row * side + col];
+            }
+        }
+        Some(())
+    }
+
+    /// J^T J's upper triangle (packed row by row) and J^T r, the Jacobian's row of a pixel at
+    /// offset (o_x, o_y) being (a_x, a_y, a_x o_x, a_x o_y, a_y o_x, a_y o_y, i, 1). Along a
+    /// row o_y is constant, so each of the 44 sums is o_y^k times one of 25 row sums over
+    /// products of a_x, a_y, i, r and o_x^m (m <= 2): 25 multiply-adds a pixel instead of 44.
+    #[inline(always)]
+    fn normal_equations(&self) -> ([f64; 36], [f64; 8]) {
+        let half = self.half;
+        let side = (2 * half + 1) as usize;
+        let mut upper = [0.0f64; 36];
+        let mut jtr = [0.0f64; 8];
+        for row in 0..side {
+            let oy = row as f64 - half as f64;
+            let base = row * self.stride;
+            // Lane sums of the row: xx, xy, yy times o_x^0..2 (9); a_x i, a_y i, a_x, a_y,
+            // a_x r, a_y r times o_x^0..1 (12); i^2, i, i r, r (4).
+            let mut acc = [[0.0f64; LANES]; 25];
+            let row = base..base + self.stride;
+            let lanes = self.ax[row.clone()]
+                .chunks_exact(LANES)
+                .zip(self.ay[row.clone()].chunks_exact(LANES))
+                .zip(self.i[row.clone()].chunks_exact(LANES))
+                .zip(self.r[row].chunks_exact(LANES))
+                .zip(self.ox.chunks_exact(LANES));
+            for ((((ax, ay), i), r), ox) in lanes {
+                let (ax, ay, i, r, ox) = (lane(ax), lane(ay), lane(i), lane(r), lane(ox));
+                let (xx, xy, yy) = (mul(ax, ax), mul(ax, ay), mul(ay, ay));
+                let (xi, yi, xr, yr) = (mul(ax, i), mul(ay, i), mul(ax, r), mul(ay, r));
+                let (xxo, xyo, yyo) = (mul(xx, ox), mul(xy, ox), mul(yy, ox));
+                let terms = [
+                    xx,
+                    xxo,
+                    mul(xxo, ox),
+                    xy,
+                    xyo,
+                    mul(xyo, ox),
+                    yy,
+                    yyo,
+                    mul(yyo, ox),
+                    xi,
+                    mul(xi, ox),
+                    yi,
+                    mul(yi, ox),
+                    ax,
+                    mul(ax, ox),
+                    ay,
+                    mul(ay, ox),
+                    xr,
+                    mul(xr, ox),
+                    yr,
+                    mul(yr, ox),
+                    mul(i, i),
+                    i,
+                    mul(i, r),
+                    r,
+                ];
+                for (a, t) in acc.iter_mut().zip(terms) {
+                    *a = add(*a, t);
+                }
+            }
+            let s: [f64; 25] = std::array::from_fn(|m| {
+                let a = &acc[m];
+                (a[0] + a[1]) + (a[2] + a[3])
+            });
+            let [xx0, xx1, xx2, xy0, xy1, xy2, yy0, yy1, yy2, xi0, xi1, yi0, yi1, x0, x1, y0, y1, xr0, xr1, yr0, yr1, ii, i0, ir, r0] =
+                s;
+            let oy2 = oy * oy;
+            let row_upper = [
+                // (0, 0..8)
+                xx0,
+                xy0,
+                xx1,
+                oy * xx0,
+                xy1,
+                oy * xy0,
+                xi0,
+                x0,
+                // (1, 1..8)
+                yy0,
+                xy1,
+                oy * xy0,
+                yy1,
+                oy * yy0,
+                yi0,
+                y0,
+                // (2, 2..8)
+                xx2,
+                oy * xx1,
+                xy2,
+                oy * xy1,
+                xi1,
+                x1,
+                // (3, 3..8)
+                oy2 * xx0,
+                oy * xy1,
+                oy2 * xy0,
+                oy * xi0,
+                oy * x0,
+                // (4, 4..8)
+                yy2,
+                oy * yy1,
+                yi1,
+                y1,
+                // (5, 5..8)
+                oy2 * yy0,
+                oy * yi0,
+                oy * y0,
+                // (6, 6..8)
+                ii,
+                i0,
+                // (7, 7)
+                side as f64,
+            ];
+            for (u, v) in upper.iter_mut().zip(row_upper) {
+                *u += v;
+            }
+            let row_jtr = [xr0, yr0, xr1, oy * xr0, yr1, oy * yr0, ir, r0];
+            for (u, v) in jtr.iter_mut().zip(row_jtr) {
+                *u += v;
+            }
+        }
+        (upper, jtr)
+    }
 }
 
 /// The reference's patch of half size `half` about `centre`, row by row (the order
@@ -600,6 +790,46 @@ fn correlation(template: &[f64], tgt_img: &Image, map: [f64; 6], half: i32) -> O
 #[cfg(test)]
 mod tests {
     use super::*;
+    /// The row-factored normal equations are the per-pixel sums of J^T J and J^T r, with J's
+    /// row (a_x, a_y, a_x o_x, a_x o_y, a_y o_x, a_y o_y, i, 1), on a patch whose rows are
+    /// not a whole number of lanes (half size 5: 11 pixels a row, padded to 12).
+    #[test]
+    fn the_row_factored_normal_equations_are_the_per_pixel_sums() {
+        let half = 5;
+        let mut patch = WarpedPatch::new(half);
+        let side = (2 * half + 1) as usize;
+        let value = |row: usize, col: usize, salt: f64| ((row * 31 + col * 17) as f64 * salt).sin();
+        for row in 0..side {
+            for col in 0..side {
+                let k = row * patch.stride + col;
+                patch.ax[k] = value(row, col, 0.37);
+                patch.ay[k] = value(row, col, 0.53);
+                patch.i[k] = 0.5 + 0.4 * value(row, col, 0.71);
+                patch.r[k] = 0.1 * value(row, col, 0.29);
+            }
+        }
+        let (mut upper, mut jtr) = ([0.0f64; 36], [0.0f64; 8]);
+        for row in 0..side {
+            for col in 0..side {
+                let k = row * patch.stride + col;
+                let (ox, oy) = (col as f64 - half as f64, row as f64 - half as f64);
+                let (ax, ay, i, r) = (patch.ax[k], patch.ay[k], patch.i[k], patch.r[k]);
+                let j = [ax, ay, ax * ox, ax * oy, ay * ox, ay * oy, i, 1.0];
+                let mut at = 0;
+                for a in 0..8 {
+                    for b in a..8 {
+                        upper[at] += j[a] * j[b];
+                        at += 1;
+                    }
+                    jtr[a] += j[a] * r;
+                }
+            }
+        }
+        let (got_upper, got_jtr) = patch.normal_equations();
+        for (g, e) in got_upper.iter().zip(&upper).chain(got_jtr.iter().zip(&jtr)) {
+            assert!((g - e).abs() <= 1e-12 * (1.0 + e.abs()), "{g} against {e}");
+        }
+    }
 
     /// A smooth texture moved by (2.4, 1.2) px is aligned to that move, and the AVX2 build of
     /// the alignment gives the baseline build's bits (where the CPU has AVX2 and FMA).
@@ -639,6 +869,7 @@ mod tests {
         );
         assert!(ncc > 0.99, "{ncc}");
     }
+
     /// Sharp-edged discs seen at 1.5 times the reference's scale (rendered with 4 x 4 rays a
     /// pixel and 0.4 px of optical blur, about the 0.5 px assumed): aligned at matched
     /// resolution the positions are nearer the truth than aligned as the images are or under
