@@ -10,12 +10,12 @@
 //! over a square patch of the reference, minimised by Gauss-Newton over (t, A, alpha, beta),
 //! A started from the SIFT scales and orientations. The normal equations are summed row by
 //! row of the patch, 25 products a pixel instead of 44 ([`WarpedPatch::normal_equations`]),
-//! and the target is interpolated in single precision, as its pixels are stored. An observation whose aligned patch
-//! correlates worse than `min_ncc` does not look like the reference: a wrong match, dropped
-//! from the track. One the alignment cannot improve (a flat or clipped patch, no convergence, a
-//! move beyond `max_shift_px`) is dropped too by default; with `keep_unimproved` it keeps its
-//! SIFT position for the later geometric checks to judge (README, "Sequences from other labs",
-//! for why the default drops them).
+//! and the target is interpolated in single precision, as its pixels are stored. An
+//! observation whose aligned patch correlates worse than `min_ncc` does not look like the
+//! reference: a wrong match, dropped from the track. One the alignment cannot improve (a
+//! flat or clipped patch, no convergence, a move beyond `max_shift_px`) is dropped too by
+//! default; with `keep_unimproved` it keeps its SIFT position for the later geometric checks
+//! to judge (README, "Sequences from other labs", for why the default drops them).
 //!
 //! Matched resolution. Two views of a patch at scales s apart do not differ by the warp
 //! alone: the view that sees it larger resolves detail the other averages away. With images
@@ -681,8 +681,9 @@ impl WarpedPatch {
                 let a = &acc[m];
                 (a[0] + a[1]) + (a[2] + a[3])
             });
-            let [xx0, xx1, xx2, xy0, xy1, xy2, yy0, yy1, yy2, xi0, xi1, yi0, yi1, x0, x1, y0, y1, xr0, xr1, yr0, yr1, ii, i0, ir, r0] =
-                s;
+            let [xx0, xx1, xx2, xy0, xy1, xy2, yy0, yy1, yy2, rest @ ..] = s;
+            let [xi0, xi1, yi0, yi1, x0, x1, y0, y1, rest @ ..] = rest;
+            let [xr0, xr1, yr0, yr1, ii, i0, ir, r0] = rest;
             let oy2 = oy * oy;
             let row_upper = [
                 // (0, 0..8)
