@@ -15,7 +15,8 @@
 //!   does not grow with the model; the trigger then judges the view after it.
 //!   These intermediate adjustments, local and global, stop at a relative decrease of the cost
 //!   of `intermediate_function_tolerance` (0.1 %): they keep the model close enough for the
-//!   next resections and pixel-sized filters, and the two final adjustments converge fully.
+//!   next resections and pixel-sized filters. So does the first of the two final adjustments,
+//!   which serves the last filter; the second converges fully.
 //! - Filtering ([`Model::filter`]): observations reprojecting worse than a bound are removed,
 //!   points left with fewer than two dropped; after each adjustment, and optionally
 //!   (`filter_new_view`) for each new view as soon as it is registered.
@@ -60,10 +61,11 @@ pub struct ProjectiveOptions {
     /// Iteration cap of the intermediate adjustments, local and global (the final one uses
     /// `bundle`'s).
     pub intermediate_iterations: usize,
-    /// The intermediate adjustments (local and global) stop once an iteration lowers the cost
-    /// by less than this fraction of it (the final ones use `bundle`'s tolerance). They only
-    /// keep the model close enough for the next resections and filters, whose thresholds are
-    /// pixels: past a decrease of 0.1 % an iteration moves the RMS by under 0.05 % of itself.
+    /// The intermediate adjustments (local and global, and the first of the two final ones)
+    /// stop once an iteration lowers the cost by less than this fraction of it (the last
+    /// adjustment uses `bundle`'s tolerance). They only keep the model close enough for the
+    /// next resections and filters, whose thresholds are pixels: past a decrease of 0.1 % an
+    /// iteration moves the RMS by under 0.05 % of itself.
     pub intermediate_function_tolerance: f64,
     /// Views the local adjustment after each new view moves: the new one and its most
     /// connected registered neighbours (by shared points), 6 as COLMAP's. 0: no local
@@ -729,7 +731,8 @@ pub struct Reconstruction {
 
 /// The whole projective stage's mathematics: [`reconstruct`] from `first` (or the
 /// `candidates`), refused where fewer than three views or half of them register; then two
-/// global adjustments with a filter and a triangulation between, and the planar-scene test
+/// global adjustments with a filter and a triangulation between (the first to the
+/// intermediate adjustments' tolerance, the second to convergence), and the planar-scene test
 /// (a plane seen through a distorting lens passes the match stage's homography test; with the
 /// estimated distortion removed it does not). `names` name the views in the errors.
 pub fn reconstruct_sequence(
@@ -765,7 +768,13 @@ pub fn reconstruct_sequence(
     if registered < 3 || registered * 2 < n {
         return Err(too_few(Some(&model)));
     }
-    model.bundle(o.distortion, &o.bundle, bar);
+    // The first of the two serves the filter, whose bound is in pixels: it stops at the
+    // intermediate adjustments' tolerance, and the second converges fully.
+    let before_filter = BundleOptions {
+        function_tolerance: o.intermediate_function_tolerance,
+        ..o.bundle.clone()
+    };
+    model.bundle(o.distortion, &before_filter, bar);
     let removed = model.prune(o.max_reprojection_px, o.min_resection_inliers);
     model.triangulate_new(o.max_reprojection_px);
     let report = model.bundle(o.distortion, &o.bundle, bar);
