@@ -67,9 +67,11 @@ const ROBUST_SHRINK: f64 = 3.0;
 const ROBUST_ROUND_ITERATIONS: usize = 15;
 /// A robust round stops at this relative decrease of its cost, as the projective mapper's
 /// intermediate adjustments do (`intermediate_function_tolerance`): each round is the start
-/// of the next, under other weights, and the last of the final fit, which converges to
-/// [`FUNCTION_TOLERANCE`] from there. Past it, a round's iterations move the cost by under
-/// 0.01 % of itself and change which observations the final fit's pixel gate keeps by a few.
+/// of the next (under other weights), and the last one the start of the final fit, which
+/// converges to [`FUNCTION_TOLERANCE`] from there. Past it, a round's iterations move the cost
+/// by under 0.01 % of itself and change which observations the final fit's pixel gate keeps
+/// by a few (tabb1: 46 785 against 46 784; its figures by at most 0.004 of their standard
+/// deviations).
 const ROBUST_ROUND_TOLERANCE: f64 = 1e-4;
 
 /// Bounds of the estimated robot pose noise, deg and mm per axis. Below the lower bounds the

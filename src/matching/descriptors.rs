@@ -8,14 +8,14 @@
 //! The dot products q_a . q_b are computed exactly, in integers (at most 128 * 255^2 < 2^24,
 //! so exact in f32 as well), and turned into s by the same two f32 products on every path:
 //! the matches do not depend on the SIMD width or the summation order, so a run gives the same
-//! matches bit for bit on any x86-64 or other CPU. One kernel, written once in plain Rust over
-//! register tiles of MR rows of A x NR rows of B, is compiled for AVX2 (`vpmaddwd` on i16
-//! pairs) and the baseline, and written out for AVX-512 VNNI (`vpdpbusd` on byte quads: 64
-//! multiply-adds an instruction, with B's bytes offset by 128 to fit an i8 and the offset's
-//! share added back exactly), and chosen at run time. Each tile's similarities update the running best two of every row and the best of
-//! every column at once, so the full |A| x |B| similarity matrix (144 MB at 6000 x 6000) is
-//! never written. [`KdTreeMatcher`] (kiddo, exact k-d tree search) gives the same matches and
-//! is kept for the benchmark that decided against it in 128-D.
+//! matches bit for bit on any x86-64 or other CPU. The kernel works over register tiles of MR
+//! rows of A x NR rows of B, in three builds chosen at run time: AVX-512 VNNI (`vpdpbusd` on
+//! byte quads, 64 multiply-adds an instruction, B's bytes offset by 128 to fit its signed
+//! operand and the offset's share added back exactly), AVX2 (`vpmaddwd` on i16 pairs) and
+//! plain loops. Each tile's similarities update the running best two of every row and the
+//! best of every column at once, so the full |A| x |B| similarity matrix (144 MB at 6000 x
+//! 6000) is never written. [`KdTreeMatcher`] (kiddo, exact k-d tree search) gives the same
+//! matches and is kept for the benchmark that decided against it in 128-D.
 
 use std::num::NonZero;
 
