@@ -30,7 +30,8 @@ const KPAIRS: usize = DESCRIPTOR_LEN / 2;
 /// Quads of descriptor components (AVX-512 VNNI multiplies u8 x i8 quads into i32 lanes).
 const KQUADS: usize = DESCRIPTOR_LEN / 4;
 
-/// Whether the CPU has AVX-512 VNNI (and BW): the kernel [`tile_avx512`] and its layouts.
+/// Whether the CPU has AVX-512 VNNI (and BW): for [`tile_avx512`], its layouts and the
+/// dispatch ([`kernel_name`]).
 fn vnni() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -613,10 +614,7 @@ pub fn kernel_name() -> &'static str {
     let allowed = |k: &str| asked.as_deref().is_none_or(|a| a == k);
     #[cfg(target_arch = "x86_64")]
     {
-        if allowed("avx512-vnni")
-            && is_x86_feature_detected!("avx512vnni")
-            && is_x86_feature_detected!("avx512bw")
-        {
+        if allowed("avx512-vnni") && vnni() {
             return "avx512-vnni";
         }
         if allowed("avx2") && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {

@@ -211,7 +211,8 @@ fn kuka_1_calibrates_with_the_defaults_and_stays_stable() {
 /// within 0.3% of the chessboard, principal point within 3 px, hand-eye within 0.2 deg and 10
 /// mm of the truth, and its translation within 3 of its standard deviations on every axis
 /// (measured: 0.42 to 0.53 mm off, at most 1.4 sd; 2.2 mm and 23 sd while points at a
-/// camera's centre were kept, `calibrate::MIN_DEPTH_SHARE`); and the same with another seed of the match stage's RANSAC, which gives
+/// camera's centre were kept, `calibrate::MIN_DEPTH_SHARE`); and the same with another seed
+/// of the match stage's RANSAC, which gives
 /// the projective reconstruction a well-observed group of views in a frame of its own (tied to
 /// the rest by few points): the upgrade's start grown from the reference by shared points
 /// leaves them out (without it this seed was refused, "none of the starts gives a real
