@@ -248,6 +248,16 @@ fn decoded_cache() -> &'static std::sync::Mutex<DecodedCache> {
 /// every stage sees the same pixels); an image decoded before in this process is copied from
 /// [`DECODED_CACHE_BYTES`]' cache instead.
 pub fn decode_gray(name: &str, bytes: &[u8]) -> Result<Mat, FeatureError> {
+    decode_gray_hashed(name, bytes, &blake3::hash(bytes))
+}
+
+/// [`decode_gray`] for a caller that has hashed the bytes already (`hash`: their BLAKE3
+/// hash, the cache's key).
+pub fn decode_gray_hashed(
+    name: &str,
+    bytes: &[u8],
+    hash: &blake3::Hash,
+) -> Result<Mat, FeatureError> {
     crate::util::opencv::serial();
     if bytes.is_empty() {
         return Err(FeatureError::Undecodable {
@@ -255,7 +265,7 @@ pub fn decode_gray(name: &str, bytes: &[u8]) -> Result<Mat, FeatureError> {
             bytes: 0,
         });
     }
-    let key = *blake3::hash(bytes).as_bytes();
+    let key = *hash.as_bytes();
     let cached = decoded_cache()
         .lock()
         .ok()

@@ -8,7 +8,7 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::features::{decode_gray, detect, read_mask, FeatureError, ImageFeatures};
+use crate::features::{decode_gray_hashed, detect, read_mask, FeatureError, ImageFeatures};
 use crate::options::Config;
 use crate::runner::{Stage, StageContext, Workspace};
 use crate::util::hash_bytes;
@@ -126,10 +126,12 @@ fn image_features(
         path: path.clone(),
         message: e.to_string(),
     })?;
-    let key = &hash_bytes(format!("{options_key}{}", hash_bytes(&bytes)).as_bytes())[..12];
+    // One hash of the bytes, for the files' names and the decoder's cache.
+    let digest = blake3::hash(&bytes);
+    let key = &hash_bytes(format!("{options_key}{}", digest.to_hex()).as_bytes())[..12];
     let kp_file = format!("{image}.{key}.kp.npy");
     let desc_file = format!("{image}.{key}.desc.npy");
-    let gray = decode_gray(image, &bytes)?;
+    let gray = decode_gray_hashed(image, &bytes, &digest)?;
     let size = (gray.cols() as u32, gray.rows() as u32);
     drop(bytes);
     bar.inc(1);
