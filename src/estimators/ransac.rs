@@ -5,6 +5,10 @@
 //! sum_i min(r_i^2, t^2); a new best model is refined by least squares on its inliers, a few
 //! times (local optimisation), which is what makes RANSAC's answer stable. The number of trials
 //! adapts to the inlier ratio w found so far: N = log(1 - p) / log(1 - w^s) (H&Z eq. 4.18).
+//! Asked only whether some model explains a given share w* of the data ([`ransac_for_share`]),
+//! it needs no more than N(w*) trials: were there such a model, an all-inlier sample of it
+//! would have been drawn by then with the confidence p, the same guarantee as the adaptive
+//! stop's (which waits for N(w) > N(w*) while the best share w found is below w*).
 //! The sampler is a seeded ChaCha generator: the same data and seed give the same answer.
 
 use rand::seq::index::sample;
@@ -138,6 +142,31 @@ pub fn ransac<E: Estimator>(
     data: &[E::Datum],
     options: &RansacOptions,
 ) -> RansacReport<E::Model> {
+    ransac_capped(estimator, data, options, usize::MAX)
+}
+
+/// LO-RANSAC that answers whether some model explains at least `share` of the data: it stops
+/// after the trials that would have found such a model with `options.confidence`
+/// (`required_trials(share)`, within `min_trials` and `max_trials`) or as the adaptive stop
+/// says, whichever comes first (module docs). The best model found is reported as
+/// [`ransac`] reports it; with fewer trials its inliers can be fewer.
+pub fn ransac_for_share<E: Estimator>(
+    estimator: &E,
+    data: &[E::Datum],
+    options: &RansacOptions,
+    share: f64,
+) -> RansacReport<E::Model> {
+    let cap = required_trials(share.min(1.0), E::MIN_SAMPLES, options.confidence);
+    ransac_capped(estimator, data, options, cap)
+}
+
+/// [`ransac`] with at most `cap` trials beyond `min_trials`.
+fn ransac_capped<E: Estimator>(
+    estimator: &E,
+    data: &[E::Datum],
+    options: &RansacOptions,
+    cap: usize,
+) -> RansacReport<E::Model> {
     let n = data.len();
     let t2 = options.threshold * options.threshold;
     let mut best: RansacReport<E::Model> = RansacReport {
@@ -155,7 +184,12 @@ pub fn ransac<E: Estimator>(
     let mut chunk = Vec::with_capacity(SCORE_CHUNK);
     let mut needed = options.max_trials;
     let mut trials = 0;
-    while trials < needed.max(options.min_trials).min(options.max_trials) {
+    while trials
+        < needed
+            .min(cap)
+            .max(options.min_trials)
+            .min(options.max_trials)
+    {
         trials += 1;
         let idx = sample(&mut rng, n, E::MIN_SAMPLES);
         let subset: Vec<&E::Datum> = idx.iter().map(|i| &data[i]).collect();
@@ -216,6 +250,7 @@ mod tests {
     use super::*;
     use crate::estimators::fundamental::{tests::two_views, FundamentalEstimator};
     use crate::estimators::Correspondence;
+    use nalgebra::Matrix3;
 
     #[test]
     fn finds_the_inliers_among_outliers_and_is_reproducible() {
@@ -275,6 +310,51 @@ mod tests {
                 assert_eq!(got, None, "bound {bound}");
             }
         }
+    }
+
+    /// Asked whether a homography explains 90 % of two views of a deep scene (none does), the
+    /// capped RANSAC stops at the trials that would have found one, while the adaptive stop
+    /// waits for the far lower share it finds; on a plane seen with 20 % mismatches it finds
+    /// the plane's homography as the full run does.
+    #[test]
+    fn the_share_asked_about_caps_the_trials() {
+        use crate::estimators::homography::HomographyEstimator;
+        let (deep, _) = two_views(200);
+        let est = HomographyEstimator::new(&deep);
+        let opts = RansacOptions {
+            threshold: 2.0,
+            seed: 5,
+            ..Default::default()
+        };
+        let full = ransac(&est, &deep, &opts);
+        let capped = ransac_for_share(&est, &deep, &opts, 0.9);
+        let cap = required_trials(0.9, 4, opts.confidence).max(opts.min_trials);
+        assert_eq!(capped.trials, cap);
+        assert!(full.trials > 10 * cap, "{} against {cap}", full.trials);
+        assert!(full.num_inliers < 180 && capped.num_inliers < 180);
+        // A plane z = 800 seen from the same two cameras, one point in five mismatched.
+        let h = Matrix3::new(1.05, 0.02, -40.0, -0.01, 0.98, 12.0, 2e-5, -1e-5, 1.0);
+        let plane: Vec<Correspondence> = (0..200)
+            .map(|i| {
+                let u = |k: u64| {
+                    (crate::util::hash::mix(i as u64, k) >> 11) as f64 / (1u64 << 53) as f64
+                };
+                let x1 = [u(1) * 640.0, u(2) * 480.0];
+                let y = h * nalgebra::Vector3::new(x1[0], x1[1], 1.0);
+                let x2 = if i % 5 == 0 {
+                    [u(3) * 640.0, u(4) * 480.0]
+                } else {
+                    [y.x / y.z, y.y / y.z]
+                };
+                Correspondence { x1, x2 }
+            })
+            .collect();
+        let est = HomographyEstimator::new(&plane);
+        let full = ransac(&est, &plane, &opts);
+        let capped = ransac_for_share(&est, &plane, &opts, 0.7);
+        assert_eq!(full.num_inliers, 160);
+        assert_eq!(capped.num_inliers, 160);
+        assert!(capped.trials <= full.trials);
     }
 
     #[test]

@@ -197,21 +197,35 @@ impl ImageFeatures {
                 "keypoints {rows}x{cols} and descriptors {drows}x{dcols} do not pair"
             )));
         }
-        let keypoints = k
-            .chunks_exact(KEYPOINT_COLUMNS)
-            .map(|c| Keypoint {
-                x: c[0],
-                y: c[1],
-                size: c[2],
-                angle: c[3],
-                response: c[4],
-            })
-            .collect();
         Ok(ImageFeatures {
-            keypoints,
+            keypoints: keypoint_rows(&k),
             descriptors: d,
         })
     }
+
+    /// The keypoints alone of a `keypoints_npy` file.
+    pub fn keypoints_from_npy(keypoints: &[u8]) -> Result<Vec<Keypoint>, NpyError> {
+        let (k, rows, cols) = from_npy::<f32>(keypoints)?;
+        if cols != KEYPOINT_COLUMNS {
+            return Err(NpyError::Header(format!(
+                "keypoints {rows}x{cols}, not {KEYPOINT_COLUMNS} columns"
+            )));
+        }
+        Ok(keypoint_rows(&k))
+    }
+}
+
+/// Keypoints from their rows (x, y, size, angle, response).
+fn keypoint_rows(k: &[f32]) -> Vec<Keypoint> {
+    k.chunks_exact(KEYPOINT_COLUMNS)
+        .map(|c| Keypoint {
+            x: c[0],
+            y: c[1],
+            size: c[2],
+            angle: c[3],
+            response: c[4],
+        })
+        .collect()
 }
 
 fn cv_err(image: &str) -> impl Fn(opencv::Error) -> FeatureError + '_ {

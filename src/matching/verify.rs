@@ -3,7 +3,16 @@
 //! 1. LO-RANSAC of F (7-point minimal, 8-point refits; Sampson error in px).
 //! 2. LO-RANSAC of H on the same matches: where a homography explains nearly as many matches
 //!    as F (`homography_ratio`), the pair is a plane or a pure rotation, whose epipolar
-//!    geometry is not determined; it is rejected and the reason recorded.
+//!    geometry is not determined; it is rejected and the reason recorded. That verdict asks
+//!    only whether some H explains `homography_ratio` times F's inlier share, so the trials
+//!    stop where such an H would have been found with RANSAC's confidence
+//!    ([`ransac_for_share`]): on a scene that is not a plane the best H explains far fewer,
+//!    and the adaptive stop would wait for that lower share's many more trials (tabb1: 20 489
+//!    trials over its 654 pairs instead of 462 319, the same 17 pairs rejected). The count
+//!    of H's inliers this leaves is the verdict's (`PairReport::h_inliers`); where H explains
+//!    little it falls short of the full trials' (on tabb1's best initial pairs by a third),
+//!    so the ranking of the initial pairs, which weighs that count, takes it from a RANSAC run
+//!    to the adaptive stop ([`homography_consensus`]) for the pairs it needs.
 //! 3. Guided matching: with F known, each feature of A not yet matched looks for its match
 //!    among B's features within `guided_distance_px` of its epipolar line l = F x (a kiddo 2-D
 //!    index of B's keypoints is queried at points stepped along the line), taking the nearest
@@ -17,7 +26,7 @@ use super::descriptors::Descriptors;
 use super::MatchOptions;
 use crate::estimators::fundamental::{sampson, FundamentalEstimator};
 use crate::estimators::homography::HomographyEstimator;
-use crate::estimators::ransac::{ransac, RansacOptions};
+use crate::estimators::ransac::{ransac, ransac_for_share, RansacOptions};
 use crate::estimators::Correspondence;
 use crate::features::Keypoint;
 
@@ -32,6 +41,7 @@ pub struct PairReport {
     /// Descriptor matches that passed the ratio and mutual tests.
     pub putative: usize,
     pub f_inliers: usize,
+    /// Inliers of the best homography the verdict's trials found (module docs).
     pub h_inliers: usize,
     pub ransac_trials: usize,
     pub guided_added: usize,
@@ -103,6 +113,39 @@ pub struct View<'a> {
     pub size: (u32, u32),
 }
 
+/// The seed of the pair `index` (its place in the match stage's list) under the base seed
+/// `base` (`match.ransac.seed`).
+pub fn pair_seed(base: u64, index: usize) -> u64 {
+    crate::util::hash::mix(base, index as u64)
+}
+
+/// The homography RANSAC's options for a pair of seed `pair_seed`: F's RANSAC with the
+/// homography's threshold and a seed of its own.
+pub fn homography_options(
+    ransac: &RansacOptions,
+    threshold_px: f64,
+    pair_seed: u64,
+) -> RansacOptions {
+    RansacOptions {
+        threshold: threshold_px,
+        seed: pair_seed ^ 0x4,
+        ..ransac.clone()
+    }
+}
+
+/// The inliers of the best homography between `ka` and `kb` over the putative matches, by
+/// LO-RANSAC run to its adaptive stop (the verdict's test stops earlier: module docs). What
+/// ranks the initial pairs; `options` from [`homography_options`].
+pub fn homography_consensus(
+    ka: &[Keypoint],
+    kb: &[Keypoint],
+    putative: &[(u32, u32)],
+    options: &RansacOptions,
+) -> usize {
+    let data = correspondences(ka, kb, putative);
+    ransac(&HomographyEstimator::new(&data), &data, options).num_inliers
+}
+
 /// Verifies one pair; returns its report and its final matches (i in A, j in B).
 pub fn verify_pair(
     a: usize,
@@ -171,12 +214,14 @@ pub fn verify_pair(
         ));
         return (report, Vec::new());
     }
-    let hopts = RansacOptions {
-        threshold: o.homography_threshold_px,
-        seed: seed ^ 0x4,
-        ..o.ransac.clone()
-    };
-    let hr = ransac(&HomographyEstimator::new(&data), &data, &hopts);
+    let hopts = homography_options(&o.ransac, o.homography_threshold_px, seed);
+    let verdict_share = o.homography_ratio * fr.num_inliers as f64 / data.len() as f64;
+    let hr = ransac_for_share(
+        &HomographyEstimator::new(&data),
+        &data,
+        &hopts,
+        verdict_share,
+    );
     report.h_inliers = hr.num_inliers;
     if hr.num_inliers as f64 >= o.homography_ratio * fr.num_inliers as f64 {
         report.reason = Some(format!(

@@ -32,6 +32,8 @@ pub const COMPARE: JsonArtifact<super::compare::CompareArtifact> =
 
 /// Verified matches: (pair, feature in a, feature in b).
 pub const MATCHES: NpyArtifact<u32> = NpyArtifact::new("match", super::matching::MATCHES_FILE, 3);
+/// The verified pairs' putative (descriptor) matches: (pair, feature in a, feature in b).
+pub const PUTATIVE: NpyArtifact<u32> = NpyArtifact::new("match", super::matching::PUTATIVE_FILE, 3);
 /// Track observations: (track, image, feature).
 pub const TRACK_IDS: NpyArtifact<u32> = NpyArtifact::new("tracks", super::tracks::TRACKS_FILE, 3);
 /// The observations' refined positions (x, y), px, row for row with [`TRACK_IDS`].

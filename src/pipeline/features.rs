@@ -8,7 +8,9 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::features::{decode_gray_hashed, detect, read_mask, FeatureError, ImageFeatures};
+use crate::features::{
+    decode_gray_hashed, detect, read_mask, FeatureError, ImageFeatures, Keypoint,
+};
 use crate::options::Config;
 use crate::runner::{Stage, StageContext, Workspace};
 use crate::util::hash_bytes;
@@ -47,6 +49,19 @@ impl FeaturesArtifact {
         let k = ws.read_artifact("features", &e.keypoints_file)?;
         let d = ws.read_artifact("features", &e.descriptors_file)?;
         ImageFeatures::from_npy(&k, &d).map_err(|source| {
+            FeatureError::Npy {
+                file: e.keypoints_file.clone(),
+                source,
+            }
+            .into()
+        })
+    }
+
+    /// Reads one image's keypoints alone, checking the file against the manifest.
+    pub fn load_keypoints(&self, ws: &Workspace, index: usize) -> Result<Vec<Keypoint>, Error> {
+        let e = &self.images[index];
+        let k = ws.read_artifact("features", &e.keypoints_file)?;
+        ImageFeatures::keypoints_from_npy(&k).map_err(|source| {
             FeatureError::Npy {
                 file: e.keypoints_file.clone(),
                 source,

@@ -1,15 +1,22 @@
 //! Stage `init`: two-view epipolar initialisation of the projective reconstruction
 //! ([`crate::projective::init`]): the verified pairs ranked, the best one's F, canonical
 //! cameras and triangulated points written, with the runners-up the projective stage tries
-//! when a model grown from the best one stalls.
+//! when a model grown from the best one stalls. The ranking counts a homography's inliers
+//! over a pair's putative matches (the match stage's `putative.npy`, with the match stage's
+//! RANSAC options and the pair's seed) for the pairs that can rank among those kept.
 
 use serde::{Deserialize, Serialize};
 
+use rayon::prelude::*;
+
+use crate::estimators::ransac::RansacOptions;
+use crate::matching::verify::{homography_consensus, homography_options, pair_seed};
 use crate::options::Config;
 use crate::projective::init::{rank_pairs, two_view, TwoView, VerifiedPair};
 use crate::runner::{Stage, StageContext, Workspace};
 use crate::Error;
 
+use super::features::FeaturesArtifact;
 use super::matching::PairsArtifact;
 use super::tracks::load_tracks;
 pub use crate::projective::init::InitError;
@@ -76,10 +83,16 @@ pub struct InitStage;
 
 /// What the init stage reads of the configuration: its own section, the resection floor the
 /// pairs are ranked by (a pair whose points the next views cannot resect from is no start),
-/// and the two limits its message on a failure judges the matches and features by.
+/// the match stage's RANSAC and homography threshold (the homography of a pair is counted as
+/// the match stage would), and the two limits its message on a failure judges the matches
+/// and features by.
 #[derive(Debug, Clone, Serialize)]
 pub struct InitStageOptions {
     pub init: InitOptions,
+    #[serde(rename = "match.ransac")]
+    pub match_ransac: RansacOptions,
+    #[serde(rename = "match.homography_threshold_px")]
+    pub homography_threshold_px: f64,
     #[serde(rename = "projective.min_resection_inliers")]
     pub min_resection_inliers: usize,
     #[serde(rename = "match.min_inliers")]
@@ -107,6 +120,8 @@ impl Stage for InitStage {
     fn options(&self, config: &Config) -> InitStageOptions {
         InitStageOptions {
             init: config.init.clone(),
+            match_ransac: config.matching.ransac.clone(),
+            homography_threshold_px: config.matching.homography_threshold_px,
             min_resection_inliers: config.projective.min_resection_inliers,
             min_match_inliers: config.matching.min_inliers,
             features_warn_below: config.features.warn_below,
@@ -117,11 +132,15 @@ impl Stage for InitStage {
         let pairs: PairsArtifact = ctx.ws.read(&super::artifacts::PAIRS)?;
         let tracks = load_tracks(ctx.ws)?;
         let n = pairs.images.len();
+        let (verified, index) = verified_pairs(&pairs);
+        let count_homography = homography_counter(ctx, &index)?;
         let candidates = rank_pairs(
-            &verified_pairs(&pairs),
+            &verified,
             &tracks,
             n,
             ctx.options.min_resection_inliers,
+            INIT_CANDIDATES_KEPT,
+            &count_homography,
         );
         let best_common = candidates.first().map(|c| c.common_tracks).unwrap_or(0);
         if best_common < o.min_points {
@@ -161,19 +180,60 @@ impl Stage for InitStage {
     }
 }
 
-/// The pairs the match stage verified, as the ranking takes them.
-fn verified_pairs(pairs: &PairsArtifact) -> Vec<VerifiedPair> {
+/// The pairs the match stage verified, as the ranking takes them, with each one's index in
+/// pairs.json.
+fn verified_pairs(pairs: &PairsArtifact) -> (Vec<VerifiedPair>, Vec<usize>) {
     pairs
         .pairs
         .iter()
-        .filter(|p| p.verified)
-        .map(|p| VerifiedPair {
-            a: p.a,
-            b: p.b,
-            f_inliers: p.f_inliers,
-            h_inliers: p.h_inliers,
+        .enumerate()
+        .filter(|(_, p)| p.verified)
+        .map(|(k, p)| {
+            let pair = VerifiedPair {
+                a: p.a,
+                b: p.b,
+                f_inliers: p.f_inliers,
+            };
+            (pair, k)
         })
-        .collect()
+        .unzip()
+}
+
+/// Counts the inliers of the homography of the `k`-th verified pair (`index[k]` in
+/// pairs.json) over its putative matches, as the match stage's RANSAC would to its adaptive
+/// stop: the keypoints of every image and the putative matches are read here, once.
+fn homography_counter(
+    ctx: &StageContext<InitStageOptions>,
+    index: &[usize],
+) -> Result<impl Fn(usize) -> usize + Sync, Error> {
+    let pairs: PairsArtifact = ctx.ws.read(&super::artifacts::PAIRS)?;
+    let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
+    let keypoints: Vec<Vec<crate::features::Keypoint>> = (0..feats.images.len())
+        .into_par_iter()
+        .map(|i| feats.load_keypoints(ctx.ws, i))
+        .collect::<Result<_, _>>()?;
+    let (rows, n_rows) = ctx.ws.read_rows(&super::artifacts::PUTATIVE)?;
+    let mut putative: Vec<Vec<(u32, u32)>> = vec![Vec::new(); pairs.pairs.len()];
+    for r in 0..n_rows {
+        let (p, i, j) = (rows[3 * r] as usize, rows[3 * r + 1], rows[3 * r + 2]);
+        if let Some(list) = putative.get_mut(p) {
+            list.push((i, j));
+        }
+    }
+    let (ransac, threshold) = (
+        ctx.options.match_ransac.clone(),
+        ctx.options.homography_threshold_px,
+    );
+    let index = index.to_vec();
+    Ok(move |k: usize| {
+        let p = index[k];
+        let report = &pairs.pairs[p];
+        let (Some(ka), Some(kb)) = (keypoints.get(report.a), keypoints.get(report.b)) else {
+            return 0;
+        };
+        let options = homography_options(&ransac, threshold, pair_seed(ransac.seed, p));
+        homography_consensus(ka, kb, &putative[p], &options)
+    })
 }
 
 /// Why no pair shares enough tracks, as far as the matches and features tell.

@@ -1,16 +1,17 @@
 //! Stage `match`: pairs chosen by the hand poses, descriptor matches, geometric verification.
-//! Artifacts: `pairs.json` (one report per pair: counts, F, verdict and reason) and
-//! `matches.npy` (uint32 rows: pair index in pairs.json, feature in A, feature in B).
+//! Artifacts: `pairs.json` (one report per pair: counts, F, verdict and reason),
+//! `matches.npy` (uint32 rows: pair index in pairs.json, feature in A, feature in B) and
+//! `putative.npy` (the same rows for the descriptor matches of the verified pairs, before
+//! verification: what the init stage counts a homography's inliers over).
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::matching::descriptors::{match_brute_force, Descriptors, RatioTest};
 use crate::matching::pairs::{densify, select_pairs};
-use crate::matching::verify::{verify_pair, KeypointIndex, PairReport, View};
+use crate::matching::verify::{pair_seed, verify_pair, KeypointIndex, PairReport, View};
 use crate::options::Config;
 use crate::runner::{Stage, StageContext};
-use crate::util::hash::mix;
 use crate::Error;
 
 use super::features::FeaturesArtifact;
@@ -18,6 +19,7 @@ use super::poses::PosesArtifact;
 
 pub const PAIRS_FILE: &str = "pairs.json";
 pub const MATCHES_FILE: &str = "matches.npy";
+pub const PUTATIVE_FILE: &str = "putative.npy";
 /// Rounds of extra pairs around views with too few verified neighbours.
 const DENSIFY_ROUNDS: usize = 2;
 
@@ -95,25 +97,33 @@ impl Stage for MatchStage {
                 .map(|(k, &(a, b))| {
                     let putative = match_brute_force(&descriptors[a], &descriptors[b], test);
                     bar.inc(1);
-                    verify_pair(
+                    let (report, matches) = verify_pair(
                         a,
                         b,
                         &views[a],
                         &views[b],
                         &putative,
                         o,
-                        mix(o.ransac.seed, (first + k) as u64),
-                    )
+                        pair_seed(o.ransac.seed, first + k),
+                    );
+                    let putative = if report.verified {
+                        putative
+                    } else {
+                        Vec::new()
+                    };
+                    (report, matches, putative)
                 })
                 .collect()
         };
         let mut results = match_pairs(&pairs, 0);
         densify_matches(&mut results, &pairs, &hand, o, &*bar, match_pairs);
         let pairs_added = results.len() - pairs.len();
-        let rows = match_rows(&results);
+        let rows = match_rows(results.iter().map(|(_, m, _)| m));
         let n_matches = rows.len() / 3;
         ctx.write_rows(&super::artifacts::MATCHES, &rows)?;
-        let reports: Vec<PairReport> = results.into_iter().map(|(r, _)| r).collect();
+        let putative_rows = match_rows(results.iter().map(|(_, _, p)| p));
+        ctx.write_rows(&super::artifacts::PUTATIVE, &putative_rows)?;
+        let reports: Vec<PairReport> = results.into_iter().map(|(r, _, _)| r).collect();
         let artifact = PairsArtifact {
             images: poses.frames.iter().map(|f| f.image.clone()).collect(),
             pairs: reports,
@@ -146,8 +156,9 @@ fn summary(reports: &[PairReport], n_matches: usize, pairs_added: usize) -> serd
     })
 }
 
-/// One pair's verification report and its verified matches (feature in A, feature in B).
-type PairResult = (PairReport, Vec<(u32, u32)>);
+/// One pair's verification report, its verified matches (feature in A, feature in B) and, for
+/// a verified pair, its putative matches (empty otherwise).
+type PairResult = (PairReport, Vec<(u32, u32)>, Vec<(u32, u32)>);
 
 /// Matches views left with too few verified neighbours with their next nearest views (by
 /// hand pose), in rounds, until each has enough or none is left to try; appends to `results`.
@@ -166,8 +177,8 @@ fn densify_matches<F>(
     for _ in 0..DENSIFY_ROUNDS {
         let verified: Vec<(usize, usize)> = results
             .iter()
-            .filter(|(r, _)| r.verified)
-            .map(|(r, _)| (r.a, r.b))
+            .filter(|(r, _, _)| r.verified)
+            .map(|(r, _, _)| (r.a, r.b))
             .collect();
         let extra = densify(
             hand,
@@ -191,9 +202,9 @@ fn densify_matches<F>(
 }
 
 /// The matches as uint32 rows: pair index, feature in A, feature in B.
-fn match_rows(results: &[PairResult]) -> Vec<u32> {
+fn match_rows<'a>(per_pair: impl Iterator<Item = &'a Vec<(u32, u32)>>) -> Vec<u32> {
     let mut rows = Vec::new();
-    for (k, (_, m)) in results.iter().enumerate() {
+    for (k, m) in per_pair.enumerate() {
         for &(i, j) in m {
             rows.extend_from_slice(&[k as u32, i, j]);
         }

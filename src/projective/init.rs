@@ -6,12 +6,18 @@
 //!   are connected to the rest of the sequence (the share of the other views that share tracks
 //!   with either image): a pair that sees many points but only a corner of the sequence grows a
 //!   model that stalls, as COLMAP's FindInitialImagePair starts from well connected images.
+//!   The homography's inliers come from a RANSAC of its own per pair (the dearest term), so
+//!   they are counted only for the pairs that can still rank among the best kept: the score
+//!   is at most common tracks x connectivity (h_inliers >= 0), and once the k-th best score
+//!   counted exceeds the next pair's bound, no pair left can enter the first k. The first k
+//!   are those of the ranking with every pair counted, in the same order.
 //! - [`two_view`]: F by LO-RANSAC (7/8-point) on the refined track positions, the canonical
 //!   cameras P1 = [I | 0], P2 = [[e']x F | e'] (H&Z result 9.14) and the tracks triangulated
 //!   (linear, then the reprojection error of each point minimised); the frame is projective,
 //!   so no cheirality test applies.
 
 use nalgebra::{Matrix3, Matrix3x4, Vector4};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::estimators::fundamental::FundamentalEstimator;
@@ -64,8 +70,12 @@ pub struct VerifiedPair {
     pub a: usize,
     pub b: usize,
     pub f_inliers: usize,
-    pub h_inliers: usize,
 }
+
+/// Pairs whose homography inliers are counted at a time (in parallel), in the order of their
+/// bounds: a whole number of batches is counted, so the pairs counted do not depend on the
+/// threads.
+const RANK_BATCH: usize = 8;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PairCandidate {
@@ -79,13 +89,18 @@ pub struct PairCandidate {
     pub score: f64,
 }
 
-/// Candidate initial pairs, best first (ties by image index). Two views count as linked when
-/// they share at least `min_shared` tracks (what a resection needs).
+/// The best `keep` candidate initial pairs, best first (ties by image index), as a ranking of
+/// every pair would give them; `h_inliers(k)` counts the inliers of a homography of
+/// `pairs[k]`, and is called only for the pairs that can rank among the first `keep` (module
+/// docs). Two views count as linked when they share at least `min_shared` tracks (what a
+/// resection needs).
 pub fn rank_pairs(
     pairs: &[VerifiedPair],
     tracks: &[Track],
     n_images: usize,
     min_shared: usize,
+    keep: usize,
+    h_inliers: &(dyn Fn(usize) -> usize + Sync),
 ) -> Vec<PairCandidate> {
     let mut common = std::collections::HashMap::<(usize, usize), usize>::new();
     for t in tracks {
@@ -104,15 +119,19 @@ pub fn rank_pairs(
             linked[b][a] = true;
         }
     }
+    if keep == 0 {
+        return Vec::new();
+    }
     let others = n_images.saturating_sub(2).max(1) as f64;
-    let mut out: Vec<PairCandidate> = pairs
+    // Each pair with its homography share unknown yet, and its score's bound c x reach.
+    let mut bounded: Vec<(usize, PairCandidate)> = pairs
         .iter()
-        .map(|p| {
+        .enumerate()
+        .map(|(k, p)| {
             let c = common
                 .get(&(p.a.min(p.b), p.a.max(p.b)))
                 .copied()
                 .unwrap_or(0);
-            let h = p.h_inliers as f64 / p.f_inliers.max(1) as f64;
             let reach = (0..n_images)
                 .filter(|&k| k != p.a && k != p.b)
                 .filter(|&k| {
@@ -120,22 +139,48 @@ pub fn rank_pairs(
                 })
                 .count() as f64
                 / others;
-            PairCandidate {
+            let bound = PairCandidate {
                 a: p.a,
                 b: p.b,
                 common_tracks: c,
-                homography_share: h,
+                homography_share: 0.0,
                 connectivity: reach,
-                score: c as f64 * (1.0 - h).max(0.0) * reach,
-            }
+                score: c as f64 * 1.0 * reach,
+            };
+            (k, bound)
         })
         .collect();
-    out.sort_by(|x, y| {
+    let order = |x: &PairCandidate, y: &PairCandidate| {
         y.score
             .total_cmp(&x.score)
             .then((x.a, x.b).cmp(&(y.a, y.b)))
-    });
-    out
+    };
+    bounded.sort_by(|x, y| order(&x.1, &y.1));
+    let mut ranked: Vec<PairCandidate> = Vec::new();
+    for batch in bounded.chunks(RANK_BATCH) {
+        // The k-th best score counted so far; a pair whose bound is below it cannot enter.
+        if ranked.len() >= keep && batch[0].1.score < ranked[keep - 1].score {
+            break;
+        }
+        let counted: Vec<PairCandidate> = batch
+            .par_iter()
+            .map(|(k, bound)| {
+                let h = h_inliers(*k) as f64 / pairs[*k].f_inliers.max(1) as f64;
+                let c = bound.common_tracks as f64;
+                PairCandidate {
+                    homography_share: h,
+                    // c (1 - h) reach is at most c reach: rounding is monotone.
+                    score: c * (1.0 - h).max(0.0) * bound.connectivity,
+                    ..bound.clone()
+                }
+            })
+            .collect();
+        ranked.extend(counted);
+        ranked.sort_by(order);
+    }
+    tracing::debug!(target: "armcal::init", counted = ranked.len(), pairs = pairs.len(), "homographies counted for the ranking");
+    ranked.truncate(keep);
+    ranked
 }
 
 /// The two-view reconstruction a model grows from.
@@ -251,7 +296,6 @@ mod tests {
             a,
             b,
             f_inliers: 100,
-            h_inliers: 10,
         }
     }
 
@@ -277,10 +321,53 @@ mod tests {
         for _ in 0..60 {
             tracks.push(track(&[2, 3, 4, 5]));
         }
-        let ranked = rank_pairs(&[pair(0, 1), pair(2, 3)], &tracks, 6, 20);
+        let ranked = rank_pairs(&[pair(0, 1), pair(2, 3)], &tracks, 6, 20, 10, &|_| 10);
         assert_eq!((ranked[0].a, ranked[0].b), (2, 3));
         assert_eq!(ranked[1].connectivity, 0.0);
         assert!((ranked[0].connectivity - 0.5).abs() < 1e-12);
         assert!((ranked[0].score - 60.0 * 0.9 * 0.5).abs() < 1e-9);
+    }
+
+    /// The first k of the bounded ranking are the full ranking's first k, bit for bit and in
+    /// order, with the homographies of fewer pairs counted: 30 views in a chain, the pairs of
+    /// neighbours and next neighbours, tracks of 2 to 5 views, homography shares spread over
+    /// [0, 0.9] (some pairs' shares make ties of bounds irrelevant, some reorder them).
+    #[test]
+    fn the_bounded_ranking_is_the_full_rankings_head() {
+        use std::sync::atomic::{AtomicUsize, Ordering};
+        let n = 30;
+        let u = |i: u64, k: u64| (crate::util::hash::mix(i, k) >> 11) as f64 / (1u64 << 53) as f64;
+        let mut tracks = Vec::new();
+        for t in 0..3000u64 {
+            let start = (u(t, 1) * (n - 1) as f64) as usize;
+            let len = 2 + (u(t, 2) * 4.0) as usize;
+            let views: Vec<usize> = (start..(start + len).min(n)).collect();
+            if views.len() >= 2 {
+                tracks.push(track(&views));
+            }
+        }
+        let pairs: Vec<VerifiedPair> = (0..n)
+            .flat_map(|a| [(a, a + 1), (a, a + 2)])
+            .filter(|&(_, b)| b < n)
+            .map(|(a, b)| pair(a, b))
+            .collect();
+        let h = |k: usize| (u(k as u64, 3) * 90.0) as usize;
+        let full = rank_pairs(&pairs, &tracks, n, 20, pairs.len(), &h);
+        assert_eq!(full.len(), pairs.len());
+        for keep in [1, 3, 10] {
+            let calls = AtomicUsize::new(0);
+            let counted = |k: usize| {
+                calls.fetch_add(1, Ordering::Relaxed);
+                h(k)
+            };
+            let head = rank_pairs(&pairs, &tracks, n, 20, keep, &counted);
+            assert_eq!(head, full[..keep].to_vec(), "keep {keep}");
+            let calls = calls.load(Ordering::Relaxed);
+            assert!(
+                calls < pairs.len(),
+                "keep {keep}: {calls} of {} pairs counted",
+                pairs.len()
+            );
+        }
     }
 }

@@ -4,6 +4,9 @@
 //! directory. Beside them, in the same run (after them), the floor: bare OpenCV SIFT (imread +
 //! detectAndCompute, the same parameters) on the same images with all threads, both as OpenCV
 //! threads itself (one image after another) and one image per thread; the lower is the floor.
+//! Last, the CPU bound: a run on n threads cannot take less than its CPU time / n, so the
+//! whole run's CPU time says how far below its wall time any schedule of the same work could
+//! go, and 2x the floor asks for at most 2 n floor CPU-seconds of work in all.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -50,9 +53,20 @@ pub(crate) fn sift_one(path: &std::path::Path, o: &FeatureOptions) -> anyhow::Re
     Ok(kp.len())
 }
 
-/// The bare-SIFT floor, s: (OpenCV's own threads over one image at a time, one image per
-/// thread with OpenCV single-threaded).
-fn sift_floor(dir: &std::path::Path, c: &Config) -> anyhow::Result<(f64, f64)> {
+/// This process's CPU time so far (user + system, every thread), s.
+fn own_cpu_seconds() -> f64 {
+    // SAFETY: rusage is plain data, filled by the kernel.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) } != 0 {
+        return f64::NAN;
+    }
+    (usage.ru_utime.tv_sec + usage.ru_stime.tv_sec) as f64
+        + (usage.ru_utime.tv_usec + usage.ru_stime.tv_usec) as f64 * 1e-6
+}
+
+/// The bare-SIFT floor: wall s with OpenCV's own threads over one image at a time, then wall
+/// and CPU s one image per thread with OpenCV single-threaded.
+fn sift_floor(dir: &std::path::Path, c: &Config) -> anyhow::Result<(f64, (f64, f64))> {
     let names = armcal::imageio::list_images(dir)?;
     let paths: Vec<PathBuf> = names.iter().map(|n| dir.join(n)).collect();
     let threads = rayon::current_num_threads() as i32;
@@ -63,14 +77,29 @@ fn sift_floor(dir: &std::path::Path, c: &Config) -> anyhow::Result<(f64, f64)> {
     }
     let opencv_threads = start.elapsed().as_secs_f64();
     let _ = opencv::core::set_num_threads(1);
-    let start = Instant::now();
+    let (start, cpu) = (Instant::now(), own_cpu_seconds());
     paths
         .par_iter()
         .map(|p| sift_one(p, &c.features))
         .collect::<anyhow::Result<Vec<_>>>()?;
     let per_image = start.elapsed().as_secs_f64();
-    Ok((opencv_threads, per_image))
+    Ok((opencv_threads, (per_image, own_cpu_seconds() - cpu)))
 }
+
+/// The CPU bound of a run that took `cpu` CPU-seconds on `threads` threads against a floor of
+/// `floor` s: (the shortest wall time any schedule of that work could reach, s; that time over
+/// the floor; the CPU-seconds a run of `ratio` times the floor could spend at most).
+fn cpu_bound(cpu: f64, threads: usize, floor: f64, ratio: f64) -> (f64, f64, f64) {
+    let shortest = cpu / threads.max(1) as f64;
+    (
+        shortest,
+        shortest / floor,
+        ratio * floor * threads.max(1) as f64,
+    )
+}
+
+/// The whole run's target, as a multiple of the floor (README, "Benchmarks").
+const TARGET_RATIO: f64 = 2.0;
 
 pub fn speed(a: &SpeedArgs) -> anyhow::Result<()> {
     let armcal = armcal_binary()?;
@@ -109,6 +138,7 @@ pub fn speed(a: &SpeedArgs) -> anyhow::Result<()> {
         cmd
     };
     let mut sum = 0.0;
+    let mut features_cpu = None;
     for stage in &stages {
         let mut cmd = run(&staged);
         cmd.args(["--until", stage]);
@@ -121,6 +151,9 @@ pub fn speed(a: &SpeedArgs) -> anyhow::Result<()> {
             );
         }
         sum += t.seconds;
+        if *stage == "features" {
+            features_cpu = Some(t.cpu_seconds);
+        }
         println!(
             "| {stage} | {:.2} | {:.2} | {:.2} | {:.0} |",
             t.seconds,
@@ -132,7 +165,7 @@ pub fn speed(a: &SpeedArgs) -> anyhow::Result<()> {
     let t = run_timed(&mut run(&whole), &a.work.join("whole.log"))?;
     // The floor last: a child forked from a process that holds the images would count the
     // parent's pages in its peak memory.
-    let (cv_threads, cv_per_image) = sift_floor(&images, &c)?;
+    let (cv_threads, (cv_per_image, cv_per_image_cpu)) = sift_floor(&images, &c)?;
     let floor = cv_threads.min(cv_per_image);
     println!(
         "| sum of the stages | {sum:.2} | | | |\n| whole run (one process) | {:.2} | {:.2} | {:.2} | {:.0} |",
@@ -142,12 +175,42 @@ pub fn speed(a: &SpeedArgs) -> anyhow::Result<()> {
         t.peak_mb
     );
     println!(
-        "| floor: OpenCV SIFT, its own {threads} threads, one image after another | {cv_threads:.2} | | | |\n| floor: OpenCV SIFT, one image per thread | {cv_per_image:.2} | | | |"
+        "| floor: OpenCV SIFT, its own {threads} threads, one image after another | {cv_threads:.2} | | | |\n| floor: OpenCV SIFT, one image per thread | {cv_per_image:.2} | {cv_per_image_cpu:.2} | {:.2} | |",
+        cv_per_image_cpu / cv_per_image.max(1e-9)
     );
     println!(
         "\nwhole run / floor: {:.2}x (floor {floor:.2} s); exit {}",
         t.seconds / floor,
         t.code
     );
+    let (shortest, shortest_ratio, budget) = cpu_bound(t.cpu_seconds, threads, floor, TARGET_RATIO);
+    let after_features = features_cpu
+        .map(|f| {
+            format!(
+                "; the features stage alone took {f:.2} CPU-s, so the stages after it took about {:.2} and could take {:.2} at most",
+                t.cpu_seconds - f,
+                budget - f
+            )
+        })
+        .unwrap_or_default();
+    println!(
+        "CPU bound: the whole run took {:.2} CPU-s, so no schedule of the same work on {threads} threads takes under {shortest:.2} s ({shortest_ratio:.2}x the floor); {TARGET_RATIO}x the floor allows {budget:.2} CPU-s in all{after_features}",
+        t.cpu_seconds
+    );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// 13 CPU-s on 2 threads cannot take under 6.5 s: 2.6x a floor of 2.5 s, whose 2x allows
+    /// 10 CPU-s of work.
+    #[test]
+    fn the_cpu_bound_is_the_cpu_time_over_the_threads() {
+        let (shortest, ratio, budget) = cpu_bound(13.0, 2, 2.5, 2.0);
+        assert!((shortest - 6.5).abs() < 1e-12, "{shortest}");
+        assert!((ratio - 2.6).abs() < 1e-12, "{ratio}");
+        assert!((budget - 10.0).abs() < 1e-12, "{budget}");
+    }
 }
