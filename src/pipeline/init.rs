@@ -133,7 +133,7 @@ impl Stage for InitStage {
         let tracks = load_tracks(ctx.ws)?;
         let n = pairs.images.len();
         let (verified, index) = verified_pairs(&pairs);
-        let count_homography = homography_counter(ctx, &index)?;
+        let count_homography = homography_counter(ctx, &pairs, &index)?;
         let candidates = rank_pairs(
             &verified,
             &tracks,
@@ -202,11 +202,11 @@ fn verified_pairs(pairs: &PairsArtifact) -> (Vec<VerifiedPair>, Vec<usize>) {
 /// Counts the inliers of the homography of the `k`-th verified pair (`index[k]` in
 /// pairs.json) over its putative matches, as the match stage's RANSAC would to its adaptive
 /// stop: the keypoints of every image and the putative matches are read here, once.
-fn homography_counter(
+fn homography_counter<'a>(
     ctx: &StageContext<InitStageOptions>,
-    index: &[usize],
-) -> Result<impl Fn(usize) -> usize + Sync, Error> {
-    let pairs: PairsArtifact = ctx.ws.read(&super::artifacts::PAIRS)?;
+    pairs: &'a PairsArtifact,
+    index: &'a [usize],
+) -> Result<impl Fn(usize) -> usize + Sync + 'a, Error> {
     let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
     let keypoints: Vec<Vec<crate::features::Keypoint>> = (0..feats.images.len())
         .into_par_iter()
@@ -224,7 +224,6 @@ fn homography_counter(
         ctx.options.match_ransac.clone(),
         ctx.options.homography_threshold_px,
     );
-    let index = index.to_vec();
     Ok(move |k: usize| {
         let p = index[k];
         let report = &pairs.pairs[p];
