@@ -1,6 +1,7 @@
 //! Small shared helpers: content hashes, atomic writes, natural ordering of file names, UTC
 //! dates.
 
+pub mod alloc;
 pub mod fsio;
 pub mod hash;
 pub mod natural;

@@ -4,6 +4,8 @@
 //! directory. Beside them, in the same run (after them), the floor: bare OpenCV SIFT (imread +
 //! detectAndCompute, the same parameters) on the same images with all threads, both as OpenCV
 //! threads itself (one image after another) and one image per thread; the lower is the floor.
+//! The per-image floor is measured once more with armcal's allocator thresholds
+//! (`util::alloc`), the same bare SIFT otherwise: how much of the ratio they account for.
 //! Last, the CPU bound: a run on n threads cannot take less than its CPU time / n, so the
 //! whole run's CPU time says how far below its wall time any schedule of the same work could
 //! go, and 2x the floor asks for at most 2 n floor CPU-seconds of work in all.
@@ -65,8 +67,9 @@ fn own_cpu_seconds() -> f64 {
 }
 
 /// The bare-SIFT floor: wall s with OpenCV's own threads over one image at a time, then wall
-/// and CPU s one image per thread with OpenCV single-threaded.
-fn sift_floor(dir: &std::path::Path, c: &Config) -> anyhow::Result<(f64, (f64, f64))> {
+/// and CPU s one image per thread with OpenCV single-threaded, then the same with armcal's
+/// allocator thresholds (set from then on, for the rest of this process).
+fn sift_floor(dir: &std::path::Path, c: &Config) -> anyhow::Result<(f64, (f64, f64), (f64, f64))> {
     let names = armcal::imageio::list_images(dir)?;
     let paths: Vec<PathBuf> = names.iter().map(|n| dir.join(n)).collect();
     let threads = rayon::current_num_threads() as i32;
@@ -77,13 +80,18 @@ fn sift_floor(dir: &std::path::Path, c: &Config) -> anyhow::Result<(f64, (f64, f
     }
     let opencv_threads = start.elapsed().as_secs_f64();
     let _ = opencv::core::set_num_threads(1);
-    let (start, cpu) = (Instant::now(), own_cpu_seconds());
-    paths
-        .par_iter()
-        .map(|p| sift_one(p, &c.features))
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    let per_image = start.elapsed().as_secs_f64();
-    Ok((opencv_threads, (per_image, own_cpu_seconds() - cpu)))
+    let per_image = || -> anyhow::Result<(f64, f64)> {
+        let (start, cpu) = (Instant::now(), own_cpu_seconds());
+        paths
+            .par_iter()
+            .map(|p| sift_one(p, &c.features))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        Ok((start.elapsed().as_secs_f64(), own_cpu_seconds() - cpu))
+    };
+    let bare = per_image()?;
+    armcal::util::alloc::keep_large_buffers();
+    let tuned = per_image()?;
+    Ok((opencv_threads, bare, tuned))
 }
 
 /// The CPU bound of a run that took `cpu` CPU-seconds on `threads` threads against a floor of
@@ -165,7 +173,8 @@ pub fn speed(a: &SpeedArgs) -> anyhow::Result<()> {
     let t = run_timed(&mut run(&whole), &a.work.join("whole.log"))?;
     // The floor last: a child forked from a process that holds the images would count the
     // parent's pages in its peak memory.
-    let (cv_threads, (cv_per_image, cv_per_image_cpu)) = sift_floor(&images, &c)?;
+    let (cv_threads, (cv_per_image, cv_per_image_cpu), (cv_tuned, cv_tuned_cpu)) =
+        sift_floor(&images, &c)?;
     let floor = cv_threads.min(cv_per_image);
     println!(
         "| sum of the stages | {sum:.2} | | | |\n| whole run (one process) | {:.2} | {:.2} | {:.2} | {:.0} |",
@@ -179,8 +188,13 @@ pub fn speed(a: &SpeedArgs) -> anyhow::Result<()> {
         cv_per_image_cpu / cv_per_image.max(1e-9)
     );
     println!(
-        "\nwhole run / floor: {:.2}x (floor {floor:.2} s); exit {}",
+        "| OpenCV SIFT, one image per thread, with armcal's allocator thresholds | {cv_tuned:.2} | {cv_tuned_cpu:.2} | {:.2} | |",
+        cv_tuned_cpu / cv_tuned.max(1e-9)
+    );
+    println!(
+        "\nwhole run / floor: {:.2}x (floor {floor:.2} s; {:.2}x bare SIFT with armcal's allocator thresholds); exit {}",
         t.seconds / floor,
+        t.seconds / cv_tuned.max(1e-9),
         t.code
     );
     let (shortest, shortest_ratio, budget) = cpu_bound(t.cpu_seconds, threads, floor, TARGET_RATIO);

@@ -340,6 +340,7 @@ fn run_stage(stage: &str, a: StageArgs, ui: &Ui) -> anyhow::Result<Workspace> {
 }
 
 fn main() -> ExitCode {
+    armcal::util::alloc::keep_large_buffers();
     let cli = Cli::parse();
     let ui = Ui::new(cli.quiet, cli.verbose, cli.log_json);
     let json = cli.log_json;
