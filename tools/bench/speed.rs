@@ -66,10 +66,14 @@ fn own_cpu_seconds() -> f64 {
         + (usage.ru_utime.tv_usec + usage.ru_stime.tv_usec) as f64 * 1e-6
 }
 
+/// The floors of [`sift_floor`]: OpenCV's threads (wall s), one image per thread (wall and CPU
+/// s), the same with armcal's allocator thresholds (wall and CPU s).
+type Floors = (f64, (f64, f64), (f64, f64));
+
 /// The bare-SIFT floor: wall s with OpenCV's own threads over one image at a time, then wall
 /// and CPU s one image per thread with OpenCV single-threaded, then the same with armcal's
 /// allocator thresholds (set from then on, for the rest of this process).
-fn sift_floor(dir: &std::path::Path, c: &Config) -> anyhow::Result<(f64, (f64, f64), (f64, f64))> {
+fn sift_floor(dir: &std::path::Path, c: &Config) -> anyhow::Result<Floors> {
     let names = armcal::imageio::list_images(dir)?;
     let paths: Vec<PathBuf> = names.iter().map(|n| dir.join(n)).collect();
     let threads = rayon::current_num_threads() as i32;
