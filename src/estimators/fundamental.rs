@@ -227,8 +227,7 @@ pub(crate) mod tests {
         let p2 = k * rt;
         let mut data = Vec::new();
         for i in 0..n {
-            let u =
-                |k: u64| (crate::util::hash::mix(i as u64, k) >> 11) as f64 / (1u64 << 53) as f64;
+            let u = |k: u64| crate::util::hash::unit(i as u64, k);
             let x = Point3::new(
                 u(1) * 400.0 - 200.0,
                 u(2) * 300.0 - 150.0,

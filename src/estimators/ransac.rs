@@ -258,9 +258,7 @@ mod tests {
         // 40% outliers: the second point replaced by a random one.
         for (i, c) in data.iter_mut().enumerate() {
             if i % 5 < 2 {
-                let u = |k: u64| {
-                    (crate::util::hash::mix(i as u64, k) >> 11) as f64 / (1u64 << 53) as f64
-                };
+                let u = |k: u64| crate::util::hash::unit(i as u64, k);
                 *c = Correspondence {
                     x1: c.x1,
                     x2: [u(7) * 640.0, u(8) * 480.0],
@@ -336,9 +334,7 @@ mod tests {
         let h = Matrix3::new(1.05, 0.02, -40.0, -0.01, 0.98, 12.0, 2e-5, -1e-5, 1.0);
         let plane: Vec<Correspondence> = (0..200)
             .map(|i| {
-                let u = |k: u64| {
-                    (crate::util::hash::mix(i as u64, k) >> 11) as f64 / (1u64 << 53) as f64
-                };
+                let u = |k: u64| crate::util::hash::unit(i as u64, k);
                 let x1 = [u(1) * 640.0, u(2) * 480.0];
                 let y = h * nalgebra::Vector3::new(x1[0], x1[1], 1.0);
                 let x2 = if i % 5 == 0 {

@@ -742,10 +742,9 @@ fn factor_panel(p: &mut DMatrix<f64>, pivot0: usize) -> Result<(), CholeskyError
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::util::hash::mix;
 
     fn u(a: u64, b: u64) -> f64 {
-        (mix(a, b) >> 11) as f64 / (1u64 << 53) as f64
+        crate::util::hash::unit(a, b)
     }
 
     /// The first row of each block of `sizes`.

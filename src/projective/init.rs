@@ -102,6 +102,9 @@ pub fn rank_pairs(
     keep: usize,
     h_inliers: &(dyn Fn(usize) -> usize + Sync),
 ) -> Vec<PairCandidate> {
+    if keep == 0 {
+        return Vec::new();
+    }
     let mut common = std::collections::HashMap::<(usize, usize), usize>::new();
     for t in tracks {
         for (x, oa) in t.iter().enumerate() {
@@ -118,9 +121,6 @@ pub fn rank_pairs(
             linked[a][b] = true;
             linked[b][a] = true;
         }
-    }
-    if keep == 0 {
-        return Vec::new();
     }
     let others = n_images.saturating_sub(2).max(1) as f64;
     // Each pair with its homography share unknown yet, and its score's bound c x reach.
@@ -145,7 +145,7 @@ pub fn rank_pairs(
                 common_tracks: c,
                 homography_share: 0.0,
                 connectivity: reach,
-                score: c as f64 * 1.0 * reach,
+                score: c as f64 * reach,
             };
             (k, bound)
         })
@@ -336,7 +336,7 @@ mod tests {
     fn the_bounded_ranking_is_the_full_rankings_head() {
         use std::sync::atomic::{AtomicUsize, Ordering};
         let n = 30;
-        let u = |i: u64, k: u64| (crate::util::hash::mix(i, k) >> 11) as f64 / (1u64 << 53) as f64;
+        let u = crate::util::hash::unit;
         let mut tracks = Vec::new();
         for t in 0..3000u64 {
             let start = (u(t, 1) * (n - 1) as f64) as usize;

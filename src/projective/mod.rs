@@ -321,10 +321,9 @@ impl Estimator for ResectionEstimator {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::util::hash::mix;
 
     pub fn rnd(i: u64, k: u64) -> f64 {
-        (mix(i, k) >> 11) as f64 / (1u64 << 53) as f64
+        crate::util::hash::unit(i, k)
     }
 
     /// A random projective camera and points in front of it.

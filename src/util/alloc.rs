@@ -10,8 +10,8 @@
 //! system time of a whole run fell from 4.3 to 0.7 s and its wall time to 0.82x, on
 //! CS_synthetic_1 (1920 x 1080) to 0.97x and on tabb1 (640 x 480) to 0.96x, with the peak
 //! memory within 30 MB of the build before in the median (kuka_1's largest of 5 runs 1311 MB
-//! against 1178; README, "Benchmarks"). Setting the
-//! trim threshold alone would be worse: it also turns off the mmap threshold's adaptation.
+//! against 1178; README, "Benchmarks"). Setting the trim threshold alone would be worse: it
+//! also turns off the mmap threshold's adaptation.
 //! The memory a stage frees is kept for the next: returned between stages (malloc_trim), the
 //! peak was the same but kuka_1 kept only 0.88x of the time and the others none of theirs.
 

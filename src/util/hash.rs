@@ -24,6 +24,11 @@ pub fn hash_file(path: &Path) -> std::io::Result<String> {
     Ok(hasher.finalize().to_hex().to_string())
 }
 
+/// A number in [0, 1) from [`mix`]`(a, b)`: its top 53 bits, the f64 mantissa's worth.
+pub fn unit(a: u64, b: u64) -> f64 {
+    (mix(a, b) >> 11) as f64 / (1u64 << 53) as f64
+}
+
 /// A 64-bit mix (splitmix64) for seeds and lattice hashes.
 pub fn mix(a: u64, b: u64) -> u64 {
     let mut z = a ^ b

@@ -1,5 +1,5 @@
 //! Small shared helpers: content hashes, atomic writes, natural ordering of file names, UTC
-//! dates.
+//! dates, the allocator's thresholds.
 
 pub mod alloc;
 pub mod fsio;

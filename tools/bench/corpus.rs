@@ -65,6 +65,12 @@ pub(crate) struct Timed {
     pub(crate) peak_mb: f64,
 }
 
+/// User + system time of a resource usage, s.
+pub(crate) fn cpu_seconds(usage: &libc::rusage) -> f64 {
+    (usage.ru_utime.tv_sec + usage.ru_stime.tv_sec) as f64
+        + (usage.ru_utime.tv_usec + usage.ru_stime.tv_usec) as f64 * 1e-6
+}
+
 pub(crate) fn run_timed(cmd: &mut std::process::Command, log: &Path) -> anyhow::Result<Timed> {
     let out = std::fs::File::create(log)?;
     let err = out.try_clone()?;
@@ -91,8 +97,7 @@ pub(crate) fn run_timed(cmd: &mut std::process::Command, log: &Path) -> anyhow::
     Ok(Timed {
         code,
         seconds: start.elapsed().as_secs_f64(),
-        cpu_seconds: (usage.ru_utime.tv_sec + usage.ru_stime.tv_sec) as f64
-            + (usage.ru_utime.tv_usec + usage.ru_stime.tv_usec) as f64 * 1e-6,
+        cpu_seconds: cpu_seconds(&usage),
         peak_mb: usage.ru_maxrss as f64 / 1024.0,
     })
 }

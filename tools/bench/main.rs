@@ -379,7 +379,7 @@ fn matchers(d: &Data) -> anyhow::Result<()> {
         .collect::<Result<_, _>>()?;
     let queries: Vec<[f64; 2]> = (0..20000u64)
         .map(|k| {
-            let u = |s: u64| (armcal::util::hash::mix(k, s) >> 11) as f64 / (1u64 << 53) as f64;
+            let u = |s: u64| armcal::util::hash::unit(k, s);
             [u(1) * feats.width as f64, u(2) * feats.height as f64]
         })
         .collect();

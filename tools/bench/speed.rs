@@ -20,7 +20,7 @@ use opencv::core::{Mat, Vector};
 use opencv::prelude::*;
 use rayon::prelude::*;
 
-use crate::corpus::{armcal_binary, run_timed};
+use crate::corpus::{armcal_binary, cpu_seconds, run_timed};
 
 #[derive(clap::Args)]
 pub struct SpeedArgs {
@@ -62,8 +62,7 @@ fn own_cpu_seconds() -> f64 {
     if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) } != 0 {
         return f64::NAN;
     }
-    (usage.ru_utime.tv_sec + usage.ru_stime.tv_sec) as f64
-        + (usage.ru_utime.tv_usec + usage.ru_stime.tv_usec) as f64 * 1e-6
+    cpu_seconds(&usage)
 }
 
 /// The floors of [`sift_floor`]: OpenCV's threads (wall s), one image per thread (wall and CPU
