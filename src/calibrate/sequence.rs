@@ -279,7 +279,8 @@ mod tests {
     use super::*;
 
     fn problem() -> SequenceProblem {
-        let (model, obs, hand_from_base) = crate::calibrate::tests::sequence(5, (0.02, 0.05), 0.2);
+        let (model, obs, hand_from_base) =
+            crate::calibrate::testing::sequence(5, (0.02, 0.05), 0.2);
         SequenceProblem {
             track_of_point: (0..model.points.len()).collect(),
             model,
