@@ -8,11 +8,12 @@
 //!   `crate::pipeline::S`, stage file S), `super::S` in src/pipeline (stage file S, or the
 //!   pipeline's mod.rs for an item of its own), and `include_str!` files; then what those reach
 //!   (the paths are read by tools/shared/crate_paths.rs, the layering test's scanner too).
-//!   Three files are taken as they are, without following what they name: src/options.rs and
+//!   Two files are taken as they are, without following what they name: src/options.rs and
 //!   src/error.rs (they name every module, for its options and its errors, but compute
-//!   nothing a stage writes) and src/pipeline/artifacts.rs (the table of artifact handles: an
-//!   artifact's content reaches its readers through its hash, an input of theirs). The
-//!   runner, util, lib.rs, the pipeline's mod.rs and Cargo.lock are in every stage's set.
+//!   nothing a stage writes). A stage's artifact handles are declared in its own file, so a
+//!   stage that reads them reaches the writer's file too (it reads the writer's types
+//!   already). The runner, util, lib.rs, the pipeline's mod.rs and Cargo.lock are in every
+//!   stage's set.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -88,11 +89,7 @@ impl Tree {
 
     /// What `file` names (see the module docs).
     fn reaches(&self, file: &str) -> Vec<String> {
-        const LEAVES: [&str; 3] = [
-            "src/options.rs",
-            "src/error.rs",
-            "src/pipeline/artifacts.rs",
-        ];
+        const LEAVES: [&str; 2] = ["src/options.rs", "src/error.rs"];
         if LEAVES.contains(&file) {
             return Vec::new();
         }

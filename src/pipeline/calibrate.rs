@@ -13,7 +13,7 @@ use crate::geometry::rigid::serde_rigid;
 use crate::geometry::{Distortion, Intrinsics, Rigid};
 use crate::motion::MotionReport;
 use crate::options::Config;
-use crate::runner::{Stage, StageContext, Workspace};
+use crate::runner::{JsonArtifact, NpyArtifact, Stage, StageContext, Workspace};
 use crate::Error;
 
 use super::features::FeaturesArtifact;
@@ -21,6 +21,12 @@ use super::poses::PosesArtifact;
 use super::projective::ProjectiveArtifact;
 use super::tracks::load_tracks;
 use super::upgrade::UpgradeArtifact;
+
+/// The stage's [`CalibrationArtifact`] (JSON), as the stages after it read it.
+pub const CALIBRATION: JsonArtifact<CalibrationArtifact> =
+    JsonArtifact::new("calibrate", CALIBRATION_FILE);
+/// The calibrated points in the robot base's frame: (track, X, Y, Z).
+pub const CALIBRATED_POINTS: NpyArtifact<f64> = NpyArtifact::new("calibrate", POINTS_FILE, 4);
 pub use crate::calibrate::CalibrateError;
 
 pub const CALIBRATION_FILE: &str = "calibration.json";
@@ -158,9 +164,9 @@ pub fn metric_problem(
     up: &UpgradeArtifact,
 ) -> Result<SequenceProblem, Error> {
     let tracks = load_tracks(ws)?;
-    let proj: ProjectiveArtifact = ws.read(&super::artifacts::PROJECTIVE)?;
-    let feats: FeaturesArtifact = ws.read(&super::artifacts::FEATURES)?;
-    let (rows, n) = ws.read_rows(&super::artifacts::UPGRADE_POINTS)?;
+    let proj: ProjectiveArtifact = ws.read(&super::projective::PROJECTIVE)?;
+    let feats: FeaturesArtifact = ws.read(&super::features::FEATURES)?;
+    let (rows, n) = ws.read_rows(&super::upgrade::UPGRADE_POINTS)?;
     let mut points = Vec::with_capacity(n);
     let mut track_of_point = Vec::with_capacity(n);
     let mut obs = Vec::new();
@@ -334,10 +340,10 @@ impl Stage for CalibrateStage {
         &self,
         ctx: &mut StageContext<crate::calibrate::CalibrateOptions>,
     ) -> Result<serde_json::Value, Error> {
-        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
-        let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
-        let up: UpgradeArtifact = ctx.ws.read(&super::artifacts::UPGRADE)?;
-        let motion: MotionReport = ctx.ws.read(&super::artifacts::MOTION)?;
+        let poses: PosesArtifact = ctx.ws.read(&super::poses::POSES)?;
+        let feats: FeaturesArtifact = ctx.ws.read(&super::features::FEATURES)?;
+        let up: UpgradeArtifact = ctx.ws.read(&super::upgrade::UPGRADE)?;
+        let motion: MotionReport = ctx.ws.read(&super::motion::MOTION)?;
         let problem = metric_problem(ctx.ws, &poses, &up)?;
         let size = (feats.width, feats.height);
         let (fitted, holdout, warnings) =
@@ -367,7 +373,7 @@ impl Stage for CalibrateStage {
             .zip(&track_of_point)
             .flat_map(|(p, t)| [*t as f64, p.x, p.y, p.z])
             .collect();
-        ctx.write_rows(&super::artifacts::CALIBRATED_POINTS, &rows)?;
+        ctx.write_rows(&CALIBRATED_POINTS, &rows)?;
         ctx.write("camera.yaml", opencv_yaml(&art).as_bytes())?;
         ctx.write("camera_info.yaml", ros_yaml(&art).as_bytes())?;
         Ok(serde_json::json!({
@@ -382,7 +388,7 @@ impl Stage for CalibrateStage {
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let a: CalibrationArtifact = ws.read(&super::artifacts::CALIBRATION)?;
+        let a: CalibrationArtifact = ws.read(&CALIBRATION)?;
         let c = &a.intrinsics;
         let s = |k: &str| a.std_dev.get(k).copied().unwrap_or(0.0);
         let t = a.hand_eye.hand_from_cam_translation_mm;
@@ -491,8 +497,8 @@ pub struct FittedObs {
 }
 
 pub fn load_fitted(ws: &Workspace) -> Result<Fitted, Error> {
-    let calibration: CalibrationArtifact = ws.read(&super::artifacts::CALIBRATION)?;
-    let (rows, n) = ws.read_rows(&super::artifacts::CALIBRATED_POINTS)?;
+    let calibration: CalibrationArtifact = ws.read(&CALIBRATION)?;
+    let (rows, n) = ws.read_rows(&CALIBRATED_POINTS)?;
     let camera = crate::geometry::Camera {
         width: calibration.image_width,
         height: calibration.image_height,

@@ -9,10 +9,13 @@ use serde::{Deserialize, Serialize};
 use crate::classical::{corners, Board};
 use crate::features::{decode_gray, FeatureError};
 use crate::options::Config;
-use crate::runner::{Stage, StageContext, Workspace};
+use crate::runner::{JsonArtifact, Stage, StageContext, Workspace};
 use crate::Error;
 
 use super::poses::PosesArtifact;
+
+/// The stage's [`CornersArtifact`] (JSON), as the stages after it read it.
+pub const CORNERS: JsonArtifact<CornersArtifact> = JsonArtifact::new("chessboard", CORNERS_FILE);
 
 pub const CORNERS_FILE: &str = "corners.json";
 
@@ -65,7 +68,7 @@ impl Stage for ChessboardStage {
         ctx: &mut StageContext<ChessboardStageOptions>,
     ) -> Result<serde_json::Value, Error> {
         let board = Board::from_options(ctx.options.board.as_deref(), ctx.options.square_mm)?;
-        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
+        let poses: PosesArtifact = ctx.ws.read(&super::poses::POSES)?;
         let bar = ctx.bar("chessboard", "images", poses.frames.len() as u64);
         let results: Vec<Result<(ImageCorners, (u32, u32)), Error>> = poses
             .frames
@@ -109,7 +112,7 @@ impl Stage for ChessboardStage {
         Ok(serde_json::json!({ "images": art.images.len(), "found": found }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let a: CornersArtifact = ws.read(&super::artifacts::CORNERS)?;
+        let a: CornersArtifact = ws.read(&CORNERS)?;
         let missing: Vec<&str> = a
             .images
             .iter()

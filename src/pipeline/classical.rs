@@ -8,11 +8,15 @@ use crate::classical::baseline::{baseline, BaselineInput};
 use crate::classical::DistortionModel;
 use crate::geometry::Rigid;
 use crate::options::Config;
-use crate::runner::{Stage, StageContext, Workspace};
+use crate::runner::{JsonArtifact, Stage, StageContext, Workspace};
 use crate::Error;
 
 use super::chessboard::CornersArtifact;
 use super::poses::PosesArtifact;
+
+/// The stage's [`ClassicalArtifact`] (JSON), as the stages after it read it.
+pub const CLASSICAL: JsonArtifact<ClassicalArtifact> =
+    JsonArtifact::new("classical", CLASSICAL_FILE);
 
 pub const CLASSICAL_FILE: &str = "classical.json";
 
@@ -62,8 +66,8 @@ impl Stage for ClassicalStage {
         &self,
         ctx: &mut StageContext<ClassicalStageOptions>,
     ) -> Result<serde_json::Value, Error> {
-        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
-        let found: CornersArtifact = ctx.ws.read(&super::artifacts::CORNERS)?;
+        let poses: PosesArtifact = ctx.ws.read(&super::poses::POSES)?;
+        let found: CornersArtifact = ctx.ws.read(&super::chessboard::CORNERS)?;
         let names: Vec<String> = found.images.iter().map(|c| c.image.clone()).collect();
         let corners: Vec<Option<Vec<[f64; 2]>>> =
             found.images.iter().map(|c| c.corners.clone()).collect();
@@ -97,7 +101,7 @@ impl Stage for ClassicalStage {
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let a: ClassicalArtifact = ws.read(&super::artifacts::CLASSICAL)?;
+        let a: ClassicalArtifact = ws.read(&CLASSICAL)?;
         let c = &a.all_views.intrinsics;
         let j = &a.joint.model.intrinsics;
         let mut lines = vec![

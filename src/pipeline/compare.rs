@@ -10,7 +10,7 @@ use crate::calibrate::sequence::SequenceProblem;
 use crate::compare::{ArmcalCalibration, CompareInput};
 use crate::options::Config;
 use crate::render::GroundTruth;
-use crate::runner::{Stage, StageContext, Workspace};
+use crate::runner::{JsonArtifact, Stage, StageContext, Workspace};
 use crate::util::hash_file;
 use crate::Error;
 
@@ -19,6 +19,9 @@ use super::chessboard::CornersArtifact;
 use super::classical::ClassicalArtifact;
 use super::poses::PosesArtifact;
 use super::upgrade::UpgradeArtifact;
+
+/// The stage's [`CompareArtifact`] (JSON), as the stages after it read it.
+pub const COMPARE: JsonArtifact<CompareArtifact> = JsonArtifact::new("compare", COMPARE_FILE);
 
 pub use crate::classical::CompareOptions;
 pub use crate::compare::{markdown, CompareArtifact, HoldoutResult, Row, RowKind, TruthError};
@@ -81,14 +84,14 @@ fn read_ground_truth(p: &Path) -> Result<GroundTruth, Error> {
 /// The comparison from what the stages wrote: reads the artifacts, runs armcal's hold-out
 /// where the calibrate stage's self-check left out other views, and compares.
 pub fn compare(ws: &Workspace, options: &CompareStageOptions) -> Result<CompareArtifact, Error> {
-    let calib: CalibrationArtifact = ws.read(&super::artifacts::CALIBRATION)?;
+    let calib: CalibrationArtifact = ws.read(&super::calibrate::CALIBRATION)?;
     let classical: Option<ClassicalArtifact> = ws
         .manifest("classical")
-        .map(|_| ws.read(&super::artifacts::CLASSICAL))
+        .map(|_| ws.read(&super::classical::CLASSICAL))
         .transpose()?;
     let corners: Option<CornersArtifact> = classical
         .as_ref()
-        .map(|_| ws.read(&super::artifacts::CORNERS))
+        .map(|_| ws.read(&super::chessboard::CORNERS))
         .transpose()?;
     let truth = match ground_truth_path(options) {
         Some(p) => Some((read_ground_truth(&p)?, p)),
@@ -99,8 +102,8 @@ pub fn compare(ws: &Workspace, options: &CompareStageOptions) -> Result<CompareA
     // check from the upgrade's start.
     let own = calib.holdout.as_ref().filter(|h| h.every == every);
     let rerun = if own.is_none() && every >= 2 {
-        let poses: PosesArtifact = ws.read(&super::artifacts::POSES)?;
-        let up: UpgradeArtifact = ws.read(&super::artifacts::UPGRADE)?;
+        let poses: PosesArtifact = ws.read(&super::poses::POSES)?;
+        let up: UpgradeArtifact = ws.read(&super::upgrade::UPGRADE)?;
         let problem = metric_problem(ws, &poses, &up)?;
         armcal_holdout(&problem, &options.calibrate, every, poses.frames.len())
     } else {
@@ -193,7 +196,7 @@ impl Stage for CompareStage {
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let a: CompareArtifact = ws.read(&super::artifacts::COMPARE)?;
+        let a: CompareArtifact = ws.read(&COMPARE)?;
         let mut lines = vec![format!(
             "{} rows{}",
             a.rows.len(),

@@ -73,8 +73,8 @@ fn image_index(poses: &PosesArtifact, key: &str) -> Result<usize, Error> {
 
 /// Keypoints (circle of their scale, line of their orientation) on every image.
 pub fn draw_features(ws: &Workspace) -> Result<Vec<PathBuf>, Error> {
-    let poses: PosesArtifact = ws.read(&super::artifacts::POSES)?;
-    let feats: FeaturesArtifact = ws.read(&super::artifacts::FEATURES)?;
+    let poses: PosesArtifact = ws.read(&super::poses::POSES)?;
+    let feats: FeaturesArtifact = ws.read(&super::features::FEATURES)?;
     let mut out = Vec::new();
     for (i, e) in feats.images.iter().enumerate() {
         let f = feats.load(ws, i)?;
@@ -99,15 +99,15 @@ pub fn draw_features(ws: &Workspace) -> Result<Vec<PathBuf>, Error> {
 /// One pair side by side: verified matches in green, the putative ones that failed
 /// verification in red.
 pub fn draw_match(ws: &Workspace, a: &str, b: &str, ratio: RatioTest) -> Result<PathBuf, Error> {
-    let poses: PosesArtifact = ws.read(&super::artifacts::POSES)?;
-    let feats: FeaturesArtifact = ws.read(&super::artifacts::FEATURES)?;
-    let pairs: PairsArtifact = ws.read(&super::artifacts::PAIRS)?;
+    let poses: PosesArtifact = ws.read(&super::poses::POSES)?;
+    let feats: FeaturesArtifact = ws.read(&super::features::FEATURES)?;
+    let pairs: PairsArtifact = ws.read(&super::matching::PAIRS)?;
     let (mut ia, mut ib) = (image_index(&poses, a)?, image_index(&poses, b)?);
     if ia > ib {
         std::mem::swap(&mut ia, &mut ib);
     }
     let (fa, fb) = (feats.load(ws, ia)?, feats.load(ws, ib)?);
-    let (rows, n) = ws.read_rows(&super::artifacts::MATCHES)?;
+    let (rows, n) = ws.read_rows(&super::matching::MATCHES)?;
     let pair = pairs.pairs.iter().position(|p| p.a == ia && p.b == ib);
     let verified: std::collections::HashSet<(u32, u32)> = (0..n)
         .filter(|&k| Some(rows[3 * k] as usize) == pair)
@@ -151,7 +151,7 @@ pub fn draw_match(ws: &Workspace, a: &str, b: &str, ratio: RatioTest) -> Result<
 /// Every image with its tracked points (cyan: length 2, green: longer), and mosaics of the
 /// patches around the longest tracks' positions, one row per track, one patch per image.
 pub fn draw_tracks(ws: &Workspace) -> Result<Vec<PathBuf>, Error> {
-    let poses: PosesArtifact = ws.read(&super::artifacts::POSES)?;
+    let poses: PosesArtifact = ws.read(&super::poses::POSES)?;
     let tracks = load_tracks(ws)?;
     let grays: Vec<(Vec<u8>, u32, u32)> = (0..poses.frames.len())
         .map(|i| gray_image(&poses, i))

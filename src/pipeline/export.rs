@@ -295,7 +295,7 @@ impl Stage for ExportStage {
         }
     }
     fn run(&self, ctx: &mut StageContext<ExportStageOptions>) -> Result<serde_json::Value, Error> {
-        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
+        let poses: PosesArtifact = ctx.ws.read(&super::poses::POSES)?;
         let fitted = load_fitted(ctx.ws)?;
         let cal = &fitted.calibration;
         let points = &fitted.points;
@@ -331,7 +331,7 @@ impl Stage for ExportStage {
         }))
     }
     fn verify(&self, ws: &crate::runner::Workspace) -> Result<Vec<String>, Error> {
-        let poses: PosesArtifact = ws.read(&super::artifacts::POSES)?;
+        let poses: PosesArtifact = ws.read(&super::poses::POSES)?;
         let spaced = spaced_names(&poses);
         Ok(if spaced.is_empty() {
             Vec::new()

@@ -12,12 +12,15 @@ use crate::features::{
     decode_gray_hashed, detect, read_mask, FeatureError, ImageFeatures, Keypoint,
 };
 use crate::options::Config;
-use crate::runner::{Stage, StageContext, Workspace};
+use crate::runner::{JsonArtifact, Stage, StageContext, Workspace};
 use crate::util::hash_bytes;
 use crate::Error;
 use opencv::prelude::*;
 
 use super::poses::PosesArtifact;
+
+/// The stage's [`FeaturesArtifact`] (JSON), as the stages after it read it.
+pub const FEATURES: JsonArtifact<FeaturesArtifact> = JsonArtifact::new("features", FEATURES_FILE);
 
 pub const FEATURES_FILE: &str = "features.json";
 
@@ -235,7 +238,7 @@ impl Stage for FeaturesStage {
         &self,
         ctx: &mut StageContext<crate::features::FeatureOptions>,
     ) -> Result<serde_json::Value, Error> {
-        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
+        let poses: PosesArtifact = ctx.ws.read(&super::poses::POSES)?;
         let options = ctx.options;
         let options_key = hash_bytes(
             serde_json::to_string(options)
@@ -299,7 +302,7 @@ impl Stage for FeaturesStage {
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let a: FeaturesArtifact = ws.read(&super::artifacts::FEATURES)?;
+        let a: FeaturesArtifact = ws.read(&FEATURES)?;
         Ok(a.warnings.iter().map(|w| format!("warning: {w}")).collect())
     }
 }

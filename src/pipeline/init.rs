@@ -13,12 +13,17 @@ use crate::estimators::ransac::RansacOptions;
 use crate::matching::verify::{homography_consensus, homography_options, pair_seed};
 use crate::options::Config;
 use crate::projective::init::{rank_pairs, two_view, TwoView, VerifiedPair};
-use crate::runner::{Stage, StageContext, Workspace};
+use crate::runner::{JsonArtifact, NpyArtifact, Stage, StageContext, Workspace};
 use crate::Error;
 
 use super::features::FeaturesArtifact;
 use super::matching::PairsArtifact;
 use super::tracks::load_tracks;
+
+/// The stage's [`InitArtifact`] (JSON), as the stages after it read it.
+pub const INIT: JsonArtifact<InitArtifact> = JsonArtifact::new("init", INIT_FILE);
+/// The initial pair's points: (track, homogeneous X).
+pub const INIT_POINTS: NpyArtifact<f64> = NpyArtifact::new("init", INIT_POINTS_FILE, 5);
 pub use crate::projective::init::InitError;
 
 pub const INIT_FILE: &str = "init.json";
@@ -47,7 +52,7 @@ pub struct InitArtifact {
 
 /// The stage's two-view reconstruction, as the mapper takes it.
 pub fn load_two_view(ws: &Workspace) -> Result<(InitArtifact, TwoView), Error> {
-    let init: InitArtifact = ws.read(&super::artifacts::INIT)?;
+    let init: InitArtifact = ws.read(&INIT)?;
     let f = &init.fundamental;
     let tv = TwoView {
         a: init.a,
@@ -68,7 +73,7 @@ pub fn load_two_view(ws: &Workspace) -> Result<(InitArtifact, TwoView), Error> {
 
 /// Initial points: (track, homogeneous 4-vector).
 pub fn load_init_points(ws: &Workspace) -> Result<Vec<(usize, nalgebra::Vector4<f64>)>, Error> {
-    let (v, rows) = ws.read_rows(&super::artifacts::INIT_POINTS)?;
+    let (v, rows) = ws.read_rows(&INIT_POINTS)?;
     Ok((0..rows)
         .map(|r| {
             (
@@ -129,7 +134,7 @@ impl Stage for InitStage {
     }
     fn run(&self, ctx: &mut StageContext<InitStageOptions>) -> Result<serde_json::Value, Error> {
         let o = &ctx.options.init;
-        let pairs: PairsArtifact = ctx.ws.read(&super::artifacts::PAIRS)?;
+        let pairs: PairsArtifact = ctx.ws.read(&super::matching::PAIRS)?;
         let tracks = load_tracks(ctx.ws)?;
         let n = pairs.images.len();
         let (verified, index) = verified_pairs(&pairs);
@@ -171,7 +176,7 @@ impl Stage for InitStage {
             .iter()
             .flat_map(|(t, s)| [*t as f64, s[0], s[1], s[2], s[3]])
             .collect();
-        ctx.write_rows(&super::artifacts::INIT_POINTS, &rows)?;
+        ctx.write_rows(&INIT_POINTS, &rows)?;
         let artifact = init_artifact(&pairs, &best, candidates, &tv);
         ctx.write_json(INIT_FILE, &artifact)?;
         Ok(
@@ -207,12 +212,12 @@ fn homography_counter<'a>(
     pairs: &'a PairsArtifact,
     index: &'a [usize],
 ) -> Result<impl Fn(usize) -> usize + Sync + 'a, Error> {
-    let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
+    let feats: FeaturesArtifact = ctx.ws.read(&super::features::FEATURES)?;
     let keypoints: Vec<Vec<crate::features::Keypoint>> = (0..feats.images.len())
         .into_par_iter()
         .map(|i| feats.load_keypoints(ctx.ws, i))
         .collect::<Result<_, _>>()?;
-    let (rows, n_rows) = ctx.ws.read_rows(&super::artifacts::PUTATIVE)?;
+    let (rows, n_rows) = ctx.ws.read_rows(&super::matching::PUTATIVE)?;
     let mut putative: Vec<Vec<(u32, u32)>> = vec![Vec::new(); pairs.pairs.len()];
     for r in 0..n_rows {
         let (p, i, j) = (rows[3 * r] as usize, rows[3 * r + 1], rows[3 * r + 2]);
@@ -263,7 +268,7 @@ fn no_pair_cause(
         ));
     }
     // Featureless images are the next thing to rule out.
-    let feats: super::features::FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
+    let feats: super::features::FeaturesArtifact = ctx.ws.read(&super::features::FEATURES)?;
     let poor: Vec<&str> = feats
         .images
         .iter()

@@ -11,11 +11,18 @@ use crate::matching::descriptors::{match_brute_force, Descriptors, RatioTest};
 use crate::matching::pairs::{densify, select_pairs};
 use crate::matching::verify::{pair_seed, verify_pair, KeypointIndex, PairReport, View};
 use crate::options::Config;
-use crate::runner::{Stage, StageContext};
+use crate::runner::{JsonArtifact, NpyArtifact, Stage, StageContext};
 use crate::Error;
 
 use super::features::FeaturesArtifact;
 use super::poses::PosesArtifact;
+
+/// The stage's [`PairsArtifact`] (JSON), as the stages after it read it.
+pub const PAIRS: JsonArtifact<PairsArtifact> = JsonArtifact::new("match", PAIRS_FILE);
+/// Verified matches: (pair, feature in a, feature in b).
+pub const MATCHES: NpyArtifact<u32> = NpyArtifact::new("match", MATCHES_FILE, 3);
+/// The verified pairs' putative (descriptor) matches: (pair, feature in a, feature in b).
+pub const PUTATIVE: NpyArtifact<u32> = NpyArtifact::new("match", PUTATIVE_FILE, 3);
 
 pub const PAIRS_FILE: &str = "pairs.json";
 pub const MATCHES_FILE: &str = "matches.npy";
@@ -56,8 +63,8 @@ impl Stage for MatchStage {
         ctx: &mut StageContext<crate::matching::MatchOptions>,
     ) -> Result<serde_json::Value, Error> {
         let o = ctx.options;
-        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
-        let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
+        let poses: PosesArtifact = ctx.ws.read(&super::poses::POSES)?;
+        let feats: FeaturesArtifact = ctx.ws.read(&super::features::FEATURES)?;
         let loaded: Vec<_> = (0..feats.images.len())
             .into_par_iter()
             .map(|i| feats.load(ctx.ws, i))
@@ -120,9 +127,9 @@ impl Stage for MatchStage {
         let pairs_added = results.len() - pairs.len();
         let rows = match_rows(results.iter().map(|(_, m, _)| m));
         let n_matches = rows.len() / 3;
-        ctx.write_rows(&super::artifacts::MATCHES, &rows)?;
+        ctx.write_rows(&MATCHES, &rows)?;
         let putative_rows = match_rows(results.iter().map(|(_, _, p)| p));
-        ctx.write_rows(&super::artifacts::PUTATIVE, &putative_rows)?;
+        ctx.write_rows(&PUTATIVE, &putative_rows)?;
         let reports: Vec<PairReport> = results.into_iter().map(|(r, _, _)| r).collect();
         let artifact = PairsArtifact {
             images: poses.frames.iter().map(|f| f.image.clone()).collect(),

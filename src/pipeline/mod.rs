@@ -19,7 +19,6 @@
 //! - `chessboard`, `classical`, `compare`: the chessboard baselines and the comparison
 //!   table, where a board is given.
 
-pub mod artifacts;
 pub mod calibrate;
 pub mod chessboard;
 pub mod classical;
@@ -123,7 +122,15 @@ pub struct RunRequest {
     pub until: Option<String>,
     /// Rerun these stages even where up to date.
     pub force: Vec<String>,
+    /// End with the run's summary (the calibrate stage's verdict, calibration and self-check)
+    /// where that stage was up to date and so printed nothing: `armcal run` asks for it, a
+    /// stage's own command does not (the summary of a run is printed once, however many
+    /// commands follow it).
+    pub summary: bool,
 }
+
+/// The stage whose verify lines are the run's summary.
+pub const SUMMARY_STAGE: &str = "calibrate";
 
 fn index_of(names: &[&str], stage: &str) -> Result<usize, Error> {
     names
@@ -206,6 +213,10 @@ pub fn run_with(
             .map(|i| until.is_none_or(|u| i <= u) && in_whole_run(names[i], config))
             .collect(),
     };
+    // A stage's verify lines are printed when it runs, or when the command names it; a stage
+    // up to date is verified all the same (its verdict can stop the run) but says nothing
+    // more, so that chained commands print each stage's figures once.
+    let mut summary_pending = false;
     for (i, stage) in stages.iter().enumerate() {
         if !selected[i] {
             continue;
@@ -213,6 +224,7 @@ pub fn run_with(
         let name = stage.name();
         let forced = request.force.iter().any(|f| f == name) || from.is_some_and(|f| i >= f);
         let status = ws.status(stage.as_ref(), config)?;
+        let ran = !matches!((&status, forced), (Status::Done, false));
         match (&status, forced) {
             (Status::Done, false) => log(&format!("[{name}] up to date, skipped")),
             _ => {
@@ -231,8 +243,19 @@ pub fn run_with(
                 }
             }
         }
-        for line in stage.verify(ws)? {
-            log(&format!("[{name}] {line}"));
+        let lines = stage.verify(ws)?;
+        if ran || request.target.as_deref() == Some(name) {
+            for line in lines {
+                log(&format!("[{name}] {line}"));
+            }
+        } else if name == SUMMARY_STAGE {
+            summary_pending = request.summary;
+        }
+    }
+    if summary_pending {
+        let calibrate = &stages[index_of(&names, SUMMARY_STAGE)?];
+        for line in calibrate.verify(ws)? {
+            log(&format!("[{SUMMARY_STAGE}] {line}"));
         }
     }
     Ok(())

@@ -3,10 +3,14 @@
 use crate::geometry::Rigid;
 use crate::motion::{self, MotionReport, Verdict};
 use crate::options::Config;
-use crate::runner::{Stage, StageContext, Workspace};
+use crate::runner::{JsonArtifact, Stage, StageContext, Workspace};
 use crate::Error;
 
 use super::poses::PosesArtifact;
+
+/// The stage's JSON artifact.
+pub const MOTION: JsonArtifact<crate::motion::MotionReport> =
+    JsonArtifact::new("motion", MOTION_FILE);
 
 pub const MOTION_FILE: &str = "motion.json";
 pub const MOTION_CSV: &str = "motion.csv";
@@ -36,7 +40,7 @@ impl Stage for MotionStage {
         &self,
         ctx: &mut StageContext<crate::motion::MotionOptions>,
     ) -> Result<serde_json::Value, Error> {
-        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
+        let poses: PosesArtifact = ctx.ws.read(&super::poses::POSES)?;
         let hand: Vec<Rigid> = poses.frames.iter().map(|f| f.base_from_hand).collect();
         let report = motion::check(&hand, ctx.options);
         ctx.write(MOTION_CSV, report.to_csv().as_bytes())?;
@@ -49,7 +53,7 @@ impl Stage for MotionStage {
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let report: MotionReport = ws.read(&super::artifacts::MOTION)?;
+        let report: MotionReport = ws.read(&MOTION)?;
         match report.verdict {
             Verdict::Fail => Err(Error::DegenerateMotion {
                 summary: report.summary(),

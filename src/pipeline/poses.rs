@@ -14,8 +14,11 @@ use crate::poses::{self, PoseFormat};
 use crate::poses::{
     MAX_HAND_SPREAD_MM, MIN_HAND_SPREAD_MM, WARN_HAND_SPREAD_MM, WARN_MIN_HAND_SPREAD_MM,
 };
-use crate::runner::{hash_inputs, Stage, StageContext};
+use crate::runner::{hash_inputs, JsonArtifact, Stage, StageContext};
 use crate::Error;
+
+/// The stage's [`PosesArtifact`] (JSON), as the stages after it read it.
+pub const POSES: JsonArtifact<PosesArtifact> = JsonArtifact::new("poses", POSES_FILE);
 
 /// One image of the sequence and the hand pose the robot reported for it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -165,7 +168,7 @@ impl Stage for PosesStage {
         }))
     }
     fn verify(&self, ws: &crate::runner::Workspace) -> Result<Vec<String>, Error> {
-        let a: PosesArtifact = ws.read(&super::artifacts::POSES)?;
+        let a: PosesArtifact = ws.read(&POSES)?;
         let spread = hand_spread_mm(&a.frames);
         Ok(if spread > WARN_HAND_SPREAD_MM {
             vec![format!("warning: the hand positions spread over {:.1} m, more than an arm's usual reach; check the pose file's length unit (--length-unit)", spread / 1000.0)]

@@ -13,7 +13,7 @@ use crate::projective::distortion::RadialDistortion;
 use crate::projective::mapper::{
     reconstruct_sequence, unregistered_reason, Attempt, Model, Reconstruction,
 };
-use crate::runner::{Stage, StageContext, Workspace};
+use crate::runner::{JsonArtifact, NpyArtifact, Stage, StageContext, Workspace};
 use crate::Error;
 
 pub use crate::projective::mapper::ProjectiveOptions;
@@ -21,6 +21,17 @@ pub use crate::projective::mapper::ProjectiveOptions;
 use super::features::FeaturesArtifact;
 use super::init::load_two_view;
 use super::tracks::load_tracks;
+
+/// The stage's [`ProjectiveArtifact`] (JSON), as the stages after it read it.
+pub const PROJECTIVE: JsonArtifact<ProjectiveArtifact> =
+    JsonArtifact::new("projective", PROJECTIVE_FILE);
+/// Every registered view's 3x4 projective camera, row-major.
+pub const PROJECTIVE_CAMERAS: NpyArtifact<f64> = NpyArtifact::new("projective", CAMERAS_FILE, 12);
+/// The projective points: (track, homogeneous X).
+pub const PROJECTIVE_POINTS: NpyArtifact<f64> = NpyArtifact::new("projective", POINTS_FILE, 5);
+/// The projective adjustment's residuals per observation.
+pub const PROJECTIVE_RESIDUALS: NpyArtifact<f64> =
+    NpyArtifact::new("projective", RESIDUALS_FILE, 6);
 pub use crate::projective::mapper::ProjectiveError;
 
 pub const PROJECTIVE_FILE: &str = "projective.json";
@@ -76,12 +87,12 @@ pub struct ProjectiveArtifact {
 pub fn load_reconstruction(
     ws: &Workspace,
 ) -> Result<(Vec<Option<Matrix3x4<f64>>>, Vec<(usize, Vector4<f64>)>), Error> {
-    let (c, nc) = ws.read_rows(&super::artifacts::PROJECTIVE_CAMERAS)?;
+    let (c, nc) = ws.read_rows(&PROJECTIVE_CAMERAS)?;
     let cams = (0..nc).map(|i| {
         let row = &c[12 * i..12 * i + 12];
         (!row[0].is_nan()).then(|| Matrix3x4::from_row_slice(row))
     });
-    let (p, np) = ws.read_rows(&super::artifacts::PROJECTIVE_POINTS)?;
+    let (p, np) = ws.read_rows(&PROJECTIVE_POINTS)?;
     let pts = (0..np)
         .map(|j| {
             (
@@ -178,7 +189,7 @@ impl Stage for ProjectiveStage {
         &self,
         ctx: &mut StageContext<ProjectiveStageOptions>,
     ) -> Result<serde_json::Value, Error> {
-        let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
+        let feats: FeaturesArtifact = ctx.ws.read(&super::features::FEATURES)?;
         let (init, first) = load_two_view(ctx.ws)?;
         let tracks = load_tracks(ctx.ws)?;
         let names: Vec<String> = feats.images.iter().map(|e| e.image.clone()).collect();
@@ -209,9 +220,9 @@ impl Stage for ProjectiveStage {
         } = model_rows(&st);
         let points = pt_rows.len() / 5;
         let observations = res_rows.len() / 6;
-        ctx.write_rows(&super::artifacts::PROJECTIVE_CAMERAS, &cam_rows)?;
-        ctx.write_rows(&super::artifacts::PROJECTIVE_POINTS, &pt_rows)?;
-        ctx.write_rows(&super::artifacts::PROJECTIVE_RESIDUALS, &res_rows)?;
+        ctx.write_rows(&PROJECTIVE_CAMERAS, &cam_rows)?;
+        ctx.write_rows(&PROJECTIVE_POINTS, &pt_rows)?;
+        ctx.write_rows(&PROJECTIVE_RESIDUALS, &res_rows)?;
         let artifact = ProjectiveArtifact {
             images: feats.images.iter().map(|e| e.image.clone()).collect(),
             registered: st.cams.iter().map(|c| c.is_some()).collect(),
@@ -258,7 +269,7 @@ impl Stage for ProjectiveStage {
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let a: ProjectiveArtifact = ws.read(&super::artifacts::PROJECTIVE)?;
+        let a: ProjectiveArtifact = ws.read(&PROJECTIVE)?;
         Ok(a.unregistered
             .iter()
             .map(|u| {

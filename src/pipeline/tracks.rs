@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::features::decode_gray;
 use crate::options::Config;
-use crate::runner::{Stage, StageContext, Workspace};
+use crate::runner::{JsonArtifact, NpyArtifact, Stage, StageContext, Workspace};
 use crate::tracks::refine::Image;
 use crate::tracks::{track_sequence, Match, Track, TrackObs};
 use crate::Error;
@@ -16,6 +16,13 @@ use rayon::prelude::*;
 use super::features::FeaturesArtifact;
 use super::matching::PairsArtifact;
 use super::poses::PosesArtifact;
+
+/// The stage's [`TrackStats`] (JSON), as the stages after it read it.
+pub const TRACK_STATS: JsonArtifact<TrackStats> = JsonArtifact::new("tracks", TRACK_STATS_FILE);
+/// Track observations: (track, image, feature).
+pub const TRACK_IDS: NpyArtifact<u32> = NpyArtifact::new("tracks", TRACKS_FILE, 3);
+/// The observations' refined positions (x, y), px, row for row with [`TRACK_IDS`].
+pub const TRACK_POSITIONS: NpyArtifact<f64> = NpyArtifact::new("tracks", POSITIONS_FILE, 2);
 
 pub const TRACKS_FILE: &str = "tracks.npy";
 pub const POSITIONS_FILE: &str = "positions.npy";
@@ -53,8 +60,8 @@ pub struct TrackStats {
 
 /// Tracks loaded from the artifacts.
 pub fn load_tracks(ws: &Workspace) -> Result<Vec<Track>, Error> {
-    let (ids, rows) = ws.read_rows(&super::artifacts::TRACK_IDS)?;
-    let (pos, prows) = ws.read_rows(&super::artifacts::TRACK_POSITIONS)?;
+    let (ids, rows) = ws.read_rows(&TRACK_IDS)?;
+    let (pos, prows) = ws.read_rows(&TRACK_POSITIONS)?;
     let bad = |message: String| -> Error {
         crate::runner::RunnerError::Parse {
             path: ws.artifact_path("tracks", TRACKS_FILE),
@@ -200,9 +207,9 @@ impl Stage for TracksStage {
         &self,
         ctx: &mut StageContext<crate::tracks::TrackOptions>,
     ) -> Result<serde_json::Value, Error> {
-        let feats: FeaturesArtifact = ctx.ws.read(&super::artifacts::FEATURES)?;
-        let pairs: PairsArtifact = ctx.ws.read(&super::artifacts::PAIRS)?;
-        let (rows, n) = ctx.ws.read_rows(&super::artifacts::MATCHES)?;
+        let feats: FeaturesArtifact = ctx.ws.read(&super::features::FEATURES)?;
+        let pairs: PairsArtifact = ctx.ws.read(&super::matching::PAIRS)?;
+        let (rows, n) = ctx.ws.read_rows(&super::matching::MATCHES)?;
         let matches: Vec<Match> = (0..n)
             .map(|k| {
                 let p = &pairs.pairs[rows[3 * k] as usize];
@@ -218,7 +225,7 @@ impl Stage for TracksStage {
             .map(|i| feats.load(ctx.ws, i).map(|f| f.keypoints))
             .collect::<Result<_, _>>()?;
         let images: Vec<Image> = if ctx.options.refine.enabled {
-            let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
+            let poses: PosesArtifact = ctx.ws.read(&super::poses::POSES)?;
             grey_images(&poses)?
         } else {
             Vec::new()
@@ -235,8 +242,8 @@ impl Stage for TracksStage {
         let refined = &set.tracks;
         let rows = track_rows(refined, &keypoints, feats.images.len());
         let m = rows.ids.len() / 3;
-        ctx.write_rows(&super::artifacts::TRACK_IDS, &rows.ids)?;
-        ctx.write_rows(&super::artifacts::TRACK_POSITIONS, &rows.pos)?;
+        ctx.write_rows(&TRACK_IDS, &rows.ids)?;
+        ctx.write_rows(&TRACK_POSITIONS, &rows.pos)?;
         let images: Vec<String> = feats.images.iter().map(|e| e.image.clone()).collect();
         let weak_images = images
             .iter()
@@ -283,7 +290,7 @@ impl Stage for TracksStage {
         Ok(summary)
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let s: TrackStats = ws.read(&super::artifacts::TRACK_STATS)?;
+        let s: TrackStats = ws.read(&TRACK_STATS)?;
         Ok(s.weak_images
             .iter()
             .map(|n| {

@@ -10,7 +10,7 @@ use crate::geometry::rigid::serde_rigid;
 use crate::geometry::{Intrinsics, Rigid};
 use crate::motion::{MotionReport, Verdict};
 use crate::options::Config;
-use crate::runner::{Stage, StageContext, Workspace};
+use crate::runner::{JsonArtifact, NpyArtifact, Stage, StageContext, Workspace};
 use crate::upgrade::sequence::{median, upgrade_sequence, MetricPoints, SequenceInput};
 use crate::upgrade::Start;
 use crate::Error;
@@ -18,6 +18,11 @@ use crate::Error;
 use super::poses::PosesArtifact;
 use super::projective::{load_reconstruction, ProjectiveArtifact};
 use super::tracks::load_tracks;
+
+/// The stage's [`UpgradeArtifact`] (JSON), as the stages after it read it.
+pub const UPGRADE: JsonArtifact<UpgradeArtifact> = JsonArtifact::new("upgrade", UPGRADE_FILE);
+/// The upgraded points in the robot base's frame: (track, X, Y, Z).
+pub const UPGRADE_POINTS: NpyArtifact<f64> = NpyArtifact::new("upgrade", POINTS_BASE_FILE, 4);
 pub use crate::upgrade::UpgradeError;
 
 pub const UPGRADE_FILE: &str = "upgrade.json";
@@ -68,7 +73,7 @@ pub struct UpgradeStage;
 /// is known. A track's other observations, filtered out as disagreeing with the model, say
 /// nothing of the camera.
 fn kept_observations(ws: &Workspace, views: usize) -> Result<Vec<usize>, Error> {
-    let (res, nres) = ws.read_rows(&super::artifacts::PROJECTIVE_RESIDUALS)?;
+    let (res, nres) = ws.read_rows(&super::projective::PROJECTIVE_RESIDUALS)?;
     let mut seen = vec![0usize; views];
     for r in 0..nres {
         if let Some(c) = seen.get_mut(res[6 * r + 1] as usize) {
@@ -152,14 +157,14 @@ impl Stage for UpgradeStage {
         }
     }
     fn run(&self, ctx: &mut StageContext<UpgradeStageOptions>) -> Result<serde_json::Value, Error> {
-        let motion: MotionReport = ctx.ws.read(&super::artifacts::MOTION)?;
+        let motion: MotionReport = ctx.ws.read(&super::motion::MOTION)?;
         if motion.verdict == Verdict::Fail {
             return Err(Error::DegenerateMotion {
                 summary: motion.summary(),
             });
         }
-        let poses: PosesArtifact = ctx.ws.read(&super::artifacts::POSES)?;
-        let proj: ProjectiveArtifact = ctx.ws.read(&super::artifacts::PROJECTIVE)?;
+        let poses: PosesArtifact = ctx.ws.read(&super::poses::POSES)?;
+        let proj: ProjectiveArtifact = ctx.ws.read(&super::projective::PROJECTIVE)?;
         let (cams, points) = load_reconstruction(ctx.ws)?;
         let tracks = load_tracks(ctx.ws)?;
         let base_from_hand: Vec<Rigid> = poses.frames.iter().map(|f| f.base_from_hand).collect();
@@ -197,7 +202,7 @@ impl Stage for UpgradeStage {
             ..
         } = up.points;
         let npts = rows.len() / 4;
-        ctx.write_rows(&super::artifacts::UPGRADE_POINTS, &rows)?;
+        ctx.write_rows(&UPGRADE_POINTS, &rows)?;
         let warnings = upgrade_warnings(
             &outlier_views,
             &sol.view_rms,
@@ -231,7 +236,7 @@ impl Stage for UpgradeStage {
         }))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
-        let a: UpgradeArtifact = ws.read(&super::artifacts::UPGRADE)?;
+        let a: UpgradeArtifact = ws.read(&UPGRADE)?;
         let c = &a.intrinsics;
         let mut out = vec![format!(
             "alpha_u {:.2}  alpha_v {:.2}  alpha_u/alpha_v {:.4}  r {:.2}  u0 {:.2}  v0 {:.2}  (px); metric reprojection RMS {:.3} px",

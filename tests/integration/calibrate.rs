@@ -11,7 +11,7 @@ fn sample_calibration_matches_the_ground_truth_within_its_uncertainty() {
     let ws = &common::sample_run().ws;
     let truth = common::sample_truth();
     let t = truth.camera.intrinsics;
-    let a: CalibrationArtifact = ws.read(&armcal::pipeline::artifacts::CALIBRATION).unwrap();
+    let a: CalibrationArtifact = ws.read(&armcal::pipeline::calibrate::CALIBRATION).unwrap();
     let c = a.intrinsics;
     let sd = |k: &str| a.std_dev[k];
     eprintln!(
@@ -79,7 +79,7 @@ fn sample_calibration_matches_the_ground_truth_within_its_uncertainty() {
         a.distortion.k1
     );
     // The upgrade alone (before the metric adjustment) is already within 0.5%.
-    let up: UpgradeArtifact = ws.read(&armcal::pipeline::artifacts::UPGRADE).unwrap();
+    let up: UpgradeArtifact = ws.read(&armcal::pipeline::upgrade::UPGRADE).unwrap();
     assert!(
         (up.intrinsics.alpha_u / t.alpha_u - 1.0).abs() < 0.005,
         "{}",
@@ -220,7 +220,7 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
         return;
     };
     let ws = &run.ws;
-    let a: CalibrationArtifact = ws.read(&armcal::pipeline::artifacts::CALIBRATION).unwrap();
+    let a: CalibrationArtifact = ws.read(&armcal::pipeline::calibrate::CALIBRATION).unwrap();
     let i = a.intrinsics;
     eprintln!(
         "tabb1: alpha_u {:.1} alpha_v {:.1} r {:.2} u0 {:.1} v0 {:.1} k1 {:.4} k2 {:.4}; hand_from_cam t {:?} mm; RMS {:.3} px",
@@ -250,7 +250,7 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
         armcal::pipeline::run(ws, &c, &req, &mut |l| eprintln!("{l}")).unwrap();
     }
     let cl: armcal::pipeline::classical::ClassicalArtifact =
-        ws.read(&armcal::pipeline::artifacts::CLASSICAL).unwrap();
+        ws.read(&armcal::pipeline::classical::CLASSICAL).unwrap();
     assert_eq!(cl.images.len(), 88, "{:?}", cl.dropped);
     assert!(cl.all_views.rms_px < 0.15, "{}", cl.all_views.rms_px);
     let k = cl.all_views.intrinsics;
@@ -271,7 +271,7 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
     // Hand-eye rotation: armcal against the joint fit (measured 1.01 deg) and the methods that
     // agree with each other (Tsai, Park, Horaud within 0.01 deg; 1.56 deg from armcal).
     let cmp: armcal::pipeline::compare::CompareArtifact =
-        ws.read(&armcal::pipeline::artifacts::COMPARE).unwrap();
+        ws.read(&armcal::pipeline::compare::COMPARE).unwrap();
     let row = |label: &str| {
         cmp.rows
             .iter()

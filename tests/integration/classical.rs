@@ -72,7 +72,7 @@ fn rendered_board_classical_rows_and_armcal_against_the_truth() {
     let truth: GroundTruth =
         serde_json::from_slice(&std::fs::read(poses.join("ground_truth.json")).unwrap()).unwrap();
     let ws = Workspace::new(&work);
-    let c: ClassicalArtifact = ws.read(&armcal::pipeline::artifacts::CLASSICAL).unwrap();
+    let c: ClassicalArtifact = ws.read(&armcal::pipeline::classical::CLASSICAL).unwrap();
     assert!(
         c.images.len() >= 10,
         "board found in {} images",
@@ -100,7 +100,7 @@ fn rendered_board_classical_rows_and_armcal_against_the_truth() {
         |r, c, _, cols| r * cols + (cols - 1 - c),
     ];
     let found: armcal::pipeline::chessboard::CornersArtifact =
-        ws.read(&armcal::pipeline::artifacts::CORNERS).unwrap();
+        ws.read(&armcal::pipeline::chessboard::CORNERS).unwrap();
     let mut symmetry = None;
     for (name, &i) in c.images.iter().zip(&c.image_indices) {
         let detected = found.images[i].corners.clone().unwrap();
@@ -139,7 +139,7 @@ fn rendered_board_classical_rows_and_armcal_against_the_truth() {
     }
     // The classical joint fit (measured: 0.7% focal, 0.24 deg, 4.7 mm off with the robot's
     // 0.02 deg / 0.05 mm pose noise held fixed) and armcal (0.02%, 0.013 deg, 0.3 mm).
-    let cmp: CompareArtifact = ws.read(&armcal::pipeline::artifacts::COMPARE).unwrap();
+    let cmp: CompareArtifact = ws.read(&armcal::pipeline::compare::COMPARE).unwrap();
     let row = |label: &str| cmp.rows.iter().find(|r| r.label == label).unwrap();
     let joint = row("joint fit, poses fixed").truth_error.clone().unwrap();
     let ours = row("armcal, pattern-free").truth_error.clone().unwrap();
@@ -182,7 +182,7 @@ fn rendered_board_classical_rows_and_armcal_against_the_truth() {
     // The rendered board is exactly flat: calibrateCameraRO finds it so (measured -0.19..+0.05
     // mm from 12 views; tabb1's paper board: -1.01..+0.60 mm).
     let classical: armcal::pipeline::classical::ClassicalArtifact =
-        ws.read(&armcal::pipeline::artifacts::CLASSICAL).unwrap();
+        ws.read(&armcal::pipeline::classical::CLASSICAL).unwrap();
     let released = classical.released.unwrap().board;
     assert!(
         released.out_of_plane_mm.iter().all(|z| z.abs() < 0.3),

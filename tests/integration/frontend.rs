@@ -59,7 +59,7 @@ fn sample_tracks_agree_with_the_ground_truth_cameras() {
         100.0 * share
     );
     assert!(long >= 1000, "{long} tracks of length >= 3");
-    let stats: TrackStats = ws.read(&armcal::pipeline::artifacts::TRACK_STATS).unwrap();
+    let stats: TrackStats = ws.read(&armcal::pipeline::tracks::TRACK_STATS).unwrap();
     assert_eq!(stats.tracks, tracks.len());
     assert_eq!(stats.tracks_3_or_longer, long);
 }
@@ -70,7 +70,7 @@ fn tabb1_front_end_meets_its_acceptance_figures() {
         return;
     };
     let ws = &run.ws;
-    let stats: TrackStats = ws.read(&armcal::pipeline::artifacts::TRACK_STATS).unwrap();
+    let stats: TrackStats = ws.read(&armcal::pipeline::tracks::TRACK_STATS).unwrap();
     let min = *stats.tracks_per_image.iter().min().unwrap();
     eprintln!(
         "tabb1: {} tracks, {} of length >= 3, every image in >= {min} tracks",
@@ -178,7 +178,7 @@ fn a_features_stage_beside_other_sift_threads_does_not_crash() {
         common::run_pipeline(&images, &poses, &work, Config::default(), Some("features")).unwrap();
     let total = |ws: &armcal::runner::Workspace| -> usize {
         let f: armcal::pipeline::features::FeaturesArtifact =
-            ws.read(&armcal::pipeline::artifacts::FEATURES).unwrap();
+            ws.read(&armcal::pipeline::features::FEATURES).unwrap();
         f.images.iter().map(|e| e.count).sum()
     };
     let first = total(&ws);

@@ -40,8 +40,8 @@ fn calibrate(
     let (ws, _) = common::run_pipeline(images, poses, work, config(), Some("calibrate"))
         .unwrap_or_else(|e| panic!("{}: {e}", images.display()));
     (
-        ws.read(&armcal::pipeline::artifacts::CALIBRATION).unwrap(),
-        ws.read(&armcal::pipeline::artifacts::PROJECTIVE).unwrap(),
+        ws.read(&armcal::pipeline::calibrate::CALIBRATION).unwrap(),
+        ws.read(&armcal::pipeline::projective::PROJECTIVE).unwrap(),
     )
 }
 
@@ -257,8 +257,8 @@ fn cs_synthetic_1_calibrates_with_the_defaults() {
         let (ws, _) =
             common::run_pipeline(&images, &poses, &work.path().join(at), c, Some("calibrate"))
                 .unwrap_or_else(|e| panic!("CS_synthetic_1, {what}: {e}"));
-        let cal: CalibrationArtifact = ws.read(&armcal::pipeline::artifacts::CALIBRATION).unwrap();
-        let proj: ProjectiveArtifact = ws.read(&armcal::pipeline::artifacts::PROJECTIVE).unwrap();
+        let cal: CalibrationArtifact = ws.read(&armcal::pipeline::calibrate::CALIBRATION).unwrap();
+        let proj: ProjectiveArtifact = ws.read(&armcal::pipeline::projective::PROJECTIVE).unwrap();
         let c = &cal.intrinsics;
         let h = cal.hand_eye.hand_from_cam;
         let rot_err = (truth.inverse() * h.rotation.to_rotation_matrix())

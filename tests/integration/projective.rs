@@ -53,14 +53,14 @@ fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
     let ws = &common::sample_run().ws;
     let truth = common::sample_truth();
     let cam_from_base = common::true_cam_from_base(&truth);
-    let art: ProjectiveArtifact = ws.read(&armcal::pipeline::artifacts::PROJECTIVE).unwrap();
+    let art: ProjectiveArtifact = ws.read(&armcal::pipeline::projective::PROJECTIVE).unwrap();
     assert!(art.registered.iter().all(|r| *r), "{:?}", art.unregistered);
     let (cams, points) = load_reconstruction(ws).unwrap();
     let tracks = load_tracks(ws).unwrap();
     // The observations the reconstruction kept (its outlier removal's survivors): it is
     // judged on what it reconstructed, not on the observations it rejected.
     let (res, nres) = ws
-        .read_rows(&armcal::pipeline::artifacts::PROJECTIVE_RESIDUALS)
+        .read_rows(&armcal::pipeline::projective::PROJECTIVE_RESIDUALS)
         .unwrap();
     let kept_obs: std::collections::HashSet<(usize, usize)> = (0..nres)
         .map(|r| (res[6 * r] as usize, res[6 * r + 1] as usize))
@@ -180,7 +180,7 @@ fn tabb1_reconstructs_all_views_below_half_a_pixel() {
         return;
     };
     let ws = &run.ws;
-    let art: ProjectiveArtifact = ws.read(&armcal::pipeline::artifacts::PROJECTIVE).unwrap();
+    let art: ProjectiveArtifact = ws.read(&armcal::pipeline::projective::PROJECTIVE).unwrap();
     eprintln!(
         "tabb1: {} views, {} points, RMS {:.3} px, distortion corrects up to {:.1} px",
         art.registered.iter().filter(|r| **r).count(),
@@ -270,7 +270,7 @@ fn lab_seed_3(config: Config) -> Result<armcal::pipeline::calibrate::Calibration
     )
     .map_err(|e| e.to_string())?;
     let cal: armcal::pipeline::calibrate::CalibrationArtifact =
-        ws.read(&armcal::pipeline::artifacts::CALIBRATION).unwrap();
+        ws.read(&armcal::pipeline::calibrate::CALIBRATION).unwrap();
     let t = seq.truth.camera.intrinsics;
     let focal_pct = 100.0 * (cal.intrinsics.alpha_u / t.alpha_u - 1.0);
     let pp_px = (cal.intrinsics.u0 - t.u0).hypot(cal.intrinsics.v0 - t.v0);

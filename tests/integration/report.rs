@@ -25,7 +25,7 @@ fn report_is_self_contained_and_renders_in_a_headless_browser() {
     );
     let path = ws.artifact_path("report", REPORT_FILE);
     let html = std::fs::read_to_string(&path).unwrap();
-    let cal: CalibrationArtifact = ws.read(&armcal::pipeline::artifacts::CALIBRATION).unwrap();
+    let cal: CalibrationArtifact = ws.read(&armcal::pipeline::calibrate::CALIBRATION).unwrap();
     let alpha_u = format!("{:.2}", cal.intrinsics.alpha_u);
     assert!(html.contains(&alpha_u), "alpha_u {alpha_u} missing");
     assert!(

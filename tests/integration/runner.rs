@@ -469,3 +469,74 @@ fn ten_sigkills_at_seeded_random_moments_resume_to_identical_artifacts() {
         "artifacts differ after {interrupted} kills ({completed} runs completed first): {differ:?}"
     );
 }
+
+/// Copies a work directory (its stage folders and files), so that a test can run stages in it
+/// without touching the shared one.
+fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let target = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_tree(&e.path(), &target);
+        } else if let Err(err) = std::fs::copy(e.path(), &target) {
+            // A temporary file another test's stage renamed meanwhile.
+            assert_eq!(err.kind(), std::io::ErrorKind::NotFound, "{err}");
+        }
+    }
+}
+
+/// One summary per run: a stage's verify lines are printed when it runs; a run whose stages
+/// are all up to date ends with the calibration's summary once, and a stage's own command
+/// (here `compare`, then the report it refreshes) prints nothing of the stages before it.
+#[test]
+fn the_summary_is_printed_once_however_many_commands_follow() {
+    let shared = common::sample_run();
+    let verdict = |log: &[String]| {
+        log.iter()
+            .filter(|l| l.starts_with("[calibrate] verdict: "))
+            .count()
+    };
+    // The run that calibrated printed the verdict once, before export and report.
+    assert_eq!(verdict(&shared.log), 1, "{:?}", shared.log);
+    let d = tempfile::tempdir().unwrap();
+    copy_tree(&shared.ws.root, d.path());
+    let ws = Workspace::new(d.path());
+    let root = common::root();
+    let c = config(&root.join("images"), &root.join("poses/poses.txt"));
+    let again = run(
+        &ws,
+        &c,
+        &RunRequest {
+            summary: true,
+            ..Default::default()
+        },
+    );
+    assert!(skipped(&again, "calibrate"), "{again:?}");
+    assert_eq!(verdict(&again), 1, "{again:?}");
+    assert!(
+        again.last().is_some_and(|l| l.starts_with("[calibrate] ")),
+        "the summary ends the run: {again:?}"
+    );
+    assert!(
+        !again
+            .iter()
+            .any(|l| l.starts_with("[motion] motion check:")),
+        "{again:?}"
+    );
+    for target in ["compare", "report"] {
+        let log = run(
+            &ws,
+            &c,
+            &RunRequest {
+                target: Some(target.into()),
+                ..Default::default()
+            },
+        );
+        assert_eq!(verdict(&log), 0, "{target}: {log:?}");
+        assert!(
+            !log.iter().any(|l| l.starts_with("[upgrade] alpha_u")),
+            "{target}: {log:?}"
+        );
+    }
+}

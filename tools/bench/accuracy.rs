@@ -165,7 +165,7 @@ fn one_in(
     if armcal_ok.is_err() {
         // The comparison needs armcal's calibration: the classical figures from its artifact.
         let c: armcal::pipeline::classical::ClassicalArtifact =
-            ws.read(&armcal::pipeline::artifacts::CLASSICAL)?;
+            ws.read(&armcal::pipeline::classical::CLASSICAL)?;
         let t = &seq.truth;
         let j = &c.joint.model;
         let focal = 100.0
@@ -183,7 +183,7 @@ fn one_in(
         return Ok(([f64::NAN; 5], [focal, pp, rot, tr, h], c.images.len()));
     }
     pipeline::run(&ws, &cfg, &target("compare"), &mut |_| {})?;
-    let cmp: CompareArtifact = ws.read(&armcal::pipeline::artifacts::COMPARE)?;
+    let cmp: CompareArtifact = ws.read(&armcal::pipeline::compare::COMPARE)?;
     let views = cmp
         .rows
         .iter()
@@ -279,7 +279,7 @@ pub fn accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
             ..Default::default()
         };
         pipeline::run(&ws, &cfg, &req, &mut |_| {})?;
-        let cmp: CompareArtifact = ws.read(&armcal::pipeline::artifacts::COMPARE)?;
+        let cmp: CompareArtifact = ws.read(&armcal::pipeline::compare::COMPARE)?;
         println!("\n{}: armcal beside the classical rows\n", dir.display());
         println!("{}", markdown(&cmp));
     }
@@ -476,13 +476,13 @@ fn sigma_run(
     };
     pipeline::run(&ws, &cfg, &req, &mut |_| {})?;
     let cal: armcal::pipeline::calibrate::CalibrationArtifact =
-        ws.read(&armcal::pipeline::artifacts::CALIBRATION)?;
+        ws.read(&armcal::pipeline::calibrate::CALIBRATION)?;
     let n = cal
         .fit
         .noise
         .map(|n| [n.pose_deg, n.pose_mm])
         .unwrap_or([f64::NAN; 2]);
     let tracks: armcal::pipeline::tracks::TrackStats =
-        ws.read(&armcal::pipeline::artifacts::TRACK_STATS)?;
+        ws.read(&armcal::pipeline::tracks::TRACK_STATS)?;
     Ok((errors_and_sigmas(&cal, &seq.truth), n, tracks.image_blur))
 }

@@ -181,7 +181,7 @@ struct SequenceTracks {
 
 fn read_tracks(ws: &Workspace) -> anyhow::Result<SequenceTracks> {
     let features: armcal::pipeline::features::FeaturesArtifact =
-        ws.read(&armcal::pipeline::artifacts::FEATURES)?;
+        ws.read(&armcal::pipeline::features::FEATURES)?;
     let keypoints = (0..features.images.len())
         .map(|i| features.load(ws, i).map(|f| f.keypoints))
         .collect::<Result<_, _>>()?;

@@ -195,10 +195,10 @@ fn frontend(d: &Data) -> anyhow::Result<()> {
         best_t = best_t.min(wall(&ws, "tracks"));
     }
     let ws = Workspace::new(dir.path());
-    let feats: FeaturesArtifact = ws.read(&armcal::pipeline::artifacts::FEATURES)?;
+    let feats: FeaturesArtifact = ws.read(&armcal::pipeline::features::FEATURES)?;
     let ours: usize = feats.images.iter().map(|e| e.count).sum();
     let stats: armcal::pipeline::tracks::TrackStats =
-        ws.read(&armcal::pipeline::artifacts::TRACK_STATS)?;
+        ws.read(&armcal::pipeline::tracks::TRACK_STATS)?;
     println!(
         "front end on {} ({} images), {threads} threads, best of {}",
         c.inputs.images.display(),
@@ -268,8 +268,8 @@ fn matchers(d: &Data) -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
     let ws = Workspace::new(dir.path());
     run_until(&ws, &c, "match", &[])?;
-    let feats: FeaturesArtifact = ws.read(&armcal::pipeline::artifacts::FEATURES)?;
-    let pairs: PairsArtifact = ws.read(&armcal::pipeline::artifacts::PAIRS)?;
+    let feats: FeaturesArtifact = ws.read(&armcal::pipeline::features::FEATURES)?;
+    let pairs: PairsArtifact = ws.read(&armcal::pipeline::matching::PAIRS)?;
     let chosen: Vec<(usize, usize)> = pairs
         .pairs
         .iter()
@@ -758,8 +758,8 @@ fn sweep_one(seed: u64, sensor: f64, robot_deg: f64, robot_mm: f64) -> anyhow::R
     let ws = Workspace::new(dir.path().join("w"));
     pipeline::run(&ws, &c, &RunRequest::default(), &mut |_| {})?;
     let proj: armcal::pipeline::projective::ProjectiveArtifact =
-        ws.read(&armcal::pipeline::artifacts::PROJECTIVE)?;
-    let a: CalibrationArtifact = ws.read(&armcal::pipeline::artifacts::CALIBRATION)?;
+        ws.read(&armcal::pipeline::projective::PROJECTIVE)?;
+    let a: CalibrationArtifact = ws.read(&armcal::pipeline::calibrate::CALIBRATION)?;
     let t = seq.truth.camera.intrinsics;
     let i = a.intrinsics;
     let focal =

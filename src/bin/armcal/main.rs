@@ -152,6 +152,7 @@ fn run(a: flags::RunArgs, ui: &Ui) -> anyhow::Result<()> {
         from: a.from,
         until: a.until,
         force: a.force,
+        summary: true,
     };
     let whole = request.until.is_none();
     if let Err(e) = pipeline::run_with(&ws, &lock, &config, &request, &mut print_line, ui) {

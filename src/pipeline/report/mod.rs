@@ -102,11 +102,11 @@ impl Stage for ReportStage {
     }
     fn run(&self, ctx: &mut StageContext<Config>) -> Result<serde_json::Value, Error> {
         let ws = ctx.ws;
-        let poses: PosesArtifact = ws.read(&super::artifacts::POSES)?;
-        let motion: MotionReport = ws.read(&super::artifacts::MOTION)?;
-        let stats: TrackStats = ws.read(&super::artifacts::TRACK_STATS)?;
-        let proj: ProjectiveArtifact = ws.read(&super::artifacts::PROJECTIVE)?;
-        let up: UpgradeArtifact = ws.read(&super::artifacts::UPGRADE)?;
+        let poses: PosesArtifact = ws.read(&super::poses::POSES)?;
+        let motion: MotionReport = ws.read(&super::motion::MOTION)?;
+        let stats: TrackStats = ws.read(&super::tracks::TRACK_STATS)?;
+        let proj: ProjectiveArtifact = ws.read(&super::projective::PROJECTIVE)?;
+        let up: UpgradeArtifact = ws.read(&super::upgrade::UPGRADE)?;
         let fitted = load_fitted(ws)?;
         let cal = &fitted.calibration;
         let n = fitted.points.len();
