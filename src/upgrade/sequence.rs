@@ -570,25 +570,7 @@ mod tests {
                     .collect(),
             );
         }
-        let distortion = RadialDistortion::none(640, 480);
-        let kept = vec![60; 10];
-        let run = |poses: &[Rigid], other: &'static str| {
-            upgrade_sequence(
-                &SequenceInput {
-                    cams: &cams,
-                    points: &points,
-                    tracks: &tracks,
-                    base_from_hand: poses,
-                    kept_observations: &kept,
-                    distortion: &distortion,
-                    other_direction: other,
-                    images: &[],
-                    motion: &MotionOptions::default(),
-                },
-                &UpgradeOptions::default(),
-            )
-        };
-        let up = run(&base_from_hand, "hand_from_base").unwrap_or_else(|e| panic!("{e}"));
+        let up = upgrade_both_ways(&cams, &points, &tracks, &base_from_hand);
         assert_eq!((up.reference, up.kept.len()), (0, 10));
         assert!(
             (up.intrinsics.alpha_u - 800.0).abs() < 1e-3,
@@ -610,6 +592,35 @@ mod tests {
         // The points, back in the base frame.
         let r = &up.points.rows;
         assert!((Point3::new(r[1], r[2], r[3]) - scene[0]).norm() < 1e-3);
+    }
+
+    /// Upgrades the sequence as given, and checks that the same poses read the other way
+    /// round are refused with the reading that fits named.
+    fn upgrade_both_ways(
+        cams: &[Option<Matrix3x4<f64>>],
+        points: &[(usize, Vector4<f64>)],
+        tracks: &[Track],
+        base_from_hand: &[Rigid],
+    ) -> SequenceUpgrade {
+        let distortion = RadialDistortion::none(640, 480);
+        let kept = vec![60; 10];
+        let run = |poses: &[Rigid], other: &'static str| {
+            upgrade_sequence(
+                &SequenceInput {
+                    cams,
+                    points,
+                    tracks,
+                    base_from_hand: poses,
+                    kept_observations: &kept,
+                    distortion: &distortion,
+                    other_direction: other,
+                    images: &[],
+                    motion: &MotionOptions::default(),
+                },
+                &UpgradeOptions::default(),
+            )
+        };
+        let up = run(base_from_hand, "hand_from_base").unwrap_or_else(|e| panic!("{e}"));
         // The same poses read the other way round.
         let reversed: Vec<Rigid> = base_from_hand.iter().map(|p| p.inverse()).collect();
         let e = run(&reversed, "hand_from_base").err().expect("refused");
@@ -618,5 +629,6 @@ mod tests {
                 .contains("read as hand_from_base the motions agree better"),
             "{e}"
         );
+        up
     }
 }

@@ -4,14 +4,16 @@
 use crate::common;
 
 use armcal::pipeline::calibrate::CalibrationArtifact;
+use armcal::pipeline::classical::ClassicalArtifact;
+use armcal::pipeline::compare::CompareArtifact;
 use armcal::pipeline::upgrade::UpgradeArtifact;
+use armcal::render::GroundTruth;
+use armcal::runner::Workspace;
 
-#[test]
-fn sample_calibration_matches_the_ground_truth_within_its_uncertainty() {
-    let ws = &common::sample_run().ws;
-    let truth = common::sample_truth();
+/// The sample's intrinsics against the truth: within the tolerances and within 3
+/// reported standard deviations.
+fn check_sample_intrinsics(a: &CalibrationArtifact, truth: &GroundTruth) {
     let t = truth.camera.intrinsics;
-    let a: CalibrationArtifact = ws.read(&armcal::pipeline::calibrate::CALIBRATION).unwrap();
     let c = a.intrinsics;
     let sd = |k: &str| a.std_dev[k];
     eprintln!(
@@ -48,7 +50,12 @@ fn sample_calibration_matches_the_ground_truth_within_its_uncertainty() {
             sd(name)
         );
     }
-    // Hand-eye: rotation within 0.1 deg, translation within 1 mm, and within 3 sigma.
+}
+
+/// The sample's hand-eye transform against the truth: rotation within 0.1 deg, translation
+/// within 1 mm, and both within 3 reported standard deviations.
+fn check_sample_hand_eye(a: &CalibrationArtifact, truth: &GroundTruth) {
+    let sd = |k: &str| a.std_dev[k];
     let rot_err = a
         .hand_eye
         .hand_from_cam
@@ -72,6 +79,16 @@ fn sample_calibration_matches_the_ground_truth_within_its_uncertainty() {
             sd(name)
         );
     }
+}
+
+/// The sample's lens distortion against the truth, and the upgrade's result before the metric
+/// adjustment: its focal length and its starts.
+fn check_sample_distortion_and_upgrade(
+    ws: &Workspace,
+    a: &CalibrationArtifact,
+    truth: &GroundTruth,
+) {
+    let t = truth.camera.intrinsics;
     // Lens distortion: k1 = -0.1, k2 = 0.02 rendered.
     assert!(
         (a.distortion.k1 - truth.camera.distortion.k1).abs() < 0.005,
@@ -90,7 +107,10 @@ fn sample_calibration_matches_the_ground_truth_within_its_uncertainty() {
         up.starts.len(),
         24 * armcal::upgrade::FOCAL_GUESS_FACTORS.len()
     );
-    // Exports.
+}
+
+/// The camera exports (OpenCV and ROS YAML) and the point cloud (PLY) of the sample.
+fn check_sample_camera_exports(ws: &Workspace) {
     let yaml = std::fs::read_to_string(ws.artifact_path("calibrate", "camera.yaml")).unwrap();
     assert!(
         yaml.starts_with(
@@ -109,10 +129,12 @@ fn sample_calibration_matches_the_ground_truth_within_its_uncertainty() {
         .unwrap();
     assert!(vertices > 3000);
     assert_eq!(ply.lines().count(), vertices + 8);
+}
 
-    // The COLMAP model reads back: every 2-D point reprojects from its 3-D point through the
-    // image's pose and the OPENCV camera (COLMAP's half-pixel convention) within the fit's
-    // outlier limit, and the images are the 16 of the sample.
+/// The COLMAP model reads back: every 2-D point reprojects from its 3-D point through the
+/// image's pose and the OPENCV camera (COLMAP's half-pixel convention) within the fit's
+/// outlier limit, and the images are the 16 of the sample.
+fn check_sample_colmap_export(ws: &Workspace, a: &CalibrationArtifact) {
     let colmap = |f: &str| {
         std::fs::read_to_string(ws.artifact_path("export", &format!("colmap/{f}"))).unwrap()
     };
@@ -173,7 +195,10 @@ fn sample_calibration_matches_the_ground_truth_within_its_uncertainty() {
     }
     // 3 px is the fit's outlier limit; the skew COLMAP cannot hold adds r * y / alpha_v.
     assert!(worst < 3.0 + a.intrinsics.skew.abs(), "{worst}");
-    // The hand-eye forms agree with calibration.json.
+}
+
+/// The hand-eye forms (URDF, static_transform_publisher) agree with calibration.json.
+fn check_sample_hand_eye_exports(ws: &Workspace, a: &CalibrationArtifact) {
     let hfc = a.hand_eye.hand_from_cam;
     let urdf = std::fs::read_to_string(ws.artifact_path("export", "hand_eye.urdf.xml")).unwrap();
     let rpy: Vec<f64> = urdf
@@ -215,26 +240,21 @@ fn sample_calibration_matches_the_ground_truth_within_its_uncertainty() {
 }
 
 #[test]
-fn tabb1_completes_from_raw_images_with_no_user_guess() {
-    let Some(run) = common::tabb1_run("tabb1_completes_from_raw_images_with_no_user_guess") else {
-        return;
-    };
-    let ws = &run.ws;
+fn sample_calibration_matches_the_ground_truth_within_its_uncertainty() {
+    let ws = &common::sample_run().ws;
+    let truth = common::sample_truth();
     let a: CalibrationArtifact = ws.read(&armcal::pipeline::calibrate::CALIBRATION).unwrap();
-    let i = a.intrinsics;
-    eprintln!(
-        "tabb1: alpha_u {:.1} alpha_v {:.1} r {:.2} u0 {:.1} v0 {:.1} k1 {:.4} k2 {:.4}; hand_from_cam t {:?} mm; RMS {:.3} px",
-        i.alpha_u, i.alpha_v, i.skew, i.u0, i.v0, a.distortion.k1, a.distortion.k2, a.hand_eye.hand_from_cam_translation_mm, a.fit.rms_px
-    );
-    assert!(a.fit.rms_px <= 1.2, "{}", a.fit.rms_px);
-    // Every estimated parameter has a real standard deviation (p1, p2, k3 are held at 0).
-    for (k, v) in &a.std_dev {
-        if !["p1", "p2", "k3"].contains(&k.as_str()) {
-            assert!(*v > 0.0 && v.is_finite(), "{k}: {v}");
-        }
-    }
-    assert!(i.skew.abs() < 2.0, "{}", i.skew);
-    // The classical baseline on the board visible in the same images, then the comparison.
+    check_sample_intrinsics(&a, &truth);
+    check_sample_hand_eye(&a, &truth);
+    check_sample_distortion_and_upgrade(ws, &a, &truth);
+    check_sample_camera_exports(ws);
+    check_sample_colmap_export(ws, &a);
+    check_sample_hand_eye_exports(ws, &a);
+}
+
+/// Runs the classical baseline (the 8x6 board of 28.5 mm squares visible in tabb1's images)
+/// and the comparison in tabb1's shared work directory.
+fn run_tabb1_classical_and_compare(ws: &Workspace) {
     let mut c = armcal::options::Config::default();
     c.poses.direction = armcal::poses::Direction::HandFromBase;
     c.classical.board = Some("8x6".into());
@@ -249,8 +269,12 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
         };
         armcal::pipeline::run(ws, &c, &req, &mut |l| eprintln!("{l}")).unwrap();
     }
-    let cl: armcal::pipeline::classical::ClassicalArtifact =
-        ws.read(&armcal::pipeline::classical::CLASSICAL).unwrap();
+}
+
+/// The classical calibration of tabb1's board, and armcal's focal length against it and
+/// against the joint fit.
+fn check_tabb1_focal_against_classical(a: &CalibrationArtifact, cl: &ClassicalArtifact) {
+    let i = a.intrinsics;
     assert_eq!(cl.images.len(), 88, "{:?}", cl.dropped);
     assert!(cl.all_views.rms_px < 0.15, "{}", cl.all_views.rms_px);
     let k = cl.all_views.intrinsics;
@@ -268,16 +292,21 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
         j.alpha_u
     );
     assert!(cl.joint.rms_px < 2.0, "{}", cl.joint.rms_px);
+}
+
+/// The comparison's row of a label.
+fn compare_row<'a>(cmp: &'a CompareArtifact, label: &str) -> &'a armcal::pipeline::compare::Row {
+    cmp.rows
+        .iter()
+        .find(|r| r.label == label)
+        .unwrap_or_else(|| panic!("no row {label}"))
+}
+
+/// tabb1's hand-eye rotations and centre rays of the classical methods against armcal's.
+fn check_tabb1_hand_eye_rows(cmp: &CompareArtifact) {
+    let row = |label: &str| compare_row(cmp, label);
     // Hand-eye rotation: armcal against the joint fit (measured 1.01 deg) and the methods that
     // agree with each other (Tsai, Park, Horaud within 0.01 deg; 1.56 deg from armcal).
-    let cmp: armcal::pipeline::compare::CompareArtifact =
-        ws.read(&armcal::pipeline::compare::COMPARE).unwrap();
-    let row = |label: &str| {
-        cmp.rows
-            .iter()
-            .find(|r| r.label == label)
-            .unwrap_or_else(|| panic!("no row {label}"))
-    };
     let vs = |label: &str| row(label).vs_armcal.unwrap();
     assert!(
         vs("joint fit, poses fixed")[0] < 1.5,
@@ -309,11 +338,17 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
         let d = ray(&format!("hand-eye {m}"));
         assert!(d < 1.0, "{m}: {d}");
     }
+}
+
+/// The board's verdict on armcal's camera against calibrateCamera's, and the bowed and
+/// released boards' fits: tabb1's paper board is no exact plane.
+fn check_tabb1_board(a: &CalibrationArtifact, cl: &ClassicalArtifact, cmp: &CompareArtifact) {
+    let i = a.intrinsics;
     // The board cannot tell armcal's camera from calibrateCamera's: with either held fixed and
     // the board poses refitted, the corners are left at 0.1077 and 0.1087 px RMS (every subset
     // row at 0.108..0.109 px too). And the board is no exact plane: released, it bows by
     // -1.01..+0.60 mm (a rendered flat board: -0.19..+0.05 mm) and the RMS falls to 0.086 px.
-    let board = |label: &str| row(label).board_check.clone().unwrap();
+    let board = |label: &str| compare_row(cmp, label).board_check.clone().unwrap();
     let cv_board = board("calibrateCamera, all views");
     let ours_board = board("armcal, pattern-free");
     assert!(
@@ -341,13 +376,10 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
         "{}",
         released.calibration.rms_px
     );
-    // Hold-out: both predict the held-out images from the robot poses within a few pixels
-    // (measured medians 1.57 px armcal, 1.22 px classical).
-    assert_eq!(cmp.holdout.len(), 2);
-    for h in &cmp.holdout {
-        assert!(h.prediction.median_px < 2.5, "{h:?}");
-    }
-    // Golden file: statistics and final values of every stage, kept small.
+}
+
+/// Golden file: statistics and final values of every stage of tabb1's run, kept small.
+fn check_tabb1_golden(ws: &Workspace) {
     let summary = common::golden::summary(
         ws,
         &[
@@ -397,4 +429,40 @@ fn tabb1_completes_from_raw_images_with_no_user_guess() {
         ],
     );
     common::golden::check("tabb1", &summary);
+}
+
+#[test]
+fn tabb1_completes_from_raw_images_with_no_user_guess() {
+    let Some(run) = common::tabb1_run("tabb1_completes_from_raw_images_with_no_user_guess") else {
+        return;
+    };
+    let ws = &run.ws;
+    let a: CalibrationArtifact = ws.read(&armcal::pipeline::calibrate::CALIBRATION).unwrap();
+    let i = a.intrinsics;
+    eprintln!(
+        "tabb1: alpha_u {:.1} alpha_v {:.1} r {:.2} u0 {:.1} v0 {:.1} k1 {:.4} k2 {:.4}; hand_from_cam t {:?} mm; RMS {:.3} px",
+        i.alpha_u, i.alpha_v, i.skew, i.u0, i.v0, a.distortion.k1, a.distortion.k2, a.hand_eye.hand_from_cam_translation_mm, a.fit.rms_px
+    );
+    assert!(a.fit.rms_px <= 1.2, "{}", a.fit.rms_px);
+    // Every estimated parameter has a real standard deviation (p1, p2, k3 are held at 0).
+    for (k, v) in &a.std_dev {
+        if !["p1", "p2", "k3"].contains(&k.as_str()) {
+            assert!(*v > 0.0 && v.is_finite(), "{k}: {v}");
+        }
+    }
+    assert!(i.skew.abs() < 2.0, "{}", i.skew);
+    // The classical baseline on the board visible in the same images, then the comparison.
+    run_tabb1_classical_and_compare(ws);
+    let cl: ClassicalArtifact = ws.read(&armcal::pipeline::classical::CLASSICAL).unwrap();
+    check_tabb1_focal_against_classical(&a, &cl);
+    let cmp: CompareArtifact = ws.read(&armcal::pipeline::compare::COMPARE).unwrap();
+    check_tabb1_hand_eye_rows(&cmp);
+    check_tabb1_board(&a, &cl, &cmp);
+    // Hold-out: both predict the held-out images from the robot poses within a few pixels
+    // (measured medians 1.57 px armcal, 1.22 px classical).
+    assert_eq!(cmp.holdout.len(), 2);
+    for h in &cmp.holdout {
+        assert!(h.prediction.median_px < 2.5, "{h:?}");
+    }
+    check_tabb1_golden(ws);
 }

@@ -25,10 +25,11 @@ fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
-#[test]
-fn rendered_board_classical_rows_and_armcal_against_the_truth() {
-    let d = tempfile::tempdir().unwrap();
-    let (images, poses) = (d.path().join("images"), d.path().join("poses"));
+/// Renders 12 views with a chessboard into `d` and runs `armcal run` with the board and
+/// `armcal compare` through the command line; the poses folder (with the ground truth) and
+/// the work directory.
+fn render_and_compare(d: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    let (images, poses) = (d.join("images"), d.join("poses"));
     let o = run(
         env!("CARGO_BIN_EXE_armcal-render"),
         &[
@@ -42,7 +43,7 @@ fn rendered_board_classical_rows_and_armcal_against_the_truth() {
         ],
     );
     assert!(o.status.success(), "{}", stderr(&o));
-    let work = d.path().join("work");
+    let work = d.join("work");
     let o = run(
         env!("CARGO_BIN_EXE_armcal"),
         &[
@@ -68,22 +69,16 @@ fn rendered_board_classical_rows_and_armcal_against_the_truth() {
         table.contains("| ground truth | - | 800.00 | 797.00 |"),
         "{table}"
     );
+    (poses, work)
+}
 
-    let truth: GroundTruth =
-        serde_json::from_slice(&std::fs::read(poses.join("ground_truth.json")).unwrap()).unwrap();
-    let ws = Workspace::new(&work);
-    let c: ClassicalArtifact = ws.read(&armcal::pipeline::classical::CLASSICAL).unwrap();
-    assert!(
-        c.images.len() >= 10,
-        "board found in {} images",
-        c.images.len()
-    );
-    // After the order check, every used image orders its corners the same way. The truth
-    // indexes the corners in its own frame, which may differ from OpenCV's by a symmetry of
-    // the grid (a half turn, or a mirror when its normal points the other way), so the test
-    // finds which symmetry maps the detection onto the truth in each image and requires the
-    // same one everywhere. The detector starts from either end of this symmetric board
-    // (`c.reversed` lists the images where it did), and the check must have undone that.
+/// After the order check, every used image orders its corners the same way. The truth
+/// indexes the corners in its own frame, which may differ from OpenCV's by a symmetry of
+/// the grid (a half turn, or a mirror when its normal points the other way), so the test
+/// finds which symmetry maps the detection onto the truth in each image and requires the
+/// same one everywhere. The detector starts from either end of this symmetric board
+/// (`c.reversed` lists the images where it did), and the check must have undone that.
+fn check_corner_order(ws: &Workspace, c: &ClassicalArtifact, truth: &GroundTruth) {
     let board = Board::parse("8x6", 28.5).unwrap();
     let (cols, rows) = (board.cols as usize, board.rows as usize);
     let corners_base: Vec<Point3<f64>> = truth
@@ -137,12 +132,22 @@ fn rendered_board_classical_rows_and_armcal_against_the_truth() {
             "{name} is ordered unlike the others"
         );
     }
+}
+
+/// The comparison's row of a label.
+fn row<'a>(cmp: &'a CompareArtifact, label: &str) -> &'a armcal::pipeline::compare::Row {
+    cmp.rows.iter().find(|r| r.label == label).unwrap()
+}
+
+/// The classical joint fit's and armcal's errors against the truth, and armcal's centre ray.
+fn check_truth_errors(cmp: &CompareArtifact) {
     // The classical joint fit (measured: 0.7% focal, 0.24 deg, 4.7 mm off with the robot's
     // 0.02 deg / 0.05 mm pose noise held fixed) and armcal (0.02%, 0.013 deg, 0.3 mm).
-    let cmp: CompareArtifact = ws.read(&armcal::pipeline::compare::COMPARE).unwrap();
-    let row = |label: &str| cmp.rows.iter().find(|r| r.label == label).unwrap();
-    let joint = row("joint fit, poses fixed").truth_error.clone().unwrap();
-    let ours = row("armcal, pattern-free").truth_error.clone().unwrap();
+    let joint = row(cmp, "joint fit, poses fixed")
+        .truth_error
+        .clone()
+        .unwrap();
+    let ours = row(cmp, "armcal, pattern-free").truth_error.clone().unwrap();
     assert!(
         joint.focal_pct.unwrap().iter().all(|f| f.abs() < 2.0),
         "{joint:?}"
@@ -161,11 +166,14 @@ fn rendered_board_classical_rows_and_armcal_against_the_truth() {
     );
     assert_eq!(cmp.rows[0].kind, RowKind::Truth);
     // armcal looks where the true camera looks, through the image centre.
-    let ray = row("ground truth").centre_ray_vs_armcal_deg.unwrap();
+    let ray = row(cmp, "ground truth").centre_ray_vs_armcal_deg.unwrap();
     assert!(ray < 0.05, "{ray}");
-    // The board's verdict on each camera model (poses refitted): calibrateCamera's is the
-    // least-squares optimum of these corners, the truth's and armcal's leave about as little.
-    let board = |label: &str| row(label).board_check.clone().unwrap();
+}
+
+/// The board's verdict on each camera model (poses refitted): calibrateCamera's is the
+/// least-squares optimum of these corners, the truth's and armcal's leave about as little.
+fn check_board_verdicts(cmp: &CompareArtifact) {
+    let board = |label: &str| row(cmp, label).board_check.clone().unwrap();
     let cv = board("calibrateCamera, all views");
     let truth_board = board("ground truth");
     let ours_board = board("armcal, pattern-free");
@@ -179,6 +187,10 @@ fn rendered_board_classical_rows_and_armcal_against_the_truth() {
     );
     assert!(ours_board.rms_px < 1.2 * cv.rms_px, "{cv:?} {ours_board:?}");
     assert_eq!(cv.count, truth_board.count);
+}
+
+/// The released and the bowed board fits of the rendered board, and calibrateCameraRO's row.
+fn check_board_flatness(ws: &Workspace, cmp: &CompareArtifact) {
     // The rendered board is exactly flat: calibrateCameraRO finds it so (measured -0.19..+0.05
     // mm from 12 views; tabb1's paper board: -1.01..+0.60 mm).
     let classical: armcal::pipeline::classical::ClassicalArtifact =
@@ -202,6 +214,27 @@ fn rendered_board_classical_rows_and_armcal_against_the_truth() {
         bowed.bow_mm,
         bowed.bow_std_mm
     );
+}
+
+#[test]
+fn rendered_board_classical_rows_and_armcal_against_the_truth() {
+    let d = tempfile::tempdir().unwrap();
+    let (poses, work) = render_and_compare(d.path());
+
+    let truth: GroundTruth =
+        serde_json::from_slice(&std::fs::read(poses.join("ground_truth.json")).unwrap()).unwrap();
+    let ws = Workspace::new(&work);
+    let c: ClassicalArtifact = ws.read(&armcal::pipeline::classical::CLASSICAL).unwrap();
+    assert!(
+        c.images.len() >= 10,
+        "board found in {} images",
+        c.images.len()
+    );
+    check_corner_order(&ws, &c, &truth);
+    let cmp: CompareArtifact = ws.read(&armcal::pipeline::compare::COMPARE).unwrap();
+    check_truth_errors(&cmp);
+    check_board_verdicts(&cmp);
+    check_board_flatness(&ws, &cmp);
     // Seven hand-eye rows, one per OpenCV method.
     assert_eq!(
         cmp.rows

@@ -159,7 +159,16 @@ fn sample_reconstruction_equals_the_truth_up_to_a_homography() {
         "mapped {mapped_rms} vs {gt_rms}"
     );
     assert!(median_mm < 0.5, "median distance {median_mm} mm");
-    // The cameras, mapped by H^-1, are the true ones (up to scale).
+    cameras_map_to_the_truth(&cams, &h, &truth, &cam_from_base);
+}
+
+/// The cameras, mapped by H^-1, are the true ones (up to scale).
+fn cameras_map_to_the_truth(
+    cams: &[Option<Matrix3x4<f64>>],
+    h: &Matrix4<f64>,
+    truth: &armcal::render::GroundTruth,
+    cam_from_base: &[armcal::geometry::Rigid],
+) {
     let hinv = h.try_inverse().unwrap();
     for (i, c) in cams.iter().enumerate() {
         let mapped = c.unwrap() * hinv;

@@ -67,7 +67,12 @@ fn report_is_self_contained_and_renders_in_a_headless_browser() {
     }
     assert!(html.contains(&format!("image {} x {}", cal.image_width, cal.image_height)));
     assert_eq!(html.matches("camera, optical axis").count(), 2);
+    renders_in_a_headless_browser(&path, &alpha_u, d.path());
+}
 
+/// The browser half: the page parses into a DOM with its tables and plots, and its
+/// screenshot is a rendered page, not a blank one.
+fn renders_in_a_headless_browser(path: &std::path::Path, alpha_u: &str, dir: &std::path::Path) {
     let chromium = ["chromium", "chromium-browser"].into_iter().find(|c| {
         std::process::Command::new(c)
             .arg("--version")
@@ -98,9 +103,9 @@ fn report_is_self_contained_and_renders_in_a_headless_browser() {
     let dom = String::from_utf8_lossy(&dom.stdout);
     // The browser parsed the page: the tables and plots are in its DOM with the numbers.
     assert!(dom.contains("<table id=\"result\">"), "{dom:.300}");
-    assert!(dom.contains(&alpha_u));
+    assert!(dom.contains(alpha_u));
     assert!(dom.contains("Reprojection residuals") && dom.matches("<svg").count() == 6);
-    let png = d.path().join("report.png");
+    let png = dir.join("report.png");
     let shot = std::process::Command::new(chromium)
         .args(flags)
         .args([

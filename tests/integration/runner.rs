@@ -227,29 +227,63 @@ fn artifacts(work: &Path) -> Vec<(String, Vec<u8>)> {
     out
 }
 
+/// `armcal run` (the binary `bin`) on the images and poses into `work`, to be started.
+fn run_command(bin: &str, images: &Path, poses: &Path, work: &Path) -> Command {
+    let mut c = Command::new(bin);
+    c.args(["run"])
+        .arg(images)
+        .arg(poses)
+        .arg("--work")
+        .arg(work);
+    c
+}
+
+/// The lines `armcal status` prints for a work directory.
+fn status_lines(bin: &str, work: &Path) -> Vec<String> {
+    let out = Command::new(bin)
+        .args(["status", "--work"])
+        .arg(work)
+        .output()
+        .unwrap();
+    String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(str::to_string)
+        .collect()
+}
+
+/// Prints where each artifact that differs between two runs first differs (to read beside
+/// the failed assertion).
+fn print_first_differences(got: &[(String, Vec<u8>)], want: &[(String, Vec<u8>)]) {
+    for (a, b) in got.iter().zip(want).filter(|(a, b)| a.1 != b.1) {
+        let (x, y) = (String::from_utf8_lossy(&a.1), String::from_utf8_lossy(&b.1));
+        let first = x
+            .chars()
+            .zip(y.chars())
+            .position(|(p, q)| p != q)
+            .unwrap_or(0);
+        eprintln!(
+            "{}: first difference at {first}: {:?} vs {:?}",
+            a.0,
+            &x[first.saturating_sub(80)..(first + 80).min(x.len())],
+            &y[first.saturating_sub(80)..(first + 80).min(y.len())]
+        );
+    }
+}
+
 #[test]
 fn resumes_after_sigkill_in_the_middle_of_a_stage() {
     let d = tempfile::tempdir().unwrap();
     let (images, poses) = common::sample_subset(d.path(), 6);
     let bin = env!("CARGO_BIN_EXE_armcal");
     let reference = d.path().join("reference");
-    let status = Command::new(bin)
-        .args(["run"])
-        .arg(&images)
-        .arg(&poses)
-        .arg("--work")
-        .arg(&reference)
+    let status = run_command(bin, &images, &poses, &reference)
         .status()
         .unwrap();
     assert!(status.success());
 
     let work = d.path().join("work");
-    let mut child = Command::new(bin)
-        .args(["run"])
-        .arg(&images)
-        .arg(&poses)
-        .arg("--work")
-        .arg(&work)
+    let mut child = run_command(bin, &images, &poses, &work)
         .env(armcal::runner::PAUSE_ENV, "1500")
         .stderr(std::process::Stdio::null())
         .spawn()
@@ -264,20 +298,8 @@ fn resumes_after_sigkill_in_the_middle_of_a_stage() {
         );
         std::thread::sleep(Duration::from_millis(20));
     }
-    let status_lines = || -> Vec<String> {
-        let out = Command::new(bin)
-            .args(["status", "--work"])
-            .arg(&work)
-            .output()
-            .unwrap();
-        String::from_utf8(out.stdout)
-            .unwrap()
-            .lines()
-            .map(str::to_string)
-            .collect()
-    };
     // While the stage pauses, status names it as running, with the running process's id.
-    let running = status_lines();
+    let running = status_lines(bin, &work);
     assert_eq!(running[0], "poses      done");
     assert!(
         running[1].starts_with(&format!(
@@ -292,7 +314,7 @@ fn resumes_after_sigkill_in_the_middle_of_a_stage() {
     assert!(!work.join("motion/manifest.json").exists());
     assert!(!work.join("motion/motion.json").exists());
 
-    let text = status_lines();
+    let text = status_lines(bin, &work);
     assert_eq!(text[0], "poses      done");
     assert!(
         text[1].starts_with(&format!(
@@ -311,14 +333,7 @@ fn resumes_after_sigkill_in_the_middle_of_a_stage() {
         .collect();
     assert_eq!(text[2..], want[..]);
 
-    let out = Command::new(bin)
-        .args(["run"])
-        .arg(&images)
-        .arg(&poses)
-        .arg("--work")
-        .arg(&work)
-        .output()
-        .unwrap();
+    let out = run_command(bin, &images, &poses, &work).output().unwrap();
     assert!(out.status.success());
     let log = String::from_utf8(out.stderr).unwrap();
     assert!(log.contains("[poses] up to date, skipped"), "{log}");
@@ -338,20 +353,7 @@ fn resumes_after_sigkill_in_the_middle_of_a_stage() {
         .map(|(a, _)| &a.0)
         .collect();
     if !differ.is_empty() {
-        for (a, b) in got.iter().zip(&want).filter(|(a, b)| a.1 != b.1) {
-            let (x, y) = (String::from_utf8_lossy(&a.1), String::from_utf8_lossy(&b.1));
-            let first = x
-                .chars()
-                .zip(y.chars())
-                .position(|(p, q)| p != q)
-                .unwrap_or(0);
-            eprintln!(
-                "{}: first difference at {first}: {:?} vs {:?}",
-                a.0,
-                &x[first.saturating_sub(80)..(first + 80).min(x.len())],
-                &y[first.saturating_sub(80)..(first + 80).min(y.len())]
-            );
-        }
+        print_first_differences(&got, &want);
     }
     assert!(
         differ.is_empty(),

@@ -24,7 +24,7 @@ use armcal::pipeline::{self, RunRequest};
 use armcal::render::scene::SceneSpec;
 use armcal::render::GroundTruth;
 use armcal::runner::Workspace;
-use nalgebra::{DMatrix, DVector, Matrix3, Point3, SVector, Vector2, Vector3};
+use nalgebra::{DMatrix, DVector, Matrix2x3, Matrix3, Point3, SVector, Vector2, Vector3};
 
 use crate::accuracy::{defaults_with, options_label, scene_label, write_sequence};
 
@@ -200,13 +200,23 @@ struct KeptTrack {
     band: usize,
 }
 
-fn attribute(
-    truth: &GroundTruth,
-    data: &SequenceTracks,
-    sift: bool,
-    (prior, image_sigma): (PosePrior, f64),
-    weighted: bool,
-) -> anyhow::Result<Attribution> {
+/// Where one sequence is linearised: the true camera and cam_from_hand, each view's true
+/// hand_from_base, and the moved copies the central differences project through.
+struct Linearisation<'a> {
+    cam: &'a Camera,
+    cam_from_hand: Rigid,
+    hand_from_base: Vec<Rigid>,
+    /// The camera and cam_from_hand with each parameter moved by + and - its step.
+    variants: Vec<((Camera, Rigid), (Camera, Rigid))>,
+    /// Each view's pose moved by + and - each correction component's step.
+    pose_variants: Vec<[(Rigid, Rigid); 6]>,
+    /// Whether the poses are free under a prior (their corrections among the parameters).
+    free_poses: bool,
+    /// The parameters' count: the 13, and 6 per view where the poses are free.
+    np: usize,
+}
+
+fn linearisation(truth: &GroundTruth, prior: PosePrior) -> Linearisation<'_> {
     let variants: Vec<((Camera, Rigid), (Camera, Rigid))> = (0..NP)
         .map(|k| (moved(truth, k, STEPS[k]), moved(truth, k, -STEPS[k])))
         .collect();
@@ -230,8 +240,151 @@ fn attribute(
         })
         .collect();
     let np = NP + if prior.is_some() { 6 * views } else { 0 };
-    let cam_from_hand = truth.hand_from_cam.inverse();
-    let cam = &truth.camera;
+    Linearisation {
+        cam: &truth.camera,
+        cam_from_hand: truth.hand_from_cam.inverse(),
+        hand_from_base,
+        variants,
+        pose_variants,
+        free_poses: prior.is_some(),
+        np,
+    }
+}
+
+/// One observation at `p` in a view with camera `c` of the point `x`: its point Jacobian, the
+/// parameters' Jacobian (dense over np, by central differences) and its error; `None` where a
+/// projection fails.
+fn observation_row(
+    lin: &Linearisation,
+    o: &armcal::tracks::TrackObs,
+    c: &Rigid,
+    p: &Vector2<f64>,
+    x: &Point3<f64>,
+) -> Option<(Matrix2x3<f64>, DMatrix<f64>, Vector2<f64>)> {
+    let (cam, cam_from_hand) = (lin.cam, lin.cam_from_hand);
+    let pr = cam.project_with_jacobian(&(c * x))?;
+    let jp = pr.d_pixel_d_point * c.rotation.to_rotation_matrix().into_inner();
+    let mut j = DMatrix::<f64>::zeros(2, lin.np);
+    let hb = lin.hand_from_base[o.image];
+    for (k, ((ca, xa), (cb, xb))) in lin.variants.iter().enumerate() {
+        let a = ca.project(&((xa * hb) * x))?;
+        let b = cb.project(&((xb * hb) * x))?;
+        j[(0, k)] = (a.x - b.x) / (2.0 * STEPS[k]);
+        j[(1, k)] = (a.y - b.y) / (2.0 * STEPS[k]);
+    }
+    if lin.free_poses {
+        for (k, (hp, hm)) in lin.pose_variants[o.image].iter().enumerate() {
+            let a = cam.project(&((cam_from_hand * hp) * x))?;
+            let b = cam.project(&((cam_from_hand * hm) * x))?;
+            j[(0, NP + 6 * o.image + k)] = (a.x - b.x) / (2.0 * POSE_STEPS[k]);
+            j[(1, NP + 6 * o.image + k)] = (a.y - b.y) / (2.0 * POSE_STEPS[k]);
+        }
+    }
+    Some((jp, j, p - Vector2::new(pr.pixel.x, pr.pixel.y)))
+}
+
+/// A track's linear model with its point eliminated (the Schur complement), or `None` where
+/// it is left out: its point not triangulated or not projected in every view, an observation
+/// more than MAX_ERROR_PX off, or a singular point block.
+fn keep_track(
+    lin: &Linearisation,
+    scene: &SceneSpec,
+    t: &armcal::tracks::Track,
+    keypoints: &[Vec<armcal::features::Keypoint>],
+    sift: bool,
+) -> Option<KeptTrack> {
+    let np = lin.np;
+    let kp = |o: &armcal::tracks::TrackObs| &keypoints[o.image][o.feature as usize];
+    let pos: Vec<Vector2<f64>> = t
+        .iter()
+        .map(|o| {
+            if sift {
+                Vector2::new(kp(o).x as f64, kp(o).y as f64)
+            } else {
+                Vector2::new(o.x[0], o.x[1])
+            }
+        })
+        .collect();
+    let cams: Vec<Rigid> = t
+        .iter()
+        .map(|o| lin.cam_from_hand * lin.hand_from_base[o.image])
+        .collect();
+    let views: Vec<(Rigid, [f64; 2])> = cams
+        .iter()
+        .zip(&pos)
+        .map(|(c, p)| (*c, [p.x, p.y]))
+        .collect();
+    let x = armcal::calibrate::triangulate_optimal(lin.cam, &views)?;
+    // Per observation: the point's Jacobian, the parameters' (dense over np), the error.
+    let rows: Vec<(Matrix2x3<f64>, DMatrix<f64>, Vector2<f64>)> = t
+        .iter()
+        .zip(&cams)
+        .zip(&pos)
+        .map(|((o, c), p)| observation_row(lin, o, c, p, &x))
+        .collect::<Option<_>>()?;
+    if rows.iter().any(|r| r.2.norm() > MAX_ERROR_PX) {
+        return None;
+    }
+    let mut v = Matrix3::<f64>::zeros();
+    let mut wt = DMatrix::<f64>::zeros(3, np);
+    for (jp, j, _) in &rows {
+        v += jp.transpose() * jp;
+        wt += DMatrix::from_column_slice(3, 2, jp.transpose().as_slice()) * j;
+    }
+    let v_inv = v.try_inverse()?;
+    let elimination = DMatrix::from_column_slice(3, 3, v_inv.as_slice()) * wt;
+    let reduced: Vec<(DMatrix<f64>, DVector<f64>)> = rows
+        .iter()
+        .map(|(jp, j, e)| {
+            (
+                j - DMatrix::from_column_slice(2, 3, jp.as_slice()) * &elimination,
+                DVector::from_column_slice(e.as_slice()),
+            )
+        })
+        .collect();
+    let misfit: f64 = rows.iter().map(|r| r.2.norm_squared()).sum();
+    let s = surface_of(scene, &x);
+    let ref_size = t
+        .iter()
+        .map(|o| kp(o).size as f64)
+        .fold(f64::INFINITY, f64::min);
+    let band = SIZE_BANDS
+        .iter()
+        .position(|&b| ref_size < b)
+        .unwrap_or(SIZE_BANDS.len() - 1);
+    Some(KeptTrack {
+        reduced,
+        misfit,
+        surface: s,
+        band,
+    })
+}
+
+/// Each track's weight as the fit weighs it (calibrate.track_weights): by its misfit against
+/// its own point, here the one through the true cameras; all 1 unweighted.
+fn track_weights(kept: &[KeptTrack], weighted: bool) -> Vec<f64> {
+    if weighted {
+        let sums: Vec<(f64, f64)> = kept
+            .iter()
+            .map(|k| (k.misfit, armcal::calibrate::track_dof(k.reduced.len())))
+            .collect();
+        armcal::calibrate::student_track_weights(&sums)
+            .map(|(w, _, _)| w)
+            .unwrap_or_else(|| vec![1.0; kept.len()])
+    } else {
+        vec![1.0; kept.len()]
+    }
+}
+
+fn attribute(
+    truth: &GroundTruth,
+    data: &SequenceTracks,
+    sift: bool,
+    (prior, image_sigma): (PosePrior, f64),
+    weighted: bool,
+) -> anyhow::Result<Attribution> {
+    let lin = linearisation(truth, prior);
+    let (np, views) = (lin.np, lin.hand_from_base.len());
     let (keypoints, tracks) = (&data.keypoints, &data.tracks);
     let surfaces = surface_names(&truth.scene).len();
     let w = 1.0 / (image_sigma * image_sigma);
@@ -246,121 +399,12 @@ fn attribute(
     let mut by_surface = vec![(DVector::<f64>::zeros(np), 0usize); surfaces];
     let mut by_size = vec![(DVector::<f64>::zeros(np), 0usize); SIZE_BANDS.len()];
     let mut board_by_size = by_size.clone();
-    let mut kept: Vec<KeptTrack> = Vec::new();
-    for t in tracks.iter().filter(|t| t.len() >= 3) {
-        let kp = |o: &armcal::tracks::TrackObs| &keypoints[o.image][o.feature as usize];
-        let pos: Vec<Vector2<f64>> = t
-            .iter()
-            .map(|o| {
-                if sift {
-                    Vector2::new(kp(o).x as f64, kp(o).y as f64)
-                } else {
-                    Vector2::new(o.x[0], o.x[1])
-                }
-            })
-            .collect();
-        let cams: Vec<Rigid> = t
-            .iter()
-            .map(|o| cam_from_hand * hand_from_base[o.image])
-            .collect();
-        let views: Vec<(Rigid, [f64; 2])> = cams
-            .iter()
-            .zip(&pos)
-            .map(|(c, p)| (*c, [p.x, p.y]))
-            .collect();
-        let Some(x) = armcal::calibrate::triangulate_optimal(cam, &views) else {
-            continue;
-        };
-        // Per observation: the point's Jacobian, the parameters' (dense over np), the error.
-        let mut rows = Vec::with_capacity(t.len());
-        for ((o, c), p) in t.iter().zip(&cams).zip(&pos) {
-            let Some(pr) = cam.project_with_jacobian(&(c * x)) else {
-                break;
-            };
-            let jp = pr.d_pixel_d_point * c.rotation.to_rotation_matrix().into_inner();
-            let mut j = DMatrix::<f64>::zeros(2, np);
-            let hb = hand_from_base[o.image];
-            let mut ok = true;
-            for (k, ((ca, xa), (cb, xb))) in variants.iter().enumerate() {
-                let (Some(a), Some(b)) =
-                    (ca.project(&((xa * hb) * x)), cb.project(&((xb * hb) * x)))
-                else {
-                    ok = false;
-                    break;
-                };
-                j[(0, k)] = (a.x - b.x) / (2.0 * STEPS[k]);
-                j[(1, k)] = (a.y - b.y) / (2.0 * STEPS[k]);
-            }
-            if prior.is_some() {
-                for (k, (hp, hm)) in pose_variants[o.image].iter().enumerate() {
-                    let (Some(a), Some(b)) = (
-                        cam.project(&((cam_from_hand * hp) * x)),
-                        cam.project(&((cam_from_hand * hm) * x)),
-                    ) else {
-                        ok = false;
-                        break;
-                    };
-                    j[(0, NP + 6 * o.image + k)] = (a.x - b.x) / (2.0 * POSE_STEPS[k]);
-                    j[(1, NP + 6 * o.image + k)] = (a.y - b.y) / (2.0 * POSE_STEPS[k]);
-                }
-            }
-            if !ok {
-                break;
-            }
-            rows.push((jp, j, p - Vector2::new(pr.pixel.x, pr.pixel.y)));
-        }
-        if rows.len() < t.len() || rows.iter().any(|r| r.2.norm() > MAX_ERROR_PX) {
-            continue;
-        }
-        let mut v = Matrix3::<f64>::zeros();
-        let mut wt = DMatrix::<f64>::zeros(3, np);
-        for (jp, j, _) in &rows {
-            v += jp.transpose() * jp;
-            wt += DMatrix::from_column_slice(3, 2, jp.transpose().as_slice()) * j;
-        }
-        let Some(v_inv) = v.try_inverse() else {
-            continue;
-        };
-        let elimination = DMatrix::from_column_slice(3, 3, v_inv.as_slice()) * wt;
-        let reduced: Vec<(DMatrix<f64>, DVector<f64>)> = rows
-            .iter()
-            .map(|(jp, j, e)| {
-                (
-                    j - DMatrix::from_column_slice(2, 3, jp.as_slice()) * &elimination,
-                    DVector::from_column_slice(e.as_slice()),
-                )
-            })
-            .collect();
-        let misfit: f64 = rows.iter().map(|r| r.2.norm_squared()).sum();
-        let s = surface_of(&truth.scene, &x);
-        let ref_size = t
-            .iter()
-            .map(|o| kp(o).size as f64)
-            .fold(f64::INFINITY, f64::min);
-        let band = SIZE_BANDS
-            .iter()
-            .position(|&b| ref_size < b)
-            .unwrap_or(SIZE_BANDS.len() - 1);
-        kept.push(KeptTrack {
-            reduced,
-            misfit,
-            surface: s,
-            band,
-        });
-    }
-    // Each track weighs as the fit weighs it (calibrate.track_weights): by its misfit
-    // against its own point, here the one through the true cameras.
-    let weights = if weighted {
-        let sums: Vec<(f64, f64)> = kept
-            .iter()
-            .map(|k| (k.misfit, armcal::calibrate::track_dof(k.reduced.len())))
-            .collect();
-        armcal::calibrate::student_track_weights(&sums)
-            .map(|(w, _, _)| w)
-            .unwrap_or_else(|| vec![1.0; kept.len()])
-    } else {
-        vec![1.0; kept.len()]
-    };
+    let kept: Vec<KeptTrack> = tracks
+        .iter()
+        .filter(|t| t.len() >= 3)
+        .filter_map(|t| keep_track(&lin, &truth.scene, t, keypoints, sift))
+        .collect();
+    let weights = track_weights(&kept, weighted);
     for (k, wt) in kept.iter().zip(&weights) {
         let mut g = DVector::<f64>::zeros(np);
         for (jr, e) in &k.reduced {

@@ -254,8 +254,22 @@ fn f(v: Option<f64>, digits: usize) -> String {
         .unwrap_or_else(|| "-".into())
 }
 
-fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>> {
-    let r: Value = read_json(&dir.join("reference.json"))?;
+/// One data set's inputs and work directories, as its reference.json names them.
+struct Set {
+    name: String,
+    images: PathBuf,
+    poses: PathBuf,
+    /// The pose options of reference.json as `armcal` flags.
+    opts: Vec<String>,
+    /// The set's work directory (logs, COLMAP's files).
+    work: PathBuf,
+    /// armcal's work directory inside it.
+    wd: PathBuf,
+}
+
+/// The set's inputs from its reference.json, and its work directory made (emptied first
+/// unless --resume).
+fn prepare_set(dir: &Path, r: &Value, a: &CorpusArgs) -> anyhow::Result<Set> {
     let name = r["name"].as_str().unwrap_or("?").to_string();
     let images = dir.join(r["images"].as_str().unwrap_or("."));
     let poses = dir.join(r["poses"].as_str().unwrap_or("poses.txt"));
@@ -277,46 +291,83 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
     }
     std::fs::create_dir_all(&work)?;
     let wd = work.join("armcal");
-    eprintln!("[corpus] {name}: armcal run");
-    let t = run_timed(
+    Ok(Set {
+        name,
+        images,
+        poses,
+        opts,
+        work,
+        wd,
+    })
+}
+
+/// `armcal run` on the set as a user would run it (its pose options and `run_args`), timed.
+fn run_armcal(armcal: &Path, s: &Set, run_args: &[String]) -> anyhow::Result<Timed> {
+    eprintln!("[corpus] {}: armcal run", s.name);
+    run_timed(
         std::process::Command::new(armcal)
             .arg("--quiet")
             .arg("run")
-            .arg(&images)
-            .arg(&poses)
+            .arg(&s.images)
+            .arg(&s.poses)
             // The defaults, not the options a kept work directory holds (under --resume its
             // config names the board of the classical run below, which would make `run`
             // rerun the classical stages and count them).
             .arg("--defaults")
-            .args(&opts)
-            .args(&a.run_args)
+            .args(&s.opts)
+            .args(run_args)
             .arg("--work")
-            .arg(&wd),
-        &work.join("armcal.log"),
-    )?;
-    let n_images = armcal::imageio::list_images(&images)
-        .map(|v| v.len())
-        .unwrap_or(0);
-    let proj: Option<ProjectiveArtifact> = read_json(&wd.join("projective/projective.json")).ok();
-    let cal: Option<CalibrationArtifact> = read_json(&wd.join("calibrate/calibration.json")).ok();
-    let pos: Option<PosesArtifact> = read_json(&wd.join("poses/poses.json")).ok();
-    let registered = proj
-        .as_ref()
-        .map(|p| p.registered.iter().filter(|b| **b).count());
-    let used = cal
-        .as_ref()
-        .map(|c| c.fit.rms_per_view_px.iter().filter(|v| v.is_some()).count());
-    let cb = &r["chessboard"];
-    let (ref_au, ref_u0, ref_v0) = (cb["alpha_u"].as_f64(), cb["u0"].as_f64(), cb["v0"].as_f64());
+            .arg(&s.wd),
+        &s.work.join("armcal.log"),
+    )
+}
+
+/// The chessboard calibration of reference.json: alpha_u, u0, v0 (px).
+struct Chessboard {
+    alpha_u: Option<f64>,
+    u0: Option<f64>,
+    v0: Option<f64>,
+}
+
+impl Chessboard {
+    fn of(r: &Value) -> Self {
+        let cb = &r["chessboard"];
+        Chessboard {
+            alpha_u: cb["alpha_u"].as_f64(),
+            u0: cb["u0"].as_f64(),
+            v0: cb["v0"].as_f64(),
+        }
+    }
+}
+
+/// armcal's own figures: views registered and used, alpha_u, its deviation from the
+/// chessboard calibration (%), the principal point's distance from it (px), and the hand-eye
+/// rotation (deg) and translation (mm) errors against the reference hand-eye, with its label.
+struct ArmcalFigures {
+    registered: Option<usize>,
+    used: Option<usize>,
+    alpha_u: Option<f64>,
+    focal_pct: Option<f64>,
+    pp: Option<f64>,
+    rot_err: Option<f64>,
+    t_err: Option<f64>,
+    against: Option<&'static str>,
+}
+
+fn armcal_figures(
+    r: &Value,
+    cb: &Chessboard,
+    proj: Option<&ProjectiveArtifact>,
+    cal: Option<&CalibrationArtifact>,
+) -> ArmcalFigures {
+    let registered = proj.map(|p| p.registered.iter().filter(|b| **b).count());
+    let used = cal.map(|c| c.fit.rms_per_view_px.iter().filter(|v| v.is_some()).count());
     let focal_pct = cal
-        .as_ref()
-        .zip(ref_au)
+        .zip(cb.alpha_u)
         .map(|(c, au)| 100.0 * (c.intrinsics.alpha_u - au) / au);
-    let pp = cal
-        .as_ref()
-        .and_then(|c| Some((c.intrinsics.u0 - ref_u0?).hypot(c.intrinsics.v0 - ref_v0?)));
-    let he_ref = reference_hand_eye(&r);
-    let (rot_err, t_err) = match (&cal, &he_ref) {
+    let pp = cal.and_then(|c| Some((c.intrinsics.u0 - cb.u0?).hypot(c.intrinsics.v0 - cb.v0?)));
+    let he_ref = reference_hand_eye(r);
+    let (rot_err, t_err) = match (cal, &he_ref) {
         (Some(c), Some((rr, tr, _))) => {
             let h = c.hand_eye.hand_from_cam;
             let d = rr.inverse() * h.rotation.to_rotation_matrix();
@@ -327,119 +378,157 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
         }
         _ => (None, None),
     };
-    // Classical stages for the corners and the joint fit's hold-out.
-    let mut armcal_hold = None;
-    let mut joint_hold = None;
-    let mut joint_triangulated = None;
-    let mut classical_s = None;
-    if !a.no_classical {
-        if let (Some(b), Some(sq)) = (
-            r["board"]["inner_corners"].as_str(),
-            r["board"]["square_mm"].as_f64(),
-        ) {
-            eprintln!("[corpus] {name}: armcal classical");
-            let tc = run_timed(
-                std::process::Command::new(armcal)
-                    .arg("--quiet")
-                    .arg("classical")
-                    .arg(&images)
-                    .arg(&poses)
-                    .args(&opts)
-                    .args(["--board", b, "--square", &sq.to_string()])
-                    .arg("--work")
-                    .arg(&wd),
-                &work.join("classical.log"),
-            )?;
-            classical_s = Some(tc.seconds);
-            let corners: Option<CornersArtifact> =
-                read_json(&wd.join("chessboard/corners.json")).ok();
-            let classical: Option<ClassicalArtifact> =
-                read_json(&wd.join("classical/classical.json")).ok();
-            if let (Some(co), Some(cl)) = (corners, classical) {
-                let used: Vec<(usize, Vec<[f64; 2]>)> = cl
-                    .image_indices
-                    .iter()
-                    .zip(&cl.images)
-                    .filter_map(|(&i, img)| {
-                        let c = co
-                            .images
-                            .iter()
-                            .find(|e| &e.image == img)?
-                            .corners
-                            .clone()?;
-                        let c = if cl.reversed.contains(img) {
-                            c.into_iter().rev().collect()
-                        } else {
-                            c
-                        };
-                        Some((i, c))
-                    })
-                    .collect();
-                let camera = |intrinsics, distortion| Camera {
-                    width: cl.image_width,
-                    height: cl.image_height,
-                    intrinsics,
-                    distortion,
-                };
-                // The views the joint fit's hold-out left out (compare.holdout_every); armcal's
-                // own hold-out fit (calibrate.holdout_every) counts only where it left out the
-                // same ones.
-                let every = cl.holdout.as_ref().map(|h| h.every).unwrap_or(0);
-                if let (Some(p), true) = (&pos, every >= 2) {
-                    let own = cal
-                        .as_ref()
-                        .and_then(|c| c.holdout.as_ref())
-                        .filter(|h| h.every == every);
-                    // Through the hand-eye transform armcal recommends for the reported poses:
-                    // the one its own self-check (natural features, not these corners) found
-                    // to predict better.
-                    let recommended = own.and_then(|h| {
-                        let f = h.fitted.as_ref()?;
-                        let cam_from_hand =
-                            match (&h.reported_poses, h.reported_poses_predict_better()) {
-                                (Some(r), Some(true)) => r.cam_from_hand,
-                                _ => f.cam_from_hand,
-                            };
-                        Some((f, cam_from_hand))
-                    });
-                    armcal_hold = recommended.and_then(|(f, cam_from_hand)| {
-                        corner_holdout(
-                            &camera(f.intrinsics, f.distortion),
-                            &cam_from_hand,
-                            p,
-                            &used,
-                            every,
-                        )
-                    });
-                    joint_triangulated = cl
-                        .holdout
-                        .as_ref()
-                        .and_then(|h| h.model.as_ref())
-                        .and_then(|m| {
-                            corner_holdout(
-                                &camera(m.intrinsics, m.distortion),
-                                &m.cam_from_hand,
-                                p,
-                                &used,
-                                every,
-                            )
-                        });
-                }
-                joint_hold = cl.holdout.as_ref().map(|h| {
-                    (
-                        h.prediction.median_px,
-                        h.prediction.rms_px,
-                        h.prediction.count,
-                    )
-                });
-            }
-        }
+    ArmcalFigures {
+        registered,
+        used,
+        alpha_u: cal.map(|c| c.intrinsics.alpha_u),
+        focal_pct,
+        pp,
+        rot_err,
+        t_err,
+        against: he_ref.map(|h| h.2),
     }
-    let hold = |h: Option<(f64, f64, usize)>| {
-        h.map(|(m, r, n)| format!("{m:.2} / {r:.2} ({n})"))
-            .unwrap_or_else(|| "-".into())
+}
+
+/// A corner hold-out's (median, RMS, count) of the prediction errors, px.
+type HoldoutFigures = Option<(f64, f64, usize)>;
+
+/// The classical stages' figures: the corner hold-out triangulated through armcal's hold-out
+/// fit and through the joint fit's, the joint fit's own prediction through its board model,
+/// and the classical stages' wall time (s).
+#[derive(Default)]
+struct Holdouts {
+    armcal: HoldoutFigures,
+    joint_triangulated: HoldoutFigures,
+    joint: HoldoutFigures,
+    classical_s: Option<f64>,
+}
+
+/// The board corners of the images the joint fit used, by image index, in the order the
+/// classical stage settled on (reversed where it reversed them).
+fn used_corners(co: &CornersArtifact, cl: &ClassicalArtifact) -> Vec<(usize, Vec<[f64; 2]>)> {
+    cl.image_indices
+        .iter()
+        .zip(&cl.images)
+        .filter_map(|(&i, img)| {
+            let c = co
+                .images
+                .iter()
+                .find(|e| &e.image == img)?
+                .corners
+                .clone()?;
+            let c = if cl.reversed.contains(img) {
+                c.into_iter().rev().collect()
+            } else {
+                c
+            };
+            Some((i, c))
+        })
+        .collect()
+}
+
+/// The classical stages for the corners and the joint fit's hold-out (where reference.json
+/// names the board), timed, and both methods' corner hold-outs.
+fn classical_holdouts(
+    armcal: &Path,
+    s: &Set,
+    r: &Value,
+    cal: Option<&CalibrationArtifact>,
+    pos: Option<&PosesArtifact>,
+) -> anyhow::Result<Holdouts> {
+    let mut out = Holdouts::default();
+    let (Some(b), Some(sq)) = (
+        r["board"]["inner_corners"].as_str(),
+        r["board"]["square_mm"].as_f64(),
+    ) else {
+        return Ok(out);
     };
-    let mut rows = vec![Row {
+    eprintln!("[corpus] {}: armcal classical", s.name);
+    let tc = run_timed(
+        std::process::Command::new(armcal)
+            .arg("--quiet")
+            .arg("classical")
+            .arg(&s.images)
+            .arg(&s.poses)
+            .args(&s.opts)
+            .args(["--board", b, "--square", &sq.to_string()])
+            .arg("--work")
+            .arg(&s.wd),
+        &s.work.join("classical.log"),
+    )?;
+    out.classical_s = Some(tc.seconds);
+    let corners: Option<CornersArtifact> = read_json(&s.wd.join("chessboard/corners.json")).ok();
+    let classical: Option<ClassicalArtifact> =
+        read_json(&s.wd.join("classical/classical.json")).ok();
+    let (Some(co), Some(cl)) = (corners, classical) else {
+        return Ok(out);
+    };
+    let used = used_corners(&co, &cl);
+    let camera = |intrinsics, distortion| Camera {
+        width: cl.image_width,
+        height: cl.image_height,
+        intrinsics,
+        distortion,
+    };
+    // The views the joint fit's hold-out left out (compare.holdout_every); armcal's own
+    // hold-out fit (calibrate.holdout_every) counts only where it left out the same ones.
+    let every = cl.holdout.as_ref().map(|h| h.every).unwrap_or(0);
+    if let (Some(p), true) = (pos, every >= 2) {
+        let own = cal
+            .and_then(|c| c.holdout.as_ref())
+            .filter(|h| h.every == every);
+        // Through the hand-eye transform armcal recommends for the reported poses: the one
+        // its own self-check (natural features, not these corners) found to predict better.
+        let recommended = own.and_then(|h| {
+            let f = h.fitted.as_ref()?;
+            let cam_from_hand = match (&h.reported_poses, h.reported_poses_predict_better()) {
+                (Some(r), Some(true)) => r.cam_from_hand,
+                _ => f.cam_from_hand,
+            };
+            Some((f, cam_from_hand))
+        });
+        out.armcal = recommended.and_then(|(f, cam_from_hand)| {
+            corner_holdout(
+                &camera(f.intrinsics, f.distortion),
+                &cam_from_hand,
+                p,
+                &used,
+                every,
+            )
+        });
+        out.joint_triangulated = cl
+            .holdout
+            .as_ref()
+            .and_then(|h| h.model.as_ref())
+            .and_then(|m| {
+                corner_holdout(
+                    &camera(m.intrinsics, m.distortion),
+                    &m.cam_from_hand,
+                    p,
+                    &used,
+                    every,
+                )
+            });
+    }
+    out.joint = cl.holdout.as_ref().map(|h| {
+        (
+            h.prediction.median_px,
+            h.prediction.rms_px,
+            h.prediction.count,
+        )
+    });
+    Ok(out)
+}
+
+/// A hold-out's table cell: "median / RMS (count)", or "-".
+fn hold(h: HoldoutFigures) -> String {
+    h.map(|(m, r, n)| format!("{m:.2} / {r:.2} ({n})"))
+        .unwrap_or_else(|| "-".into())
+}
+
+/// armcal's row of the table.
+fn armcal_row(name: &str, t: &Timed, n_images: usize, g: &ArmcalFigures, h: &Holdouts) -> Row {
+    Row {
         name: format!("{name} armcal"),
         cells: vec![
             t.code.to_string(),
@@ -447,52 +536,81 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
             format!("{:.0}", t.peak_mb),
             format!(
                 "{} / {} / {}",
-                f(registered.map(|v| v as f64), 0),
-                f(used.map(|v| v as f64), 0),
+                f(g.registered.map(|v| v as f64), 0),
+                f(g.used.map(|v| v as f64), 0),
                 n_images
             ),
-            f(cal.as_ref().map(|c| c.intrinsics.alpha_u), 1),
-            f(focal_pct, 3),
-            f(pp, 2),
-            f(rot_err, 3),
-            f(t_err, 2),
-            he_ref.map(|h| h.2.to_string()).unwrap_or_default(),
-            hold(armcal_hold),
-            hold(joint_triangulated),
-            hold(joint_hold),
-            f(classical_s, 1),
+            f(g.alpha_u, 1),
+            f(g.focal_pct, 3),
+            f(g.pp, 2),
+            f(g.rot_err, 3),
+            f(g.t_err, 2),
+            g.against.map(|a| a.to_string()).unwrap_or_default(),
+            hold(h.armcal),
+            hold(h.joint_triangulated),
+            hold(h.joint),
+            f(h.classical_s, 1),
         ],
-    }];
+    }
+}
+
+/// COLMAP's row of the table, from colmap_peer.py's figures `v`.
+fn colmap_row(name: &str, tc: &Timed, v: &Value, n_images: usize, cb: &Chessboard) -> Row {
+    let fpx = v["focal_px"].as_f64();
+    Row {
+        name: format!("{name} COLMAP"),
+        cells: vec![
+            tc.code.to_string(),
+            format!("{:.1}", tc.seconds),
+            format!("{:.0}", tc.peak_mb),
+            format!("{} / - / {}", f(v["registered"].as_f64(), 0), n_images),
+            f(fpx, 1),
+            f(fpx.zip(cb.alpha_u).map(|(x, au)| 100.0 * (x - au) / au), 3),
+            f(
+                v["cx"]
+                    .as_f64()
+                    .zip(v["cy"].as_f64())
+                    .zip(cb.u0.zip(cb.v0))
+                    .map(|((x, y), (u, w))| (x - u).hypot(y - w)),
+                2,
+            ),
+            "-".into(),
+            "-".into(),
+            String::new(),
+            "-".into(),
+            "-".into(),
+            "-".into(),
+            "-".into(),
+        ],
+    }
+}
+
+/// One data set's rows of the table: armcal's, and COLMAP's where pycolmap is installed.
+fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>> {
+    let r: Value = read_json(&dir.join("reference.json"))?;
+    let s = prepare_set(dir, &r, a)?;
+    let t = run_armcal(armcal, &s, &a.run_args)?;
+    let n_images = armcal::imageio::list_images(&s.images)
+        .map(|v| v.len())
+        .unwrap_or(0);
+    let proj: Option<ProjectiveArtifact> =
+        read_json(&s.wd.join("projective/projective.json")).ok();
+    let cal: Option<CalibrationArtifact> =
+        read_json(&s.wd.join("calibrate/calibration.json")).ok();
+    let pos: Option<PosesArtifact> = read_json(&s.wd.join("poses/poses.json")).ok();
+    let cb = Chessboard::of(&r);
+    let figures = armcal_figures(&r, &cb, proj.as_ref(), cal.as_ref());
+    // Classical stages for the corners and the joint fit's hold-out.
+    let holdouts = if a.no_classical {
+        Holdouts::default()
+    } else {
+        classical_holdouts(armcal, &s, &r, cal.as_ref(), pos.as_ref())?
+    };
+    let mut rows = vec![armcal_row(&s.name, &t, n_images, &figures, &holdouts)];
     if !a.no_colmap {
-        eprintln!("[corpus] {name}: COLMAP (where pycolmap is installed)");
-        if let Some((tc, v)) = colmap(&images, &work) {
-            let fpx = v["focal_px"].as_f64();
-            rows.push(Row {
-                name: format!("{name} COLMAP"),
-                cells: vec![
-                    tc.code.to_string(),
-                    format!("{:.1}", tc.seconds),
-                    format!("{:.0}", tc.peak_mb),
-                    format!("{} / - / {}", f(v["registered"].as_f64(), 0), n_images),
-                    f(fpx, 1),
-                    f(fpx.zip(ref_au).map(|(x, au)| 100.0 * (x - au) / au), 3),
-                    f(
-                        v["cx"]
-                            .as_f64()
-                            .zip(v["cy"].as_f64())
-                            .zip(ref_u0.zip(ref_v0))
-                            .map(|((x, y), (u, w))| (x - u).hypot(y - w)),
-                        2,
-                    ),
-                    "-".into(),
-                    "-".into(),
-                    String::new(),
-                    "-".into(),
-                    "-".into(),
-                    "-".into(),
-                    "-".into(),
-                ],
-            });
+        eprintln!("[corpus] {}: COLMAP (where pycolmap is installed)", s.name);
+        if let Some((tc, v)) = colmap(&s.images, &s.work) {
+            rows.push(colmap_row(&s.name, &tc, &v, n_images, &cb));
         }
     }
     Ok(rows)

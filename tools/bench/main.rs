@@ -263,113 +263,56 @@ fn ratio_mutual(
         .collect()
 }
 
-fn matchers(d: &Data) -> anyhow::Result<()> {
-    let c = config(d)?;
-    let dir = tempfile::tempdir()?;
-    let ws = Workspace::new(dir.path());
-    run_until(&ws, &c, "match", &[])?;
-    let feats: FeaturesArtifact = ws.read(&armcal::pipeline::features::FEATURES)?;
-    let pairs: PairsArtifact = ws.read(&armcal::pipeline::matching::PAIRS)?;
-    let chosen: Vec<(usize, usize)> = pairs
-        .pairs
-        .iter()
-        .filter(|p| p.verified)
-        .take(40)
-        .map(|p| (p.a, p.b))
-        .collect();
-    let descs: Vec<Descriptors> = (0..feats.images.len())
-        .map(|i| feats.load(&ws, i).map(|f| Descriptors::from_features(&f)))
-        .collect::<Result<_, _>>()?;
-    let mats: Vec<Mat> = descs.iter().map(to_mat).collect::<anyhow::Result<_>>()?;
-    let t = RatioTest {
-        ratio: c.matching.ratio as f32,
-        mutual: c.matching.mutual,
-    };
-    let _ = opencv::core::set_num_threads(1);
-    rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
-        .build_global()
-        .ok();
-    let reference: Vec<HashSet<(u32, u32)>> = chosen
-        .iter()
-        .map(|&(a, b)| {
-            match_brute_force(&descs[a], &descs[b], t)
-                .into_iter()
-                .collect()
-        })
-        .collect();
-    let mut rows = Vec::new();
-    let mut bench = |name: &str,
-                     f: &mut dyn FnMut(usize, usize) -> anyhow::Result<Vec<(u32, u32)>>|
-     -> anyhow::Result<()> {
+/// The descriptor matchers' common ground: the pairs each is timed on and the exact matches
+/// it is judged against, and the table rows so far.
+struct MatcherBench<'a> {
+    chosen: &'a [(usize, usize)],
+    reference: &'a [HashSet<(u32, u32)>],
+    repeat: usize,
+    rows: Vec<String>,
+}
+
+impl MatcherBench<'_> {
+    /// Times `f` on every chosen pair (the best of `repeat`) and adds its row: ms per pair,
+    /// recall and precision against the exact matches.
+    fn bench(
+        &mut self,
+        name: &str,
+        f: &mut dyn FnMut(usize, usize) -> anyhow::Result<Vec<(u32, u32)>>,
+    ) -> anyhow::Result<()> {
         let mut best = f64::INFINITY;
         let mut found: Vec<HashSet<(u32, u32)>> = Vec::new();
-        for _ in 0..d.repeat {
+        for _ in 0..self.repeat {
             let start = Instant::now();
-            found = chosen
+            found = self
+                .chosen
                 .iter()
                 .map(|&(a, b)| f(a, b).map(|m| m.into_iter().collect()))
                 .collect::<anyhow::Result<_>>()?;
             best = best.min(start.elapsed().as_secs_f64());
         }
         let (mut tp, mut nf, mut nr) = (0, 0, 0);
-        for (f, r) in found.iter().zip(&reference) {
+        for (f, r) in found.iter().zip(self.reference) {
             tp += f.intersection(r).count();
             nf += f.len();
             nr += r.len();
         }
-        rows.push(format!(
+        self.rows.push(format!(
             "| {name} | {:.2} | {:.3} | {:.3} |",
-            1000.0 * best / chosen.len() as f64,
+            1000.0 * best / self.chosen.len() as f64,
             tp as f64 / nr.max(1) as f64,
             tp as f64 / nf.max(1) as f64
         ));
         Ok(())
-    };
-    let kernel = format!(
-        "armcal exact integer kernel ({})",
-        armcal::matching::descriptors::kernel_name()
-    );
-    bench(&kernel, &mut |a, b| {
-        Ok(match_brute_force(&descs[a], &descs[b], t))
-    })?;
-    bench("kiddo k-d tree (exact, 128-D)", &mut |a, b| {
-        let (ka, kb) = (KdTreeMatcher::new(&descs[a]), KdTreeMatcher::new(&descs[b]));
-        Ok(kb.match_to(&descs[a], &descs[b], &ka, t))
-    })?;
-    let mut bf = opencv::features2d::BFMatcher::create(opencv::core::NORM_L2, false)?;
-    bench("OpenCV BFMatcher (L2, knn 2, both ways)", &mut |a, b| {
-        let ab = knn(&mut bf, &mats[a], &mats[b])?;
-        let ba = knn(&mut bf, &mats[b], &mats[a])?;
-        Ok(ratio_mutual(&ab, &ba, t))
-    })?;
-    let index: Ptr<opencv::flann::IndexParams> =
-        Ptr::new(opencv::flann::KDTreeIndexParams::new(4)?).into();
-    let search = Ptr::new(opencv::flann::SearchParams::new_1(32, 0.0, true)?);
-    let mut flann = opencv::features2d::FlannBasedMatcher::new(&index, &search)?;
-    bench(
-        "OpenCV FLANN (4 k-d trees, 32 checks, both ways)",
-        &mut |a, b| {
-            let ab = knn(&mut flann, &mats[a], &mats[b])?;
-            let ba = knn(&mut flann, &mats[b], &mats[a])?;
-            Ok(ratio_mutual(&ab, &ba, t))
-        },
-    )?;
-    let n: usize = chosen
-        .iter()
-        .map(|&(a, b)| descs[a].rows + descs[b].rows)
-        .sum::<usize>()
-        / (2 * chosen.len().max(1));
-    println!("descriptor matchers on {} pairs of {} (about {n} features an image), one thread, best of {}", chosen.len(), c.inputs.images.display(), d.repeat);
-    println!("| matcher | ms per pair | recall vs exact | precision vs exact |");
-    println!("| --- | ---: | ---: | ---: |");
-    for r in rows {
-        println!("{r}");
     }
-    // Where kiddo serves: 2-D radius queries over an image's keypoints (guided matching).
+}
+
+/// Where kiddo serves: 2-D radius queries over an image's keypoints (guided matching), a
+/// k-d tree against a linear scan; prints their table.
+fn radius_queries(ws: &Workspace, feats: &FeaturesArtifact, repeat: usize) -> anyhow::Result<()> {
     let kps: Vec<Vec<[f64; 2]>> = (0..feats.images.len())
         .map(|i| {
-            feats.load(&ws, i).map(|f| {
+            feats.load(ws, i).map(|f| {
                 f.keypoints
                     .iter()
                     .map(|k| [k.x as f64, k.y as f64])
@@ -386,7 +329,7 @@ fn matchers(d: &Data) -> anyhow::Result<()> {
     let r2 = 16.0f64 * 16.0;
     let (mut t_tree, mut t_scan, mut hits_tree, mut hits_scan) =
         (f64::INFINITY, f64::INFINITY, 0usize, 0usize);
-    for _ in 0..d.repeat {
+    for _ in 0..repeat {
         let start = Instant::now();
         hits_tree = 0;
         for p in kps.iter().take(10) {
@@ -422,6 +365,90 @@ fn matchers(d: &Data) -> anyhow::Result<()> {
         1e6 * t_scan / n as f64
     );
     Ok(())
+}
+
+fn matchers(d: &Data) -> anyhow::Result<()> {
+    let c = config(d)?;
+    let dir = tempfile::tempdir()?;
+    let ws = Workspace::new(dir.path());
+    run_until(&ws, &c, "match", &[])?;
+    let feats: FeaturesArtifact = ws.read(&armcal::pipeline::features::FEATURES)?;
+    let pairs: PairsArtifact = ws.read(&armcal::pipeline::matching::PAIRS)?;
+    let chosen: Vec<(usize, usize)> = pairs
+        .pairs
+        .iter()
+        .filter(|p| p.verified)
+        .take(40)
+        .map(|p| (p.a, p.b))
+        .collect();
+    let descs: Vec<Descriptors> = (0..feats.images.len())
+        .map(|i| feats.load(&ws, i).map(|f| Descriptors::from_features(&f)))
+        .collect::<Result<_, _>>()?;
+    let mats: Vec<Mat> = descs.iter().map(to_mat).collect::<anyhow::Result<_>>()?;
+    let t = RatioTest {
+        ratio: c.matching.ratio as f32,
+        mutual: c.matching.mutual,
+    };
+    let _ = opencv::core::set_num_threads(1);
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build_global()
+        .ok();
+    let reference: Vec<HashSet<(u32, u32)>> = chosen
+        .iter()
+        .map(|&(a, b)| {
+            match_brute_force(&descs[a], &descs[b], t)
+                .into_iter()
+                .collect()
+        })
+        .collect();
+    let mut m = MatcherBench {
+        chosen: &chosen,
+        reference: &reference,
+        repeat: d.repeat,
+        rows: Vec::new(),
+    };
+    let kernel = format!(
+        "armcal exact integer kernel ({})",
+        armcal::matching::descriptors::kernel_name()
+    );
+    m.bench(&kernel, &mut |a, b| {
+        Ok(match_brute_force(&descs[a], &descs[b], t))
+    })?;
+    m.bench("kiddo k-d tree (exact, 128-D)", &mut |a, b| {
+        let (ka, kb) = (KdTreeMatcher::new(&descs[a]), KdTreeMatcher::new(&descs[b]));
+        Ok(kb.match_to(&descs[a], &descs[b], &ka, t))
+    })?;
+    let mut bf = opencv::features2d::BFMatcher::create(opencv::core::NORM_L2, false)?;
+    m.bench("OpenCV BFMatcher (L2, knn 2, both ways)", &mut |a, b| {
+        let ab = knn(&mut bf, &mats[a], &mats[b])?;
+        let ba = knn(&mut bf, &mats[b], &mats[a])?;
+        Ok(ratio_mutual(&ab, &ba, t))
+    })?;
+    let index: Ptr<opencv::flann::IndexParams> =
+        Ptr::new(opencv::flann::KDTreeIndexParams::new(4)?).into();
+    let search = Ptr::new(opencv::flann::SearchParams::new_1(32, 0.0, true)?);
+    let mut flann = opencv::features2d::FlannBasedMatcher::new(&index, &search)?;
+    m.bench(
+        "OpenCV FLANN (4 k-d trees, 32 checks, both ways)",
+        &mut |a, b| {
+            let ab = knn(&mut flann, &mats[a], &mats[b])?;
+            let ba = knn(&mut flann, &mats[b], &mats[a])?;
+            Ok(ratio_mutual(&ab, &ba, t))
+        },
+    )?;
+    let n: usize = chosen
+        .iter()
+        .map(|&(a, b)| descs[a].rows + descs[b].rows)
+        .sum::<usize>()
+        / (2 * chosen.len().max(1));
+    println!("descriptor matchers on {} pairs of {} (about {n} features an image), one thread, best of {}", chosen.len(), c.inputs.images.display(), d.repeat);
+    println!("| matcher | ms per pair | recall vs exact | precision vs exact |");
+    println!("| --- | ---: | ---: | ---: |");
+    for r in m.rows {
+        println!("{r}");
+    }
+    radius_queries(&ws, &feats, d.repeat)
 }
 
 /// A synthetic projective problem: cameras on an arc looking at a cloud, each point seen by
@@ -530,109 +557,91 @@ fn ceres_run(
     Ok((field("per_iteration_s"), field("final_rms")))
 }
 
-fn bundle(b: &BundleArgs) -> anyhow::Result<()> {
-    use armcal::projective::bundle::{RcsSolver, SolverRule};
+/// Writes a problem in the Ceres peer's text format: the counts, each camera's 12 entries,
+/// each point's 4, each observation's camera, point and pixel.
+fn write_problem(
+    file: &std::fs::File,
+    p: &armcal::projective::bundle::Problem,
+) -> anyhow::Result<()> {
     use std::io::Write;
-    let threads = rayon::current_num_threads();
-    println!("projective bundle adjustment, {} LM iterations timed, {threads} threads, best of {} (Ceres: SphereManifold, autodiff, DENSE_SCHUR and SPARSE_SCHUR)", b.iterations, b.repeat.max(1));
-    println!("| views | points | observations | armcal s/iter (solver) | Ceres dense-Schur s/iter | Ceres sparse-Schur s/iter | armcal / dense-Schur | armcal / sparse-Schur | final RMS armcal / Ceres dense / sparse (px) |");
-    println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
-    let mut profiles = Vec::new();
-    for &v in &b.views {
-        let problem = synthetic(v);
-        let file = tempfile::NamedTempFile::new()?;
-        {
-            let p = &problem;
-            let mut w = std::io::BufWriter::new(file.as_file());
-            writeln!(w, "{} {} {}", p.cams.len(), p.points.len(), p.obs.len())?;
-            for c in &p.cams {
-                let row: Vec<String> = (0..12)
-                    .map(|k| format!("{:.17e}", c[(k / 4, k % 4)]))
-                    .collect();
-                writeln!(w, "{}", row.join(" "))?;
-            }
-            for s in &p.points {
-                writeln!(w, "{:.17e} {:.17e} {:.17e} {:.17e}", s[0], s[1], s[2], s[3])?;
-            }
-            for o in &p.obs {
-                writeln!(w, "{} {} {:.17e} {:.17e}", o.cam, o.point, o.x[0], o.x[1])?;
-            }
-        }
-        let (npts, nobs) = (problem.points.len(), problem.obs.len());
-        let rules: &[SolverRule] = if b.both {
-            &[SolverRule::Auto, SolverRule::Dense, SolverRule::Sparse]
-        } else {
-            &[SolverRule::Auto]
-        };
-        let mut ours: Vec<(SolverRule, armcal::projective::bundle::BundleReport)> = Vec::new();
-        let per = |r: &armcal::projective::bundle::BundleReport| {
-            r.seconds / r.iterations.len().max(1) as f64
-        };
-        for &rule in rules {
-            for _ in 0..b.repeat.max(1) {
-                let mut p = armcal::projective::bundle::Problem {
-                    cams: problem.cams.clone(),
-                    points: problem.points.clone(),
-                    obs: problem.obs.clone(),
-                    fixed: problem.fixed.clone(),
-                    distortion: problem.distortion,
-                    estimate_distortion: problem.estimate_distortion,
-                };
-                let opts = armcal::projective::bundle::BundleOptions {
-                    max_iterations: b.iterations,
-                    function_tolerance: 0.0,
-                    step_tolerance: 0.0,
-                    rcs_solver: rule,
-                    ..Default::default()
-                };
-                let rep = armcal::projective::bundle::adjust(&mut p, &opts);
-                match ours.last_mut() {
-                    Some(last) if last.0 == rule => {
-                        if per(&rep) < per(&last.1) {
-                            last.1 = rep;
-                        }
-                    }
-                    _ => ours.push((rule, rep)),
-                }
-            }
-        }
-        let (dense, dense_rms) = if b.ceres.is_file() {
-            ceres_run(b, file.path(), threads, "dense_schur")?
-        } else {
-            (f64::NAN, f64::NAN)
-        };
-        let (sparse, sparse_rms) = if b.ceres.is_file() {
-            ceres_run(b, file.path(), threads, "sparse_schur")?
-        } else {
-            (f64::NAN, f64::NAN)
-        };
-        let per = |r: &armcal::projective::bundle::BundleReport| {
-            r.seconds / r.iterations.len().max(1) as f64
-        };
-        let auto = &ours[0].1;
-        let t = per(auto);
-        let name = |s: RcsSolver| match s {
-            RcsSolver::Dense => "dense",
-            RcsSolver::Sparse => "sparse",
-        };
-        println!(
-            "| {v} | {npts} | {nobs} | {t:.4} ({}) | {dense:.4} | {sparse:.4} | {:.2} | {:.2} | {:.4} / {:.4} / {:.4} |",
-            name(auto.solver.solver),
-            t / dense,
-            t / sparse,
-            auto.final_rms_px,
-            dense_rms,
-            sparse_rms
-        );
-        profiles.push((v, ours));
+    let mut w = std::io::BufWriter::new(file);
+    writeln!(w, "{} {} {}", p.cams.len(), p.points.len(), p.obs.len())?;
+    for c in &p.cams {
+        let row: Vec<String> = (0..12)
+            .map(|k| format!("{:.17e}", c[(k / 4, k % 4)]))
+            .collect();
+        writeln!(w, "{}", row.join(" "))?;
     }
+    for s in &p.points {
+        writeln!(w, "{:.17e} {:.17e} {:.17e} {:.17e}", s[0], s[1], s[2], s[3])?;
+    }
+    for o in &p.obs {
+        writeln!(w, "{} {} {:.17e} {:.17e}", o.cam, o.point, o.x[0], o.x[1])?;
+    }
+    Ok(())
+}
+
+/// A bundle report's seconds per iteration.
+fn per_iteration(r: &armcal::projective::bundle::BundleReport) -> f64 {
+    r.seconds / r.iterations.len().max(1) as f64
+}
+
+/// armcal's fastest bundle report under each solver rule timed, in the order timed.
+type RuleReports = Vec<(
+    armcal::projective::bundle::SolverRule,
+    armcal::projective::bundle::BundleReport,
+)>;
+
+/// armcal's bundle adjustment of `problem` under each solver rule (Auto, and with --both the
+/// dense and sparse ones forced), the fastest of --repeat runs of each.
+fn time_armcal(b: &BundleArgs, problem: &armcal::projective::bundle::Problem) -> RuleReports {
+    use armcal::projective::bundle::SolverRule;
+    let rules: &[SolverRule] = if b.both {
+        &[SolverRule::Auto, SolverRule::Dense, SolverRule::Sparse]
+    } else {
+        &[SolverRule::Auto]
+    };
+    let mut ours: RuleReports = Vec::new();
+    for &rule in rules {
+        for _ in 0..b.repeat.max(1) {
+            let mut p = armcal::projective::bundle::Problem {
+                cams: problem.cams.clone(),
+                points: problem.points.clone(),
+                obs: problem.obs.clone(),
+                fixed: problem.fixed.clone(),
+                distortion: problem.distortion,
+                estimate_distortion: problem.estimate_distortion,
+            };
+            let opts = armcal::projective::bundle::BundleOptions {
+                max_iterations: b.iterations,
+                function_tolerance: 0.0,
+                step_tolerance: 0.0,
+                rcs_solver: rule,
+                ..Default::default()
+            };
+            let rep = armcal::projective::bundle::adjust(&mut p, &opts);
+            match ours.last_mut() {
+                Some(last) if last.0 == rule => {
+                    if per_iteration(&rep) < per_iteration(&last.1) {
+                        last.1 = rep;
+                    }
+                }
+                _ => ours.push((rule, rep)),
+            }
+        }
+    }
+    ours
+}
+
+/// Prints armcal's time by phase, per problem size and solver rule.
+fn print_profiles(profiles: &[(usize, RuleReports)]) {
     println!();
     println!("armcal by phase, s per iteration (linearise: Jacobians and point terms; schur: point inverses and the reduced system; factor: Cholesky and solve; back: back-substitution; cost):");
     println!(
         "| views | rule | solver | n | fill | s/iter | linearise | schur | factor | back | cost |"
     );
     println!("| ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
-    for (v, ours) in &profiles {
+    for (v, ours) in profiles {
         for (rule, r) in ours {
             let k = r.iterations.len().max(1) as f64;
             let p = &r.profile;
@@ -650,6 +659,49 @@ fn bundle(b: &BundleArgs) -> anyhow::Result<()> {
             );
         }
     }
+}
+
+fn bundle(b: &BundleArgs) -> anyhow::Result<()> {
+    use armcal::projective::bundle::RcsSolver;
+    let threads = rayon::current_num_threads();
+    println!("projective bundle adjustment, {} LM iterations timed, {threads} threads, best of {} (Ceres: SphereManifold, autodiff, DENSE_SCHUR and SPARSE_SCHUR)", b.iterations, b.repeat.max(1));
+    println!("| views | points | observations | armcal s/iter (solver) | Ceres dense-Schur s/iter | Ceres sparse-Schur s/iter | armcal / dense-Schur | armcal / sparse-Schur | final RMS armcal / Ceres dense / sparse (px) |");
+    println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    let mut profiles = Vec::new();
+    for &v in &b.views {
+        let problem = synthetic(v);
+        let file = tempfile::NamedTempFile::new()?;
+        write_problem(file.as_file(), &problem)?;
+        let (npts, nobs) = (problem.points.len(), problem.obs.len());
+        let ours = time_armcal(b, &problem);
+        let (dense, dense_rms) = if b.ceres.is_file() {
+            ceres_run(b, file.path(), threads, "dense_schur")?
+        } else {
+            (f64::NAN, f64::NAN)
+        };
+        let (sparse, sparse_rms) = if b.ceres.is_file() {
+            ceres_run(b, file.path(), threads, "sparse_schur")?
+        } else {
+            (f64::NAN, f64::NAN)
+        };
+        let auto = &ours[0].1;
+        let t = per_iteration(auto);
+        let name = |s: RcsSolver| match s {
+            RcsSolver::Dense => "dense",
+            RcsSolver::Sparse => "sparse",
+        };
+        println!(
+            "| {v} | {npts} | {nobs} | {t:.4} ({}) | {dense:.4} | {sparse:.4} | {:.2} | {:.2} | {:.4} / {:.4} / {:.4} |",
+            name(auto.solver.solver),
+            t / dense,
+            t / sparse,
+            auto.final_rms_px,
+            dense_rms,
+            sparse_rms
+        );
+        profiles.push((v, ours));
+    }
+    print_profiles(&profiles);
     if !b.ceres.is_file() {
         println!(
             "(no Ceres peer at {}: build it with tools/bench/ceres/build.sh)",
