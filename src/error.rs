@@ -33,6 +33,8 @@ pub enum Error {
     Projective(#[from] crate::projective::mapper::ProjectiveError),
     #[error(transparent)]
     Upgrade(#[from] crate::upgrade::UpgradeError),
+    #[error("neither metric start gives a calibration. Eq. 6: {eq6}. The image pairs' epipolar geometry with the robot motions: {epipolar}")]
+    NoMetricStart { eq6: String, epipolar: String },
     #[error(transparent)]
     Classical(#[from] crate::classical::ClassicalError),
     #[error(transparent)]
@@ -48,6 +50,7 @@ impl Error {
             | Error::Init(_)
             | Error::Projective(_)
             | Error::Upgrade(_)
+            | Error::NoMetricStart { .. }
             | Error::Calibrate(_)
             | Error::PoseScale(_)
             | Error::Classical(

@@ -37,6 +37,7 @@ pub mod calibrate;
 pub mod classical;
 pub mod compare;
 pub mod draw;
+pub mod epipolar;
 pub mod error;
 pub mod estimators;
 pub mod features;

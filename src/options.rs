@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::calibrate::CalibrateOptions;
 use crate::classical::{ClassicalOptions, CompareOptions};
+use crate::epipolar::EpipolarOptions;
 use crate::features::FeatureOptions;
 use crate::matching::MatchOptions;
 use crate::motion::MotionOptions;
@@ -42,6 +43,9 @@ pub struct Config {
     pub init: InitOptions,
     pub projective: ProjectiveOptions,
     pub upgrade: UpgradeOptions,
+    /// The second metric start, from the image pairs' epipolar geometry and the robot's
+    /// motions, where eq. 6 refuses.
+    pub epipolar: EpipolarOptions,
     pub calibrate: CalibrateOptions,
     pub classical: ClassicalOptions,
     pub compare: CompareOptions,
@@ -132,6 +136,7 @@ impl Config {
         self.matching.validate().map_err(OptionsError::Invalid)?;
         self.tracks.validate().map_err(OptionsError::Invalid)?;
         self.upgrade.validate().map_err(OptionsError::Invalid)?;
+        self.epipolar.validate().map_err(OptionsError::Invalid)?;
         self.classical.validate().map_err(OptionsError::Invalid)?;
         self.init.validate().map_err(OptionsError::Invalid)?;
         self.projective.validate().map_err(OptionsError::Invalid)?;
@@ -179,6 +184,10 @@ mod tests {
             (
                 Box::new(|c| c.upgrade.focal_guess_px = -5.0),
                 "upgrade.focal_guess_px must be a number >= 0 (0: the larger image side)",
+            ),
+            (
+                Box::new(|c| c.epipolar.focal_guesses.clear()),
+                "epipolar.focal_guesses must be positive and not empty",
             ),
             (
                 Box::new(|c| c.upgrade.max_iterations = 0),

@@ -58,12 +58,7 @@ pub(super) fn apply(model: &MetricModel, g: &[f64; GLOBALS]) -> (Camera, Rigid) 
         * model.cam_from_hand.rotation.to_rotation_matrix();
     let t = model.cam_from_hand.translation.vector + Vector3::new(g[13], g[14], g[15]);
     (
-        Camera {
-            width: 0,
-            height: 0,
-            intrinsics: i,
-            distortion: d,
-        },
+        Camera::lens(i, d),
         rigid(r, t),
     )
 }

@@ -310,12 +310,7 @@ pub(super) fn prediction_errors(
     predicted: &[MetricObs],
     hand_from_base: &[Rigid],
 ) -> crate::classical::ErrorSummary {
-    let cam = Camera {
-        width: 0,
-        height: 0,
-        intrinsics: model.intrinsics,
-        distortion: model.distortion,
-    };
+    let cam = Camera::lens(model.intrinsics, model.distortion);
     let errors: Vec<f64> = predicted
         .iter()
         .map(|ob| {

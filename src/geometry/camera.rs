@@ -136,6 +136,16 @@ pub struct Camera {
 }
 
 impl Camera {
+    /// A camera for projecting and unprojecting alone, where the image size plays no part.
+    pub fn lens(intrinsics: Intrinsics, distortion: Distortion) -> Camera {
+        Camera {
+            width: 0,
+            height: 0,
+            intrinsics,
+            distortion,
+        }
+    }
+
     /// Projects a point in camera coordinates (OpenCV axes, z forward) to pixels; `None`
     /// behind the camera.
     pub fn project(&self, p_cam: &Point3<f64>) -> Option<Point2<f64>> {

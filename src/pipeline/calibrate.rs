@@ -207,9 +207,10 @@ pub fn metric_problem(
     Ok(SequenceProblem {
         model: MetricModel {
             intrinsics: up.intrinsics,
-            distortion: proj
-                .distortion
-                .to_opencv(&up.intrinsics, feats.width, feats.height),
+            distortion: up.distortion.unwrap_or_else(|| {
+                proj.distortion
+                    .to_opencv(&up.intrinsics, feats.width, feats.height)
+            }),
             cam_from_hand: up.cam_from_hand,
             points,
             pose_corrections: Vec::new(),

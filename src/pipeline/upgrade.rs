@@ -3,11 +3,17 @@
 //! hand-eye transform from the RQ decomposition of M = N_1 Y_1, every start of the search with
 //! its cost, the residuals) and `points_base.npy` (track, x, y, z: the metric scene in the
 //! robot-base frame, mm).
+//!
+//! Where eq. 6 is refused (a scene that one plane dominates leaves the projective frame
+//! ill-conditioned), the second metric start takes over: the camera, distortion and hand-eye
+//! from the image pairs' epipolar geometry and the robot's motions ([`crate::epipolar`]), the
+//! tracks triangulated through the robot poses. `route` names the start the metric fit takes.
 
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::rigid::serde_rigid;
-use crate::geometry::{Intrinsics, Rigid};
+use crate::epipolar::{EpipolarError, EpipolarOptions, EpipolarStart};
+use crate::geometry::{Distortion, Intrinsics, Rigid};
 use crate::motion::{MotionReport, Verdict};
 use crate::options::Config;
 use crate::runner::{JsonArtifact, NpyArtifact, Stage, StageContext, Workspace};
@@ -28,12 +34,46 @@ pub use crate::upgrade::UpgradeError;
 pub const UPGRADE_FILE: &str = "upgrade.json";
 pub const POINTS_BASE_FILE: &str = "points_base.npy";
 
+/// Which start the metric fit takes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Route {
+    /// The paper's: the projective reconstruction upgraded by eq. 6.
+    #[default]
+    Eq6,
+    /// The image pairs' epipolar geometry and the robot's motions, with no projective frame.
+    Epipolar,
+}
+
+impl Route {
+    pub fn describe(&self) -> &'static str {
+        match self {
+            Route::Eq6 => "eq. 6 (the projective reconstruction upgraded)",
+            Route::Epipolar => "the pairs' epipolar geometry and the robot motions (eq. 6 refused)",
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct UpgradeArtifact {
+    /// Which start this is.
+    #[serde(default)]
+    pub route: Route,
+    /// Why eq. 6 was refused, where the epipolar route was taken.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eq6_refusal: Option<String>,
+    /// The epipolar start's findings, on that route.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epipolar: Option<EpipolarStart>,
+    /// The lens distortion of the start, OpenCV's model, on the epipolar route (on eq. 6's,
+    /// the projective stage's correction is converted).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub distortion: Option<Distortion>,
     /// Position 1 of the paper: the view whose hand frame the metric points are first in.
     pub reference: String,
     pub views: usize,
-    /// Y_1, row-major: hand_1 coordinates (mm) to projective coordinates.
+    /// Y_1, row-major: hand_1 coordinates (mm) to projective coordinates (zero on the
+    /// epipolar route: there is no projective frame).
     pub y: [[f64; 4]; 4],
     /// The paper's Table 1 row: alpha_u, alpha_v, skew r, u0, v0 (px).
     pub intrinsics: Intrinsics,
@@ -43,7 +83,8 @@ pub struct UpgradeArtifact {
     /// X^-1, as OpenCV's calibrateHandEye and ROS report it.
     #[serde(with = "serde_rigid")]
     pub hand_from_cam: Rigid,
-    /// RMS of the normalised residuals of eq. 6 at the solution.
+    /// RMS of the normalised residuals of eq. 6 at the solution (on the epipolar route, the
+    /// median Sampson error of the pairs, px).
     pub equation_rms: f64,
     /// Reprojection RMS of the metric points through C X B_1i (with the projective stage's
     /// distortion correction), px.
@@ -131,6 +172,8 @@ pub struct UpgradeStageOptions {
     pub motion: crate::motion::MotionOptions,
     #[serde(rename = "poses.direction")]
     pub pose_direction: crate::poses::Direction,
+    /// The second start, where eq. 6 refuses.
+    pub epipolar: EpipolarOptions,
 }
 
 impl Stage for UpgradeStage {
@@ -154,6 +197,7 @@ impl Stage for UpgradeStage {
             upgrade: config.upgrade.clone(),
             motion: config.motion.clone(),
             pose_direction: config.poses.direction,
+            epipolar: config.epipolar.clone(),
         }
     }
     fn run(&self, ctx: &mut StageContext<UpgradeStageOptions>) -> Result<serde_json::Value, Error> {
@@ -169,7 +213,7 @@ impl Stage for UpgradeStage {
         let tracks = load_tracks(ctx.ws)?;
         let base_from_hand: Vec<Rigid> = poses.frames.iter().map(|f| f.base_from_hand).collect();
         let images: Vec<String> = poses.frames.iter().map(|f| f.image.clone()).collect();
-        let up = upgrade_sequence(
+        let up = match upgrade_sequence(
             &SequenceInput {
                 cams: &cams,
                 points: &points,
@@ -185,7 +229,13 @@ impl Stage for UpgradeStage {
                 motion: &ctx.options.motion,
             },
             &ctx.options.upgrade,
-        )?;
+        ) {
+            Ok(up) => up,
+            Err(refusal) if ctx.options.epipolar.enabled => {
+                return epipolar_route(ctx, (&poses, &motion), &tracks, refusal)
+            }
+            Err(refusal) => return Err(refusal.into()),
+        };
         let (sol, intrinsics, cam_from_hand) = (&up.solution, up.intrinsics, up.cam_from_hand);
         let outlier_views: Vec<OutlierView> = up
             .outliers
@@ -210,6 +260,10 @@ impl Stage for UpgradeStage {
             &intrinsics,
         );
         let art = UpgradeArtifact {
+            route: Route::Eq6,
+            eq6_refusal: None,
+            epipolar: None,
+            distortion: None,
             reference: poses.frames[up.reference].image.clone(),
             views: up.kept.len(),
             y: [0, 1, 2, 3].map(|r| [0, 1, 2, 3].map(|k| sol.y[(r, k)])),
@@ -225,24 +279,85 @@ impl Stage for UpgradeStage {
             warnings,
         };
         ctx.write_json(UPGRADE_FILE, &art)?;
-        let h = art.hand_from_cam;
-        Ok(serde_json::json!({
-            "alpha_u": intrinsics.alpha_u, "alpha_v": intrinsics.alpha_v, "skew": intrinsics.skew,
-            "u0": intrinsics.u0, "v0": intrinsics.v0,
-            "hand_from_cam_translation_mm": [h.translation.vector.x, h.translation.vector.y, h.translation.vector.z],
-            "hand_from_cam_rotation_deg": h.rotation.angle().to_degrees(),
-            "metric_rms_px": art.metric_rms_px,
-            "points": npts,
-        }))
+        Ok(counts(&art, npts))
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
         let a: UpgradeArtifact = ws.read(&UPGRADE)?;
         let c = &a.intrinsics;
-        let mut out = vec![format!(
+        let mut out = Vec::new();
+        if a.route == Route::Epipolar {
+            out.push(format!("route: {}", a.route.describe()));
+        }
+        out.push(format!(
             "alpha_u {:.2}  alpha_v {:.2}  alpha_u/alpha_v {:.4}  r {:.2}  u0 {:.2}  v0 {:.2}  (px); metric reprojection RMS {:.3} px",
             c.alpha_u, c.alpha_v, c.alpha_u / c.alpha_v, c.skew, c.u0, c.v0, a.metric_rms_px
-        )];
+        ));
         out.extend(a.warnings.iter().map(|w| format!("warning: {w}")));
         Ok(out)
     }
+}
+
+/// The stage's counts (its manifest's summary).
+fn counts(art: &UpgradeArtifact, points: usize) -> serde_json::Value {
+    let (c, h) = (&art.intrinsics, &art.hand_from_cam);
+    let mut v = serde_json::json!({
+        "alpha_u": c.alpha_u, "alpha_v": c.alpha_v, "skew": c.skew, "u0": c.u0, "v0": c.v0,
+        "hand_from_cam_translation_mm": [h.translation.vector.x, h.translation.vector.y, h.translation.vector.z],
+        "hand_from_cam_rotation_deg": h.rotation.angle().to_degrees(),
+        "metric_rms_px": art.metric_rms_px,
+        "points": points,
+    });
+    if art.route == Route::Epipolar {
+        v["route"] = serde_json::json!("epipolar");
+    }
+    v
+}
+
+/// The second start, where eq. 6 was refused with `refusal`: the camera, distortion and
+/// hand-eye from the pairs' epipolar geometry, the tracks triangulated through the robot
+/// poses. Refused in turn with both findings.
+fn epipolar_route(
+    ctx: &mut StageContext<UpgradeStageOptions>,
+    (poses, motion): (&PosesArtifact, &MotionReport),
+    tracks: &[crate::tracks::Track],
+    refusal: UpgradeError,
+) -> Result<serde_json::Value, Error> {
+    let o = &ctx.options.epipolar;
+    let feats: super::features::FeaturesArtifact = ctx.ws.read(&super::features::FEATURES)?;
+    let base_from_hand: Vec<Rigid> = poses.frames.iter().map(|f| f.base_from_hand).collect();
+    let pairs = crate::epipolar::pairs_from_tracks(tracks, &base_from_hand, o);
+    let found = crate::epipolar::estimate(&pairs, feats.width, feats.height, o);
+    let start = found.map_err(|epipolar: EpipolarError| Error::NoMetricStart {
+        eq6: refusal.to_string(),
+        epipolar: epipolar.to_string(),
+    })?;
+    let scene = crate::epipolar::scene(&start, tracks, &base_from_hand);
+    let npts = scene.rows.len() / 4;
+    ctx.write_rows(&UPGRADE_POINTS, &scene.rows)?;
+    let mut warnings = vec![format!(
+        "eq. 6 was refused ({refusal}); the metric fit starts from the image pairs' epipolar geometry and the robot motions ({} pairs, median Sampson error {:.2} px)",
+        start.pairs, start.median_px
+    )];
+    warnings.extend(upgrade_warnings(&[], &[], (motion, None), &start.intrinsics));
+    let art = UpgradeArtifact {
+        route: Route::Epipolar,
+        eq6_refusal: Some(refusal.to_string()),
+        distortion: Some(start.distortion),
+        reference: poses.frames.first().map(|f| f.image.clone()).unwrap_or_default(),
+        views: poses.frames.len(),
+        y: [[0.0; 4]; 4],
+        intrinsics: start.intrinsics,
+        cam_from_hand: start.cam_from_hand,
+        hand_from_cam: start.cam_from_hand.inverse(),
+        equation_rms: start.median_px,
+        metric_rms_px: scene.rms_px,
+        metric_median_px: scene.median_px,
+        starts: Vec::new(),
+        outlier_views: Vec::new(),
+        motion_verdict: motion.verdict,
+        warnings,
+        epipolar: Some(start),
+    };
+    ctx.write_json(UPGRADE_FILE, &art)?;
+    Ok(counts(&art, npts))
 }
