@@ -236,14 +236,25 @@ pub fn truth_error(
     }
 }
 
-/// armcal's row of the hold-out table from its self-check (or the same check run again).
+/// armcal's row of the hold-out table from its self-check (or the same check run again),
+/// through the hand-eye transform it recommends for the reported poses: the one refitted for
+/// them where it predicts the held-out views better, else the fit's.
 pub fn armcal_holdout_row(h: &crate::calibrate::Holdout) -> HoldoutResult {
-    HoldoutResult {
-        method: "armcal (pattern-free)".into(),
-        train_views: h.train_views,
-        test_views: h.test_views,
-        fit_rms_px: h.fit_rms_px,
-        prediction: h.prediction.clone(),
+    match (&h.reported_poses, h.reported_poses_predict_better()) {
+        (Some(r), Some(true)) => HoldoutResult {
+            method: "armcal (pattern-free, hand-eye for the poses as reported)".into(),
+            train_views: h.train_views,
+            test_views: h.test_views,
+            fit_rms_px: r.fit_rms_px,
+            prediction: r.prediction.clone(),
+        },
+        _ => HoldoutResult {
+            method: "armcal (pattern-free)".into(),
+            train_views: h.train_views,
+            test_views: h.test_views,
+            fit_rms_px: h.fit_rms_px,
+            prediction: h.prediction.clone(),
+        },
     }
 }
 

@@ -136,11 +136,53 @@ pub struct CalibrationArtifact {
     /// calibrate.reported_poses_hand_eye is off).
     #[serde(default)]
     pub hand_eye_reported_poses: Option<ReportedPosesHandEye>,
+    /// Which hand-eye transform to place the camera with from the robot's reported poses, the
+    /// one the exports carry: `fit` (`hand_eye`), or `reported_poses`
+    /// (`hand_eye_reported_poses`) where the self-check found it predicts held-out views
+    /// better through the reported poses (a robot places the camera through the poses it
+    /// reports, with its own systematic errors).
+    #[serde(default)]
+    pub recommended_hand_eye: Recommended,
+}
+
+/// The hand-eye transform the exports carry.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Recommended {
+    /// The metric fit's, `hand_eye`.
+    #[default]
+    Fit,
+    /// The one refitted for the robot poses as reported, `hand_eye_reported_poses`.
+    ReportedPoses,
+}
+
+impl CalibrationArtifact {
+    /// The hand-eye transform to place the camera with from the robot's reported poses
+    /// ([`CalibrationArtifact::recommended_hand_eye`]).
+    pub fn recommended(&self) -> &HandEye {
+        match (&self.recommended_hand_eye, &self.hand_eye_reported_poses) {
+            (Recommended::ReportedPoses, Some(r)) => &r.hand_eye,
+            _ => &self.hand_eye,
+        }
+    }
+
+    /// The recommended transform's name in words, for the verify lines and the report.
+    pub fn recommended_words(&self) -> &'static str {
+        match self.recommended_hand_eye {
+            Recommended::Fit => "the fit's hand_from_cam",
+            Recommended::ReportedPoses => {
+                "hand_from_cam for the poses as reported (it predicts held-out views better through them)"
+            }
+        }
+    }
 }
 
 /// Where the fit started (the upgrade's values), to see what the bundle adjustment changed.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct UpgradeStart {
+    /// Which metric start the fit took: eq. 6's, or the pairs' epipolar geometry's.
+    #[serde(default)]
+    pub route: super::upgrade::Route,
     pub intrinsics: Intrinsics,
     #[serde(with = "serde_rigid")]
     pub hand_from_cam: Rigid,
@@ -295,11 +337,19 @@ fn calibration_artifact(
                     .and_then(|h| h.reported_poses_predict_better()),
             }
         }),
+        recommended_hand_eye: match holdout
+            .as_ref()
+            .and_then(|h| h.reported_poses_predict_better())
+        {
+            Some(true) if reported_poses.is_some() => Recommended::ReportedPoses,
+            _ => Recommended::Fit,
+        },
         hand_eye,
         std_dev,
         hand_eye_rotation_std_deg: rot_std,
         fit: report,
         upgrade_start: UpgradeStart {
+            route: up.route,
             intrinsics: up.intrinsics,
             hand_from_cam: up.hand_from_cam,
         },
@@ -407,6 +457,9 @@ impl Stage for CalibrateStage {
             ),
         }];
         lines.extend(a.warnings.iter().map(|w| format!("warning: {w}")));
+        if a.upgrade_start.route != super::upgrade::Route::Eq6 {
+            lines.push(format!("metric start: {}", a.upgrade_start.route.describe()));
+        }
         lines.push(match &a.holdout {
             Some(h) => format!(
                 "self-check: fitted without every {}th view, the {} views left out are predicted from their robot poses {}{}",
@@ -472,6 +525,7 @@ impl Stage for CalibrateStage {
                 .and_then(|h| h.reported_poses_words())
                 .map_or(String::new(), |w| format!("; {w}"));
             lines.push(format!("{}{verdict}", p.describe()));
+            lines.push(format!("exported: {}", a.recommended_words()));
         }
         Ok(lines)
     }
@@ -517,6 +571,44 @@ pub fn load_fitted(ws: &Workspace) -> Result<Fitted, Error> {
 }
 
 impl Fitted {
+    /// The fitted points re-triangulated for the cameras `export_cam_from_base` (the robot
+    /// poses as reported and the hand-eye transform exported), with their observations within
+    /// `limit_px` through them: a model whose points and poses agree. Each point keeps the
+    /// observations the fit's own cameras (its hand-eye through the corrected poses,
+    /// `fit_cam_from_base`) place within `limit_px`, and is triangulated from them (H&Z 12.2;
+    /// a point with fewer than two keeps its fitted position).
+    pub fn for_cameras(
+        &self,
+        tracks: &[crate::tracks::Track],
+        (fit_cam_from_base, export_cam_from_base): (&[Rigid], &[Rigid]),
+        limit_px: f64,
+    ) -> (Vec<Point3<f64>>, Vec<FittedObs>) {
+        let kept = self.observations(tracks, fit_cam_from_base, limit_px);
+        let mut views: Vec<Vec<(Rigid, [f64; 2])>> = vec![Vec::new(); self.points.len()];
+        for o in &kept {
+            if let Some(pose) = export_cam_from_base.get(o.image) {
+                views[o.point].push((*pose, o.x));
+            }
+        }
+        let points: Vec<Point3<f64>> = self
+            .points
+            .iter()
+            .zip(&views)
+            .map(|(p, v)| match v.len() >= 2 {
+                true => crate::calibrate::triangulate_metric(&self.camera, v).unwrap_or(*p),
+                false => *p,
+            })
+            .collect();
+        let moved = Fitted {
+            calibration: self.calibration.clone(),
+            camera: self.camera,
+            points,
+            track_of_point: self.track_of_point.clone(),
+        };
+        let obs = moved.observations(tracks, export_cam_from_base, limit_px);
+        (moved.points, obs)
+    }
+
     /// The observations of the fitted points (from `tracks`) that reproject within
     /// `limit_px` through `cam_from_base` (one pose per image), point by point.
     pub fn observations(

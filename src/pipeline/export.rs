@@ -7,14 +7,17 @@
 //!   frame is the robot base, in mm.
 //! - `points.ply`: the metric points with the grey level of the images at their observations
 //!   (as RGB), in the base frame, mm.
-//! - `hand_from_cam.txt`: the hand-eye transform as a 4x4 matrix (mm);
+//! - `hand_from_cam.txt`: the hand-eye transform as a 4x4 matrix (mm), the one calibration.json
+//!   recommends for the reported poses (`recommended_hand_eye`), as are the COLMAP poses;
 //!   `hand_eye.urdf.xml`: a fixed URDF joint from the flange to the camera's optical frame
 //!   (metres, rpy = URDF's fixed-axis roll, pitch, yaw); `static_transform_publisher.txt`: the
 //!   arguments of ROS's static transform publisher (metres, quaternion x y z w), ROS 2 and
 //!   ROS 1 forms.
 //!
-//! Only observations that the metric fit kept (within `calibrate.max_reprojection_px`) are
-//! exported.
+//! Only observations that the metric fit kept (within `calibrate.max_reprojection_px` through
+//! its own cameras, the corrected poses) are exported, each point triangulated from them
+//! through the exported cameras (the reported poses and the exported hand-eye), and kept where
+//! it reprojects within the same limit through them: the model's points and poses agree.
 
 use nalgebra::Point3;
 use rayon::prelude::*;
@@ -298,10 +301,27 @@ impl Stage for ExportStage {
         let poses: PosesArtifact = ctx.ws.read(&super::poses::POSES)?;
         let fitted = load_fitted(ctx.ws)?;
         let cal = &fitted.calibration;
-        let points = &fitted.points;
         let tracks = load_tracks(ctx.ws)?;
-        let cam_from_base = super::calibrate::cam_from_base(&cal.hand_eye.cam_from_hand, &poses);
-        let obs = fitted.observations(&tracks, &cam_from_base, ctx.options.max_reprojection_px);
+        // The hand-eye transform to place the camera with from the reported poses: the
+        // COLMAP poses and the robot files carry it, and the points are triangulated for it.
+        let hand_eye = cal.recommended();
+        let cam_from_base = super::calibrate::cam_from_base(&hand_eye.cam_from_hand, &poses);
+        let fit_cam_from_base: Vec<Rigid> = poses
+            .frames
+            .iter()
+            .enumerate()
+            .map(|(i, f)| {
+                let correction = cal.pose_corrections.get(i).copied().unwrap_or([0.0; 6]);
+                cal.hand_eye.cam_from_hand
+                    * crate::calibrate::corrected_pose(&f.base_from_hand.inverse(), &correction)
+            })
+            .collect();
+        let (points, obs) = fitted.for_cameras(
+            &tracks,
+            (&fit_cam_from_base, &cam_from_base),
+            ctx.options.max_reprojection_px,
+        );
+        let points = &points;
         let scene = ExportedPoints::new(&poses, points.len(), &obs);
         let cameras = colmap_cameras(cal);
         let (images, track_of, registered) = colmap_images(&poses, &cam_from_base, &scene);
@@ -317,7 +337,7 @@ impl Stage for ExportStage {
         }
         ctx.write("points.ply", ply.as_bytes())?;
         // The hand-eye transform for robot software.
-        let h = cal.hand_eye.hand_from_cam;
+        let h = hand_eye.hand_from_cam;
         ctx.write("hand_from_cam.txt", matrix_text(&h).as_bytes())?;
         ctx.write("hand_eye.urdf.xml", urdf_text(&h).as_bytes())?;
         ctx.write(

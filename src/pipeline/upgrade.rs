@@ -190,7 +190,7 @@ impl Stage for UpgradeStage {
         "the metric upgrade by the robot motions (eq. 6), intrinsics and hand-eye"
     }
     fn upstream(&self) -> &'static [&'static str] {
-        &["poses", "motion", "tracks", "projective"]
+        &["poses", "motion", "features", "tracks", "projective"]
     }
     fn options(&self, config: &Config) -> UpgradeStageOptions {
         UpgradeStageOptions {

@@ -158,6 +158,11 @@ fn verdict(cal: &CalibrationArtifact) -> String {
         }
         verdict.push_str("</ul>");
     }
+    let _ = write!(
+        verdict,
+        "<p>Metric start: {}.</p>",
+        esc(cal.upgrade_start.route.describe())
+    );
     match &cal.holdout {
         Some(h) => {
             let _ = write!(
@@ -257,7 +262,11 @@ fn reported_poses(cal: &CalibrationArtifact) -> String {
         .as_ref()
         .and_then(|h| h.reported_poses_words())
         .map_or(String::new(), |w| format!(" The self-check: {w}."));
-    format!("<p>{}.{advice}</p>\n", p.describe())
+    format!(
+        "<p>{}.{advice}</p>\n<p><b>Exported</b> (hand_from_cam.txt, the URDF joint, the ROS transform, the COLMAP poses): {}.</p>\n",
+        p.describe(),
+        esc(cal.recommended_words())
+    )
 }
 
 /// The motion check's figures (section 4.1).
