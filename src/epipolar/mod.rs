@@ -24,6 +24,7 @@
 //! are then triangulated through the robot poses (cam_from_base_i = X hand_i_from_base) for the
 //! metric fit to refine.
 
+mod readings;
 mod start;
 
 use nalgebra::{DMatrix, DVector, Matrix3, Point2, Point3, Rotation3, Vector3};
@@ -37,6 +38,7 @@ use crate::geometry::{Camera, Distortion, Intrinsics, Rigid};
 use crate::optim::{minimise, solve_dense, DenseNormal, Options as LmOptions, Problem};
 use crate::tracks::Track;
 
+pub use readings::{start_from_readings, Reading};
 pub use start::motion_start;
 
 /// The parameters: alpha_u, alpha_v, u0, v0, k1, k2, the rotation update of cam_from_hand (3,
@@ -75,6 +77,9 @@ pub struct EpipolarOptions {
     pub cauchy_scale_px: f64,
     /// Pairs whose robot rotation is below this (deg) do not vote for X's rotation.
     pub min_rotation_deg: f64,
+    /// A start is accepted where its median Sampson error is within this (px): the
+    /// threshold the matches were verified at (matching.ransac.threshold's default).
+    pub max_median_sampson_px: f64,
 }
 
 impl Default for EpipolarOptions {
@@ -87,6 +92,7 @@ impl Default for EpipolarOptions {
             max_partners: 10,
             cauchy_scale_px: 0.5,
             min_rotation_deg: 5.0,
+            max_median_sampson_px: 1.5,
         }
     }
 }
@@ -101,9 +107,12 @@ impl EpipolarOptions {
         {
             return Err("epipolar.min_pair_correspondences must be at least 8 and at most epipolar.max_pair_correspondences".into());
         }
-        if self.max_partners == 0 || !(self.cauchy_scale_px > 0.0) || !(self.min_rotation_deg >= 0.0)
+        if self.max_partners == 0
+            || !(self.cauchy_scale_px > 0.0)
+            || !(self.max_median_sampson_px > 0.0)
+            || !(self.min_rotation_deg >= 0.0)
         {
-            return Err("epipolar.max_partners and epipolar.cauchy_scale_px must be positive, epipolar.min_rotation_deg not negative".into());
+            return Err("epipolar.max_partners, epipolar.cauchy_scale_px and epipolar.max_median_sampson_px must be positive, epipolar.min_rotation_deg not negative".into());
         }
         Ok(())
     }
@@ -256,9 +265,15 @@ fn undistort_pair(model: &EpipolarModel, pair: &PairCorrespondences) -> Undistor
         .collect()
 }
 
+/// What a correspondence that cannot be undistorted, or whose epipolar geometry vanishes,
+/// counts as (px): far off, not 0, so that a lens or camera which maps pixels nowhere
+/// (undistortion that does not converge, a degenerate F) cannot explain the matches by
+/// dropping them.
+const UNEXPLAINED_PX: f64 = 100.0;
+
 /// The signed Sampson errors (px) of a pair's undistorted correspondences `und` under
-/// `model`, appended to `out` (0 where a pixel could not be undistorted or the pair's
-/// epipolar geometry vanishes).
+/// `model`, appended to `out` ([`UNEXPLAINED_PX`] where a pixel could not be undistorted or
+/// the pair's epipolar geometry vanishes).
 fn pair_residuals(
     model: &EpipolarModel,
     pair: &PairCorrespondences,
@@ -270,7 +285,7 @@ fn pair_residuals(
     let r = cam_b_from_cam_a.rotation.to_rotation_matrix().into_inner();
     let t = cam_b_from_cam_a.translation.vector;
     let Some(c_inv) = model.intrinsics.matrix().try_inverse() else {
-        out.extend(std::iter::repeat_n(0.0, und.len()));
+        out.extend(std::iter::repeat_n(UNEXPLAINED_PX, und.len()));
         return;
     };
     let f: Matrix3<f64> = c_inv.transpose() * skew(&t) * r * c_inv;
@@ -283,10 +298,10 @@ fn pair_residuals(
                 if d > 0.0 {
                     ub.dot(&fa) / d.sqrt()
                 } else {
-                    0.0
+                    UNEXPLAINED_PX
                 }
             }
-            None => 0.0,
+            None => UNEXPLAINED_PX,
         };
         out.push(e);
     }
@@ -462,9 +477,31 @@ pub struct EpipolarStart {
     pub starts: Vec<(f64, f64, f64, bool)>,
 }
 
-/// Whether `c` is a real camera's for images of `width` x `height` (the upgrade's bounds).
-fn real(c: &Intrinsics, width: u32, height: u32) -> bool {
-    crate::upgrade::plausible(&c.matrix(), width, height)
+/// Whether `m` is a real camera's for images of `width` x `height`: the upgrade's bounds on
+/// C, and a lens that maps the image one to one (see [`lens_is_one_to_one`]).
+fn real(m: &EpipolarModel, width: u32, height: u32) -> bool {
+    crate::upgrade::plausible(&m.intrinsics.matrix(), width, height)
+        && lens_is_one_to_one(&m.intrinsics, &m.distortion, width, height)
+}
+
+/// Samples of the radius from the centre to the image's farthest corner.
+const LENS_SAMPLES: usize = 200;
+
+/// Whether the radial distortion r_d = r (1 + k1 r^2 + k2 r^4) grows with r out to the
+/// image's farthest corner (normalised radius): a real lens maps every radius to one image
+/// radius; where r_d turns back, two rays meet one pixel, which no lens does (a fit gone into
+/// the polynomial's fold).
+pub fn lens_is_one_to_one(c: &Intrinsics, d: &Distortion, width: u32, height: u32) -> bool {
+    let corner = [(0.0, 0.0), (width as f64, 0.0), (0.0, height as f64), (width as f64, height as f64)]
+        .iter()
+        .map(|(u, v)| ((u - c.u0) / c.alpha_u).hypot((v - c.v0) / c.alpha_v))
+        .fold(0.0, f64::max);
+    let rd = |r: f64| r * (1.0 + d.k1 * r * r + d.k2 * r.powi(4));
+    (1..=LENS_SAMPLES).all(|k| {
+        let r = corner * k as f64 / LENS_SAMPLES as f64;
+        let before = corner * (k - 1) as f64 / LENS_SAMPLES as f64;
+        rd(r) > rd(before)
+    })
 }
 
 /// Median of the absolute values.
@@ -510,7 +547,7 @@ pub fn estimate(
             start
         };
         let cost = cauchy_cost(&residuals(&model, pairs), o.cauchy_scale_px);
-        let is_real = real(&model.intrinsics, width, height) && cost.is_finite();
+        let is_real = real(&model, width, height) && cost.is_finite();
         starts.push((guess, model.intrinsics.alpha_u, cost, is_real));
         let better = match &best {
             None => true,

@@ -167,3 +167,48 @@ fn pairs_without_motion_or_correspondences_are_left_out() {
     );
 }
 
+
+/// A lens whose polynomial folds back inside the image maps two rays to one pixel: not a real
+/// lens. The sample's lens (k1 -0.1, k2 0.02) grows to its corners; a fit gone into the fold
+/// (k1 1.02, k2 -0.31 at f 78 px, as a wrong pose order once gave) does not.
+#[test]
+fn a_lens_that_folds_inside_the_image_is_not_real() {
+    let cam = camera();
+    assert!(lens_is_one_to_one(&cam.intrinsics, &cam.distortion, 640, 480));
+    let wide = Intrinsics {
+        alpha_u: 77.7,
+        alpha_v: 66.6,
+        ..cam.intrinsics
+    };
+    let folded = Distortion {
+        k1: 1.02,
+        k2: -0.31,
+        ..Distortion::default()
+    };
+    assert!(!lens_is_one_to_one(&wide, &folded, 640, 480));
+    // The same lens at the sample's focal length folds only beyond the image's corners.
+    assert!(lens_is_one_to_one(&cam.intrinsics, &folded, 640, 480));
+}
+
+/// Correspondences a camera cannot undistort count as far off, not as explained.
+#[test]
+fn correspondences_that_cannot_be_undistorted_are_unexplained() {
+    let (tracks, base_from_hand) = plane_sequence(6, false, 0.0, 1);
+    let o = EpipolarOptions::default();
+    let pairs = pairs_from_tracks(&tracks, &base_from_hand, &o);
+    let truth = EpipolarModel {
+        intrinsics: camera().intrinsics,
+        distortion: camera().distortion,
+        cam_from_hand: cam_from_hand_truth(),
+    };
+    let r = residuals(&truth, &pairs);
+    assert!(median_abs(&r) < 1e-6, "{}", median_abs(&r));
+    let singular = EpipolarModel {
+        intrinsics: Intrinsics {
+            alpha_u: 0.0,
+            ..camera().intrinsics
+        },
+        ..truth
+    };
+    assert!(residuals(&singular, &pairs).iter().all(|e| *e == UNEXPLAINED_PX));
+}

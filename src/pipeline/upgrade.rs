@@ -12,7 +12,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::rigid::serde_rigid;
-use crate::epipolar::{EpipolarError, EpipolarOptions, EpipolarStart};
+use crate::epipolar::{EpipolarOptions, EpipolarStart, Reading};
 use crate::geometry::{Distortion, Intrinsics, Rigid};
 use crate::motion::{MotionReport, Verdict};
 use crate::options::Config;
@@ -325,11 +325,26 @@ fn epipolar_route(
     let o = &ctx.options.epipolar;
     let feats: super::features::FeaturesArtifact = ctx.ws.read(&super::features::FEATURES)?;
     let base_from_hand: Vec<Rigid> = poses.frames.iter().map(|f| f.base_from_hand).collect();
-    let pairs = crate::epipolar::pairs_from_tracks(tracks, &base_from_hand, o);
-    let found = crate::epipolar::estimate(&pairs, feats.width, feats.height, o);
-    let start = found.map_err(|epipolar: EpipolarError| Error::NoMetricStart {
+    let reversed: Vec<Rigid> = base_from_hand.iter().map(|p| p.inverse()).collect();
+    let direction_name = |d: crate::poses::Direction| match d {
+        crate::poses::Direction::BaseFromHand => "base_from_hand",
+        crate::poses::Direction::HandFromBase => "hand_from_base",
+    };
+    let given = direction_name(ctx.options.pose_direction);
+    let other = if given == "base_from_hand" { "hand_from_base" } else { "base_from_hand" };
+    // eq. 6's comparison of the two readings weighs residuals, not calibrations: the
+    // readings' starts below judge them.
+    let refusal = refusal.without_advice();
+    let start = crate::epipolar::start_from_readings(
+        &Reading { name: given, base_from_hand: &base_from_hand },
+        &Reading { name: other, base_from_hand: &reversed },
+        tracks,
+        (feats.width, feats.height),
+        o,
+    )
+    .map_err(|epipolar| Error::NoMetricStart {
         eq6: refusal.to_string(),
-        epipolar: epipolar.to_string(),
+        epipolar,
     })?;
     let scene = crate::epipolar::scene(&start, tracks, &base_from_hand);
     let npts = scene.rows.len() / 4;

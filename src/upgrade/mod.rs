@@ -901,8 +901,27 @@ pub enum UpgradeError {
         left_out: String,
         reasons: String,
     },
-    #[error("the robot motions do not match the image motions: {finding}. Otherwise the images and poses may not be paired in the same order, the angle unit may be wrong (--angle-unit), or the scene may be nearly planar or the views too few with parallax")]
-    Inconsistent { finding: String },
+    #[error("the robot motions do not match the image motions: {finding}{advice}. Otherwise the images and poses may not be paired in the same order, the angle unit may be wrong (--angle-unit), or the scene may be nearly planar or the views too few with parallax")]
+    Inconsistent {
+        finding: String,
+        /// What to pass, where eq. 6 alone judges (empty where it has none).
+        advice: String,
+    },
+}
+
+impl UpgradeError {
+    /// The refusal without its advice: where a second start judges the readings of the pose
+    /// file, eq. 6's comparison of them (its residual alone, no camera carried through) is a
+    /// finding, not a recommendation.
+    pub fn without_advice(self) -> UpgradeError {
+        match self {
+            UpgradeError::Inconsistent { finding, .. } => UpgradeError::Inconsistent {
+                finding,
+                advice: String::new(),
+            },
+            other => other,
+        }
+    }
 }
 
 #[cfg(test)]

@@ -205,6 +205,7 @@ pub fn upgrade_sequence(
     let max_median_px = MAX_METRIC_MEDIAN_SHARE * size.0.hypot(size.1);
     if points.metric_median_px > max_median_px {
         return Err(UpgradeError::Inconsistent {
+            advice: String::new(),
             finding: format!(
                 "the upgraded scene reprojects at a median {:.1} px through the robot poses ({} observations in front of the cameras; a consistent sequence gives a few px, limit {max_median_px:.0} px, {:.0}% of the image diagonal)",
                 points.metric_median_px,
@@ -365,7 +366,7 @@ pub fn judge(
         let mut failed = Vec::new();
         if let Some(a) = alternative_better {
             failed.push(format!(
-                "read as {other_direction} the motions agree better (eq. 6 RMS {a:.4} against {:.4}): pass --pose-direction {other_direction}",
+                "read as {other_direction} the motions agree better (eq. 6 RMS {a:.4} against {:.4})",
                 sol.rms
             ));
         }
@@ -397,6 +398,10 @@ pub fn judge(
         }
         return Err(UpgradeError::Inconsistent {
             finding: failed.join("; "),
+            advice: match alternative_better {
+                Some(_) => format!("; pass --pose-direction {other_direction}"),
+                None => String::new(),
+            },
         });
     }
     Ok(())

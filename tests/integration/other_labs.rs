@@ -302,31 +302,48 @@ fn cs_synthetic_1_calibrates_with_the_defaults() {
 
 /// CS_synthetic_1 less im_02: the motion check of all 14 views passes, but the views the
 /// upgrade can tie into one projective frame hold a single rotating motion (im_02 held the
-/// other axis), so eq. 6 does not determine the calibration. Refused at the upgrade (exit 1)
-/// with that cause and the views left out, not at the metric fit with a camera metres from
-/// the hand, as before.
+/// other axis), so eq. 6 does not determine the calibration and is refused with that cause.
+/// The second start, from every pair's epipolar geometry and the robot motions, needs no
+/// common projective frame and so uses all the views' motions: the calibration it gives is the
+/// truth's (focal within 0.3% of the chessboard, principal point within 3 px, hand-eye within
+/// 0.2 deg and 3 mm of the published truth), and the route and eq. 6's refusal are named.
 #[test]
-fn cs_synthetic_1_without_its_second_rotation_axis_is_refused_naming_the_cause() {
+fn cs_synthetic_1_without_its_second_rotation_axis_calibrates_from_the_pairs() {
     let Some(dir) = data_set(
         "CS_synthetic_1",
-        "cs_synthetic_1_without_its_second_rotation_axis_is_refused_naming_the_cause",
+        "cs_synthetic_1_without_its_second_rotation_axis_calibrates_from_the_pairs",
     ) else {
         return;
     };
+    let r = reference(&dir);
     let work = tempfile::tempdir().unwrap();
     let order: Vec<usize> = (0..15).filter(|&i| i != 1).collect();
     let (images, poses) = variant(&dir, &work.path().join("no_im_02"), &order, false);
-    let e = common::run_pipeline(&images, &poses, &work.path().join("w"), config(), None)
-        .err()
-        .expect("refused");
-    assert_eq!(e.exit_code(), 1, "{e}");
-    let text = e.to_string();
+    let (cal, _) = calibrate(&images, &poses, &work.path().join("w"));
+    assert_eq!(cal.upgrade_start.route, armcal::pipeline::upgrade::Route::Epipolar);
+    let ws = armcal::runner::Workspace::new(&work.path().join("w"));
+    let up: armcal::pipeline::upgrade::UpgradeArtifact =
+        ws.read(&armcal::pipeline::upgrade::UPGRADE).unwrap();
+    let refusal = up.eq6_refusal.clone().unwrap_or_default();
     for words in [
         "registered views agree on one solution of the self-calibration equations (eq. 6), and their motions cannot determine the calibration",
         "the solution needs two with non-parallel axes",
         "Left out as disagreeing with the robot motions: ",
-        "views rotating about a second axis",
     ] {
-        assert!(text.contains(words), "{text}");
+        assert!(refusal.contains(words), "{refusal}");
     }
+    let c = &cal.intrinsics;
+    let au = r["chessboard"]["alpha_u"].as_f64().unwrap();
+    let pp = (c.u0 - r["chessboard"]["u0"].as_f64().unwrap())
+        .hypot(c.v0 - r["chessboard"]["v0"].as_f64().unwrap());
+    assert!((c.alpha_u / au - 1.0).abs() < 0.003, "{c:?}");
+    assert!(pp < 3.0, "{c:?}");
+    // Truth: hand_from_cam = diag(1, -1, -1), zero translation.
+    let truth = nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_diagonal(
+        &nalgebra::Vector3::new(1.0, -1.0, -1.0),
+    ));
+    let h = cal.hand_eye.hand_from_cam;
+    let rot = (truth.inverse() * h.rotation.to_rotation_matrix()).angle().to_degrees();
+    let trans = h.translation.vector.norm();
+    assert!(rot < 0.2 && trans < 3.0, "hand-eye {rot} deg, {trans} mm off the truth");
 }

@@ -284,11 +284,15 @@ fn a_reversed_pose_direction_and_a_featureless_sequence_are_diagnosed() {
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     let e = stderr(&o);
     let last = e.lines().last().unwrap();
+    // The advice comes from the other reading solved (the pairs' epipolar geometry gives a
+    // camera with it, and none as given), not from eq. 6's residuals alone.
     assert!(
-        last.starts_with("error: the robot motions do not match the image motions: read as base_from_hand the motions agree better (eq. 6 RMS ")
-            && last.contains("pass --pose-direction base_from_hand"),
+        last.starts_with("error: neither metric start gives a calibration. Eq. 6: the robot motions do not match the image motions: read as base_from_hand the motions agree better (eq. 6 RMS ")
+            && last.contains("read as given (hand_from_base): ")
+            && last.ends_with(", a calibration start: pass --pose-direction base_from_hand"),
         "{e}"
     );
+    assert_eq!(last.matches("pass --pose-direction").count(), 1, "{e}");
     // Everything upstream of the upgrade is kept.
     assert!(work.join("projective/manifest.json").is_file());
     assert!(!work.join("upgrade/manifest.json").exists());
@@ -315,6 +319,32 @@ fn a_reversed_pose_direction_and_a_featureless_sequence_are_diagnosed() {
         "{}",
         stderr(&o)
     );
+}
+
+/// Poses in the reverse order of the images: neither reading of the file gives a camera, and
+/// the refusal says so with both readings' figures and recommends no flag.
+#[test]
+fn poses_out_of_order_are_refused_without_advice() {
+    let d = tempfile::tempdir().unwrap();
+    let (images, poses) = common::sample_subset(d.path(), 8);
+    let mut reversed = common::sample_truth().base_from_hand_reported[..8].to_vec();
+    reversed.reverse();
+    std::fs::write(&poses, armcal::poses::format_matrix_file(&reversed)).unwrap();
+    let o = armcal(
+        &["run", s(&images), s(&poses), "--work", s(&d.path().join("w"))],
+        &[],
+    );
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let e = stderr(&o);
+    let last = e.lines().last().unwrap();
+    assert!(
+        last.starts_with("error: neither metric start gives a calibration. Eq. 6: ")
+            && last.contains("read as given (base_from_hand): ")
+            && last.contains("; read as hand_from_base: ")
+            && last.ends_with("neither reading gives a start, so no other reading is recommended"),
+        "{e}"
+    );
+    assert!(!last.contains("pass --pose-direction"), "{e}");
 }
 
 /// A metric fit that ends with the camera further from the hand than a camera on a robot's
