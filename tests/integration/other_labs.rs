@@ -45,6 +45,25 @@ fn calibrate(
     )
 }
 
+/// How far the calibration's hand_from_cam is from reference.json's joint fit: rotation (deg)
+/// and translation (mm).
+fn from_joint_fit(r: &serde_json::Value, cal: &CalibrationArtifact) -> (f64, f64) {
+    let joint = &r["joint_fit"];
+    let t: Vec<f64> = joint["hand_from_cam_t_mm"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    let h = cal.hand_eye.hand_from_cam;
+    let rot_err = (rotvec(&joint["hand_from_cam_rotvec_rad"]).inverse()
+        * h.rotation.to_rotation_matrix())
+    .angle()
+    .to_degrees();
+    let t_err = (h.translation.vector - nalgebra::Vector3::new(t[0], t[1], t[2])).norm();
+    (rot_err, t_err)
+}
+
 fn reference(dir: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(dir.join("reference.json")).unwrap()).unwrap()
 }
@@ -118,19 +137,7 @@ fn kuka_2_calibrates_from_the_pairs_where_eq_6_is_refused() {
     let au = r["chessboard"]["alpha_u"].as_f64().unwrap();
     let pp = (c.u0 - r["chessboard"]["u0"].as_f64().unwrap())
         .hypot(c.v0 - r["chessboard"]["v0"].as_f64().unwrap());
-    let joint = &r["joint_fit"];
-    let t: Vec<f64> = joint["hand_from_cam_t_mm"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect();
-    let h = cal.hand_eye.hand_from_cam;
-    let rot_err = (rotvec(&joint["hand_from_cam_rotvec_rad"]).inverse()
-        * h.rotation.to_rotation_matrix())
-    .angle()
-    .to_degrees();
-    let t_err = (h.translation.vector - nalgebra::Vector3::new(t[0], t[1], t[2])).norm();
+    let (rot_err, t_err) = from_joint_fit(&r, &cal);
     let used = cal.fit.rms_per_view_px.iter().filter(|v| v.is_some()).count();
     eprintln!(
         "kuka_2: alpha_u {:.1} ({:+.3}%), pp {pp:.2} px off, hand-eye {rot_err:.3} deg / {t_err:.2} mm from the joint fit, {used} views",
@@ -164,19 +171,7 @@ fn kuka_1_calibrates_with_the_defaults_and_stays_stable() {
         r["chessboard"]["u0"].as_f64().unwrap(),
         r["chessboard"]["v0"].as_f64().unwrap(),
     );
-    let joint = &r["joint_fit"];
-    let rot = rotvec(&joint["hand_from_cam_rotvec_rad"]);
-    let t: Vec<f64> = joint["hand_from_cam_t_mm"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect();
-    let h = cal.hand_eye.hand_from_cam;
-    let rot_err = (rot.inverse() * h.rotation.to_rotation_matrix())
-        .angle()
-        .to_degrees();
-    let t_err = (h.translation.vector - nalgebra::Vector3::new(t[0], t[1], t[2])).norm();
+    let (rot_err, t_err) = from_joint_fit(&r, &cal);
     eprintln!(
         "kuka_1: alpha_u {:.1} ({:+.3}%), pp ({:.1}, {:.1}) {:.2} px off, hand-eye {:.3} deg / {:.2} mm from the joint fit",
         c.alpha_u,
