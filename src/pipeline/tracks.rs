@@ -48,6 +48,9 @@ pub struct TrackStats {
     /// Observations the refinement could not improve, kept at their SIFT position.
     #[serde(default)]
     pub refine_unimproved: usize,
+    /// `refine_dropped` by reason.
+    #[serde(default)]
+    pub refine_drops: crate::tracks::RefineDrops,
     /// Observations removed for breaking a verified pair's epipolar geometry.
     pub epipolar_removed: usize,
     /// The images' blur the refinement matched resolutions with.
@@ -264,6 +267,7 @@ impl Stage for TracksStage {
             dropped: set.dropped,
             refine_dropped: set.refine_dropped,
             refine_unimproved: set.refine_unimproved,
+            refine_drops: set.refine_drops,
             epipolar_removed: set.epipolar_removed,
             image_blur: set.image_blur.clone(),
             refine_mean_shift_px: rows.shift_sum / m.max(1) as f64,
@@ -291,15 +295,21 @@ impl Stage for TracksStage {
     }
     fn verify(&self, ws: &Workspace) -> Result<Vec<String>, Error> {
         let s: TrackStats = ws.read(&TRACK_STATS)?;
-        Ok(s.weak_images
-            .iter()
-            .map(|n| {
-                let i = s.images.iter().position(|m| m == n).unwrap_or(0);
-                format!(
-                    "warning: {n} is in only {} tracks; it may not be reconstructed",
-                    s.tracks_per_image[i]
-                )
-            })
-            .collect())
+        let d = &s.refine_drops;
+        let mut lines = Vec::new();
+        if s.refine_dropped > 0 {
+            lines.push(format!(
+                "the sub-pixel refinement dropped {} observations: {} mismatched (the patch does not correlate with the track's reference), {} not aligned (flat, clipped or moving too far), {} in tracks it left too short",
+                s.refine_dropped, d.mismatch, d.unaligned, d.short_track
+            ));
+        }
+        lines.extend(s.weak_images.iter().map(|n| {
+            let i = s.images.iter().position(|m| m == n).unwrap_or(0);
+            format!(
+                "warning: {n} is in only {} tracks; it may not be reconstructed",
+                s.tracks_per_image[i]
+            )
+        }));
+        Ok(lines)
     }
 }

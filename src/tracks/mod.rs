@@ -39,8 +39,24 @@ pub struct RefinedTracks {
     pub dropped: usize,
     /// Observations kept unimproved at their SIFT position.
     pub unimproved: usize,
+    /// `dropped`, by reason.
+    pub drops: RefineDrops,
     /// The images' blur the alignment matched resolutions with, px.
     pub image_blur: BlurEstimate,
+}
+
+/// The refinement's dropped observations by reason: where a thin front end loses its tracks.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RefineDrops {
+    /// Aligned, but the patch does not correlate with the reference's (`refine.min_ncc`): a
+    /// wrong match, or a patch that changes with the viewpoint (an edge over a background).
+    pub mismatch: usize,
+    /// Not aligned: a flat or clipped patch, no convergence, or a move beyond
+    /// `refine.max_shift_px` (dropped unless `refine.keep_unimproved`).
+    pub unaligned: usize,
+    /// Kept by the alignment, but in a track left shorter than `min_length` (or without a
+    /// reference), which goes as a whole.
+    pub short_track: usize,
 }
 
 /// The images' blur ([`estimate_image_blur`]), or the option's value where it was not
@@ -503,6 +519,13 @@ pub fn refine_tracks(
     };
     let angles = |o: &(u32, u32)| angles_of(&orientations, keypoints, o);
     let unimproved = std::sync::atomic::AtomicUsize::new(0);
+    let (mismatch, unaligned) = (
+        std::sync::atomic::AtomicUsize::new(0),
+        std::sync::atomic::AtomicUsize::new(0),
+    );
+    let count = |c: &std::sync::atomic::AtomicUsize| {
+        c.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    };
     let obs = |o: &(u32, u32), x: [f64; 2]| TrackObs {
         image: o.0 as usize,
         feature: o.1,
@@ -541,8 +564,14 @@ pub fn refine_tracks(
                             unimproved.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                             Some(obs(o, position(o)))
                         }
-                        refine::Alignment::Unimproved => None,
-                        refine::Alignment::Mismatch => None,
+                        refine::Alignment::Unimproved => {
+                            count(&unaligned);
+                            None
+                        }
+                        refine::Alignment::Mismatch => {
+                            count(&mismatch);
+                            None
+                        }
                     }
                 })
                 .collect();
@@ -554,10 +583,16 @@ pub fn refine_tracks(
         .collect();
     let kept: usize = refined.iter().map(|t| t.len()).sum();
     let total: usize = tracks.iter().map(|t| t.len()).sum();
+    let (mismatch, unaligned) = (mismatch.into_inner(), unaligned.into_inner());
     RefinedTracks {
         tracks: refined.into_iter().filter(|t| !t.is_empty()).collect(),
         dropped: total - kept,
         unimproved: unimproved.into_inner(),
+        drops: RefineDrops {
+            mismatch,
+            unaligned,
+            short_track: (total - kept).saturating_sub(mismatch + unaligned),
+        },
         image_blur,
     }
 }
@@ -572,6 +607,7 @@ pub struct SequenceTracks {
     /// [`refine_tracks`]'s counts.
     pub refine_dropped: usize,
     pub refine_unimproved: usize,
+    pub refine_drops: RefineDrops,
     pub image_blur: BlurEstimate,
     /// Observations [`epipolar_filter`] removed.
     pub epipolar_removed: usize,
@@ -597,6 +633,7 @@ pub fn track_sequence(
         mut tracks,
         dropped: refine_dropped,
         unimproved: refine_unimproved,
+        drops: refine_drops,
         image_blur,
     } = refine_tracks(&set.tracks, keypoints, images, options);
     let epipolar_removed = epipolar_filter(&mut tracks, fundamental, options);
@@ -607,6 +644,7 @@ pub fn track_sequence(
         dropped: set.dropped,
         refine_dropped,
         refine_unimproved,
+        refine_drops,
         image_blur,
         epipolar_removed,
     }
