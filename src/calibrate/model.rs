@@ -57,10 +57,7 @@ pub(super) fn apply(model: &MetricModel, g: &[f64; GLOBALS]) -> (Camera, Rigid) 
     let r = Rotation3::from_scaled_axis(Vector3::new(g[10], g[11], g[12]))
         * model.cam_from_hand.rotation.to_rotation_matrix();
     let t = model.cam_from_hand.translation.vector + Vector3::new(g[13], g[14], g[15]);
-    (
-        Camera::lens(i, d),
-        rigid(r, t),
-    )
+    (Camera::lens(i, d), rigid(r, t))
 }
 
 /// A reported pose with its estimated correction applied: exp([w, t]) hand_i_from_base.

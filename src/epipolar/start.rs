@@ -64,7 +64,12 @@ fn matrix3(m: &Mat) -> Option<Matrix3<f64>> {
 
 /// The rotation of the essential matrix at focal `f`, principal point `pp`, where enough
 /// correspondences lie in front of both cameras.
-fn essential_rotation(pa: &Vector<Point2d>, pb: &Vector<Point2d>, f: f64, pp: Point2d) -> Option<Rotation3<f64>> {
+fn essential_rotation(
+    pa: &Vector<Point2d>,
+    pb: &Vector<Point2d>,
+    f: f64,
+    pp: Point2d,
+) -> Option<Rotation3<f64>> {
     let mut mask = Mat::default();
     let e = opencv::calib3d::find_essential_mat_1(
         pa,
@@ -81,9 +86,13 @@ fn essential_rotation(pa: &Vector<Point2d>, pb: &Vector<Point2d>, f: f64, pp: Po
     if e.rows() < 3 || e.cols() != 3 {
         return None;
     }
-    let e = Mat::roi(&e, opencv::core::Rect::new(0, 0, 3, 3)).ok()?.try_clone().ok()?;
+    let e = Mat::roi(&e, opencv::core::Rect::new(0, 0, 3, 3))
+        .ok()?
+        .try_clone()
+        .ok()?;
     let (mut r, mut t) = (Mat::default(), Mat::default());
-    let inliers = opencv::calib3d::recover_pose(&e, pa, pb, &mut r, &mut t, f, pp, &mut mask).ok()?;
+    let inliers =
+        opencv::calib3d::recover_pose(&e, pa, pb, &mut r, &mut t, f, pp, &mut mask).ok()?;
     let enough = usize::try_from(inliers).ok()? >= pa.len() / 4 && inliers >= 8;
     let m = matrix3(&r)?;
     enough.then(|| Rotation3::from_matrix_unchecked(m))
@@ -91,16 +100,29 @@ fn essential_rotation(pa: &Vector<Point2d>, pb: &Vector<Point2d>, f: f64, pp: Po
 
 /// The rotations of the homography's decomposition at `k` (each appears with both signs of
 /// the translation: kept once).
-fn homography_rotations(pa: &Vector<Point2d>, pb: &Vector<Point2d>, k: &Mat) -> Vec<Rotation3<f64>> {
+fn homography_rotations(
+    pa: &Vector<Point2d>,
+    pb: &Vector<Point2d>,
+    k: &Mat,
+) -> Vec<Rotation3<f64>> {
     let mut mask = Mat::default();
-    let Ok(h) = opencv::calib3d::find_homography(pa, pb, &mut mask, opencv::calib3d::RANSAC, TWO_VIEW_THRESHOLD_PX)
-    else {
+    let Ok(h) = opencv::calib3d::find_homography(
+        pa,
+        pb,
+        &mut mask,
+        opencv::calib3d::RANSAC,
+        TWO_VIEW_THRESHOLD_PX,
+    ) else {
         return Vec::new();
     };
     if h.rows() != 3 || h.cols() != 3 {
         return Vec::new();
     }
-    let (mut rs, mut ts, mut ns) = (Vector::<Mat>::new(), Vector::<Mat>::new(), Vector::<Mat>::new());
+    let (mut rs, mut ts, mut ns) = (
+        Vector::<Mat>::new(),
+        Vector::<Mat>::new(),
+        Vector::<Mat>::new(),
+    );
     if opencv::calib3d::decompose_homography_mat(&h, k, &mut rs, &mut ts, &mut ns).is_err() {
         return Vec::new();
     }
@@ -187,10 +209,17 @@ fn kabsch(axes: &[(Vector3<f64>, Vector3<f64>, f64)]) -> Option<Rotation3<f64>> 
 
 /// The axis pair (robot's, camera's) and weight of a pair's candidate: weighed by the sine of
 /// the angle, so that a small rotation's poorly defined axis counts little.
-fn axis_pair(p: &PairCorrespondences, r_cam: &Rotation3<f64>) -> Option<(Vector3<f64>, Vector3<f64>, f64)> {
+fn axis_pair(
+    p: &PairCorrespondences,
+    r_cam: &Rotation3<f64>,
+) -> Option<(Vector3<f64>, Vector3<f64>, f64)> {
     let hand = p.hand_b_from_hand_a.rotation;
     let (a_hand, a_cam) = (hand.axis()?, r_cam.axis()?);
-    Some((a_hand.into_inner(), a_cam.into_inner(), hand.angle().sin().abs()))
+    Some((
+        a_hand.into_inner(),
+        a_cam.into_inner(),
+        hand.angle().sin().abs(),
+    ))
 }
 
 /// R_X by RANSAC over the pairs (module docs), with the candidate each pair's support chose;
@@ -204,15 +233,23 @@ fn hand_eye_rotation(
         .iter()
         .map(|p| p.hand_b_from_hand_a.rotation.angle().to_degrees() >= o.min_rotation_deg)
         .collect();
-    let rotating: Vec<usize> = (0..pairs.len()).filter(|&i| usable[i] && !candidates[i].rotations.is_empty()).collect();
+    let rotating: Vec<usize> = (0..pairs.len())
+        .filter(|&i| usable[i] && !candidates[i].rotations.is_empty())
+        .collect();
     if rotating.len() < 2 {
         return None;
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(SEED);
     let mut best: Option<(usize, Rotation3<f64>)> = None;
     for _ in 0..HYPOTHESES {
-        let (i, j) = (rotating[rng.gen_range(0..rotating.len())], rotating[rng.gen_range(0..rotating.len())]);
-        let (Some(ai), Some(aj)) = (pairs[i].hand_b_from_hand_a.rotation.axis(), pairs[j].hand_b_from_hand_a.rotation.axis()) else {
+        let (i, j) = (
+            rotating[rng.gen_range(0..rotating.len())],
+            rotating[rng.gen_range(0..rotating.len())],
+        );
+        let (Some(ai), Some(aj)) = (
+            pairs[i].hand_b_from_hand_a.rotation.axis(),
+            pairs[j].hand_b_from_hand_a.rotation.axis(),
+        ) else {
             continue;
         };
         let separation = ai.dot(&aj).abs().clamp(0.0, 1.0).acos().to_degrees();
@@ -225,7 +262,10 @@ fn hand_eye_rotation(
             continue;
         };
         let Some(r_x) = kabsch(&[x, y]) else { continue };
-        let support = supporters(pairs, candidates, &r_x, &usable).iter().flatten().count();
+        let support = supporters(pairs, candidates, &r_x, &usable)
+            .iter()
+            .flatten()
+            .count();
         if best.as_ref().is_none_or(|(s, _)| support > *s) {
             best = Some((support, r_x));
         }
@@ -247,8 +287,17 @@ fn hand_eye_rotation(
 
 /// The translation direction of a pair whose camera rotation `r` is known, from its
 /// normalised correspondences (module docs), signed so that most points lie in front.
-fn translation_direction(pair: &PairCorrespondences, r: &Matrix3<f64>, norm: impl Fn(&[f64; 2]) -> Vector3<f64>) -> Option<Vector3<f64>> {
-    let rows: Vec<(Vector3<f64>, Vector3<f64>)> = pair.xa.iter().zip(&pair.xb).map(|(a, b)| (r * norm(a), norm(b))).collect();
+fn translation_direction(
+    pair: &PairCorrespondences,
+    r: &Matrix3<f64>,
+    norm: impl Fn(&[f64; 2]) -> Vector3<f64>,
+) -> Option<Vector3<f64>> {
+    let rows: Vec<(Vector3<f64>, Vector3<f64>)> = pair
+        .xa
+        .iter()
+        .zip(&pair.xb)
+        .map(|(a, b)| (r * norm(a), norm(b)))
+        .collect();
     let a = DMatrix::from_fn(rows.len(), 3, |i, k| rows[i].0.cross(&rows[i].1)[k]);
     let svd = (a.transpose() * &a).svd(false, true);
     let v_t = svd.v_t?;
@@ -260,7 +309,9 @@ fn translation_direction(pair: &PairCorrespondences, r: &Matrix3<f64>, norm: imp
         .filter(|(ra, b)| {
             // Solve depth_a R a - depth_b b = -d in least squares.
             let m = nalgebra::Matrix3x2::from_columns(&[*ra, -*b]);
-            let Some(inv) = (m.transpose() * m).try_inverse() else { return false };
+            let Some(inv) = (m.transpose() * m).try_inverse() else {
+                return false;
+            };
             let s = inv * m.transpose() * (-d);
             s.x > 0.0 && s.y > 0.0
         })
@@ -272,7 +323,11 @@ fn translation_direction(pair: &PairCorrespondences, r: &Matrix3<f64>, norm: imp
 /// X's translation t_X from the pairs' translation directions d: the predicted translation
 /// R_X t_hand + (I - R) t_X is parallel to d, so its part orthogonal to d,
 /// P_d ((I - R) t_X + R_X t_hand) with P_d = I - d d^T, vanishes: linear least squares in t_X.
-fn hand_eye_translation(pairs: &[PairCorrespondences], directions: &[Option<Vector3<f64>>], r_x: &Rotation3<f64>) -> Option<Vector3<f64>> {
+fn hand_eye_translation(
+    pairs: &[PairCorrespondences],
+    directions: &[Option<Vector3<f64>>],
+    r_x: &Rotation3<f64>,
+) -> Option<Vector3<f64>> {
     let (mut a, mut b) = (Matrix3::zeros(), Vector3::zeros());
     for (p, d) in pairs.iter().zip(directions) {
         let Some(d) = d else { continue };
@@ -286,7 +341,9 @@ fn hand_eye_translation(pairs: &[PairCorrespondences], directions: &[Option<Vect
     // A ridge of a millionth of the trace keeps pure translations (no rotation: t_X free)
     // solvable, at t_X = 0.
     let ridge = 1e-6 * a.trace().max(f64::MIN_POSITIVE);
-    (a + Matrix3::identity() * ridge).try_inverse().map(|inv| inv * b)
+    (a + Matrix3::identity() * ridge)
+        .try_inverse()
+        .map(|inv| inv * b)
 }
 
 /// The start for focal length `f` px (module docs) and how many pairs support its hand-eye
@@ -301,7 +358,10 @@ pub fn motion_start(
 ) -> Option<(EpipolarModel, usize)> {
     let (u0, v0) = ((width as f64 - 1.0) / 2.0, (height as f64 - 1.0) / 2.0);
     let pp = Point2d::new(u0, v0);
-    let candidates: Vec<PairCandidates> = pairs.par_iter().map(|p| pair_candidates(p, f, pp)).collect();
+    let candidates: Vec<PairCandidates> = pairs
+        .par_iter()
+        .map(|p| pair_candidates(p, f, pp))
+        .collect();
     let (r_x, _) = hand_eye_rotation(pairs, &candidates, o)?;
     let norm = |x: &[f64; 2]| Vector3::new((x[0] - u0) / f, (x[1] - v0) / f, 1.0);
     // Every moving pair's direction, its camera rotation predicted by R_X and the robot.
@@ -314,7 +374,10 @@ pub fn motion_start(
         .collect();
     let t_x = hand_eye_translation(pairs, &directions, &r_x)?;
     let usable: Vec<bool> = vec![true; pairs.len()];
-    let support = supporters(pairs, &candidates, &r_x, &usable).iter().flatten().count();
+    let support = supporters(pairs, &candidates, &r_x, &usable)
+        .iter()
+        .flatten()
+        .count();
     let model = EpipolarModel {
         intrinsics: Intrinsics {
             alpha_u: f,

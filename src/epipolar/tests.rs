@@ -27,7 +27,10 @@ fn looking_at_origin(distance: f64, azimuth: f64, tilt: f64, roll: f64) -> Rigid
     let up = Vector3::new(-azimuth.sin(), azimuth.cos(), 0.0);
     let x0 = up.cross(&z).normalize();
     let y0 = z.cross(&x0);
-    let (x, y) = (x0 * roll.cos() + y0 * roll.sin(), -x0 * roll.sin() + y0 * roll.cos());
+    let (x, y) = (
+        x0 * roll.cos() + y0 * roll.sin(),
+        -x0 * roll.sin() + y0 * roll.cos(),
+    );
     let base_from_cam = Matrix3::from_columns(&[x, y, z]);
     let r = Rotation3::from_matrix_unchecked(base_from_cam.transpose());
     rigid(r, -(r * c))
@@ -62,7 +65,11 @@ fn plane_sequence(views: usize, relief: bool, noise: f64, seed: u64) -> (Vec<Tra
             let (x, y) = (-360.0 + 30.0 * i as f64, -360.0 + 30.0 * j as f64);
             points.push(Point3::new(x, y, 0.0));
             if relief && (i + j) % 2 == 0 {
-                points.push(Point3::new(x + 7.0, y + 3.0, 40.0 + 2.0 * ((i * j) % 40) as f64));
+                points.push(Point3::new(
+                    x + 7.0,
+                    y + 3.0,
+                    40.0 + 2.0 * ((i * j) % 40) as f64,
+                ));
             }
         }
     }
@@ -113,16 +120,27 @@ fn a_plane_alone_calibrates_from_the_pairs_and_the_robot() {
     let (rot, trans) = hand_eye_error(&found.cam_from_hand, &cam_from_hand_truth());
     // The start, before any metric fit: the translation is the weakest (the motions rotate by
     // 20 to 40 deg).
-    assert!(rot < 0.2 && trans < 6.0, "hand-eye {rot} deg, {trans} mm off");
-    assert!(found.median_px < 0.4, "median Sampson error {} px", found.median_px);
+    assert!(
+        rot < 0.2 && trans < 6.0,
+        "hand-eye {rot} deg, {trans} mm off"
+    );
+    assert!(
+        found.median_px < 0.4,
+        "median Sampson error {} px",
+        found.median_px
+    );
     // The lens: k1 and k2 trade off against each other, their displacement at the image's
     // corner (about 10 px there) does not. The epipolar constraint sees distortion only across
     // the epipolar lines, not along them, so the start holds it to a few pixels; the metric fit,
     // which reprojects, takes it the rest of the way.
-    let r2 = ((640.0 - truth.u0) / truth.alpha_u).powi(2) + ((480.0 - truth.v0) / truth.alpha_v).powi(2);
+    let r2 =
+        ((640.0 - truth.u0) / truth.alpha_u).powi(2) + ((480.0 - truth.v0) / truth.alpha_v).powi(2);
     let shift = |d: &Distortion| (d.k1 * r2 + d.k2 * r2 * r2) * r2.sqrt() * truth.alpha_u;
     let (found_px, true_px) = (shift(&found.distortion), shift(&camera().distortion));
-    assert!((found_px - true_px).abs() < 3.0, "corner displacement {found_px} px, truth {true_px} px");
+    assert!(
+        (found_px - true_px).abs() < 3.0,
+        "corner displacement {found_px} px, truth {true_px} px"
+    );
 }
 
 /// The tracks triangulated through the robot poses with the start's camera lie where the
@@ -141,7 +159,12 @@ fn the_tracks_are_triangulated_through_the_robot_poses() {
         starts: Vec::new(),
     };
     let points = triangulate_tracks(&start, &tracks, &base_from_hand);
-    assert!(points.len() > tracks.len() * 9 / 10, "{} of {}", points.len(), tracks.len());
+    assert!(
+        points.len() > tracks.len() * 9 / 10,
+        "{} of {}",
+        points.len(),
+        tracks.len()
+    );
     let on_plane = points.iter().filter(|(_, q)| q.z.abs() < 1e-6).count();
     assert!(on_plane > 300, "{on_plane} points on the plane");
     assert!(points.iter().all(|(_, q)| q.z > -1e-6 && q.z < 200.0));
@@ -167,14 +190,18 @@ fn pairs_without_motion_or_correspondences_are_left_out() {
     );
 }
 
-
 /// A lens whose polynomial folds back inside the image maps two rays to one pixel: not a real
 /// lens. The sample's lens (k1 -0.1, k2 0.02) grows to its corners; a fit gone into the fold
 /// (k1 1.02, k2 -0.31 at f 78 px, as a wrong pose order once gave) does not.
 #[test]
 fn a_lens_that_folds_inside_the_image_is_not_real() {
     let cam = camera();
-    assert!(lens_is_one_to_one(&cam.intrinsics, &cam.distortion, 640, 480));
+    assert!(lens_is_one_to_one(
+        &cam.intrinsics,
+        &cam.distortion,
+        640,
+        480
+    ));
     let wide = Intrinsics {
         alpha_u: 77.7,
         alpha_v: 66.6,
@@ -210,5 +237,7 @@ fn correspondences_that_cannot_be_undistorted_are_unexplained() {
         },
         ..truth
     };
-    assert!(residuals(&singular, &pairs).iter().all(|e| *e == UNEXPLAINED_PX));
+    assert!(residuals(&singular, &pairs)
+        .iter()
+        .all(|e| *e == UNEXPLAINED_PX));
 }

@@ -147,7 +147,10 @@ fn check_truth_errors(cmp: &CompareArtifact) {
         .truth_error
         .clone()
         .unwrap();
-    let ours = row(cmp, "armcal, pattern-free").truth_error.clone().unwrap();
+    let ours = row(cmp, "armcal, pattern-free")
+        .truth_error
+        .clone()
+        .unwrap();
     assert!(
         joint.focal_pct.unwrap().iter().all(|f| f.abs() < 2.0),
         "{joint:?}"

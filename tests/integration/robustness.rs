@@ -331,7 +331,13 @@ fn poses_out_of_order_are_refused_without_advice() {
     reversed.reverse();
     std::fs::write(&poses, armcal::poses::format_matrix_file(&reversed)).unwrap();
     let o = armcal(
-        &["run", s(&images), s(&poses), "--work", s(&d.path().join("w"))],
+        &[
+            "run",
+            s(&images),
+            s(&poses),
+            "--work",
+            s(&d.path().join("w")),
+        ],
         &[],
     );
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));

@@ -593,10 +593,8 @@ fn one_set(dir: &Path, a: &CorpusArgs, armcal: &Path) -> anyhow::Result<Vec<Row>
     let n_images = armcal::imageio::list_images(&s.images)
         .map(|v| v.len())
         .unwrap_or(0);
-    let proj: Option<ProjectiveArtifact> =
-        read_json(&s.wd.join("projective/projective.json")).ok();
-    let cal: Option<CalibrationArtifact> =
-        read_json(&s.wd.join("calibrate/calibration.json")).ok();
+    let proj: Option<ProjectiveArtifact> = read_json(&s.wd.join("projective/projective.json")).ok();
+    let cal: Option<CalibrationArtifact> = read_json(&s.wd.join("calibrate/calibration.json")).ok();
     let pos: Option<PosesArtifact> = read_json(&s.wd.join("poses/poses.json")).ok();
     let cb = Chessboard::of(&r);
     let figures = armcal_figures(&r, &cb, proj.as_ref(), cal.as_ref());
