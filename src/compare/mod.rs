@@ -240,21 +240,21 @@ pub fn truth_error(
 /// through the hand-eye transform it recommends for the reported poses: the one refitted for
 /// them where it predicts the held-out views better, else the fit's.
 pub fn armcal_holdout_row(h: &crate::calibrate::Holdout) -> HoldoutResult {
-    match (&h.reported_poses, h.reported_poses_predict_better()) {
-        (Some(r), Some(true)) => HoldoutResult {
-            method: "armcal (pattern-free, hand-eye for the poses as reported)".into(),
-            train_views: h.train_views,
-            test_views: h.test_views,
-            fit_rms_px: r.fit_rms_px,
-            prediction: r.prediction.clone(),
-        },
-        _ => HoldoutResult {
-            method: "armcal (pattern-free)".into(),
-            train_views: h.train_views,
-            test_views: h.test_views,
-            fit_rms_px: h.fit_rms_px,
-            prediction: h.prediction.clone(),
-        },
+    let (method, fit_rms_px, prediction) =
+        match (&h.reported_poses, h.reported_poses_predict_better()) {
+            (Some(r), Some(true)) => (
+                "armcal (pattern-free, hand-eye for the poses as reported)",
+                r.fit_rms_px,
+                &r.prediction,
+            ),
+            _ => ("armcal (pattern-free)", h.fit_rms_px, &h.prediction),
+        };
+    HoldoutResult {
+        method: method.into(),
+        train_views: h.train_views,
+        test_views: h.test_views,
+        fit_rms_px,
+        prediction: prediction.clone(),
     }
 }
 

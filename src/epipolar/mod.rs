@@ -121,7 +121,9 @@ impl EpipolarOptions {
 /// Why the epipolar start found no camera.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum EpipolarError {
-    #[error("only {pairs} image pairs share {min} track observations or more (at least 3 are needed)")]
+    #[error(
+        "only {pairs} image pairs share {min} track observations or more (at least 3 are needed)"
+    )]
     TooFewPairs { pairs: usize, min: usize },
     #[error("no focal guess gives a real camera from the pairs' epipolar geometry (best: alpha_u {alpha_u:.1}, alpha_v {alpha_v:.1}, principal point ({u0:.1}, {v0:.1}) px)")]
     NoRealCamera {
@@ -453,7 +455,9 @@ fn irls(
 
 /// The fit from a start: the distortion held at 0, then freed.
 pub fn refine(model: EpipolarModel, pairs: &[PairCorrespondences], scale: f64) -> EpipolarModel {
-    let held: Vec<usize> = (0..PARAMS).filter(|k| !DISTORTION_PARAMS.contains(k)).collect();
+    let held: Vec<usize> = (0..PARAMS)
+        .filter(|k| !DISTORTION_PARAMS.contains(k))
+        .collect();
     let all: Vec<usize> = (0..PARAMS).collect();
     let model = irls(model, pairs, &held, scale, (ROUNDS, ROUND_ITERATIONS));
     irls(model, pairs, &all, scale, (ROUNDS, ROUND_ITERATIONS))
@@ -492,10 +496,15 @@ const LENS_SAMPLES: usize = 200;
 /// radius; where r_d turns back, two rays meet one pixel, which no lens does (a fit gone into
 /// the polynomial's fold).
 pub fn lens_is_one_to_one(c: &Intrinsics, d: &Distortion, width: u32, height: u32) -> bool {
-    let corner = [(0.0, 0.0), (width as f64, 0.0), (0.0, height as f64), (width as f64, height as f64)]
-        .iter()
-        .map(|(u, v)| ((u - c.u0) / c.alpha_u).hypot((v - c.v0) / c.alpha_v))
-        .fold(0.0, f64::max);
+    let corner = [
+        (0.0, 0.0),
+        (width as f64, 0.0),
+        (0.0, height as f64),
+        (width as f64, height as f64),
+    ]
+    .iter()
+    .map(|(u, v)| ((u - c.u0) / c.alpha_u).hypot((v - c.v0) / c.alpha_v))
+    .fold(0.0, f64::max);
     let rd = |r: f64| r * (1.0 + d.k1 * r * r + d.k2 * r.powi(4));
     (1..=LENS_SAMPLES).all(|k| {
         let r = corner * k as f64 / LENS_SAMPLES as f64;
@@ -595,10 +604,7 @@ pub fn triangulate_tracks(
     base_from_hand: &[Rigid],
 ) -> Vec<(usize, Point3<f64>)> {
     let cam = Camera::lens(start.intrinsics, start.distortion);
-    let cam_from_base: Vec<Rigid> = base_from_hand
-        .iter()
-        .map(|b| start.cam_from_hand * b.inverse())
-        .collect();
+    let cam_from_base = cams_from_base(start, base_from_hand);
     let points: Vec<Option<(usize, Point3<f64>)>> = tracks
         .par_iter()
         .enumerate()
@@ -620,6 +626,14 @@ pub fn triangulate_tracks(
     points.into_iter().flatten().collect()
 }
 
+/// Each image's camera through its robot pose: cam_from_base_i = X hand_i_from_base.
+fn cams_from_base(start: &EpipolarStart, base_from_hand: &[Rigid]) -> Vec<Rigid> {
+    base_from_hand
+        .iter()
+        .map(|b| start.cam_from_hand * b.inverse())
+        .collect()
+}
+
 /// The triangulated scene and how it reprojects through the robot poses: what the upgrade
 /// stage writes for the metric fit to start from.
 pub struct EpipolarScene {
@@ -634,13 +648,13 @@ pub struct EpipolarScene {
 pub fn scene(start: &EpipolarStart, tracks: &[Track], base_from_hand: &[Rigid]) -> EpipolarScene {
     let cam = Camera::lens(start.intrinsics, start.distortion);
     let points = triangulate_tracks(start, tracks, base_from_hand);
+    let cam_from_base = cams_from_base(start, base_from_hand);
     let mut rows = Vec::with_capacity(4 * points.len());
     let mut errors = Vec::new();
     for (t, q) in &points {
         rows.extend_from_slice(&[*t as f64, q.x, q.y, q.z]);
-        for o in tracks[*t].iter().filter(|o| o.image < base_from_hand.len()) {
-            let cam_from_base = start.cam_from_hand * base_from_hand[o.image].inverse();
-            if let Some(p) = cam.project(&(cam_from_base * q)) {
+        for o in tracks[*t].iter().filter(|o| o.image < cam_from_base.len()) {
+            if let Some(p) = cam.project(&(cam_from_base[o.image] * q)) {
                 errors.push((p.x - o.x[0]).hypot(p.y - o.x[1]));
             }
         }

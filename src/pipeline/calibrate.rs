@@ -458,7 +458,10 @@ impl Stage for CalibrateStage {
         }];
         lines.extend(a.warnings.iter().map(|w| format!("warning: {w}")));
         if a.upgrade_start.route != super::upgrade::Route::Eq6 {
-            lines.push(format!("metric start: {}", a.upgrade_start.route.describe()));
+            lines.push(format!(
+                "metric start: {}",
+                a.upgrade_start.route.describe()
+            ));
         }
         lines.push(match &a.holdout {
             Some(h) => format!(
@@ -599,14 +602,8 @@ impl Fitted {
                 false => *p,
             })
             .collect();
-        let moved = Fitted {
-            calibration: self.calibration.clone(),
-            camera: self.camera,
-            points,
-            track_of_point: self.track_of_point.clone(),
-        };
-        let obs = moved.observations(tracks, export_cam_from_base, limit_px);
-        (moved.points, obs)
+        let obs = self.observations_of(&points, tracks, export_cam_from_base, limit_px);
+        (points, obs)
     }
 
     /// The observations of the fitted points (from `tracks`) that reproject within
@@ -617,8 +614,20 @@ impl Fitted {
         cam_from_base: &[Rigid],
         limit_px: f64,
     ) -> Vec<FittedObs> {
+        self.observations_of(&self.points, tracks, cam_from_base, limit_px)
+    }
+
+    /// [`Fitted::observations`] of `points` in place of the fitted ones (one per fitted
+    /// point, same tracks).
+    fn observations_of(
+        &self,
+        points: &[Point3<f64>],
+        tracks: &[crate::tracks::Track],
+        cam_from_base: &[Rigid],
+        limit_px: f64,
+    ) -> Vec<FittedObs> {
         let mut out = Vec::new();
-        for (k, (p, &t)) in self.points.iter().zip(&self.track_of_point).enumerate() {
+        for (k, (p, &t)) in points.iter().zip(&self.track_of_point).enumerate() {
             for o in tracks.get(t).map(Vec::as_slice).unwrap_or(&[]) {
                 let image = o.image;
                 let Some(pose) = cam_from_base.get(image) else {

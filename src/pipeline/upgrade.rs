@@ -11,8 +11,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::geometry::rigid::serde_rigid;
 use crate::epipolar::{EpipolarOptions, EpipolarStart, Reading};
+use crate::geometry::rigid::serde_rigid;
 use crate::geometry::{Distortion, Intrinsics, Rigid};
 use crate::motion::{MotionReport, Verdict};
 use crate::options::Config;
@@ -221,10 +221,7 @@ impl Stage for UpgradeStage {
                 base_from_hand: &base_from_hand,
                 kept_observations: &kept_observations(ctx.ws, cams.len())?,
                 distortion: &proj.distortion,
-                other_direction: match ctx.options.pose_direction {
-                    crate::poses::Direction::BaseFromHand => "hand_from_base",
-                    crate::poses::Direction::HandFromBase => "base_from_hand",
-                },
+                other_direction: ctx.options.pose_direction.other().name(),
                 images: &images,
                 motion: &ctx.options.motion,
             },
@@ -232,7 +229,7 @@ impl Stage for UpgradeStage {
         ) {
             Ok(up) => up,
             Err(refusal) if ctx.options.epipolar.enabled => {
-                return epipolar_route(ctx, (&poses, &motion), &tracks, refusal)
+                return epipolar_route(ctx, (&poses, &base_from_hand, &motion), &tracks, refusal)
             }
             Err(refusal) => return Err(refusal.into()),
         };
@@ -318,26 +315,27 @@ fn counts(art: &UpgradeArtifact, points: usize) -> serde_json::Value {
 /// poses. Refused in turn with both findings.
 fn epipolar_route(
     ctx: &mut StageContext<UpgradeStageOptions>,
-    (poses, motion): (&PosesArtifact, &MotionReport),
+    (poses, base_from_hand, motion): (&PosesArtifact, &[Rigid], &MotionReport),
     tracks: &[crate::tracks::Track],
     refusal: UpgradeError,
 ) -> Result<serde_json::Value, Error> {
     let o = &ctx.options.epipolar;
     let feats: super::features::FeaturesArtifact = ctx.ws.read(&super::features::FEATURES)?;
-    let base_from_hand: Vec<Rigid> = poses.frames.iter().map(|f| f.base_from_hand).collect();
     let reversed: Vec<Rigid> = base_from_hand.iter().map(|p| p.inverse()).collect();
-    let direction_name = |d: crate::poses::Direction| match d {
-        crate::poses::Direction::BaseFromHand => "base_from_hand",
-        crate::poses::Direction::HandFromBase => "hand_from_base",
-    };
-    let given = direction_name(ctx.options.pose_direction);
-    let other = if given == "base_from_hand" { "hand_from_base" } else { "base_from_hand" };
+    let given = ctx.options.pose_direction.name();
+    let other = ctx.options.pose_direction.other().name();
     // eq. 6's comparison of the two readings weighs residuals, not calibrations: the
     // readings' starts below judge them.
     let refusal = refusal.without_advice();
     let start = crate::epipolar::start_from_readings(
-        &Reading { name: given, base_from_hand: &base_from_hand },
-        &Reading { name: other, base_from_hand: &reversed },
+        &Reading {
+            name: given,
+            base_from_hand,
+        },
+        &Reading {
+            name: other,
+            base_from_hand: &reversed,
+        },
         tracks,
         (feats.width, feats.height),
         o,
@@ -346,19 +344,28 @@ fn epipolar_route(
         eq6: refusal.to_string(),
         epipolar,
     })?;
-    let scene = crate::epipolar::scene(&start, tracks, &base_from_hand);
+    let scene = crate::epipolar::scene(&start, tracks, base_from_hand);
     let npts = scene.rows.len() / 4;
     ctx.write_rows(&UPGRADE_POINTS, &scene.rows)?;
     let mut warnings = vec![format!(
         "eq. 6 was refused ({refusal}); the metric fit starts from the image pairs' epipolar geometry and the robot motions ({} pairs, median Sampson error {:.2} px)",
         start.pairs, start.median_px
     )];
-    warnings.extend(upgrade_warnings(&[], &[], (motion, None), &start.intrinsics));
+    warnings.extend(upgrade_warnings(
+        &[],
+        &[],
+        (motion, None),
+        &start.intrinsics,
+    ));
     let art = UpgradeArtifact {
         route: Route::Epipolar,
         eq6_refusal: Some(refusal.to_string()),
         distortion: Some(start.distortion),
-        reference: poses.frames.first().map(|f| f.image.clone()).unwrap_or_default(),
+        reference: poses
+            .frames
+            .first()
+            .map(|f| f.image.clone())
+            .unwrap_or_default(),
         views: poses.frames.len(),
         y: [[0.0; 4]; 4],
         intrinsics: start.intrinsics,

@@ -97,6 +97,24 @@ pub enum Direction {
     HandFromBase,
 }
 
+impl Direction {
+    /// The name `--pose-direction` takes.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Direction::BaseFromHand => "base_from_hand",
+            Direction::HandFromBase => "hand_from_base",
+        }
+    }
+
+    /// The file's transforms read the other way round.
+    pub fn other(&self) -> Direction {
+        match self {
+            Direction::BaseFromHand => Direction::HandFromBase,
+            Direction::HandFromBase => Direction::BaseFromHand,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum LengthUnit {

@@ -125,20 +125,30 @@ fn variant(src: &Path, dir: &Path, order: &[usize], colour: bool) -> (PathBuf, P
 /// chessboard's, so it is no truth to a few mm either).
 #[test]
 fn kuka_2_calibrates_from_the_pairs_where_eq_6_is_refused() {
-    let Some(dir) = data_set("kuka_2", "kuka_2_calibrates_from_the_pairs_where_eq_6_is_refused")
-    else {
+    let Some(dir) = data_set(
+        "kuka_2",
+        "kuka_2_calibrates_from_the_pairs_where_eq_6_is_refused",
+    ) else {
         return;
     };
     let r = reference(&dir);
     let work = tempfile::tempdir().unwrap();
     let (cal, _) = calibrate(&dir, &dir.join("poses.txt"), &work.path().join("set"));
-    assert_eq!(cal.upgrade_start.route, armcal::pipeline::upgrade::Route::Epipolar);
+    assert_eq!(
+        cal.upgrade_start.route,
+        armcal::pipeline::upgrade::Route::Epipolar
+    );
     let c = &cal.intrinsics;
     let au = r["chessboard"]["alpha_u"].as_f64().unwrap();
     let pp = (c.u0 - r["chessboard"]["u0"].as_f64().unwrap())
         .hypot(c.v0 - r["chessboard"]["v0"].as_f64().unwrap());
     let (rot_err, t_err) = from_joint_fit(&r, &cal);
-    let used = cal.fit.rms_per_view_px.iter().filter(|v| v.is_some()).count();
+    let used = cal
+        .fit
+        .rms_per_view_px
+        .iter()
+        .filter(|v| v.is_some())
+        .count();
     eprintln!(
         "kuka_2: alpha_u {:.1} ({:+.3}%), pp {pp:.2} px off, hand-eye {rot_err:.3} deg / {t_err:.2} mm from the joint fit, {used} views",
         c.alpha_u,
@@ -361,7 +371,10 @@ fn cs_synthetic_1_without_its_second_rotation_axis_calibrates_from_the_pairs() {
     let order: Vec<usize> = (0..15).filter(|&i| i != 1).collect();
     let (images, poses) = variant(&dir, &work.path().join("no_im_02"), &order, false);
     let (cal, _) = calibrate(&images, &poses, &work.path().join("w"));
-    assert_eq!(cal.upgrade_start.route, armcal::pipeline::upgrade::Route::Epipolar);
+    assert_eq!(
+        cal.upgrade_start.route,
+        armcal::pipeline::upgrade::Route::Epipolar
+    );
     let ws = armcal::runner::Workspace::new(&work.path().join("w"));
     let up: armcal::pipeline::upgrade::UpgradeArtifact =
         ws.read(&armcal::pipeline::upgrade::UPGRADE).unwrap();
@@ -384,7 +397,12 @@ fn cs_synthetic_1_without_its_second_rotation_axis_calibrates_from_the_pairs() {
         &nalgebra::Vector3::new(1.0, -1.0, -1.0),
     ));
     let h = cal.hand_eye.hand_from_cam;
-    let rot = (truth.inverse() * h.rotation.to_rotation_matrix()).angle().to_degrees();
+    let rot = (truth.inverse() * h.rotation.to_rotation_matrix())
+        .angle()
+        .to_degrees();
     let trans = h.translation.vector.norm();
-    assert!(rot < 0.2 && trans < 3.0, "hand-eye {rot} deg, {trans} mm off the truth");
+    assert!(
+        rot < 0.2 && trans < 3.0,
+        "hand-eye {rot} deg, {trans} mm off the truth"
+    );
 }
